@@ -126,6 +126,40 @@ def _with_tangent(spline, tangent):
 
 @pytest.mark.grad
 @pytest.mark.parametrize("cls", CLASSES)
+@pytest.mark.parametrize("order", [2, 4, 5])
+@pytest.mark.parametrize("batch", [(), (2,)])
+def test_evaluate_local_gives_the_control_pose_jacobian_blocks(cls, order, batch):
+    # evaluate_local is a first-order expansion: its value at zero and its Jacobian there must equal
+    # evaluate's value and the blocks of evaluate's Jacobian w.r.t. the control poses' left increments.
+    spline = cls.from_poses(random_walk_poses(order + 5, step=0.6, seed=order, batch=batch), dt=0.2, t0=0.1, order=order)
+    start, end = spline.time_range
+    t = torch.linspace(start, end, 23, dtype=torch.float64)
+
+    def outputs(evaluation):
+        pose = evaluation.pose
+        return torch.cat([pose[..., :3, :].flatten(-2), *evaluation[1:]], -1)
+
+    local, segment = spline.evaluate_local(t, torch.zeros(order, 6, dtype=torch.float64), 2)
+    assert torch.allclose(outputs(local), outputs(spline.evaluate(t, 2)), atol=1e-12)
+    jac_local = torch.func.jacfwd(lambda d: outputs(spline.evaluate_local(t, d, 2)[0]))(torch.zeros(order, 6, dtype=torch.float64))
+    params = {"control_tangent": torch.zeros_like(spline.control_tangent)}
+    jac_full = torch.func.jacfwd(lambda c: outputs(torch.func.functional_call(spline, {"control_tangent": c}, (t, 2))))(params["control_tangent"])
+    # jac_full: (*batch, M, out, *batch, K, 6); take each query's own batch element and segment's poses.
+    m = t.shape[0]
+    full = jac_full.reshape(-1, m, jac_full.shape[len(batch) + 1], *jac_full.shape[len(batch) + 2 :]).reshape(-1, m, jac_full.shape[len(batch) + 1], max(1, math.prod(batch)), spline.num_knots, 6)
+    local_flat = jac_local.reshape(-1, m, *jac_local.shape[len(batch) + 1 :])
+    seg = segment.expand(*batch, m).reshape(-1, m)
+    for b in range(local_flat.shape[0]):
+        for i in range(m):
+            blocks = full[b, i, :, b, seg[b, i] : seg[b, i] + order, :]
+            assert torch.allclose(local_flat[b, i], blocks, atol=1e-9), (b, i)
+            rest = full[b, i, :, b].clone()
+            rest[:, seg[b, i] : seg[b, i] + order] = 0
+            assert rest.abs().max() < 1e-12
+
+
+@pytest.mark.grad
+@pytest.mark.parametrize("cls", CLASSES)
 @pytest.mark.parametrize("order", [3, 4, 5])
 def test_gradcheck_evaluation(cls, order):
     spline = cls.from_poses(random_walk_poses(order + 2, seed=30), dt=0.1, order=order)

@@ -5,7 +5,8 @@ from .calibration import CameraImuCalibration, calibrate_camera_imu
 from .camera import CameraModel, CameraModelError
 from .errors import ShapeError, TimeRangeError, TorchsplineError
 from .imu import ConstantBias, Gravity, ImuConfigError, ImuIntrinsics, ImuModel, ImuNoise, SplineBias
-from .records import FeatureTracks, ImuMeasurements, TargetObservations
+from .mocap import MocapCalibration, calibrate_imu_to_mocap
+from .records import FeatureTracks, ImuMeasurements, MocapSequence, TargetObservations
 from .residuals import (
     Cauchy,
     Huber,
@@ -45,6 +46,9 @@ __all__ = [
     "Cauchy",
     "calibrate_camera_imu",
     "CameraImuCalibration",
+    "MocapSequence",
+    "calibrate_imu_to_mocap",
+    "MocapCalibration",
     "io",
     "lie",
     "CameraModelError",

@@ -4,7 +4,9 @@
 
     torchspline calibrate --imu IMU.csv --corners CORNERS.csv --camera CAMCHAIN.yaml --imu-config IMU.yaml
                           --output OUT.yaml [--rolling-shutter] [--knot-spacing SECONDS]
-    torchspline simulate --output DIR [--rolling-shutter] [--duration SECONDS] [--seed N]
+    torchspline mocap --imu IMU.csv --poses POSES [--imu IMU2.csv --poses POSES2 ...] --imu-config IMU.yaml
+                      --output OUT.yaml [--sequential] [--knot-spacing SECONDS]
+    torchspline simulate --output DIR [--rolling-shutter | --mocap] [--duration SECONDS] [--seed N]
     torchspline demo [--output DIR]
 
 Bad input ends with exit status 2 and one line on stderr that names the file (and line); outputs are
@@ -53,11 +55,20 @@ def _calibration_yaml(result, camera_entry: dict, rolling_shutter: bool) -> dict
     }
 
 
-def _progress(start: float):
-    def report(iteration: int, cost: float) -> None:
-        print(f"  iteration {iteration + 1}: cost {cost:.6g} ({time.perf_counter() - start:.1f} s)", file=sys.stderr, flush=True)
+class _Progress:
+    """A tqdm bar over the solver's iterations on stderr; the cost and the elapsed time as its postfix."""
 
-    return report
+    def __init__(self, total: int, description: str) -> None:
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=total, desc=description, unit="it", file=sys.stderr, leave=True, dynamic_ncols=True)
+
+    def __call__(self, iteration: int, cost: float) -> None:
+        self.bar.update(iteration + 1 - self.bar.n)
+        self.bar.set_postfix_str(f"cost {cost:.6g}")
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 def calibrate(args: argparse.Namespace) -> int:
@@ -70,15 +81,20 @@ def calibrate(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     entry = recording.camera
-    result = calibrate_camera_imu(
-        recording.imu,
-        recording.observations,
-        entry.camera,
-        recording.noise,
-        rolling_shutter=args.rolling_shutter,
-        knot_spacing_s=args.knot_spacing,
-        progress=_progress(start),
-    )
+    progress = _Progress(20, "calibrate")
+    try:
+        result = calibrate_camera_imu(
+            recording.imu,
+            recording.observations,
+            entry.camera,
+            recording.noise,
+            rolling_shutter=args.rolling_shutter,
+            knot_spacing_s=args.knot_spacing,
+            max_iterations=20,
+            progress=progress,
+        )
+    finally:
+        progress.close()
     io.write_yaml_atomic(args.output, _calibration_yaml(result, entry.camera.to_kalibr(), args.rolling_shutter))
     print(
         f"calibrated in {time.perf_counter() - start:.1f} s: reprojection RMS {result.reprojection_rms_px:.3f} px, "
@@ -88,11 +104,68 @@ def calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
-def simulate(args: argparse.Namespace) -> int:
-    from .sim import camera_imu_scenario, write_scenario
+def _mocap_yaml(result) -> dict:
+    return {
+        "imu0": {
+            "T_body_imu": result.T_body_imu.tolist(),
+            "timeshift_poses_imu": result.timeshift_poses_imu,
+            "gyroscope_bias": result.gyroscope_bias.tolist(),
+            "accelerometer_bias": result.accelerometer_bias.tolist(),
+            "gravity_world": result.gravity_world.tolist(),
+        },
+        "residuals": {
+            "gyroscope_rms_rad_s": result.gyroscope_rms,
+            "accelerometer_rms_m_s2": result.accelerometer_rms,
+            "position_rms_m": result.position_rms_m,
+            "rotation_rms_rad": result.rotation_rms_rad,
+            "imu_samples": result.imu_samples_used,
+            "poses": result.poses_used,
+        },
+        "solver": {"iterations": result.solver.iterations, "converged": result.solver.converged, "reason": result.solver.reason},
+    }
 
-    scenario = camera_imu_scenario(duration_s=args.duration, rolling_shutter=args.rolling_shutter, seed=args.seed)
-    paths = write_scenario(scenario, Path(args.output))
+
+def mocap(args: argparse.Namespace) -> int:
+    from .mocap import calibrate_imu_to_mocap
+
+    start = time.perf_counter()
+    if len(args.imu) != len(args.poses):
+        raise ValueError(
+            f"expected as many --poses as --imu (one pair per sequence), got {len(args.imu)} --imu and {len(args.poses)} --poses"
+        )
+    noise = io.read_imu_yaml(args.imu_config)
+    sequences = [io.read_mocap_recording(imu, poses)[0] for imu, poses in zip(args.imu, args.poses)]
+    print(
+        f"read {len(sequences)} sequence(s): " + ", ".join(f"{len(s.imu.t_s)} IMU samples and {len(s.t_poses_s)} poses" for s in sequences),
+        file=sys.stderr,
+    )
+    progress = _Progress(20, "mocap")
+    try:
+        results = calibrate_imu_to_mocap(
+            sequences, noise, knot_spacing_s=args.knot_spacing, batched=not args.sequential, max_iterations=20, progress=progress
+        )
+    finally:
+        progress.close()
+    documents = [_mocap_yaml(result) for result in results]
+    io.write_yaml_atomic(args.output, documents[0] if len(documents) == 1 else {"sequences": documents})
+    for index, result in enumerate(results):
+        print(
+            f"sequence {index}: gyroscope RMS {result.gyroscope_rms:.4g} rad/s, accelerometer RMS {result.accelerometer_rms:.4g} m/s^2, "
+            f"timeshift {result.timeshift_poses_imu * 1e3:.3f} ms",
+            file=sys.stderr,
+        )
+    print(f"fitted in {time.perf_counter() - start:.1f} s; wrote {args.output}", file=sys.stderr)
+    return 0
+
+
+def simulate(args: argparse.Namespace) -> int:
+    from .sim import camera_imu_scenario, mocap_scenario, write_mocap_scenario, write_scenario
+
+    if args.mocap:
+        paths = write_mocap_scenario(mocap_scenario(duration_s=args.duration, seed=args.seed), Path(args.output))
+    else:
+        scenario = camera_imu_scenario(duration_s=args.duration, rolling_shutter=args.rolling_shutter, seed=args.seed)
+        paths = write_scenario(scenario, Path(args.output))
     print(f"wrote {', '.join(str(p) for p in paths)}", file=sys.stderr)
     return 0
 
@@ -115,11 +188,20 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--rolling-shutter", action="store_true", help="estimate the line delay")
     cal.add_argument("--knot-spacing", type=float, default=0.1, help="spline knot spacing in seconds (default 0.1)")
     cal.set_defaults(run=calibrate)
+    moc = sub.add_parser("mocap", help="calibrate an IMU against a motion-capture trajectory of its body")
+    moc.add_argument("--imu", required=True, action="append", help="IMU csv, EuRoC layout (plain or gzip); repeat for several sequences")
+    moc.add_argument("--poses", required=True, action="append", help="EuRoC ground-truth csv or TUM trajectory, one per --imu")
+    moc.add_argument("--imu-config", required=True, help="Kalibr imu.yaml with the noise densities")
+    moc.add_argument("--output", required=True, help="output yaml (imu0:, or sequences: for several pairs)")
+    moc.add_argument("--sequential", action="store_true", help="fit the sequences one after another instead of batched")
+    moc.add_argument("--knot-spacing", type=float, default=0.05, help="spline knot spacing in seconds (default 0.05)")
+    moc.set_defaults(run=mocap)
     sim = sub.add_parser("simulate", help="write a simulated camera-IMU recording and its truth")
     sim.add_argument("--output", required=True, help="output folder")
     sim.add_argument("--rolling-shutter", action="store_true", help="simulate a 30 us/row rolling shutter")
     sim.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
     sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--mocap", action="store_true", help="an IMU against motion-capture poses (the inputs of `mocap`) instead")
     sim.set_defaults(run=simulate)
     dem = sub.add_parser("demo", help="simulate a rolling-shutter recording, calibrate it, compare with the truth")
     dem.add_argument("--output", default="out/demo", help="folder for the recording, the result and the plots")

@@ -285,7 +285,8 @@ class ImuModel(nn.Module):
         accelerometer_bias: likewise.
         T_body_imu: the IMU's pose in the trajectory's body frame, ``(..., 4, 4)`` (default: identity,
             the trajectory is the IMU's). Held as a reference plus left increment ``body_imu_tangent``.
-        timeshift_spline_imu: seconds, ``t_imu = t_spline + timeshift`` (parameter ``timeshift``).
+        timeshift_spline_imu: seconds, ``t_imu = t_spline + timeshift`` (parameter ``timeshift``); a
+            float, or a float64 tensor of the batch shape for a batch of IMUs.
         intrinsics: optional :class:`ImuIntrinsics`.
         estimate_extrinsic: whether ``body_imu_tangent`` requires grad.
         estimate_timeshift: whether ``timeshift`` requires grad.
@@ -299,7 +300,7 @@ class ImuModel(nn.Module):
         gyroscope_bias: ConstantBias | SplineBias | None = None,
         accelerometer_bias: ConstantBias | SplineBias | None = None,
         T_body_imu: torch.Tensor | None = None,
-        timeshift_spline_imu: float = 0.0,
+        timeshift_spline_imu: float | torch.Tensor = 0.0,
         intrinsics: ImuIntrinsics | None = None,
         estimate_extrinsic: bool = False,
         estimate_timeshift: bool = False,
@@ -315,7 +316,8 @@ class ImuModel(nn.Module):
         check_shape(reference, "T_body_imu", ("...", 4, 4))
         self.register_buffer("body_imu_reference", reference)
         self.body_imu_tangent = nn.Parameter(torch.zeros(*reference.shape[:-2], 6, dtype=reference.dtype), requires_grad=estimate_extrinsic)
-        self.timeshift = nn.Parameter(torch.tensor(float(timeshift_spline_imu), dtype=torch.float64), requires_grad=estimate_timeshift)
+        timeshift = torch.as_tensor(timeshift_spline_imu, dtype=torch.float64).detach().clone()
+        self.timeshift = nn.Parameter(timeshift, requires_grad=estimate_timeshift)
         self.intrinsics = intrinsics
 
     def T_body_imu(self) -> torch.Tensor:
@@ -335,7 +337,7 @@ class ImuModel(nn.Module):
         Raises:
             TimeRangeError: an IMU time whose spline time lies outside the trajectory.
         """
-        out = trajectory.evaluate(t_imu - self.timeshift, derivatives=2)
+        out = trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2)
         rotation_wb = out.pose[..., :3, :3]
         omega, alpha = out.angular_velocity_body, out.angular_acceleration_body
         body_imu = self.T_body_imu().to(rotation_wb.dtype)

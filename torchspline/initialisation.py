@@ -50,6 +50,8 @@ __all__ = [
     "initial_gravity_and_bias",
     "initial_gyroscope_bias",
     "initialise_camera_imu",
+    "initialise_imu_on_trajectory",
+    "InitialImu",
 ]
 
 # Frames whose target points have a smallest-to-largest spread ratio below this are treated as planar
@@ -745,6 +747,102 @@ def initial_gyroscope_bias(angular_velocity_cam: torch.Tensor, gyroscope: torch.
 
 
 @dataclass
+class InitialImu:
+    """What :func:`initialise_imu_on_trajectory` computed.
+
+    Attributes:
+        timeshift_body_imu: seconds, ``t_imu = t_body + timeshift`` (``t_body``: the trajectory's clock).
+        R_body_imu: ``(3, 3)``, the IMU's orientation in the body frame.
+        gravity_world: m/s², ``(3,)``.
+        gyroscope_bias: rad/s, ``(3,)``.
+        accelerometer_bias: m/s², ``(3,)``.
+        accelerometer_rms: RMS residual of the gravity and bias fit, m/s².
+    """
+
+    timeshift_body_imu: float
+    R_body_imu: torch.Tensor
+    gravity_world: torch.Tensor
+    gyroscope_bias: torch.Tensor
+    accelerometer_bias: torch.Tensor
+    accelerometer_rms: float
+
+
+def initialise_imu_on_trajectory(
+    trajectory: SE3Spline | SplitSpline,
+    t_imu_s: torch.Tensor,
+    gyroscope: torch.Tensor,
+    accelerometer: torch.Tensor,
+    *,
+    knot_spacing_s: float,
+    max_offset_s: float = 0.5,
+) -> InitialImu:
+    r"""Clock offset, IMU orientation, gravity and biases of an IMU rigidly attached to a known trajectory.
+
+    The trajectory is a body's ``T_world_body`` on its own clock (a camera's from PnP poses, a
+    motion-capture body's). Steps: a first clock offset from :math:`|\omega_{body}|` and
+    :math:`|\omega_{m}|` (:func:`estimate_time_offset`), offset and rotation together
+    (:func:`refine_offset_and_rotation`, searching 50 ms either side), then gravity and the accelerometer
+    bias (:func:`initial_gravity_and_bias`) and the gyroscope bias (:func:`initial_gyroscope_bias`) with
+    the IMU placed at the body's origin (see :func:`initialise_camera_imu` on the lever arm this leaves
+    out). Samples within one knot interval of the spline's ends, where its derivatives are least
+    constrained, are left out.
+
+    Args:
+        trajectory: ``T_world_body`` in body time.
+        t_imu_s: IMU timestamps on the IMU clock, float64 s, ``(M,)``.
+        gyroscope: angular velocity readings, rad/s, ``(M, 3)``.
+        accelerometer: specific force readings, m/s², ``(M, 3)``.
+        knot_spacing_s: the trajectory's knot spacing (s), the margin left at its ends.
+        max_offset_s: largest clock offset searched (s).
+
+    Returns:
+        An :class:`InitialImu`.
+
+    Raises:
+        ShapeError: bad shapes or dtypes.
+        InitialisationError: the trajectory spans two knot intervals or less, too little overlap of the
+            two clocks, or an offset beyond ``max_offset_s``.
+        IllConditionedError: motion that does not excite enough rotation axes.
+    """
+    count = _check_times(t_imu_s, "t_imu_s", 3)
+    check_shape(gyroscope, "gyroscope", (count, 3))
+    check_shape(accelerometer, "accelerometer", (count, 3))
+    knot_spacing_s = _check_positive(knot_spacing_s, "knot_spacing_s", " of seconds")
+    start, end = trajectory.time_range
+    step = min(knot_spacing_s / 10.0, float((t_imu_s[-1] - t_imu_s[0]) / (count - 1)))
+    # The spline's ends are the least constrained: with its first and last knot intervals, the RMS error
+    # of the angular velocity was 0.047 rad/s instead of 0.016 (simulation, 0.2 s knots), and the clock
+    # offset 1.8 ms off instead of 0.2 ms. They stay out of every fit below.
+    t_grid = torch.arange(start + knot_spacing_s, end - knot_spacing_s, step, dtype=torch.float64, device=t_imu_s.device)
+    if t_grid.shape[0] < 3:
+        raise InitialisationError(
+            f"expected a trajectory over more than two knot intervals ({2 * knot_spacing_s} s), got one over {end - start} s"
+        )
+    with torch.no_grad():
+        w_body_grid = trajectory.evaluate(t_grid, derivatives=1).angular_velocity_body
+    gyroscope = gyroscope.to(w_body_grid.dtype)
+    accelerometer = accelerometer.to(w_body_grid.dtype)
+    # Magnitudes first, which need no rotation. A gyroscope bias b_g changes |w| by about b_g . w / |w|,
+    # which follows the motion: in simulated 8 s scenes (|b_g| = 0.027 rad/s) this start was 2 to 20 ms
+    # off, and refine_offset_and_rotation brought it within 1.2 ms.
+    coarse = estimate_time_offset(t_grid, w_body_grid.norm(dim=-1), t_imu_s, gyroscope.norm(dim=-1), max_offset_s=max_offset_s)
+    timeshift, R_body_imu = refine_offset_and_rotation(trajectory, t_imu_s, gyroscope, coarse, margin_s=knot_spacing_s)
+    inside, evaluation = _camera_at_imu_times(trajectory, t_imu_s, timeshift, knot_spacing_s)
+    rotation_world_imu = evaluation.pose[..., :3, :3] @ R_body_imu
+    gravity, accelerometer_bias, accelerometer_rms = initial_gravity_and_bias(
+        rotation_world_imu, evaluation.acceleration_world, accelerometer[inside]
+    )
+    return InitialImu(
+        timeshift_body_imu=timeshift,
+        R_body_imu=R_body_imu,
+        gravity_world=gravity,
+        gyroscope_bias=initial_gyroscope_bias(evaluation.angular_velocity_body, gyroscope[inside], R_body_imu),
+        accelerometer_bias=accelerometer_bias,
+        accelerometer_rms=accelerometer_rms,
+    )
+
+
+@dataclass
 class InitialCalibration:
     """What :func:`initialise_camera_imu` computed.
 
@@ -848,40 +946,20 @@ def initialise_camera_imu(
         )
     t_cam = observations.t_cam_s[ok]
     camera_spline, camera_fit = fit_pose_spline(t_cam, inverse_se3(cam_target[ok]), knot_spacing_s)
-    start, end = camera_spline.time_range
-    step = min(knot_spacing_s / 10.0, float((t_imu_s[-1] - t_imu_s[0]) / (count - 1)))
-    # The spline's ends are the least constrained: with its first and last knot intervals, the RMS error
-    # of the angular velocity was 0.047 rad/s instead of 0.016 (simulation, 0.2 s knots), and the clock
-    # offset 1.8 ms off instead of 0.2 ms. They stay out of every fit below.
-    t_grid = torch.arange(start + knot_spacing_s, end - knot_spacing_s, step, dtype=torch.float64, device=t_cam.device)
-    if t_grid.shape[0] < 3:
-        raise InitialisationError(
-            f"expected usable frames over more than two knot intervals ({2 * knot_spacing_s} s), got frames over {end - start} s"
-        )
-    with torch.no_grad():
-        w_cam_grid = camera_spline.evaluate(t_grid, derivatives=1).angular_velocity_body
-    gyroscope = gyroscope.to(w_cam_grid.dtype)
-    # Magnitudes first, which need no rotation. A gyroscope bias b_g changes |w| by about b_g . w / |w|,
-    # which follows the motion: in simulated 8 s scenes (|b_g| = 0.027 rad/s) this start was 2 to 20 ms
-    # off, and refine_offset_and_rotation brought it within 1.2 ms.
-    coarse = estimate_time_offset(t_grid, w_cam_grid.norm(dim=-1), t_imu_s, gyroscope.norm(dim=-1), max_offset_s=max_offset_s)
-    timeshift, R_cam_imu = refine_offset_and_rotation(camera_spline, t_imu_s, gyroscope, coarse, margin_s=knot_spacing_s)
-    inside, evaluation = _camera_at_imu_times(camera_spline, t_imu_s, timeshift, knot_spacing_s)
-    w_cam = evaluation.angular_velocity_body
-    rotation_world_imu = evaluation.pose[..., :3, :3] @ R_cam_imu
-    gravity, accelerometer_bias, accelerometer_rms = initial_gravity_and_bias(
-        rotation_world_imu, evaluation.acceleration_world, accelerometer[inside]
+    imu_start = initialise_imu_on_trajectory(
+        camera_spline, t_imu_s, gyroscope, accelerometer, knot_spacing_s=knot_spacing_s, max_offset_s=max_offset_s
     )
+    timeshift, R_cam_imu = imu_start.timeshift_body_imu, imu_start.R_body_imu
     T_cam_imu = pose_from_parts(R_cam_imu, torch.zeros(3, dtype=R_cam_imu.dtype, device=R_cam_imu.device))
     return InitialCalibration(
         camera_spline=camera_spline,
         camera_fit=camera_fit,
         T_cam_imu=T_cam_imu,
         timeshift_cam_imu=timeshift,
-        gravity_world=gravity,
-        gyroscope_bias=initial_gyroscope_bias(w_cam, gyroscope[inside], R_cam_imu),
-        accelerometer_bias=accelerometer_bias,
-        accelerometer_rms=accelerometer_rms,
+        gravity_world=imu_start.gravity_world,
+        gyroscope_bias=imu_start.gyroscope_bias,
+        accelerometer_bias=imu_start.accelerometer_bias,
+        accelerometer_rms=imu_start.accelerometer_rms,
         T_cam_target=cam_target,
         pnp_ok=ok,
         pnp_rms_px=rms_px,

@@ -14,7 +14,7 @@ import torch
 from ._validation import check_shape
 from .errors import ShapeError
 
-__all__ = ["ImuMeasurements", "TargetObservations", "FeatureTracks"]
+__all__ = ["ImuMeasurements", "TargetObservations", "FeatureTracks", "MocapSequence"]
 
 
 def _check_time(t: torch.Tensor, name: str) -> None:
@@ -106,3 +106,26 @@ class FeatureTracks:
         check_shape(self.reference_pixels, "reference_pixels", ("...", self.reference_t_cam_s.shape[-1], 2))
         if self.mask is not None:
             check_shape(self.mask, "mask", ("...", o), floating=False)
+
+
+@dataclass
+class MocapSequence:
+    """One recording: IMU samples and motion-capture poses on a common time base (seconds from a start).
+
+    Attributes:
+        imu: IMU samples, ``t_s`` on the IMU clock, ``(M,)``.
+        t_poses_s: pose timestamps on the mocap clock, float64 s, strictly increasing, ``(P,)``.
+        T_world_body: the mocap body's poses, ``(P, 4, 4)``.
+    """
+
+    imu: ImuMeasurements
+    t_poses_s: torch.Tensor
+    T_world_body: torch.Tensor
+
+    def __post_init__(self) -> None:
+        count = check_shape(self.t_poses_s, "t_poses_s", ("P",), minimum={"P": 2})["P"]
+        if self.t_poses_s.dtype != torch.float64:
+            raise ShapeError(f"t_poses_s must be float64 seconds, got dtype {self.t_poses_s.dtype}")
+        check_shape(self.T_world_body, "T_world_body", (count, 4, 4))
+        if self.imu.t_s.ndim != 1:
+            raise ShapeError(f"imu.t_s must have shape (M,), got {tuple(self.imu.t_s.shape)}")

@@ -16,7 +16,17 @@ from .records import ImuMeasurements, TargetObservations
 from .rig import CameraRig
 from .spline import SE3Spline, SplitSpline
 
-__all__ = ["grid_target", "simulate_imu", "simulate_target_observations", "Scenario", "camera_imu_scenario", "write_scenario"]
+__all__ = [
+    "grid_target",
+    "simulate_imu",
+    "simulate_target_observations",
+    "Scenario",
+    "camera_imu_scenario",
+    "MocapScenario",
+    "mocap_scenario",
+    "write_scenario",
+    "write_mocap_scenario",
+]
 
 
 def grid_target(rows: int = 6, cols: int = 6, spacing_m: float = 0.1, *, dtype: torch.dtype = torch.float64) -> torch.Tensor:
@@ -203,6 +213,107 @@ def camera_imu_scenario(
     return Scenario(trajectory, rig, imu, target, imu_data, observations)
 
 
+@dataclass
+class MocapScenario:
+    """A simulated motion-capture recording and its truth (see :func:`mocap_scenario`).
+
+    Attributes:
+        trajectory: the true ``T_world_body`` of the mocap body, pose time.
+        imu: the true IMU model (``T_body_imu``, ``timeshift`` = ``timeshift_poses_imu``, biases, gravity).
+        imu_data: the simulated IMU samples (IMU clock).
+        t_poses_s: the mocap timestamps, ``(P,)``.
+        T_world_body: the mocap poses (with their noise), ``(P, 4, 4)``.
+    """
+
+    trajectory: SE3Spline
+    imu: ImuModel
+    imu_data: ImuMeasurements
+    t_poses_s: torch.Tensor
+    T_world_body: torch.Tensor
+
+
+@torch.no_grad()
+def mocap_scenario(
+    *,
+    duration_s: float = 20.0,
+    pose_rate_hz: float = 100.0,
+    position_noise_m: float = 5e-4,
+    rotation_noise_rad: float = 2e-3,
+    imu_noise: bool = True,
+    seed: int = 0,
+) -> MocapScenario:
+    """An IMU on a rigid body tracked by motion capture: the body sways and turns about all three axes, a
+    200 Hz IMU with EuRoC's noise densities sits 4-8 cm from the body's origin, turned, with a clock
+    offset of a few ms, constant biases and a tilted gravity; mocap poses at ``pose_rate_hz`` with white
+    position and rotation noise. The seed changes the motion, the extrinsic, the offset and the biases.
+
+    Returns:
+        A :class:`MocapScenario`; pose and IMU times both start at 0 (IMU samples where the trajectory
+        exists).
+    """
+    from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuNoise
+    from .lie import exp_se3, exp_so3
+
+    gen = torch.Generator().manual_seed(seed)
+    f64 = torch.float64
+
+    def uniform(*shape: int) -> torch.Tensor:
+        return 2 * torch.rand(*shape, generator=gen, dtype=f64) - 1
+
+    dt = 0.1
+    k = int(duration_s / dt) + 8
+    t = torch.arange(k, dtype=f64) * dt
+    freq = 0.4 + 0.6 * torch.rand(6, generator=gen, dtype=f64)
+    phase = 2 * torch.pi * torch.rand(6, generator=gen, dtype=f64)
+    wave = torch.sin(freq * t.unsqueeze(-1) * 2.0 + phase)
+    world_body = torch.eye(4, dtype=f64).repeat(k, 1, 1)
+    world_body[:, :3, :3] = exp_so3(wave[:, 3:] * torch.tensor([0.5, 0.5, 0.9], dtype=f64))
+    world_body[:, :3, 3] = torch.tensor([0.0, 0.0, 1.5], dtype=f64) + wave[:, :3] * torch.tensor([0.4, 0.4, 0.3], dtype=f64)
+    trajectory = SE3Spline.from_poses(world_body, dt=dt, t0=-4 * dt)
+    lever = uniform(3)
+    lever = lever / lever.norm() * (0.04 + 0.04 * torch.rand((), generator=gen, dtype=f64))
+    body_imu = exp_se3(torch.cat([lever, 0.3 * uniform(3)]))
+    noise = ImuNoise(2.0e-3, 3.0e-3, 1.7e-4, 2.0e-5, 200.0)
+    gravity = exp_so3(0.02 * uniform(3)) @ torch.tensor([0.0, 0.0, -STANDARD_GRAVITY], dtype=f64)
+    timeshift = float(0.01 * uniform(()))
+    imu = ImuModel(
+        noise,
+        gravity=Gravity(gravity),
+        gyroscope_bias=ConstantBias(0.01 * uniform(3)),
+        accelerometer_bias=ConstantBias(0.1 * uniform(3)),
+        T_body_imu=body_imu,
+        timeshift_spline_imu=timeshift,
+    )
+    t_imu = torch.arange(0.0, duration_s, 1 / noise.update_rate, dtype=f64)
+    imu_data = simulate_imu(trajectory, imu, t_imu[t_imu - timeshift >= 0], noise=imu_noise, generator=gen)
+    t_poses = torch.arange(0.0, duration_s, 1 / pose_rate_hz, dtype=f64)
+    poses = trajectory.evaluate(t_poses, derivatives=0).pose
+    perturbation = torch.cat(
+        [
+            position_noise_m * torch.randn(len(t_poses), 3, generator=gen, dtype=f64),
+            rotation_noise_rad * torch.randn(len(t_poses), 3, generator=gen, dtype=f64),
+        ],
+        -1,
+    )
+    rotation = exp_so3(perturbation[:, 3:]) @ poses[:, :3, :3]
+    noisy = poses.clone()
+    noisy[:, :3, :3], noisy[:, :3, 3] = rotation, poses[:, :3, 3] + perturbation[:, :3]
+    return MocapScenario(trajectory, imu, imu_data, t_poses, noisy)
+
+
+def _imu_csv_lines(imu: ImuMeasurements, start_ns: int) -> list[str]:
+    t_imu = (imu.t_s * 1e9).round().to(torch.int64) + start_ns
+    lines = ["#timestamp [ns],w_x,w_y,w_z,a_x,a_y,a_z"]
+    for t, w, a in zip(t_imu.tolist(), imu.gyroscope.tolist(), imu.accelerometer.tolist()):
+        lines.append(f"{t},{w[0]:.12g},{w[1]:.12g},{w[2]:.12g},{a[0]:.12g},{a[1]:.12g},{a[2]:.12g}")
+    return lines
+
+
+def _noise_mapping(noise) -> dict:
+    keys = ("accelerometer_noise_density", "accelerometer_random_walk", "gyroscope_noise_density", "gyroscope_random_walk", "update_rate")
+    return {key: getattr(noise, key) for key in keys}
+
+
 def write_scenario(scenario: Scenario, folder, *, start_ns: int = 1_600_000_000_000_000_000) -> list:
     """Write a scenario in the calibration input formats, plus its truth.
 
@@ -224,11 +335,7 @@ def write_scenario(scenario: Scenario, folder, *, start_ns: int = 1_600_000_000_
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    imu = scenario.imu_data
-    t_imu = (imu.t_s * 1e9).round().to(torch.int64) + start_ns
-    lines = ["#timestamp [ns],w_x,w_y,w_z,a_x,a_y,a_z"]
-    for t, w, a in zip(t_imu.tolist(), imu.gyroscope.tolist(), imu.accelerometer.tolist()):
-        lines.append(f"{t},{w[0]:.12g},{w[1]:.12g},{w[2]:.12g},{a[0]:.12g},{a[1]:.12g},{a[2]:.12g}")
+    lines = _imu_csv_lines(scenario.imu_data, start_ns)
     obs = scenario.observations
     t_cam = ((obs.t_cam_s * 1e9).round().to(torch.int64) + start_ns).tolist()
     corners = ["#timestamp [ns],tag_id,corner_idx,u,v,target_x,target_y,target_z"]
@@ -255,15 +362,62 @@ def write_scenario(scenario: Scenario, folder, *, start_ns: int = 1_600_000_000_
     write_text_atomic(paths[0], "\n".join(lines) + "\n")
     write_text_atomic(paths[1], "\n".join(corners) + "\n")
     write_yaml_atomic(paths[2], {"cam0": camera})
-    write_yaml_atomic(
-        paths[3],
-        {
-            "accelerometer_noise_density": noise.accelerometer_noise_density,
-            "accelerometer_random_walk": noise.accelerometer_random_walk,
-            "gyroscope_noise_density": noise.gyroscope_noise_density,
-            "gyroscope_random_walk": noise.gyroscope_random_walk,
-            "update_rate": noise.update_rate,
-        },
-    )
+    write_yaml_atomic(paths[3], _noise_mapping(noise))
     write_yaml_atomic(paths[4], truth)
+    return paths
+
+
+def write_mocap_scenario(scenario: MocapScenario, folder, *, start_ns: int = 1_600_000_000_000_000_000, poses_format: str = "tum") -> list:
+    """Write a mocap scenario in the ``torchspline mocap`` input formats, plus its truth.
+
+    Files: ``imu0.csv`` (EuRoC layout), ``poses.txt`` (TUM, seconds) or ``poses.csv`` (EuRoC ground-truth
+    layout, nanoseconds), ``imu.yaml`` and ``truth.yaml`` (the ``imu0:`` layout of ``torchspline mocap``).
+
+    Args:
+        scenario: what :func:`mocap_scenario` made.
+        folder: output folder (created if missing).
+        start_ns: the nanosecond timestamp of time zero.
+        poses_format: ``"tum"`` or ``"euroc"``.
+
+    Returns:
+        The paths written: IMU, poses, imu.yaml, truth.yaml.
+    """
+    from pathlib import Path
+
+    from pytorch_kinematics.transforms.rotation_conversions import matrix_to_quaternion
+
+    from .io import write_text_atomic, write_tum, write_yaml_atomic
+
+    if poses_format not in ("tum", "euroc"):
+        raise ValueError(f"poses_format must be 'tum' or 'euroc', got {poses_format!r}")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = [
+        folder / "imu0.csv",
+        folder / ("poses.txt" if poses_format == "tum" else "poses.csv"),
+        folder / "imu.yaml",
+        folder / "truth.yaml",
+    ]
+    write_text_atomic(paths[0], "\n".join(_imu_csv_lines(scenario.imu_data, start_ns)) + "\n")
+    if poses_format == "tum":
+        write_tum(paths[1], scenario.t_poses_s, scenario.T_world_body, start_ns=start_ns)
+    else:
+        t_ns = ((scenario.t_poses_s * 1e9).round().to(torch.int64) + start_ns).tolist()
+        quaternion = matrix_to_quaternion(scenario.T_world_body[:, :3, :3]).tolist()  # w, x, y, z
+        rows = ["#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z []"]
+        for t, p, q in zip(t_ns, scenario.T_world_body[:, :3, 3].tolist(), quaternion):
+            rows.append(f"{t},{p[0]:.9f},{p[1]:.9f},{p[2]:.9f},{q[0]:.12f},{q[1]:.12f},{q[2]:.12f},{q[3]:.12f}")
+        write_text_atomic(paths[1], "\n".join(rows) + "\n")
+    write_yaml_atomic(paths[2], _noise_mapping(scenario.imu.noise))
+    imu = scenario.imu
+    truth = {
+        "imu0": {
+            "T_body_imu": imu.T_body_imu().detach().tolist(),
+            "timeshift_poses_imu": imu.timeshift.detach().item(),
+            "gyroscope_bias": imu.gyroscope_bias.value.detach().tolist(),
+            "accelerometer_bias": imu.accelerometer_bias.value.detach().tolist(),
+            "gravity_world": imu.gravity().detach().tolist(),
+        }
+    }
+    write_yaml_atomic(paths[3], truth)
     return paths

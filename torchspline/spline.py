@@ -39,7 +39,7 @@ from . import _kernels
 from ._validation import check_shape
 from .basis import blending_rows
 from .errors import ShapeError, TimeRangeError
-from .lie import exp_so3, left_perturb_parts, log_se3_parts, log_so3, mat_t_vec, matmul3, pose_from_parts
+from .lie import cross3, exp_so3, left_perturb_parts, log_se3_parts, log_so3, mat_t_vec, matmul3, pose_from_parts
 
 __all__ = ["SplineEvaluation", "RdEvaluation", "SE3Spline", "SplitSpline", "RdSpline", "compiled_kernels"]
 
@@ -212,6 +212,11 @@ class _UniformSpline(nn.Module):
         return x.clamp(0.0, float(self.num_segments))
 
 
+def _hat_times(w: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
+    """``hat(w) @ rotation`` for ``w`` ``(..., 3)``: the cross product of ``w`` with each column."""
+    return cross3(w.unsqueeze(-2), rotation.mT).mT
+
+
 class _LieSpline(_UniformSpline):
     """Shared parts of :class:`SE3Spline` and :class:`SplitSpline`."""
 
@@ -309,13 +314,21 @@ class _LieSpline(_UniformSpline):
         return SplineEvaluation(*outputs)
 
     def evaluate_local(self, t: torch.Tensor, local_tangent: torch.Tensor, derivatives: int = 2) -> tuple[SplineEvaluation, torch.Tensor]:
-        """Evaluate with each query's own ``order`` control poses perturbed by ``local_tangent``.
+        """Evaluate with each query's own ``order`` control poses perturbed by ``local_tangent``, to first order.
 
         Query ``i`` in segment ``s_i`` sees control poses ``exp(local_tangent[j]) T_{s_i + j}``,
-        ``j = 0 … order - 1``; at ``local_tangent = 0`` this is :meth:`evaluate`. Because every query
-        depends only on its own segment's poses, ``torch.func.jacfwd`` with respect to
-        ``local_tangent`` yields each residual's Jacobian with respect to the control poses it
-        touches (zero elsewhere): the blocks of the banded Gauss-Newton matrix.
+        ``j = 0 … order - 1``, expanded to first order in ``local_tangent``: the value at
+        ``local_tangent = 0`` is :meth:`evaluate`'s and the first derivatives there are exact, which is
+        what linearisation needs. Because every query depends only on its own segment's poses,
+        ``torch.func.jacfwd`` with respect to ``local_tangent`` at zero yields each residual's Jacobian
+        with respect to the control poses it touches (zero elsewhere): the blocks of the banded
+        Gauss-Newton matrix.
+
+        The first-order form is what makes this cheap: the relative vectors the product formula blends
+        (``log(T_{k-1}^-1 T_k)``) and their 6x6 Jacobians with respect to both poses are computed once per
+        knot, and each query only gathers them and applies two 6x6 matrices, instead of a logarithm per
+        query and tangent direction (measured: linearising the IMU and pose terms of a mocap fit took
+        1.5 s per iteration before, see docs/benchmarks.md for after).
 
         Args:
             t: query times, ``(M,)`` or ``(..., M)``, as for :meth:`evaluate`.
@@ -326,21 +339,63 @@ class _LieSpline(_UniformSpline):
             The evaluation (shapes as :meth:`evaluate`) and each query's segment index, int64 ``(..., M)``.
         """
         _check_derivatives(derivatives)
+        check_shape(local_tangent, "local_tangent", ("...", self.order, 6))
         x = self.normalised_time(t)
         rotation_k, position_k = self._control_parts()
         x = x.to(rotation_k.device)
         segment, u = _kernels.locate(x, self.num_segments)
-        index = segment.unsqueeze(-1) + torch.arange(self.order, device=segment.device)  # (..., M, N)
-        rotation = _kernels.gather(rotation_k, index.flatten(-2), 2).unflatten(-3, index.shape[-2:])
-        position = _kernels.gather(position_k, index.flatten(-2), 1).unflatten(-2, index.shape[-2:])
-        rotation, position = self.apply_increments(local_tangent, pose_from_parts(rotation, position))
-        relative = self.relative_tangents(rotation, position)
+        relative_k, jacobian_prev, jacobian_next = self._relative_jacobians(rotation_k, position_k)
+        rotation = _kernels.gather(rotation_k, segment, 2)  # (..., M, 3, 3)
+        position = _kernels.gather(position_k, segment, 1)
+        rotation, position = self.first_order_increment(local_tangent[..., 0, :], rotation, position)
+        relative = []
+        for j in range(self.order - 1):
+            step = _kernels.gather(relative_k, segment + j, 1)
+            step = step + (_kernels.gather(jacobian_prev, segment + j, 2) @ local_tangent[..., j, :].unsqueeze(-1)).squeeze(-1)
+            step = step + (_kernels.gather(jacobian_next, segment + j, 2) @ local_tangent[..., j + 1, :].unsqueeze(-1)).squeeze(-1)
+            relative.append(step)
+        # The kernel evaluates each query as a one-segment spline: its first control pose and relative vectors.
+        order_dims = (*rotation.shape[:-2], self.order)
         outputs = _KERNELS["lie"](
-            self.kernel_kind, u.unsqueeze(-1), rotation, position, relative, blending_rows(self.order, True), self.dt, derivatives
+            self.kernel_kind,
+            u.unsqueeze(-1),
+            rotation.unsqueeze(-3).expand(*order_dims, 3, 3),
+            position.unsqueeze(-2).expand(*order_dims, 3),
+            torch.stack(relative, -2),
+            blending_rows(self.order, True),
+            self.dt,
+            derivatives,
         )
         # One query per local "spline": drop that unit query dim.
         pose, *derivative_outputs = outputs
         return SplineEvaluation(pose.squeeze(-3), *(None if o is None else o.squeeze(-2) for o in derivative_outputs)), segment
+
+    def _relative_jacobians(self, rotation_k: torch.Tensor, position_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The relative vectors ``(..., K - 1, 6)`` and their Jacobians ``(..., K - 1, 6, 6)`` with respect to
+        left increments of the earlier and of the later control pose (forward-mode autodiff, per knot)."""
+        earlier = pose_from_parts(rotation_k[..., :-1, :, :], position_k[..., :-1, :])
+        later = pose_from_parts(rotation_k[..., 1:, :, :], position_k[..., 1:, :])
+
+        def pair(increment_earlier: torch.Tensor, increment_later: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            out = self.pair_tangents(*self.apply_increments(increment_earlier, earlier), *self.apply_increments(increment_later, later))
+            return out, out
+
+        zero = rotation_k.new_zeros(6)
+        (jacobian_prev, jacobian_next), relative = torch.func.jacfwd(pair, argnums=(0, 1), has_aux=True)(zero, zero)
+        return relative, jacobian_prev, jacobian_next
+
+    @staticmethod
+    def first_order_increment(tangent: torch.Tensor, rotation: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`apply_increments` to first order in ``tangent`` ``(..., 6)`` on rotation ``(..., 3, 3)``
+        and position ``(..., 3)``: exact value and derivative at zero."""
+        raise NotImplementedError
+
+    @staticmethod
+    def pair_tangents(
+        rotation_a: torch.Tensor, position_a: torch.Tensor, rotation_b: torch.Tensor, position_b: torch.Tensor
+    ) -> torch.Tensor:
+        """The vector ``(..., 6)`` the product formula blends between consecutive control poses a and b."""
+        raise NotImplementedError
 
     def forward(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
         """Same as :meth:`evaluate`."""
@@ -375,12 +430,21 @@ class SE3Spline(_LieSpline):
         return left_perturb_parts(tangent, reference)
 
     @staticmethod
+    def first_order_increment(tangent: torch.Tensor, rotation: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # exp([v, w]) T = (I + [[w^, v], [0, 0]]) T + O(|tangent|^2).
+        v, w = tangent[..., :3], tangent[..., 3:]
+        return rotation + _hat_times(w, rotation), position + cross3(w, position) + v
+
+    @staticmethod
+    def pair_tangents(
+        rotation_a: torch.Tensor, position_a: torch.Tensor, rotation_b: torch.Tensor, position_b: torch.Tensor
+    ) -> torch.Tensor:
+        # log(T_a^-1 T_b): R = R_a^T R_b, t = R_a^T (p_b - p_a).
+        return log_se3_parts(matmul3(rotation_a.mT, rotation_b), mat_t_vec(rotation_a, position_b - position_a))
+
+    @staticmethod
     def relative_tangents(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        # log(T_{k-1}^-1 T_k): R = R_{k-1}^T R_k, t = R_{k-1}^T (p_k - p_{k-1}).
-        prev_rot = rotation[..., :-1, :, :]
-        rel_rot = matmul3(prev_rot.mT, rotation[..., 1:, :, :])
-        rel_trans = mat_t_vec(prev_rot, position[..., 1:, :] - position[..., :-1, :])
-        return log_se3_parts(rel_rot, rel_trans)
+        return SE3Spline.pair_tangents(rotation[..., :-1, :, :], position[..., :-1, :], rotation[..., 1:, :, :], position[..., 1:, :])
 
 
 class SplitSpline(_LieSpline):
@@ -410,9 +474,18 @@ class SplitSpline(_LieSpline):
         return matmul3(exp_so3(tangent[..., 3:]), reference[..., :3, :3]), reference[..., :3, 3] + tangent[..., :3]
 
     @staticmethod
+    def first_order_increment(tangent: torch.Tensor, rotation: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return rotation + _hat_times(tangent[..., 3:], rotation), position + tangent[..., :3]
+
+    @staticmethod
+    def pair_tangents(
+        rotation_a: torch.Tensor, position_a: torch.Tensor, rotation_b: torch.Tensor, position_b: torch.Tensor
+    ) -> torch.Tensor:
+        return torch.cat([position_b - position_a, log_so3(matmul3(rotation_a.mT, rotation_b))], dim=-1)
+
+    @staticmethod
     def relative_tangents(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        rel_rot = log_so3(matmul3(rotation[..., :-1, :, :].mT, rotation[..., 1:, :, :]))
-        return torch.cat([position[..., 1:, :] - position[..., :-1, :], rel_rot], dim=-1)
+        return SplitSpline.pair_tangents(rotation[..., :-1, :, :], position[..., :-1, :], rotation[..., 1:, :, :], position[..., 1:, :])
 
 
 class RdSpline(_UniformSpline):

@@ -13,26 +13,27 @@ broken YAML, missing keys. Camchain and ``imu.yaml`` values the sensor models re
 :class:`CameraFileError` and :class:`ImuConfigFileError`, which are also
 :class:`~torchspline.CameraModelError` and :class:`~torchspline.ImuConfigError`.
 
-=================================  =================================================================
-``read_imu_csv(path)``             EuRoC IMU CSV -> ``ImuSamples(t_ns (M,), gyroscope (M, 3), accelerometer (M, 3))``
-``read_corners_csv(path)``         target corners CSV -> ``CornerFrames`` padded ``(F, N, ...)`` with mask
-``relative_seconds(t_ns, start)``  int64 ns -> float64 s since ``start`` (difference taken in int64)
-``read_camchain(path, camera)``    Kalibr camchain entry -> ``CameraModel``
-``read_camchain_entry(...)``       ... and ``T_cam_imu``, ``timeshift_cam_imu``, ``line_delay``, raw mapping
-``read_transform(path, key)``      a 4x4 ``T_cam_imu`` from any YAML file (a reference calibration)
-``read_imu_yaml(path)``            Kalibr imu.yaml (top level or ``imu0:``) -> ``ImuNoise``
-``read_yaml(path)``                any YAML mapping, with file and line in errors
-``read_poses(path)``               EuRoC ground truth or TUM -> ``Poses(t_ns (M,), T_world_body (M, 4, 4), format)``
-``write_tum(path, t_s, T, ...)``   poses -> TUM trajectory, atomically
-``write_yaml_atomic(path, data)``  mapping (tensors included) -> YAML, atomically
-=================================  =================================================================
+=====================================  =================================================================
+``read_imu_csv(path)``                 EuRoC IMU CSV -> ``ImuSamples(t_ns (M,), gyroscope (M, 3), accelerometer (M, 3))``
+``read_corners_csv(path)``             target corners CSV -> ``CornerFrames`` padded ``(F, N, ...)`` with mask
+``relative_seconds(t_ns, start)``      int64 ns -> float64 s since ``start`` (difference taken in int64)
+``read_camchain(path, camera)``        Kalibr camchain entry -> ``CameraModel``
+``read_camchain_entry(...)``           ... and ``T_cam_imu``, ``timeshift_cam_imu``, ``line_delay``, raw mapping
+``read_transform(path, key)``          a 4x4 ``T_cam_imu`` from any YAML file (a reference calibration)
+``read_imu_yaml(path)``                Kalibr imu.yaml (top level or ``imu0:``) -> ``ImuNoise``
+``read_yaml(path)``                    any YAML mapping, with file and line in errors
+``read_poses(path)``                   EuRoC ground truth or TUM -> ``Poses(t_ns (M,), T_world_body (M, 4, 4), format)``
+``read_mocap_recording(imu, poses)``    IMU csv + poses -> ``(MocapSequence, start_ns)``
+``write_tum(path, t_s, T, ...)``       poses -> TUM trajectory, atomically
+``write_yaml_atomic(path, data)``      mapping (tensors included) -> YAML, atomically
+=====================================  =================================================================
 """
 
 from .errors import CameraFileError, ImuConfigFileError, InputFileError, OutputFileError
 from .kalibr import CamchainEntry, read_camchain, read_camchain_entry, read_imu_yaml, read_transform, read_yaml
 from .measurements import CornerFrames, ImuSamples, read_corners_csv, read_imu_csv, relative_seconds
 from .output import to_plain, write_text_atomic, write_yaml_atomic
-from .recording import CalibrationRecording, read_calibration_recording
+from .recording import CalibrationRecording, read_calibration_recording, read_mocap_recording
 from .trajectory import Poses, read_poses, write_tum
 
 __all__ = [
@@ -59,4 +60,5 @@ __all__ = [
     "to_plain",
     "CalibrationRecording",
     "read_calibration_recording",
+    "read_mocap_recording",
 ]

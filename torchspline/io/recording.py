@@ -1,4 +1,4 @@
-"""The four inputs of a camera-IMU calibration, read together on one time base."""
+"""The inputs of a camera-IMU calibration, and of an IMU-to-mocap calibration, read together on one time base."""
 
 from __future__ import annotations
 
@@ -6,12 +6,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..imu import ImuNoise
-from ..records import ImuMeasurements, TargetObservations
+from ..records import ImuMeasurements, MocapSequence, TargetObservations
 from .errors import InputFileError
 from .kalibr import CamchainEntry, read_camchain_entry, read_imu_yaml
-from .measurements import read_corners_csv, read_imu_csv
+from .measurements import read_corners_csv, read_imu_csv, relative_seconds
+from .trajectory import read_poses
 
-__all__ = ["CalibrationRecording", "read_calibration_recording"]
+__all__ = ["CalibrationRecording", "read_calibration_recording", "read_mocap_recording"]
 
 
 @dataclass
@@ -59,3 +60,23 @@ def read_calibration_recording(imu: str | Path, corners: str | Path, camchain: s
         len(samples.t_ns),
         int(frames.mask.sum()),
     )
+
+
+def read_mocap_recording(imu: str | Path, poses: str | Path) -> tuple[MocapSequence, int]:
+    """Read an IMU csv and a motion-capture trajectory (EuRoC ground truth or TUM) of one recording.
+
+    Returns:
+        The sequence, times in seconds from its start, and that start (int64 ns, the earlier first sample).
+
+    Raises:
+        InputFileError: a bad file (naming it and the line), or IMU and poses that do not overlap in time.
+    """
+    samples = read_imu_csv(imu)
+    trajectory = read_poses(poses)
+    if len(trajectory.t_ns) < 2:
+        raise InputFileError(str(poses), f"expected at least 2 poses, got {len(trajectory.t_ns)}")
+    if int(samples.t_ns[-1]) < int(trajectory.t_ns[0]) or int(trajectory.t_ns[-1]) < int(samples.t_ns[0]):
+        raise InputFileError(str(poses), f"its poses do not overlap in time with the IMU samples of {Path(imu).name}")
+    start_ns = min(int(samples.t_ns[0]), int(trajectory.t_ns[0]))
+    sequence = MocapSequence(samples.to_measurements(start_ns), relative_seconds(trajectory.t_ns, start_ns), trajectory.T_world_body)
+    return sequence, start_ns

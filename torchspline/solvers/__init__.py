@@ -1,6 +1,13 @@
 """Solvers that use the structure of spline problems."""
 
-from .banded import BlockBandedMatrix, block_banded_cholesky, block_banded_solve, bordered_solve
+from .banded import (
+    BlockBandedMatrix,
+    block_banded_cholesky,
+    block_banded_cholesky_ex,
+    block_banded_solve,
+    bordered_solve,
+    bordered_solve_ex,
+)
 from .lbfgs import minimize_lbfgs
 from .lm import LocalTrajectory, SolverResult, levenberg_marquardt
 
@@ -9,6 +16,8 @@ __all__ = [
     "block_banded_cholesky",
     "block_banded_solve",
     "bordered_solve",
+    "bordered_solve_ex",
+    "block_banded_cholesky_ex",
     "LocalTrajectory",
     "SolverResult",
     "levenberg_marquardt",

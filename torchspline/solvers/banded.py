@@ -15,7 +15,14 @@ import torch
 
 from .._validation import check_shape
 
-__all__ = ["BlockBandedMatrix", "block_banded_cholesky", "block_banded_solve", "bordered_solve"]
+__all__ = [
+    "BlockBandedMatrix",
+    "block_banded_cholesky",
+    "block_banded_cholesky_ex",
+    "block_banded_solve",
+    "bordered_solve",
+    "bordered_solve_ex",
+]
 
 
 @dataclass
@@ -108,16 +115,36 @@ def block_banded_cholesky(matrix: BlockBandedMatrix) -> torch.Tensor:
     Raises:
         torch.linalg.LinAlgError: when the matrix is not positive definite.
     """
+    factor, ok = block_banded_cholesky_ex(matrix)
+    if not bool(ok.all()):
+        raise torch.linalg.LinAlgError("block_banded_cholesky: the matrix is not positive definite")
+    return factor
+
+
+def block_banded_cholesky_ex(matrix: BlockBandedMatrix) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`block_banded_cholesky` that reports failure per batch element instead of raising.
+
+    Batch elements never mix, so a matrix that is not positive definite spoils only its own factor.
+
+    Args:
+        matrix: the upper band, ``(..., K, W, b, b)``.
+
+    Returns:
+        ``(factor (..., K, W, b, b), ok (...))``: ``ok`` is False where the matrix is not positive
+        definite (that element's factor is then meaningless).
+    """
     band = matrix.band
     check_shape(band, "band", ("...", "K", "W", "b", "b"))
-    *_, k_total, w, _, _ = band.shape
+    *batch, k_total, w, _, _ = band.shape
+    ok = torch.ones(batch, dtype=torch.bool, device=band.device)
     factor = [[None] * w for _ in range(k_total)]
     for k in range(k_total):
         schur = band[..., k, 0, :, :]
         for m in range(1, min(w, k + 1)):
             lkm = factor[k][m]
             schur = schur - lkm @ lkm.mT
-        diag = torch.linalg.cholesky(schur)
+        diag, info = torch.linalg.cholesky_ex(schur)
+        ok = ok & (info == 0)
         factor[k][0] = diag
         for m in range(1, min(w, k_total - k)):
             # L[k+m, k] = (H[k+m, k] - sum_i L[k+m, k-i] L[k, k-i]^T) L[k, k]^-T
@@ -128,7 +155,7 @@ def block_banded_cholesky(matrix: BlockBandedMatrix) -> torch.Tensor:
                 block = block - factor[k + m][m + i] @ factor[k][i].mT
             factor[k + m][m] = torch.linalg.solve_triangular(diag, block.mT, upper=False).mT
     zero = torch.zeros_like(band[..., 0, 0, :, :])
-    return torch.stack([torch.stack([b if b is not None else zero for b in row], dim=-3) for row in factor], dim=-4)
+    return torch.stack([torch.stack([b if b is not None else zero for b in row], dim=-3) for row in factor], dim=-4), ok
 
 
 def block_banded_solve(factor: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
@@ -184,18 +211,34 @@ def bordered_solve(
     Raises:
         torch.linalg.LinAlgError: when the matrix is not positive definite.
     """
+    x_band, x_border, ok = bordered_solve_ex(band, border, corner, rhs_band, rhs_border)
+    if not bool(ok.all()):
+        raise torch.linalg.LinAlgError("bordered_solve: the matrix is not positive definite")
+    return x_band, x_border
+
+
+def bordered_solve_ex(
+    band: BlockBandedMatrix, border: torch.Tensor, corner: torch.Tensor, rhs_band: torch.Tensor, rhs_border: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`bordered_solve` that reports failure per batch element instead of raising.
+
+    Returns:
+        ``(x_b (..., K, b), x_g (..., G), ok (...))``; where ``ok`` is False the solution is meaningless.
+    """
     *_, k, _, b, _ = band.band.shape
     g = corner.shape[-1]
     check_shape(border, "border", ("...", k, b, g))
     check_shape(rhs_band, "rhs_band", ("...", k, b))
     check_shape(rhs_border, "rhs_border", ("...", g))
-    factor = block_banded_cholesky(band)
+    factor, ok = block_banded_cholesky_ex(band)
     # H_bb^-1 [H_bg, g_b]: the G border columns and the right-hand side as one batch of solves.
     columns = torch.cat([border, rhs_band.unsqueeze(-1)], dim=-1).movedim(-1, 0)  # (G + 1, ..., K, b)
     solved = block_banded_solve(factor, columns).movedim(0, -1)  # (..., K, b, G + 1)
     inv_border, inv_rhs = solved[..., :g], solved[..., g]
     schur = corner - torch.einsum("...kbg,...kbh->...gh", border, inv_border)
     reduced = rhs_border - torch.einsum("...kbg,...kb->...g", border, inv_rhs)
-    x_border = torch.linalg.solve(schur, reduced.unsqueeze(-1)).squeeze(-1)
+    x_border, info = torch.linalg.solve_ex(schur, reduced.unsqueeze(-1))
+    x_border = x_border.squeeze(-1)
     x_band = inv_rhs - torch.einsum("...kbg,...g->...kb", inv_border, x_border)
-    return x_band, x_border
+    ok = ok & (info == 0) & torch.isfinite(x_band).flatten(-2).all(-1) & torch.isfinite(x_border).all(-1)
+    return x_band, x_border, ok

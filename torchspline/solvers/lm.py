@@ -16,19 +16,28 @@ the trajectory (priors) contribute to the globals only.
 
 Steps that raise the cost, produce non-finite values or leave the spline's time range are rejected
 and the damping raised; the result records why the solver stopped.
+
+Batches: a spline with batch shape ``B`` (``control_tangent`` ``(*B, K, 6)``) and globals whose shapes
+lead with ``B`` are ``prod(B)`` independent problems solved together. Terms then return
+``(*B, ..., d)`` residuals (rows that pad a shorter sequence set to zero by the term), every sequence has
+its own damping, accepts or rejects its own steps and stops on its own; one linearisation serves all.
+Jacobians with respect to a global are taken with respect to one increment shared by the batch: since
+sequence ``b``'s residuals depend only on sequence ``b``'s parameters, that gives every sequence's
+blocks without a ``B × B`` Jacobian.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
-from ..errors import TorchsplineError
+from ..errors import ShapeError, TorchsplineError
 from ..spline import SE3Spline, SplineEvaluation, SplitSpline
-from .banded import BlockBandedMatrix, bordered_solve
+from .banded import BlockBandedMatrix, bordered_solve_ex
 
 __all__ = ["LocalTrajectory", "SolverResult", "levenberg_marquardt"]
 
@@ -63,11 +72,14 @@ class SolverResult:
     """What a solver returns.
 
     Attributes:
-        cost: the cost (sum of squared whitened residuals) before the first and after every accepted step.
-        converged: whether a convergence test was met.
-        reason: why the solver stopped.
+        cost: the cost (sum of squared whitened residuals) before the first and after every accepted
+            step; for a batch, the sum over sequences after every iteration.
+        converged: whether a convergence test was met (for a batch: by every sequence).
+        reason: why the solver stopped (for a batch: the reasons of the sequences, when they differ).
         iterations: linearisations done.
         rejected: steps rejected (cost increase, non-finite values, time range left).
+        sequences: for a batched solve, one result per sequence in the flattened batch order; empty
+            otherwise.
     """
 
     cost: list[float] = field(default_factory=list)
@@ -75,6 +87,7 @@ class SolverResult:
     reason: str = ""
     iterations: int = 0
     rejected: int = 0
+    sequences: list[SolverResult] = field(default_factory=list)
 
 
 class _Bound(nn.Module):
@@ -91,60 +104,93 @@ class _Bound(nn.Module):
 
 def _global_parameters(objective: nn.Module, spline: nn.Module) -> list[tuple[str, nn.Parameter]]:
     own = {id(p) for p in spline.parameters()}
-    return [(name, p) for name, p in objective.named_parameters() if p.requires_grad and id(p) not in own]
+    globals_ = [(name, p) for name, p in objective.named_parameters() if p.requires_grad and id(p) not in own]
+    batch = tuple(spline.batch_shape)
+    for name, p in globals_:
+        if tuple(p.shape[: len(batch)]) != batch:
+            raise ShapeError(f"global parameter {name} must lead with the spline's batch shape {batch}, got shape {tuple(p.shape)}")
+    return globals_
+
+
+def _row_segments(segment: torch.Tensor, residual: torch.Tensor, batch: tuple[int, ...]) -> torch.Tensor:
+    """Each residual row's segment, ``(*batch, M)``, from the segments of the term's trajectory queries."""
+    nb = len(batch)
+    if not (segment.ndim > nb and tuple(segment.shape[:nb]) == batch):
+        segment = segment.expand(*batch, *segment.shape)  # queries shared by the batch
+    inner, queries = tuple(residual.shape[nb:-1]), tuple(segment.shape[nb:])
+    if math.prod(queries) == math.prod(inner):  # one query per row, whatever the shapes
+        return segment.reshape(*batch, -1)
+    if inner[: len(queries)] != queries:
+        # One evaluation may serve several rows (a global-shutter frame's corners): leading dims match.
+        raise TorchsplineError(f"a term's residual rows {inner} must lead with the shape of its trajectory queries {queries}")
+    segment = segment.reshape(*segment.shape, *([1] * (len(inner) - len(queries))))
+    return segment.expand(*batch, *inner).reshape(*batch, -1)
 
 
 def _linearise(objective, spline, terms, globals_):
+    batch = tuple(spline.batch_shape)
+    nb = len(batch)
+    flat_batch = math.prod(batch)
     k, order = spline.num_knots, spline.order
     dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
-    sizes = [p.numel() for _, p in globals_]
+    shapes = [p.shape[nb:] for _, p in globals_]
+    sizes = [math.prod(shape) for shape in shapes]
     g_total = sum(sizes)
-    band = BlockBandedMatrix.zeros((), k, order, 6, dtype=dtype, device=device)
-    border = torch.zeros(k * 6, g_total, dtype=dtype, device=device)
-    corner = torch.zeros(g_total, g_total, dtype=dtype, device=device)
-    grad_b = torch.zeros(k * 6, dtype=dtype, device=device)
-    grad_g = torch.zeros(g_total, dtype=dtype, device=device)
+    band = BlockBandedMatrix.zeros(batch, k, order, 6, dtype=dtype, device=device)
+    border = torch.zeros(flat_batch * k * 6, g_total, dtype=dtype, device=device)
+    corner = torch.zeros(*batch, g_total, g_total, dtype=dtype, device=device)
+    grad_b = torch.zeros(flat_batch * k * 6, dtype=dtype, device=device)
+    grad_g = torch.zeros(*batch, g_total, dtype=dtype, device=device)
     zero_local = torch.zeros(order, 6, dtype=dtype, device=device)
+    zero_deltas = tuple(torch.zeros(shape, dtype=p.dtype, device=p.device) for shape, (_, p) in zip(shapes, globals_))
     names = ["objective." + n for n, _ in globals_]
     values = tuple(p.detach() for _, p in globals_)
     for term in terms:
         bound = _Bound(objective, term)
-        probe = LocalTrajectory(spline, zero_local)
-        with torch.no_grad():
-            residual = bound(probe).to(dtype)
-        segment = probe.segments[-1].reshape(-1) if probe.segments else None
 
-        def f(local, *vals, bound=bound):
-            return torch.func.functional_call(bound, dict(zip(names, vals)), (LocalTrajectory(spline, local),), strict=False)
+        def f(local, *deltas, bound=bound):
+            trajectory = LocalTrajectory(spline, local)
+            swapped = {name: value + delta for name, value, delta in zip(names, values, deltas)}
+            residual = torch.func.functional_call(bound, swapped, (trajectory,), strict=False)
+            segment = trajectory.segments[-1] if trajectory.segments else None
+            return residual, (residual, segment)
 
-        jacobians = torch.func.jacfwd(f, argnums=tuple(range(len(values) + 1)))(zero_local, *values)
-        r = residual.reshape(-1, residual.shape[-1])  # (M, d)
-        rows = r.shape[0]
-        if segment is not None and segment.numel() != rows:
-            # One evaluation serving several rows (a global-shutter frame's corners): leading dims match.
-            seg = probe.segments[-1]
-            if tuple(residual.shape[: seg.ndim]) != tuple(seg.shape):
-                raise TorchsplineError(
-                    f"a term's residual rows {tuple(residual.shape[:-1])} must lead with the shape of its "
-                    f"trajectory queries {tuple(seg.shape)}"
-                )
-            segment = seg.reshape(*seg.shape, *([1] * (residual.ndim - 1 - seg.ndim))).expand(residual.shape[:-1]).reshape(-1)
-        jac_g = torch.cat([j.reshape(rows, r.shape[-1], -1) for j in jacobians[1:]], -1) if values else r.new_zeros(rows, r.shape[-1], 0)
-        corner += torch.einsum("mdg,mdh->gh", jac_g, jac_g)
-        grad_g += torch.einsum("mdg,md->g", jac_g, r)
+        with torch.no_grad():  # forward mode only: no autograd graph
+            jacobian_of = torch.func.jacfwd(f, argnums=tuple(range(len(values) + 1)), has_aux=True)
+            jacobians, (residual, segment) = jacobian_of(zero_local, *zero_deltas)
+        residual = residual.to(dtype)
+        if tuple(residual.shape[:nb]) != batch:
+            raise TorchsplineError(f"a term's residuals must lead with the spline's batch shape {batch}, got shape {tuple(residual.shape)}")
+        d = residual.shape[-1]
+        r = residual.reshape(*batch, -1, d)  # (*B, M, d)
+        rows = r.shape[-2]
+        jac_g = torch.cat([j.reshape(*batch, rows, d, -1) for j in jacobians[1:]], -1) if values else r.new_zeros(*batch, rows, d, 0)
+        corner += torch.einsum("...mdg,...mdh->...gh", jac_g, jac_g)
+        grad_g += torch.einsum("...mdg,...md->...g", jac_g, r)
         if segment is None:
             continue
-        jac_l = jacobians[0].reshape(rows, r.shape[-1], order * 6)
-        band.add_local(segment, jac_l.mT @ jac_l)
-        index = (segment.unsqueeze(-1) * 6 + torch.arange(order * 6, device=device)).flatten()
-        border.index_add_(0, index, (jac_l.mT @ jac_g).flatten(0, 1))
-        grad_b.index_add_(0, index, (jac_l.mT @ r.unsqueeze(-1)).squeeze(-1).flatten())
-    return band, border.unflatten(0, (k, 6)), corner, grad_b.unflatten(0, (k, 6)), grad_g, sizes
+        rows_segment = _row_segments(segment, residual, batch)  # (*B, M)
+        jac_l = jacobians[0].reshape(*batch, rows, d, order * 6)
+        band.add_local(rows_segment, jac_l.mT @ jac_l)
+        offsets = (torch.arange(flat_batch, device=device) * (k * 6)).reshape(*batch, 1, 1)
+        index = (rows_segment.unsqueeze(-1) * 6 + torch.arange(order * 6, device=device) + offsets).flatten()
+        border.index_add_(0, index, (jac_l.mT @ jac_g).reshape(-1, g_total))
+        grad_b.index_add_(0, index, (jac_l.mT @ r.unsqueeze(-1)).flatten())
+    return band, border.reshape(*batch, k, 6, g_total), corner, grad_b.reshape(*batch, k, 6), grad_g, sizes
 
 
 def _cost(objective, spline, terms) -> torch.Tensor:
-    with torch.no_grad():
-        return sum(term(objective, spline).square().sum() for term in terms)  # type: ignore[return-value]
+    """Per-sequence cost, ``batch``; ``inf`` everywhere when a term leaves the spline's time range."""
+    nb = len(spline.batch_shape)
+    try:
+        with torch.no_grad():
+            return sum(term(objective, spline).square().flatten(nb).sum(-1) for term in terms)  # type: ignore[return-value]
+    except TorchsplineError:  # e.g. a time shift that left the spline's time range
+        return torch.full(spline.batch_shape, math.inf, dtype=spline.control_tangent.dtype, device=spline.control_tangent.device)
+
+
+def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    return torch.where(mask.reshape(tuple(mask.shape) + (1,) * (a.ndim - mask.ndim)), a, b)
 
 
 def levenberg_marquardt(
@@ -161,82 +207,118 @@ def levenberg_marquardt(
 
     The globals are the parameters of ``objective`` that require grad and do not belong to
     ``spline``; freeze one with ``requires_grad_(False)``. The spline's increments are folded into its
-    references after every accepted step.
+    references after every iteration. With a batched spline, every global must lead with its batch
+    shape, and the sequences are solved together but converge on their own (module docstring).
 
     Args:
         objective: a module holding the spline and every global parameter.
-        spline: the trajectory (``objective`` must contain it).
-        terms: residual functions ``term(objective, trajectory) -> (..., d)``; see the module docstring.
+        spline: the trajectory (``objective`` must contain it), batch shape ``B`` (may be empty).
+        terms: residual functions ``term(objective, trajectory) -> (*B, ..., d)``; see the module docstring.
         max_iterations: linearisations at most.
-        tolerance: stop when the relative cost decrease of an accepted step is below this.
+        tolerance: a sequence stops when the relative cost decrease of an accepted step is below this.
         initial_damping: Levenberg-Marquardt damping relative to the diagonal.
-        callback: called with (iteration, cost) after every accepted step (a progress bar).
+        callback: called with (iteration, total cost) after every iteration that accepted a step (a
+            progress bar).
 
     Returns:
-        A :class:`SolverResult`; parameters are updated in place (never to non-finite values).
+        A :class:`SolverResult` (with ``sequences`` for a batch); parameters are updated in place, never
+        to non-finite values or to a higher cost.
+
+    Raises:
+        ShapeError: a global whose shape does not lead with the spline's batch shape.
     """
     globals_ = _global_parameters(objective, spline)
-    result = SolverResult()
-    current = float(_cost(objective, spline, terms))
-    if not torch.isfinite(torch.tensor(current)):
-        result.reason = "the initial cost is not finite"
-        return result
-    result.cost.append(current)
-    damping = initial_damping
+    batch = tuple(spline.batch_shape)
+    flat = math.prod(batch)
+    current = _cost(objective, spline, terms)
+    results = [SolverResult() for _ in range(flat)]
+    active = torch.isfinite(current)
+    for b in (~active).flatten().nonzero().flatten().tolist():
+        results[b].reason = "the initial cost is not finite"
+    for b, value in enumerate(current.flatten().tolist()):
+        results[b].cost.append(value)
+    totals = [float(current[active].sum())]
+    damping = torch.full(batch, float(initial_damping), dtype=current.dtype, device=current.device)
+    gradient_max = torch.zeros(batch, dtype=current.dtype, device=current.device)
+    iteration = 0
     for iteration in range(max_iterations):
-        result.iterations = iteration + 1
+        if not bool(active.any()):
+            break
+        for b in active.flatten().nonzero().flatten().tolist():
+            results[b].iterations = iteration + 1
         band, border, corner, grad_b, grad_g, sizes = _linearise(objective, spline, terms, globals_)
+        gradient_max = torch.cat([grad_b.flatten(len(batch)), grad_g], -1).abs().amax(-1)
         # Marquardt's scaling by the diagonal keeps the step invariant to parameter units (a line delay
         # of 3e-5 s/row beside biases of 0.1 m/s^2); unobserved directions (zero diagonal) get 1.
         diag_b = band.diagonal().clone()
-        diag_g = corner.diagonal().clone()
+        diag_g = corner.diagonal(dim1=-2, dim2=-1).clone()
         diag_b = torch.where(diag_b > 0, diag_b, torch.ones_like(diag_b))
         diag_g = torch.where(diag_g > 0, diag_g, torch.ones_like(diag_g))
-        accepted = False
-        while damping <= 1e10:
+        saved_b = spline.control_tangent.detach().clone()
+        saved_g = [p.detach().clone() for _, p in globals_]
+        committed_b, committed_g = saved_b.clone(), [v.clone() for v in saved_g]
+        accepted = torch.zeros(batch, dtype=torch.bool, device=current.device)
+        candidate = current.clone()
+        pending = active.clone()
+        while bool(pending.any()):
+            scale = damping + 1e-12
             trial = BlockBandedMatrix(band.band.clone())
-            trial.add_diagonal((damping + 1e-12) * diag_b)
-            damped_corner = corner + torch.diag((damping + 1e-12) * diag_g)
-            try:
-                step_b, step_g = bordered_solve(trial, border, damped_corner, -grad_b, -grad_g)
-            except torch.linalg.LinAlgError:
-                damping *= 10
-                result.rejected += 1
-                continue
-            saved = [p.detach().clone() for _, p in globals_]
+            trial.add_diagonal(scale[..., None, None] * diag_b)
+            damped_corner = corner + torch.diag_embed(scale[..., None] * diag_g)
+            step_b, step_g, solved = bordered_solve_ex(trial, border, damped_corner, -grad_b, -grad_g)
+            trying = pending & solved
             with torch.no_grad():
-                spline.control_tangent.add_(step_b.to(spline.control_tangent.dtype))
+                spline.control_tangent.copy_(_where(trying, saved_b + step_b.to(saved_b.dtype), committed_b))
                 offset = 0
-                for (_, p), n in zip(globals_, sizes):
-                    p.add_(step_g[offset : offset + n].view_as(p).to(p.dtype))
+                for (_, p), old, kept, n in zip(globals_, saved_g, committed_g, sizes):
+                    step = step_g[..., offset : offset + n].reshape(p.shape).to(p.dtype)
+                    p.copy_(_where(trying, old + step, kept))
                     offset += n
-            try:
-                candidate = float(_cost(objective, spline, terms))
-            except TorchsplineError:  # e.g. a time shift that left the spline's time range
-                candidate = float("inf")
-            if candidate == candidate and candidate <= current:  # finite or not NaN, and not worse
-                accepted = True
-                break
-            with torch.no_grad():
-                spline.control_tangent.zero_()
-                for (_, p), old in zip(globals_, saved):
-                    p.copy_(old)
-            damping *= 10
-            result.rejected += 1
-        if not accepted:
-            result.reason = "no step decreases the cost (damping exhausted)"
-            result.converged = bool(torch.cat([grad_b.flatten(), grad_g]).abs().max() < 1e-8 * (1 + current))
-            return result
+            trial_cost = _cost(objective, spline, terms)
+            ok = trying & torch.isfinite(trial_cost) & (trial_cost <= current)
+            accepted |= ok
+            candidate = torch.where(ok, trial_cost, candidate)
+            committed_b = _where(ok, spline.control_tangent.detach(), committed_b)
+            committed_g = [_where(ok, p.detach(), kept) for (_, p), kept in zip(globals_, committed_g)]
+            failed = pending & ~ok
+            for b in failed.flatten().nonzero().flatten().tolist():
+                results[b].rejected += 1
+            damping = torch.where(failed, damping * 10, damping)
+            exhausted = failed & (damping > 1e10)
+            for b in exhausted.flatten().nonzero().flatten().tolist():
+                results[b].reason = "no step decreases the cost (damping exhausted)"
+                results[b].converged = bool(gradient_max.flatten()[b] < 1e-8 * (1 + float(current.flatten()[b])))
+            active = active & ~exhausted
+            pending = pending & ~ok & ~exhausted
+        with torch.no_grad():
+            spline.control_tangent.copy_(committed_b)
+            for (_, p), kept in zip(globals_, committed_g):
+                p.copy_(kept)
         spline.recenter_()
-        decrease = (current - candidate) / max(current, 1e-300)
-        current = candidate
-        result.cost.append(current)
-        if callback is not None:
-            callback(iteration, current)
-        damping = max(damping * 0.3, 1e-12)
-        if decrease < tolerance:
-            result.converged = True
-            result.reason = f"relative cost decrease {decrease:.1e} below tolerance {tolerance:.0e}"
-            return result
-    result.reason = f"reached max_iterations = {max_iterations}"
-    return result
+        decrease = (current - candidate) / current.clamp_min(1e-300)
+        current = torch.where(accepted, candidate, current)
+        damping = torch.where(accepted, (damping * 0.3).clamp_min(1e-12), damping)
+        stopped = accepted & (decrease < tolerance)
+        for b in accepted.flatten().nonzero().flatten().tolist():
+            results[b].cost.append(float(current.flatten()[b]))
+        for b in stopped.flatten().nonzero().flatten().tolist():
+            results[b].converged = True
+            results[b].reason = f"relative cost decrease {float(decrease.flatten()[b]):.1e} below tolerance {tolerance:.0e}"
+        active = active & ~stopped
+        if bool(accepted.any()):
+            totals.append(float(current[torch.isfinite(current)].sum()))
+            if callback is not None:
+                callback(iteration, totals[-1])
+    for b in active.flatten().nonzero().flatten().tolist():
+        results[b].reason = f"reached max_iterations = {max_iterations}"
+    if not batch:
+        return results[0]
+    reasons = sorted({r.reason for r in results})
+    return SolverResult(
+        cost=totals,
+        converged=all(r.converged for r in results),
+        reason=reasons[0] if len(reasons) == 1 else "; ".join(reasons),
+        iterations=max(r.iterations for r in results),
+        rejected=sum(r.rejected for r in results),
+        sequences=results,
+    )

@@ -1,0 +1,123 @@
+"""IMU against motion capture: the batched solve, sequential == batched, the command line and its bad input."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import yaml
+
+from torchspline import MocapSequence, calibrate_imu_to_mocap
+from torchspline.cli import main
+from torchspline.lie import log_so3
+from torchspline.sim import mocap_scenario, write_mocap_scenario
+
+
+def angle_deg(a: torch.Tensor, b: torch.Tensor) -> float:
+    return math.degrees(math.acos(float(torch.nn.functional.cosine_similarity(a, b, dim=0).clamp(-1, 1))))
+
+
+def check_against_truth(result, scenario, *, rotation_deg=0.1, translation_mm=5.0, timeshift_ms=0.3):
+    truth = scenario.imu
+    error = torch.linalg.inv(truth.T_body_imu().detach()) @ result.T_body_imu
+    assert log_so3(error[:3, :3]).norm().item() * 180 / math.pi < rotation_deg
+    assert error[:3, 3].norm().item() * 1e3 < translation_mm
+    assert abs(result.timeshift_poses_imu - truth.timeshift.item()) * 1e3 < timeshift_ms
+    assert (result.gyroscope_bias - truth.gyroscope_bias.value.detach()).norm() < 5e-4
+    assert (result.accelerometer_bias - truth.accelerometer_bias.value.detach()).norm() < 2e-2
+    assert angle_deg(result.gravity_world, truth.gravity().detach()) < 0.1
+    # Residuals at the noise level: the discrete sigmas are 0.0024 rad/s and 0.028 m/s^2.
+    assert result.gyroscope_rms < 1.2 * truth.noise.gyroscope_sigma
+    assert result.accelerometer_rms < 1.2 * truth.noise.accelerometer_sigma
+    assert result.solver.converged
+
+
+@pytest.fixture(scope="module")
+def scenarios():
+    return [mocap_scenario(duration_s=8.0, seed=1), mocap_scenario(duration_s=6.0, seed=2)]
+
+
+@pytest.fixture(scope="module")
+def batched(scenarios):
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    return calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05)
+
+
+def test_batched_fit_recovers_each_sequence_from_the_data(scenarios, batched):
+    # Different lengths (8 s and 6 s): padding and masks; every unknown started from the data.
+    assert len(batched) == 2
+    for result, scenario in zip(batched, scenarios):
+        assert abs(result.initial.timeshift_body_imu - scenario.imu.timeshift.item()) < 5e-3
+        check_against_truth(result, scenario)
+
+
+def test_sequential_gives_the_batched_answers(scenarios, batched):
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    sequential = calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05, batched=False)
+    for a, b in zip(batched, sequential):
+        assert torch.allclose(a.T_body_imu, b.T_body_imu, atol=1e-8)
+        assert abs(a.timeshift_poses_imu - b.timeshift_poses_imu) < 1e-9
+        assert torch.allclose(a.accelerometer_bias, b.accelerometer_bias, atol=1e-8)
+        assert a.solver.iterations == b.solver.iterations
+
+
+def test_mocap_rejects_bad_arguments(scenarios):
+    sequence = MocapSequence(scenarios[0].imu_data, scenarios[0].t_poses_s, scenarios[0].T_world_body)
+    with pytest.raises(ValueError, match="at least one"):
+        calibrate_imu_to_mocap([], scenarios[0].imu.noise)
+    with pytest.raises(ValueError, match="knot_spacing_s must be a positive"):
+        calibrate_imu_to_mocap([sequence], scenarios[0].imu.noise, knot_spacing_s=0.0)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("mocap")
+    first = write_mocap_scenario(mocap_scenario(duration_s=6.0, seed=3), folder / "a", poses_format="tum")
+    second = write_mocap_scenario(mocap_scenario(duration_s=7.0, seed=4), folder / "b", poses_format="euroc")
+    return folder, first, second
+
+
+def test_cli_mocap_one_and_several_pairs(files):
+    folder, (imu_a, poses_a, config, truth_a), (imu_b, poses_b, _, truth_b) = files
+    one = folder / "one.yaml"
+    assert main(["mocap", "--imu", str(imu_a), "--poses", str(poses_a), "--imu-config", str(config), "--output", str(one)]) == 0
+    document = yaml.safe_load(one.read_text())
+    for key in ("T_body_imu", "timeshift_poses_imu", "gyroscope_bias", "accelerometer_bias", "gravity_world"):
+        assert key in document["imu0"]
+    truth = yaml.safe_load(truth_a.read_text())["imu0"]
+    error = torch.linalg.inv(torch.tensor(truth["T_body_imu"])) @ torch.tensor(document["imu0"]["T_body_imu"])
+    assert error[:3, 3].norm() < 5e-3 and log_so3(error[:3, :3]).norm() < math.radians(0.1)
+    assert abs(document["imu0"]["timeshift_poses_imu"] - truth["timeshift_poses_imu"]) < 1e-3  # 6 s of data
+
+    several = folder / "several.yaml"
+    pairs = ["--imu", str(imu_a), "--poses", str(poses_a), "--imu", str(imu_b), "--poses", str(poses_b)]
+    assert main(["mocap", *pairs, "--imu-config", str(config), "--output", str(several)]) == 0
+    sequences = yaml.safe_load(several.read_text())["sequences"]
+    assert len(sequences) == 2
+    assert torch.allclose(torch.tensor(sequences[0]["imu0"]["T_body_imu"]), torch.tensor(document["imu0"]["T_body_imu"]), atol=1e-8)
+    truth = yaml.safe_load(truth_b.read_text())["imu0"]  # the EuRoC-format poses of the second pair
+    assert abs(sequences[1]["imu0"]["timeshift_poses_imu"] - truth["timeshift_poses_imu"]) < 1e-3
+    assert sequences[1]["imu0"]["gyroscope_bias"] == pytest.approx(truth["gyroscope_bias"], abs=5e-4)
+
+
+def test_cli_mocap_bad_input(files, tmp_path, capsys):
+    folder, (imu_a, poses_a, config, _), _ = files
+    out = tmp_path / "out.yaml"
+    out.write_text("keep me\n")
+    # Unpaired inputs.
+    assert main(["mocap", "--imu", str(imu_a), "--imu", str(imu_a), "--poses", str(poses_a), "--imu-config", str(config), "--output", str(out)]) == 2
+    assert "as many --poses as --imu" in capsys.readouterr().err
+    # Poses that do not overlap the IMU in time.
+    late = tmp_path / "late.txt"
+    late.write_text("".join(f"{1.7e9 + 0.01 * i:.3f} 0 0 0 0 0 0 1\n" for i in range(20)))
+    assert main(["mocap", "--imu", str(imu_a), "--poses", str(late), "--imu-config", str(config), "--output", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "late.txt" in err and "overlap" in err and "Traceback" not in err
+    # A broken poses file names the file and line.
+    broken = tmp_path / "broken.txt"
+    broken.write_text("1.0 0 0 0 0 0 0 1\n1.1 0 0 zero 0 0 0 1\n")
+    assert main(["mocap", "--imu", str(imu_a), "--poses", str(broken), "--imu-config", str(config), "--output", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "broken.txt" in err and "line 2" in err
+    assert out.read_text() == "keep me\n"

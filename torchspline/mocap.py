@@ -1,0 +1,256 @@
+r"""An IMU against a motion-capture trajectory: ``T_body_imu``, the clock offset, biases and gravity.
+
+:func:`calibrate_imu_to_mocap` is the Python API behind ``torchspline mocap``. A motion-capture system
+gives poses ``T_world_body`` of a rigid body (its markers' frame) on its own clock; an IMU on that body
+reads on its clock, ``t_imu = t_poses + timeshift_poses_imu``. Per sequence the unknowns are
+
+- a cumulative :class:`~torchspline.SE3Spline` of ``T_world_body`` in pose time,
+- ``T_body_imu`` (the IMU's pose in the body frame), ``timeshift_poses_imu``,
+- constant gyroscope and accelerometer biases, and the direction of gravity in the mocap world frame
+  (its magnitude held, as Kalibr does),
+
+found by least squares on the pose residuals (position / σ_p, rotation / σ_R at every pose sample) and
+the whitened gyroscope and accelerometer residuals of every IMU sample inside the trajectory.
+
+Initialisation, per sequence, from the data only: the spline fitted to the poses
+(:func:`~torchspline.fit.fit_pose_spline`), then :func:`~torchspline.initialisation.initialise_imu_on_trajectory`
+(clock offset by correlating angular-velocity magnitudes, ``R_body_imu`` by aligning angular
+velocities, gravity and biases by linear least squares; the IMU's position in the body starts at 0).
+
+Several sequences are solved together by one batched Levenberg-Marquardt
+(:mod:`torchspline.solvers.lm`): shorter sequences are padded (masked rows, control poses no residual
+touches), and each sequence keeps its own damping and stops on its own, so ``batched=False`` (one solve
+after another) gives the same answers.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .fit import fit_pose_spline
+from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
+from .initialisation import InitialImu, InitialisationError, initialise_imu_on_trajectory
+from .lie import log_so3, pose_from_parts
+from .records import ImuMeasurements, MocapSequence
+from .solvers.lm import SolverResult, levenberg_marquardt
+from .spline import SE3Spline
+
+__all__ = ["MocapCalibration", "calibrate_imu_to_mocap"]
+
+
+@dataclass
+class MocapCalibration:
+    """The result of :func:`calibrate_imu_to_mocap` for one sequence.
+
+    Attributes:
+        T_body_imu: ``(4, 4)``, the IMU's pose in the mocap body frame.
+        timeshift_poses_imu: seconds, ``t_imu = t_poses + timeshift``.
+        gyroscope_bias: rad/s, ``(3,)``.
+        accelerometer_bias: m/s², ``(3,)``.
+        gravity_world: free-fall acceleration in the mocap world frame, m/s², ``(3,)``.
+        gyroscope_rms: RMS gyroscope residual, rad/s.
+        accelerometer_rms: RMS accelerometer residual, m/s².
+        position_rms_m: RMS distance of the trajectory from the mocap positions, m.
+        rotation_rms_rad: RMS angle between the trajectory and the mocap rotations, rad.
+        imu_samples_used: IMU samples in the solve.
+        poses_used: mocap poses in the solve.
+        solver: this sequence's solver report.
+        initial: the initialisation.
+    """
+
+    T_body_imu: torch.Tensor
+    timeshift_poses_imu: float
+    gyroscope_bias: torch.Tensor
+    accelerometer_bias: torch.Tensor
+    gravity_world: torch.Tensor
+    gyroscope_rms: float
+    accelerometer_rms: float
+    position_rms_m: float
+    rotation_rms_rad: float
+    imu_samples_used: int
+    poses_used: int
+    solver: SolverResult
+    initial: InitialImu
+
+
+@dataclass
+class _Prepared:
+    spline: SE3Spline
+    initial: InitialImu
+    imu: ImuMeasurements  # the samples inside the trajectory (with margins)
+    t_poses_s: torch.Tensor
+    T_world_body: torch.Tensor
+
+
+def _prepare(sequence: MocapSequence, knot_spacing_s: float, index: int) -> _Prepared:
+    t_poses = sequence.t_poses_s
+    if not bool((t_poses[1:] > t_poses[:-1]).all()):
+        raise InitialisationError(f"sequence {index}: pose timestamps must strictly increase")
+    # Every sequence's spline starts at its first pose, so the batch shares t0 = 0 (and the knot times).
+    t_rel = t_poses - t_poses[0]
+    spline, _ = fit_pose_spline(t_rel, sequence.T_world_body.to(torch.float64), knot_spacing_s, t0=0.0)
+    imu_t = sequence.imu.t_s - t_poses[0]
+    try:
+        initial = initialise_imu_on_trajectory(
+            spline, imu_t, sequence.imu.gyroscope, sequence.imu.accelerometer, knot_spacing_s=knot_spacing_s
+        )
+    except InitialisationError as error:
+        raise InitialisationError(f"sequence {index}: {error}") from None
+    start, end = spline.time_range
+    # Margins let the clock offset move during the solve without leaving the spline.
+    margin = max(0.05, 2 * knot_spacing_s)
+    spline_time = imu_t - initial.timeshift_body_imu
+    keep = (spline_time > start + margin) & (spline_time < end - margin)
+    if int(keep.sum()) < 10:
+        raise InitialisationError(f"sequence {index}: expected IMU samples within the mocap poses' time span, got {int(keep.sum())}")
+    imu = ImuMeasurements(imu_t[keep], sequence.imu.gyroscope[keep].to(torch.float64), sequence.imu.accelerometer[keep].to(torch.float64))
+    return _Prepared(spline, initial, imu, t_rel, sequence.T_world_body.to(torch.float64))
+
+
+def _pad(values: list[torch.Tensor], length: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack ``(n_i, ...)`` tensors to ``(B, length, ...)`` repeating each one's first row; and the mask."""
+    rows = [torch.cat([v, v[:1].expand(length - v.shape[0], *v.shape[1:])]) for v in values]
+    mask = torch.stack([torch.arange(length) < v.shape[0] for v in values])
+    return torch.stack(rows), mask
+
+
+class _MocapObjective(nn.Module):
+    def __init__(self, trajectory: SE3Spline, imu: ImuModel) -> None:
+        super().__init__()
+        self.trajectory = trajectory
+        self.imu = imu
+
+
+def _pose_residuals(pose: torch.Tensor, measured: torch.Tensor, position_sigma_m: float, rotation_sigma_rad: float) -> torch.Tensor:
+    position = (pose[..., :3, 3] - measured[..., :3, 3]) / position_sigma_m
+    rotation = log_so3(measured[..., :3, :3].mT @ pose[..., :3, :3]) / rotation_sigma_rad
+    return torch.cat([position, rotation], -1)
+
+
+def _solve(
+    prepared: list[_Prepared],
+    noise: ImuNoise,
+    knot_spacing_s: float,
+    position_sigma_m: float,
+    rotation_sigma_rad: float,
+    gravity_magnitude: float,
+    max_iterations: int,
+    progress: Callable[[int, float], None] | None,
+) -> list[MocapCalibration]:
+    knots = max(p.spline.num_knots for p in prepared)
+    references = [p.spline.reference_poses for p in prepared]
+    references = torch.stack([torch.cat([r, r[-1:].expand(knots - r.shape[0], 4, 4)]) for r in references])
+    trajectory = SE3Spline(references, knot_spacing_s, 0.0)
+    t_imu, imu_mask = _pad([p.imu.t_s for p in prepared], max(p.imu.t_s.shape[0] for p in prepared))
+    gyroscope, _ = _pad([p.imu.gyroscope for p in prepared], t_imu.shape[1])
+    accelerometer, _ = _pad([p.imu.accelerometer for p in prepared], t_imu.shape[1])
+    t_poses, pose_mask = _pad([p.t_poses_s for p in prepared], max(p.t_poses_s.shape[0] for p in prepared))
+    measured, _ = _pad([p.T_world_body for p in prepared], t_poses.shape[1])
+    initial = [p.initial for p in prepared]
+    gravity = torch.stack([torch.nn.functional.normalize(i.gravity_world.to(torch.float64), dim=-1) for i in initial])
+    zero = torch.zeros(3, dtype=torch.float64)
+    model = ImuModel(
+        noise,
+        gravity=Gravity(gravity_magnitude * gravity),
+        gyroscope_bias=ConstantBias(torch.stack([i.gyroscope_bias.to(torch.float64) for i in initial])),
+        accelerometer_bias=ConstantBias(torch.stack([i.accelerometer_bias.to(torch.float64) for i in initial])),
+        T_body_imu=torch.stack([pose_from_parts(i.R_body_imu.to(torch.float64), zero) for i in initial]),
+        timeshift_spline_imu=torch.tensor([i.timeshift_body_imu for i in initial], dtype=torch.float64),
+        estimate_extrinsic=True,
+        estimate_timeshift=True,
+    )
+    objective = _MocapObjective(trajectory, model)
+    imu_weight = imu_mask.unsqueeze(-1).to(torch.float64)
+    pose_weight = pose_mask.unsqueeze(-1).to(torch.float64)
+
+    def pose_term(obj: _MocapObjective, traj) -> torch.Tensor:
+        pose = traj.evaluate(t_poses, derivatives=0).pose
+        return _pose_residuals(pose, measured, position_sigma_m, rotation_sigma_rad) * pose_weight
+
+    def imu_term(obj: _MocapObjective, traj) -> torch.Tensor:
+        return torch.cat(obj.imu.residuals(traj, t_imu, gyroscope, accelerometer), -1) * imu_weight
+
+    result = levenberg_marquardt(objective, trajectory, [pose_term, imu_term], max_iterations=max_iterations, callback=progress)
+    sequences = result.sequences if result.sequences else [result]
+
+    with torch.no_grad():
+        r_gyro, r_accel = model.residuals(trajectory, t_imu, gyroscope, accelerometer)
+        pose = trajectory.evaluate(t_poses, derivatives=0).pose
+        pose_r = _pose_residuals(pose, measured, 1.0, 1.0)
+        body_imu = model.T_body_imu()
+        out = []
+        for b, p in enumerate(prepared):
+            used, poses_used = imu_mask[b], pose_mask[b]
+            out.append(
+                MocapCalibration(
+                    T_body_imu=body_imu[b].clone(),
+                    timeshift_poses_imu=float(model.timeshift[b]),
+                    gyroscope_bias=model.gyroscope_bias.value[b].clone(),
+                    accelerometer_bias=model.accelerometer_bias.value[b].clone(),
+                    gravity_world=model.gravity()[b].clone(),
+                    gyroscope_rms=float((r_gyro[b][used] * noise.gyroscope_sigma).square().mean().sqrt()),
+                    accelerometer_rms=float((r_accel[b][used] * noise.accelerometer_sigma).square().mean().sqrt()),
+                    position_rms_m=float(pose_r[b][poses_used][:, :3].square().sum(-1).mean().sqrt()),
+                    rotation_rms_rad=float(pose_r[b][poses_used][:, 3:].square().sum(-1).mean().sqrt()),
+                    imu_samples_used=int(used.sum()),
+                    poses_used=int(poses_used.sum()),
+                    solver=sequences[b],
+                    initial=p.initial,
+                )
+            )
+    return out
+
+
+def calibrate_imu_to_mocap(
+    sequences: Sequence[MocapSequence],
+    noise: ImuNoise,
+    *,
+    knot_spacing_s: float = 0.05,
+    batched: bool = True,
+    position_sigma_m: float = 1e-3,
+    rotation_sigma_rad: float = math.radians(0.5),
+    gravity_magnitude: float = STANDARD_GRAVITY,
+    max_iterations: int = 20,
+    progress: Callable[[int, float], None] | None = None,
+) -> list[MocapCalibration]:
+    """Calibrate IMUs against motion-capture trajectories, one result per sequence in input order.
+
+    Args:
+        sequences: the recordings (each on its own time base).
+        noise: the IMUs' noise densities (whitening), shared by all sequences.
+        knot_spacing_s: knot spacing of the body trajectories, seconds.
+        batched: solve all sequences in one batched solve (True) or one after another (False); the
+            answers agree.
+        position_sigma_m: mocap position noise, m.
+        rotation_sigma_rad: mocap rotation noise, rad.
+        gravity_magnitude: local gravity, m/s² (the direction is estimated).
+        max_iterations: Levenberg-Marquardt iterations at most.
+        progress: called with (iteration, total cost) after each iteration that accepted a step.
+
+    Returns:
+        A list of :class:`MocapCalibration`.
+
+    Raises:
+        ValueError: no sequences, or a non-positive knot spacing or sigma.
+        InitialisationError: a sequence too short, without IMU samples inside its poses' time span, or
+            with motion that does not excite the rotation axes (naming the sequence).
+    """
+    if not sequences:
+        raise ValueError("expected at least one mocap sequence, got none")
+    for name, value in (
+        ("knot_spacing_s", knot_spacing_s),
+        ("position_sigma_m", position_sigma_m),
+        ("rotation_sigma_rad", rotation_sigma_rad),
+    ):
+        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive number, got {value!r}")
+    prepared = [_prepare(sequence, knot_spacing_s, index) for index, sequence in enumerate(sequences)]
+    settings = (noise, knot_spacing_s, position_sigma_m, rotation_sigma_rad, gravity_magnitude, max_iterations, progress)
+    if batched:
+        return _solve(prepared, *settings)
+    return [result for p in prepared for result in _solve([p], *settings)]
