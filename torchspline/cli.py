@@ -120,6 +120,7 @@ def _mocap_yaml(result) -> dict:
             "rotation_rms_rad": result.rotation_rms_rad,
             "imu_samples": result.imu_samples_used,
             "poses": result.poses_used,
+            "noise_inflation": result.noise_inflation,
         },
         "solver": {"iterations": result.solver.iterations, "converged": result.solver.converged, "reason": result.solver.reason},
     }

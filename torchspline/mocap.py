@@ -59,8 +59,10 @@ class MocapCalibration:
         rotation_rms_rad: RMS angle between the trajectory and the mocap rotations, rad.
         imu_samples_used: IMU samples in the solve.
         poses_used: mocap poses in the solve.
-        solver: this sequence's solver report.
+        solver: this sequence's solver report (all rounds).
         initial: the initialisation.
+        noise_inflation: the factors the configured sigmas were multiplied by in the last round
+            (position, rotation, gyroscope, accelerometer; 1 where the residuals are at or below them).
     """
 
     T_body_imu: torch.Tensor
@@ -76,6 +78,18 @@ class MocapCalibration:
     poses_used: int
     solver: SolverResult
     initial: InitialImu
+    noise_inflation: dict[str, float]
+
+
+def _merge(rounds: list[SolverResult]) -> SolverResult:
+    """One report over the solver rounds of a sequence: costs concatenated, the last round's verdict."""
+    return SolverResult(
+        cost=[c for r in rounds for c in r.cost],
+        converged=rounds[-1].converged,
+        reason=rounds[-1].reason,
+        iterations=sum(r.iterations for r in rounds),
+        rejected=sum(r.rejected for r in rounds),
+    )
 
 
 @dataclass
@@ -140,6 +154,7 @@ def _solve(
     rotation_sigma_rad: float,
     gravity_magnitude: float,
     max_iterations: int,
+    noise_rounds: int,
     progress: Callable[[int, float], None] | None,
 ) -> list[MocapCalibration]:
     knots = max(p.spline.num_knots for p in prepared)
@@ -167,16 +182,43 @@ def _solve(
     objective = _MocapObjective(trajectory, model)
     imu_weight = imu_mask.unsqueeze(-1).to(torch.float64)
     pose_weight = pose_mask.unsqueeze(-1).to(torch.float64)
+    # Per sequence, the factors the nominal sigmas of [position, rotation, gyroscope, accelerometer] are
+    # inflated by (variance components, see calibrate_imu_to_mocap); 1 to start.
+    inflation = torch.ones(len(prepared), 4, dtype=torch.float64)
 
     def pose_term(obj: _MocapObjective, traj) -> torch.Tensor:
         pose = traj.evaluate(t_poses, derivatives=0).pose
-        return _pose_residuals(pose, measured, position_sigma_m, rotation_sigma_rad) * pose_weight
+        scale = inflation[:, None, [0, 0, 0, 1, 1, 1]]
+        return _pose_residuals(pose, measured, position_sigma_m, rotation_sigma_rad) * pose_weight / scale
 
     def imu_term(obj: _MocapObjective, traj) -> torch.Tensor:
-        return torch.cat(obj.imu.residuals(traj, t_imu, gyroscope, accelerometer), -1) * imu_weight
+        scale = inflation[:, None, [2, 2, 2, 3, 3, 3]]
+        return torch.cat(obj.imu.residuals(traj, t_imu, gyroscope, accelerometer), -1) * imu_weight / scale
 
-    result = levenberg_marquardt(objective, trajectory, [pose_term, imu_term], max_iterations=max_iterations, callback=progress)
-    sequences = result.sequences if result.sequences else [result]
+    def block_rms() -> torch.Tensor:
+        """Per sequence, the RMS of the nominally whitened residuals of the four blocks, ``(B, 4)``."""
+        with torch.no_grad():
+            pose = trajectory.evaluate(t_poses, derivatives=0).pose
+            pose_r = _pose_residuals(pose, measured, position_sigma_m, rotation_sigma_rad).square() * pose_weight
+            imu_r = torch.cat(model.residuals(trajectory, t_imu, gyroscope, accelerometer), -1).square() * imu_weight
+            pose_n, imu_n = 3 * pose_mask.sum(-1, keepdim=True), 3 * imu_mask.sum(-1, keepdim=True)
+            blocks = [
+                pose_r[..., :3].sum((-1, -2)),
+                pose_r[..., 3:].sum((-1, -2)),
+                imu_r[..., :3].sum((-1, -2)),
+                imu_r[..., 3:].sum((-1, -2)),
+            ]
+            return (torch.stack(blocks, -1) / torch.cat([pose_n, pose_n, imu_n, imu_n], -1)).sqrt()
+
+    results = []
+    for _ in range(1 + noise_rounds):
+        result = levenberg_marquardt(objective, trajectory, [pose_term, imu_term], max_iterations=max_iterations, callback=progress)
+        results.append(result.sequences if result.sequences else [result])
+        if noise_rounds:
+            # Never below the configured noise: a fit that absorbs part of the noise would otherwise
+            # shrink the sigmas round after round.
+            inflation = block_rms().clamp_min(1.0)
+    sequences = [_merge([round_[b] for round_ in results]) for b in range(len(prepared))]
 
     with torch.no_grad():
         r_gyro, r_accel = model.residuals(trajectory, t_imu, gyroscope, accelerometer)
@@ -201,6 +243,7 @@ def _solve(
                     poses_used=int(poses_used.sum()),
                     solver=sequences[b],
                     initial=p.initial,
+                    noise_inflation=dict(zip(("position", "rotation", "gyroscope", "accelerometer"), inflation[b].tolist())),
                 )
             )
     return out
@@ -216,6 +259,7 @@ def calibrate_imu_to_mocap(
     rotation_sigma_rad: float = math.radians(0.5),
     gravity_magnitude: float = STANDARD_GRAVITY,
     max_iterations: int = 20,
+    noise_rounds: int = 2,
     progress: Callable[[int, float], None] | None = None,
 ) -> list[MocapCalibration]:
     """Calibrate IMUs against motion-capture trajectories, one result per sequence in input order.
@@ -229,7 +273,13 @@ def calibrate_imu_to_mocap(
         position_sigma_m: mocap position noise, m.
         rotation_sigma_rad: mocap rotation noise, rad.
         gravity_magnitude: local gravity, m/s² (the direction is estimated).
-        max_iterations: Levenberg-Marquardt iterations at most.
+        max_iterations: Levenberg-Marquardt iterations at most, per round.
+        noise_rounds: solves after the first in which each block's sigmas (position, rotation,
+            gyroscope, accelerometer) are raised to the RMS of its residuals where those exceed them (a
+            variance-component estimate, never below the configured values). Real flights need it: on
+            EuRoC V1_01_easy the accelerometer residuals are ~30x the datasheet noise (vibration the
+            spline cannot follow), and at the datasheet weights the accelerometer alone would set
+            ``T_body_imu``. 0 keeps the configured sigmas.
         progress: called with (iteration, total cost) after each iteration that accepted a step.
 
     Returns:
@@ -250,7 +300,7 @@ def calibrate_imu_to_mocap(
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive number, got {value!r}")
     prepared = [_prepare(sequence, knot_spacing_s, index) for index, sequence in enumerate(sequences)]
-    settings = (noise, knot_spacing_s, position_sigma_m, rotation_sigma_rad, gravity_magnitude, max_iterations, progress)
+    settings = (noise, knot_spacing_s, position_sigma_m, rotation_sigma_rad, gravity_magnitude, max_iterations, noise_rounds, progress)
     if batched:
         return _solve(prepared, *settings)
     return [result for p in prepared for result in _solve([p], *settings)]
