@@ -184,6 +184,27 @@ def test_gradcheck_project(model):
 
 
 @pytest.mark.grad
+@pytest.mark.parametrize("model", MODELS)
+def test_fixed_camera_projection_has_kornias_derivatives(model):
+    # With constant intrinsics, project() forms value + Jacobian x deviation (one Jacobian per point
+    # instead of one pass of the distortion model per tangent direction): check both AD modes.
+    cam = camera(model)
+    points = random_points(7, MAX_RADIUS[model], seed=5)
+    points[0] = torch.tensor([0.0, 0.0, 1.5], dtype=torch.float64)
+    assert cam._parameters_fixed()
+
+    def kornia_pixels(p):
+        return cam._project_safe(p, cam.intrinsics.unsqueeze(-2), cam.distortion_coeffs.unsqueeze(-2))
+
+    assert torch.allclose(cam.project(points)[0], kornia_pixels(points), atol=1e-12)
+    forward = torch.func.jacfwd(lambda p: cam.project(p)[0])(points)
+    reverse = torch.func.jacrev(lambda p: cam.project(p)[0])(points)
+    reference = torch.func.jacfwd(kornia_pixels)(points)
+    assert torch.allclose(forward, reference, atol=1e-9) and torch.allclose(reverse, reference, atol=1e-9)
+    assert torch.autograd.gradcheck(lambda p: cam.project(p)[0], (points.clone().requires_grad_(),), check_forward_ad=True)
+
+
+@pytest.mark.grad
 @pytest.mark.parametrize("radius", [0.0, 1e-6])
 @pytest.mark.parametrize("model", MODELS)
 def test_gradients_finite_on_optical_axis(model, radius, dtype):

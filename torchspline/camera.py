@@ -361,17 +361,54 @@ class CameraModel(nn.Module):
         z = points_cam[..., 2]
         in_front = z > self.min_depth
         safe_z = torch.where(in_front, z, torch.ones_like(z))
-        xy = project_points_z1(torch.cat([points_cam[..., :2], safe_z.unsqueeze(-1)], dim=-1))
+        safe_points = torch.cat([points_cam[..., :2], safe_z.unsqueeze(-1)], dim=-1)
+        if self._parameters_fixed():
+            pixels = self._project_linearised(safe_points, intrinsics, coeffs)
+        else:
+            pixels = self._project_safe(safe_points, intrinsics, coeffs)
+        valid = in_front & torch.isfinite(pixels).all(dim=-1)
+        return pixels, valid
+
+    def _parameters_fixed(self) -> bool:
+        """Constant intrinsics and coefficients, and no torch.autograd.forward_ad dual level open (whose
+        dual tensors cannot nest the torch.func transform of :meth:`_project_linearised`)."""
+        if torch.autograd.forward_ad._current_level >= 0:
+            return False
+        wrapped = torch._C._functorch.is_functorch_wrapped_tensor
+        return not any(p.requires_grad or wrapped(p) for p in (self.intrinsics, self.distortion_coeffs))
+
+    def _project_linearised(self, points_cam: torch.Tensor, intrinsics: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
+        """:meth:`_project_safe` as its value plus its 2x3 Jacobian times the points' deviation from
+        their (detached) value: exact value and first derivatives, for constant camera parameters.
+
+        Derivatives then cost a 2x3 product per point and tangent direction instead of a pass through
+        kornia's distortion model per direction: linearising the reprojection errors of EuRoC imu_april
+        (179,524 corners, 31 tangent directions per Levenberg-Marquardt linearisation) spent 16 s of a
+        58 s calibration in ``distort_points`` before (docs/benchmarks.md has the figures after).
+        Second derivatives with respect to the points are not those of the projection (they are zero).
+        """
+        base = points_cam.detach()
+
+        def pixels_at(offset: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            out = self._project_safe(base + offset, intrinsics, coeffs)
+            return out, out
+
+        # Each pixel depends only on its own point: the Jacobian w.r.t. one offset shared by all points
+        # is every point's own 2x3 Jacobian.
+        with torch.no_grad():
+            jacobian, pixels = torch.func.jacfwd(pixels_at, has_aux=True)(base.new_zeros(3))
+        return pixels + (jacobian @ (points_cam - base).unsqueeze(-1)).squeeze(-1)
+
+    def _project_safe(self, points_cam: torch.Tensor, intrinsics: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
+        """Pixels of points with ``z`` already made safe, through kornia's distortion models."""
+        xy = project_points_z1(points_cam)
         if self.distortion_model == "radtan":
             # new_K = I: kornia reads normalized points and applies K once, instead of a pixel round trip.
             identity = torch.eye(3, dtype=xy.dtype, device=xy.device)
-            pixels = distort_points(xy, _pinhole_matrix(self.intrinsics), self.distortion_coeffs, new_K=identity)
-        elif self.distortion_model == "equidistant":
-            pixels = distort_points_kannala_brandt(xy, self._kannala_brandt_params(intrinsics, coeffs))
-        else:
-            pixels = distort_points_affine(xy, intrinsics)
-        valid = in_front & torch.isfinite(pixels).all(dim=-1)
-        return pixels, valid
+            return distort_points(xy, _pinhole_matrix(self.intrinsics), self.distortion_coeffs, new_K=identity)
+        if self.distortion_model == "equidistant":
+            return distort_points_kannala_brandt(xy, self._kannala_brandt_params(intrinsics, coeffs))
+        return distort_points_affine(xy, intrinsics)
 
     def unproject(self, pixels: torch.Tensor) -> torch.Tensor:
         r"""Points on the ``z = 1`` plane that :meth:`project` maps to ``pixels``.
