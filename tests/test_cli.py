@@ -147,6 +147,7 @@ def test_calibrate_end_to_end_gzip(recording, tmp_path):
     assert log_so3(error[:3, :3]).norm() * 180 / torch.pi < 0.5
     assert abs(result["cam0"]["timeshift_cam_imu"] - truth["cam0"]["timeshift_cam_imu"]) < 1e-3
     assert result["residuals"]["reprojection_rms_px"] < 1.0
+    assert (tmp_path / "out-report.png").stat().st_size > 10_000  # the default report beside the output
 
 
 @pytest.mark.slow

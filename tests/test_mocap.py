@@ -106,7 +106,12 @@ def test_cli_mocap_bad_input(files, tmp_path, capsys):
     out = tmp_path / "out.yaml"
     out.write_text("keep me\n")
     # Unpaired inputs.
-    assert main(["mocap", "--imu", str(imu_a), "--imu", str(imu_a), "--poses", str(poses_a), "--imu-config", str(config), "--output", str(out)]) == 2
+    assert (
+        main(
+            ["mocap", "--imu", str(imu_a), "--imu", str(imu_a), "--poses", str(poses_a), "--imu-config", str(config), "--output", str(out)]
+        )
+        == 2
+    )
     assert "as many --poses as --imu" in capsys.readouterr().err
     # Poses that do not overlap the IMU in time.
     late = tmp_path / "late.txt"

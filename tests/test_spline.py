@@ -141,13 +141,15 @@ def test_evaluate_local_gives_the_control_pose_jacobian_blocks(cls, order, batch
 
     local, segment = spline.evaluate_local(t, torch.zeros(order, 6, dtype=torch.float64), 2)
     assert torch.allclose(outputs(local), outputs(spline.evaluate(t, 2)), atol=1e-12)
-    jac_local = torch.func.jacfwd(lambda d: outputs(spline.evaluate_local(t, d, 2)[0]))(torch.zeros(order, 6, dtype=torch.float64))
-    params = {"control_tangent": torch.zeros_like(spline.control_tangent)}
-    jac_full = torch.func.jacfwd(lambda c: outputs(torch.func.functional_call(spline, {"control_tangent": c}, (t, 2))))(params["control_tangent"])
+    zero = torch.zeros(order, 6, dtype=torch.float64)
+    jac_local = torch.func.jacfwd(lambda d: outputs(spline.evaluate_local(t, d, 2)[0]))(zero)
+    tangent = torch.zeros_like(spline.control_tangent)
+    jac_full = torch.func.jacfwd(lambda c: outputs(torch.func.functional_call(spline, {"control_tangent": c}, (t, 2))))(tangent)
     # jac_full: (*batch, M, out, *batch, K, 6); take each query's own batch element and segment's poses.
-    m = t.shape[0]
-    full = jac_full.reshape(-1, m, jac_full.shape[len(batch) + 1], *jac_full.shape[len(batch) + 2 :]).reshape(-1, m, jac_full.shape[len(batch) + 1], max(1, math.prod(batch)), spline.num_knots, 6)
-    local_flat = jac_local.reshape(-1, m, *jac_local.shape[len(batch) + 1 :])
+    m, flat = t.shape[0], max(1, math.prod(batch))
+    width = jac_local.shape[-3]
+    full = jac_full.reshape(flat, m, width, flat, spline.num_knots, 6)
+    local_flat = jac_local.reshape(flat, m, width, order, 6)
     seg = segment.expand(*batch, m).reshape(-1, m)
     for b in range(local_flat.shape[0]):
         for i in range(m):

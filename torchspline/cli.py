@@ -3,7 +3,7 @@
 ::
 
     torchspline calibrate --imu IMU.csv --corners CORNERS.csv --camera CAMCHAIN.yaml --imu-config IMU.yaml
-                          --output OUT.yaml [--rolling-shutter] [--knot-spacing SECONDS]
+                          --output OUT.yaml [--rolling-shutter] [--knot-spacing SECONDS] [--report REPORT.png]
     torchspline mocap --imu IMU.csv --poses POSES [--imu IMU2.csv --poses POSES2 ...] --imu-config IMU.yaml
                       --output OUT.yaml [--sequential] [--knot-spacing SECONDS]
     torchspline simulate --output DIR [--rolling-shutter | --mocap] [--duration SECONDS] [--seed N]
@@ -56,7 +56,7 @@ def _calibration_yaml(result, camera_entry: dict, rolling_shutter: bool) -> dict
 
 
 class _Progress:
-    """A tqdm bar over the solver's iterations on stderr; the cost and the elapsed time as its postfix."""
+    """A tqdm bar over the solver's accepted iterations on stderr (at most ``total``), the cost as its postfix."""
 
     def __init__(self, total: int, description: str) -> None:
         from tqdm import tqdm
@@ -64,7 +64,7 @@ class _Progress:
         self.bar = tqdm(total=total, desc=description, unit="it", file=sys.stderr, leave=True, dynamic_ncols=True)
 
     def __call__(self, iteration: int, cost: float) -> None:
-        self.bar.update(iteration + 1 - self.bar.n)
+        self.bar.update(1)  # one accepted iteration (solvers that run in rounds restart their counts)
         self.bar.set_postfix_str(f"cost {cost:.6g}")
 
     def close(self) -> None:
@@ -96,6 +96,14 @@ def calibrate(args: argparse.Namespace) -> int:
     finally:
         progress.close()
     io.write_yaml_atomic(args.output, _calibration_yaml(result, entry.camera.to_kalibr(), args.rolling_shutter))
+    report_path = Path(args.report) if args.report else Path(args.output).with_name(Path(args.output).stem + "-report.png")
+    from .report import write_calibration_report
+
+    report = write_calibration_report(
+        result, recording.imu, recording.observations, report_path, title=f"torchspline calibrate: {args.output}"
+    )
+    if report is not None:
+        print(f"wrote the report {report}", file=sys.stderr)
     print(
         f"calibrated in {time.perf_counter() - start:.1f} s: reprojection RMS {result.reprojection_rms_px:.3f} px, "
         f"timeshift {result.timeshift_cam_imu * 1e3:.3f} ms; wrote {args.output}",
@@ -140,7 +148,7 @@ def mocap(args: argparse.Namespace) -> int:
         f"read {len(sequences)} sequence(s): " + ", ".join(f"{len(s.imu.t_s)} IMU samples and {len(s.t_poses_s)} poses" for s in sequences),
         file=sys.stderr,
     )
-    progress = _Progress(20, "mocap")
+    progress = _Progress(60, "mocap")  # at most 20 iterations in each of 3 rounds
     try:
         results = calibrate_imu_to_mocap(
             sequences, noise, knot_spacing_s=args.knot_spacing, batched=not args.sequential, max_iterations=20, progress=progress
@@ -188,6 +196,7 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--output", required=True, help="output yaml (Kalibr camchain-imucam layout)")
     cal.add_argument("--rolling-shutter", action="store_true", help="estimate the line delay")
     cal.add_argument("--knot-spacing", type=float, default=0.1, help="spline knot spacing in seconds (default 0.1)")
+    cal.add_argument("--report", help="PNG report of the fit (default: OUT-report.png beside the output yaml)")
     cal.set_defaults(run=calibrate)
     moc = sub.add_parser("mocap", help="calibrate an IMU against a motion-capture trajectory of its body")
     moc.add_argument("--imu", required=True, action="append", help="IMU csv, EuRoC layout (plain or gzip); repeat for several sequences")

@@ -12,54 +12,12 @@ import torch
 from . import io
 from .calibration import calibrate_camera_imu
 from .lie import log_so3
+from .report import write_calibration_report
 from .sim import camera_imu_scenario, write_scenario
 
 __all__ = ["run_demo"]
 
 DURATION_S = 12.0
-
-
-def _plots(result, imu, observations, folder: Path) -> Path | None:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        return None
-    from .residuals import ReprojectionResidual
-
-    trajectory = result.trajectory
-    start, end = trajectory.time_range
-    margin = 0.2  # the calibration's margin at the spline's ends (2 knot intervals), where no data enter
-    start, end = start + margin, end - margin
-    keep = (imu.t_s > start) & (imu.t_s < end)
-    t = imu.t_s[keep]
-    with torch.no_grad():
-        pred = result.imu.predict(trajectory, t)
-        rig = result.rig
-        frame_t = observations.t_cam_s + rig.timeshift.detach()
-        sub = observations.select((frame_t > start) & (frame_t < end))
-        residual = ReprojectionResidual(rig)(trajectory, sub)
-        per_frame = (residual.square().sum(-1) * sub.mask).sum(-1) / sub.mask.sum(-1).clamp_min(1)
-    fig, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=False)
-    for i, axis in enumerate("xyz"):
-        axes[0].plot(t, imu.gyroscope[keep][:, i], color=f"C{i}", lw=0.6, alpha=0.5, label=f"measured {axis}")
-        axes[0].plot(t, pred.angular_velocity_imu[:, i] + result.gyroscope_bias[i], color=f"C{i}", lw=1.2, label=f"spline {axis}")
-        axes[1].plot(t, imu.accelerometer[keep][:, i], color=f"C{i}", lw=0.6, alpha=0.5)
-        axes[1].plot(t, pred.specific_force_imu[:, i] + result.accelerometer_bias[i], color=f"C{i}", lw=1.2)
-    axes[0].set_ylabel("gyroscope (rad/s)")
-    axes[0].legend(ncol=3, fontsize=7)
-    axes[1].set_ylabel("accelerometer (m/s²)")
-    axes[1].set_xlabel("IMU time (s)")
-    axes[2].plot(sub.t_cam_s, per_frame.sqrt(), ".-", lw=0.8)
-    axes[2].set_ylabel("RMS reprojection per frame (px)")
-    axes[2].set_xlabel("camera time (s)")
-    fig.suptitle("torchspline demo: IMU fit and reprojection residuals after calibration")
-    fig.tight_layout()
-    path = folder / "calibration.png"
-    fig.savefig(path, dpi=100)
-    return path
 
 
 def run_demo(folder: Path) -> int:
@@ -105,7 +63,9 @@ def run_demo(folder: Path) -> int:
         f"residuals: reprojection {result.reprojection_rms_px:.3f} px RMS, gyroscope {result.gyroscope_rms:.4f} rad/s, "
         f"accelerometer {result.accelerometer_rms:.4f} m/s^2; solver: {result.solver.reason}"
     )
-    plot = _plots(result, imu_data, observations, folder)
+    plot = write_calibration_report(
+        result, imu_data, observations, folder / "calibration.png", title="torchspline demo: simulated rolling-shutter recording"
+    )
     if plot is not None:
         print(f"wrote {plot}")
     print(f"demo took {time.perf_counter() - start:.0f} s")
