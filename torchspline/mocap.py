@@ -25,6 +25,7 @@ after another) gives the same answers.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -41,6 +42,9 @@ from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
 
 __all__ = ["MocapCalibration", "calibrate_imu_to_mocap"]
+
+# Residual rows per solver term (per sequence of a batch).
+_CHUNK_ROWS = 4096
 
 
 @dataclass
@@ -186,14 +190,20 @@ def _solve(
     # inflated by (variance components, see calibrate_imu_to_mocap); 1 to start.
     inflation = torch.ones(len(prepared), 4, dtype=torch.float64)
 
-    def pose_term(obj: _MocapObjective, traj) -> torch.Tensor:
-        pose = traj.evaluate(t_poses, derivatives=0).pose
+    def pose_term(obj: _MocapObjective, traj, rows: slice) -> torch.Tensor:
+        pose = traj.evaluate(t_poses[:, rows], derivatives=0).pose
         scale = inflation[:, None, [0, 0, 0, 1, 1, 1]]
-        return _pose_residuals(pose, measured, position_sigma_m, rotation_sigma_rad) * pose_weight / scale
+        return _pose_residuals(pose, measured[:, rows], position_sigma_m, rotation_sigma_rad) * pose_weight[:, rows] / scale
 
-    def imu_term(obj: _MocapObjective, traj) -> torch.Tensor:
+    def imu_term(obj: _MocapObjective, traj, rows: slice) -> torch.Tensor:
         scale = inflation[:, None, [2, 2, 2, 3, 3, 3]]
-        return torch.cat(obj.imu.residuals(traj, t_imu, gyroscope, accelerometer), -1) * imu_weight / scale
+        residuals = obj.imu.residuals(traj, t_imu[:, rows], gyroscope[:, rows], accelerometer[:, rows])
+        return torch.cat(residuals, -1) * imu_weight[:, rows] / scale
+
+    # Rows in chunks: the solver linearises one term at a time, so its memory follows the chunk (the
+    # whole 145 s of EuRoC V1_01_easy in one term peaked at 11.8 GB).
+    terms = [functools.partial(pose_term, rows=slice(i, i + _CHUNK_ROWS)) for i in range(0, t_poses.shape[1], _CHUNK_ROWS)]
+    terms += [functools.partial(imu_term, rows=slice(i, i + _CHUNK_ROWS)) for i in range(0, t_imu.shape[1], _CHUNK_ROWS)]
 
     def block_rms() -> torch.Tensor:
         """Per sequence, the RMS of the nominally whitened residuals of the four blocks, ``(B, 4)``."""
@@ -212,7 +222,7 @@ def _solve(
 
     results = []
     for _ in range(1 + noise_rounds):
-        result = levenberg_marquardt(objective, trajectory, [pose_term, imu_term], max_iterations=max_iterations, callback=progress)
+        result = levenberg_marquardt(objective, trajectory, terms, max_iterations=max_iterations, callback=progress)
         results.append(result.sequences if result.sequences else [result])
         if noise_rounds:
             # Never below the configured noise: a fit that absorbs part of the noise would otherwise

@@ -62,6 +62,21 @@ class SplineEvaluation(NamedTuple):
     acceleration_world: torch.Tensor | None = None
 
 
+class RelativeLinearisation(NamedTuple):
+    """The vectors a Lie spline's product formula blends between consecutive control poses, and their
+    derivatives with respect to left increments of both poses (see ``evaluate_local``).
+
+    Attributes:
+        relative: ``(..., K - 1, 6)``.
+        jacobian_earlier: ``(..., K - 1, 6, 6)``, with respect to the earlier pose's increment.
+        jacobian_later: ``(..., K - 1, 6, 6)``, with respect to the later pose's increment.
+    """
+
+    relative: torch.Tensor
+    jacobian_earlier: torch.Tensor
+    jacobian_later: torch.Tensor
+
+
 class RdEvaluation(NamedTuple):
     """What :meth:`RdSpline.evaluate` returns; derivatives not asked for are None.
 
@@ -313,7 +328,9 @@ class _LieSpline(_UniformSpline):
         )
         return SplineEvaluation(*outputs)
 
-    def evaluate_local(self, t: torch.Tensor, local_tangent: torch.Tensor, derivatives: int = 2) -> tuple[SplineEvaluation, torch.Tensor]:
+    def evaluate_local(
+        self, t: torch.Tensor, local_tangent: torch.Tensor, derivatives: int = 2, linearisation: RelativeLinearisation | None = None
+    ) -> tuple[SplineEvaluation, torch.Tensor]:
         """Evaluate with each query's own ``order`` control poses perturbed by ``local_tangent``, to first order.
 
         Query ``i`` in segment ``s_i`` sees control poses ``exp(local_tangent[j]) T_{s_i + j}``,
@@ -334,6 +351,8 @@ class _LieSpline(_UniformSpline):
             t: query times, ``(M,)`` or ``(..., M)``, as for :meth:`evaluate`.
             local_tangent: ``(order, 6)`` left increments, or ``(..., M, order, 6)`` per query.
             derivatives: 0, 1 or 2.
+            linearisation: :meth:`relative_linearisation` of the current control poses, when several
+                calls share it (a solver's linearisation of several terms); computed here otherwise.
 
         Returns:
             The evaluation (shapes as :meth:`evaluate`) and each query's segment index, int64 ``(..., M)``.
@@ -344,7 +363,9 @@ class _LieSpline(_UniformSpline):
         rotation_k, position_k = self._control_parts()
         x = x.to(rotation_k.device)
         segment, u = _kernels.locate(x, self.num_segments)
-        relative_k, jacobian_prev, jacobian_next = self._relative_jacobians(rotation_k, position_k)
+        if linearisation is None:
+            linearisation = self._relative_jacobians(rotation_k, position_k)
+        relative_k, jacobian_prev, jacobian_next = linearisation
         rotation = _kernels.gather(rotation_k, segment, 2)  # (..., M, 3, 3)
         position = _kernels.gather(position_k, segment, 1)
         rotation, position = self.first_order_increment(local_tangent[..., 0, :], rotation, position)
@@ -370,7 +391,11 @@ class _LieSpline(_UniformSpline):
         pose, *derivative_outputs = outputs
         return SplineEvaluation(pose.squeeze(-3), *(None if o is None else o.squeeze(-2) for o in derivative_outputs)), segment
 
-    def _relative_jacobians(self, rotation_k: torch.Tensor, position_k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def relative_linearisation(self) -> RelativeLinearisation:
+        """The relative vectors of the control poses and their Jacobians, for :meth:`evaluate_local`."""
+        return self._relative_jacobians(*self._control_parts())
+
+    def _relative_jacobians(self, rotation_k: torch.Tensor, position_k: torch.Tensor) -> RelativeLinearisation:
         """The relative vectors ``(..., K - 1, 6)`` and their Jacobians ``(..., K - 1, 6, 6)`` with respect to
         left increments of the earlier and of the later control pose (forward-mode autodiff, per knot)."""
         earlier = pose_from_parts(rotation_k[..., :-1, :, :], position_k[..., :-1, :])
@@ -382,7 +407,7 @@ class _LieSpline(_UniformSpline):
 
         zero = rotation_k.new_zeros(6)
         (jacobian_prev, jacobian_next), relative = torch.func.jacfwd(pair, argnums=(0, 1), has_aux=True)(zero, zero)
-        return relative, jacobian_prev, jacobian_next
+        return RelativeLinearisation(relative, jacobian_prev, jacobian_next)
 
     @staticmethod
     def first_order_increment(tangent: torch.Tensor, rotation: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -50,11 +50,14 @@ class LocalTrajectory:
     Args:
         spline: the trajectory.
         local_tangent: ``(order, 6)``.
+        linearisation: the spline's :meth:`~torchspline.SE3Spline.relative_linearisation`, shared by
+            the terms of one linearisation (computed per evaluation when None).
     """
 
-    def __init__(self, spline: SE3Spline | SplitSpline, local_tangent: torch.Tensor) -> None:
+    def __init__(self, spline: SE3Spline | SplitSpline, local_tangent: torch.Tensor, linearisation=None) -> None:
         self.spline = spline
         self.local_tangent = local_tangent
+        self.linearisation = linearisation
         self.segments: list[torch.Tensor] = []
 
     @property
@@ -62,7 +65,7 @@ class LocalTrajectory:
         return self.spline.time_range
 
     def evaluate(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
-        out, segment = self.spline.evaluate_local(t, self.local_tangent, derivatives)
+        out, segment = self.spline.evaluate_local(t, self.local_tangent, derivatives, self.linearisation)
         self.segments.append(segment)
         return out
 
@@ -145,11 +148,13 @@ def _linearise(objective, spline, terms, globals_):
     zero_deltas = tuple(torch.zeros(shape, dtype=p.dtype, device=p.device) for shape, (_, p) in zip(shapes, globals_))
     names = ["objective." + n for n, _ in globals_]
     values = tuple(p.detach() for _, p in globals_)
+    with torch.no_grad():
+        linearisation = spline.relative_linearisation()
     for term in terms:
         bound = _Bound(objective, term)
 
         def f(local, *deltas, bound=bound):
-            trajectory = LocalTrajectory(spline, local)
+            trajectory = LocalTrajectory(spline, local, linearisation)
             swapped = {name: value + delta for name, value, delta in zip(names, values, deltas)}
             residual = torch.func.functional_call(bound, swapped, (trajectory,), strict=False)
             segment = trajectory.segments[-1] if trajectory.segments else None
