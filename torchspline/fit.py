@@ -146,6 +146,7 @@ def fit_pose_spline(
         rot_err = log_so3(pose[..., :3, :3].mT @ measured_rotation)
         return torch.cat([measured_position - pose[..., :3, 3], rot_err], dim=-1) * weights
 
+    @torch.no_grad()
     def cost_of(reference_full: torch.Tensor) -> torch.Tensor:
         return residuals(spline_type(reference_full, dt, t0, order), zero_delta).square().sum((-1, -2))
 
@@ -154,8 +155,9 @@ def fit_pose_spline(
     converged = torch.zeros(batch, dtype=torch.bool, device=poses.device)
     for _ in range(max_iterations):
         reference_full = spline.reference_poses
-        r = residuals(spline, zero_delta)
-        jac = torch.func.jacfwd(lambda d: residuals(spline, d))(zero_delta).flatten(-2)  # (..., M, 6, 6N)
+        with torch.no_grad():  # forward mode only; an autograd graph of the vmapped pass took GBs
+            r = residuals(spline, zero_delta)
+            jac = torch.func.jacfwd(lambda d: residuals(spline, d))(zero_delta).flatten(-2)  # (..., M, 6, 6N)
         normal = BlockBandedMatrix.zeros(tuple(batch), num_knots, order, 6, dtype=poses.dtype, device=poses.device)
         normal.add_local(segment.expand(*batch, -1), jac.mT @ jac)
         gradient = torch.zeros(*batch, num_knots * 6, dtype=poses.dtype, device=poses.device)

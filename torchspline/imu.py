@@ -315,8 +315,10 @@ class ImuModel(nn.Module):
         reference = torch.eye(4, dtype=dtype) if T_body_imu is None else T_body_imu.detach().clone()
         check_shape(reference, "T_body_imu", ("...", 4, 4))
         self.register_buffer("body_imu_reference", reference)
-        self.body_imu_tangent = nn.Parameter(torch.zeros(*reference.shape[:-2], 6, dtype=reference.dtype), requires_grad=estimate_extrinsic)
-        timeshift = torch.as_tensor(timeshift_spline_imu, dtype=torch.float64).detach().clone()
+        self.body_imu_tangent = nn.Parameter(
+            torch.zeros(*reference.shape[:-2], 6, dtype=reference.dtype, device=reference.device), requires_grad=estimate_extrinsic
+        )
+        timeshift = torch.as_tensor(timeshift_spline_imu, dtype=torch.float64, device=reference.device).detach().clone()
         self.timeshift = nn.Parameter(timeshift, requires_grad=estimate_timeshift)
         self.intrinsics = intrinsics
 

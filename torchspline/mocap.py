@@ -133,7 +133,7 @@ def _prepare(sequence: MocapSequence, knot_spacing_s: float, index: int) -> _Pre
 def _pad(values: list[torch.Tensor], length: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Stack ``(n_i, ...)`` tensors to ``(B, length, ...)`` repeating each one's first row; and the mask."""
     rows = [torch.cat([v, v[:1].expand(length - v.shape[0], *v.shape[1:])]) for v in values]
-    mask = torch.stack([torch.arange(length) < v.shape[0] for v in values])
+    mask = torch.stack([torch.arange(length, device=v.device) < v.shape[0] for v in values])
     return torch.stack(rows), mask
 
 
@@ -172,14 +172,15 @@ def _solve(
     measured, _ = _pad([p.T_world_body for p in prepared], t_poses.shape[1])
     initial = [p.initial for p in prepared]
     gravity = torch.stack([torch.nn.functional.normalize(i.gravity_world.to(torch.float64), dim=-1) for i in initial])
-    zero = torch.zeros(3, dtype=torch.float64)
+    device = references.device
+    zero = torch.zeros(3, dtype=torch.float64, device=device)
     model = ImuModel(
         noise,
         gravity=Gravity(gravity_magnitude * gravity),
         gyroscope_bias=ConstantBias(torch.stack([i.gyroscope_bias.to(torch.float64) for i in initial])),
         accelerometer_bias=ConstantBias(torch.stack([i.accelerometer_bias.to(torch.float64) for i in initial])),
         T_body_imu=torch.stack([pose_from_parts(i.R_body_imu.to(torch.float64), zero) for i in initial]),
-        timeshift_spline_imu=torch.tensor([i.timeshift_body_imu for i in initial], dtype=torch.float64),
+        timeshift_spline_imu=torch.tensor([i.timeshift_body_imu for i in initial], dtype=torch.float64, device=device),
         estimate_extrinsic=True,
         estimate_timeshift=True,
     )
@@ -188,7 +189,7 @@ def _solve(
     pose_weight = pose_mask.unsqueeze(-1).to(torch.float64)
     # Per sequence, the factors the nominal sigmas of [position, rotation, gyroscope, accelerometer] are
     # inflated by (variance components, see calibrate_imu_to_mocap); 1 to start.
-    inflation = torch.ones(len(prepared), 4, dtype=torch.float64)
+    inflation = torch.ones(len(prepared), 4, dtype=torch.float64, device=device)
 
     def pose_term(obj: _MocapObjective, traj, rows: slice) -> torch.Tensor:
         pose = traj.evaluate(t_poses[:, rows], derivatives=0).pose
