@@ -60,8 +60,8 @@ def test_v1_01_easy_mocap_is_consistent_with_the_data():
 
     start = time.perf_counter()
     sequence, _ = io.read_mocap_recording(V1 / "imu0.csv.gz", V1 / "groundtruth.txt.gz")
-    # The first 30 s of ground truth (the whole 145 s flight takes minutes; docs/benchmarks.md has it).
-    t_end = float(sequence.t_poses_s[0]) + 30.0
+    # The first 60 s of ground truth (the whole 145 s flight takes 8 minutes; docs/benchmarks.md has it).
+    t_end = float(sequence.t_poses_s[0]) + 60.0
     poses = sequence.t_poses_s < t_end
     samples = sequence.imu.t_s < t_end + 0.5
     imu = sequence.imu
@@ -79,7 +79,7 @@ def test_v1_01_easy_mocap_is_consistent_with_the_data():
     translation_mm = result.T_body_imu[:3, 3].norm().item() * 1e3
     floor_gyro, floor_accel = _noise_floor(imu.gyroscope[samples]), _noise_floor(imu.accelerometer[samples])
     print(
-        f"V1_01_easy 30 s: gravity {gravity_deg:.3f} deg from -z, T_body_imu {rotation_deg:.3f} deg {translation_mm:.1f} mm, "
+        f"V1_01_easy 60 s: gravity {gravity_deg:.3f} deg from -z, T_body_imu {rotation_deg:.3f} deg {translation_mm:.1f} mm, "
         f"timeshift {result.timeshift_poses_imu * 1e3:.3f} ms, gyroscope RMS {result.gyroscope_rms:.4f} (floor {floor_gyro:.4f}) rad/s, "
         f"accelerometer RMS {result.accelerometer_rms:.3f} (floor {floor_accel:.3f}) m/s^2, "
         f"inflation {result.noise_inflation}, {elapsed:.0f} s"

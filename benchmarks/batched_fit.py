@@ -1,0 +1,45 @@
+"""Batched against sequential IMU-to-mocap fits: throughput against the number of sequences B.
+
+Work: B simulated mocap recordings (``torchspline.sim.mocap_scenario``, 10 s each, 100 Hz poses,
+200 Hz IMU, different seeds), fitted by ``calibrate_imu_to_mocap`` end to end (spline fit to the poses,
+initialisation, three Levenberg-Marquardt rounds) once in one batched solve and once one sequence after
+another. One timed run each (the fits take seconds); the benchmark checks that both give the same
+answers.
+
+Run: ``python benchmarks/batched_fit.py [B ...]`` (default 1 2 4 8).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import torch
+from common import cpu_name
+
+from torchspline import MocapSequence, calibrate_imu_to_mocap
+from torchspline.sim import mocap_scenario
+
+
+def timed(fn):
+    start = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - start, out
+
+
+def main(sizes: list[int]) -> None:
+    print(f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    scenarios = [mocap_scenario(duration_s=10.0, seed=seed) for seed in range(max(sizes))]
+    noise = scenarios[0].imu.noise
+    print("| B | batched (s) | sequential (s) | speed-up | batched sequences/s | max |ΔT_body_imu| |")
+    print("|---:|---:|---:|---:|---:|---:|")
+    for b in sizes:
+        sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios[:b]]
+        t_batched, batched = timed(lambda: calibrate_imu_to_mocap(sequences, noise, batched=True))
+        t_sequential, sequential = timed(lambda: calibrate_imu_to_mocap(sequences, noise, batched=False))
+        difference = max(float((x.T_body_imu - y.T_body_imu).abs().max()) for x, y in zip(batched, sequential))
+        print(f"| {b} | {t_batched:.1f} | {t_sequential:.1f} | {t_sequential / t_batched:.2f}x | {b / t_batched:.2f} | {difference:.1e} |")
+
+
+if __name__ == "__main__":
+    main([int(a) for a in sys.argv[1:]] or [1, 2, 4, 8])
