@@ -87,8 +87,8 @@ def test_v1_01_easy_mocap_is_consistent_with_the_data():
     assert gravity_deg < 0.5
     # The ground truth is the IMU's pose: identity up to the ~1 deg by which the dataset's body frame
     # and the gyroscope's axes differ (aligning angular velocities alone gives 1.05 deg about z).
-    assert rotation_deg < 2.0 and translation_mm < 20.0
-    assert abs(result.timeshift_poses_imu) < 5e-3
+    assert rotation_deg < 1.5 and translation_mm < 10.0
+    assert abs(result.timeshift_poses_imu) < 2e-3  # the ground truth is stamped on the IMU clock
     # At or below the data's own sample-to-sample noise (vibration of the flying MAV): a wrong bias,
     # gravity or clock offset would show above it.
     assert result.gyroscope_rms < 1.1 * floor_gyro

@@ -266,8 +266,8 @@ def calibrate_imu_to_mocap(
     *,
     knot_spacing_s: float = 0.05,
     batched: bool = True,
-    position_sigma_m: float = 1e-3,
-    rotation_sigma_rad: float = math.radians(0.5),
+    position_sigma_m: float = 1e-4,
+    rotation_sigma_rad: float = 1e-3,
     gravity_magnitude: float = STANDARD_GRAVITY,
     max_iterations: int = 20,
     noise_rounds: int = 2,
@@ -281,8 +281,11 @@ def calibrate_imu_to_mocap(
         knot_spacing_s: knot spacing of the body trajectories, seconds.
         batched: solve all sequences in one batched solve (True) or one after another (False); the
             answers agree.
-        position_sigma_m: mocap position noise, m.
-        rotation_sigma_rad: mocap rotation noise, rad.
+        position_sigma_m: mocap position noise, m: a floor, raised by the noise rounds to the residuals'
+            level where they exceed it (so it is better set too low than too high).
+        rotation_sigma_rad: mocap rotation noise, rad, likewise. On the first 30 s of EuRoC V1_01_easy,
+            1 mm / 0.5° (looser than that ground truth, whose residuals are 0.05 mm / 0.03°) let the IMU
+            bend the trajectory and moved the time shift to 5.0 ms; 0.1 mm / 1 mrad gave 0.83 ms.
         gravity_magnitude: local gravity, m/s² (the direction is estimated).
         max_iterations: Levenberg-Marquardt iterations at most, per round.
         noise_rounds: solves after the first in which each block's sigmas (position, rotation,
