@@ -28,7 +28,13 @@ from .rig import CameraRig
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
 
-__all__ = ["CameraImuCalibration", "calibrate_camera_imu"]
+__all__ = ["CameraImuCalibration", "calibrate_camera_imu", "data_margin_s"]
+
+
+def data_margin_s(knot_spacing_s: float) -> float:
+    """Seconds at either end of a trajectory that the joint solves leave without data: room for the
+    clock offset to move during the solve without a sample leaving the spline."""
+    return max(0.05, 2 * knot_spacing_s)
 
 
 @dataclass
@@ -122,8 +128,7 @@ def calibrate_camera_imu(
         world_imu = world_imu @ initial.T_cam_imu.to(world_imu.dtype)
     trajectory, _ = fit_pose_spline(t_samples, world_imu, dt=knot_spacing_s, spline_type=SE3Spline)
     start, end = trajectory.time_range
-    # Margins let the clock offset move during the solve without leaving the spline.
-    margin = max(0.05, 2 * knot_spacing_s)
+    margin = data_margin_s(knot_spacing_s)
     frame_time = observations.t_cam_s + shift
     frames = observations.select((frame_time > start + margin) & (frame_time < end - margin))
     keep = (imu.t_s > start + margin) & (imu.t_s < end - margin)

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from .calibration import data_margin_s
 from .fit import fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
 from .initialisation import InitialImu, InitialisationError, initialise_imu_on_trajectory
@@ -111,7 +112,8 @@ def _prepare(sequence: MocapSequence, knot_spacing_s: float, index: int) -> _Pre
         raise InitialisationError(f"sequence {index}: pose timestamps must strictly increase")
     # Every sequence's spline starts at its first pose, so the batch shares t0 = 0 (and the knot times).
     t_rel = t_poses - t_poses[0]
-    spline, _ = fit_pose_spline(t_rel, sequence.T_world_body.to(torch.float64), knot_spacing_s, t0=0.0)
+    poses = sequence.T_world_body.to(torch.float64)
+    spline, _ = fit_pose_spline(t_rel, poses, knot_spacing_s, t0=0.0)
     imu_t = sequence.imu.t_s - t_poses[0]
     try:
         initial = initialise_imu_on_trajectory(
@@ -120,14 +122,13 @@ def _prepare(sequence: MocapSequence, knot_spacing_s: float, index: int) -> _Pre
     except InitialisationError as error:
         raise InitialisationError(f"sequence {index}: {error}") from None
     start, end = spline.time_range
-    # Margins let the clock offset move during the solve without leaving the spline.
-    margin = max(0.05, 2 * knot_spacing_s)
+    margin = data_margin_s(knot_spacing_s)
     spline_time = imu_t - initial.timeshift_body_imu
     keep = (spline_time > start + margin) & (spline_time < end - margin)
     if int(keep.sum()) < 10:
         raise InitialisationError(f"sequence {index}: expected IMU samples within the mocap poses' time span, got {int(keep.sum())}")
     imu = ImuMeasurements(imu_t[keep], sequence.imu.gyroscope[keep].to(torch.float64), sequence.imu.accelerometer[keep].to(torch.float64))
-    return _Prepared(spline, initial, imu, t_rel, sequence.T_world_body.to(torch.float64))
+    return _Prepared(spline, initial, imu, t_rel, poses)
 
 
 def _pad(values: list[torch.Tensor], length: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -201,13 +202,14 @@ def _solve(
         residuals = obj.imu.residuals(traj, t_imu[:, rows], gyroscope[:, rows], accelerometer[:, rows])
         return torch.cat(residuals, -1) * imu_weight[:, rows] / scale
 
-    # Rows in chunks: the solver linearises one term at a time, so its memory follows the chunk (the
-    # whole 145 s of EuRoC V1_01_easy in one term peaked at 11.8 GB).
+    # Rows in chunks: the solver linearises one term at a time, so its working memory follows the chunk
+    # rather than the recording's length.
     terms = [functools.partial(pose_term, rows=slice(i, i + _CHUNK_ROWS)) for i in range(0, t_poses.shape[1], _CHUNK_ROWS)]
     terms += [functools.partial(imu_term, rows=slice(i, i + _CHUNK_ROWS)) for i in range(0, t_imu.shape[1], _CHUNK_ROWS)]
 
     def block_rms() -> torch.Tensor:
-        """Per sequence, the RMS of the nominally whitened residuals of the four blocks, ``(B, 4)``."""
+        """Per sequence, the RMS per component of the four blocks' residuals in units of their
+        configured sigmas, ``(B, 4)``: position, rotation, gyroscope, accelerometer."""
         with torch.no_grad():
             pose = trajectory.evaluate(t_poses, derivatives=0).pose
             pose_r = _pose_residuals(pose, measured, position_sigma_m, rotation_sigma_rad).square() * pose_weight
@@ -222,41 +224,42 @@ def _solve(
             return (torch.stack(blocks, -1) / torch.cat([pose_n, pose_n, imu_n, imu_n], -1)).sqrt()
 
     results = []
-    for _ in range(1 + noise_rounds):
-        result = levenberg_marquardt(objective, trajectory, terms, max_iterations=max_iterations, callback=progress)
-        results.append(result.sequences if result.sequences else [result])
-        if noise_rounds:
+    for round_ in range(1 + noise_rounds):
+        if round_:
             # Never below the configured noise: a fit that absorbs part of the noise would otherwise
             # shrink the sigmas round after round.
             inflation = block_rms().clamp_min(1.0)
+        result = levenberg_marquardt(objective, trajectory, terms, max_iterations=max_iterations, callback=progress)
+        results.append(result.sequences if result.sequences else [result])
     sequences = [_merge([round_[b] for round_ in results]) for b in range(len(prepared))]
 
+    # Physical RMS: per component for the IMU, of the 3-vector norm for the poses (hence sqrt(3)).
+    sigmas = [position_sigma_m * math.sqrt(3), rotation_sigma_rad * math.sqrt(3), noise.gyroscope_sigma, noise.accelerometer_sigma]
+    rms = block_rms() * torch.tensor(sigmas, dtype=torch.float64, device=device)
     with torch.no_grad():
-        r_gyro, r_accel = model.residuals(trajectory, t_imu, gyroscope, accelerometer)
-        pose = trajectory.evaluate(t_poses, derivatives=0).pose
-        pose_r = _pose_residuals(pose, measured, 1.0, 1.0)
         body_imu = model.T_body_imu()
-        out = []
-        for b, p in enumerate(prepared):
-            used, poses_used = imu_mask[b], pose_mask[b]
-            out.append(
-                MocapCalibration(
-                    T_body_imu=body_imu[b].clone(),
-                    timeshift_poses_imu=float(model.timeshift[b]),
-                    gyroscope_bias=model.gyroscope_bias.value[b].clone(),
-                    accelerometer_bias=model.accelerometer_bias.value[b].clone(),
-                    gravity_world=model.gravity()[b].clone(),
-                    gyroscope_rms=float((r_gyro[b][used] * noise.gyroscope_sigma).square().mean().sqrt()),
-                    accelerometer_rms=float((r_accel[b][used] * noise.accelerometer_sigma).square().mean().sqrt()),
-                    position_rms_m=float(pose_r[b][poses_used][:, :3].square().sum(-1).mean().sqrt()),
-                    rotation_rms_rad=float(pose_r[b][poses_used][:, 3:].square().sum(-1).mean().sqrt()),
-                    imu_samples_used=int(used.sum()),
-                    poses_used=int(poses_used.sum()),
-                    solver=sequences[b],
-                    initial=p.initial,
-                    noise_inflation=dict(zip(("position", "rotation", "gyroscope", "accelerometer"), inflation[b].tolist())),
-                )
+        gravity_world = model.gravity()
+    out = []
+    for b, p in enumerate(prepared):
+        position_rms, rotation_rms, gyroscope_rms, accelerometer_rms = rms[b].tolist()
+        out.append(
+            MocapCalibration(
+                T_body_imu=body_imu[b].clone(),
+                timeshift_poses_imu=float(model.timeshift[b].detach()),
+                gyroscope_bias=model.gyroscope_bias.value[b].detach().clone(),
+                accelerometer_bias=model.accelerometer_bias.value[b].detach().clone(),
+                gravity_world=gravity_world[b].clone(),
+                gyroscope_rms=gyroscope_rms,
+                accelerometer_rms=accelerometer_rms,
+                position_rms_m=position_rms,
+                rotation_rms_rad=rotation_rms,
+                imu_samples_used=int(imu_mask[b].sum()),
+                poses_used=int(pose_mask[b].sum()),
+                solver=sequences[b],
+                initial=p.initial,
+                noise_inflation=dict(zip(("position", "rotation", "gyroscope", "accelerometer"), inflation[b].tolist())),
             )
+        )
     return out
 
 

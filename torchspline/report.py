@@ -9,7 +9,7 @@ from pathlib import Path
 
 import torch
 
-from .calibration import CameraImuCalibration
+from .calibration import CameraImuCalibration, data_margin_s
 from .records import ImuMeasurements, TargetObservations
 from .residuals import ReprojectionResidual
 
@@ -41,8 +41,7 @@ def write_calibration_report(
         return None
     trajectory, rig = result.trajectory, result.rig
     start, end = trajectory.time_range
-    # The calibration leaves data this close to the spline's ends out (calibrate_camera_imu's margins).
-    margin = max(0.05, 2 * trajectory.dt)
+    margin = data_margin_s(trajectory.dt)  # where the calibration used no data
     start, end = start + margin, end - margin
     keep = (imu.t_s - result.imu.timeshift.detach() > start) & (imu.t_s - result.imu.timeshift.detach() < end)
     t = imu.t_s[keep]

@@ -275,11 +275,11 @@ class _LieSpline(_UniformSpline):
         ``tangent`` ``(..., 6)`` on ``reference`` poses ``(..., 4, 4)``."""
         raise NotImplementedError
 
-    @staticmethod
-    def relative_tangents(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+    @classmethod
+    def relative_tangents(cls, rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
         """The per-segment-step vectors ``(..., K - 1, 6)`` the product formula blends, from control
-        rotations ``(..., K, 3, 3)`` and positions ``(..., K, 3)``."""
-        raise NotImplementedError
+        rotations ``(..., K, 3, 3)`` and positions ``(..., K, 3)``: :meth:`pair_tangents` of neighbours."""
+        return cls.pair_tangents(rotation[..., :-1, :, :], position[..., :-1, :], rotation[..., 1:, :, :], position[..., 1:, :])
 
     def _control_parts(self) -> tuple[torch.Tensor, torch.Tensor]:
         return self.apply_increments(self.control_tangent, self.reference_poses)
@@ -344,8 +344,8 @@ class _LieSpline(_UniformSpline):
         The first-order form is what makes this cheap: the relative vectors the product formula blends
         (``log(T_{k-1}^-1 T_k)``) and their 6x6 Jacobians with respect to both poses are computed once per
         knot, and each query only gathers them and applies two 6x6 matrices, instead of a logarithm per
-        query and tangent direction (measured: linearising the IMU and pose terms of a mocap fit took
-        1.5 s per iteration before, see docs/benchmarks.md for after).
+        query and tangent direction (measured: EuRoC imu_april's calibration went from 116-121 s to
+        58 s, docs/benchmarks.md).
 
         Args:
             t: query times, ``(M,)`` or ``(..., M)``, as for :meth:`evaluate`.
@@ -467,10 +467,6 @@ class SE3Spline(_LieSpline):
         # log(T_a^-1 T_b): R = R_a^T R_b, t = R_a^T (p_b - p_a).
         return log_se3_parts(matmul3(rotation_a.mT, rotation_b), mat_t_vec(rotation_a, position_b - position_a))
 
-    @staticmethod
-    def relative_tangents(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        return SE3Spline.pair_tangents(rotation[..., :-1, :, :], position[..., :-1, :], rotation[..., 1:, :, :], position[..., 1:, :])
-
 
 class SplitSpline(_LieSpline):
     r"""Cumulative B-spline on SO(3) with an ordinary B-spline on R³ for the position, any order >= 2.
@@ -507,10 +503,6 @@ class SplitSpline(_LieSpline):
         rotation_a: torch.Tensor, position_a: torch.Tensor, rotation_b: torch.Tensor, position_b: torch.Tensor
     ) -> torch.Tensor:
         return torch.cat([position_b - position_a, log_so3(matmul3(rotation_a.mT, rotation_b))], dim=-1)
-
-    @staticmethod
-    def relative_tangents(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
-        return SplitSpline.pair_tangents(rotation[..., :-1, :, :], position[..., :-1, :], rotation[..., 1:, :, :], position[..., 1:, :])
 
 
 class RdSpline(_UniformSpline):

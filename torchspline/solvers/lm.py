@@ -244,8 +244,6 @@ def levenberg_marquardt(
         results[b].cost.append(value)
     totals = [float(current[active].sum())]
     damping = torch.full(batch, float(initial_damping), dtype=current.dtype, device=current.device)
-    gradient_max = torch.zeros(batch, dtype=current.dtype, device=current.device)
-    iteration = 0
     for iteration in range(max_iterations):
         if not bool(active.any()):
             break
@@ -261,7 +259,7 @@ def levenberg_marquardt(
         diag_g = torch.where(diag_g > 0, diag_g, torch.ones_like(diag_g))
         saved_b = spline.control_tangent.detach().clone()
         saved_g = [p.detach().clone() for _, p in globals_]
-        committed_b, committed_g = saved_b.clone(), [v.clone() for v in saved_g]
+        committed_b, committed_g = saved_b, list(saved_g)  # replaced, never written in place
         accepted = torch.zeros(batch, dtype=torch.bool, device=current.device)
         candidate = current.clone()
         pending = active.clone()
