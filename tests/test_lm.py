@@ -103,3 +103,19 @@ def test_lbfgs_on_the_scalar_objective_and_restores_on_failure():
         max_iterations=5,
     )
     assert torch.equal(rig.cam_imu_tangent.detach(), before) and bad.rejected == 1
+
+
+def test_a_prior_term_that_never_evaluates_the_trajectory():
+    # A prior on a global touches the globals only (no trajectory segments). Start the gyroscope bias
+    # 0.02 rad/s off with a 1e-6 rad/s prior at the truth: the prior's cost counts and its Jacobian steers.
+    objective, spline, rig, imu, terms, truth = calibration_problem(perturb=False)
+    with torch.no_grad():
+        imu.gyroscope_bias.value.add_(torch.tensor([0.02, 0.0, 0.0], dtype=F64))
+
+    def prior(obj, trajectory):
+        return ((obj.imu.imu.gyroscope_bias.value - truth["b_g"]) / 1e-6).unsqueeze(0)
+
+    result = levenberg_marquardt(objective, spline, terms + [prior], max_iterations=20)
+    assert result.cost[0] > (0.02 / 1e-6) ** 2
+    assert result.cost[-1] < 1e-12  # noise-free data: zero residuals at the truth
+    assert torch.allclose(imu.gyroscope_bias.value.detach(), truth["b_g"], atol=1e-9)

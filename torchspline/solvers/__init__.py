@@ -8,6 +8,7 @@ from .banded import (
     bordered_solve,
     bordered_solve_ex,
 )
+from .implicit import call_with_parameters, implicit_parameters, unrolled_gauss_newton
 from .lbfgs import minimize_lbfgs
 from .lm import LocalTrajectory, SolverResult, levenberg_marquardt
 
@@ -22,4 +23,7 @@ __all__ = [
     "SolverResult",
     "levenberg_marquardt",
     "minimize_lbfgs",
+    "implicit_parameters",
+    "unrolled_gauss_newton",
+    "call_with_parameters",
 ]

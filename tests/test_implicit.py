@@ -1,0 +1,203 @@
+"""Gradients through the solver: implicit (exact and Gauss-Newton Hessian) and unrolled, against central
+finite differences of re-solved problems; batched against one sequence at a time."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from torch import nn
+
+from torchspline import ConstantBias, Gravity, ImuModel, ShapeError
+from torchspline.fit import fit_pose_spline
+from torchspline.lie import log_so3
+from torchspline.sim import mocap_scenario
+from torchspline.solvers import call_with_parameters, implicit_parameters, levenberg_marquardt, unrolled_gauss_newton
+
+pytestmark = pytest.mark.grad
+F64 = torch.float64
+
+
+class Objective(nn.Module):
+    def __init__(self, trajectory, imu) -> None:
+        super().__init__()
+        self.trajectory = trajectory
+        self.imu = imu
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """A 2 s IMU-against-mocap problem: the spline, the IMU's extrinsic, time shift and biases unknown.
+
+    The inputs: four log-weights (position, rotation, gyroscope, accelerometer) and a shift of the
+    gyroscope readings along a fixed direction (a measurement input)."""
+    scenario = mocap_scenario(duration_s=2.0, seed=3)
+    spline, _ = fit_pose_spline(scenario.t_poses_s, scenario.T_world_body, dt=0.1)
+    lo, hi = spline.time_range
+    t_imu = scenario.imu_data.t_s
+    keep = (t_imu > lo + 0.05) & (t_imu < hi - 0.05)
+    data = dict(
+        t_poses=scenario.t_poses_s,
+        poses=scenario.T_world_body,
+        t_imu=t_imu[keep],
+        gyroscope=scenario.imu_data.gyroscope[keep],
+        accelerometer=scenario.imu_data.accelerometer[keep],
+    )
+    return scenario, spline, data
+
+
+def make_objective(problem, batch: int | None = None) -> Objective:
+    scenario, spline, _ = problem
+    trajectory = copy.deepcopy(spline)
+    lead = () if batch is None else (batch,)
+    if batch is not None:
+        trajectory = type(spline)(spline.reference_poses.expand(batch, -1, -1, -1), spline.dt, spline.t0, spline.order)
+    imu = ImuModel(
+        scenario.imu.noise,
+        gravity=Gravity(scenario.imu.gravity().detach().expand(*lead, 3).clone()),
+        gyroscope_bias=ConstantBias(torch.zeros(*lead, 3, dtype=F64)),
+        accelerometer_bias=ConstantBias(torch.zeros(*lead, 3, dtype=F64)),
+        T_body_imu=torch.eye(4, dtype=F64).expand(*lead, 4, 4).clone(),
+        timeshift_spline_imu=torch.zeros(lead, dtype=F64),
+        estimate_extrinsic=True,
+        estimate_timeshift=True,
+    )
+    return Objective(trajectory, imu)
+
+
+GYRO_DIRECTION = torch.tensor([0.3, -0.5, 0.8], dtype=F64)
+
+
+def terms_for(problem, phi: torch.Tensor):
+    """``phi`` ``(..., 5)``: four log-weights and a gyroscope shift (rad/s along GYRO_DIRECTION)."""
+    d = problem[2]
+
+    def pose_term(obj, trajectory):
+        pose = trajectory.evaluate(d["t_poses"], derivatives=0).pose
+        position = (pose[..., :3, 3] - d["poses"][:, :3, 3]) / 5e-4
+        rotation = log_so3(d["poses"][:, :3, :3].mT @ pose[..., :3, :3]) / 2e-3
+        return torch.cat([position * phi[..., None, 0:1].exp(), rotation * phi[..., None, 1:2].exp()], -1)
+
+    def imu_term(obj, trajectory):
+        gyroscope = d["gyroscope"] + phi[..., None, 4:5] * GYRO_DIRECTION
+        r_gyroscope, r_accelerometer = obj.imu.residuals(trajectory, d["t_imu"], gyroscope, d["accelerometer"])
+        return torch.cat([r_gyroscope * phi[..., None, 2:3].exp(), r_accelerometer * phi[..., None, 3:4].exp()], -1)
+
+    return [pose_term, imu_term]
+
+
+def loss(objective, parameters=None):
+    """A scalar of everything solved for: positions on the trajectory, biases, time shift, lever arm."""
+
+    def of(obj):
+        position = obj.trajectory.evaluate(torch.tensor([0.7, 1.3], dtype=F64), derivatives=0).pose[..., :3, 3]
+        imu = obj.imu
+        return (
+            position.sum()
+            + 10 * imu.gyroscope_bias.value.sum()
+            + imu.accelerometer_bias.value.sum()
+            + 100 * imu.timeshift.sum()
+            + imu.T_body_imu()[..., :3, 3].sum()
+        )
+
+    return of(objective) if parameters is None else call_with_parameters(objective, parameters, of)
+
+
+def solved_loss(problem, phi, **kwargs):
+    objective = make_objective(problem)
+    result = levenberg_marquardt(objective, objective.trajectory, terms_for(problem, phi), max_iterations=60, tolerance=1e-15, **kwargs)
+    return objective, result
+
+
+PHI = torch.tensor([0.0, 0.0, 0.0, 0.0, 0.0], dtype=F64)
+DIRECTION = torch.tensor([0.6, -0.3, 0.5, 0.4, 0.3], dtype=F64)
+
+
+def central_difference(problem, h=1e-3):
+    """Directional derivative of the re-solved loss along DIRECTION. h = 1e-3: the optimum is known to
+    about 1e-8, so smaller steps measure the solver's noise (1e-5 gave a 3% error)."""
+    with torch.no_grad():
+        plus = loss(solved_loss(problem, PHI + h * DIRECTION)[0])
+        minus = loss(solved_loss(problem, PHI - h * DIRECTION)[0])
+    return float((plus - minus) / (2 * h))
+
+
+@pytest.fixture(scope="module")
+def finite_difference(problem):
+    return central_difference(problem)
+
+
+@pytest.mark.parametrize("hessian, tolerance", [("exact", 1e-3), ("gauss-newton", 0.2)])
+def test_implicit_gradient_matches_central_differences(problem, finite_difference, hessian, tolerance):
+    phi = PHI.clone().requires_grad_(True)
+    objective, result = solved_loss(problem, phi, differentiable=True, hessian=hessian)
+    assert result.converged
+    value = loss(objective, result.parameters)
+    assert torch.allclose(value, loss(objective))  # the parameters are the solution's values
+    (gradient,) = torch.autograd.grad(value, phi)
+    analytic = float(gradient @ DIRECTION)
+    error = abs(analytic - finite_difference) / abs(finite_difference)
+    assert error < tolerance, (analytic, finite_difference)
+    if hessian == "exact":
+        # Measured 7.5e-5 against 7.0e-2 for the Gauss-Newton Hessian: the second-order terms matter.
+        assert error < 2e-4
+
+
+def test_unrolled_gradient_matches_central_differences(problem):
+    def unrolled(phi):
+        objective = make_objective(problem)
+        result = unrolled_gauss_newton(objective, objective.trajectory, terms_for(problem, phi), iterations=3)
+        return objective, result
+
+    phi = PHI.clone().requires_grad_(True)
+    objective, result = unrolled(phi)
+    assert result.iterations == 3 and result.cost[-1] < 1e-3 * result.cost[0]
+    value = loss(objective, result.parameters)
+    assert torch.allclose(value, loss(objective))  # the objective holds the last iterate
+    (gradient,) = torch.autograd.grad(value, phi)
+    h = 1e-4
+    with torch.no_grad():
+        plus = loss(*(lambda o, r: (o, r.parameters))(*unrolled(PHI + h * DIRECTION)))
+        minus = loss(*(lambda o, r: (o, r.parameters))(*unrolled(PHI - h * DIRECTION)))
+    fd = float((plus - minus) / (2 * h))
+    assert abs(float(gradient @ DIRECTION) - fd) < 1e-6 * abs(fd)  # measured 7.6e-9
+
+
+def test_unrolled_gradient_reaches_initial_values(problem):
+    objective = make_objective(problem)
+    start = torch.full((3,), 0.01, dtype=F64, requires_grad=True)
+    result = unrolled_gauss_newton(
+        objective, objective.trajectory, terms_for(problem, PHI), iterations=1, initial={"imu.gyroscope_bias.value": start}
+    )
+    (gradient,) = torch.autograd.grad(result.parameters["imu.gyroscope_bias.value"].sum(), start)
+    # One Gauss-Newton step on a (nearly) linear bias: the start barely matters, but it is connected.
+    assert torch.isfinite(gradient).all() and gradient.abs().max() < 0.5
+    with pytest.raises(ShapeError, match="initial values are for globals"):
+        unrolled_gauss_newton(objective, objective.trajectory, terms_for(problem, PHI), initial={"nope": start})
+
+
+def test_batched_implicit_gradients_equal_one_sequence_at_a_time(problem):
+    phis = torch.stack([PHI, PHI + 0.2 * DIRECTION]).requires_grad_(True)
+    objective = make_objective(problem, batch=2)
+    result = levenberg_marquardt(
+        objective, objective.trajectory, terms_for(problem, phis), max_iterations=60, tolerance=1e-15, differentiable=True
+    )
+    weights = torch.tensor([1.0, -2.0], dtype=F64)
+
+    def per_sequence(obj):
+        position = obj.trajectory.evaluate(torch.tensor([0.7, 1.3], dtype=F64), derivatives=0).pose[..., :3, 3]
+        return position.sum((-1, -2)) + 10 * obj.imu.gyroscope_bias.value.sum(-1)
+
+    (batched,) = torch.autograd.grad((call_with_parameters(objective, result.parameters, per_sequence) * weights).sum(), phis)
+    for b in range(2):
+        phi = phis[b].detach().clone().requires_grad_(True)
+        single, single_result = solved_loss(problem, phi, differentiable=True)
+        (gradient,) = torch.autograd.grad(weights[b] * call_with_parameters(single, single_result.parameters, per_sequence), phi)
+        assert torch.allclose(batched[b], gradient, rtol=1e-5, atol=1e-9), (b, batched[b], gradient)
+
+
+def test_unknown_hessian_is_refused(problem):
+    objective = make_objective(problem)
+    with pytest.raises(ShapeError, match="hessian must be one of"):
+        implicit_parameters(objective, objective.trajectory, terms_for(problem, PHI), hessian="newton")
