@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -28,3 +30,29 @@ def test_spline_demo(tmp_path):
     assert errors["angular_velocity_body"] < 0.01 and errors["velocity_world"] < 0.01
     assert errors["acceleration_world"] < 0.1
     assert plot.stat().st_size > 10_000
+
+
+def run_example(name: str, *args: str) -> str:
+    result = subprocess.run([sys.executable, str(ROOT / "examples" / name), *args], capture_output=True, text=True, timeout=600, check=True)
+    return result.stdout
+
+
+@pytest.mark.slow
+def test_tune_hyperparameters_prints_its_check_and_lowers_the_held_out_error():
+    # Fewer steps than the example's default (10) to keep CI short; the default run is in docs/benchmarks.md.
+    out = run_example("tune_hyperparameters.py", "--steps", "3")
+    check = re.findall(r"^gradient check: relative error (\S+)$", out, flags=re.M)
+    held_out = re.findall(r"^held-out error: (\S+) -> (\S+)$", out, flags=re.M)
+    assert len(check) == 1 and len(held_out) == 1, out
+    assert float(check[0]) < 1e-3  # measured 1.6e-6
+    before, after = map(float, held_out[0])
+    assert after < 0.9 * before, out  # measured 8.05 -> 6.03 mm after 3 steps
+
+
+@pytest.mark.slow
+def test_learned_imu_correction_lowers_the_held_out_error():
+    out = run_example("learned_imu_correction.py", "--steps", "4")
+    held_out = re.findall(r"^held-out error: (\S+) -> (\S+)$", out, flags=re.M)
+    assert len(held_out) == 1, out
+    before, after = map(float, held_out[0])
+    assert after < before, out
