@@ -6,7 +6,7 @@
                           --output OUT.yaml [--rolling-shutter] [--knot-spacing SECONDS] [--report REPORT.png]
     torchspline mocap --imu IMU.csv --poses POSES [--imu IMU2.csv --poses POSES2 ...] --imu-config IMU.yaml
                       --output OUT.yaml [--sequential] [--knot-spacing SECONDS]
-    torchspline simulate --output DIR [--rolling-shutter | --mocap] [--duration SECONDS] [--seed N]
+    torchspline simulate --output DIR [--rolling-shutter] [--mocap | --tracks] [--duration SECONDS] [--seed N]
     torchspline demo [--output DIR]
 
 Bad input ends with exit status 2 and one line on stderr that names the file (and line); outputs are
@@ -172,6 +172,11 @@ def simulate(args: argparse.Namespace) -> int:
 
     if args.mocap:
         paths = write_mocap_scenario(mocap_scenario(duration_s=args.duration, seed=args.seed), Path(args.output))
+    elif args.tracks:
+        from .sim_tracks import tracks_scenario, write_tracks_scenario
+
+        scenario = tracks_scenario(duration_s=args.duration, rolling_shutter=args.rolling_shutter, seed=args.seed)
+        paths = write_tracks_scenario(scenario, Path(args.output))
     else:
         scenario = camera_imu_scenario(duration_s=args.duration, rolling_shutter=args.rolling_shutter, seed=args.seed)
         paths = write_scenario(scenario, Path(args.output))
@@ -211,7 +216,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--rolling-shutter", action="store_true", help="simulate a 30 us/row rolling shutter")
     sim.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
     sim.add_argument("--seed", type=int, default=0)
-    sim.add_argument("--mocap", action="store_true", help="an IMU against motion-capture poses (the inputs of `mocap`) instead")
+    kind = sim.add_mutually_exclusive_group()
+    kind.add_argument("--mocap", action="store_true", help="an IMU against motion-capture poses (the inputs of `mocap`) instead")
+    kind.add_argument("--tracks", action="store_true", help="feature tracks of landmarks and an IMU (the inputs of `fuse`) instead")
     sim.set_defaults(run=simulate)
     dem = sub.add_parser("demo", help="simulate a rolling-shutter recording, calibrate it, compare with the truth")
     dem.add_argument("--output", default="out/demo", help="folder for the recording, the result and the plots")

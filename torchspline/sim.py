@@ -152,6 +152,36 @@ class Scenario:
     observations: TargetObservations
 
 
+def euroc_like_rig(rolling_shutter: bool) -> CameraRig:
+    """The simulated camera: EuRoC cam0's radtan intrinsics (752 x 480), ``T_cam_imu`` turned ~90° about
+    z with a 7 cm lever arm, a 7 ms clock offset and a 30 µs/row rolling shutter (or a global one)."""
+    from .camera import CameraModel
+    from .lie import exp_se3
+
+    f64 = torch.float64
+    camera = CameraModel(
+        torch.tensor([458.654, 457.296, 367.215, 248.375], dtype=f64),
+        "radtan",
+        torch.tensor([-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05], dtype=f64),
+        (752, 480),
+    )
+    T_cam_imu = exp_se3(torch.tensor([0.065, -0.02, 0.01, 0.02, -0.01, 1.57], dtype=f64))
+    return CameraRig(camera, T_cam_imu, timeshift_cam_imu=0.007, line_delay=3e-5 if rolling_shutter else 0.0)
+
+
+def euroc_like_imu(gravity_world: torch.Tensor) -> ImuModel:
+    """The simulated IMU: EuRoC's noise densities at 200 Hz and constant biases, gravity ``(3,)`` as given."""
+    from .imu import ConstantBias, Gravity, ImuNoise
+
+    f64 = torch.float64
+    return ImuModel(
+        ImuNoise(2.0e-3, 3.0e-3, 1.7e-4, 2.0e-5, 200.0),
+        gravity=Gravity(gravity_world),
+        gyroscope_bias=ConstantBias(torch.tensor([0.004, -0.006, 0.003], dtype=f64)),
+        accelerometer_bias=ConstantBias(torch.tensor([-0.05, 0.08, 0.1], dtype=f64)),
+    )
+
+
 def camera_imu_scenario(
     *, duration_s: float = 20.0, rolling_shutter: bool = True, pixel_noise: float = 0.3, imu_noise: bool = True, seed: int = 0
 ) -> Scenario:
@@ -170,9 +200,8 @@ def camera_imu_scenario(
     Returns:
         A :class:`Scenario`.
     """
-    from .camera import CameraModel
-    from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuNoise
-    from .lie import exp_se3, exp_so3
+    from .imu import STANDARD_GRAVITY
+    from .lie import exp_so3
 
     gen = torch.Generator().manual_seed(seed)
     f64 = torch.float64
@@ -186,24 +215,12 @@ def camera_imu_scenario(
     attitude = exp_so3(wave[:, 3:] * torch.tensor([0.35, 0.35, 0.6], dtype=f64))
     world_cam = torch.eye(4, dtype=f64).repeat(k, 1, 1)
     world_cam[:, :3, :3], world_cam[:, :3, 3] = attitude, position
-    T_cam_imu = exp_se3(torch.tensor([0.065, -0.02, 0.01, 0.02, -0.01, 1.57], dtype=f64))
+    rig = euroc_like_rig(rolling_shutter)
+    T_cam_imu = rig.T_cam_imu().detach()
     trajectory = SE3Spline.from_poses(world_cam @ T_cam_imu, dt=dt, t0=-4 * dt)
-    camera = CameraModel(
-        torch.tensor([458.654, 457.296, 367.215, 248.375], dtype=f64),
-        "radtan",
-        torch.tensor([-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05], dtype=f64),
-        (752, 480),
-    )
-    timeshift = 0.007
-    rig = CameraRig(camera, T_cam_imu, timeshift_cam_imu=timeshift, line_delay=3e-5 if rolling_shutter else 0.0)
-    noise = ImuNoise(2.0e-3, 3.0e-3, 1.7e-4, 2.0e-5, 200.0)
     gravity = exp_so3(torch.tensor([0.15, -0.1, 0.0], dtype=f64)) @ torch.tensor([0.0, 0.0, -STANDARD_GRAVITY], dtype=f64)
-    imu = ImuModel(
-        noise,
-        gravity=Gravity(gravity),
-        gyroscope_bias=ConstantBias(torch.tensor([0.004, -0.006, 0.003], dtype=f64)),
-        accelerometer_bias=ConstantBias(torch.tensor([-0.05, 0.08, 0.1], dtype=f64)),
-    )
+    imu = euroc_like_imu(gravity)
+    noise = imu.noise
     imu_data = simulate_imu(
         trajectory, imu, torch.arange(0.0, duration_s, 1 / noise.update_rate, dtype=f64), noise=imu_noise, generator=gen
     )

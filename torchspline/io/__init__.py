@@ -24,6 +24,8 @@ broken YAML, missing keys. Camchain and ``imu.yaml`` values the sensor models re
 ``read_yaml(path)``                    any YAML mapping, with file and line in errors
 ``read_poses(path)``                   EuRoC ground truth or TUM -> ``Poses(t_ns (M,), T_world_body (M, 4, 4), format)``
 ``read_mocap_recording(imu, poses)``    IMU csv + poses -> ``(MocapSequence, start_ns)``
+``read_tracks_csv(path)``              feature-track CSV -> ``TrackRows(t_ns (R,), track_id (R,), pixels (R, 2), line (R,))``
+``read_tracks(path, t0_ns)``           feature-track CSV -> ``FeatureTracks`` (reference = first observation)
 ``write_tum(path, t_s, T, ...)``       poses -> TUM trajectory, atomically
 ``write_yaml_atomic(path, data)``      mapping (tensors included) -> YAML, atomically
 =====================================  =================================================================
@@ -34,6 +36,7 @@ from .kalibr import CamchainEntry, read_camchain, read_camchain_entry, read_imu_
 from .measurements import CornerFrames, ImuSamples, read_corners_csv, read_imu_csv, relative_seconds
 from .output import to_plain, write_text_atomic, write_yaml_atomic
 from .recording import CalibrationRecording, read_calibration_recording, read_mocap_recording
+from .tracks import TrackRows, read_tracks, read_tracks_csv
 from .trajectory import Poses, read_poses, write_tum
 
 __all__ = [
@@ -61,4 +64,7 @@ __all__ = [
     "CalibrationRecording",
     "read_calibration_recording",
     "read_mocap_recording",
+    "TrackRows",
+    "read_tracks_csv",
+    "read_tracks",
 ]
