@@ -1,0 +1,276 @@
+"""Starting points of target-free fusion (fusion.py): gravity from the IMU, attitude, triangulated landmarks."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchspline.errors import ShapeError
+from torchspline.fusion import (
+    FusionInitialisationError,
+    attitude_from_gravity,
+    closed_form_initialisation,
+    gravity_in_imu,
+    triangulate_tracks,
+)
+from torchspline.imu import ConstantBias, ImuModel, ImuNoise
+from torchspline.lie import exp_so3
+from torchspline.records import FeatureTracks, ImuMeasurements
+from torchspline.residuals import InverseDepthReprojectionResidual
+from torchspline.sim import simulate_imu
+from torchspline.sim_tracks import tracks_scenario
+from torchspline.spline import SE3Spline
+
+F64 = torch.float64
+UP = torch.tensor([0.0, 0.0, 1.0], dtype=F64)
+
+
+@pytest.fixture(scope="module")
+def scenario():
+    return tracks_scenario(duration_s=2.0, landmarks=250, seed=4)
+
+
+def angle_between(a: torch.Tensor, b: torch.Tensor) -> float:
+    return math.acos(float((a / a.norm() * b / b.norm()).sum().clamp(-1.0, 1.0)))
+
+
+def test_gravity_of_a_static_imu_is_its_tilt():
+    attitude = exp_so3(torch.tensor([0.4, -0.3, 1.2], dtype=F64))
+    pose = torch.eye(4, dtype=F64)
+    pose[:3, :3] = attitude
+    still = SE3Spline.from_poses(pose.expand(8, 4, 4).clone(), dt=0.5, t0=-1.0)
+    imu = ImuModel(
+        ImuNoise(2.0e-3, 3.0e-3, 1.7e-4, 2.0e-5, 200.0),
+        gyroscope_bias=ConstantBias(torch.tensor([0.004, -0.006, 0.003], dtype=F64)),
+        accelerometer_bias=ConstantBias(torch.tensor([-0.05, 0.08, 0.1], dtype=F64)),
+    )
+    samples = simulate_imu(still, imu, torch.arange(0.0, 1.0, 0.005, dtype=F64), noise=True, generator=torch.Generator().manual_seed(0))
+    gravity = gravity_in_imu(samples, window_s=1.0)
+    truth = attitude.T @ imu.gravity().detach()
+    # Only the accelerometer bias (0.14 m/s^2) and its noise stand between them.
+    assert (gravity - truth).norm() < 0.2 and angle_between(gravity, truth) < 0.02
+    R_world_imu = attitude_from_gravity(gravity)
+    assert angle_between(R_world_imu.T @ UP, attitude.T @ UP) < 0.02
+
+
+def test_gravity_of_a_handheld_rig_is_off_by_its_mean_acceleration(scenario):
+    bias = scenario.imu.gyroscope_bias.value.detach()
+    t_imu = scenario.imu_data.t_s
+    for start in (0.0, 1.0):
+        gravity = gravity_in_imu(scenario.imu_data, window_s=1.0, start_s=start, gyroscope_bias=bias)
+        window = t_imu[(t_imu >= start) & (t_imu <= start + 1.0)]
+        with torch.no_grad():
+            ends = scenario.trajectory.evaluate(window[[0, -1]], derivatives=1)
+        mean_acceleration = (ends.velocity_world[1] - ends.velocity_world[0]) / (window[-1] - window[0])
+        R_world_imu = ends.pose[0, :3, :3]
+        # The rotated average is R^T (mean acceleration - g): gravity exactly, but for the motion's mean.
+        expected = -R_world_imu.T @ (mean_acceleration - scenario.imu.gravity().detach())
+        assert (gravity - expected).norm() < 0.2  # the accelerometer bias (0.14 m/s^2) and noise
+        tilt = angle_between(-gravity, R_world_imu.T @ UP)
+        assert tilt < 0.25 and tilt == pytest.approx(angle_between(-expected, R_world_imu.T @ UP), abs=0.02)
+
+
+def test_gravity_rejects_short_windows_and_batches():
+    t = torch.tensor([0.0, 0.005, 0.01], dtype=F64)
+    samples = ImuMeasurements(t, torch.zeros(3, 3, dtype=F64), torch.zeros(3, 3, dtype=F64))
+    with pytest.raises(FusionInitialisationError, match="expected at least 2 IMU samples"):
+        gravity_in_imu(samples, window_s=0.001)
+    with pytest.raises(ValueError, match="window_s must be positive"):
+        gravity_in_imu(samples, window_s=0.0)
+    batched = ImuMeasurements(t.expand(2, 3), torch.zeros(2, 3, 3, dtype=F64), torch.zeros(2, 3, 3, dtype=F64))
+    with pytest.raises(ShapeError, match=r"imu.t_s must have shape \(M,\)"):
+        gravity_in_imu(batched)
+
+
+@pytest.mark.parametrize("batch", [(), (5,), (2, 3)])
+def test_attitude_from_gravity_levels_any_gravity(batch):
+    gravity = torch.randn(*batch, 3, generator=torch.Generator().manual_seed(3), dtype=F64) * 4.0
+    R_world_imu = attitude_from_gravity(gravity)
+    assert R_world_imu.shape == (*batch, 3, 3)
+    assert torch.allclose(R_world_imu @ R_world_imu.transpose(-1, -2), torch.eye(3, dtype=F64).expand_as(R_world_imu), atol=1e-12)
+    levelled = (R_world_imu @ gravity.unsqueeze(-1)).squeeze(-1)
+    assert torch.allclose(levelled[..., :2], torch.zeros_like(levelled[..., :2]), atol=1e-12)
+    assert torch.allclose(levelled[..., 2], -gravity.norm(dim=-1), atol=1e-12)
+    # The smallest rotation: it leaves the axis perpendicular to up and gravity alone, so no yaw.
+    axis = torch.cross(-gravity, UP.expand_as(gravity), dim=-1)
+    assert torch.allclose((R_world_imu @ axis.unsqueeze(-1)).squeeze(-1), axis, atol=1e-10)
+
+
+def test_attitude_from_gravity_at_the_poles():
+    assert torch.allclose(attitude_from_gravity(torch.tensor([0.0, 0.0, -9.8], dtype=F64)), torch.eye(3, dtype=F64))
+    upside_down = attitude_from_gravity(torch.tensor([0.0, 0.0, 9.8], dtype=F64))
+    assert torch.allclose(upside_down @ torch.tensor([0.0, 0.0, 9.8], dtype=F64), torch.tensor([0.0, 0.0, -9.8], dtype=F64), atol=1e-12)
+    nearly = attitude_from_gravity(torch.tensor([1e-14, 0.0, 9.8], dtype=F64))
+    assert torch.isfinite(nearly).all()
+    with pytest.raises(ShapeError, match="finite and non-zero"):
+        attitude_from_gravity(torch.zeros(3, dtype=F64))
+
+
+def test_triangulation_of_exact_tracks_is_exact(scenario):
+    obs = scenario.observations
+    exact = FeatureTracks(obs.t_cam_s, scenario.true_pixels, obs.landmark, obs.reference_t_cam_s, scenario.true_reference_pixels)
+    found = triangulate_tracks(scenario.trajectory, scenario.rig, exact)
+    truth = scenario.landmarks_world[scenario.track_landmark]
+    assert found.valid.float().mean() > 0.8
+    assert (found.points_world - truth)[found.valid].abs().max() < 1e-6
+    true_inverse_depth = scenario.true_inverse_depth()
+    assert torch.allclose(found.inverse_depth[found.valid], true_inverse_depth[found.valid], rtol=1e-8)
+    assert bool((found.parallax_rad[~found.valid] < math.radians(1.0)).all()) and bool((found.inverse_depth[~found.valid] == 0).all())
+
+
+def test_triangulation_of_noisy_tracks_fits_them(scenario):
+    obs = scenario.observations
+    found = triangulate_tracks(scenario.trajectory, scenario.rig, obs)
+    error = (found.points_world - scenario.landmarks_world[scenario.track_landmark]).norm(dim=-1)[found.valid]
+    assert error.median() < 0.1  # landmarks 1.4-7 m away, 0.5 px noise
+    keep = found.valid[obs.landmark]
+    with torch.no_grad():
+        at_truth = InverseDepthReprojectionResidual(scenario.rig, scenario.true_inverse_depth(), sigma_px=0.5)(scenario.trajectory, obs)
+        at_estimate = InverseDepthReprojectionResidual(scenario.rig, found.inverse_depth, sigma_px=0.5)(scenario.trajectory, obs)
+    assert at_estimate[keep].pow(2).mean() < 1.05 * at_truth[keep].pow(2).mean()
+
+
+def test_triangulation_from_the_first_frames_only(scenario):
+    obs = scenario.observations
+    early = FeatureTracks(obs.t_cam_s, obs.pixels, obs.landmark, obs.reference_t_cam_s, obs.reference_pixels, mask=obs.t_cam_s <= 0.5)
+    found = triangulate_tracks(scenario.trajectory, scenario.rig, early)
+    later = obs.reference_t_cam_s > 0.5
+    assert not bool(found.valid[later].any()) and bool(found.valid[~later].any())
+    assert bool((found.parallax_rad[later] == 0).all()) and torch.isfinite(found.points_world).all()
+
+
+def test_triangulation_without_parallax_is_invalid_and_finite(scenario):
+    obs = scenario.observations
+    # Every observation repeats its reference: one ray per track, twice.
+    repeated = FeatureTracks(
+        obs.reference_t_cam_s, obs.reference_pixels, torch.arange(len(obs.reference_t_cam_s)), obs.reference_t_cam_s, obs.reference_pixels
+    )
+    found = triangulate_tracks(scenario.trajectory, scenario.rig, repeated, fallback_inverse_depth=0.2)
+    assert not bool(found.valid.any()) and bool((found.inverse_depth == 0.2).all()) and torch.isfinite(found.points_world).all()
+    batched = FeatureTracks(
+        obs.t_cam_s[None], obs.pixels[None], obs.landmark[None], obs.reference_t_cam_s[None], obs.reference_pixels[None]
+    )
+    with pytest.raises(ShapeError, match="unbatched"):
+        triangulate_tracks(scenario.trajectory, scenario.rig, batched)
+
+
+def test_gravity_uses_only_unmasked_samples():
+    t = torch.arange(0.0, 0.5, 0.005, dtype=F64)
+    accelerometer = torch.tensor([0.0, 0.0, 9.8], dtype=F64).repeat(len(t), 1)
+    accelerometer[::2] = torch.tensor([100.0, 0.0, 0.0], dtype=F64)  # corrupt samples, masked out
+    samples = ImuMeasurements(t, torch.zeros(len(t), 3, dtype=F64), accelerometer, mask=torch.arange(len(t)) % 2 == 1)
+    assert torch.allclose(gravity_in_imu(samples), torch.tensor([0.0, 0.0, -9.8], dtype=F64))
+
+
+# closed_form_initialisation: a window's motion, gravity and landmarks from the IMU and tracks alone.
+
+
+@pytest.fixture(scope="module", params=[True, False], ids=["rolling", "global"])
+def noisy_scenario(request):
+    return tracks_scenario(duration_s=4.0, rolling_shutter=request.param, pixel_noise_px=0.5, seed=0)
+
+
+@pytest.fixture(scope="module")
+def exact_scenario():
+    return tracks_scenario(duration_s=4.0, rolling_shutter=True, pixel_noise_px=0.0, imu_noise=False, seed=0)
+
+
+def window_errors(scenario, found) -> dict[str, float]:
+    """Gauge-free errors: motion in the IMU frame at the window's first sample, p_0k = R_w0ᵀ (p_k - p_0)."""
+    with torch.no_grad():
+        truth = scenario.trajectory.evaluate(found.t_s, derivatives=1)
+    R_w0, p_w0 = truth.pose[0, :3, :3], truth.pose[0, :3, 3]
+    R_ws = found.T_world_imu[0, :3, :3]  # the estimate's start frame in its world
+    position = (found.T_world_imu[:, :3, 3] @ R_ws - (truth.pose[:, :3, 3] - p_w0) @ R_w0).norm(dim=-1)
+    velocity = (found.velocity_world @ R_ws - truth.velocity_world @ R_w0).norm(dim=-1)
+    rotation = torch.linalg.matrix_norm(R_ws.T @ found.T_world_imu[:, :3, :3] - R_w0.T @ truth.pose[:, :3, :3])
+    landmarks = scenario.landmarks_world[scenario.track_landmark[found.track_ids]]
+    landmark = (found.landmarks_world @ R_ws - (landmarks - p_w0) @ R_w0).norm(dim=-1)
+    gravity_true = R_w0.T @ scenario.imu.gravity().detach()
+    return {
+        "gravity_rad": angle_between(found.gravity_start, gravity_true),
+        "free_gravity_rad": angle_between(found.unconstrained_gravity_start, gravity_true),
+        "gravity_norm": float(found.unconstrained_gravity_start.norm()),
+        "position_m": float(position.max()),
+        "velocity_mps": float(velocity.max()),
+        "rotation": float(rotation.max()),
+        "landmark_median_m": float(landmark.median()),
+    }
+
+
+@pytest.mark.parametrize("window", [(0.5, 2.5), (1.5, 3.5)], ids=["early", "middle"])
+def test_closed_form_initialisation_recovers_the_window(noisy_scenario, window):
+    scenario = noisy_scenario
+    found = closed_form_initialisation(scenario.imu_data, scenario.observations, scenario.rig, t_start_s=window[0], t_end_s=window[1])
+    errors = window_errors(scenario, found)
+    # Measured (seed 0, both shutters, both windows): gravity 0.09-0.16 deg, |g| within 0.7 %, positions
+    # 1.1-1.8 cm and velocities 1.2-4.5 cm/s at worst over the window, biases to 1 mrad/s and 0.03 m/s².
+    assert errors["gravity_rad"] < math.radians(2.0) and errors["free_gravity_rad"] < math.radians(2.0)
+    assert errors["gravity_norm"] == pytest.approx(9.80665, rel=0.03)
+    assert errors["position_m"] < 0.04 and errors["velocity_mps"] < 0.06 and errors["rotation"] < 0.01
+    assert errors["landmark_median_m"] < 0.1
+    assert (found.gyroscope_bias - scenario.imu.gyroscope_bias.value.detach()).norm() < 0.002
+    assert (found.accelerometer_bias - scenario.imu.accelerometer_bias.value.detach()).norm() < 0.06
+    # The gauge: z-up world with gravity (0, 0, -|g|), origin at the first sample; 0.5 px of noise.
+    assert float(found.gravity_start.norm()) == pytest.approx(9.80665, rel=1e-9)
+    levelled = found.T_world_imu[0, :3, :3] @ found.gravity_start
+    assert torch.allclose(levelled, torch.tensor([0.0, 0.0, -9.80665], dtype=F64), atol=1e-9)
+    assert bool((found.T_world_imu[0, :3, 3] == 0).all()) and found.T_world_imu.shape == (len(found.t_s), 4, 4)
+    assert found.t_s[0] >= window[0] and found.t_s[-1] <= window[1] and len(found.track_ids) == 150
+    assert 0.5 / 460 < found.residual_rms_rad < 2.0 / 460
+
+
+def test_closed_form_initialisation_with_biases_held_at_zero(noisy_scenario):
+    scenario = noisy_scenario
+    data = (scenario.imu_data, scenario.observations, scenario.rig)
+    held = closed_form_initialisation(*data, t_start_s=0.5, t_end_s=2.5, estimate_gyroscope_bias=False, estimate_accelerometer_bias=False)
+    errors = window_errors(scenario, held)
+    # Uncorrected biases (5-7 mrad/s, 0.14 m/s²) cost 10-11 cm and 16-19 cm/s here (up to 50 cm on
+    # other seeds); gravity and its magnitude stay good (0.7-0.9 deg, 0.3 %).
+    assert errors["gravity_rad"] < math.radians(2.0) and errors["gravity_norm"] == pytest.approx(9.80665, rel=0.03)
+    assert errors["position_m"] < 0.2 and errors["velocity_mps"] < 0.3
+    assert bool((held.gyroscope_bias == 0).all()) and bool((held.accelerometer_bias == 0).all())
+    estimated = window_errors(scenario, closed_form_initialisation(*data, t_start_s=0.5, t_end_s=2.5))
+    assert estimated["position_m"] < errors["position_m"] / 3 and estimated["velocity_mps"] < errors["velocity_mps"] / 2
+
+
+def test_closed_form_initialisation_is_exact_on_exact_data(exact_scenario):
+    """Exactness: noise-free pixels and IMU; the true biases given (and, apart, estimated from zero)."""
+    scenario = exact_scenario
+    data = (scenario.imu_data, scenario.observations, scenario.rig)
+    biases = {
+        "gyroscope_bias": scenario.imu.gyroscope_bias.value.detach(),
+        "accelerometer_bias": scenario.imu.accelerometer_bias.value.detach(),
+    }
+    given = closed_form_initialisation(
+        *data, t_start_s=0.5, t_end_s=2.5, **biases, estimate_gyroscope_bias=False, estimate_accelerometer_bias=False
+    )
+    errors = window_errors(scenario, given)
+    # Measured: 18 µm and 46 µm/s, the 4th-order integration of a 200 Hz IMU on a cubic spline's motion.
+    assert errors["position_m"] < 1e-4 and errors["velocity_mps"] < 2e-4 and errors["rotation"] < 1e-7
+    assert errors["free_gravity_rad"] < 1e-5 and errors["landmark_median_m"] < 1e-4 and given.residual_rms_rad < 1e-5
+    assert float(given.unconstrained_gravity_start.norm()) == pytest.approx(9.80665, rel=1e-5)
+    found = closed_form_initialisation(*data, t_start_s=1.5, t_end_s=3.5)
+    errors = window_errors(scenario, found)
+    assert errors["position_m"] < 2e-4 and errors["velocity_mps"] < 2e-4 and errors["free_gravity_rad"] < 1e-4
+    assert (found.gyroscope_bias - biases["gyroscope_bias"]).abs().max() < 1e-5
+    assert (found.accelerometer_bias - biases["accelerometer_bias"]).abs().max() < 1e-3
+
+
+def test_closed_form_initialisation_fails_loudly(exact_scenario):
+    scenario = exact_scenario
+    obs = scenario.observations
+    few = FeatureTracks(obs.t_cam_s, obs.pixels, obs.landmark, obs.reference_t_cam_s, obs.reference_pixels, mask=obs.landmark < 8)
+    # The references of the other tracks still give one ray each: not a track.
+    with pytest.raises(FusionInitialisationError, match="expected at least 10 tracks"):
+        closed_form_initialisation(scenario.imu_data, few, scenario.rig, t_start_s=0.0, t_end_s=2.0)
+    with pytest.raises(FusionInitialisationError, match="expected at least 8 IMU samples"):
+        closed_form_initialisation(scenario.imu_data, obs, scenario.rig, t_start_s=1.0, t_end_s=1.02)
+    with pytest.raises(ValueError, match="t_end_s must be after t_start_s"):
+        closed_form_initialisation(scenario.imu_data, obs, scenario.rig, t_start_s=1.0, t_end_s=1.0)
+    with pytest.raises(ShapeError, match="gyroscope_bias"):
+        closed_form_initialisation(
+            scenario.imu_data, obs, scenario.rig, t_start_s=0.5, t_end_s=2.5, gyroscope_bias=torch.zeros(2, dtype=F64)
+        )

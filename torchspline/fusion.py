@@ -1,0 +1,646 @@
+r"""Truth-free starting points of target-free visual-inertial fusion: gravity, attitude and landmarks.
+
+Without a calibration target the world frame is free up to a translation and a yaw about gravity (the
+gauge of visual-inertial estimation). These pieces fix it and give the joint refinement
+(:class:`~torchspline.residuals.SplineFusionObjective` with an
+:class:`~torchspline.residuals.InverseDepthReprojectionResidual`) its starting point:
+
+1. :func:`gravity_in_imu`: gravity in the IMU frame at the start of the recording, from the
+   accelerometer averaged over a window, each sample first rotated into the window's first IMU frame
+   by the integrated gyroscope. With specific force :math:`f = R_{wi}^\top (a_w - g_w)` the average is
+
+   .. math::
+
+      \bar f_0 = \frac{1}{M}\sum_k R_{0k} f_k = R_{w0}^\top \left(\bar a_w - g_w\right),
+      \qquad \bar a_w \approx \frac{v_w(t_M) - v_w(t_0)}{t_M - t_0},
+
+   so :math:`-\bar f_0` is gravity, exactly when the rig is static and otherwise up to the window's mean
+   acceleration (for the handheld motion of :func:`~torchspline.sim_tracks.tracks_scenario`, 1-2 m/s²
+   over a second: 5-10 degrees, which the joint refinement then removes).
+2. :func:`attitude_from_gravity`: the rotation ``R_world_imu`` of a z-up world in which that gravity is
+   :math:`(0, 0, -|g|)`, with the yaw of the smallest such rotation (yaw is not observable).
+3. :func:`triangulate_tracks`: each track's landmark from its rays, given a trajectory guess and the
+   rig, by the midpoint method (the point nearest all rays in the least-squares sense; Hartley and
+   Sturm, "Triangulation", CVIU 1997), and its inverse depth along its reference ray as
+   :class:`~torchspline.residuals.InverseDepthReprojectionResidual` parametrises it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+
+from ._validation import check_shape
+from .errors import ShapeError, TorchsplineError
+from .lie import exp_so3, inverse_se3
+from .records import FeatureTracks, ImuMeasurements
+from .rig import CameraRig
+from .spline import SE3Spline, SplitSpline
+
+__all__ = [
+    "FusionInitialisationError",
+    "gravity_in_imu",
+    "attitude_from_gravity",
+    "Triangulation",
+    "triangulate_tracks",
+    "WindowInitialisation",
+    "closed_form_initialisation",
+]
+
+
+class FusionInitialisationError(TorchsplineError):
+    """The data cannot give a starting point (too few samples in the window, no usable track)."""
+
+
+@torch.no_grad()
+def gravity_in_imu(
+    imu: ImuMeasurements,
+    *,
+    window_s: float = 1.0,
+    start_s: float | None = None,
+    gyroscope_bias: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Gravity in the IMU frame at the first sample of a window, from the averaged accelerometer.
+
+    Args:
+        imu: unbatched IMU samples, ``t_s`` ``(M,)`` strictly increasing.
+        window_s: length of the averaging window, s (longer averages out more of the motion).
+        start_s: the window's start; None for the first sample.
+        gyroscope_bias: subtracted from the gyroscope before integrating, ``(3,)``; None for zero.
+
+    Returns:
+        Gravity at the window's first sample, in that sample's IMU frame, m/s², ``(3,)``.
+
+    Raises:
+        ShapeError: batched samples or a bias of the wrong shape.
+        FusionInitialisationError: fewer than 2 samples in the window.
+
+    Example:
+        >>> t = torch.arange(0.0, 1.0, 0.005, dtype=torch.float64)
+        >>> still = ImuMeasurements(t, torch.zeros(200, 3, dtype=torch.float64),
+        ...                         torch.tensor([0.0, 9.81, 0.0], dtype=torch.float64).expand(200, 3))
+        >>> gravity_in_imu(still) + 0.0
+        tensor([ 0.0000, -9.8100,  0.0000], dtype=torch.float64)
+    """
+    if imu.t_s.ndim != 1:
+        raise ShapeError(f"imu.t_s must have shape (M,) (unbatched samples), got {tuple(imu.t_s.shape)}")
+    if not window_s > 0:
+        raise TorchsplineError(f"window_s must be positive, got {window_s}")
+    start = float(imu.t_s[0]) if start_s is None else float(start_s)
+    inside = (imu.t_s >= start) & (imu.t_s <= start + window_s)
+    if imu.mask is not None:
+        inside = inside & imu.mask
+    count = int(inside.sum())
+    if count < 2:
+        raise FusionInitialisationError(f"expected at least 2 IMU samples in [{start}, {start + window_s}] s, got {count}")
+    t, gyroscope, accelerometer = imu.t_s[inside], imu.gyroscope[inside], imu.accelerometer[inside]
+    if gyroscope_bias is not None:
+        check_shape(gyroscope_bias, "gyroscope_bias", (3,))
+        gyroscope = gyroscope - gyroscope_bias
+    # R_0k by integrating the gyroscope (midpoint rule), then the rotated average of the specific force.
+    increments = exp_so3(0.5 * (gyroscope[1:] + gyroscope[:-1]) * (t[1:] - t[:-1]).unsqueeze(-1))
+    rotation = torch.eye(3, dtype=accelerometer.dtype)
+    total = accelerometer[0].clone()
+    for k in range(count - 1):
+        rotation = rotation @ increments[k]
+        total += rotation @ accelerometer[k + 1]
+    return -total / count
+
+
+def attitude_from_gravity(gravity_imu: torch.Tensor) -> torch.Tensor:
+    r"""The smallest rotation ``R_world_imu`` that takes ``gravity_imu`` to :math:`(0, 0, -|g|)`.
+
+    With :math:`u = -g / |g|` (up, in the IMU frame) and :math:`e_z` the world's up, it is the rotation
+    about :math:`u \times e_z` by the angle between them; for :math:`u = -e_z` (upside down) it is the
+    half turn about x. Yaw about the world's z is thereby zero in the sense of this smallest rotation.
+
+    Args:
+        gravity_imu: gravity in the IMU frame, ``(..., 3)``, non-zero.
+
+    Returns:
+        ``R_world_imu``, ``(..., 3, 3)``.
+
+    Raises:
+        ShapeError: a wrong shape, or a zero or non-finite gravity.
+
+    Example:
+        >>> R_world_imu = attitude_from_gravity(torch.tensor([0.0, -9.81, 0.0], dtype=torch.float64))
+        >>> (R_world_imu @ torch.tensor([0.0, -9.81, 0.0], dtype=torch.float64)).round(decimals=6) + 0.0
+        tensor([ 0.0000,  0.0000, -9.8100], dtype=torch.float64)
+    """
+    check_shape(gravity_imu, "gravity_imu", ("...", 3))
+    norm = gravity_imu.norm(dim=-1, keepdim=True)
+    if not bool((torch.isfinite(norm) & (norm > 0)).all()):
+        raise ShapeError("gravity_imu must be finite and non-zero")
+    up = -gravity_imu / norm
+    axis = torch.stack([up[..., 1], -up[..., 0], torch.zeros_like(up[..., 0])], -1)  # up x e_z
+    sine, cosine = axis.norm(dim=-1, keepdim=True), up[..., 2:]
+    angle = torch.atan2(sine, cosine)
+    # Below this sine the axis is ill-defined: aligned (angle ~ 0, no rotation) or opposed (a half turn).
+    tiny = sine < 1e-12
+    rotation_vector = torch.where(tiny, torch.zeros_like(axis), axis * (angle / torch.where(tiny, torch.ones_like(sine), sine)))
+    half_turn = torch.tensor([math.pi, 0.0, 0.0], dtype=gravity_imu.dtype, device=gravity_imu.device)
+    rotation_vector = torch.where(tiny & (cosine < 0), half_turn.expand_as(axis), rotation_vector)
+    return exp_so3(rotation_vector)
+
+
+class Triangulation(NamedTuple):
+    """What :func:`triangulate_tracks` returns, one entry per track (landmark of the record).
+
+    Attributes:
+        points_world: the landmarks, metres, ``(..., L, 3)``.
+        inverse_depth: ``1 / z`` of each landmark in its reference camera frame, 1/m, ``(..., L)``; the
+            fallback where not ``valid``.
+        parallax_rad: the largest angle between the reference ray and another ray of the track, ``(..., L)``.
+        valid: enough parallax and in front of every camera that saw it, bool ``(..., L)``.
+    """
+
+    points_world: torch.Tensor
+    inverse_depth: torch.Tensor
+    parallax_rad: torch.Tensor
+    valid: torch.Tensor
+
+
+def _world_cameras(trajectory: SE3Spline | SplitSpline, rig: CameraRig, t_cam: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    t = rig.exposure_time(t_cam, rows).clamp(*trajectory.time_range)
+    world_imu = trajectory.evaluate(t, derivatives=0).pose
+    return world_imu @ inverse_se3(rig.T_cam_imu().to(world_imu.dtype))
+
+
+@torch.no_grad()
+def triangulate_tracks(
+    trajectory: SE3Spline | SplitSpline,
+    rig: CameraRig,
+    tracks: FeatureTracks,
+    *,
+    min_parallax_rad: float = math.radians(1.0),
+    min_depth_m: float = 0.1,
+    fallback_inverse_depth: float = 0.0,
+) -> Triangulation:
+    r"""Landmarks of feature tracks by the midpoint method, given a trajectory and the rig.
+
+    Each observation (the reference included) at pixel :math:`p` of the frame at :math:`t_{cam}` is the
+    ray from the camera centre :math:`c` along :math:`d = R_{wc}\,\pi^{-1}(p) / |\pi^{-1}(p)|`, the
+    camera taken at the row's exposure time (the measured row, as the residual does). The landmark
+    minimises the summed squared distances to its rays:
+
+    .. math:: \Big(\sum_o I - d_o d_o^\top\Big) X = \sum_o (I - d_o d_o^\top)\, c_o .
+
+    Observations whose ``mask`` is False are left out (``mask = t_cam_s <= t`` triangulates from the
+    first frames only). A track is ``valid`` when its parallax reaches ``min_parallax_rad`` and its
+    point is at least ``min_depth_m`` in front of every camera that saw it.
+
+    Args:
+        trajectory: ``T_world_imu`` in IMU time (a guess).
+        rig: the camera rig (intrinsics, extrinsic, time shift, line delay).
+        tracks: unbatched tracks, ``O`` observations of ``L`` landmarks.
+        min_parallax_rad: the smallest parallax of a valid track.
+        min_depth_m: the smallest depth of a valid track in each camera.
+        fallback_inverse_depth: the inverse depth given where not valid (0: at infinity, which the
+            residual's homogeneous form keeps finite).
+
+    Returns:
+        A :class:`Triangulation`, ``(L, ...)``.
+
+    Raises:
+        ShapeError: batched tracks.
+
+    Example:
+        >>> from torchspline.sim_tracks import tracks_scenario
+        >>> scenario = tracks_scenario(duration_s=1.0, landmarks=100, pixel_noise_px=0.0)
+        >>> found = triangulate_tracks(scenario.trajectory, scenario.rig, scenario.observations)
+        >>> truth = scenario.landmarks_world[scenario.track_landmark]
+        >>> bool(found.valid.any()), bool((found.points_world - truth)[found.valid].abs().max() < 1e-6)
+        (True, True)
+    """
+    if tracks.t_cam_s.ndim != 1:
+        raise ShapeError(f"tracks.t_cam_s must have shape (O,) (unbatched tracks), got {tuple(tracks.t_cam_s.shape)}")
+    count = tracks.reference_t_cam_s.shape[-1]
+    camera = rig.camera
+    used = torch.ones_like(tracks.landmark, dtype=torch.bool) if tracks.mask is None else tracks.mask
+    landmark = tracks.landmark[used]
+    ref_world_cam = _world_cameras(trajectory, rig, tracks.reference_t_cam_s, tracks.reference_pixels[:, 1])  # (L, 4, 4)
+    obs_world_cam = _world_cameras(trajectory, rig, tracks.t_cam_s[used], tracks.pixels[used][:, 1])  # (O', 4, 4)
+
+    def rays(world_cam: torch.Tensor, pixels: torch.Tensor) -> torch.Tensor:
+        ray_cam = camera.unproject(pixels).to(world_cam.dtype)
+        return torch.nn.functional.normalize((world_cam[:, :3, :3] @ ray_cam.unsqueeze(-1)).squeeze(-1), dim=-1)
+
+    ref_ray, obs_ray = rays(ref_world_cam, tracks.reference_pixels), rays(obs_world_cam, tracks.pixels[used])
+    directions = torch.cat([ref_ray, obs_ray])
+    centres = torch.cat([ref_world_cam[:, :3, 3], obs_world_cam[:, :3, 3]])
+    index = torch.cat([torch.arange(count), landmark])
+    eye = torch.eye(3, dtype=directions.dtype)
+    projector = eye - directions.unsqueeze(-1) * directions.unsqueeze(-2)  # (R, 3, 3)
+    system = torch.zeros(count, 3, 3, dtype=directions.dtype).index_add_(0, index, projector)
+    right = torch.zeros(count, 3, dtype=directions.dtype).index_add_(0, index, (projector @ centres.unsqueeze(-1)).squeeze(-1))
+
+    cosine = (obs_ray * ref_ray[landmark]).sum(-1).clamp(-1.0, 1.0)
+    parallax = torch.zeros(count, dtype=directions.dtype).scatter_reduce(0, landmark, torch.arccos(cosine), "amax", include_self=True)
+    enough = parallax >= min_parallax_rad
+    # Tracks without parallax have a singular system: solve a regularised one there and mark them invalid.
+    points = torch.linalg.solve(torch.where(enough[:, None, None], system, system + eye), right)
+
+    def depth_in(world_cam: torch.Tensor, which: torch.Tensor) -> torch.Tensor:
+        cam_world = inverse_se3(world_cam)
+        return (cam_world[:, 2, :3] * points[which]).sum(-1) + cam_world[:, 2, 3]
+
+    ref_depth = depth_in(ref_world_cam, torch.arange(count))
+    nearest = ref_depth.clone().scatter_reduce(0, landmark, depth_in(obs_world_cam, landmark), "amin", include_self=True)
+    valid = enough & (nearest >= min_depth_m)
+    inverse_depth = torch.where(valid, 1.0 / torch.where(valid, ref_depth, torch.ones_like(ref_depth)), fallback_inverse_depth)
+    return Triangulation(points, inverse_depth, parallax, valid)
+
+
+class WindowInitialisation(NamedTuple):
+    """What :func:`closed_form_initialisation` returns: the window's motion, gravity and landmarks.
+
+    The world is z-up with its origin at the IMU's position at the window's first sample and the yaw of
+    :func:`attitude_from_gravity` (the smallest rotation that levels the estimated gravity).
+
+    Attributes:
+        t_s: the IMU sample times of the window, float64 s, ``(N,)``.
+        T_world_imu: the IMU's poses at ``t_s``, ``(N, 4, 4)``; ``T_world_imu[0]`` has zero translation.
+        velocity_world: the IMU's velocities at ``t_s``, m/s, ``(N, 3)``.
+        gravity_start: gravity in the IMU frame at ``t_s[0]``, m/s², ``(3,)``, of magnitude
+            ``gravity_magnitude`` where one was given.
+        unconstrained_gravity_start: the least-squares gravity before its magnitude was imposed, ``(3,)``;
+            its norm checks the solution against the known magnitude.
+        gyroscope_bias: the gyroscope bias used (given or estimated), rad/s, ``(3,)``.
+        accelerometer_bias: the accelerometer bias used (given or estimated), m/s², ``(3,)``.
+        track_ids: the tracks used (indices of the record's landmarks), int64 ``(L,)``.
+        landmarks_world: their points, metres, ``(L, 3)``.
+        residual_rms_rad: RMS of the angle between each used ray and the direction to its landmark, rad.
+        observations_used: the number of rays (references included) in the solve.
+    """
+
+    t_s: torch.Tensor
+    T_world_imu: torch.Tensor
+    velocity_world: torch.Tensor
+    gravity_start: torch.Tensor
+    unconstrained_gravity_start: torch.Tensor
+    gyroscope_bias: torch.Tensor
+    accelerometer_bias: torch.Tensor
+    track_ids: torch.Tensor
+    landmarks_world: torch.Tensor
+    residual_rms_rad: float
+    observations_used: int
+
+
+def _cubic_interpolation(t_nodes: torch.Tensor, values: torch.Tensor, t_query: torch.Tensor, interval: torch.Tensor) -> torch.Tensor:
+    """Four-point Lagrange interpolation of ``values`` ``(N, 3)`` at ``t_nodes`` ``(N,)`` to ``t_query``
+    ``(Q,)``, which lie in the intervals ``[t_i, t_{i+1}]`` of ``interval`` ``(Q,)``: ``(Q, 3)``."""
+    first = (interval - 1).clamp(0, len(t_nodes) - 4)
+    stencil = first.unsqueeze(-1) + torch.arange(4)  # (Q, 4)
+    nodes = t_nodes[stencil]
+    weights = torch.ones_like(nodes)
+    for j in range(4):
+        for m in range(4):
+            if m != j:
+                weights[:, j] *= (t_query - nodes[:, m]) / (nodes[:, j] - nodes[:, m])
+    return (weights.unsqueeze(-1) * values[stencil]).sum(-2)
+
+
+def _preintegrate(t: torch.Tensor, gyroscope: torch.Tensor, accelerometer: torch.Tensor):
+    """``R_0k`` ``(N, 3, 3)`` and the double and single integrals of the rotated specific force,
+    ``Δp_k`` and ``Δv_k`` ``(N, 3)``, from the first sample, by fourth-order schemes.
+
+    The rotation takes 4th-order Magnus steps (Iserles and Nørsett 1999) on the gyroscope interpolated to
+    each interval's two Gauss-Legendre points; the rotated specific force is interpolated there too, and
+    the 2-point Gauss rule integrates it once and twice (the kernel ``t_{k+1} - s``), so with 200 Hz
+    samples the integration error stays in the micrometres over seconds.
+    """
+    count = len(t)
+    step = t[1:] - t[:-1]
+    interval = torch.arange(count - 1)
+    offset = math.sqrt(3.0) / 6.0
+    gauss = torch.stack([t[:-1] + (0.5 - offset) * step, t[:-1] + (0.5 + offset) * step])  # (2, N-1)
+    omega = [_cubic_interpolation(t, gyroscope, gauss[i], interval) for i in range(2)]
+    h = step.unsqueeze(-1)
+    magnus = 0.5 * h * (omega[0] + omega[1]) + (math.sqrt(3.0) / 12.0) * h * h * torch.linalg.cross(omega[0], omega[1])
+    increments = exp_so3(magnus)
+    rotations = [torch.eye(3, dtype=t.dtype)]
+    for k in range(count - 1):
+        rotations.append(rotations[-1] @ increments[k])
+    rotation = torch.stack(rotations)
+    force = (rotation @ accelerometer.unsqueeze(-1)).squeeze(-1)
+    force_at = [_cubic_interpolation(t, force, gauss[i], interval) for i in range(2)]
+    dv = 0.5 * h * (force_at[0] + force_at[1])
+    dp = 0.5 * h * ((t[1:] - gauss[0]).unsqueeze(-1) * force_at[0] + (t[1:] - gauss[1]).unsqueeze(-1) * force_at[1])
+    zero = torch.zeros(1, 3, dtype=t.dtype)
+    velocity = torch.cat([zero, dv.cumsum(0)])
+    position = torch.cat([zero, (dp + h * velocity[:-1]).cumsum(0)])
+    return rotation, position, velocity
+
+
+def _at_times(t, gyroscope, rotation, position, velocity, t_query):
+    """``R_0(t)`` ``(Q, 3, 3)`` and ``Δp(t)`` ``(Q, 3)`` at times inside the samples' span: a midpoint
+    rotation step from the sample before, and the cubic Hermite of ``Δp`` with slopes ``Δv``."""
+    interval = (torch.searchsorted(t, t_query, right=True) - 1).clamp(0, len(t) - 2)
+    start = t[interval]
+    s = (t_query - start).unsqueeze(-1)
+    omega = _cubic_interpolation(t, gyroscope, start + 0.5 * s.squeeze(-1), interval)
+    rotation_q = rotation[interval] @ exp_so3(omega * s)
+    h = (t[interval + 1] - start).unsqueeze(-1)
+    u = s / h
+    h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+    position_q = h00 * position[interval] + h10 * h * velocity[interval] + h01 * position[interval + 1] + h11 * h * velocity[interval + 1]
+    return rotation_q, position_q
+
+
+def _magnitude_constrained(matrix: torch.Tensor, right: torch.Tensor, magnitude: float) -> torch.Tensor:
+    r"""The minimiser of :math:`g^\top S g - 2 g^\top s` on the sphere :math:`|g| = G`.
+
+    Its Lagrange condition is :math:`(S - \lambda I) g = s` with :math:`S - \lambda I \succeq 0` at the
+    global minimum (the trust-region subproblem; Moré and Sorensen 1983), so :math:`\lambda` is the root
+    below the smallest eigenvalue of the increasing secular function :math:`|g(\lambda)| - G`, found by
+    bisection.
+    """
+    eigenvalues, vectors = torch.linalg.eigh(matrix)
+    coefficients = vectors.T @ right
+    smallest = float(eigenvalues[0])
+    low, high = smallest - float(coefficients.norm()) / magnitude - 1.0, smallest
+    for _ in range(200):
+        middle = 0.5 * (low + high)
+        if middle in (low, high):
+            break
+        norm = float((coefficients / (eigenvalues - middle)).norm())
+        low, high = (middle, high) if norm < magnitude else (low, middle)
+    gravity = vectors @ (coefficients / (eigenvalues - low))
+    # In the "hard case" (s nearly orthogonal to the smallest eigenvector) the secular root misses the
+    # sphere; the rescale puts it back on it.
+    return gravity * (magnitude / gravity.norm())
+
+
+@torch.no_grad()
+def closed_form_initialisation(
+    imu: ImuMeasurements,
+    tracks: FeatureTracks,
+    rig: CameraRig,
+    *,
+    t_start_s: float,
+    t_end_s: float,
+    gyroscope_bias: torch.Tensor | None = None,
+    accelerometer_bias: torch.Tensor | None = None,
+    gravity_magnitude: float | None = 9.80665,
+    max_tracks: int = 150,
+    min_tracks: int = 10,
+    min_parallax_rad: float = math.radians(1.0),
+    reweighting_steps: int = 2,
+    gauss_newton_steps: int = 5,
+    estimate_gyroscope_bias: bool = True,
+    estimate_accelerometer_bias: bool = True,
+) -> WindowInitialisation:
+    r"""A time window's velocity, gravity, poses and landmarks from the IMU and tracks alone: closed form, then Gauss-Newton.
+
+    The linear visual-inertial structure from motion of Martinelli ("Closed-form solution of
+    visual-inertial structure from motion", IJCV 2014) in the form of Kaiser, Martinelli, Fontana and
+    Scaramuzza ("Simultaneous state initialization and gyroscope bias calibration in visual inertial aided
+    navigation", RA-L 2017). In the IMU frame at the window's first sample :math:`t_0`, the gyroscope gives
+    :math:`R_0(t)` and the accelerometer the IMU's position up to the initial velocity :math:`v_0` and
+    gravity :math:`g` (both in that frame):
+
+    .. math::
+
+        p(t) = v_0 \tau + \tfrac12 g \tau^2 + \Delta p(t), \qquad
+        \Delta p(t) = \int_{t_0}^{t}\!\int_{t_0}^{s} R_0(r)\,(f(r) - b_a)\,dr\,ds, \qquad \tau = t - t_0 .
+
+    An observation of track :math:`l` at pixel :math:`u`, exposed at IMU time :math:`t` (its row's time:
+    :meth:`~torchspline.rig.CameraRig.exposure_time`), is the ray from the camera centre
+    :math:`c = p(t) + R_0(t)\,t_{ic}` along :math:`d = R_0(t) R_{ic}\,\pi^{-1}(u)` (normalised), and the
+    landmark :math:`x_l` lies on it: :math:`d \times (x_l - c) = 0`, or equivalently
+    :math:`(I - d d^\top)(x_l - c) = 0`, linear in :math:`(x_l, v_0, g)`. The least-squares solution of all
+    rays eliminates each landmark (its 3x3 block, a Schur complement) and solves the 6x6 system of
+    :math:`(v_0, g)`; each ray is then reweighted by its inverse squared distance to the landmark (so that
+    the residual is an angle) and the system solved again. Where ``gravity_magnitude`` is given, gravity is
+    then constrained to that magnitude exactly (a trust-region subproblem on the reduced quadratic in
+    :math:`g`) and :math:`v_0` and the landmarks follow.
+
+    The linear solve holds the biases at the given values (zero by default). A few Gauss-Newton steps then
+    minimise the angular residuals :math:`(I - d d^\top)\,r / |r|`, :math:`r = x_l - c`, over landmarks,
+    :math:`v_0`, :math:`g` and, as Kaiser et al. do for the gyroscope, the biases (their columns of the
+    Jacobian by central differences of a re-integration). The angular residual matters: with pixel noise
+    the linear one (even reweighted) pulls the solution towards shorter rays, and over a 2 s window the
+    metric scale is weakly observable (handheld motion accelerates smoothly), so that pull cost 10-40 cm;
+    and a bias of 5 mrad/s or 0.1 m/s² left uncorrected costs 5-50 cm of position over 2 s on
+    :func:`~torchspline.sim_tracks.tracks_scenario`, which estimating the biases brings to 1-6 cm.
+
+    Rays are the observations (references included) whose exposure time lies within the window's IMU
+    samples; a track is used with at least two rays and ``min_parallax_rad`` between its first ray and
+    another (rays compared in the start frame, so rotation does not count), the ``max_tracks`` with the
+    most rays first.
+
+    Args:
+        imu: unbatched IMU samples (IMU clock), ``t_s`` ``(M,)`` strictly increasing.
+        tracks: unbatched feature tracks (camera clock), ``O`` observations of ``L`` landmarks.
+        rig: the known camera rig (intrinsics, ``T_cam_imu``, time shift, line delay).
+        t_start_s: the window's start, IMU clock, s.
+        t_end_s: the window's end, IMU clock, s.
+        gyroscope_bias: subtracted from the gyroscope, rad/s, ``(3,)``; None for zero (the starting
+            value where it is estimated).
+        accelerometer_bias: subtracted from the accelerometer, m/s², ``(3,)``; None for zero (likewise).
+        gravity_magnitude: the known magnitude of gravity, m/s²; None to keep the linear solution.
+        max_tracks: the most tracks used.
+        min_tracks: the fewest usable tracks accepted.
+        min_parallax_rad: the smallest parallax of a usable track.
+        reweighting_steps: linear solves after the first with rays weighted by their inverse squared distance.
+        gauss_newton_steps: Gauss-Newton steps on the angular residuals after the linear solves (each
+            also taken again with gravity's magnitude imposed); 0 for the linear solution alone.
+        estimate_gyroscope_bias: estimate the gyroscope bias in the Gauss-Newton steps (from the given one).
+        estimate_accelerometer_bias: estimate the accelerometer bias likewise.
+
+    Returns:
+        A :class:`WindowInitialisation`: ``N`` samples, ``L`` tracks.
+
+    Raises:
+        ShapeError: batched records or biases of the wrong shape.
+        ValueError: ``t_end_s <= t_start_s``.
+        FusionInitialisationError: fewer than 8 IMU samples in the window, fewer than ``min_tracks``
+            usable tracks, or a singular system for velocity and gravity.
+
+    Example:
+        >>> from torchspline.sim_tracks import tracks_scenario
+        >>> scenario = tracks_scenario(duration_s=2.0, seed=1)
+        >>> found = closed_form_initialisation(scenario.imu_data, scenario.observations, scenario.rig,
+        ...                                    t_start_s=0.3, t_end_s=1.8)
+        >>> found.T_world_imu.shape, abs(float(found.unconstrained_gravity_start.norm()) - 9.81) < 0.3
+        (torch.Size([301, 4, 4]), True)
+    """
+    if imu.t_s.ndim != 1 or tracks.t_cam_s.ndim != 1:
+        raise ShapeError(f"imu.t_s and tracks.t_cam_s must be unbatched, got {tuple(imu.t_s.shape)} and {tuple(tracks.t_cam_s.shape)}")
+    if not t_end_s > t_start_s:
+        raise TorchsplineError(f"t_end_s must be after t_start_s, got {t_start_s} and {t_end_s}")
+    inside = (imu.t_s >= t_start_s) & (imu.t_s <= t_end_s)
+    if imu.mask is not None:
+        inside = inside & imu.mask
+    samples = int(inside.sum())
+    if samples < 8:
+        raise FusionInitialisationError(f"expected at least 8 IMU samples in [{t_start_s}, {t_end_s}] s, got {samples}")
+    f64 = torch.float64
+    t = imu.t_s[inside]
+    gyroscope, accelerometer = imu.gyroscope[inside].to(f64), imu.accelerometer[inside].to(f64)
+    bias = torch.zeros(6, dtype=f64)
+    for name, value, part in (("gyroscope_bias", gyroscope_bias, slice(0, 3)), ("accelerometer_bias", accelerometer_bias, slice(3, 6))):
+        if value is not None:
+            check_shape(value, name, (3,))
+            bias[part] = value.detach().to(f64)
+
+    # Rays: the references first, then the observations, each at its row's IMU time.
+    count = tracks.reference_t_cam_s.shape[-1]
+    used = torch.ones_like(tracks.landmark, dtype=torch.bool) if tracks.mask is None else tracks.mask
+    pixels = torch.cat([tracks.reference_pixels, tracks.pixels[used]]).to(f64)
+    track = torch.cat([torch.arange(count), tracks.landmark[used]])
+    t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s[used]]), pixels[:, 1]).detach()
+    in_window = (t_ray >= t[0]) & (t_ray <= t[-1])
+    pixels, track, t_ray = pixels[in_window], track[in_window], t_ray[in_window]
+    imu_cam = inverse_se3(rig.T_cam_imu().detach().to(f64))
+    ray_imu = imu_cam[:3, :3] @ rig.camera.unproject(pixels).detach().to(f64).unsqueeze(-1)  # (R, 3, 1)
+
+    def geometry(bias: torch.Tensor, rays: torch.Tensor):
+        """Unit rays ``d`` and camera centres ``b = Δp + R_0 t_ic`` (the centre less ``M θ``) in the start
+        frame, and the integrals at the samples, for the biases ``bias`` = (gyroscope, accelerometer)."""
+        gyro = gyroscope - bias[:3]
+        rotation, delta_p, delta_v = _preintegrate(t, gyro, accelerometer - bias[3:])
+        rotation_ray, delta_p_ray = _at_times(t, gyro, rotation, delta_p, delta_v, t_ray[rays])
+        direction = torch.nn.functional.normalize((rotation_ray @ ray_imu[rays]).squeeze(-1), dim=-1)
+        centre = delta_p_ray + (rotation_ray @ imu_cam[:3, 3].unsqueeze(-1)).squeeze(-1)
+        return direction, centre, (rotation, delta_p, delta_v)
+
+    # Usable tracks: enough rays and parallax (rays compared in the start frame), the longest first.
+    direction, _, _ = geometry(bias, torch.arange(len(track)))
+    rays = torch.bincount(track, minlength=count)
+    order = torch.argsort(t_ray)
+    first = torch.full((count,), -1, dtype=torch.int64)
+    first[track[order].flip(0)] = order.flip(0)  # the earliest ray of each track (the last write wins)
+    cosine = (direction * direction[first.clamp(min=0)[track]]).sum(-1).clamp(-1.0, 1.0)
+    parallax = torch.zeros(count, dtype=f64).scatter_reduce(0, track, torch.arccos(cosine), "amax", include_self=True)
+    candidates = torch.nonzero((first >= 0) & (rays >= 2) & (parallax >= min_parallax_rad)).squeeze(-1)
+    if len(candidates) < min_tracks:
+        raise FusionInitialisationError(
+            f"expected at least {min_tracks} tracks with 2 or more rays and {min_parallax_rad:.4f} rad of parallax "
+            f"in [{t_start_s}, {t_end_s}] s, got {len(candidates)}"
+        )
+    ranking = torch.argsort(rays[candidates].to(f64) + parallax[candidates] / (2 * math.pi), descending=True, stable=True)
+    track_ids = candidates[ranking[:max_tracks]].sort().values
+    slot = torch.full((count,), -1, dtype=torch.int64)
+    slot[track_ids] = torch.arange(len(track_ids))
+    kept = torch.nonzero(slot[track] >= 0).squeeze(-1)
+    index, tau = slot[track[kept]], (t_ray[kept] - t[0]).unsqueeze(-1)
+    landmarks = len(track_ids)
+
+    # θ = (v0, g, biases estimated); a ray's centre is c = b + M (v0, g) with M = [τ I, τ²/2 I].
+    eye = torch.eye(3, dtype=f64)
+    design = torch.cat([tau.unsqueeze(-1) * eye, 0.5 * (tau * tau).unsqueeze(-1) * eye], -1)  # (R, 3, 6)
+    # The biases estimated (indices into (gyroscope, accelerometer)); θ carries them only after the linear solves.
+    estimated = [i for i, flag in enumerate([estimate_gyroscope_bias] * 3 + [estimate_accelerometer_bias] * 3) if flag]
+    steps = [1e-4] * 3 + [1e-3] * 3  # finite-difference steps of the biases, rad/s and m/s²
+
+    def biases_of(theta: torch.Tensor) -> torch.Tensor:
+        full = bias.clone()
+        if len(theta) > 6:
+            full[estimated] = theta[6:]
+        return full
+
+    def residuals(points: torch.Tensor, theta: torch.Tensor, weight: torch.Tensor | None, biases: torch.Tensor | None = None):
+        """Per ray: the residual ``(R, 3)``, its Jacobian in the landmark ``(R, 3, 3)`` and the offset r = x - c.
+        With ``weight`` the linear residual w^½ P r; else the angular one P r / |r|, whose Jacobian is
+        P (I - r̂ r̂ᵀ) / |r| and which, unlike the linear one, has no pull towards shorter rays from the
+        pixel noise."""
+        direction, centre, _ = geometry(biases_of(theta) if biases is None else biases, kept)
+        projector = eye - direction.unsqueeze(-1) * direction.unsqueeze(-2)
+        offset = points[index] - centre - (design @ theta[:6].unsqueeze(-1)).squeeze(-1)
+        if weight is not None:
+            jacobian = weight.sqrt()[:, None, None] * projector
+            return (jacobian @ offset.unsqueeze(-1)).squeeze(-1), jacobian, offset
+        distance = offset.norm(dim=-1, keepdim=True).clamp(min=1e-9)
+        unit = offset / distance
+        jacobian = projector @ (eye - unit.unsqueeze(-1) * unit.unsqueeze(-2)) / distance.unsqueeze(-1)
+        return (projector @ unit.unsqueeze(-1)).squeeze(-1), jacobian, offset
+
+    def step(points: torch.Tensor, theta: torch.Tensor, weight: torch.Tensor | None, magnitude: float | None):
+        """One Gauss-Newton step (exact for the linear residual), landmarks eliminated by their 3x3 blocks."""
+        residual, jacobian_x, _ = residuals(points, theta, weight)
+        columns = [-jacobian_x @ design]
+        size = len(theta)
+        for which in estimated if size > 6 else []:
+            shift = torch.zeros_like(bias)
+            shift[which] = steps[which]
+            biases = biases_of(theta)
+            plus = residuals(points, theta, weight, biases + shift)[0]
+            minus = residuals(points, theta, weight, biases - shift)[0]
+            columns.append(((plus - minus) / (2 * steps[which])).unsqueeze(-1))
+        jacobian_theta = torch.cat(columns, -1)  # (R, 3, size)
+        jx_t = jacobian_x.transpose(-1, -2)
+        block = torch.zeros(landmarks, 3, 3, dtype=f64).index_add_(0, index, jx_t @ jacobian_x)
+        # Depth along a ray is constrained by parallax alone: a whisker of damping keeps the block regular.
+        block = block + 1e-9 * block.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None] * eye
+        coupling = torch.zeros(landmarks, 3, size, dtype=f64).index_add_(0, index, jx_t @ jacobian_theta)
+        right_x = -torch.zeros(landmarks, 3, dtype=f64).index_add_(0, index, (jx_t @ residual.unsqueeze(-1)).squeeze(-1))
+        jt_t = jacobian_theta.transpose(-1, -2)
+        normal = (jt_t @ jacobian_theta).sum(0)
+        right_theta = -(jt_t @ residual.unsqueeze(-1)).squeeze(-1).sum(0)
+        block_inverse = torch.linalg.inv(block)
+        coupling_t = coupling.transpose(-1, -2)
+        reduced = normal - (coupling_t @ block_inverse @ coupling).sum(0)
+        reduced_right = right_theta - (coupling_t @ block_inverse @ right_x.unsqueeze(-1)).squeeze(-1).sum(0)
+        eigenvalues = torch.linalg.eigvalsh(reduced)
+        if not bool(eigenvalues[0] > 1e-12 * eigenvalues[-1]):
+            raise FusionInitialisationError(f"the system for velocity, gravity and biases is singular (eigenvalues {eigenvalues.tolist()})")
+        if magnitude is None:
+            theta_step = torch.linalg.solve(reduced, reduced_right)
+        else:
+            # The step's quadratic in absolute θ, minimised with the other unknowns free and |g| = magnitude.
+            absolute_right = reduced_right + reduced @ theta
+            g, o = torch.tensor([3, 4, 5]), torch.tensor([i for i in range(size) if i not in (3, 4, 5)])
+            s_oo, s_og, s_gg = reduced[o][:, o], reduced[o][:, g], reduced[g][:, g]
+            gravity_matrix = s_gg - s_og.T @ torch.linalg.solve(s_oo, s_og)
+            gravity_right = absolute_right[g] - s_og.T @ torch.linalg.solve(s_oo, absolute_right[o])
+            gravity = _magnitude_constrained(gravity_matrix, gravity_right, magnitude)
+            new = torch.empty_like(theta)
+            new[g], new[o] = gravity, torch.linalg.solve(s_oo, absolute_right[o] - s_og @ gravity)
+            theta_step = new - theta
+        points_step = (block_inverse @ (right_x - coupling @ theta_step).unsqueeze(-1)).squeeze(-1)
+        return points + points_step, theta + theta_step
+
+    # The linear solve with the given biases, reweighted, then Gauss-Newton on the angular residuals.
+    linear = torch.ones(len(kept), dtype=f64)
+    points, theta = torch.zeros(landmarks, 3, dtype=f64), torch.zeros(6, dtype=f64)
+    for _ in range(reweighting_steps + 1):
+        points, theta = step(points, theta, linear, None)
+        distance = residuals(points, theta, linear)[2].norm(dim=-1).clamp(min=0.1)
+        linear = distance.pow(-2) / distance.pow(-2).mean()
+    if gauss_newton_steps > 0:
+        theta = torch.cat([theta, bias[estimated]])
+    for _ in range(gauss_newton_steps):
+        points, theta = step(points, theta, None, None)
+    unconstrained_gravity = theta[3:6].clone()
+    if gravity_magnitude is not None:
+        for _ in range(max(1, gauss_newton_steps)):
+            points, theta = step(points, theta, None if gauss_newton_steps else linear, float(gravity_magnitude))
+    velocity0, gravity, final_bias = theta[:3], theta[3:6], biases_of(theta)
+    residual = residuals(points, theta, None)[0]
+    residual_rms = float(residual.norm(dim=-1).pow(2).mean().sqrt())
+
+    _, _, (rotation, delta_p, delta_v) = geometry(final_bias, kept[:0])
+    world_start = attitude_from_gravity(gravity)
+    elapsed = (t - t[0]).unsqueeze(-1)
+    position = velocity0 * elapsed + 0.5 * gravity * elapsed**2 + delta_p
+    velocity = velocity0 + gravity * elapsed + delta_v
+    T_world_imu = torch.eye(4, dtype=f64).repeat(samples, 1, 1)
+    T_world_imu[:, :3, :3] = world_start @ rotation
+    T_world_imu[:, :3, 3] = position @ world_start.T
+    return WindowInitialisation(
+        t_s=t,
+        T_world_imu=T_world_imu,
+        velocity_world=velocity @ world_start.T,
+        gravity_start=gravity,
+        unconstrained_gravity_start=unconstrained_gravity,
+        gyroscope_bias=final_bias[:3],
+        accelerometer_bias=final_bias[3:],
+        track_ids=track_ids,
+        landmarks_world=points @ world_start.T,
+        residual_rms_rad=residual_rms,
+        observations_used=len(kept),
+    )
