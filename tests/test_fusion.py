@@ -7,12 +7,13 @@ import math
 import pytest
 import torch
 
-from torchspline.errors import ShapeError
+from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fusion import (
     FusionInitialisationError,
     attitude_from_gravity,
     closed_form_initialisation,
     gravity_in_imu,
+    initialise_recording,
     triangulate_tracks,
 )
 from torchspline.imu import ConstantBias, ImuModel, ImuNoise
@@ -274,3 +275,25 @@ def test_closed_form_initialisation_fails_loudly(exact_scenario):
         closed_form_initialisation(
             scenario.imu_data, obs, scenario.rig, t_start_s=0.5, t_end_s=2.5, gyroscope_bias=torch.zeros(2, dtype=F64)
         )
+
+
+# initialise_recording: chained windows over a whole recording, against the truth by ATE.
+
+
+def test_initialise_recording_chains_windows_within_centimetres():
+    from torchspline.metrics import align_positions
+
+    scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
+    found = initialise_recording(scenario.imu_data, scenario.observations, scenario.rig)
+    assert len(found.windows) == 3
+    start, end = found.trajectory.time_range
+    t = torch.arange(start, end, 0.05, dtype=F64)
+    with torch.no_grad():
+        estimate = found.trajectory.evaluate(t, derivatives=0).pose[:, :3, 3]
+        truth = scenario.trajectory.evaluate(t, derivatives=0).pose[:, :3, 3]
+    alignment = align_positions(estimate, truth)
+    # Measured 8.2 mm here (12.7 mm on 20 s, but 116 mm on 20 s with seed 1); nothing from the truth.
+    assert alignment.rms_m < 0.03, alignment.rms_m
+    assert (found.accelerometer_bias - scenario.imu.accelerometer_bias.value.detach()).norm() < 0.1
+    with pytest.raises(TorchsplineError, match="step_s must be in"):
+        initialise_recording(scenario.imu_data, scenario.observations, scenario.rig, step_s=3.0)

@@ -47,6 +47,8 @@ __all__ = [
     "triangulate_tracks",
     "WindowInitialisation",
     "closed_form_initialisation",
+    "RecordingInitialisation",
+    "initialise_recording",
 ]
 
 
@@ -643,4 +645,96 @@ def closed_form_initialisation(
         landmarks_world=points @ world_start.T,
         residual_rms_rad=residual_rms,
         observations_used=len(kept),
+    )
+
+
+class RecordingInitialisation(NamedTuple):
+    """What :func:`initialise_recording` returns.
+
+    Attributes:
+        trajectory: ``T_world_imu`` in IMU time over the windows, an :class:`~torchspline.SE3Spline`;
+            the world is the first window's (z-up, origin at its first IMU position).
+        gravity_world: ``(0, 0, -|g|)``, m/s², ``(3,)``.
+        gyroscope_bias: rad/s, ``(3,)``, the median of the windows' estimates.
+        accelerometer_bias: m/s², ``(3,)``, likewise.
+        windows: each window's :class:`WindowInitialisation`, in its own world.
+    """
+
+    trajectory: SE3Spline
+    gravity_world: torch.Tensor
+    gyroscope_bias: torch.Tensor
+    accelerometer_bias: torch.Tensor
+    windows: list[WindowInitialisation]
+
+
+def initialise_recording(
+    imu: ImuMeasurements,
+    tracks: FeatureTracks,
+    rig: CameraRig,
+    *,
+    window_s: float = 2.0,
+    step_s: float = 1.5,
+    start_s: float | None = None,
+    end_s: float | None = None,
+    knot_spacing_s: float = 0.1,
+    gravity_magnitude: float = 9.80665,
+) -> RecordingInitialisation:
+    """A truth-free starting trajectory of a whole recording from overlapping closed-form windows.
+
+    Windows of ``window_s`` start every ``step_s`` (so consecutive ones overlap); each is solved by
+    :func:`closed_form_initialisation` in its own gravity-aligned world, then chained: window ``k + 1``
+    is moved by the rigid motion that puts its first pose on the chain's pose at that time, and replaces
+    the chain from there on. A cumulative spline is fitted to the chained IMU-rate poses
+    (:func:`~torchspline.fit.fit_pose_spline`). Errors add up from window to window (each adds its
+    position error at the joint, measured 1-6 cm per 2 s window with 0.5 px noise); the joint
+    refinement is left to the solver.
+
+    Args:
+        imu: unbatched IMU samples.
+        tracks: unbatched feature tracks.
+        rig: the camera rig (its calibration as given).
+        window_s: window length, s (2 s: 1.5 s windows were marginal for the accelerometer bias).
+        step_s: window start spacing, s, at most ``window_s``.
+        start_s: the first window's start (default: 0.3 s after the first IMU sample).
+        end_s: the last window ends at or before this (default: 0.05 s before the last IMU sample).
+        knot_spacing_s: the spline's knot spacing, s.
+        gravity_magnitude: m/s².
+
+    Returns:
+        A :class:`RecordingInitialisation`.
+
+    Raises:
+        TorchsplineError: ``step_s`` not in ``(0, window_s]`` or no window fits in the recording.
+        FusionInitialisationError: from a window that cannot be solved.
+    """
+    from .fit import fit_pose_spline
+
+    if not 0 < step_s <= window_s:
+        raise TorchsplineError(f"step_s must be in (0, window_s = {window_s}], got {step_s}")
+    first = float(imu.t_s[0]) + 0.3 if start_s is None else float(start_s)
+    last = float(imu.t_s[-1]) - 0.05 if end_s is None else float(end_s)
+    count = math.floor((last - first - window_s) / step_s + 1e-9) + 1
+    if count < 1:
+        raise TorchsplineError(f"no {window_s} s window fits between {first} s and {last} s")
+    windows, times, poses = [], None, None
+    for k in range(count):
+        window = closed_form_initialisation(
+            imu, tracks, rig, t_start_s=first + k * step_s, t_end_s=first + k * step_s + window_s, gravity_magnitude=gravity_magnitude
+        )
+        windows.append(window)
+        if times is None:
+            times, poses = window.t_s, window.T_world_imu
+            continue
+        join = int(torch.searchsorted(times, window.t_s[0]).clamp(max=len(times) - 1))
+        moved = poses[join] @ inverse_se3(window.T_world_imu[0]) @ window.T_world_imu
+        keep = times < window.t_s[0]
+        times, poses = torch.cat([times[keep], window.t_s]), torch.cat([poses[keep], moved])
+    trajectory, _ = fit_pose_spline(times, poses, knot_spacing_s, t0=float(times[0]))
+    dtype = poses.dtype
+    return RecordingInitialisation(
+        trajectory=trajectory,
+        gravity_world=torch.tensor([0.0, 0.0, -gravity_magnitude], dtype=dtype, device=poses.device),
+        gyroscope_bias=torch.stack([w.gyroscope_bias for w in windows]).median(0).values,
+        accelerometer_bias=torch.stack([w.accelerometer_bias for w in windows]).median(0).values,
+        windows=windows,
     )
