@@ -12,19 +12,12 @@ Run: ``python benchmarks/batched_fit.py [B ...]`` (default 1 2 4 8).
 from __future__ import annotations
 
 import sys
-import time
 
 import torch
-from common import cpu_name
+from common import cpu_name, timed
 
 from torchspline import MocapSequence, calibrate_imu_to_mocap
 from torchspline.sim import mocap_scenario
-
-
-def timed(fn):
-    start = time.perf_counter()
-    out = fn()
-    return time.perf_counter() - start, out
 
 
 def main(sizes: list[int]) -> None:

@@ -18,6 +18,13 @@ def best_of(fn: Callable[[], object], repeats: int = 5) -> float:
     return min(times)
 
 
+def timed(fn: Callable[[], object]) -> tuple[float, object]:
+    """``(seconds, result)`` of one call of ``fn``."""
+    start = time.perf_counter()
+    out = fn()
+    return time.perf_counter() - start, out
+
+
 def cpu_name() -> str:
     """The CPU model from /proc/cpuinfo, for the machine line of a benchmark report."""
     try:

@@ -14,10 +14,9 @@ from __future__ import annotations
 
 import copy
 import sys
-import time
 
 import torch
-from common import cpu_name
+from common import cpu_name, timed
 from torch import nn
 
 from torchspline import ConstantBias, Gravity, ImuModel
@@ -83,12 +82,6 @@ def loss(objective, parameters):
     return call_with_parameters(objective, parameters, of)
 
 
-def seconds(fn):
-    start = time.perf_counter()
-    out = fn()
-    return time.perf_counter() - start, out
-
-
 def main(durations: list[float]) -> None:
     print(f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
     print("| recording | rows | knots | solve (s) | iterations | implicit bwd, exact (s) | Gauss-Newton (s) | 3 unrolled, fwd + bwd (s) |")
@@ -97,7 +90,7 @@ def main(durations: list[float]) -> None:
         make, terms, rows, knots = problem(duration)
         phi = torch.zeros(4, dtype=F64, requires_grad=True)
         objective = make()
-        t_solve, result = seconds(
+        t_solve, result = timed(
             lambda: levenberg_marquardt(objective, objective.trajectory, terms(phi), max_iterations=40, tolerance=1e-12)
         )
         backward = {}
@@ -110,14 +103,14 @@ def main(durations: list[float]) -> None:
                 parameters = implicit_parameters(solved, solved.trajectory, terms(phi), hessian=hessian)
                 return torch.autograd.grad(loss(solved, parameters), phi)
 
-            backward[hessian], _ = seconds(implicit)
+            backward[hessian], _ = timed(implicit)
         fresh = make()
 
         def unrolled():
             out = unrolled_gauss_newton(fresh, fresh.trajectory, terms(phi), iterations=3)
             return torch.autograd.grad(loss(fresh, out.parameters), phi)
 
-        t_unrolled, _ = seconds(unrolled)
+        t_unrolled, _ = timed(unrolled)
         print(
             f"| {duration:.0f} s | {rows} | {knots} | {t_solve:.2f} | {result.iterations} | {backward['exact']:.2f} | "
             f"{backward['gauss-newton']:.2f} | {t_unrolled:.2f} |"

@@ -152,6 +152,16 @@ class Scenario:
     observations: TargetObservations
 
 
+def sway_waves(knots: int, dt: float, generator: torch.Generator) -> torch.Tensor:
+    """Six sines of random frequency (0.8-2 rad/s) and phase at ``knots`` knots ``dt`` apart, ``(knots, 6)``:
+    the motion of every simulated trajectory (positions from the first three, rotations from the rest)."""
+    f64 = torch.float64
+    t = torch.arange(knots, dtype=f64) * dt
+    freq = 0.4 + 0.6 * torch.rand(6, generator=generator, dtype=f64)
+    phase = 2 * torch.pi * torch.rand(6, generator=generator, dtype=f64)
+    return torch.sin(freq * t.unsqueeze(-1) * 2.0 + phase)
+
+
 def euroc_like_rig(rolling_shutter: bool) -> CameraRig:
     """The simulated camera: EuRoC cam0's radtan intrinsics (752 x 480), ``T_cam_imu`` turned ~90° about
     z with a 7 cm lever arm, a 7 ms clock offset and a 30 µs/row rolling shutter (or a global one)."""
@@ -207,10 +217,7 @@ def camera_imu_scenario(
     f64 = torch.float64
     dt = 0.1
     k = int(duration_s / dt) + 8
-    t = torch.arange(k, dtype=f64) * dt
-    freq = 0.4 + 0.6 * torch.rand(6, generator=gen, dtype=f64)
-    phase = 2 * torch.pi * torch.rand(6, generator=gen, dtype=f64)
-    wave = torch.sin(freq * t.unsqueeze(-1) * 2.0 + phase)  # (k, 6)
+    wave = sway_waves(k, dt, gen)
     position = torch.tensor([0.18, 0.21, -1.0], dtype=f64) + wave[:, :3] * torch.tensor([0.25, 0.2, 0.3], dtype=f64)
     attitude = exp_so3(wave[:, 3:] * torch.tensor([0.35, 0.35, 0.6], dtype=f64))
     world_cam = torch.eye(4, dtype=f64).repeat(k, 1, 1)
@@ -279,10 +286,7 @@ def mocap_scenario(
 
     dt = 0.1
     k = int(duration_s / dt) + 8
-    t = torch.arange(k, dtype=f64) * dt
-    freq = 0.4 + 0.6 * torch.rand(6, generator=gen, dtype=f64)
-    phase = 2 * torch.pi * torch.rand(6, generator=gen, dtype=f64)
-    wave = torch.sin(freq * t.unsqueeze(-1) * 2.0 + phase)
+    wave = sway_waves(k, dt, gen)
     world_body = torch.eye(4, dtype=f64).repeat(k, 1, 1)
     world_body[:, :3, :3] = exp_so3(wave[:, 3:] * torch.tensor([0.5, 0.5, 0.9], dtype=f64))
     world_body[:, :3, 3] = torch.tensor([0.0, 0.0, 1.5], dtype=f64) + wave[:, :3] * torch.tensor([0.4, 0.4, 0.3], dtype=f64)

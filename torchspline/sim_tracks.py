@@ -115,17 +115,15 @@ def _handheld_trajectory(duration_s: float, T_cam_imu: torch.Tensor, generator: 
     while it turns (about 0.35 rad/s plus a sway), pitches and rolls, on control poses 0.1 s apart that
     cover ``[-0.4, duration_s + 0.4]`` s."""
     from .lie import exp_so3
+    from .sim import sway_waves
 
     f64 = torch.float64
     dt = 0.1
     k = int(duration_s / dt) + 8
-    t = torch.arange(k, dtype=f64) * dt
-    freq = 0.4 + 0.6 * torch.rand(6, generator=generator, dtype=f64)
-    phase = 2 * torch.pi * torch.rand(6, generator=generator, dtype=f64)
-    wave = torch.sin(freq * t.unsqueeze(-1) * 2.0 + phase)  # (k, 6)
+    wave = sway_waves(k, dt, generator)
     position = torch.tensor([0.0, 0.0, 1.5], dtype=f64) + wave[:, :3] * torch.tensor([0.8, 0.6, 0.15], dtype=f64)
     turn = torch.zeros(k, 3, dtype=f64)
-    turn[:, 2] = 0.35 * t + 0.6 * wave[:, 5]
+    turn[:, 2] = 0.35 * dt * torch.arange(k, dtype=f64) + 0.6 * wave[:, 5]
     tilt = torch.zeros(k, 3, dtype=f64)
     tilt[:, :2] = 0.25 * wave[:, 3:5]
     # The camera looks along world x, its x axis along -y and its y axis (image rows) along -z.
