@@ -32,7 +32,6 @@ sequences stay independent (conjugate gradients runs per sequence).
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Mapping, Sequence
 
 import torch
@@ -224,6 +223,7 @@ def implicit_parameters(
         swapped = {"objective." + n: leaf for n, leaf in zip(names, leaves)}
         cost = 0.5 * sum(torch.func.functional_call(b, swapped, (spline,), strict=False).square().sum() for b in bound)
         gradients = torch.autograd.grad(cost, leaves, create_graph=True)
+    # Linearised now, at the solution: a backward pass may come after the objective has moved on.
     gauss_newton = _GaussNewtonSolve(objective, spline, terms, globals_, ridge)
 
     def hvp(vectors: list[torch.Tensor]) -> list[torch.Tensor]:
@@ -276,7 +276,7 @@ def unrolled_gauss_newton(
     """
     spline.recenter_()
     globals_ = _global_parameters(objective, spline)
-    names, _ = _unknowns(objective, spline)
+    names, _ = _unknowns(objective, spline)  # the spline's tangent, then the globals' names
     initial = dict(initial or {})
     for name, value in initial.items():
         match = [p for n, p in globals_ if n == name]
@@ -311,8 +311,7 @@ def unrolled_gauss_newton(
         for (_, p), value in zip(globals_, values):
             p.copy_(value)
     result.cost.append(float(_cost(objective, spline, terms).sum()))
-    result.reason = f"took the {iterations} unrolled steps asked"
-    result.converged = math.isfinite(result.cost[-1])
+    result.reason = f"took the {iterations} unrolled steps asked (no convergence test)"
     reference_name = names[0].removesuffix("control_tangent") + "reference_poses"
     result.parameters = {reference_name: reference, names[0]: torch.zeros_like(spline.control_tangent), **dict(zip(names[1:], values))}
     return result
