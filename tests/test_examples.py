@@ -51,8 +51,10 @@ def test_tune_hyperparameters_prints_its_check_and_lowers_the_held_out_error():
 
 @pytest.mark.slow
 def test_learned_imu_correction_lowers_the_held_out_error():
+    # 4 of the default 15 L-BFGS iterations: measured 44.96 -> 39.51 mm (the default gives 11.25; after
+    # 3 iterations the held-out error was 58.6, the early iterations overshoot).
     out = run_example("learned_imu_correction.py", "--steps", "4")
     held_out = re.findall(r"^held-out error: (\S+) -> (\S+)$", out, flags=re.M)
     assert len(held_out) == 1, out
     before, after = map(float, held_out[0])
-    assert after < before, out
+    assert after < 0.95 * before, out
