@@ -184,3 +184,24 @@ def _cost(objective, spline, terms) -> torch.Tensor:
             return sum(term(objective, spline).square().flatten(nb).sum(-1) for term in terms)  # type: ignore[return-value]
     except TorchsplineError:  # e.g. a time shift that left the spline's time range
         return torch.full(spline.batch_shape, math.inf, dtype=spline.control_tangent.dtype, device=spline.control_tangent.device)
+
+
+def marquardt_diagonal(band: BlockBandedMatrix, corner: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The Gauss-Newton matrix's diagonal, ``(*B, K, 6)`` for the band and ``(*B, G)`` for the globals,
+    with 1 where it is zero (directions nothing observes: padding, unreached knots).
+
+    Marquardt's scaling by it keeps a damped step invariant to parameter units (a line delay of
+    3e-5 s/row beside biases of 0.1 m/s^2)."""
+    diag_b, diag_g = band.diagonal(), corner.diagonal(dim1=-2, dim2=-1)
+    return torch.where(diag_b > 0, diag_b, torch.ones_like(diag_b)), torch.where(diag_g > 0, diag_g, torch.ones_like(diag_g))
+
+
+def damped_system(
+    band: BlockBandedMatrix, corner: torch.Tensor, diag_b: torch.Tensor, diag_g: torch.Tensor, scale: torch.Tensor | float
+) -> tuple[BlockBandedMatrix, torch.Tensor]:
+    """Copies of the band and corner with ``scale`` (a float, or per sequence ``(*B,)``) times the
+    :func:`marquardt_diagonal` added; the inputs are left as they are."""
+    scale = torch.as_tensor(scale, dtype=corner.dtype, device=corner.device)
+    damped = BlockBandedMatrix(band.band.clone())
+    damped.add_diagonal(scale[..., None, None] * diag_b)
+    return damped, corner + torch.diag_embed(scale[..., None] * diag_g)

@@ -40,8 +40,8 @@ from torch import nn
 from ..errors import ShapeError
 from ..lie import pose_from_parts
 from ..spline import SE3Spline, SplitSpline
-from ._system import SolverResult, Term, _Bound, _cost, _global_parameters, _linearise
-from .banded import BlockBandedMatrix, bordered_solve_ex
+from ._system import SolverResult, Term, _Bound, _cost, _global_parameters, _linearise, damped_system, marquardt_diagonal
+from .banded import bordered_solve_ex
 
 __all__ = ["implicit_parameters", "unrolled_gauss_newton", "call_with_parameters"]
 
@@ -105,15 +105,9 @@ class _GaussNewtonSolve:
         self.nb = len(spline.batch_shape)
         self.shapes = [p.shape for _, p in globals_]
         self.sizes = sizes
-        diag_b = band.diagonal().clone()
-        diag_g = corner.diagonal(dim1=-2, dim2=-1).clone()
-        # Directions nothing observes (padding, unreached knots) get a unit diagonal, as in the solver.
-        self.diag_b = torch.where(diag_b > 0, diag_b, torch.ones_like(diag_b))
-        self.diag_g = torch.where(diag_g > 0, diag_g, torch.ones_like(diag_g))
-        self.band = BlockBandedMatrix(band.band.clone())
-        self.band.add_diagonal(ridge * self.diag_b)
+        self.diag_b, self.diag_g = marquardt_diagonal(band, corner)
+        self.band, self.corner = damped_system(band, corner, self.diag_b, self.diag_g, ridge)
         self.border = border
-        self.corner = corner + torch.diag_embed(ridge * self.diag_g)
         self.ridge = ridge
 
     def flat_globals(self, vectors: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -290,13 +284,8 @@ def unrolled_gauss_newton(
     for _ in range(iterations):
         spline.reference_poses = reference
         band, border, corner, grad_b, grad_g, sizes = _linearise(objective, spline, terms, globals_, values=values, graph=True)
-        diag_b = band.diagonal()
-        diag_g = corner.diagonal(dim1=-2, dim2=-1)
-        diag_b = torch.where(diag_b > 0, diag_b, torch.ones_like(diag_b))
-        diag_g = torch.where(diag_g > 0, diag_g, torch.ones_like(diag_g))
-        damped = BlockBandedMatrix(band.band.clone())
-        damped.add_diagonal(damping * diag_b)
-        step_b, step_g, ok = bordered_solve_ex(damped, border, corner + torch.diag_embed(damping * diag_g), -grad_b, -grad_g)
+        damped, damped_corner = damped_system(band, corner, *marquardt_diagonal(band, corner), damping)
+        step_b, step_g, ok = bordered_solve_ex(damped, border, damped_corner, -grad_b, -grad_g)
         if not bool(ok.all()):
             raise torch.linalg.LinAlgError("unrolled_gauss_newton: the damped Gauss-Newton matrix is not positive definite")
         reference = pose_from_parts(*spline.apply_increments(step_b, reference))

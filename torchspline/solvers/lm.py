@@ -35,8 +35,8 @@ import torch
 from torch import nn
 
 from ..spline import SE3Spline, SplitSpline
-from ._system import LocalTrajectory, SolverResult, Term, _cost, _global_parameters, _linearise
-from .banded import BlockBandedMatrix, bordered_solve_ex
+from ._system import LocalTrajectory, SolverResult, Term, _cost, _global_parameters, _linearise, damped_system, marquardt_diagonal
+from .banded import bordered_solve_ex
 from .implicit import implicit_parameters
 
 __all__ = ["LocalTrajectory", "SolverResult", "levenberg_marquardt"]
@@ -105,12 +105,7 @@ def levenberg_marquardt(
             results[b].iterations = iteration + 1
         band, border, corner, grad_b, grad_g, sizes = _linearise(objective, spline, terms, globals_)
         gradient_max = torch.cat([grad_b.flatten(len(batch)), grad_g], -1).abs().amax(-1)
-        # Marquardt's scaling by the diagonal keeps the step invariant to parameter units (a line delay
-        # of 3e-5 s/row beside biases of 0.1 m/s^2); unobserved directions (zero diagonal) get 1.
-        diag_b = band.diagonal().clone()
-        diag_g = corner.diagonal(dim1=-2, dim2=-1).clone()
-        diag_b = torch.where(diag_b > 0, diag_b, torch.ones_like(diag_b))
-        diag_g = torch.where(diag_g > 0, diag_g, torch.ones_like(diag_g))
+        diag_b, diag_g = marquardt_diagonal(band, corner)
         saved_b = spline.control_tangent.detach().clone()
         saved_g = [p.detach().clone() for _, p in globals_]
         committed_b, committed_g = saved_b, list(saved_g)  # replaced, never written in place
@@ -118,10 +113,7 @@ def levenberg_marquardt(
         candidate = current.clone()
         pending = active.clone()
         while bool(pending.any()):
-            scale = damping + 1e-12
-            trial = BlockBandedMatrix(band.band.clone())
-            trial.add_diagonal(scale[..., None, None] * diag_b)
-            damped_corner = corner + torch.diag_embed(scale[..., None] * diag_g)
+            trial, damped_corner = damped_system(band, corner, diag_b, diag_g, damping + 1e-12)
             step_b, step_g, solved = bordered_solve_ex(trial, border, damped_corner, -grad_b, -grad_g)
             trying = pending & solved
             with torch.no_grad():
