@@ -97,6 +97,19 @@ class FeatureTracks:
     reference_pixels: torch.Tensor
     mask: torch.Tensor | None = None
 
+    def select(self, observations: torch.Tensor) -> FeatureTracks:
+        """The observations ``observations`` (a bool mask or indices over O) of unbatched tracks; every
+        landmark's reference is kept (landmark indices keep their meaning)."""
+        mask = None if self.mask is None else self.mask[observations]
+        return FeatureTracks(
+            self.t_cam_s[observations],
+            self.pixels[observations],
+            self.landmark[observations],
+            self.reference_t_cam_s,
+            self.reference_pixels,
+            mask,
+        )
+
     def __post_init__(self) -> None:
         _check_time(self.t_cam_s, "t_cam_s")
         _check_time(self.reference_t_cam_s, "reference_t_cam_s")

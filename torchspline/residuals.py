@@ -223,19 +223,54 @@ class InverseDepthReprojectionResidual(nn.Module):
         world_imu = trajectory.evaluate(t, derivatives=0).pose
         return world_imu @ inverse_se3(self.rig.T_cam_imu().to(world_imu.dtype)).unsqueeze(-3)  # T_world_cam
 
-    def forward(self, trajectory: SE3Spline | SplitSpline, data: FeatureTracks) -> torch.Tensor:
-        """``(..., O, 2)`` residuals, or a scalar after a reduction."""
+    def predict(
+        self,
+        trajectory: SE3Spline | SplitSpline,
+        data: FeatureTracks,
+        *,
+        reference_trajectory: SE3Spline | SplitSpline | None = None,
+        inverse_depth: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The predicted pixels of the observations ``(..., O, 2)`` and whether each landmark is in front
+        of both cameras ``(..., O)``.
+
+        Each observation's reference pose is evaluated on its own (one trajectory query per observation
+        for each of the two frames), which is what a least-squares solver linearises.
+
+        Args:
+            trajectory: ``T_world_imu``, evaluated at the observations' row times.
+            data: the tracks.
+            reference_trajectory: evaluated at the references' row times instead of ``trajectory``
+                (:mod:`~torchspline.solvers.landmarks` gives the two their own increments).
+            inverse_depth: each observation's inverse depth ``(..., O)``, instead of
+                ``self.inverse_depth`` taken at ``data.landmark``.
+        """
         camera = self.rig.camera
-        ref_world_cam = self._camera_pose(trajectory, data.reference_t_cam_s, data.reference_pixels[..., 1])  # (..., L, 4, 4)
-        obs_world_cam = self._camera_pose(trajectory, data.t_cam_s, data.pixels[..., 1])  # (..., O, 4, 4)
-        ray = camera.unproject(data.reference_pixels)  # (..., L, 3) on z = 1
         index = data.landmark
-        ref = torch.take_along_dim(ref_world_cam, index[..., None, None], dim=-3)
-        ray_o = torch.take_along_dim(ray, index[..., None], dim=-2)
-        rho = torch.take_along_dim(self.inverse_depth.expand(*ray.shape[:-1]), index, dim=-1).to(ref.dtype)
-        relative = inverse_se3(obs_world_cam) @ ref  # T_b,a
-        homogeneous = (relative[..., :3, :3] @ ray_o.unsqueeze(-1)).squeeze(-1) + rho.unsqueeze(-1) * relative[..., :3, 3]
-        pixels, valid = camera.project(homogeneous)
+        reference = trajectory if reference_trajectory is None else reference_trajectory
+        t_ref = torch.take_along_dim(data.reference_t_cam_s, index, dim=-1)
+        pixels_ref = torch.take_along_dim(data.reference_pixels, index.unsqueeze(-1), dim=-2)  # (..., O, 2)
+        ref_world_cam = self._camera_pose(reference, t_ref, pixels_ref[..., 1])  # (..., O, 4, 4)
+        obs_world_cam = self._camera_pose(trajectory, data.t_cam_s, data.pixels[..., 1])  # (..., O, 4, 4)
+        ray = camera.unproject(pixels_ref).to(ref_world_cam.dtype)  # (..., O, 3) on z = 1
+        if inverse_depth is None:
+            inverse_depth = torch.take_along_dim(self.inverse_depth.expand(*data.reference_t_cam_s.shape), index, dim=-1)
+        rho = inverse_depth.to(ref_world_cam.dtype)
+        relative = inverse_se3(obs_world_cam) @ ref_world_cam  # T_b,a
+        homogeneous = (relative[..., :3, :3] @ ray.unsqueeze(-1)).squeeze(-1) + rho.unsqueeze(-1) * relative[..., :3, 3]
+        return camera.project(homogeneous)
+
+    def forward(
+        self,
+        trajectory: SE3Spline | SplitSpline,
+        data: FeatureTracks,
+        *,
+        reference_trajectory: SE3Spline | SplitSpline | None = None,
+        inverse_depth: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """``(..., O, 2)`` residuals, or a scalar after a reduction; arguments as :meth:`predict`.
+        Observations masked out or behind a camera give zero vectors."""
+        pixels, valid = self.predict(trajectory, data, reference_trajectory=reference_trajectory, inverse_depth=inverse_depth)
         residual = (pixels - data.pixels) / self.sigma_px
         mask = valid if data.mask is None else valid & data.mask
         return reduce_residuals(_robust(residual, self.kernel), mask, self.reduction)

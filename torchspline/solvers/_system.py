@@ -76,15 +76,15 @@ class SolverResult:
 
 
 class _Bound(nn.Module):
-    """``forward(trajectory)`` runs one term on the objective; lets ``functional_call`` swap globals."""
+    """``forward(*args)`` runs one term on the objective; lets ``functional_call`` swap globals."""
 
-    def __init__(self, objective: nn.Module, term: Term) -> None:
+    def __init__(self, objective: nn.Module, term: Callable[..., torch.Tensor]) -> None:
         super().__init__()
         self.objective = objective
         self.term = term
 
-    def forward(self, trajectory: object) -> torch.Tensor:
-        return self.term(self.objective, trajectory)
+    def forward(self, *args: object) -> torch.Tensor:
+        return self.term(self.objective, *args)
 
 
 def _global_parameters(objective: nn.Module, spline: nn.Module) -> list[tuple[str, nn.Parameter]]:
