@@ -9,6 +9,7 @@ from .banded import (
     bordered_solve_ex,
 )
 from .implicit import call_with_parameters, implicit_parameters, unrolled_gauss_newton
+from .landmarks import LandmarkTerm, landmark_levenberg_marquardt
 from .lbfgs import minimize_lbfgs
 from .lm import LocalTrajectory, SolverResult, levenberg_marquardt
 
@@ -22,6 +23,8 @@ __all__ = [
     "LocalTrajectory",
     "SolverResult",
     "levenberg_marquardt",
+    "LandmarkTerm",
+    "landmark_levenberg_marquardt",
     "minimize_lbfgs",
     "implicit_parameters",
     "unrolled_gauss_newton",

@@ -1,0 +1,152 @@
+"""Levenberg-Marquardt with landmarks (solvers/landmarks.py): the Schur step, the two-time Jacobians, the contract."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+
+from torchspline.errors import ShapeError, TorchsplineError
+from torchspline.imu import ConstantBias, ImuModel
+from torchspline.records import ImuMeasurements
+from torchspline.residuals import ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective
+from torchspline.sim_tracks import tracks_scenario
+from torchspline.solvers._system import _global_parameters
+from torchspline.solvers.landmarks import LandmarkTerm, _linearise_landmarks, _System, landmark_levenberg_marquardt
+from torchspline.spline import SE3Spline
+
+F64 = torch.float64
+
+
+def test_schur_step_is_the_damped_step_of_the_full_system():
+    generator = torch.Generator().manual_seed(0)
+    n, landmarks, rows, d, columns = 12, 5, 40, 2, 4
+    system = _System(n, landmarks, F64, torch.device("cpu"))
+    jac_x = torch.randn(rows, d, columns, generator=generator, dtype=F64)
+    cols = torch.randint(0, n, (rows, columns), generator=generator)
+    cols[:, 0] = cols[:, 1]  # a repeated column adds up
+    jac_l = torch.randn(rows, d, generator=generator, dtype=F64)
+    landmark = torch.randint(0, landmarks - 1, (rows,), generator=generator)  # the last landmark unseen
+    residual = torch.randn(rows, d, generator=generator, dtype=F64)
+    system.add_rows(jac_x, cols, jac_l, landmark, residual)
+    # The full Jacobian, dense: columns x then landmarks.
+    full = torch.zeros(rows, d, n + landmarks, dtype=F64)
+    for i in range(rows):
+        for c in range(columns):
+            full[i, :, cols[i, c]] += jac_x[i, :, c]
+        full[i, :, n + landmark[i]] += jac_l[i]
+    j = full.reshape(rows * d, -1)
+    h, g = j.T @ j, j.T @ residual.flatten()
+    damping = 1e-2
+    scale = torch.where(h.diagonal() > 0, h.diagonal(), torch.ones(n + landmarks, dtype=F64))
+    expected = torch.linalg.solve(h + damping * torch.diag(scale), -g)
+    step_x, step_l = system.step(damping)
+    torch.testing.assert_close(torch.cat([step_x, step_l]), expected, rtol=1e-9, atol=1e-12)
+    assert float(step_l[-1]) == 0.0
+
+
+@pytest.fixture(scope="module")
+def problem():
+    """A 2 s recording around its true trajectory, perturbed; inverse depths and biases off too."""
+    scenario = tracks_scenario(duration_s=2.0, landmarks=150, seed=4)
+    truth = scenario.trajectory
+    t0, t1 = truth.time_range
+    times = torch.linspace(t0, t1, 200, dtype=F64)
+    with torch.no_grad():
+        poses = truth.evaluate(times, derivatives=0).pose
+    from torchspline.fit import fit_pose_spline
+
+    spline, _ = fit_pose_spline(times, poses, 0.1, spline_type=SE3Spline)
+    generator = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        spline.control_tangent.add_(1e-3 * torch.randn(spline.control_tangent.shape, generator=generator, dtype=F64))
+        spline.recenter_()
+    start, end = spline.time_range
+    rig = scenario.rig
+    rig.cam_imu_tangent.requires_grad_(False)
+    obs = scenario.observations
+    with torch.no_grad():
+        t_obs = rig.exposure_time(obs.t_cam_s, obs.pixels[:, 1])
+        t_ref = rig.exposure_time(obs.reference_t_cam_s, obs.reference_pixels[:, 1])[obs.landmark]
+    inside = (t_obs > start + 0.05) & (t_obs < end - 0.05) & (t_ref > start + 0.05) & (t_ref < end - 0.05)
+    tracks = obs.select(inside.nonzero().squeeze(-1))
+    imu = scenario.imu_data
+    keep = (imu.t_s > start + 0.05) & (imu.t_s < end - 0.05)
+    imu = ImuMeasurements(imu.t_s[keep], imu.gyroscope[keep], imu.accelerometer[keep])
+    depth = scenario.true_inverse_depth() * (1 + 0.05 * torch.randn(len(obs.reference_t_cam_s), generator=generator, dtype=F64))
+    model = ImuModel(
+        scenario.imu.noise,
+        gyroscope_bias=ConstantBias(torch.zeros(3, dtype=F64)),
+        accelerometer_bias=ConstantBias(torch.zeros(3, dtype=F64)),
+    )
+    model.gravity.tangent.requires_grad_(False)
+    residual = InverseDepthReprojectionResidual(rig, depth, sigma_px=0.5)
+    objective = SplineFusionObjective(spline, imu=ImuResidual(model), tracks=residual)
+    terms = [lambda o, t: torch.cat(o.imu(t, imu)[:2], -1)]
+
+    def track_term(o, reference, t, rows, inverse_depth):
+        return o.tracks(t, tracks.select(rows), reference_trajectory=reference, inverse_depth=inverse_depth)
+
+    landmark_terms = [LandmarkTerm(track_term, tracks.landmark, chunk_rows=700)]  # several chunks
+    return objective, spline, terms, landmark_terms, residual, tracks, imu
+
+
+@pytest.mark.grad
+def test_linearisation_gradient_matches_autograd(problem):
+    objective, spline, terms, landmark_terms, residual, tracks, imu = problem
+    objective = copy.deepcopy(objective)
+    spline, residual = objective.trajectory, objective.tracks
+    globals_ = [(n, p) for n, p in _global_parameters(objective, spline) if p is not residual.inverse_depth]
+    assert [n for n, _ in globals_] == ["imu.imu.gyroscope_bias.value", "imu.imu.accelerometer_bias.value", "tracks.rig.timeshift"]
+    system = _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, residual.inverse_depth)
+    cost = objective(imu=imu, tracks=tracks)
+    parameters = [spline.control_tangent, *(p for _, p in globals_), residual.inverse_depth]
+    gradients = torch.autograd.grad(cost, parameters)
+    expected_x = torch.cat([g.flatten() for g in gradients[:-1]])
+    torch.testing.assert_close(system.g_x, 0.5 * expected_x, rtol=1e-6, atol=1e-6 * float(expected_x.abs().max()))
+    torch.testing.assert_close(system.g_l, 0.5 * gradients[-1], rtol=1e-6, atol=1e-6 * float(gradients[-1].abs().max()))
+    # Gauss-Newton matrix: symmetric, and the landmark diagonal the squared column norms.
+    torch.testing.assert_close(system.h_xx, system.h_xx.T)
+    assert bool((system.h_ll >= 0).all())
+
+
+def test_solver_reaches_the_noise_floor_from_a_perturbed_start(problem):
+    objective, spline, terms, landmark_terms, residual, tracks, imu = problem
+    objective = copy.deepcopy(objective)
+    spline, residual = objective.trajectory, objective.tracks
+    landmark_terms = [
+        LandmarkTerm(
+            lambda o, reference, t, rows, inverse_depth: o.tracks(
+                t, tracks.select(rows), reference_trajectory=reference, inverse_depth=inverse_depth
+            ),
+            tracks.landmark,
+        )
+    ]
+    result = landmark_levenberg_marquardt(objective, spline, terms, landmark_terms, residual.inverse_depth, max_iterations=15)
+    assert result.converged, result.reason
+    rows = 2 * len(tracks.t_cam_s) + 6 * len(imu.t_s)
+    # Measured: 37 x the rows at the start, 1.23 x at the end in 9 iterations (0.5 px noise on the
+    # references too, which the residual does not whiten away, and white IMU noise).
+    assert result.cost[0] > 20 * rows
+    assert result.cost[-1] < 1.3 * rows
+    assert all(b <= a for a, b in zip(result.cost, result.cost[1:]))
+
+
+def test_contract(problem):
+    objective, spline, terms, landmark_terms, residual, tracks, imu = problem
+    with pytest.raises(ShapeError, match=r"shape \(L,\)"):
+        landmark_levenberg_marquardt(objective, spline, terms, landmark_terms, torch.nn.Parameter(torch.zeros(2, 3, dtype=F64)))
+    with pytest.raises(ShapeError, match="int64"):
+        LandmarkTerm(landmark_terms[0].residual, tracks.landmark.to(torch.int32))
+    term = landmark_terms[0].residual
+    copied = copy.deepcopy(objective)
+    twice = LandmarkTerm(lambda o, a, b, rows, depth: torch.cat([term(o, a, b, rows, depth), term(o, a, b, rows, depth)]), tracks.landmark)
+    with pytest.raises(TorchsplineError, match="exactly once"):
+        landmark_levenberg_marquardt(copied, copied.trajectory, terms, [twice], copied.tracks.inverse_depth, max_iterations=1)
+    doubled = LandmarkTerm(lambda o, a, b, rows, depth: term(o, a, b, rows, depth).repeat(2, 1), tracks.landmark)
+    with pytest.raises(TorchsplineError, match="once per row"):
+        landmark_levenberg_marquardt(copied, copied.trajectory, terms, [doubled], copied.tracks.inverse_depth, max_iterations=1)
+    batched = SE3Spline.from_poses(torch.eye(4, dtype=F64).expand(2, 6, 4, 4), 0.1)
+    with pytest.raises(ShapeError, match="unbatched"):
+        landmark_levenberg_marquardt(objective, batched, terms, landmark_terms, residual.inverse_depth)

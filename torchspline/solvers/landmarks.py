@@ -1,0 +1,303 @@
+r"""Levenberg-Marquardt for spline problems with landmarks: inverse depths eliminated by a Schur complement.
+
+Target-free fusion (Spline Fusion eqs. 6 and 9) adds to the unknowns of :mod:`~torchspline.solvers.lm`
+one inverse depth :math:`\rho_l` per landmark, along the ray of its reference observation, and residuals
+that read the trajectory at *two* times: the reference observation's row time and the observation's.
+The two segments may be far apart, so :math:`J^\top J` is no longer banded; with ``K`` control poses
+and ``G`` globals its trajectory-and-globals part ``x`` is assembled dense, ``(6K + G)²`` (1.6 · 10⁶
+entries for a 20 s recording at 0.1 s knots). Each observation touches a single landmark, so the
+landmark block is diagonal and is eliminated exactly:
+
+.. math::
+
+   (H_{xx} - H_{xl} H_{ll}^{-1} H_{lx})\,\delta x = -g_x + H_{xl} H_{ll}^{-1} g_l, \qquad
+   \delta\rho = -H_{ll}^{-1} (g_l + H_{lx}\,\delta x),
+
+with the Marquardt damping added to both diagonals before the elimination (so the step is the damped
+step of the full system). The reduced matrix is factored by a dense Cholesky.
+
+A *landmark term* is a function ``term(objective, reference_trajectory, trajectory, rows,
+inverse_depth)`` returning whitened residuals ``(n, d)`` of the observations ``rows`` (int64 ``(n,)``)
+given each row's inverse depth ``(n,)``; it evaluates ``reference_trajectory`` once at the rows'
+reference times and ``trajectory`` once at their own times (one query per row each). During
+linearisation both are :class:`~torchspline.solvers.lm.LocalTrajectory` views with their own local
+increments, so ``torch.func.jacfwd`` gives every row's blocks at both segments; an increment shared by
+all rows stands for "this row's inverse depth" (a row reads one landmark). Rows are linearised in
+chunks to bound memory. The other terms are those of :mod:`~torchspline.solvers.lm` (IMU, priors).
+
+Only unbatched problems are taken. The gauge (a translation and a yaw, for visual-inertial data) is
+left to the damping: no step is forced along it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..errors import ShapeError, TorchsplineError
+from ..spline import SE3Spline, SplitSpline
+from ._system import LocalTrajectory, SolverResult, Term, _Bound, _cost, _global_parameters, _linearise
+
+__all__ = ["LandmarkTerm", "landmark_levenberg_marquardt"]
+
+
+@dataclass
+class LandmarkTerm:
+    """Residuals of landmark observations for :func:`landmark_levenberg_marquardt`.
+
+    Attributes:
+        residual: ``residual(objective, reference_trajectory, trajectory, rows, inverse_depth) -> (n, d)``
+            (module docstring).
+        landmark: the landmark each observation reads, int64 ``(R,)``, indexing the inverse depths.
+        chunk_rows: observations linearised at once (memory grows with it).
+    """
+
+    residual: Callable[..., torch.Tensor]
+    landmark: torch.Tensor
+    chunk_rows: int = 4096
+
+    def __post_init__(self) -> None:
+        if self.landmark.ndim != 1 or self.landmark.dtype != torch.int64:
+            raise ShapeError(f"landmark must be an int64 tensor of shape (R,), got {self.landmark.dtype} {tuple(self.landmark.shape)}")
+        if self.chunk_rows < 1:
+            raise ValueError(f"chunk_rows must be positive, got {self.chunk_rows}")
+
+
+def _landmark_cost(objective, spline, landmark_terms, inverse_depth) -> float:
+    total = 0.0
+    with torch.no_grad():
+        for term in landmark_terms:
+            rows = torch.arange(len(term.landmark), device=term.landmark.device)
+            total += float(term.residual(objective, spline, spline, rows, inverse_depth[term.landmark]).square().sum())
+    return total
+
+
+def _total_cost(objective, spline, terms, landmark_terms, inverse_depth) -> float:
+    try:
+        return float(_cost(objective, spline, terms)) + _landmark_cost(objective, spline, landmark_terms, inverse_depth)
+    except TorchsplineError:  # a time offset that left the spline's time range
+        return math.inf
+
+
+class _System:
+    """The damped-to-be normal equations: dense ``h_xx`` ``(N, N)``, ``g_x`` ``(N,)``, diagonal ``h_ll``
+    ``(L,)``, ``g_l`` ``(L,)`` and the coupling ``h_lx`` ``(L, N)``, for ``N = 6 K + G``."""
+
+    def __init__(self, n: int, landmarks: int, dtype: torch.dtype, device: torch.device) -> None:
+        self.h_xx = torch.zeros(n, n, dtype=dtype, device=device)
+        self.g_x = torch.zeros(n, dtype=dtype, device=device)
+        self.h_ll = torch.zeros(landmarks, dtype=dtype, device=device)
+        self.g_l = torch.zeros(landmarks, dtype=dtype, device=device)
+        self.h_lx = torch.zeros(landmarks, n, dtype=dtype, device=device)
+
+    def add_rows(
+        self, jac_x: torch.Tensor, columns: torch.Tensor, jac_l: torch.Tensor, landmark: torch.Tensor, residual: torch.Tensor
+    ) -> None:
+        """Rows' contributions: ``jac_x`` ``(n, d, C)`` at ``columns`` ``(n, C)`` (repeats add up),
+        ``jac_l`` ``(n, d)`` at ``landmark`` ``(n,)``, ``residual`` ``(n, d)``."""
+        n_all = self.h_xx.shape[0]
+        outer = jac_x.mT @ jac_x  # (n, C, C)
+        flat = columns.unsqueeze(-1) * n_all + columns.unsqueeze(-2)
+        self.h_xx.view(-1).index_add_(0, flat.flatten(), outer.flatten())
+        self.g_x.index_add_(0, columns.flatten(), (jac_x.mT @ residual.unsqueeze(-1)).flatten())
+        self.h_ll.index_add_(0, landmark, jac_l.square().sum(-1))
+        self.g_l.index_add_(0, landmark, (jac_l * residual).sum(-1))
+        coupling = (jac_l.unsqueeze(-2) @ jac_x).squeeze(-2)  # (n, C)
+        self.h_lx.view(-1).index_add_(0, (landmark.unsqueeze(-1) * n_all + columns).flatten(), coupling.flatten())
+
+    def step(self, damping: float) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The damped step ``(δx, δρ)``; None when the reduced matrix is not positive definite."""
+        diag_x, diag_l = self.h_xx.diagonal(), self.h_ll
+        # Marquardt scaling; directions nothing observes (unreached knots, unseen landmarks) get 1.
+        scale_x = torch.where(diag_x > 0, diag_x, torch.ones_like(diag_x))
+        scale_l = torch.where(diag_l > 0, diag_l, torch.ones_like(diag_l))
+        h_ll = diag_l + damping * scale_l
+        weighted = self.h_lx / h_ll.unsqueeze(-1)  # H_ll^-1 H_lx
+        reduced = self.h_xx - self.h_lx.mT @ weighted
+        reduced.diagonal().add_(damping * scale_x)
+        right = -self.g_x + weighted.mT @ self.g_l
+        factor, info = torch.linalg.cholesky_ex(0.5 * (reduced + reduced.mT))
+        if int(info) != 0:
+            return None
+        step_x = torch.cholesky_solve(right.unsqueeze(-1), factor).squeeze(-1)
+        step_l = -(self.g_l + self.h_lx @ step_x) / h_ll
+        return step_x, step_l
+
+
+def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inverse_depth) -> _System:
+    k, order = spline.num_knots, spline.order
+    dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
+    band, border, corner, grad_b, grad_g, sizes = _linearise(objective, spline, terms, globals_)
+    g_total = sum(sizes)
+    n = 6 * k + g_total
+    system = _System(n, inverse_depth.shape[0], dtype, device)
+    system.h_xx[: 6 * k, : 6 * k] = band.to_dense()
+    system.h_xx[: 6 * k, 6 * k :] = border.reshape(6 * k, g_total)
+    system.h_xx[6 * k :, : 6 * k] = border.reshape(6 * k, g_total).mT
+    system.h_xx[6 * k :, 6 * k :] = corner
+    system.g_x[: 6 * k] = grad_b.flatten()
+    system.g_x[6 * k :] = grad_g
+
+    names = ["objective." + name for name, _ in globals_]
+    values = tuple(p.detach() for _, p in globals_)
+    zero_local = torch.zeros(order, 6, dtype=dtype, device=device)
+    zero_deltas = tuple(torch.zeros_like(v) for v in values)
+    zero_depth = torch.zeros((), dtype=inverse_depth.dtype, device=device)
+    depth = inverse_depth.detach()
+    global_columns = torch.arange(6 * k, n, device=device)
+    with torch.no_grad():
+        linearisation = spline.relative_linearisation()
+    for term in landmark_terms:
+        bound = _Bound(objective, term.residual)
+        total_rows = len(term.landmark)
+        for start in range(0, total_rows, term.chunk_rows):
+            rows = torch.arange(start, min(start + term.chunk_rows, total_rows), device=device)
+            landmark = term.landmark[rows]
+
+            def f(local_a, local_b, delta_depth, *deltas, rows=rows, landmark=landmark, bound=bound):
+                reference = LocalTrajectory(spline, local_a, linearisation)
+                trajectory = LocalTrajectory(spline, local_b, linearisation)
+                swapped = {name: value + delta for name, value, delta in zip(names, values, deltas)}
+                residual = torch.func.functional_call(
+                    bound, swapped, (reference, trajectory, rows, depth[landmark] + delta_depth), strict=False
+                )
+                if len(reference.segments) != 1 or len(trajectory.segments) != 1:
+                    raise TorchsplineError(
+                        "a landmark term must evaluate each trajectory exactly once (one query per row), "
+                        f"got {len(reference.segments)} and {len(trajectory.segments)} evaluations"
+                    )
+                return residual, (residual, reference.segments[0], trajectory.segments[0])
+
+            with torch.no_grad():
+                # Two passes: the observation's increment alone, then the reference's with the rest. Forward
+                # mode carries a tangent per direction through whatever depends on the inputs, so one pass over
+                # all of them would push the reference's directions through the observation's evaluation and
+                # back (the two passes: 1.9 s against 2.4 s per linearisation of a 6 s recording, same matrices).
+                inputs = (zero_local, zero_local, zero_depth, *zero_deltas)
+                observation_jacobian, _ = torch.func.jacfwd(f, argnums=1, has_aux=True)(*inputs)
+                others = (0, 2, *range(3, 3 + len(values)))
+                rest, (residual, segment_a, segment_b) = torch.func.jacfwd(f, argnums=others, has_aux=True)(*inputs)
+                jacobians = (rest[0], observation_jacobian, *rest[1:])
+            rows_n, d = residual.shape
+            if segment_a.shape != (rows_n,) or segment_b.shape != (rows_n,):
+                raise TorchsplineError(
+                    f"a landmark term must query each trajectory once per row: {rows_n} rows, "
+                    f"queries {tuple(segment_a.shape)} and {tuple(segment_b.shape)}"
+                )
+            local = torch.arange(order * 6, device=device)
+            pieces = [jacobians[0].reshape(rows_n, d, -1), jacobians[1].reshape(rows_n, d, -1)]
+            columns = [segment_a.unsqueeze(-1) * 6 + local, segment_b.unsqueeze(-1) * 6 + local]
+            if values:
+                pieces.append(torch.cat([j.reshape(rows_n, d, -1) for j in jacobians[3:]], -1))
+                columns.append(global_columns.expand(rows_n, -1))
+            system.add_rows(
+                torch.cat(pieces, -1).to(dtype),
+                torch.cat(columns, -1),
+                jacobians[2].reshape(rows_n, d).to(dtype),
+                landmark,
+                residual.to(dtype),
+            )
+    return system
+
+
+def landmark_levenberg_marquardt(
+    objective: nn.Module,
+    spline: SE3Spline | SplitSpline,
+    terms: Sequence[Term],
+    landmark_terms: Sequence[LandmarkTerm],
+    inverse_depth: nn.Parameter,
+    *,
+    max_iterations: int = 30,
+    tolerance: float = 1e-8,
+    initial_damping: float = 1e-4,
+    callback: Callable[[int, float], None] | None = None,
+) -> SolverResult:
+    """Minimise ``terms`` and ``landmark_terms`` over the control poses, the globals and the inverse depths.
+
+    The globals are the parameters of ``objective`` that require grad, other than the spline's and
+    ``inverse_depth``; freeze one with ``requires_grad_(False)``. Steps that raise the cost, produce
+    non-finite values or leave the spline's time range are rejected and the damping raised.
+
+    Args:
+        objective: a module holding the spline, the globals and ``inverse_depth``.
+        spline: the trajectory, unbatched.
+        terms: residual functions of :func:`~torchspline.solvers.lm.levenberg_marquardt` (IMU, priors).
+        landmark_terms: :class:`LandmarkTerm` s (feature tracks).
+        inverse_depth: the landmarks' inverse depths, ``(L,)``, updated in place.
+        max_iterations: linearisations at most.
+        tolerance: stop when the relative cost decrease of an accepted step is below this.
+        initial_damping: damping relative to the diagonal.
+        callback: called with (iteration, cost) after every accepted step.
+
+    Returns:
+        A :class:`~torchspline.solvers.lm.SolverResult`; the parameters are updated in place, never to a
+        higher cost.
+
+    Raises:
+        ShapeError: a batched spline, or ``inverse_depth`` not of shape ``(L,)``.
+    """
+    if tuple(spline.batch_shape):
+        raise ShapeError(f"landmark_levenberg_marquardt takes an unbatched spline, got batch shape {tuple(spline.batch_shape)}")
+    if inverse_depth.ndim != 1:
+        raise ShapeError(f"inverse_depth must have shape (L,), got {tuple(inverse_depth.shape)}")
+    globals_ = [(name, p) for name, p in _global_parameters(objective, spline) if p is not inverse_depth]
+    k = spline.num_knots
+    result = SolverResult()
+    current = _total_cost(objective, spline, terms, landmark_terms, inverse_depth)
+    result.cost.append(current)
+    if not math.isfinite(current):
+        result.reason = "the initial cost is not finite"
+        return result
+    damping = float(initial_damping)
+    for iteration in range(max_iterations):
+        result.iterations = iteration + 1
+        system = _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inverse_depth)
+        saved_b = spline.control_tangent.detach().clone()
+        saved_g = [p.detach().clone() for _, p in globals_]
+        saved_l = inverse_depth.detach().clone()
+        accepted = False
+        while not accepted:
+            step = system.step(damping)
+            trial = math.inf
+            if step is not None:
+                step_x, step_l = step
+                with torch.no_grad():
+                    spline.control_tangent.copy_(saved_b + step_x[: 6 * k].reshape(k, 6).to(saved_b.dtype))
+                    offset = 6 * k
+                    for (_, p), old in zip(globals_, saved_g):
+                        p.copy_(old + step_x[offset : offset + p.numel()].reshape(p.shape).to(p.dtype))
+                        offset += p.numel()
+                    inverse_depth.copy_(saved_l + step_l.to(saved_l.dtype))
+                trial = _total_cost(objective, spline, terms, landmark_terms, inverse_depth)
+            if math.isfinite(trial) and trial <= current:
+                accepted = True
+                break
+            result.rejected += 1
+            with torch.no_grad():
+                spline.control_tangent.copy_(saved_b)
+                for (_, p), old in zip(globals_, saved_g):
+                    p.copy_(old)
+                inverse_depth.copy_(saved_l)
+            damping *= 10
+            if damping > 1e10:
+                result.reason = "no step decreases the cost (damping exhausted)"
+                gradient = torch.cat([system.g_x, system.g_l]).abs().max()
+                result.converged = bool(gradient < 1e-8 * (1 + current))
+                return result
+        spline.recenter_()
+        decrease = (current - trial) / max(current, 1e-300)
+        current = trial
+        result.cost.append(current)
+        damping = max(damping * 0.3, 1e-12)
+        if callback is not None:
+            callback(iteration, current)
+        if decrease < tolerance:
+            result.converged = True
+            result.reason = f"relative cost decrease {decrease:.1e} below tolerance {tolerance:.0e}"
+            return result
+    result.reason = f"reached max_iterations = {max_iterations}"
+    return result
