@@ -285,14 +285,16 @@ def test_initialise_recording_chains_windows_within_centimetres():
 
     scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
     found = initialise_recording(scenario.imu_data, scenario.observations, scenario.rig)
-    assert len(found.windows) == 3
+    # Windows at 0.3, 1.8 and 3.3 s, and one ending 0.05 s before the last IMU sample (its first sample at 3.95 s) so the tail is covered.
+    assert [round(float(w.t_s[0]), 3) for w in found.windows] == [0.3, 1.8, 3.3, 3.95]
     start, end = found.trajectory.time_range
+    assert end > float(scenario.imu_data.t_s[-1]) - 0.1
     t = torch.arange(start, end, 0.05, dtype=F64)
     with torch.no_grad():
         estimate = found.trajectory.evaluate(t, derivatives=0).pose[:, :3, 3]
         truth = scenario.trajectory.evaluate(t, derivatives=0).pose[:, :3, 3]
     alignment = align_positions(estimate, truth)
-    # Measured 8.2 mm here (12.7 mm on 20 s, but 116 mm on 20 s with seed 1); nothing from the truth.
+    # Measured 7.8 mm here (13.7 mm on 20 s, but 115 mm on 20 s with seed 1); nothing from the truth.
     assert alignment.rms_m < 0.03, alignment.rms_m
     assert (found.accelerometer_bias - scenario.imu.accelerometer_bias.value.detach()).norm() < 0.1
     with pytest.raises(TorchsplineError, match="step_s must be in"):

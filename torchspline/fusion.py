@@ -19,7 +19,11 @@ gauge of visual-inertial estimation). These pieces fix it and give the joint ref
    over a second: 5-10 degrees, which the joint refinement then removes).
 2. :func:`attitude_from_gravity`: the rotation ``R_world_imu`` of a z-up world in which that gravity is
    :math:`(0, 0, -|g|)`, with the yaw of the smallest such rotation (yaw is not observable).
-3. :func:`triangulate_tracks`: each track's landmark from its rays, given a trajectory guess and the
+3. :func:`consistent_observations`: a gate against gross tracking outliers before anything is
+   estimated: consecutive observations of a track, the earlier one's ray turned by the gyroscope's
+   rotation, land within a few pixels of each other (translation between frames moves a point little),
+   a wrong match anywhere in the image.
+4. :func:`triangulate_tracks`: each track's landmark from its rays, given a trajectory guess and the
    rig, by the midpoint method (the point nearest all rays in the least-squares sense; Hartley and
    Sturm, "Triangulation", CVIU 1997), and its inverse depth along its reference ray as
    :class:`~torchspline.residuals.InverseDepthReprojectionResidual` parametrises it.
@@ -27,6 +31,7 @@ gauge of visual-inertial estimation). These pieces fix it and give the joint ref
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import NamedTuple
 
@@ -49,6 +54,7 @@ __all__ = [
     "closed_form_initialisation",
     "RecordingInitialisation",
     "initialise_recording",
+    "consistent_observations",
 ]
 
 
@@ -394,6 +400,10 @@ def closed_form_initialisation(
     gauss_newton_steps: int = 5,
     estimate_gyroscope_bias: bool = True,
     estimate_accelerometer_bias: bool = True,
+    outlier_rounds: int = 2,
+    outlier_gate_factor: float = 6.0,
+    min_outlier_gate_rad: float = 0.01,
+    cauchy_reweighting: bool = False,
 ) -> WindowInitialisation:
     r"""A time window's velocity, gravity, poses and landmarks from the IMU and tracks alone: closed form, then Gauss-Newton.
 
@@ -452,6 +462,17 @@ def closed_form_initialisation(
             also taken again with gravity's magnitude imposed); 0 for the linear solution alone.
         estimate_gyroscope_bias: estimate the gyroscope bias in the Gauss-Newton steps (from the given one).
         estimate_accelerometer_bias: estimate the accelerometer bias likewise.
+        outlier_rounds: at most this many times, rays whose angular residual exceeds
+            ``max(min_outlier_gate_rad, outlier_gate_factor × median)`` are removed (a reference ray takes
+            its track with it) and the window solved again without them; a wrong match left in the
+            linear solve can cost metres.
+        outlier_gate_factor: the gate in medians of the rays' angular residuals.
+        min_outlier_gate_rad: the smallest gate, rad (0.01 rad is 5 px at EuRoC's focal length).
+        cauchy_reweighting: also weight the rays of the linear solves by a Cauchy kernel of their angles
+            (scale half that gate). Taken by itself when a solve ends with an RMS angle above
+            ``min_outlier_gate_rad`` (a wrong match that the gate cannot single out because it broke the
+            whole solve), the plain solve kept where the weighted one is singular; not by default, since
+            it cost some windows of clean recordings their accuracy (5 mrad instead of 1.4).
 
     Returns:
         A :class:`WindowInitialisation`: ``N`` samples, ``L`` tracks.
@@ -494,9 +515,12 @@ def closed_form_initialisation(
     used = torch.ones_like(tracks.landmark, dtype=torch.bool) if tracks.mask is None else tracks.mask
     pixels = torch.cat([tracks.reference_pixels, tracks.pixels[used]]).to(f64)
     track = torch.cat([torch.arange(count), tracks.landmark[used]])
+    source = torch.cat(
+        [torch.full((count,), -1, dtype=torch.int64), torch.nonzero(used).squeeze(-1)]
+    )  # observation of each ray, -1 for references
     t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s[used]]), pixels[:, 1]).detach()
     in_window = (t_ray >= t[0]) & (t_ray <= t[-1])
-    pixels, track, t_ray = pixels[in_window], track[in_window], t_ray[in_window]
+    pixels, track, t_ray, source = pixels[in_window], track[in_window], t_ray[in_window], source[in_window]
     imu_cam = inverse_se3(rig.T_cam_imu().detach().to(f64))
     ray_imu = imu_cam[:3, :3] @ rig.camera.unproject(pixels).detach().to(f64).unsqueeze(-1)  # (R, 3, 1)
 
@@ -611,19 +635,51 @@ def closed_form_initialisation(
     points, theta = torch.zeros(landmarks, 3, dtype=f64), torch.zeros(6, dtype=f64)
     for _ in range(reweighting_steps + 1):
         points, theta = step(points, theta, linear, None)
-        distance = residuals(points, theta, linear)[2].norm(dim=-1).clamp(min=0.1)
-        linear = distance.pow(-2) / distance.pow(-2).mean()
+        weighted, _, offset = residuals(points, theta, linear)
+        distance = offset.norm(dim=-1).clamp(min=0.1)
+        weights = distance.pow(-2)
+        if cauchy_reweighting:
+            # Cauchy weights of the rays' angles keep a wrong match from pulling its landmark onto a camera
+            # centre, where the inverse squared distance would then let it dominate the solve.
+            angle = (weighted / linear.sqrt().unsqueeze(-1)).norm(dim=-1) / distance
+            weights = weights / (1 + (angle / (0.5 * min_outlier_gate_rad)).square())
+        linear = weights / weights.mean()
     if gauss_newton_steps > 0:
         theta = torch.cat([theta, bias[estimated]])
-    for _ in range(gauss_newton_steps):
-        points, theta = step(points, theta, None, None)
+    # A Gauss-Newton step whose system turns singular (the solve has wandered off, e.g. on a model that
+    # does not fit the data) ends the iterations at the last regular estimate.
+    with contextlib.suppress(FusionInitialisationError):
+        for _ in range(gauss_newton_steps):
+            points, theta = step(points, theta, None, None)
     unconstrained_gravity = theta[3:6].clone()
     if gravity_magnitude is not None:
-        for _ in range(max(1, gauss_newton_steps)):
-            points, theta = step(points, theta, None if gauss_newton_steps else linear, float(gravity_magnitude))
+        with contextlib.suppress(FusionInitialisationError):
+            for _ in range(max(1, gauss_newton_steps)):
+                points, theta = step(points, theta, None if gauss_newton_steps else linear, float(gravity_magnitude))
     velocity0, gravity, final_bias = theta[:3], theta[3:6], biases_of(theta)
     residual = residuals(points, theta, None)[0]
-    residual_rms = float(residual.norm(dim=-1).pow(2).mean().sqrt())
+    angle = residual.norm(dim=-1)
+    residual_rms = float(angle.pow(2).mean().sqrt())
+    options = dict(
+        t_start_s=t_start_s, t_end_s=t_end_s, gyroscope_bias=gyroscope_bias, accelerometer_bias=accelerometer_bias,
+        gravity_magnitude=gravity_magnitude, max_tracks=max_tracks, min_tracks=min_tracks, min_parallax_rad=min_parallax_rad,
+        reweighting_steps=reweighting_steps, gauss_newton_steps=gauss_newton_steps, estimate_gyroscope_bias=estimate_gyroscope_bias,
+        estimate_accelerometer_bias=estimate_accelerometer_bias, outlier_rounds=outlier_rounds, outlier_gate_factor=outlier_gate_factor,
+        min_outlier_gate_rad=min_outlier_gate_rad, cauchy_reweighting=cauchy_reweighting,
+    )  # fmt: skip
+    outlying = angle > max(min_outlier_gate_rad, outlier_gate_factor * float(angle.median()))
+    if outlier_rounds > 0 and bool(outlying.any()):
+        ray_source, ray_track = source[kept][outlying], track[kept][outlying]
+        mask = used.clone()
+        mask[ray_source[ray_source >= 0]] = False
+        mask &= ~torch.isin(tracks.landmark, ray_track[ray_source < 0])  # a bad reference: the whole track
+        screened = FeatureTracks(tracks.t_cam_s, tracks.pixels, tracks.landmark, tracks.reference_t_cam_s, tracks.reference_pixels, mask)
+        return closed_form_initialisation(imu, screened, rig, **{**options, "outlier_rounds": outlier_rounds - 1})
+    if residual_rms > min_outlier_gate_rad and not cauchy_reweighting:
+        try:
+            return closed_form_initialisation(imu, tracks, rig, **{**options, "cauchy_reweighting": True})
+        except FusionInitialisationError:  # the weights left too little: keep the plain solve
+            pass
 
     _, _, (rotation, delta_p, delta_v) = geometry(final_bias, kept[:0])
     world_start = attitude_from_gravity(gravity)
@@ -681,7 +737,8 @@ def initialise_recording(
 ) -> RecordingInitialisation:
     """A truth-free starting trajectory of a whole recording from overlapping closed-form windows.
 
-    Windows of ``window_s`` start every ``step_s`` (so consecutive ones overlap); each is solved by
+    Windows of ``window_s`` start every ``step_s`` (so consecutive ones overlap), and one more ends at
+    ``end_s`` where the regular ones stop short of it; each is solved by
     :func:`closed_form_initialisation` in its own gravity-aligned world, then chained: window ``k + 1``
     is moved by the rigid motion that puts its first pose on the chain's pose at that time, and replaces
     the chain from there on. A cumulative spline is fitted to the chained IMU-rate poses
@@ -716,10 +773,13 @@ def initialise_recording(
     count = math.floor((last - first - window_s) / step_s + 1e-9) + 1
     if count < 1:
         raise TorchsplineError(f"no {window_s} s window fits between {first} s and {last} s")
+    starts = [first + k * step_s for k in range(count)]
+    if last - (starts[-1] + window_s) > 0.1 * step_s:  # one more window, ending at the end, so the tail is covered
+        starts.append(last - window_s)
     windows, times, poses = [], None, None
-    for k in range(count):
+    for window_start in starts:
         window = closed_form_initialisation(
-            imu, tracks, rig, t_start_s=first + k * step_s, t_end_s=first + k * step_s + window_s, gravity_magnitude=gravity_magnitude
+            imu, tracks, rig, t_start_s=window_start, t_end_s=window_start + window_s, gravity_magnitude=gravity_magnitude
         )
         windows.append(window)
         if times is None:
@@ -738,3 +798,90 @@ def initialise_recording(
         accelerometer_bias=torch.stack([w.accelerometer_bias for w in windows]).median(0).values,
         windows=windows,
     )
+
+
+@torch.no_grad()
+def consistent_observations(
+    imu: ImuMeasurements,
+    tracks: FeatureTracks,
+    rig: CameraRig,
+    *,
+    gate_factor: float = 8.0,
+    min_gate_px: float = 15.0,
+) -> torch.Tensor:
+    r"""The observations consistent with their track's neighbours under the gyroscope's rotation.
+
+    For consecutive rays :math:`a, b` of a track (references included, in time order) the pixel of
+    :math:`a` moved by the rotation alone, :math:`\hat u_b = \pi(R_{ci} R_0(t_b)^\top R_0(t_a) R_{ic}\,
+    \pi^{-1}(u_a))` with :math:`R_0` the integrated gyroscope at the rows' exposure times, differs from
+    :math:`u_b` by the parallax of the translation between the frames (a few pixels at 20 Hz); a pair is
+    inconsistent beyond ``max(min_gate_px, gate_factor × median)`` of these distances. An observation is
+    rejected when both its pairs are inconsistent, or, at either end of its track, when its one pair is
+    and its neighbour's other pair is not (then the end, not the neighbour, is the odd one; a track of
+    two inconsistent rays loses its observation). A rejected reference rejects its whole track (the
+    others are parametrised on it). Rays whose exposure lies outside the IMU samples are kept.
+
+    Args:
+        imu: unbatched IMU samples (the gyroscope; its bias matters little over a frame interval).
+        tracks: unbatched feature tracks.
+        rig: the camera rig (intrinsics, ``T_cam_imu``, time shift, line delay).
+        gate_factor: the gate in medians of the pair distances.
+        min_gate_px: the smallest gate, px.
+
+    Returns:
+        bool ``(O,)``: True for the observations kept (``tracks.mask`` is not consulted).
+
+    Raises:
+        ShapeError: batched tracks.
+    """
+    if tracks.t_cam_s.ndim != 1:
+        raise ShapeError(f"tracks.t_cam_s must have shape (O,) (unbatched tracks), got {tuple(tracks.t_cam_s.shape)}")
+    f64 = torch.float64
+    count = tracks.reference_t_cam_s.shape[-1]
+    pixels = torch.cat([tracks.reference_pixels, tracks.pixels]).to(f64)
+    track = torch.cat([torch.arange(count), tracks.landmark])
+    t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s]), pixels[:, 1]).detach()
+    t = imu.t_s
+    rotation, _, _ = _preintegrate(t, imu.gyroscope.to(f64), torch.zeros_like(imu.gyroscope, dtype=f64))
+    covered = (t_ray >= t[0]) & (t_ray <= t[-1])
+    rotation_ray, _ = _at_times(
+        t, imu.gyroscope.to(f64), rotation, torch.zeros(len(t), 3, dtype=f64), torch.zeros(len(t), 3, dtype=f64), t_ray.clamp(t[0], t[-1])
+    )
+    cam_imu = rig.T_cam_imu().detach().to(f64)
+    rotation_ci = cam_imu[:3, :3]
+    ray_start = rotation_ray @ (rotation_ci.T @ rig.camera.unproject(pixels).detach().to(f64).unsqueeze(-1))  # (R, 3, 1)
+
+    # Rays by track, then time; pairs of neighbours within a track.
+    by_time = torch.argsort(t_ray, stable=True)
+    order = by_time[torch.argsort(track[by_time], stable=True)]
+    same = track[order[1:]] == track[order[:-1]]
+    a, b = order[:-1][same], order[1:][same]
+    moved = rotation_ci @ rotation_ray[b].mT @ ray_start[a]
+    predicted, valid = rig.camera.project(moved.squeeze(-1))
+    distance = torch.where(valid, (predicted.detach() - pixels[b]).norm(dim=-1), torch.full_like(t_ray[b], math.inf))
+    both_covered = covered[a] & covered[b]
+    if bool(both_covered.any()):
+        gate = max(min_gate_px, gate_factor * float(distance[both_covered & torch.isfinite(distance)].median()))
+    else:
+        gate = math.inf
+    bad = (distance > gate) & both_covered  # (P,)
+
+    rays = len(t_ray)
+    bad_next = torch.zeros(rays, dtype=torch.bool)  # pair (ray, its successor) inconsistent
+    bad_prev = torch.zeros(rays, dtype=torch.bool)
+    has_next = torch.zeros(rays, dtype=torch.bool)
+    has_prev = torch.zeros(rays, dtype=torch.bool)
+    bad_next[a], bad_prev[b], has_next[a], has_prev[b] = bad, bad, True, True
+    successor = torch.full((rays,), -1, dtype=torch.int64)
+    predecessor = torch.full((rays,), -1, dtype=torch.int64)
+    successor[a], predecessor[b] = b, a
+    # The neighbour's other pair: consistent (False) or inconsistent, and missing (a two-ray track) counts as inconsistent.
+    next_other_bad = torch.where(has_next, bad_next[successor.clamp(min=0)] | ~has_next[successor.clamp(min=0)], torch.ones_like(has_next))
+    prev_other_bad = torch.where(
+        has_prev, bad_prev[predecessor.clamp(min=0)] | ~has_prev[predecessor.clamp(min=0)], torch.ones_like(has_prev)
+    )
+    rejected = (bad_prev & bad_next) | (bad_next & ~has_prev & ~next_other_bad) | (bad_prev & ~has_next & ~prev_other_bad)
+    # A two-ray track whose pair is inconsistent: neither end can be blamed, so its observation goes.
+    rejected |= bad_prev & ~has_next & prev_other_bad & ~has_prev[predecessor.clamp(min=0)]
+    reference_rejected = rejected[:count]
+    return ~rejected[count:] & ~reference_rejected[tracks.landmark]
