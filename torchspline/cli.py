@@ -6,6 +6,9 @@
                           --output OUT.yaml [--rolling-shutter] [--knot-spacing SECONDS] [--report REPORT.png]
     torchspline mocap --imu IMU.csv --poses POSES [--imu IMU2.csv --poses POSES2 ...] --imu-config IMU.yaml
                       --output OUT.yaml [--sequential] [--knot-spacing SECONDS]
+    torchspline fuse --imu IMU.csv --tracks TRACKS.csv --camera CAMCHAIN.yaml --imu-config IMU.yaml
+                     --output TRAJECTORY.txt [--rolling-shutter] [--refine-calibration] [--calibration-output OUT.yaml]
+                     [--sigma-px PX] [--knot-spacing SECONDS] [--truth TRUTH.txt] [--plot PLOT.png]
     torchspline simulate --output DIR [--rolling-shutter] [--mocap | --tracks] [--duration SECONDS] [--seed N]
     torchspline demo [--output DIR]
 
@@ -167,6 +170,107 @@ def mocap(args: argparse.Namespace) -> int:
     return 0
 
 
+def _fusion_yaml(result, entry, rolling_shutter: bool) -> dict:
+    cam = entry.to_kalibr()
+    cam["T_cam_imu"] = result.rig.T_cam_imu().detach().tolist()
+    cam["timeshift_cam_imu"] = result.rig.timeshift.detach().item()
+    if rolling_shutter:
+        cam["line_delay"] = result.rig.line_delay.detach().item()
+    else:
+        cam.pop("line_delay", None)
+    return {
+        "cam0": cam,
+        "imu0": {
+            "gyroscope_bias": result.imu.gyroscope_bias.value.detach().tolist(),
+            "accelerometer_bias": result.imu.accelerometer_bias.value.detach().tolist(),
+            "gravity_world": result.imu.gravity().detach().tolist(),
+        },
+        "residuals": {
+            "reprojection_rms_px": result.reprojection_rms_px,
+            "pixel_sigma_px": result.sigma_px,
+            "gyroscope_rms_rad_s": result.gyroscope_rms,
+            "accelerometer_rms_m_s2": result.accelerometer_rms,
+            "observations": int(result.inlier.numel()),
+            "observations_rejected": int((~result.inlier).sum()),
+            "tracks": int(result.inverse_depth.numel()),
+            "imu_samples": result.imu_samples_used,
+        },
+        "solver": [{"iterations": s.iterations, "converged": s.converged, "reason": s.reason} for s in result.solves],
+    }
+
+
+def fuse(args: argparse.Namespace) -> int:
+    from .fuse import frame_poses, fuse_tracks
+    from .rig import CameraRig
+
+    start = time.perf_counter()
+    recording = io.read_fusion_recording(args.imu, args.tracks, args.camera, args.imu_config)
+    entry = recording.camera
+    if entry.T_cam_imu is None:
+        raise ValueError(f"{args.camera}: cam0 needs a T_cam_imu to start from (target-free fusion refines it at most)")
+    if args.rolling_shutter and entry.line_delay is None and not args.refine_calibration:
+        raise ValueError(f"{args.camera}: --rolling-shutter needs cam0's line_delay, or --refine-calibration to estimate it from 0")
+    tracks = recording.tracks
+    print(
+        f"read {len(recording.imu.t_s)} IMU samples and {len(tracks.t_cam_s) + len(tracks.reference_t_cam_s)} observations "
+        f"of {len(tracks.reference_t_cam_s)} tracks in {len(recording.frame_t_cam_s)} frames",
+        file=sys.stderr,
+    )
+    rig = CameraRig(
+        entry.camera,
+        entry.T_cam_imu,
+        timeshift_cam_imu=entry.timeshift_cam_imu or 0.0,
+        line_delay=entry.line_delay or 0.0,
+        estimate_extrinsic=False,
+    )
+    progress = _Progress(40, "fuse")  # at most 20 iterations in each of 2 solves
+    try:
+        result = fuse_tracks(
+            recording.imu,
+            tracks,
+            rig,
+            recording.noise,
+            rolling_shutter=args.rolling_shutter,
+            refine_calibration=args.refine_calibration,
+            knot_spacing_s=args.knot_spacing,
+            sigma_px=args.sigma_px,
+            progress=progress,
+        )
+    finally:
+        progress.close()
+    t_imu, poses = frame_poses(result, recording.frame_t_cam_s)
+    io.write_tum(args.output, t_imu, poses, start_ns=recording.start_ns)
+    calibration = (
+        Path(args.calibration_output)
+        if args.calibration_output
+        else Path(args.output).with_name(Path(args.output).stem + "-calibration.yaml")
+    )
+    io.write_yaml_atomic(calibration, _fusion_yaml(result, entry, args.rolling_shutter))
+    print(
+        f"fused in {time.perf_counter() - start:.1f} s: {len(t_imu)} frames, reprojection RMS {result.reprojection_rms_px:.3f} px, "
+        f"{int((~result.inlier).sum())} of {result.inlier.numel()} observations rejected; wrote {args.output} and {calibration}",
+        file=sys.stderr,
+    )
+    truth = None
+    if args.truth:
+        from .metrics import align_positions, associate
+
+        poses_true = io.read_poses(args.truth)
+        stamps = recording.start_ns + torch.round(t_imu * 1e9).to(torch.int64)
+        mine, theirs = associate(stamps, poses_true.t_ns)
+        if len(mine) < 3:
+            raise ValueError(f"{args.truth}: expected at least 3 poses within 10 ms of the estimate's frames, got {len(mine)}")
+        alignment = align_positions(poses[mine, :3, 3], poses_true.T_world_body[theirs, :3, 3].to(poses.dtype))
+        print(f"ATE after SE(3) alignment: {alignment.rms_m * 1e3:.2f} mm over {len(mine)} frames (truth {args.truth})", file=sys.stderr)
+        t_imu, poses, truth = t_imu[mine], poses[mine], poses_true.T_world_body[theirs, :3, 3].to(poses.dtype)
+    if args.plot:
+        from .trajectory_plot import write_trajectory_plot
+
+        plot = write_trajectory_plot(args.plot, t_imu, poses[:, :3, 3], truth, title=f"torchspline fuse: {args.output}")
+        print(f"wrote the plot {plot}" if plot else "no plot: matplotlib is not installed", file=sys.stderr)
+    return 0
+
+
 def simulate(args: argparse.Namespace) -> int:
     from .sim import camera_imu_scenario, mocap_scenario, write_mocap_scenario, write_scenario
 
@@ -175,7 +279,9 @@ def simulate(args: argparse.Namespace) -> int:
     elif args.tracks:
         from .sim_tracks import tracks_scenario, write_tracks_scenario
 
-        scenario = tracks_scenario(duration_s=args.duration, rolling_shutter=args.rolling_shutter, seed=args.seed)
+        scenario = tracks_scenario(
+            duration_s=args.duration, rolling_shutter=args.rolling_shutter, seed=args.seed, outlier_fraction=args.outlier_fraction
+        )
         paths = write_tracks_scenario(scenario, Path(args.output))
     else:
         scenario = camera_imu_scenario(duration_s=args.duration, rolling_shutter=args.rolling_shutter, seed=args.seed)
@@ -211,11 +317,28 @@ def _parser() -> argparse.ArgumentParser:
     moc.add_argument("--sequential", action="store_true", help="fit the sequences one after another instead of batched")
     moc.add_argument("--knot-spacing", type=float, default=0.05, help="spline knot spacing in seconds (default 0.05)")
     moc.set_defaults(run=mocap)
+    fus = sub.add_parser("fuse", help="estimate the trajectory from feature tracks and an IMU, without a calibration target")
+    fus.add_argument("--imu", required=True, help="IMU csv, EuRoC layout (plain or gzip)")
+    fus.add_argument("--tracks", required=True, help="feature-track csv: #timestamp [ns],track_id,u,v")
+    fus.add_argument("--camera", required=True, help="Kalibr camchain yaml: cam0's intrinsics, T_cam_imu, timeshift_cam_imu, line_delay")
+    fus.add_argument("--imu-config", required=True, help="Kalibr imu.yaml with the noise densities")
+    fus.add_argument("--output", required=True, help="output TUM trajectory of the IMU at the camera frames")
+    fus.add_argument("--rolling-shutter", action="store_true", help="model the rows' exposure times with the camchain's line_delay")
+    fus.add_argument("--refine-calibration", action="store_true", help="also estimate T_cam_imu, timeshift_cam_imu and the line delay")
+    fus.add_argument("--calibration-output", help="output yaml of the calibration and biases (default: TRAJECTORY-calibration.yaml)")
+    fus.add_argument("--sigma-px", type=float, default=1.0, help="pixel noise of the first solve (re-estimated for the second; default 1)")
+    fus.add_argument("--knot-spacing", type=float, default=0.1, help="spline knot spacing in seconds (default 0.1)")
+    fus.add_argument("--truth", help="true trajectory (TUM or EuRoC ground truth): report the ATE after SE(3) alignment")
+    fus.add_argument("--plot", help="PNG of the estimated trajectory (against --truth where given)")
+    fus.set_defaults(run=fuse)
     sim = sub.add_parser("simulate", help="write a simulated camera-IMU recording and its truth")
     sim.add_argument("--output", required=True, help="output folder")
     sim.add_argument("--rolling-shutter", action="store_true", help="simulate a 30 us/row rolling shutter")
     sim.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
     sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument(
+        "--outlier-fraction", type=float, default=0.0, help="with --tracks: fraction of observations replaced by random pixels"
+    )
     kind = sim.add_mutually_exclusive_group()
     kind.add_argument("--mocap", action="store_true", help="an IMU against motion-capture poses (the inputs of `mocap`) instead")
     kind.add_argument("--tracks", action="store_true", help="feature tracks of landmarks and an IMU (the inputs of `fuse`) instead")

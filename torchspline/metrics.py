@@ -15,7 +15,7 @@ import torch
 
 from ._validation import check_shape
 
-__all__ = ["Alignment", "align_positions"]
+__all__ = ["Alignment", "align_positions", "associate"]
 
 
 class Alignment(NamedTuple):
@@ -63,3 +63,32 @@ def align_positions(estimate: torch.Tensor, truth: torch.Tensor) -> Alignment:
     translation = mean_t - rotation @ mean_e
     errors = (estimate @ rotation.T + translation - truth).norm(dim=-1)
     return Alignment(rotation, translation, float(errors.square().mean().sqrt()), errors)
+
+
+def associate(t_a_ns: torch.Tensor, t_b_ns: torch.Tensor, max_difference_ns: int = 10_000_000) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pairs of timestamps of two trajectories: each of ``a`` with the nearest of ``b`` within
+    ``max_difference_ns`` (10 ms by default, as ``evo``'s ``--t_max_diff``).
+
+    Args:
+        t_a_ns: int64 nanoseconds, ``(N,)``.
+        t_b_ns: int64 nanoseconds, ``(M,)``, increasing.
+        max_difference_ns: the largest time difference of a pair.
+
+    Returns:
+        ``(index_a, index_b)``, int64 ``(P,)`` each.
+
+    Example:
+        >>> a = torch.tensor([0, 100, 205, 999], dtype=torch.int64)
+        >>> associate(a, torch.tensor([1, 99, 200], dtype=torch.int64), max_difference_ns=10)
+        (tensor([0, 1, 2]), tensor([0, 1, 2]))
+    """
+    check_shape(t_a_ns, "t_a_ns", ("N",), floating=False)
+    check_shape(t_b_ns, "t_b_ns", ("M",), floating=False)
+    if t_b_ns.numel() == 0:
+        empty = torch.zeros(0, dtype=torch.int64)
+        return empty, empty
+    after = torch.searchsorted(t_b_ns, t_a_ns).clamp(max=len(t_b_ns) - 1)
+    before = (after - 1).clamp(min=0)
+    nearest = torch.where((t_b_ns[after] - t_a_ns).abs() < (t_b_ns[before] - t_a_ns).abs(), after, before)
+    close = (t_b_ns[nearest] - t_a_ns).abs() <= max_difference_ns
+    return torch.nonzero(close).squeeze(-1), nearest[close]

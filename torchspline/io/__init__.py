@@ -26,6 +26,7 @@ broken YAML, missing keys. Camchain and ``imu.yaml`` values the sensor models re
 ``read_mocap_recording(imu, poses)``    IMU csv + poses -> ``(MocapSequence, start_ns)``
 ``read_tracks_csv(path)``              feature-track CSV -> ``TrackRows(t_ns (R,), track_id (R,), pixels (R, 2), line (R,))``
 ``read_tracks(path, t0_ns)``           feature-track CSV -> ``FeatureTracks`` (reference = first observation)
+``read_fusion_recording(...)``         IMU csv + tracks csv + camchain + imu.yaml -> ``FusionRecording``
 ``write_tum(path, t_s, T, ...)``       poses -> TUM trajectory, atomically
 ``write_yaml_atomic(path, data)``      mapping (tensors included) -> YAML, atomically
 =====================================  =================================================================
@@ -35,7 +36,7 @@ from .errors import CameraFileError, ImuConfigFileError, InputFileError, OutputF
 from .kalibr import CamchainEntry, read_camchain, read_camchain_entry, read_imu_yaml, read_transform, read_yaml
 from .measurements import CornerFrames, ImuSamples, read_corners_csv, read_imu_csv, relative_seconds
 from .output import to_plain, write_text_atomic, write_yaml_atomic
-from .recording import CalibrationRecording, read_calibration_recording, read_mocap_recording
+from .recording import CalibrationRecording, FusionRecording, read_calibration_recording, read_fusion_recording, read_mocap_recording
 from .tracks import TrackRows, read_tracks, read_tracks_csv
 from .trajectory import Poses, read_poses, write_tum
 
@@ -64,6 +65,8 @@ __all__ = [
     "CalibrationRecording",
     "read_calibration_recording",
     "read_mocap_recording",
+    "FusionRecording",
+    "read_fusion_recording",
     "TrackRows",
     "read_tracks_csv",
     "read_tracks",

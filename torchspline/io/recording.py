@@ -6,13 +6,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..imu import ImuNoise
-from ..records import ImuMeasurements, MocapSequence, TargetObservations
+from ..records import FeatureTracks, ImuMeasurements, MocapSequence, TargetObservations
 from .errors import InputFileError
 from .kalibr import CamchainEntry, read_camchain_entry, read_imu_yaml
 from .measurements import read_corners_csv, read_imu_csv, relative_seconds
+from .tracks import read_tracks_csv
 from .trajectory import read_poses
 
-__all__ = ["CalibrationRecording", "read_calibration_recording", "read_mocap_recording"]
+__all__ = ["CalibrationRecording", "read_calibration_recording", "read_mocap_recording", "FusionRecording", "read_fusion_recording"]
 
 
 @dataclass
@@ -80,3 +81,58 @@ def read_mocap_recording(imu: str | Path, poses: str | Path) -> tuple[MocapSeque
     start_ns = min(int(samples.t_ns[0]), int(trajectory.t_ns[0]))
     sequence = MocapSequence(samples.to_measurements(start_ns), relative_seconds(trajectory.t_ns, start_ns), trajectory.T_world_body)
     return sequence, start_ns
+
+
+@dataclass
+class FusionRecording:
+    """What :func:`read_fusion_recording` returns.
+
+    Attributes:
+        imu: IMU samples, seconds since ``start_ns``.
+        tracks: the feature tracks (tracks observed once dropped), seconds since ``start_ns``.
+        camera: the camchain entry.
+        noise: the IMU noise densities.
+        start_ns: the earliest timestamp of either file.
+        frame_t_cam_s: the distinct frame times of the tracks file, seconds since ``start_ns``, ``(F,)``.
+        track_ids: the file's id of each landmark of ``tracks``, int64 ``(L,)``.
+    """
+
+    imu: ImuMeasurements
+    tracks: FeatureTracks
+    camera: CamchainEntry
+    noise: ImuNoise
+    start_ns: int
+    frame_t_cam_s: object
+    track_ids: object
+
+
+def read_fusion_recording(imu: str | Path, tracks: str | Path, camchain: str | Path, imu_config: str | Path) -> FusionRecording:
+    """Read the IMU csv, the feature-track csv, the camchain and the imu.yaml of a target-free fusion.
+
+    Raises:
+        InputFileError: a bad file (naming it and the line), no track observed twice, or IMU samples and
+            tracks that do not overlap in time.
+    """
+    import torch
+
+    samples = read_imu_csv(imu)
+    rows = read_tracks_csv(tracks)
+    entry = read_camchain_entry(camchain)
+    noise = read_imu_yaml(imu_config)
+    if rows.track_ids().numel() == 0:
+        raise InputFileError(
+            str(tracks), f"expected a track observed in at least 2 frames, got {rows.track_id.numel()} observations, each of its own track"
+        )
+    first, last = int(rows.t_ns.min()), int(rows.t_ns.max())
+    if int(samples.t_ns[-1]) < first or last < int(samples.t_ns[0]):
+        raise InputFileError(str(tracks), f"its frames do not overlap in time with the IMU samples of {Path(imu).name}")
+    start_ns = min(int(samples.t_ns[0]), first)
+    return FusionRecording(
+        samples.to_measurements(start_ns),
+        rows.to_feature_tracks(start_ns),
+        entry,
+        noise,
+        start_ns,
+        relative_seconds(torch.unique(rows.t_ns), start_ns),
+        rows.track_ids(),
+    )

@@ -1,0 +1,149 @@
+"""Target-free fusion (fuse.py, the outlier gates of fusion.py, `torchspline fuse`): accuracy against the truth."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from torchspline import io
+from torchspline.cli import main
+from torchspline.fuse import frame_poses, fuse_tracks
+from torchspline.fusion import closed_form_initialisation, consistent_observations
+from torchspline.metrics import align_positions, associate
+from torchspline.records import FeatureTracks
+from torchspline.sim_tracks import tracks_scenario
+
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def outliers():
+    return tracks_scenario(duration_s=5.0, seed=0, outlier_fraction=0.05)
+
+
+def screened(tracks: FeatureTracks, mask: torch.Tensor) -> FeatureTracks:
+    return FeatureTracks(tracks.t_cam_s, tracks.pixels, tracks.landmark, tracks.reference_t_cam_s, tracks.reference_pixels, mask)
+
+
+def test_consistent_observations_catch_wrong_matches(outliers):
+    keep = consistent_observations(outliers.imu_data, outliers.observations, outliers.rig)
+    wrong = outliers.outlier
+    # Measured on 20 s recordings (seeds 0, 1): 98.3 % and 98.9 % caught, 0.23 % and 0.30 % of the rest lost.
+    assert float((~keep & wrong).sum() / wrong.sum()) > 0.95
+    assert float((~keep & ~wrong).sum() / (~wrong).sum()) < 0.01
+
+
+def test_closed_form_initialisation_removes_the_wrong_matches_the_gate_missed():
+    scenario = tracks_scenario(duration_s=6.0, seed=0, outlier_fraction=0.05)
+    keep = consistent_observations(scenario.imu_data, scenario.observations, scenario.rig)
+    tracks = screened(scenario.observations, keep)
+    clean = screened(scenario.observations, ~scenario.outlier)
+    arguments = {"t_start_s": 0.3, "t_end_s": 2.3}
+    reference = closed_form_initialisation(scenario.imu_data, clean, scenario.rig, **arguments)
+    robust = closed_form_initialisation(scenario.imu_data, tracks, scenario.rig, **arguments)
+    naive = closed_form_initialisation(scenario.imu_data, tracks, scenario.rig, outlier_rounds=0, **arguments)
+    # Measured: 1.455 mrad with the outlier rounds, 1.458 with the true inliers; 149 mrad without the
+    # rounds (a 540 px wrong match at a track's end, next to another, pulls the linear solve away).
+    assert robust.residual_rms_rad < 1.1 * reference.residual_rms_rad
+    assert naive.residual_rms_rad > 10 * reference.residual_rms_rad
+
+
+def test_associate_pairs_the_nearest_within_the_limit():
+    a = torch.tensor([0, 50, 100, 160, 400], dtype=torch.int64)
+    b = torch.tensor([2, 45, 55, 150, 170], dtype=torch.int64)
+    index_a, index_b = associate(a, b, max_difference_ns=10)
+    assert index_a.tolist() == [0, 1, 3] and index_b.tolist() == [0, 1, 3]  # 50: 45 and 55 tie, the earlier wins
+    assert [t.numel() for t in associate(a, b[:0])] == [0, 0]
+
+
+def ate_mm(scenario, fusion) -> float:
+    t, poses = frame_poses(fusion, scenario.t_cam_s)
+    with torch.no_grad():
+        truth = scenario.trajectory.evaluate(t, derivatives=0).pose
+    return align_positions(poses[:, :3, 3], truth[:, :3, 3]).rms_m * 1e3
+
+
+@pytest.mark.slow
+def test_fuse_tracks_with_wrong_matches_and_the_global_shutter_model(outliers):
+    """The global-shutter model on rolling-shutter data, 5 % wrong matches: the gates, and what the model costs."""
+    fusion = fuse_tracks(outliers.imu_data, outliers.observations, outliers.rig, outliers.imu.noise, rolling_shutter=False, sigma_px=1.0)
+    assert float(fusion.rig.line_delay) == 0.0
+    wrong = outliers.outlier[fusion.observation_index]
+    good = ~wrong
+    # Measured: every wrong match rejected, 0.85 % of the good observations (0.07 % with the rolling-shutter model).
+    assert float((~fusion.inlier & wrong).sum() / wrong.sum()) > 0.95
+    assert float((~fusion.inlier & good).sum() / good.sum()) < 0.02
+    # Measured: ATE 44.3 mm, against 4.37 mm with the rolling-shutter model (the command-line test below).
+    assert ate_mm(outliers, fusion) > 20.0
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("tracks")
+    assert (
+        main(["simulate", "--tracks", "--rolling-shutter", "--duration", "5", "--outlier-fraction", "0.05", "--output", str(folder)]) == 0
+    )
+    return folder
+
+
+def fuse_args(folder: Path, output: Path, *extra: str) -> list[str]:
+    return [
+        "fuse",
+        "--imu", str(folder / "imu0.csv"),
+        "--tracks", str(folder / "tracks.csv"),
+        "--camera", str(folder / "camchain.yaml"),
+        "--imu-config", str(folder / "imu.yaml"),
+        "--output", str(output),
+        *extra,
+    ]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_fuse_command_end_to_end(recording, tmp_path, capsys):
+    output = tmp_path / "trajectory.txt"
+    plot = tmp_path / "plot.png"
+    args = fuse_args(recording, output, "--rolling-shutter", "--truth", str(recording / "truth_trajectory.txt"), "--plot", str(plot))
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    estimate, truth = io.read_poses(output), io.read_poses(recording / "truth_trajectory.txt")
+    assert estimate.format == "tum"
+    mine, theirs = associate(estimate.t_ns, truth.t_ns, max_difference_ns=1000)
+    assert len(mine) == len(estimate.t_ns) > 0.8 * len(truth.t_ns)  # every frame in the trajectory's range
+    ate = align_positions(estimate.T_world_body[mine, :3, 3], truth.T_world_body[theirs, :3, 3]).rms_m * 1e3
+    # Measured on this recording: ATE 4.37 mm (6 s: 2.05 mm; 20 s: docs/benchmarks.md).
+    assert ate < 6.0
+    assert f"ATE after SE(3) alignment: {ate:.2f} mm" in err
+    assert plot.stat().st_size > 10_000
+    result = yaml.safe_load((tmp_path / "trajectory-calibration.yaml").read_text())
+    expected = yaml.safe_load((recording / "truth.yaml").read_text())
+    assert result["cam0"]["line_delay"] == expected["cam0"]["line_delay"]  # held as given
+    assert max(abs(a - b) for a, b in zip(result["imu0"]["gyroscope_bias"], expected["imu0"]["gyroscope_bias"])) < 1e-3
+    assert max(abs(a - b) for a, b in zip(result["imu0"]["accelerometer_bias"], expected["imu0"]["accelerometer_bias"])) < 0.02
+    residuals = result["residuals"]
+    assert 0.5 < residuals["pixel_sigma_px"] < 0.8 and residuals["reprojection_rms_px"] < 1.1
+    assert residuals["observations_rejected"] > 0
+
+
+def test_fuse_command_refuses_incomplete_calibrations(recording, tmp_path, capsys):
+    camchain = yaml.safe_load((recording / "camchain.yaml").read_text())
+    for key, flags, expected in (("T_cam_imu", [], "needs a T_cam_imu"), ("line_delay", ["--rolling-shutter"], "needs cam0's line_delay")):
+        broken = {"cam0": {k: v for k, v in camchain["cam0"].items() if k != key}}
+        path = tmp_path / f"no-{key}.yaml"
+        path.write_text(yaml.safe_dump(broken))
+        args = fuse_args(recording, tmp_path / "out.txt", *flags)
+        args[args.index("--camera") + 1] = str(path)
+        assert main(args) == 2
+        assert expected in capsys.readouterr().err
+    assert not (tmp_path / "out.txt").exists()
+
+
+def test_read_fusion_recording_shares_one_time_base(recording):
+    found = io.read_fusion_recording(recording / "imu0.csv", recording / "tracks.csv", recording / "camchain.yaml", recording / "imu.yaml")
+    assert found.start_ns == 1_600_000_000_000_000_000
+    assert float(found.imu.t_s[0]) == 0.0
+    assert math.isclose(float(found.frame_t_cam_s[1] - found.frame_t_cam_s[0]), 0.05, abs_tol=1e-9)
+    assert len(found.track_ids) == len(found.tracks.reference_t_cam_s)

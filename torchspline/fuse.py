@@ -1,0 +1,252 @@
+r"""Target-free visual-inertial fusion: trajectory, landmarks and biases from feature tracks and an IMU.
+
+The full objective of Spline Fusion (eq. 9) without a calibration target: gyroscope and accelerometer
+residuals at every IMU sample and the inverse-depth reprojection residuals of every tracked feature
+(eq. 6, :class:`~torchspline.residuals.InverseDepthReprojectionResidual`), each observation and each
+track's reference at their own row's exposure time (rolling shutter) or at the frame time (global).
+
+:func:`fuse_tracks` runs
+
+1. a gate against gross tracking errors (:func:`~torchspline.fusion.consistent_observations`:
+   neighbouring observations of a track must agree under the gyroscope's rotation), then the truth-free
+   initialisation (:func:`~torchspline.fusion.initialise_recording`: IMU-only attitude
+   and gravity direction, scale from the accelerometer, windows of a closed-form solve chained) and the
+   landmarks' inverse depths triangulated on that trajectory;
+2. the joint solve (:func:`~torchspline.solvers.landmarks.landmark_levenberg_marquardt`, inverse depths
+   eliminated by a Schur complement) with a Huber kernel on the reprojection residuals, at the given
+   pixel sigma;
+3. the reprojection gate: the pixel sigma re-estimated from the residuals (median-based, so outliers do
+   not inflate it), every observation (those the first gate rejected included) beyond ``gate_sigmas`` of
+   it rejected, and the joint solve repeated at the estimated sigma.
+
+Gauge: the world is the initialisation's, z up (gravity ``(0, 0, -|g|)`` held; the trajectory's attitude
+carries the gravity direction), origin and yaw where the first window put them; they are not
+observable, so compare trajectories after an SE(3) alignment (:func:`~torchspline.metrics.align_positions`,
+``evo_ape --align``).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import torch
+
+from .errors import TorchsplineError
+from .fusion import RecordingInitialisation, consistent_observations, initialise_recording, triangulate_tracks
+from .imu import ConstantBias, Gravity, ImuModel, ImuNoise
+from .records import FeatureTracks, ImuMeasurements
+from .residuals import Huber, ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective
+from .rig import CameraRig
+from .solvers.landmarks import LandmarkTerm, landmark_levenberg_marquardt
+from .solvers.lm import SolverResult
+from .spline import SE3Spline
+
+__all__ = ["TrackFusion", "fuse_tracks", "frame_poses"]
+
+# The chi-square median with 2 degrees of freedom, 2 ln 2: median(|r|^2) = 2 ln 2 sigma^2 for a 2D Gaussian.
+_CHI2_2_MEDIAN = 2.0 * math.log(2.0)
+
+
+@dataclass
+class TrackFusion:
+    """What :func:`fuse_tracks` returns.
+
+    Attributes:
+        trajectory: ``T_world_imu`` in IMU time.
+        rig: the camera rig, refined where asked (its parameters are the result's).
+        imu: the IMU model: its constant biases are estimated, gravity ``(0, 0, -|g|)``.
+        tracks: the observations used (inside the trajectory's time range), ``O`` of them, the references
+            of every track kept.
+        observation_index: which of the input's observations they are, int64 ``(O,)``.
+        inverse_depth: each track's inverse depth along its reference ray, 1/m, ``(L,)``.
+        inlier: the observations the reprojection gate kept, bool ``(O,)`` (over ``tracks``).
+        sigma_px: the pixel sigma the last solve used (estimated from the residuals).
+        reprojection_rms_px: RMS of the inliers' reprojection errors, px.
+        gyroscope_rms: RMS of the gyroscope residuals, rad/s.
+        accelerometer_rms: RMS of the accelerometer residuals, m/s².
+        imu_samples_used: IMU samples inside the trajectory's time range.
+        initial: the initialisation.
+        solves: the joint solves' results, in order (before and after the gate).
+    """
+
+    trajectory: SE3Spline
+    rig: CameraRig
+    imu: ImuModel
+    tracks: FeatureTracks
+    observation_index: torch.Tensor
+    inverse_depth: torch.Tensor
+    inlier: torch.Tensor
+    sigma_px: float
+    reprojection_rms_px: float
+    gyroscope_rms: float
+    accelerometer_rms: float
+    imu_samples_used: int
+    initial: RecordingInitialisation
+    solves: list[SolverResult] = field(default_factory=list)
+
+
+def frame_poses(fusion: TrackFusion, t_cam_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The IMU's poses at the camera frames: ``(t_imu_s, T_world_imu)`` for the frames whose IMU time
+    ``t_cam + timeshift`` lies in the trajectory's range, ``(F',)`` and ``(F', 4, 4)``.
+
+    Args:
+        fusion: a result of :func:`fuse_tracks`.
+        t_cam_s: frame times on the camera clock, float64 s, ``(F,)``.
+    """
+    with torch.no_grad():
+        t_imu = t_cam_s + fusion.rig.timeshift.detach()
+        start, end = fusion.trajectory.time_range
+        t_imu = t_imu[(t_imu >= start) & (t_imu <= end)]
+        return t_imu, fusion.trajectory.evaluate(t_imu, derivatives=0).pose
+
+
+def _reprojection_errors(residual: InverseDepthReprojectionResidual, trajectory: SE3Spline, tracks: FeatureTracks) -> torch.Tensor:
+    """Each observation's reprojection error, px, ``(O,)``, whatever its mask; ``inf`` where the landmark
+    is behind a camera."""
+    with torch.no_grad():
+        pixels, valid = residual.predict(trajectory, tracks)
+        errors = (pixels - tracks.pixels).norm(dim=-1)
+    return torch.where(valid, errors, torch.full_like(errors, math.inf))
+
+
+def fuse_tracks(
+    imu: ImuMeasurements,
+    tracks: FeatureTracks,
+    rig: CameraRig,
+    noise: ImuNoise,
+    *,
+    rolling_shutter: bool = True,
+    refine_calibration: bool = False,
+    knot_spacing_s: float = 0.1,
+    sigma_px: float = 1.0,
+    huber_sigmas: float = 2.0,
+    gate_sigmas: float = 4.0,
+    gravity_magnitude: float = 9.80665,
+    max_iterations: int = 20,
+    tolerance: float = 1e-6,
+    progress: Callable[[int, float], None] | None = None,
+) -> TrackFusion:
+    """Estimate the trajectory, the landmarks and the IMU biases from feature tracks and IMU samples.
+
+    Args:
+        imu: unbatched IMU samples (IMU clock, the same time base as ``tracks``).
+        tracks: unbatched feature tracks (camera clock).
+        rig: the camera, ``T_cam_imu``, ``timeshift_cam_imu`` and line delay to start from (copied, not
+            changed); with ``rolling_shutter`` False its line delay is replaced by 0.
+        noise: the IMU's noise densities.
+        rolling_shutter: model the rows' exposure times with the rig's line delay; False for the global
+            shutter model (every row at the frame time).
+        refine_calibration: also estimate ``T_cam_imu``, the time shift and (rolling shutter) the line delay.
+        knot_spacing_s: the trajectory's knot spacing, s.
+        sigma_px: the pixel sigma of the first solve (re-estimated from the residuals for the second).
+        huber_sigmas: the Huber kernel's threshold, in sigmas.
+        gate_sigmas: observations whose reprojection error exceeds this many estimated sigmas are rejected.
+        gravity_magnitude: local gravity, m/s².
+        max_iterations: Levenberg-Marquardt iterations at most, per solve.
+        tolerance: a solve stops when an accepted step lowers the cost by less than this, relatively
+            (1e-6: the last iterations before it moved positions by micrometres on simulated recordings).
+        progress: called with (iteration, cost) after every accepted step.
+
+    Returns:
+        A :class:`TrackFusion`.
+
+    Raises:
+        TorchsplineError: no observation or IMU sample inside the initialised trajectory's range.
+        FusionInitialisationError: a window of the initialisation cannot be solved.
+    """
+    line_delay = float(rig.line_delay.detach()) if rolling_shutter else 0.0
+    rig = CameraRig(
+        rig.camera,
+        rig.T_cam_imu().detach(),
+        timeshift_cam_imu=float(rig.timeshift.detach()),
+        line_delay=line_delay,
+        estimate_extrinsic=refine_calibration,
+        estimate_timeshift=refine_calibration,
+        estimate_line_delay=refine_calibration and rolling_shutter,
+    )
+    consistent = consistent_observations(imu, tracks, rig)
+    if tracks.mask is not None:
+        consistent &= tracks.mask
+    screened = FeatureTracks(tracks.t_cam_s, tracks.pixels, tracks.landmark, tracks.reference_t_cam_s, tracks.reference_pixels, consistent)
+    initial = initialise_recording(imu, screened, rig, knot_spacing_s=knot_spacing_s, gravity_magnitude=gravity_magnitude)
+    trajectory = copy.deepcopy(initial.trajectory)  # the initialisation stays as it was, for comparison
+    start, end = trajectory.time_range
+    # Room for the time shift and line delay to move while refined: 2 knot spacings at either end.
+    margin = 0.02 + (2 * knot_spacing_s if refine_calibration else 0.0)
+    with torch.no_grad():
+        t_obs = rig.exposure_time(tracks.t_cam_s, tracks.pixels[:, 1])
+        t_ref = rig.exposure_time(tracks.reference_t_cam_s, tracks.reference_pixels[:, 1])[tracks.landmark]
+    inside = (t_obs > start + margin) & (t_obs < end - margin) & (t_ref > start + margin) & (t_ref < end - margin)
+    selected = inside.nonzero().squeeze(-1)
+    used = tracks.select(selected)
+    inlier = consistent[selected]
+    keep = (imu.t_s > start + margin) & (imu.t_s < end - margin)
+    if not bool(inside.any()) or not bool(keep.any()):
+        raise TorchsplineError(
+            f"no feature observation or IMU sample inside the initialised trajectory's range [{start:.3f}, {end:.3f}] s "
+            f"({int(inside.sum())} observations, {int(keep.sum())} IMU samples)"
+        )
+    imu_used = ImuMeasurements(imu.t_s[keep], imu.gyroscope[keep], imu.accelerometer[keep])
+
+    triangulation = triangulate_tracks(trajectory, rig, screened.select(selected))
+    model = ImuModel(
+        noise,
+        gravity=Gravity(initial.gravity_world),
+        gyroscope_bias=ConstantBias(initial.gyroscope_bias),
+        accelerometer_bias=ConstantBias(initial.accelerometer_bias),
+    )
+    model.gravity.tangent.requires_grad_(False)  # gauge: the trajectory's attitude carries gravity's direction
+    residual = InverseDepthReprojectionResidual(rig, triangulation.inverse_depth, sigma_px=sigma_px, kernel=Huber(huber_sigmas))
+    objective = SplineFusionObjective(trajectory, imu=ImuResidual(model), tracks=residual)
+    imu_terms = [lambda o, t: torch.cat(o.imu(t, imu_used)[:2], -1)]
+
+    solves = []
+    for round_ in range(2):
+        gated = FeatureTracks(used.t_cam_s, used.pixels, used.landmark, used.reference_t_cam_s, used.reference_pixels, inlier)
+
+        def track_term(o, reference, t, rows, depth, gated=gated):
+            return o.tracks(t, gated.select(rows), reference_trajectory=reference, inverse_depth=depth)
+
+        landmark_term = LandmarkTerm(track_term, gated.landmark)
+        solves.append(
+            landmark_levenberg_marquardt(
+                objective,
+                trajectory,
+                imu_terms,
+                [landmark_term],
+                residual.inverse_depth,
+                max_iterations=max_iterations,
+                tolerance=tolerance,
+                callback=progress,
+            )
+        )
+        errors = _reprojection_errors(residual, trajectory, used)
+        if round_ == 1:
+            break
+        finite = errors[torch.isfinite(errors) & inlier]
+        estimated = float((finite.square().median() / _CHI2_2_MEDIAN).sqrt()) if finite.numel() else sigma_px
+        inlier = torch.isfinite(errors) & (errors <= gate_sigmas * estimated)
+        residual.sigma_px = estimated
+
+    with torch.no_grad():
+        r_gyro, r_accel = model.residuals(trajectory, imu_used.t_s, imu_used.gyroscope, imu_used.accelerometer)
+    kept = errors[inlier & torch.isfinite(errors)]
+    return TrackFusion(
+        trajectory=trajectory,
+        rig=rig,
+        imu=model,
+        tracks=used,
+        observation_index=selected,
+        inverse_depth=residual.inverse_depth.detach().clone(),
+        inlier=inlier,
+        sigma_px=residual.sigma_px,
+        reprojection_rms_px=float(kept.square().mean().sqrt()) if kept.numel() else math.nan,
+        gyroscope_rms=float((r_gyro * noise.gyroscope_sigma).square().mean().sqrt()),
+        accelerometer_rms=float((r_accel * noise.accelerometer_sigma).square().mean().sqrt()),
+        imu_samples_used=int(keep.sum()),
+        initial=initial,
+        solves=solves,
+    )
