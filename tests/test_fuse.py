@@ -22,7 +22,7 @@ F64 = torch.float64
 
 @pytest.fixture(scope="module")
 def outliers():
-    return tracks_scenario(duration_s=5.0, seed=0, outlier_fraction=0.05)
+    return tracks_scenario(duration_s=5.0, seed=0, outlier_fraction=0.05, landmarks=250)
 
 
 def screened(tracks: FeatureTracks, mask: torch.Tensor) -> FeatureTracks:
@@ -32,7 +32,7 @@ def screened(tracks: FeatureTracks, mask: torch.Tensor) -> FeatureTracks:
 def test_consistent_observations_catch_wrong_matches(outliers):
     keep = consistent_observations(outliers.imu_data, outliers.observations, outliers.rig)
     wrong = outliers.outlier
-    # Measured on 20 s recordings (seeds 0, 1): 98.3 % and 98.9 % caught, 0.23 % and 0.30 % of the rest lost.
+    # Measured here: 98.0 % caught, 0.06 % of the rest lost (20 s, seeds 0 and 1: 98.3 / 98.9 %, 0.23 / 0.30 %).
     assert float((~keep & wrong).sum() / wrong.sum()) > 0.95
     assert float((~keep & ~wrong).sum() / (~wrong).sum()) < 0.01
 
@@ -68,17 +68,45 @@ def ate_mm(scenario, fusion) -> float:
 
 
 @pytest.mark.slow
-def test_fuse_tracks_with_wrong_matches_and_the_global_shutter_model(outliers):
-    """The global-shutter model on rolling-shutter data, 5 % wrong matches: the gates, and what the model costs."""
-    fusion = fuse_tracks(outliers.imu_data, outliers.observations, outliers.rig, outliers.imu.noise, rolling_shutter=False, sigma_px=1.0)
-    assert float(fusion.rig.line_delay) == 0.0
-    wrong = outliers.outlier[fusion.observation_index]
-    good = ~wrong
-    # Measured: every wrong match rejected, 0.85 % of the good observations (0.07 % with the rolling-shutter model).
-    assert float((~fusion.inlier & wrong).sum() / wrong.sum()) > 0.95
-    assert float((~fusion.inlier & good).sum() / good.sum()) < 0.02
-    # Measured: ATE 44.3 mm, against 4.37 mm with the rolling-shutter model (the command-line test below).
-    assert ate_mm(outliers, fusion) > 20.0
+def test_fuse_tracks_rolling_against_global_shutter_model_with_wrong_matches(outliers):
+    """Rolling-shutter data, 5 % wrong matches: the gates, and what the global-shutter model costs."""
+    ate, rejected_good = {}, {}
+    for rolling in (True, False):
+        fusion = fuse_tracks(outliers.imu_data, outliers.observations, outliers.rig, outliers.imu.noise, rolling_shutter=rolling)
+        assert (float(fusion.rig.line_delay) == 0.0) != rolling
+        wrong = outliers.outlier[fusion.observation_index]
+        assert bool((~fusion.inlier[wrong]).all())  # measured: every wrong match rejected, with either model
+        rejected_good[rolling] = float((~fusion.inlier & ~wrong).sum() / (~wrong).sum())
+        ate[rolling] = ate_mm(outliers, fusion)
+        assert all(solve.converged for solve in fusion.solves)
+    # Measured: ATE 9.33 mm with the rolling-shutter model, 50.0 mm with the global one; good
+    # observations rejected 0.24 % and 0.91 %.
+    assert ate[True] < 15.0
+    assert ate[False] > 3 * ate[True]
+    assert rejected_good[True] < 0.01 and rejected_good[False] < 0.02
+
+
+@pytest.mark.slow
+def test_fuse_tracks_refines_a_wrong_calibration():
+    from torchspline.lie import exp_so3, log_so3
+    from torchspline.rig import CameraRig
+
+    scenario = tracks_scenario(duration_s=5.0, seed=0, landmarks=250)
+    T_cam_imu = scenario.rig.T_cam_imu().detach().clone()
+    T_cam_imu[:3, :3] = exp_so3(torch.tensor([0.005, -0.003, 0.002], dtype=F64)) @ T_cam_imu[:3, :3]  # 0.35 degrees
+    T_cam_imu[:3, 3] += torch.tensor([0.005, -0.005, 0.003], dtype=F64)  # 7.7 mm
+    true_shift = float(scenario.rig.timeshift.detach())
+    line_delay = float(scenario.rig.line_delay.detach())
+    rig = CameraRig(scenario.rig.camera, T_cam_imu, timeshift_cam_imu=true_shift + 0.003, line_delay=line_delay)
+    fusion = fuse_tracks(scenario.imu_data, scenario.observations, rig, scenario.imu.noise, refine_calibration=True)
+    error = torch.linalg.inv(scenario.rig.T_cam_imu().detach()) @ fusion.rig.T_cam_imu().detach()
+    # Measured on these 5 s: rotation 0.35 -> 0.078 degrees, time shift 3 -> -0.93 ms, line delay 30.2
+    # us/row (true 30), ATE 22.4 mm (39.4 mm with the calibration held); the translation got worse,
+    # 7.7 -> 23.8 mm: 5 s of handheld motion hardly constrain it.
+    assert float(log_so3(error[:3, :3]).norm()) * 180 / math.pi < 0.15
+    assert abs(float(fusion.rig.timeshift.detach()) - true_shift) < 1.5e-3
+    assert abs(float(fusion.rig.line_delay.detach()) - 3e-5) < 1e-6
+    assert ate_mm(scenario, fusion) < 30.0
 
 
 @pytest.fixture(scope="module")
