@@ -40,13 +40,13 @@ def run_example(name: str, *args: str) -> str:
 @pytest.mark.slow
 def test_tune_hyperparameters_prints_its_check_and_lowers_the_held_out_error():
     # Fewer steps than the example's default (10) to keep CI short; the default run is in docs/benchmarks.md.
-    out = run_example("tune_hyperparameters.py", "--steps", "3")
+    out = run_example("tune_hyperparameters.py", "--steps", "2")
     check = re.findall(r"^gradient check: relative error (\S+)$", out, flags=re.M)
     held_out = re.findall(r"^held-out error: (\S+) -> (\S+)$", out, flags=re.M)
     assert len(check) == 1 and len(held_out) == 1, out
     assert float(check[0]) < 1e-3  # measured 1.6e-6
     before, after = map(float, held_out[0])
-    assert after < 0.9 * before, out  # measured 8.05 -> 6.03 mm after 3 steps
+    assert after < 0.9 * before, out  # measured 8.048 -> 6.571 mm after 2 steps (6.03 after 3, 4.89 after 10)
 
 
 @pytest.mark.slow

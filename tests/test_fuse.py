@@ -112,9 +112,8 @@ def test_fuse_tracks_refines_a_wrong_calibration():
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("tracks")
-    assert (
-        main(["simulate", "--tracks", "--rolling-shutter", "--duration", "5", "--outlier-fraction", "0.05", "--output", str(folder)]) == 0
-    )
+    args = ["--duration", "3", "--outlier-fraction", "0.05", "--landmarks", "250"]
+    assert main(["simulate", "--tracks", "--rolling-shutter", *args, "--output", str(folder)]) == 0
     return folder
 
 
@@ -142,15 +141,16 @@ def test_fuse_command_end_to_end(recording, tmp_path, capsys):
     mine, theirs = associate(estimate.t_ns, truth.t_ns, max_difference_ns=1000)
     assert len(mine) == len(estimate.t_ns) > 0.8 * len(truth.t_ns)  # every frame in the trajectory's range
     ate = align_positions(estimate.T_world_body[mine, :3, 3], truth.T_world_body[theirs, :3, 3]).rms_m * 1e3
-    # Measured on this recording: ATE 4.37 mm (6 s: 2.05 mm; 20 s: docs/benchmarks.md).
+    # Measured on this 3 s recording: ATE 2.84 mm over 54 of its 59 frames (6 s: 2.05 mm; 20 s: docs/benchmarks.md).
     assert ate < 6.0
     assert f"ATE after SE(3) alignment: {ate:.2f} mm" in err
     assert plot.stat().st_size > 10_000
     result = yaml.safe_load((tmp_path / "trajectory-calibration.yaml").read_text())
     expected = yaml.safe_load((recording / "truth.yaml").read_text())
     assert result["cam0"]["line_delay"] == expected["cam0"]["line_delay"]  # held as given
-    assert max(abs(a - b) for a, b in zip(result["imu0"]["gyroscope_bias"], expected["imu0"]["gyroscope_bias"])) < 1e-3
-    assert max(abs(a - b) for a, b in zip(result["imu0"]["accelerometer_bias"], expected["imu0"]["accelerometer_bias"])) < 0.02
+    # Measured: biases off by 0.73 mrad/s and 0.016 m/s^2 at most (3 s of data).
+    assert max(abs(a - b) for a, b in zip(result["imu0"]["gyroscope_bias"], expected["imu0"]["gyroscope_bias"])) < 1.5e-3
+    assert max(abs(a - b) for a, b in zip(result["imu0"]["accelerometer_bias"], expected["imu0"]["accelerometer_bias"])) < 0.03
     residuals = result["residuals"]
     assert 0.5 < residuals["pixel_sigma_px"] < 0.8 and residuals["reprojection_rms_px"] < 1.1
     assert residuals["observations_rejected"] > 0

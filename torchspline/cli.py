@@ -10,6 +10,7 @@
                      --output TRAJECTORY.txt [--rolling-shutter] [--refine-calibration] [--calibration-output OUT.yaml]
                      [--sigma-px PX] [--knot-spacing SECONDS] [--truth TRUTH.txt] [--plot PLOT.png]
     torchspline simulate --output DIR [--rolling-shutter] [--mocap | --tracks] [--duration SECONDS] [--seed N]
+                         [--outlier-fraction F] [--landmarks N]
     torchspline demo [--output DIR]
 
 Bad input ends with exit status 2 and one line on stderr that names the file (and line); outputs are
@@ -280,7 +281,11 @@ def simulate(args: argparse.Namespace) -> int:
         from .sim_tracks import tracks_scenario, write_tracks_scenario
 
         scenario = tracks_scenario(
-            duration_s=args.duration, rolling_shutter=args.rolling_shutter, seed=args.seed, outlier_fraction=args.outlier_fraction
+            duration_s=args.duration,
+            rolling_shutter=args.rolling_shutter,
+            seed=args.seed,
+            outlier_fraction=args.outlier_fraction,
+            landmarks=args.landmarks,
         )
         paths = write_tracks_scenario(scenario, Path(args.output))
     else:
@@ -339,6 +344,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument(
         "--outlier-fraction", type=float, default=0.0, help="with --tracks: fraction of observations replaced by random pixels"
     )
+    sim.add_argument("--landmarks", type=int, default=500, help="with --tracks: landmarks in the room (default 500)")
     kind = sim.add_mutually_exclusive_group()
     kind.add_argument("--mocap", action="store_true", help="an IMU against motion-capture poses (the inputs of `mocap`) instead")
     kind.add_argument("--tracks", action="store_true", help="feature tracks of landmarks and an IMU (the inputs of `fuse`) instead")

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import torch
 
+from ._figures import save_figure
 from .calibration import CameraImuCalibration, data_margin_s
 from .records import ImuMeasurements, TargetObservations
 from .residuals import ReprojectionResidual
@@ -79,9 +80,4 @@ def write_calibration_report(
     bias_ax.set(title="estimated biases")
     fig.suptitle(title or "torchspline calibrate: IMU fit, reprojection residuals and biases")
     fig.tight_layout()
-    path = Path(path)
-    temporary = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(temporary, dpi=100)
-    plt.close(fig)
-    temporary.replace(path)
-    return path
+    return save_figure(fig, path)

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import torch
 
+from ._figures import save_figure
 from ._validation import check_shape
 from .metrics import align_positions
 
@@ -65,9 +66,4 @@ def write_trajectory_plot(
     time_ax.legend(ncol=3, fontsize=8)
     fig.suptitle(heading)
     fig.tight_layout()
-    path = Path(path)
-    temporary = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(temporary, dpi=100)
-    plt.close(fig)
-    temporary.replace(path)
-    return path
+    return save_figure(fig, path)
