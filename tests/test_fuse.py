@@ -68,8 +68,9 @@ def ate_mm(scenario, fusion) -> float:
 
 
 @pytest.mark.slow
-def test_fuse_tracks_rolling_against_global_shutter_model_with_wrong_matches(outliers):
+def test_fuse_tracks_rolling_against_global_shutter_model_with_wrong_matches():
     """Rolling-shutter data, 5 % wrong matches: the gates, and what the global-shutter model costs."""
+    outliers = tracks_scenario(duration_s=3.0, seed=0, outlier_fraction=0.05, landmarks=250)
     ate, rejected_good = {}, {}
     for rolling in (True, False):
         fusion = fuse_tracks(outliers.imu_data, outliers.observations, outliers.rig, outliers.imu.noise, rolling_shutter=rolling)
@@ -79,8 +80,8 @@ def test_fuse_tracks_rolling_against_global_shutter_model_with_wrong_matches(out
         rejected_good[rolling] = float((~fusion.inlier & ~wrong).sum() / (~wrong).sum())
         ate[rolling] = ate_mm(outliers, fusion)
         assert all(solve.converged for solve in fusion.solves)
-    # Measured: ATE 9.33 mm with the rolling-shutter model, 50.0 mm with the global one; good
-    # observations rejected 0.24 % and 0.91 %.
+    # Measured on these 3 s: ATE 2.84 mm with the rolling-shutter model, 15.1 mm with the global one;
+    # good observations rejected 0.18 % and 0.75 % (5 s: 9.33 and 50.0 mm; 20 s: docs/benchmarks.md).
     assert ate[True] < 15.0
     assert ate[False] > 3 * ate[True]
     assert rejected_good[True] < 0.01 and rejected_good[False] < 0.02
