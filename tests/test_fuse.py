@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -26,7 +27,7 @@ def outliers():
 
 
 def screened(tracks: FeatureTracks, mask: torch.Tensor) -> FeatureTracks:
-    return FeatureTracks(tracks.t_cam_s, tracks.pixels, tracks.landmark, tracks.reference_t_cam_s, tracks.reference_pixels, mask)
+    return dataclasses.replace(tracks, mask=mask)
 
 
 def test_consistent_observations_catch_wrong_matches(outliers):

@@ -28,6 +28,7 @@ observable, so compare trajectories after an SE(3) alignment (:func:`~torchsplin
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -170,7 +171,7 @@ def fuse_tracks(
     consistent = consistent_observations(imu, tracks, rig)
     if tracks.mask is not None:
         consistent &= tracks.mask
-    screened = FeatureTracks(tracks.t_cam_s, tracks.pixels, tracks.landmark, tracks.reference_t_cam_s, tracks.reference_pixels, consistent)
+    screened = dataclasses.replace(tracks, mask=consistent)
     initial = initialise_recording(imu, screened, rig, knot_spacing_s=knot_spacing_s, gravity_magnitude=gravity_magnitude)
     trajectory = copy.deepcopy(initial.trajectory)  # the initialisation stays as it was, for comparison
     start, end = trajectory.time_range
@@ -203,33 +204,26 @@ def fuse_tracks(
     objective = SplineFusionObjective(trajectory, imu=ImuResidual(model), tracks=residual)
     imu_terms = [lambda o, t: torch.cat(o.imu(t, imu_used)[:2], -1)]
 
-    solves = []
-    for round_ in range(2):
-        gated = FeatureTracks(used.t_cam_s, used.pixels, used.landmark, used.reference_t_cam_s, used.reference_pixels, inlier)
+    def solve(inlier: torch.Tensor) -> SolverResult:
+        gated = dataclasses.replace(used, mask=inlier)
 
-        def track_term(o, reference, t, rows, depth, gated=gated):
+        def track_term(o, reference, t, rows, depth):
             return o.tracks(t, gated.select(rows), reference_trajectory=reference, inverse_depth=depth)
 
         landmark_term = LandmarkTerm(track_term, gated.landmark)
-        solves.append(
-            landmark_levenberg_marquardt(
-                objective,
-                trajectory,
-                imu_terms,
-                [landmark_term],
-                residual.inverse_depth,
-                max_iterations=max_iterations,
-                tolerance=tolerance,
-                callback=progress,
-            )
-        )
-        errors = _reprojection_errors(residual, trajectory, used)
-        if round_ == 1:
-            break
-        finite = errors[torch.isfinite(errors) & inlier]
-        estimated = float((finite.square().median() / _CHI2_2_MEDIAN).sqrt()) if finite.numel() else sigma_px
-        inlier = torch.isfinite(errors) & (errors <= gate_sigmas * estimated)
-        residual.sigma_px = estimated
+        return landmark_levenberg_marquardt(
+            objective, trajectory, imu_terms, [landmark_term], residual.inverse_depth,
+            max_iterations=max_iterations, tolerance=tolerance, callback=progress,
+        )  # fmt: skip
+
+    solves = [solve(inlier)]
+    errors = _reprojection_errors(residual, trajectory, used)
+    finite = errors[torch.isfinite(errors) & inlier]
+    estimated = float((finite.square().median() / _CHI2_2_MEDIAN).sqrt()) if finite.numel() else sigma_px
+    inlier = torch.isfinite(errors) & (errors <= gate_sigmas * estimated)
+    residual.sigma_px = estimated
+    solves.append(solve(inlier))
+    errors = _reprojection_errors(residual, trajectory, used)
 
     with torch.no_grad():
         r_gyro, r_accel = model.residuals(trajectory, imu_used.t_s, imu_used.gyroscope, imu_used.accelerometer)

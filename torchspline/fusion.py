@@ -32,6 +32,7 @@ gauge of visual-inertial estimation). These pieces fix it and give the joint ref
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 from typing import NamedTuple
 
@@ -673,7 +674,7 @@ def closed_form_initialisation(
         mask = used.clone()
         mask[ray_source[ray_source >= 0]] = False
         mask &= ~torch.isin(tracks.landmark, ray_track[ray_source < 0])  # a bad reference: the whole track
-        screened = FeatureTracks(tracks.t_cam_s, tracks.pixels, tracks.landmark, tracks.reference_t_cam_s, tracks.reference_pixels, mask)
+        screened = dataclasses.replace(tracks, mask=mask)
         return closed_form_initialisation(imu, screened, rig, **{**options, "outlier_rounds": outlier_rounds - 1})
     if residual_rms > min_outlier_gate_rad and not cauchy_reweighting:
         try:

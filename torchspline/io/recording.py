@@ -5,12 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+
 from ..imu import ImuNoise
 from ..records import FeatureTracks, ImuMeasurements, MocapSequence, TargetObservations
 from .errors import InputFileError
 from .kalibr import CamchainEntry, read_camchain_entry, read_imu_yaml
 from .measurements import read_corners_csv, read_imu_csv, relative_seconds
-from .tracks import read_tracks_csv
+from .tracks import read_repeated_tracks_csv
 from .trajectory import read_poses
 
 __all__ = ["CalibrationRecording", "read_calibration_recording", "read_mocap_recording", "FusionRecording", "read_fusion_recording"]
@@ -102,8 +104,8 @@ class FusionRecording:
     camera: CamchainEntry
     noise: ImuNoise
     start_ns: int
-    frame_t_cam_s: object
-    track_ids: object
+    frame_t_cam_s: torch.Tensor
+    track_ids: torch.Tensor
 
 
 def read_fusion_recording(imu: str | Path, tracks: str | Path, camchain: str | Path, imu_config: str | Path) -> FusionRecording:
@@ -113,16 +115,10 @@ def read_fusion_recording(imu: str | Path, tracks: str | Path, camchain: str | P
         InputFileError: a bad file (naming it and the line), no track observed twice, or IMU samples and
             tracks that do not overlap in time.
     """
-    import torch
-
     samples = read_imu_csv(imu)
-    rows = read_tracks_csv(tracks)
+    rows = read_repeated_tracks_csv(tracks)
     entry = read_camchain_entry(camchain)
     noise = read_imu_yaml(imu_config)
-    if rows.track_ids().numel() == 0:
-        raise InputFileError(
-            str(tracks), f"expected a track observed in at least 2 frames, got {rows.track_id.numel()} observations, each of its own track"
-        )
     first, last = int(rows.t_ns.min()), int(rows.t_ns.max())
     if int(samples.t_ns[-1]) < first or last < int(samples.t_ns[0]):
         raise InputFileError(str(tracks), f"its frames do not overlap in time with the IMU samples of {Path(imu).name}")

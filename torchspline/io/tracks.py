@@ -158,6 +158,21 @@ def _check_unique(table: Table, order: np.ndarray) -> None:
         )
 
 
+def read_repeated_tracks_csv(path: PathLike) -> TrackRows:
+    """:func:`read_tracks_csv`, refusing a file in which no track is observed twice (nothing to fuse).
+
+    Raises:
+        InputFileError: as :func:`read_tracks_csv`, or no track with two observations.
+    """
+    rows = read_tracks_csv(path)
+    if rows.track_ids().numel() == 0:
+        raise InputFileError(
+            display_name(path),
+            f"expected a track observed in at least 2 frames, got {rows.track_id.numel()} observations, each of its own track",
+        )
+    return rows
+
+
 def read_tracks(path: PathLike, t0_ns: int | None = None) -> FeatureTracks:
     """Read a feature-track CSV file into a :class:`~torchspline.records.FeatureTracks` record.
 
@@ -184,11 +199,6 @@ def read_tracks(path: PathLike, t0_ns: int | None = None) -> FeatureTracks:
         >>> tracks.reference_t_cam_s, tracks.t_cam_s, tracks.landmark
         (tensor([0.], dtype=torch.float64), tensor([0.0500], dtype=torch.float64), tensor([0]))
     """
-    rows = read_tracks_csv(path)
-    if rows.track_ids().numel() == 0:
-        raise InputFileError(
-            display_name(path),
-            f"expected a track observed in at least 2 frames, got {rows.track_id.numel()} observations, each of its own track",
-        )
+    rows = read_repeated_tracks_csv(path)
     start = int(rows.t_ns.min()) if t0_ns is None else t0_ns
     return rows.to_feature_tracks(start)

@@ -192,8 +192,12 @@ def marquardt_diagonal(band: BlockBandedMatrix, corner: torch.Tensor) -> tuple[t
 
     Marquardt's scaling by it keeps a damped step invariant to parameter units (a line delay of
     3e-5 s/row beside biases of 0.1 m/s^2)."""
-    diag_b, diag_g = band.diagonal(), corner.diagonal(dim1=-2, dim2=-1)
-    return torch.where(diag_b > 0, diag_b, torch.ones_like(diag_b)), torch.where(diag_g > 0, diag_g, torch.ones_like(diag_g))
+    return observed_or_one(band.diagonal()), observed_or_one(corner.diagonal(dim1=-2, dim2=-1))
+
+
+def observed_or_one(diagonal: torch.Tensor) -> torch.Tensor:
+    """A Gauss-Newton diagonal with 1 where it is zero (directions nothing observes), for Marquardt scaling."""
+    return torch.where(diagonal > 0, diagonal, torch.ones_like(diagonal))
 
 
 def damped_system(

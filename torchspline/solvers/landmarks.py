@@ -40,7 +40,7 @@ from torch import nn
 
 from ..errors import ShapeError, TorchsplineError
 from ..spline import SE3Spline, SplitSpline
-from ._system import LocalTrajectory, SolverResult, Term, _Bound, _cost, _global_parameters, _linearise
+from ._system import LocalTrajectory, SolverResult, Term, _Bound, _cost, _global_parameters, _linearise, observed_or_one
 
 __all__ = ["LandmarkTerm", "landmark_levenberg_marquardt"]
 
@@ -113,8 +113,7 @@ class _System:
         """The damped step ``(δx, δρ)``; None when the reduced matrix is not positive definite."""
         diag_x, diag_l = self.h_xx.diagonal(), self.h_ll
         # Marquardt scaling; directions nothing observes (unreached knots, unseen landmarks) get 1.
-        scale_x = torch.where(diag_x > 0, diag_x, torch.ones_like(diag_x))
-        scale_l = torch.where(diag_l > 0, diag_l, torch.ones_like(diag_l))
+        scale_x, scale_l = observed_or_one(diag_x), observed_or_one(diag_l)
         h_ll = diag_l + damping * scale_l
         weighted = self.h_lx / h_ll.unsqueeze(-1)  # H_ll^-1 H_lx
         reduced = self.h_xx - self.h_lx.mT @ weighted
