@@ -127,6 +127,26 @@ def test_adjoint_and_bracket():
     assert torch.allclose((ad(h) - ad(-h)) / (2 * h), lie.bracket_se3(a, b), atol=1e-8)
 
 
+def test_ad_matrix_is_the_bracket():
+    gen = torch.Generator().manual_seed(10)
+    a, b = torch.randn(2, 7, 6, dtype=torch.float64, generator=gen)
+    assert torch.allclose((lie.ad_se3(a) @ b.unsqueeze(-1)).squeeze(-1), lie.bracket_se3(a, b), atol=1e-15)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-8, 1e-4, 2e-3, 4e-3, 0.05, 0.0999, 0.1001, 0.5, 2.0, 3.1])
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_right_jacobian_se3_against_autodiff(angle, dtype):
+    # exp(xi + d) = exp(xi) exp(J_r d): the Jacobian of log(exp(xi)^-1 exp(xi + d)) at d = 0, by
+    # forward mode through exp and log; on both sides of the series' switch (theta^2 = 1e-2).
+    gen = torch.Generator().manual_seed(11)
+    xi = torch.randn(50, 6, dtype=torch.float64, generator=gen)
+    xi[:, 3:] = angle * torch.nn.functional.normalize(xi[:, 3:], dim=-1)
+    zero = torch.zeros(50, 6, dtype=torch.float64)
+    expected = torch.func.vmap(torch.func.jacfwd(lambda d, x: lie.log_se3(lie.inverse_se3(lie.exp_se3(x)) @ lie.exp_se3(x + d))))(zero, xi)
+    got = lie.right_jacobian_se3(xi.to(dtype)).double()
+    assert (got - expected).abs().max() < (1e-13 if dtype == torch.float64 else 2e-6)
+
+
 def test_inverse_and_compose():
     gen = torch.Generator().manual_seed(10)
     a = lie.exp_se3(torch.randn(3, 6, dtype=torch.float64, generator=gen))

@@ -119,3 +119,30 @@ def test_a_prior_term_that_never_evaluates_the_trajectory():
     assert result.cost[0] > (0.02 / 1e-6) ** 2
     assert result.cost[-1] < 1e-12  # noise-free data: zero residuals at the truth
     assert torch.allclose(imu.gyroscope_bias.value.detach(), truth["b_g"], atol=1e-9)
+
+
+@pytest.mark.parametrize("rolling", [True, False], ids=["rolling", "global"])
+@pytest.mark.parametrize("spline_type", ["se3", "split"])
+def test_two_pass_linearisation_equals_forward_mode(rolling, spline_type):
+    # The solver's linearisation (spline outputs' Jacobians in closed form for SE3Spline, by reverse
+    # mode for SplitSpline, then forward mode through the terms only) against forward mode through
+    # everything (the unrolled path's LocalTrajectory): the same normal equations. Rolling shutter:
+    # query times that depend on the time shift and the line delay; global shutter: one query per
+    # frame serving all its corners.
+    from torchspline import SplitSpline
+    from torchspline.solvers._system import _global_parameters, _linearise
+
+    objective, spline, rig, imu, terms, _ = calibration_problem(perturb=True, rolling=rolling)
+    if spline_type == "split":
+        spline = SplitSpline.from_poses(spline.reference_poses, dt=spline.dt)
+        objective = SplineFusionObjective(spline, imu=objective.imu, target=objective.target)
+    with torch.no_grad():
+        spline.control_tangent.normal_(0.0, 1e-3)  # a state away from the references
+    globals_ = _global_parameters(objective, spline)
+    with torch.no_grad():
+        fast = _linearise(objective, spline, terms, globals_)
+        reference = _linearise(objective, spline, terms, globals_, graph=True)
+    band, border, corner, grad_b, grad_g, sizes = fast
+    assert sizes == reference[5]
+    for got, expected in zip((band.band, border, corner, grad_b, grad_g), (reference[0].band, *reference[1:5])):
+        assert (got - expected).abs().max() <= 1e-9 * expected.abs().max()

@@ -13,7 +13,7 @@ from helpers import cox_de_boor, pose_error, random_walk_poses, reference_pose
 from conftest import tolerance
 from torchspline import RdSpline, SE3Spline, SplitSpline, TimeRangeError
 from torchspline.errors import ShapeError
-from torchspline.lie import exp_se3, exp_so3, log_so3
+from torchspline.lie import exp_se3, exp_so3, log_so3, vee_so3
 
 CLASSES = [SE3Spline, SplitSpline]
 ORDERS = [2, 3, 4, 5, 6, 7]
@@ -158,6 +158,55 @@ def test_evaluate_local_gives_the_control_pose_jacobian_blocks(cls, order, batch
             rest = full[b, i, :, b].clone()
             rest[:, seg[b, i] : seg[b, i] + order] = 0
             assert rest.abs().max() < 1e-12
+
+
+@pytest.mark.grad
+@pytest.mark.parametrize("order", [2, 4, 5])
+@pytest.mark.parametrize("batch", [(), (2,)])
+@pytest.mark.parametrize("derivatives", [0, 1, 2])
+@pytest.mark.parametrize("motion", ["random", "still", "half_turns"])
+def test_closed_form_local_jacobians_equal_autodiff(order, batch, derivatives, motion):
+    # SE3Spline.local_jacobians against forward-mode autodiff of evaluate_local (increments) and of
+    # evaluate (time), with the rotation as the body-frame error vee(R_0^T R); also at rest (every
+    # relative vector zero: the small-angle branches) and with relative rotations near pi.
+    if motion == "random":
+        poses = random_walk_poses(order + 5, step=0.6, seed=order, batch=batch)
+    elif motion == "still":
+        poses = exp_se3(torch.tensor([0.3, -0.2, 0.1, 0.4, 0.5, -0.6], dtype=F64)).expand(*batch, order + 5, 4, 4)
+    else:
+        turns = torch.zeros(*batch, order + 5, 6, dtype=F64)
+        turns[..., 3] = 3.0 * torch.arange(order + 5, dtype=F64)  # 3 rad about x between neighbours
+        turns[..., 0] = 0.2 * torch.arange(order + 5, dtype=F64)
+        poses = exp_se3(turns)
+    spline = SE3Spline.from_poses(poses, dt=0.2, t0=0.1, order=order)
+    start, end = spline.time_range
+    t = torch.linspace(start, end, 23, dtype=torch.float64)
+    segment, rotation, value, d_local, d_time = spline.local_jacobians(t, derivatives)
+    fields = ["angular_velocity_body", "velocity_world", "angular_acceleration_body", "acceleration_world"][: 2 * derivatives]
+
+    def outputs(evaluation):
+        error = vee_so3(rotation.mT @ evaluation.pose[..., :3, :3])
+        return torch.cat([error, evaluation.pose[..., :3, 3], *(getattr(evaluation, f) for f in fields)], -1)
+
+    zero = torch.zeros(order, 6, dtype=F64)
+    local, local_segment = spline.evaluate_local(t, zero, derivatives)
+    assert torch.equal(segment, local_segment.expand(segment.shape))
+    assert torch.allclose(rotation, local.pose[..., :3, :3], atol=1e-12)
+    assert torch.allclose(value, outputs(local), atol=1e-10)
+    expected_local = torch.func.jacfwd(lambda d: outputs(spline.evaluate_local(t, d, derivatives)[0]))(zero).flatten(-2)
+    scale = expected_local.abs().amax().clamp_min(1.0)
+    assert (d_local - expected_local).abs().max() < 1e-11 * scale
+    # Time, inside the range and off the knots (the range's clamp, and order 2's kinks, have no
+    # derivative there): the derivative of each output along t (one query per time: jacfwd's diagonal).
+    h = 1e-6
+    inside = t[1:-1] + 0.013
+    _, rotation, _, _, d_time = spline.local_jacobians(inside, derivatives)
+    expected_time = torch.func.jacfwd(lambda s: outputs(spline.evaluate(s, 2)))(inside).diagonal(dim1=-3, dim2=-1).movedim(-1, -2)
+    if derivatives == 2:  # the third derivative is beyond evaluate: central differences of the second
+        ahead, behind = spline.evaluate(inside + h, 2), spline.evaluate(inside - h, 2)
+        third = [(getattr(ahead, f) - getattr(behind, f)) / (2 * h) for f in fields[2:]]
+        expected_time = torch.cat([expected_time[..., :12], *third], -1)
+    assert torch.allclose(d_time.detach(), expected_time.detach(), atol=1e-6 * float(expected_time.abs().max().clamp_min(1.0)))
 
 
 @pytest.mark.grad

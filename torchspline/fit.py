@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import torch
 
 from . import _kernels
+from ._rowwise import rowwise_jacobian
 from ._validation import check_shape
 from .basis import basis_polynomials, blending_rows
 from .errors import ShapeError, TimeRangeError
@@ -139,10 +140,10 @@ def fit_pose_spline(
     segment = spline.evaluate_local(t, zero_delta, derivatives=0)[1]  # (M,): fixed, the knots do not move
     local_index = segment.unsqueeze(-1) + torch.arange(order, device=segment.device)  # (M, N)
 
-    def residuals(trajectory: SE3Spline | SplitSpline, delta: torch.Tensor) -> torch.Tensor:
-        # Each sample sees its own `order` control poses moved by `delta`: jacfwd in `delta` gives
-        # every sample's Jacobian blocks (SE3Spline.evaluate_local).
-        pose = trajectory.evaluate_local(t, delta, derivatives=0)[0].pose
+    def residuals(trajectory: SE3Spline | SplitSpline, delta: torch.Tensor, linearisation=None) -> torch.Tensor:
+        # Each sample sees its own `order` control poses moved by its own rows of `delta`
+        # (SE3Spline.evaluate_local), so that reverse mode gives every sample's Jacobian blocks at once.
+        pose = trajectory.evaluate_local(t, delta, derivatives=0, linearisation=linearisation)[0].pose
         rot_err = log_so3(pose[..., :3, :3].mT @ measured_rotation)
         return torch.cat([measured_position - pose[..., :3, 3], rot_err], dim=-1) * weights
 
@@ -155,9 +156,13 @@ def fit_pose_spline(
     converged = torch.zeros(batch, dtype=torch.bool, device=poses.device)
     for _ in range(max_iterations):
         reference_full = spline.reference_poses
-        with torch.no_grad():  # forward mode only; an autograd graph of the vmapped pass took GBs
-            r = residuals(spline, zero_delta)
-            jac = torch.func.jacfwd(lambda d: residuals(spline, d))(zero_delta).flatten(-2)  # (..., M, 6, 6N)
+        with torch.no_grad():
+            linearisation = spline.relative_linearisation()
+        with torch.enable_grad():
+            delta = torch.zeros(*batch, t.shape[0], order, 6, dtype=poses.dtype, device=poses.device, requires_grad=True)
+            r = residuals(spline, delta, linearisation)
+            jac = rowwise_jacobian(r, [delta])[0].flatten(-2)  # (..., M, 6, 6N)
+        r = r.detach()
         normal = BlockBandedMatrix.zeros(tuple(batch), num_knots, order, 6, dtype=poses.dtype, device=poses.device)
         normal.add_local(segment.expand(*batch, -1), jac.mT @ jac)
         gradient = torch.zeros(*batch, num_knots * 6, dtype=poses.dtype, device=poses.device)

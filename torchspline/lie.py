@@ -49,6 +49,8 @@ __all__ = [
     "left_perturb_parts",
     "inverse_se3",
     "compose_se3",
+    "ad_se3",
+    "right_jacobian_se3",
     "adjoint_se3",
     "bracket_se3",
     "cross3",
@@ -334,3 +336,79 @@ def bracket_se3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     ua, wa = a[..., :3], a[..., 3:]
     ub, wb = b[..., :3], b[..., 3:]
     return torch.cat([cross3(wa, ub) + cross3(ua, wb), cross3(wa, wb)], dim=-1)
+
+
+def ad_se3(xi: torch.Tensor) -> torch.Tensor:
+    r"""The matrix of :func:`bracket_se3`, ``ad_xi b == bracket_se3(xi, b)``, in ``[upsilon, omega]`` order.
+
+    .. math:: \mathrm{ad}_\xi = \begin{bmatrix} [\omega]_\times & [\upsilon]_\times \\ 0 & [\omega]_\times \end{bmatrix}
+
+    Args:
+        xi: shape ``(..., 6)``.
+
+    Returns:
+        shape ``(..., 6, 6)``.
+    """
+    check_shape(xi, "xi", ("...", 6))
+    w_hat, v_hat = hat_so3(xi[..., 3:]), hat_so3(xi[..., :3])
+    return torch.cat([torch.cat([w_hat, v_hat], -1), torch.cat([torch.zeros_like(w_hat), w_hat], -1)], -2)
+
+
+def right_jacobian_se3(xi: torch.Tensor) -> torch.Tensor:
+    r"""Right Jacobian of SE(3): :math:`\exp(\xi + \delta) = \exp(\xi) \exp(J_r(\xi)\,\delta)` to first order.
+
+    :math:`J_r(\xi) = \sum_k (-\mathrm{ad}_\xi)^k / (k+1)!`, summed in closed form with the minimal
+    polynomial :math:`\mathrm{ad}_\xi (\mathrm{ad}_\xi^2 + \theta^2)^2 = 0`, :math:`\theta = |\omega|`
+    (Barfoot, "State Estimation for Robotics", 2017, sec. 7.1.5):
+    :math:`J_r = I - c_1 A + c_2 A^2 - c_3 A^3 + c_4 A^4` with :math:`A = \mathrm{ad}_\xi` and
+
+    .. math:: c_1 = \frac{4 - \theta\sin\theta - 4\cos\theta}{2\theta^2},\;
+              c_2 = \frac{4\theta - 5\sin\theta + \theta\cos\theta}{2\theta^3},\;
+              c_3 = \frac{2 - \theta\sin\theta - 2\cos\theta}{2\theta^4},\;
+              c_4 = \frac{2\theta - 3\sin\theta + \theta\cos\theta}{2\theta^5},
+
+    their Taylor series to :math:`\theta^6` below :math:`\theta^2 = 10^{-2}` (float64; 0.3 in float32),
+    where the closed forms' cancellation (an error of about :math:`\epsilon/\theta^4` in :math:`c_3`)
+    would show: measured against forward-mode autodiff of the exponential, 2e-11 at
+    :math:`\theta = 4\cdot10^{-3}` with the generic small-angle threshold, at most 4e-14 with this one
+    over angles from 1e-8 to 3 rad (tests/test_lie.py).
+    (kornia's liegroup has SO(3)'s Jacobians only.)
+
+    Args:
+        xi: ``[upsilon, omega]``, shape ``(..., 6)``.
+
+    Returns:
+        shape ``(..., 6, 6)``.
+
+    Example:
+        >>> xi = torch.tensor([0.1, 0.2, -0.3, 0.4, -0.5, 0.6], dtype=torch.float64)
+        >>> delta = 1e-7 * torch.tensor([1.0, -2.0, 0.5, 0.3, 0.2, -1.0], dtype=torch.float64)
+        >>> exact = log_se3(inverse_se3(exp_se3(xi)) @ exp_se3(xi + delta))
+        >>> bool(torch.allclose(exact, right_jacobian_se3(xi) @ delta, atol=1e-13))
+        True
+    """
+    check_shape(xi, "xi", ("...", 6))
+    theta2 = xi[..., 3:].square().sum(-1)
+    small = theta2 < (1e-2 if xi.dtype == torch.float64 else 0.3)
+    safe2 = torch.where(small, torch.ones_like(theta2), theta2)
+    theta = safe2.sqrt()
+    sin, cos = theta.sin(), theta.cos()
+    t4, t6 = theta2 * theta2, theta2 * theta2 * theta2
+    c1 = torch.where(small, 0.5 - t4 / 720.0 + t6 / 20160.0, (4.0 - theta * sin - 4.0 * cos) / (2.0 * safe2))
+    c2 = torch.where(small, 1.0 / 6.0 - t4 / 5040.0 + t6 / 181440.0, (4.0 * theta - 5.0 * sin + theta * cos) / (2.0 * safe2 * theta))
+    c3 = torch.where(
+        small,
+        1.0 / 24.0 - theta2 / 360.0 + t4 / 13440.0 - t6 / 907200.0,
+        (2.0 - theta * sin - 2.0 * cos) / (2.0 * safe2 * safe2),
+    )
+    c4 = torch.where(
+        small,
+        1.0 / 120.0 - theta2 / 2520.0 + t4 / 120960.0 - t6 / 9979200.0,
+        (2.0 * theta - 3.0 * sin + theta * cos) / (2.0 * safe2 * safe2 * theta),
+    )
+    a1 = ad_se3(xi)
+    a2 = a1 @ a1
+    a3 = a2 @ a1
+    eye = torch.eye(6, dtype=xi.dtype, device=xi.device)
+    coefficient = [c.unsqueeze(-1).unsqueeze(-1) for c in (c1, c2, c3, c4)]
+    return eye - coefficient[0] * a1 + coefficient[1] * a2 - coefficient[2] * a3 + coefficient[3] * (a2 @ a2)

@@ -15,7 +15,9 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from .._rowwise import rowwise_jacobian
 from ..errors import ShapeError, TorchsplineError
+from ..lie import hat_so3, pose_from_parts, vee_so3
 from ..spline import SE3Spline, SplineEvaluation, SplitSpline
 from .banded import BlockBandedMatrix
 
@@ -46,6 +48,104 @@ class LocalTrajectory:
         out, segment = self.spline.evaluate_local(t, self.local_tangent, derivatives, self.linearisation)
         self.segments.append(segment)
         return out
+
+
+# A spline evaluation as a vector per query, for the linearisation: the rotation as a body-frame error
+# ``e`` (``R = R_0 (I + [e]x)`` to first order), the position, then the 3-vectors the derivatives ask
+# for. Six numbers for a pose instead of twelve: the reverse pass costs one backward pass per number.
+_VECTOR_FIELDS = {1: ("angular_velocity_body", "velocity_world"), 2: ("angular_acceleration_body", "acceleration_world")}
+
+
+def _flatten_evaluation(out: SplineEvaluation, derivatives: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(rotation R_0 (*Q, 3, 3) detached, vector (*Q, n))`` with the rotation error zero but differentiable."""
+    rotation = out.pose[..., :3, :3]
+    error = vee_so3(rotation.detach().mT @ rotation)  # zero, with the derivative of e
+    vectors = [getattr(out, name) for d in range(1, derivatives + 1) for name in _VECTOR_FIELDS[d]]
+    return rotation.detach(), torch.cat([error, out.pose[..., :3, 3], *vectors], -1)
+
+
+def _unflatten_evaluation(rotation: torch.Tensor, flat: torch.Tensor, derivatives: int) -> SplineEvaluation:
+    """The evaluation with rotation ``R_0 (I + [e]x)``: exact where ``e`` is zero, and so are its first derivatives."""
+    pose = pose_from_parts(rotation + rotation @ hat_so3(flat[..., :3]), flat[..., 3:6])
+    names = [name for d in range(1, derivatives + 1) for name in _VECTOR_FIELDS[d]]
+    vectors = {name: flat[..., 6 + 3 * i : 9 + 3 * i] for i, name in enumerate(names)}
+    return SplineEvaluation(pose, **vectors)
+
+
+@dataclass
+class _Record:
+    """One trajectory evaluation of a term at the linearisation point (:class:`_RecordingTrajectory`)."""
+
+    t: torch.Tensor  # the query times as the term passed them
+    derivatives: int
+    rotation: torch.Tensor  # (*Q, 3, 3)
+    value: torch.Tensor  # (*Q, n): _flatten_evaluation's vector
+    d_local: torch.Tensor  # (*Q, n, order * 6): with respect to the query's own local increment
+    d_time: torch.Tensor | None  # (*Q, n): with respect to its time (None for int64 times)
+    segment: torch.Tensor  # (*Q,)
+
+
+class _RecordingTrajectory:
+    """First pass of a linearisation: evaluates the spline at the term's query times and records the
+    outputs with their Jacobians with respect to each query's local increment and time: in closed form
+    for an :class:`~torchspline.SE3Spline` (:meth:`~torchspline.SE3Spline.local_jacobians`), by
+    reverse mode otherwise (:func:`~torchspline._rowwise.rowwise_jacobian`)."""
+
+    def __init__(self, spline: SE3Spline | SplitSpline, linearisation) -> None:
+        self.spline = spline
+        self.linearisation = linearisation
+        self.records: list[_Record] = []
+
+    @property
+    def time_range(self) -> tuple[float, float]:
+        return self.spline.time_range
+
+    def evaluate(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
+        spline = self.spline
+        t = t.detach()
+        timed = t.is_floating_point()
+        if isinstance(spline, SE3Spline):
+            segment, rotation, flat, d_local, d_time = spline.local_jacobians(t, derivatives, self.linearisation)
+        else:
+            queries = torch.broadcast_shapes(tuple(spline.batch_shape), tuple(t.shape[:-1])) + (t.shape[-1],)
+            dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
+            with torch.enable_grad():
+                local = torch.zeros(*queries, spline.order, 6, dtype=dtype, device=device, requires_grad=True)
+                # Times expanded to one per query, so that a time shared by the batch gets one gradient per sequence.
+                query_t = t.expand(queries).clone().requires_grad_(True) if timed else t
+                out, segment = spline.evaluate_local(query_t, local, derivatives, self.linearisation)
+                rotation, flat = _flatten_evaluation(out, derivatives)
+                jacobians = rowwise_jacobian(flat, [local, query_t] if timed else [local])
+            flat, d_local, d_time = flat.detach(), jacobians[0].flatten(-2), jacobians[-1]
+        self.records.append(_Record(t, derivatives, rotation, flat, d_local, d_time if timed else None, segment))
+        return _unflatten_evaluation(rotation, flat, derivatives)
+
+
+class _LinearisedTrajectory:
+    """Second pass of a linearisation: the recorded evaluation replayed as a first-order function of
+    an increment ``(n,)`` shared by every query's flattened outputs and of the query times, so that
+    ``torch.func.jacfwd`` runs through the term's own operations only; the chain rule through the
+    recorded output Jacobians then gives the control-pose blocks."""
+
+    def __init__(self, spline: SE3Spline | SplitSpline, record: _Record, output_increment: torch.Tensor) -> None:
+        self.spline = spline
+        self.record = record
+        self.output_increment = output_increment
+        self.segments: list[torch.Tensor] = []
+
+    @property
+    def time_range(self) -> tuple[float, float]:
+        return self.spline.time_range
+
+    def evaluate(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
+        record = self.record
+        if self.segments or record.derivatives != derivatives:
+            raise TorchsplineError("a term must evaluate the trajectory the same way on every call during a linearisation")
+        flat = record.value + self.output_increment
+        if record.d_time is not None:
+            flat = flat + record.d_time * (t - record.t).unsqueeze(-1)
+        self.segments.append(record.segment)
+        return _unflatten_evaluation(record.rotation, flat, derivatives)
 
 
 @dataclass
@@ -99,17 +199,26 @@ def _global_parameters(objective: nn.Module, spline: nn.Module) -> list[tuple[st
 
 def _row_segments(segment: torch.Tensor, residual: torch.Tensor, batch: tuple[int, ...]) -> torch.Tensor:
     """Each residual row's segment, ``(*batch, M)``, from the segments of the term's trajectory queries."""
+    return _per_row(segment, residual, batch, 0)
+
+
+def _per_row(query_values: torch.Tensor, residual: torch.Tensor, batch: tuple[int, ...], trailing: int) -> torch.Tensor:
+    """Per-query values ``(*Q, *E)`` (``len(E) == trailing``) repeated for each residual row that the
+    query serves: ``(*batch, M, *E)`` for residuals ``(*batch, ..., d)`` with ``M`` rows."""
     nb = len(batch)
-    if not (segment.ndim > nb and tuple(segment.shape[:nb]) == batch):
-        segment = segment.expand(*batch, *segment.shape)  # queries shared by the batch
-    inner, queries = tuple(residual.shape[nb:-1]), tuple(segment.shape[nb:])
+    extra = tuple(query_values.shape[query_values.ndim - trailing :])
+    queries = tuple(query_values.shape[nb : query_values.ndim - trailing])
+    if not (query_values.ndim - trailing > nb and tuple(query_values.shape[:nb]) == batch):
+        query_values = query_values.expand(*batch, *query_values.shape)  # queries shared by the batch
+        queries = tuple(query_values.shape[nb : query_values.ndim - trailing])
+    inner = tuple(residual.shape[nb:-1])
     if math.prod(queries) == math.prod(inner):  # one query per row, whatever the shapes
-        return segment.reshape(*batch, -1)
+        return query_values.reshape(*batch, -1, *extra)
     if inner[: len(queries)] != queries:
         # One evaluation may serve several rows (a global-shutter frame's corners): leading dims match.
         raise TorchsplineError(f"a term's residual rows {inner} must lead with the shape of its trajectory queries {queries}")
-    segment = segment.reshape(*segment.shape, *([1] * (len(inner) - len(queries))))
-    return segment.expand(*batch, *inner).reshape(*batch, -1)
+    expanded = query_values.reshape(*batch, *queries, *([1] * (len(inner) - len(queries))), *extra)
+    return expanded.expand(*batch, *inner, *extra).reshape(*batch, -1, *extra)
 
 
 def _linearise(objective, spline, terms, globals_, values=None, graph=False):
@@ -140,9 +249,18 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
         linearisation = spline.relative_linearisation()
     for term in terms:
         bound = _Bound(objective, term)
+        record = None
+        if not graph:  # reverse mode through the spline, once per query (_RecordingTrajectory)
+            recorder = _RecordingTrajectory(spline, linearisation)
+            with torch.no_grad():
+                bound(recorder)
+            record = recorder.records[0] if len(recorder.records) == 1 else None
 
-        def f(local, *deltas, bound=bound):
-            trajectory = LocalTrajectory(spline, local, linearisation)
+        def f(local, *deltas, bound=bound, record=record):
+            if record is None:
+                trajectory = LocalTrajectory(spline, local, linearisation)
+            else:
+                trajectory = _LinearisedTrajectory(spline, record, local)
             swapped = {name: value + delta for name, value, delta in zip(names, values, deltas)}
             residual = torch.func.functional_call(bound, swapped, (trajectory,), strict=False)
             # A term that never evaluates the trajectory (a prior) has no segments: an empty stand-in,
@@ -150,9 +268,10 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
             segment = trajectory.segments[-1] if trajectory.segments else residual.new_zeros(0, dtype=torch.int64)
             return residual, (residual, segment)
 
+        first = zero_local if record is None else record.value.new_zeros(record.value.shape[-1])
         with no_graph():  # forward mode only: no autograd graph unless unrolling
             jacobian_of = torch.func.jacfwd(f, argnums=tuple(range(len(values) + 1)), has_aux=True)
-            jacobians, (residual, segment) = jacobian_of(zero_local, *zero_deltas)
+            jacobians, (residual, segment) = jacobian_of(first, *zero_deltas)
         residual = residual.to(dtype)
         if tuple(residual.shape[:nb]) != batch:
             raise TorchsplineError(f"a term's residuals must lead with the spline's batch shape {batch}, got shape {tuple(residual.shape)}")
@@ -167,7 +286,10 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
         if segment.numel() == 0:
             continue
         rows_segment = _row_segments(segment, residual, batch)  # (*B, M)
-        jac_l = jacobians[0].reshape(*batch, rows, d, order * 6)
+        if record is None:
+            jac_l = jacobians[0].reshape(*batch, rows, d, order * 6)
+        else:  # the chain rule through the recorded output Jacobians
+            jac_l = jacobians[0].reshape(*batch, rows, d, -1).to(dtype) @ _per_row(record.d_local, residual, batch, 2)
         band.add_local(rows_segment, jac_l.mT @ jac_l)
         offsets = (torch.arange(flat_batch, device=device) * (k * 6)).reshape(*batch, 1, 1)
         index = (rows_segment.unsqueeze(-1) * 6 + torch.arange(order * 6, device=device) + offsets).flatten()

@@ -6,13 +6,19 @@ intrinsics). Each residual row depends on the ``order`` control poses of the one
 evaluated in and on the globals, so :math:`J^\top J` is block-banded with a dense border, solved by
 :func:`~torchspline.solvers.banded.bordered_solve` in :math:`O(K)`.
 
-Jacobians come from forward-mode autodiff. A *term* is a function ``term(objective, trajectory)`` that
-returns whitened residuals ``(M, d)`` and evaluates the trajectory once per row (through
-``trajectory.evaluate``). During linearisation the term receives a :class:`LocalTrajectory`, which
-evaluates the spline with each query's own control poses perturbed by a shared ``(order, 6)``
-increment (:meth:`~torchspline.SE3Spline.evaluate_local`); ``torch.func.jacfwd`` with respect to that
-increment and to the globals gives every row's Jacobian blocks in one pass. Terms that never evaluate
-the trajectory (priors) contribute to the globals only.
+Jacobians: a *term* is a function ``term(objective, trajectory)`` that returns whitened residuals
+``(M, d)`` and evaluates the trajectory once per row (through ``trajectory.evaluate``). A linearisation
+runs each term twice. First with a recording trajectory that evaluates the spline and the derivatives
+of its outputs (pose, velocities, accelerations) with respect to each query's ``order`` control-pose
+increments and its time: in closed form for :class:`~torchspline.SE3Spline`
+(:meth:`~torchspline.SE3Spline.local_jacobians`), by reverse mode otherwise. Then under
+``torch.func.jacfwd`` with respect to one increment of those outputs shared by every row and to the
+globals, the trajectory replayed as a first-order function of both; since each row depends only on
+its own query, that gives every row's Jacobian blocks in one pass through the term's own operations,
+and the chain rule through the recorded derivatives the control-pose blocks. (Forward mode through
+the spline itself, :class:`LocalTrajectory`, is what the unrolled solver differentiates; it gives the
+same blocks, tests/test_lm.py, at 2-3 times the cost.) Terms that never evaluate the trajectory
+(priors) contribute to the globals only.
 
 Steps that raise the cost, produce non-finite values or leave the spline's time range are rejected
 and the damping raised; the result records why the solver stopped.
