@@ -4,8 +4,9 @@ For the solvers' linearisation (:mod:`torchspline.solvers._system`): at each que
 angular velocity and acceleration and world velocity and acceleration, their derivatives with respect
 to left increments ``delta_0 … delta_{N-1}`` of the ``N`` control poses the query reads, and their
 derivatives with respect to the query time. Autodiff gives the same numbers (tests/test_spline.py
-compares them), but one backward pass per output through the evaluation kernel cost 35 times the
-evaluation itself; this costs a few times it (docs/benchmarks.md, "Linearisation").
+compares them), but one backward pass per output through the evaluation kernel costs 33 times the
+evaluation itself and this about 10 times (measured at 16,000 queries: 985 and 288 ms against 30 ms,
+``benchmarks/linearisation.py``).
 
 The kernel's recurrences (:mod:`torchspline._kernels`, Sommer et al., CVPR 2020), with
 :math:`A_j = \exp(\lambda_j d_j)`, body twist :math:`\xi_j = [\upsilon_j; \omega_j]`,

@@ -8,8 +8,8 @@ gradient of the sum over rows is the stack of the rows' gradients.
 Why reverse mode: in torch 2.13 every forward-mode (``torch.func.jvp`` / ``jacfwd``) operation runs
 a Python shape check, about 90 µs per operation against 2 µs for a plain one, and a spline
 linearisation is thousands of small operations. Measured on the 2-core CI VM, 200 elementwise
-operations on 3000 float64 values: 19 ms as one ``jvp``, 1.1 ms forward and backward, 2.1 ms with
-six batched backward passes (docs/benchmarks.md, "Linearisation").
+operations on 3000 float64 values: 0.3 ms plain, 19 ms as one ``jvp``, 1.1 ms forward and
+backward, 2.2 ms with six batched backward passes (``benchmarks/linearisation.py``).
 """
 
 from __future__ import annotations

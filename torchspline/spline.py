@@ -347,7 +347,9 @@ class _LieSpline(_UniformSpline):
         (``log(T_{k-1}^-1 T_k)``) and their 6x6 Jacobians with respect to both poses are computed once per
         knot, and each query only gathers them and applies two 6x6 matrices, instead of a logarithm per
         query and tangent direction (measured: EuRoC imu_april's calibration went from 116-121 s to
-        58 s, docs/benchmarks.md).
+        58 s, docs/benchmarks.md). The solvers now take the same derivatives from
+        :meth:`SE3Spline.local_jacobians` (closed form, no forward mode through the kernel); this
+        serves the unrolled solver, the split spline's reverse-mode linearisation and the pose-spline fit.
 
         Args:
             t: query times, ``(M,)`` or ``(..., M)``, as for :meth:`evaluate`.

@@ -19,11 +19,12 @@ step of the full system). The reduced matrix is factored by a dense Cholesky.
 A *landmark term* is a function ``term(objective, reference_trajectory, trajectory, rows,
 inverse_depth)`` returning whitened residuals ``(n, d)`` of the observations ``rows`` (int64 ``(n,)``)
 given each row's inverse depth ``(n,)``; it evaluates ``reference_trajectory`` once at the rows'
-reference times and ``trajectory`` once at their own times (one query per row each). During
-linearisation both are :class:`~torchspline.solvers.lm.LocalTrajectory` views with their own local
-increments, so ``torch.func.jacfwd`` gives every row's blocks at both segments; an increment shared by
-all rows stands for "this row's inverse depth" (a row reads one landmark). Rows are linearised in
-chunks to bound memory. The other terms are those of :mod:`~torchspline.solvers.lm` (IMU, priors).
+reference times and ``trajectory`` once at their own times (one query per row each). It is
+linearised as the terms of :mod:`~torchspline.solvers.lm` are: both trajectories' outputs with their
+derivatives per query first, then ``torch.func.jacfwd`` through the term with each trajectory replayed
+as a first-order function of its own output increment, which gives every row's blocks at both
+segments; an increment shared by all rows stands for "this row's inverse depth" (a row reads one
+landmark). Rows are linearised in chunks to bound memory. The other terms are those of :mod:`~torchspline.solvers.lm` (IMU, priors).
 
 Only unbatched problems are taken. The gauge (a translation and a yaw, for visual-inertial data) is
 left to the damping: no step is forced along it.
@@ -40,7 +41,17 @@ from torch import nn
 
 from ..errors import ShapeError, TorchsplineError
 from ..spline import SE3Spline, SplitSpline
-from ._system import LocalTrajectory, SolverResult, Term, _Bound, _cost, _global_parameters, _linearise, observed_or_one
+from ._system import (
+    SolverResult,
+    Term,
+    _Bound,
+    _cost,
+    _global_parameters,
+    _linearise,
+    _LinearisedTrajectory,
+    _RecordingTrajectory,
+    observed_or_one,
+)
 
 __all__ = ["LandmarkTerm", "landmark_levenberg_marquardt"]
 
@@ -143,7 +154,6 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
 
     names = ["objective." + name for name, _ in globals_]
     values = tuple(p.detach() for _, p in globals_)
-    zero_local = torch.zeros(order, 6, dtype=dtype, device=device)
     zero_deltas = tuple(torch.zeros_like(v) for v in values)
     zero_depth = torch.zeros((), dtype=inverse_depth.dtype, device=device)
     depth = inverse_depth.detach()
@@ -157,30 +167,34 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
             rows = torch.arange(start, min(start + term.chunk_rows, total_rows), device=device)
             landmark = term.landmark[rows]
 
-            def f(local_a, local_b, delta_depth, *deltas, rows=rows, landmark=landmark, bound=bound):
-                reference = LocalTrajectory(spline, local_a, linearisation)
-                trajectory = LocalTrajectory(spline, local_b, linearisation)
+            # Two passes, as in solvers._system._linearise: both trajectories' outputs with their
+            # derivatives per query, then forward mode through the term's own operations with both
+            # replayed as first-order functions of one increment each.
+            recorders = (_RecordingTrajectory(spline, linearisation), _RecordingTrajectory(spline, linearisation))
+            with torch.no_grad():
+                bound(*recorders, rows, depth[landmark])
+            if any(len(r.records) != 1 for r in recorders):
+                raise TorchsplineError(
+                    "a landmark term must evaluate each trajectory exactly once (one query per row), "
+                    f"got {len(recorders[0].records)} and {len(recorders[1].records)} evaluations"
+                )
+            record_a, record_b = recorders[0].records[0], recorders[1].records[0]
+
+            def f(increment_a, increment_b, delta_depth, *deltas, rows=rows, landmark=landmark, bound=bound, records=(record_a, record_b)):
+                reference = _LinearisedTrajectory(spline, records[0], increment_a)
+                trajectory = _LinearisedTrajectory(spline, records[1], increment_b)
                 swapped = {name: value + delta for name, value, delta in zip(names, values, deltas)}
                 residual = torch.func.functional_call(
                     bound, swapped, (reference, trajectory, rows, depth[landmark] + delta_depth), strict=False
                 )
-                if len(reference.segments) != 1 or len(trajectory.segments) != 1:
-                    raise TorchsplineError(
-                        "a landmark term must evaluate each trajectory exactly once (one query per row), "
-                        f"got {len(reference.segments)} and {len(trajectory.segments)} evaluations"
-                    )
-                return residual, (residual, reference.segments[0], trajectory.segments[0])
+                return residual, residual
 
             with torch.no_grad():
-                # Two passes: the observation's increment alone, then the reference's with the rest. Forward
-                # mode carries a tangent per direction through whatever depends on the inputs, so one pass over
-                # all of them would push the reference's directions through the observation's evaluation and
-                # back (the two passes: 1.9 s against 2.4 s per linearisation of a 6 s recording, same matrices).
-                inputs = (zero_local, zero_local, zero_depth, *zero_deltas)
-                observation_jacobian, _ = torch.func.jacfwd(f, argnums=1, has_aux=True)(*inputs)
-                others = (0, 2, *range(3, 3 + len(values)))
-                rest, (residual, segment_a, segment_b) = torch.func.jacfwd(f, argnums=others, has_aux=True)(*inputs)
-                jacobians = (rest[0], observation_jacobian, *rest[1:])
+                inputs = (record_a.value.new_zeros(record_a.value.shape[-1]), record_b.value.new_zeros(record_b.value.shape[-1]))
+                jacobians, residual = torch.func.jacfwd(f, argnums=tuple(range(3 + len(values))), has_aux=True)(
+                    *inputs, zero_depth, *zero_deltas
+                )
+            segment_a, segment_b = record_a.segment, record_b.segment
             rows_n, d = residual.shape
             if segment_a.shape != (rows_n,) or segment_b.shape != (rows_n,):
                 raise TorchsplineError(
@@ -188,7 +202,10 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
                     f"queries {tuple(segment_a.shape)} and {tuple(segment_b.shape)}"
                 )
             local = torch.arange(order * 6, device=device)
-            pieces = [jacobians[0].reshape(rows_n, d, -1), jacobians[1].reshape(rows_n, d, -1)]
+            pieces = [
+                jacobians[0].reshape(rows_n, d, -1).to(dtype) @ record_a.d_local.reshape(rows_n, -1, order * 6),
+                jacobians[1].reshape(rows_n, d, -1).to(dtype) @ record_b.d_local.reshape(rows_n, -1, order * 6),
+            ]
             columns = [segment_a.unsqueeze(-1) * 6 + local, segment_b.unsqueeze(-1) * 6 + local]
             if values:
                 pieces.append(torch.cat([j.reshape(rows_n, d, -1) for j in jacobians[3:]], -1))

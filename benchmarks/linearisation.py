@@ -1,0 +1,121 @@
+"""Where a spline problem's linearisation spends its time, and what the two-pass scheme saves.
+
+(a) The cost per operation of forward-mode autodiff in this torch: 200 elementwise operations on 3000
+    float64 values, plain, as one ``torch.func.jvp``, forward and backward, and forward with six
+    batched backward passes (one per output of a 6-row residual).
+(b) The spline outputs' derivatives at 16,000 queries (B = 8 sequences of 2000 IMU samples, cubic
+    SE(3), derivatives 2): by reverse mode (one backward pass per output, 18 of them) against
+    closed form (``SE3Spline.local_jacobians``); the evaluation alone for scale.
+(c) One linearisation of ``calibrate_imu_to_mocap``'s problem (10 s sequences, 100 Hz poses, 200 Hz
+    IMU, the first Levenberg-Marquardt iteration's state), B = 1 and 8: the solver's two-pass
+    scheme against forward mode through everything (``LocalTrajectory``, what the unrolled solver
+    uses); the benchmark checks that both give the same normal equations.
+
+Best of 5 after a warm-up. Run: ``python benchmarks/linearisation.py``.
+"""
+
+from __future__ import annotations
+
+import torch
+from common import best_of, cpu_name
+
+import torchspline.solvers.lm as lm
+from torchspline import MocapSequence, SE3Spline, calibrate_imu_to_mocap
+from torchspline._rowwise import rowwise_jacobian
+from torchspline.lie import exp_se3
+from torchspline.sim import mocap_scenario
+from torchspline.solvers._system import _flatten_evaluation, _global_parameters, _linearise
+
+F64 = torch.float64
+
+
+def per_operation() -> None:
+    x, y = torch.randn(2, 3000, dtype=F64)
+
+    def chain(a: torch.Tensor) -> torch.Tensor:
+        out = a
+        for _ in range(100):
+            out = out * y + a
+        return out
+
+    def reverse(outputs: int) -> None:
+        a = x.clone().requires_grad_()
+        out = chain(a)
+        if outputs == 1:
+            torch.autograd.grad(out.sum(), a)
+        else:
+            torch.autograd.grad(out, a, torch.ones(outputs, 3000, dtype=F64), is_grads_batched=True)
+
+    print("(a) 200 elementwise operations on 3000 float64 values")
+    print(f"    plain                           {1e3 * best_of(lambda: chain(x)):7.2f} ms")
+    print(f"    torch.func.jvp                  {1e3 * best_of(lambda: torch.func.jvp(chain, (x,), (x,))):7.2f} ms")
+    print(f"    forward + backward              {1e3 * best_of(lambda: reverse(1)):7.2f} ms")
+    print(f"    forward + 6 batched backward    {1e3 * best_of(lambda: reverse(6)):7.2f} ms")
+
+
+def output_derivatives() -> None:
+    gen = torch.Generator().manual_seed(0)
+    spline = SE3Spline(exp_se3(0.3 * torch.randn(8, 201, 6, generator=gen, dtype=F64)), 0.05)
+    t = torch.rand(8, 2000, generator=gen, dtype=F64) * 9.8
+    with torch.no_grad():
+        linearisation = spline.relative_linearisation()
+
+    def by_reverse_mode() -> None:
+        local = torch.zeros(8, 2000, 4, 6, dtype=F64, requires_grad=True)
+        query_t = t.clone().requires_grad_()
+        out, _ = spline.evaluate_local(query_t, local, 2, linearisation)
+        rowwise_jacobian(_flatten_evaluation(out, 2)[1], [local, query_t])
+
+    with torch.no_grad():
+        evaluation = best_of(lambda: spline.evaluate_local(t, torch.zeros(4, 6, dtype=F64), 2, linearisation))
+        closed = best_of(lambda: spline.local_jacobians(t, 2, linearisation))
+    reverse = best_of(by_reverse_mode)
+    print("(b) outputs and derivatives at 16,000 queries (8 x 2000), derivatives 2")
+    print(f"    evaluation alone                {1e3 * evaluation:7.1f} ms")
+    print(f"    reverse mode (18 backward)      {1e3 * reverse:7.1f} ms")
+    print(f"    closed form                     {1e3 * closed:7.1f} ms")
+
+
+def mocap_problem(batch: int):
+    """The arguments of the first linearisation of ``calibrate_imu_to_mocap`` on ``batch`` sequences."""
+    scenarios = [mocap_scenario(duration_s=10.0, seed=seed) for seed in range(batch)]
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    captured = {}
+
+    class Captured(Exception):
+        pass
+
+    def capture(*args, **kwargs):
+        captured["args"] = args
+        raise Captured
+
+    original, lm._linearise = lm._linearise, capture
+    try:
+        calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise)
+    except Captured:
+        pass
+    finally:
+        lm._linearise = original
+    return captured["args"]
+
+
+def linearisations() -> None:
+    print("(c) one linearisation of the mocap calibration's problem (10 s sequences)")
+    for batch in (1, 8):
+        objective, spline, terms, globals_ = mocap_problem(batch)
+        assert globals_ == _global_parameters(objective, spline)
+        with torch.no_grad():
+            fast = _linearise(objective, spline, terms, globals_)
+            forward = _linearise(objective, spline, terms, globals_, graph=True)
+            for got, expected in zip((fast[0].band, *fast[1:5]), (forward[0].band, *forward[1:5])):
+                assert (got - expected).abs().max() <= 1e-9 * expected.abs().max()
+            two_pass = best_of(lambda: _linearise(objective, spline, terms, globals_))
+            forward_mode = best_of(lambda: _linearise(objective, spline, terms, globals_, graph=True))
+        print(f"    B = {batch}: forward mode {forward_mode:6.3f} s, two-pass {two_pass:6.3f} s ({forward_mode / two_pass:.1f}x)")
+
+
+if __name__ == "__main__":
+    print(f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
+    per_operation()
+    output_derivatives()
+    linearisations()
