@@ -146,3 +146,37 @@ def test_two_pass_linearisation_equals_forward_mode(rolling, spline_type):
     assert sizes == reference[5]
     for got, expected in zip((band.band, border, corner, grad_b, grad_g), (reference[0].band, *reference[1:5])):
         assert (got - expected).abs().max() <= 1e-9 * expected.abs().max()
+
+
+def test_two_pass_linearisation_with_nanosecond_times_and_a_twice_evaluating_term():
+    # int64 query times carry no time derivative (nothing can shift them); a term that evaluates the
+    # trajectory twice is linearised by forward mode through everything, as before.
+    from torch import nn
+
+    from torchspline.solvers._system import _global_parameters, _linearise
+
+    gen = torch.Generator().manual_seed(5)
+    poses = exp_se3(0.3 * torch.randn(12, 6, generator=gen, dtype=F64))
+    spline = SE3Spline.from_poses(poses, dt=0.1)
+    objective = nn.Module()
+    objective.trajectory = spline
+    objective.offset = nn.Parameter(torch.tensor([0.1, -0.2, 0.3], dtype=F64))
+    t_ns = torch.linspace(0, int(0.85e9), 40, dtype=F64).to(torch.int64)
+    measured = exp_se3(0.05 * torch.randn(40, 6, generator=gen, dtype=F64)) @ spline.evaluate(t_ns, 0).pose.detach()
+
+    def pose_term(obj, traj):
+        out = traj.evaluate(t_ns, 2)
+        return torch.cat([out.pose[..., :3, 3] + obj.offset - measured[:, :3, 3], out.acceleration_world * 0.1], -1)
+
+    def twice(obj, traj):
+        first, second = traj.evaluate(t_ns, 0), traj.evaluate(t_ns, 1)
+        return first.pose[..., :3, 3] - measured[:, :3, 3] + second.velocity_world * obj.offset
+
+    globals_ = _global_parameters(objective, spline)
+    with torch.no_grad():
+        spline.control_tangent.normal_(0.0, 1e-3, generator=gen)
+        for terms in ([pose_term], [twice]):
+            fast = _linearise(objective, spline, terms, globals_)
+            reference = _linearise(objective, spline, terms, globals_, graph=True)
+            for got, expected in zip((fast[0].band, *fast[1:5]), (reference[0].band, *reference[1:5])):
+                assert (got - expected).abs().max() <= 1e-10 * expected.abs().max().clamp_min(1.0)

@@ -206,7 +206,8 @@ def test_closed_form_local_jacobians_equal_autodiff(order, batch, derivatives, m
         ahead, behind = spline.evaluate(inside + h, 2), spline.evaluate(inside - h, 2)
         third = [(getattr(ahead, f) - getattr(behind, f)) / (2 * h) for f in fields[2:]]
         expected_time = torch.cat([expected_time[..., :12], *third], -1)
-    assert torch.allclose(d_time.detach(), expected_time.detach(), atol=1e-6 * float(expected_time.abs().max().clamp_min(1.0)))
+    d_time, expected_time = d_time.detach(), expected_time.detach()
+    assert torch.allclose(d_time, expected_time, atol=1e-6 * float(expected_time.abs().max().clamp_min(1.0)))
 
 
 @pytest.mark.grad
