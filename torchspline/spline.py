@@ -406,7 +406,10 @@ class _LieSpline(_UniformSpline):
 
         Reverse mode (:func:`~torchspline._rowwise.rowwise_jacobian`; 4x faster than forward mode
         for 200 knots, measured: 10 against 40 ms), except inside a ``torch.func`` transform (a caller's
-        ``jacfwd`` around :meth:`evaluate_local`), where a backward pass cannot run and forward mode does.
+        ``jacfwd`` around :meth:`evaluate_local`), where a backward pass cannot run. When the control
+        poses carry a graph (the unrolled solver) the Jacobians keep it (double backward; three unrolled
+        steps on the 10 s problem of ``benchmarks/implicit_gradient.py`` took 3.4-3.9 s this way and
+        3.4 s with forward mode inside autograd).
         """
         earlier = pose_from_parts(rotation_k[..., :-1, :, :], position_k[..., :-1, :])
         later = pose_from_parts(rotation_k[..., 1:, :, :], position_k[..., 1:, :])
@@ -414,16 +417,16 @@ class _LieSpline(_UniformSpline):
         def pair(increment_earlier: torch.Tensor, increment_later: torch.Tensor) -> torch.Tensor:
             return self.pair_tangents(*self.apply_increments(increment_earlier, earlier), *self.apply_increments(increment_later, later))
 
+        differentiable = torch.is_grad_enabled() and (rotation_k.requires_grad or position_k.requires_grad)
         if torch._C._functorch.peek_interpreter_stack() is not None:  # inside a torch.func transform
             zero = rotation_k.new_zeros(6)
             jacobians, relative = torch.func.jacfwd(lambda a, b: (pair(a, b),) * 2, argnums=(0, 1), has_aux=True)(zero, zero)
             return RelativeLinearisation(relative, *jacobians)
-        create_graph = torch.is_grad_enabled() and (rotation_k.requires_grad or position_k.requires_grad)
         with torch.enable_grad():
             increments = [rotation_k.new_zeros(earlier.shape[:-2] + (6,), requires_grad=True) for _ in range(2)]
             relative = pair(*increments)
-            jacobian_prev, jacobian_next = rowwise_jacobian(relative, increments, create_graph=create_graph)
-        return RelativeLinearisation(relative if create_graph else relative.detach(), jacobian_prev, jacobian_next)
+            jacobian_prev, jacobian_next = rowwise_jacobian(relative, increments, create_graph=differentiable)
+        return RelativeLinearisation(relative if differentiable else relative.detach(), jacobian_prev, jacobian_next)
 
     @staticmethod
     def first_order_increment(tangent: torch.Tensor, rotation: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -197,20 +197,14 @@ def _global_parameters(objective: nn.Module, spline: nn.Module) -> list[tuple[st
     return globals_
 
 
-def _row_segments(segment: torch.Tensor, residual: torch.Tensor, batch: tuple[int, ...]) -> torch.Tensor:
-    """Each residual row's segment, ``(*batch, M)``, from the segments of the term's trajectory queries."""
-    return _per_row(segment, residual, batch, 0)
-
-
 def _per_row(query_values: torch.Tensor, residual: torch.Tensor, batch: tuple[int, ...], trailing: int) -> torch.Tensor:
     """Per-query values ``(*Q, *E)`` (``len(E) == trailing``) repeated for each residual row that the
     query serves: ``(*batch, M, *E)`` for residuals ``(*batch, ..., d)`` with ``M`` rows."""
     nb = len(batch)
     extra = tuple(query_values.shape[query_values.ndim - trailing :])
-    queries = tuple(query_values.shape[nb : query_values.ndim - trailing])
     if not (query_values.ndim - trailing > nb and tuple(query_values.shape[:nb]) == batch):
         query_values = query_values.expand(*batch, *query_values.shape)  # queries shared by the batch
-        queries = tuple(query_values.shape[nb : query_values.ndim - trailing])
+    queries = tuple(query_values.shape[nb : query_values.ndim - trailing])
     inner = tuple(residual.shape[nb:-1])
     if math.prod(queries) == math.prod(inner):  # one query per row, whatever the shapes
         return query_values.reshape(*batch, -1, *extra)
@@ -285,7 +279,7 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
         grad_g += torch.einsum("...mdg,...md->...g", jac_g, r)
         if segment.numel() == 0:
             continue
-        rows_segment = _row_segments(segment, residual, batch)  # (*B, M)
+        rows_segment = _per_row(segment, residual, batch, 0)  # (*B, M): each row's segment
         if record is None:
             jac_l = jacobians[0].reshape(*batch, rows, d, order * 6)
         else:  # the chain rule through the recorded output Jacobians
