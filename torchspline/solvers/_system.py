@@ -24,7 +24,20 @@ from .banded import BlockBandedMatrix
 Term = Callable[[nn.Module, object], torch.Tensor]
 
 
-class LocalTrajectory:
+class _TrajectoryView:
+    """What a term sees of the trajectory during a linearisation: ``evaluate`` and ``time_range``;
+    records the segment of each evaluation."""
+
+    def __init__(self, spline: SE3Spline | SplitSpline) -> None:
+        self.spline = spline
+        self.segments: list[torch.Tensor] = []
+
+    @property
+    def time_range(self) -> tuple[float, float]:
+        return self.spline.time_range
+
+
+class LocalTrajectory(_TrajectoryView):
     """A spline seen through a shared local increment; records the segment of each evaluation.
 
     Args:
@@ -35,14 +48,9 @@ class LocalTrajectory:
     """
 
     def __init__(self, spline: SE3Spline | SplitSpline, local_tangent: torch.Tensor, linearisation=None) -> None:
-        self.spline = spline
+        super().__init__(spline)
         self.local_tangent = local_tangent
         self.linearisation = linearisation
-        self.segments: list[torch.Tensor] = []
-
-    @property
-    def time_range(self) -> tuple[float, float]:
-        return self.spline.time_range
 
     def evaluate(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
         out, segment = self.spline.evaluate_local(t, self.local_tangent, derivatives, self.linearisation)
@@ -85,20 +93,16 @@ class _Record:
     segment: torch.Tensor  # (*Q,)
 
 
-class _RecordingTrajectory:
+class _RecordingTrajectory(_TrajectoryView):
     """First pass of a linearisation: evaluates the spline at the term's query times and records the
     outputs with their Jacobians with respect to each query's local increment and time: in closed form
     for an :class:`~torchspline.SE3Spline` (:meth:`~torchspline.SE3Spline.local_jacobians`), by
     reverse mode otherwise (:func:`~torchspline._rowwise.rowwise_jacobian`)."""
 
     def __init__(self, spline: SE3Spline | SplitSpline, linearisation) -> None:
-        self.spline = spline
+        super().__init__(spline)
         self.linearisation = linearisation
         self.records: list[_Record] = []
-
-    @property
-    def time_range(self) -> tuple[float, float]:
-        return self.spline.time_range
 
     def evaluate(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
         spline = self.spline
@@ -121,21 +125,16 @@ class _RecordingTrajectory:
         return _unflatten_evaluation(rotation, flat, derivatives)
 
 
-class _LinearisedTrajectory:
+class _LinearisedTrajectory(_TrajectoryView):
     """Second pass of a linearisation: the recorded evaluation replayed as a first-order function of
     an increment ``(n,)`` shared by every query's flattened outputs and of the query times, so that
     ``torch.func.jacfwd`` runs through the term's own operations only; the chain rule through the
     recorded output Jacobians then gives the control-pose blocks."""
 
     def __init__(self, spline: SE3Spline | SplitSpline, record: _Record, output_increment: torch.Tensor) -> None:
-        self.spline = spline
+        super().__init__(spline)
         self.record = record
         self.output_increment = output_increment
-        self.segments: list[torch.Tensor] = []
-
-    @property
-    def time_range(self) -> tuple[float, float]:
-        return self.spline.time_range
 
     def evaluate(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
         record = self.record
