@@ -172,20 +172,12 @@ def mocap(args: argparse.Namespace) -> int:
 
 
 def _fusion_yaml(result, entry, rolling_shutter: bool) -> dict:
-    cam = entry.to_kalibr()
-    cam["T_cam_imu"] = result.rig.T_cam_imu().detach().tolist()
-    cam["timeshift_cam_imu"] = result.rig.timeshift.detach().item()
-    if rolling_shutter:
-        cam["line_delay"] = result.rig.line_delay.detach().item()
-    else:
+    cam = {**entry.to_kalibr(), **result.rig.kalibr_fields()}
+    if not rolling_shutter:
         cam.pop("line_delay", None)
     return {
         "cam0": cam,
-        "imu0": {
-            "gyroscope_bias": result.imu.gyroscope_bias.value.detach().tolist(),
-            "accelerometer_bias": result.imu.accelerometer_bias.value.detach().tolist(),
-            "gravity_world": result.imu.gravity().detach().tolist(),
-        },
+        "imu0": result.imu.bias_and_gravity_fields(),
         "residuals": {
             "reprojection_rms_px": result.reprojection_rms_px,
             "pixel_sigma_px": result.sigma_px,

@@ -326,6 +326,16 @@ class ImuModel(nn.Module):
         """The extrinsic, ``(..., 4, 4)``."""
         return pose_from_parts(*left_perturb_parts(self.body_imu_tangent, self.body_imu_reference))
 
+    def bias_and_gravity_fields(self) -> dict[str, list]:
+        """``gyroscope_bias`` (rad/s), ``accelerometer_bias`` (m/s²) and ``gravity_world`` (m/s²) as
+        nested lists, the ``imu0:`` entries of the YAML files torchspline writes. Constant biases only
+        (a :class:`SplineBias` has no single value)."""
+        return {
+            "gyroscope_bias": self.gyroscope_bias.value.detach().tolist(),
+            "accelerometer_bias": self.accelerometer_bias.value.detach().tolist(),
+            "gravity_world": self.gravity().detach().tolist(),
+        }
+
     def predict(self, trajectory: SE3Spline | SplitSpline, t_imu: torch.Tensor) -> ImuPrediction:
         """Ideal gyroscope and accelerometer signals at IMU times.
 

@@ -71,6 +71,15 @@ class CameraRig(nn.Module):
         """The extrinsic, ``(..., 4, 4)``."""
         return pose_from_parts(*left_perturb_parts(self.cam_imu_tangent, self.cam_imu_reference))
 
+    def kalibr_fields(self) -> dict[str, object]:
+        """``T_cam_imu`` (nested lists), ``timeshift_cam_imu`` (s) and ``line_delay`` (s/row): the
+        camera-IMU entries of a Kalibr camchain's camera, as torchspline writes them."""
+        return {
+            "T_cam_imu": self.T_cam_imu().detach().tolist(),
+            "timeshift_cam_imu": self.timeshift.detach().item(),
+            "line_delay": self.line_delay.detach().item(),
+        }
+
     def _camera_points(self, trajectory: SE3Spline | SplitSpline, t: torch.Tensor, points_world: torch.Tensor, derivative: bool):
         """World points in the camera frame at IMU times ``t`` ``(..., M)``: ``(..., M, 3)`` and, if asked,
         their time derivative."""

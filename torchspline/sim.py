@@ -367,18 +367,7 @@ def write_scenario(scenario: Scenario, folder, *, start_ns: int = 1_600_000_000_
             corners.append(f"{t},{n},0,{u:.6f},{v:.6f},{x:.6f},{y:.6f},{z:.6f}")
     camera = scenario.rig.camera.to_kalibr()
     noise = scenario.imu.noise
-    truth_cam = dict(camera)
-    truth_cam["T_cam_imu"] = scenario.rig.T_cam_imu().detach().tolist()
-    truth_cam["timeshift_cam_imu"] = scenario.rig.timeshift.detach().item()
-    truth_cam["line_delay"] = scenario.rig.line_delay.detach().item()
-    truth = {
-        "cam0": truth_cam,
-        "imu0": {
-            "gyroscope_bias": scenario.imu.gyroscope_bias.value.detach().tolist(),
-            "accelerometer_bias": scenario.imu.accelerometer_bias.value.detach().tolist(),
-            "gravity_world": scenario.imu.gravity().detach().tolist(),
-        },
-    }
+    truth = {"cam0": {**camera, **scenario.rig.kalibr_fields()}, "imu0": scenario.imu.bias_and_gravity_fields()}
     paths = [folder / "imu0.csv", folder / "cam0_corners.csv", folder / "camchain.yaml", folder / "imu.yaml", folder / "truth.yaml"]
     write_text_atomic(paths[0], "\n".join(lines) + "\n")
     write_text_atomic(paths[1], "\n".join(corners) + "\n")
@@ -435,9 +424,7 @@ def write_mocap_scenario(scenario: MocapScenario, folder, *, start_ns: int = 1_6
         "imu0": {
             "T_body_imu": imu.T_body_imu().detach().tolist(),
             "timeshift_poses_imu": imu.timeshift.detach().item(),
-            "gyroscope_bias": imu.gyroscope_bias.value.detach().tolist(),
-            "accelerometer_bias": imu.accelerometer_bias.value.detach().tolist(),
-            "gravity_world": imu.gravity().detach().tolist(),
+            **imu.bias_and_gravity_fields(),
         }
     }
     write_yaml_atomic(paths[3], truth)

@@ -322,17 +322,10 @@ def write_tracks_scenario(scenario: TracksScenario, folder, *, start_ns: int = 1
     for t, n, (u, v) in zip((t_ns[order] + start_ns).tolist(), track[order].tolist(), pixels[order].tolist()):
         rows.append(f"{t},{n},{u:.6f},{v:.6f}")
     rig = scenario.rig
-    camera = dict(rig.camera.to_kalibr())
-    camera["T_cam_imu"] = rig.T_cam_imu().detach().tolist()
-    camera["timeshift_cam_imu"] = rig.timeshift.detach().item()
-    camera["line_delay"] = rig.line_delay.detach().item()
+    camera = {**rig.camera.to_kalibr(), **rig.kalibr_fields()}
     truth = {
         "cam0": camera,
-        "imu0": {
-            "gyroscope_bias": scenario.imu.gyroscope_bias.value.detach().tolist(),
-            "accelerometer_bias": scenario.imu.accelerometer_bias.value.detach().tolist(),
-            "gravity_world": scenario.imu.gravity().detach().tolist(),
-        },
+        "imu0": scenario.imu.bias_and_gravity_fields(),
         "tracks": {
             "pixel_noise_px": scenario.pixel_noise_px,
             "outliers": int(scenario.outlier.sum()),
