@@ -136,20 +136,16 @@ def fit_pose_spline(
     measured_rotation, measured_position = poses[..., :3, :3], poses[..., :3, 3]
     batch = poses.shape[:-3]
     weights = torch.tensor([translation_weight] * 3 + [rotation_weight] * 3, dtype=poses.dtype, device=poses.device)
-    zero_delta = torch.zeros(order, 6, dtype=poses.dtype, device=poses.device)
-    segment = spline.evaluate_local(t, zero_delta, derivatives=0)[1]  # (M,): fixed, the knots do not move
+    segment = _kernels.locate(spline.normalised_time(t), spline.num_segments)[0]  # (M,): fixed, the knots do not move
     local_index = segment.unsqueeze(-1) + torch.arange(order, device=segment.device)  # (M, N)
 
-    def residuals(trajectory: SE3Spline | SplitSpline, delta: torch.Tensor, linearisation=None) -> torch.Tensor:
-        # Each sample sees its own `order` control poses moved by its own rows of `delta`
-        # (SE3Spline.evaluate_local), so that reverse mode gives every sample's Jacobian blocks at once.
-        pose = trajectory.evaluate_local(t, delta, derivatives=0, linearisation=linearisation)[0].pose
+    def residuals(pose: torch.Tensor) -> torch.Tensor:
         rot_err = log_so3(pose[..., :3, :3].mT @ measured_rotation)
         return torch.cat([measured_position - pose[..., :3, 3], rot_err], dim=-1) * weights
 
     @torch.no_grad()
     def cost_of(reference_full: torch.Tensor) -> torch.Tensor:
-        return residuals(spline_type(reference_full, dt, t0, order), zero_delta).square().sum((-1, -2))
+        return residuals(spline_type(reference_full, dt, t0, order).evaluate(t, 0).pose).square().sum((-1, -2))
 
     costs = [cost_of(spline.reference_poses)]
     damping = torch.full(batch, 1e-4, dtype=poses.dtype, device=poses.device)
@@ -160,7 +156,9 @@ def fit_pose_spline(
             linearisation = spline.relative_linearisation()
         with torch.enable_grad():
             delta = torch.zeros(*batch, t.shape[0], order, 6, dtype=poses.dtype, device=poses.device, requires_grad=True)
-            r = residuals(spline, delta, linearisation)
+            # Each sample sees its own `order` control poses moved by its own rows of `delta`
+            # (SE3Spline.evaluate_local), so that reverse mode gives every sample's Jacobian blocks at once.
+            r = residuals(spline.evaluate_local(t, delta, derivatives=0, linearisation=linearisation)[0].pose)
             jac = rowwise_jacobian(r, [delta])[0].flatten(-2)  # (..., M, 6, 6N)
         r = r.detach()
         normal = BlockBandedMatrix.zeros(tuple(batch), num_knots, order, 6, dtype=poses.dtype, device=poses.device)
@@ -192,7 +190,7 @@ def fit_pose_spline(
         if bool(converged.all()):
             break
     with torch.no_grad():
-        final = residuals(spline, zero_delta) / weights
+        final = residuals(spline.evaluate(t, 0).pose) / weights
     report = PoseFitReport(
         cost=torch.stack(costs),
         converged=converged,
