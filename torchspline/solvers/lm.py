@@ -52,6 +52,11 @@ def _where(mask: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor
     return torch.where(mask.reshape(tuple(mask.shape) + (1,) * (a.ndim - mask.ndim)), a, b)
 
 
+def _largest(values: torch.Tensor, nb: int) -> torch.Tensor:
+    """The largest magnitude per sequence, ``(*B,)`` for ``values`` ``(*B, ...)``."""
+    return values.detach().abs().reshape(*values.shape[:nb], -1).amax(-1)
+
+
 def levenberg_marquardt(
     objective: nn.Module,
     spline: SE3Spline | SplitSpline,
@@ -59,6 +64,7 @@ def levenberg_marquardt(
     *,
     max_iterations: int = 30,
     tolerance: float = 1e-10,
+    step_tolerance: float = 1e-12,
     initial_damping: float = 1e-4,
     callback: Callable[[int, float], None] | None = None,
     differentiable: bool = False,
@@ -77,6 +83,11 @@ def levenberg_marquardt(
         terms: residual functions ``term(objective, trajectory) -> (*B, ..., d)``; see the module docstring.
         max_iterations: linearisations at most.
         tolerance: a sequence stops when the relative cost decrease of an accepted step is below this.
+        step_tolerance: or when no parameter of an accepted step changed by more than this times the
+            sequence's parameter scale (the largest of 1, the control poses' positions and the
+            globals' values, in their units): on exact data the cost ends at the level of float
+            rounding, where steps that round it down by a few percent would go on to
+            ``max_iterations``.
         initial_damping: Levenberg-Marquardt damping relative to the diagonal.
         callback: called with (iteration, total cost) after every iteration that accepted a step (a
             progress bar).
@@ -149,16 +160,26 @@ def levenberg_marquardt(
             spline.control_tangent.copy_(committed_b)
             for (_, p), kept in zip(globals_, committed_g):
                 p.copy_(kept)
+            step_max = _largest(committed_b - saved_b, nb=len(batch))
+            scale = torch.maximum(_largest(spline.reference_poses[..., :3, 3], nb=len(batch)), torch.ones_like(step_max))
+            for old, kept in zip(saved_g, committed_g):
+                step_max = torch.maximum(step_max, _largest(kept - old, nb=len(batch)))
+                scale = torch.maximum(scale, _largest(kept, nb=len(batch)))
         spline.recenter_()
         decrease = (current - candidate) / current.clamp_min(1e-300)
         current = torch.where(accepted, candidate, current)
         damping = torch.where(accepted, (damping * 0.3).clamp_min(1e-12), damping)
-        stopped = accepted & (decrease < tolerance)
+        small_step = step_max <= step_tolerance * scale
+        stopped = accepted & ((decrease < tolerance) | small_step)
         for b in accepted.flatten().nonzero().flatten().tolist():
             results[b].cost.append(float(current.flatten()[b]))
         for b in stopped.flatten().nonzero().flatten().tolist():
             results[b].converged = True
-            results[b].reason = f"relative cost decrease {float(decrease.flatten()[b]):.1e} below tolerance {tolerance:.0e}"
+            if float(decrease.flatten()[b]) < tolerance:
+                results[b].reason = f"relative cost decrease {float(decrease.flatten()[b]):.1e} below tolerance {tolerance:.0e}"
+            else:
+                relative = float(step_max.flatten()[b] / scale.flatten()[b])
+                results[b].reason = f"largest step {relative:.1e} of the parameter scale, below step_tolerance {step_tolerance:.0e}"
         active = active & ~stopped
         if bool(accepted.any()):
             totals.append(float(current[torch.isfinite(current)].sum()))
