@@ -13,6 +13,7 @@ from torchspline.errors import ShapeError
 from torchspline.fit import fit_pose_spline, fit_rd_spline
 from torchspline.lie import exp_se3, exp_so3
 from torchspline.solvers import BlockBandedMatrix, block_banded_cholesky, block_banded_solve, bordered_solve
+from torchspline.solvers.banded import SegmentBins
 
 F64 = torch.float64
 
@@ -121,6 +122,50 @@ def test_block_banded_solver_matches_dense():
     x = block_banded_solve(block_banded_cholesky(matrix), rhs)
     assert torch.allclose(x.flatten(-2), torch.linalg.solve(dense, rhs.flatten(-2)), atol=1e-9)
     assert torch.allclose(matrix.matvec(x), rhs, atol=1e-9)
+
+
+def _dense_normal_equations(start, jac, r, k, b):
+    """``J^T J`` and ``J^T r`` of per-row blocks placed at block column ``start``, built densely."""
+    *batch, rows, d, width = jac.shape
+    full = torch.zeros(*batch, rows, d, k * b, dtype=F64)
+    for idx in torch.cartesian_prod(*[torch.arange(n) for n in batch]).reshape(-1, len(batch)) if batch else [()]:
+        idx = tuple(int(i) for i in idx)
+        for i in range(rows):
+            s = int(start[idx + (i,)]) * b
+            full[idx + (i,)][:, s : s + width] = jac[idx + (i,)]
+    full = full.flatten(-3, -2)
+    return full.mT @ full, (full.mT @ r.flatten(-2).unsqueeze(-1)).squeeze(-1)
+
+
+@pytest.mark.parametrize("batch", [(), (2,)])
+def test_segment_bins_sum_rows_like_the_dense_normal_equations(batch):
+    gen = torch.Generator().manual_seed(9)
+    k, w, b, d, rows = 9, 4, 3, 2, 50
+    # Uneven on purpose: most rows in one segment, some segments empty, rows unsorted.
+    start = torch.where(torch.rand(*batch, rows, generator=gen) < 0.6, 2, torch.randint(0, k - w + 1, (*batch, rows), generator=gen))
+    start[..., :3] = k - w
+    jac = torch.randn(*batch, rows, d, w * b, generator=gen, dtype=F64)
+    r = torch.randn(*batch, rows, d, generator=gen, dtype=F64)
+    expected_h, expected_g = _dense_normal_equations(start, jac, r, k, b)
+
+    flat_batch = math.prod(batch)
+    bins = SegmentBins((start + torch.arange(flat_batch).reshape(*batch, 1) * k).flatten(), flat_batch * k)
+    used = bins.table[bins.table < flat_batch * rows]
+    assert torch.equal(used.sort().values, torch.arange(flat_batch * rows))  # every row once
+    assert bins.table.numel() <= 2 * flat_batch * rows + flat_batch * k
+    assert bool((bins.segment.diff() >= 0).all())
+    jac_bins = bins.gather(jac.reshape(-1, d, w * b)).flatten(1, 2)
+    band = BlockBandedMatrix.zeros(batch, k, w, b, dtype=F64)
+    band.add_local_flat(bins.segment, jac_bins.mT @ jac_bins)
+    gradient = torch.zeros(flat_batch * k * b, dtype=F64)
+    index = (bins.segment.unsqueeze(-1) * b + torch.arange(w * b)).flatten()
+    gradient.index_add_(0, index, (jac_bins.mT @ bins.gather(r.reshape(-1, d)).flatten(1).unsqueeze(-1)).flatten())
+    assert torch.allclose(band.to_dense(), expected_h, atol=1e-12)
+    assert torch.allclose(gradient.reshape(*batch, k * b), expected_g, atol=1e-12)
+
+    per_row = BlockBandedMatrix.zeros(batch, k, w, b, dtype=F64)
+    per_row.add_local(start, jac.mT @ jac)
+    assert torch.allclose(per_row.to_dense(), expected_h, atol=1e-12)
 
 
 def test_block_banded_cholesky_rejects_indefinite():

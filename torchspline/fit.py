@@ -25,7 +25,7 @@ from ._validation import check_shape
 from .basis import basis_polynomials, blending_rows
 from .errors import ShapeError, TimeRangeError
 from .lie import log_so3, pose_from_parts
-from .solvers.banded import BlockBandedMatrix, block_banded_cholesky, block_banded_solve
+from .solvers.banded import BlockBandedMatrix, SegmentBins, block_banded_cholesky, block_banded_solve
 from .spline import RdSpline, SE3Spline, SplitSpline
 
 __all__ = ["fit_pose_spline", "fit_rd_spline", "PoseFitReport"]
@@ -137,7 +137,8 @@ def fit_pose_spline(
     batch = poses.shape[:-3]
     weights = torch.tensor([translation_weight] * 3 + [rotation_weight] * 3, dtype=poses.dtype, device=poses.device)
     segment = _kernels.locate(spline.normalised_time(t), spline.num_segments)[0]  # (M,): fixed, the knots do not move
-    local_index = segment.unsqueeze(-1) + torch.arange(order, device=segment.device)  # (M, N)
+    sequence = torch.arange(math.prod(batch), device=segment.device).reshape(*batch, 1)
+    bins = SegmentBins((segment + sequence * num_knots).flatten(), math.prod(batch) * num_knots)
 
     def residuals(pose: torch.Tensor) -> torch.Tensor:
         rot_err = log_so3(pose[..., :3, :3].mT @ measured_rotation)
@@ -162,11 +163,12 @@ def fit_pose_spline(
             jac = rowwise_jacobian(r, [delta])[0].flatten(-2)  # (..., M, 6, 6N)
         r = r.detach()
         normal = BlockBandedMatrix.zeros(tuple(batch), num_knots, order, 6, dtype=poses.dtype, device=poses.device)
-        normal.add_local(segment.expand(*batch, -1), jac.mT @ jac)
-        gradient = torch.zeros(*batch, num_knots * 6, dtype=poses.dtype, device=poses.device)
-        flat = (local_index.unsqueeze(-1) * 6 + torch.arange(6, device=segment.device)).flatten(-2)  # (M, 6N)
-        gradient.index_add_(-1, flat.flatten(), (jac.mT @ r.unsqueeze(-1)).squeeze(-1).flatten(-2))
-        gradient = gradient.unflatten(-1, (num_knots, 6))
+        jac_bins = bins.gather(jac.reshape(-1, 6, 6 * order)).flatten(1, 2)  # (bins, capacity 6, 6N)
+        normal.add_local_flat(bins.segment, jac_bins.mT @ jac_bins)
+        gradient = torch.zeros(math.prod(batch) * num_knots * 6, dtype=poses.dtype, device=poses.device)
+        index = (bins.segment.unsqueeze(-1) * 6 + torch.arange(6 * order, device=segment.device)).flatten()
+        gradient.index_add_(0, index, (jac_bins.mT @ bins.gather(r.reshape(-1, 6)).flatten(1).unsqueeze(-1)).flatten())
+        gradient = gradient.reshape(*batch, num_knots, 6)
         diag = normal.diagonal().clone()
         floor = 1e-9 * diag.amax(dim=(-1, -2), keepdim=True).clamp_min(1e-12)
         while True:

@@ -19,7 +19,7 @@ from .._rowwise import rowwise_jacobian
 from ..errors import ShapeError, TorchsplineError
 from ..lie import hat_so3, pose_from_parts, vee_so3
 from ..spline import SE3Spline, SplineEvaluation, SplitSpline
-from .banded import BlockBandedMatrix
+from .banded import BlockBandedMatrix, SegmentBins
 
 Term = Callable[[nn.Module, object], torch.Tensor]
 
@@ -106,7 +106,7 @@ class _RecordingTrajectory(_TrajectoryView):
 
     def evaluate(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
         spline = self.spline
-        t = t.detach()
+        query_time, t = t, t.detach()
         timed = t.is_floating_point()
         if isinstance(spline, SE3Spline):
             segment, rotation, flat, d_local, d_time = spline.local_jacobians(t, derivatives, self.linearisation)
@@ -122,6 +122,8 @@ class _RecordingTrajectory(_TrajectoryView):
                 jacobians = rowwise_jacobian(flat, [local, query_t] if timed else [local])
             flat, d_local, d_time = flat.detach(), jacobians[0].flatten(-2), jacobians[-1]
         self.records.append(_Record(t, derivatives, rotation, flat, d_local, d_time if timed else None, segment))
+        if timed and query_time.requires_grad:  # the dependency probe (_used_globals) follows the time too
+            flat = flat + d_time * (query_time - t).unsqueeze(-1)
         return _unflatten_evaluation(rotation, flat, derivatives)
 
 
@@ -214,6 +216,25 @@ def _per_row(query_values: torch.Tensor, residual: torch.Tensor, batch: tuple[in
     return expanded.expand(*batch, *inner, *extra).reshape(*batch, -1, *extra)
 
 
+def _reached_leaves(output: torch.Tensor, leaves: tuple[torch.Tensor, ...]) -> list[bool]:
+    """Which of ``leaves`` the autograd graph of ``output`` reaches: a structural dependency (a
+    derivative that happens to be zero at this point still counts), found by walking the graph, no
+    backward pass."""
+    wanted = {id(leaf): i for i, leaf in enumerate(leaves)}
+    reached = [False] * len(leaves)
+    stack, seen = [output.grad_fn], set()
+    while stack:
+        node = stack.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        leaf = getattr(node, "variable", None)  # an AccumulateGrad node
+        if leaf is not None and id(leaf) in wanted:
+            reached[wanted[id(leaf)]] = True
+        stack.extend(next_node for next_node, _ in node.next_functions)
+    return reached
+
+
 def _linearise(objective, spline, terms, globals_, values=None, graph=False):
     """The Gauss-Newton system at the current state: band, border, corner, gradients and global sizes.
 
@@ -240,21 +261,31 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
     no_graph = contextlib.nullcontext if graph else torch.no_grad
     with no_graph():
         linearisation = spline.relative_linearisation()
+    offsets_g = [sum(sizes[:i]) for i in range(len(sizes))]
     for term in terms:
         bound = _Bound(objective, term)
         record = None
-        if not graph:  # reverse mode through the spline, once per query (_RecordingTrajectory)
+        used = list(range(len(values)))
+        if not graph:
+            # First pass: the spline's outputs and their derivatives per query (_RecordingTrajectory),
+            # and which globals the term depends on at all, so that the second pass carries tangent
+            # directions for those only (a camera term never reads an IMU bias).
             recorder = _RecordingTrajectory(spline, linearisation)
-            with torch.no_grad():
-                bound(recorder)
+            leaves = tuple(value.detach().requires_grad_(True) for value in values)
+            with torch.enable_grad():
+                probe = torch.func.functional_call(bound, dict(zip(names, leaves)), (recorder,), strict=False)
+            used = [i for i, reached in enumerate(_reached_leaves(probe, leaves)) if reached]
+            del probe
             record = recorder.records[0] if len(recorder.records) == 1 else None
 
-        def f(local, *deltas, bound=bound, record=record):
+        def f(local, *deltas, bound=bound, record=record, used=used):
             if record is None:
                 trajectory = LocalTrajectory(spline, local, linearisation)
             else:
                 trajectory = _LinearisedTrajectory(spline, record, local)
-            swapped = {name: value + delta for name, value, delta in zip(names, values, deltas)}
+            swapped = dict(zip(names, values))
+            for i, delta in zip(used, deltas):
+                swapped[names[i]] = values[i] + delta
             residual = torch.func.functional_call(bound, swapped, (trajectory,), strict=False)
             # A term that never evaluates the trajectory (a prior) has no segments: an empty stand-in,
             # since jacfwd's auxiliary outputs must be tensors.
@@ -263,8 +294,8 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
 
         first = zero_local if record is None else record.value.new_zeros(record.value.shape[-1])
         with no_graph():  # forward mode only: no autograd graph unless unrolling
-            jacobian_of = torch.func.jacfwd(f, argnums=tuple(range(len(values) + 1)), has_aux=True)
-            jacobians, (residual, segment) = jacobian_of(first, *zero_deltas)
+            jacobian_of = torch.func.jacfwd(f, argnums=tuple(range(len(used) + 1)), has_aux=True)
+            jacobians, (residual, segment) = jacobian_of(first, *(zero_deltas[i] for i in used))
         residual = residual.to(dtype)
         if tuple(residual.shape[:nb]) != batch:
             raise TorchsplineError(f"a term's residuals must lead with the spline's batch shape {batch}, got shape {tuple(residual.shape)}")
@@ -273,9 +304,11 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
         rows = r.shape[-2]
         if rows == 0:  # e.g. the random-walk prior of a constant bias
             continue
-        jac_g = torch.cat([j.reshape(*batch, rows, d, -1) for j in jacobians[1:]], -1) if values else r.new_zeros(*batch, rows, d, 0)
-        corner += torch.einsum("...mdg,...mdh->...gh", jac_g, jac_g)
-        grad_g += torch.einsum("...mdg,...md->...g", jac_g, r)
+        # The columns of the globals the term depends on.
+        columns = torch.tensor([offsets_g[i] + c for i in used for c in range(sizes[i])], dtype=torch.int64, device=device)
+        jac_g = torch.cat([j.reshape(*batch, rows, d, -1) for j in jacobians[1:]], -1) if used else r.new_zeros(*batch, rows, d, 0)
+        corner[..., columns[:, None], columns] += torch.einsum("...mdg,...mdh->...gh", jac_g, jac_g)
+        grad_g[..., columns] += torch.einsum("...mdg,...md->...g", jac_g, r)
         if segment.numel() == 0:
             continue
         rows_segment = _per_row(segment, residual, batch, 0)  # (*B, M): each row's segment
@@ -283,11 +316,16 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
             jac_l = jacobians[0].reshape(*batch, rows, d, order * 6)
         else:  # the chain rule through the recorded output Jacobians
             jac_l = jacobians[0].reshape(*batch, rows, d, -1).to(dtype) @ _per_row(record.d_local, residual, batch, 2)
-        band.add_local(rows_segment, jac_l.mT @ jac_l)
-        offsets = (torch.arange(flat_batch, device=device) * (k * 6)).reshape(*batch, 1, 1)
-        index = (rows_segment.unsqueeze(-1) * 6 + torch.arange(order * 6, device=device) + offsets).flatten()
-        border.index_add_(0, index, (jac_l.mT @ jac_g).reshape(-1, g_total))
-        grad_b.index_add_(0, index, (jac_l.mT @ r.unsqueeze(-1)).flatten())
+        sequence = torch.arange(flat_batch, device=device).reshape(*batch, 1)
+        bins = SegmentBins((rows_segment + sequence * k).flatten(), flat_batch * k)
+        jac_bins = bins.gather(jac_l.reshape(-1, d, order * 6)).flatten(1, 2)  # (N, C d, order 6)
+        band.add_local_flat(bins.segment, jac_bins.mT @ jac_bins)
+        index = (bins.segment.unsqueeze(-1) * 6 + torch.arange(order * 6, device=device)).flatten()
+        if used:
+            g_bins = bins.gather(jac_g.reshape(-1, d, columns.numel())).flatten(1, 2)
+            part = border.new_zeros(border.shape[0], columns.numel())
+            border[:, columns] += part.index_add_(0, index, (jac_bins.mT @ g_bins).reshape(-1, columns.numel()))
+        grad_b.index_add_(0, index, (jac_bins.mT @ bins.gather(r.reshape(-1, d)).flatten(1).unsqueeze(-1)).flatten())
     return band, border.reshape(*batch, k, 6, g_total), corner, grad_b.reshape(*batch, k, 6), grad_g, sizes
 
 

@@ -9,6 +9,7 @@ above the diagonal. Its Cholesky factor keeps the band, so a solve costs
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -17,6 +18,7 @@ from .._validation import check_shape
 
 __all__ = [
     "BlockBandedMatrix",
+    "SegmentBins",
     "block_banded_cholesky",
     "block_banded_cholesky_ex",
     "block_banded_solve",
@@ -57,17 +59,20 @@ class BlockBandedMatrix:
             start: int64 first block index of each local matrix, ``(..., M)``.
             local: ``(..., M, W * b, W * b)`` symmetric local matrices (e.g. ``J_i^T J_i``).
         """
-        *batch, k, w, b, _ = self.band.shape
-        blocks = local.unflatten(-1, (w, b)).unflatten(-3, (w, b)).transpose(-3, -2)  # (..., M, W, W, b, b)
+        *batch, k, _, _, _ = self.band.shape
+        sequence = torch.arange(math.prod(batch), device=start.device).reshape(*batch, 1)
+        self.add_local_flat((start + sequence * k).flatten(), local.flatten(0, -3))
+
+    def add_local_flat(self, start: torch.Tensor, local: torch.Tensor) -> None:
+        """:meth:`add_local` with the batch flattened into the block index: ``start`` ``(N,)`` counts
+        blocks of all sequences in order (sequence ``i``'s block ``j`` is ``i * K + j``), ``local``
+        ``(N, W * b, W * b)``."""
+        w, b = self.band.shape[-3], self.band.shape[-1]
+        blocks = local.unflatten(-1, (w, b)).unflatten(-3, (w, b)).transpose(-3, -2)  # (N, W, W, b, b)
         rows, cols = torch.triu_indices(w, w, device=local.device)
-        values = blocks[..., rows, cols, :, :]  # (..., M, P, b, b)
-        flat_index = (start.unsqueeze(-1) + rows) * w + (cols - rows)  # (..., M, P)
-        target = self.band.reshape(-1, k * w, b, b)
-        index = flat_index.reshape(target.shape[0], -1)
-        source = values.reshape(target.shape[0], -1, b, b)
-        for i in range(target.shape[0]):
-            target[i].index_add_(0, index[i], source[i])
-        self.band = target.reshape(*batch, k, w, b, b)
+        flat_index = (start.unsqueeze(-1) + rows) * w + (cols - rows)  # (N, P)
+        target = self.band.view(-1, b, b)  # in place: a view, so the band must be contiguous
+        target.index_add_(0, flat_index.flatten(), blocks[:, rows, cols].reshape(-1, b, b))
 
     def add_diagonal(self, value: torch.Tensor | float) -> None:
         """Add ``value`` (broadcast to ``(..., K, b)``) to the diagonal."""
@@ -101,6 +106,45 @@ class BlockBandedMatrix:
                 if m:
                     dense[..., col * b : (col + 1) * b, row * b : (row + 1) * b] = block.mT
         return dense
+
+
+class SegmentBins:
+    """Residual rows grouped by the segment (first block) they touch, for sums over rows such as
+    ``J^T J``, ``J^T J_g`` and ``J^T r``: each bin holds up to ``capacity`` rows of one segment
+    (padded with zero rows), so that a sum is one batched matrix product per bin, added to the band
+    once per bin (:meth:`BlockBandedMatrix.add_local_flat`). Forming the ``(W b)^2`` products row
+    by row and scattering them instead took 0.8 GB and about half the time of a linearisation of
+    EuRoC imu_april's 179,524 corners (docs/benchmarks.md).
+
+    Args:
+        segment: each row's segment, ``(M,)`` int64, counting the segments of all sequences in order.
+        num_segments: how many there are.
+
+    Attributes:
+        table: ``(bins, capacity)`` int64, the rows in each bin; ``M`` (one past the last row) pads.
+        segment: ``(bins,)`` int64, each bin's segment.
+    """
+
+    def __init__(self, segment: torch.Tensor, num_segments: int) -> None:
+        rows = segment.numel()
+        by_segment = torch.argsort(segment, stable=True)
+        sorted_segment = segment[by_segment]
+        counts = torch.bincount(sorted_segment, minlength=num_segments)
+        # Bins sized to the mean occupied segment: at most twice the rows, whatever the distribution.
+        occupied = max(int((counts > 0).sum()), 1)
+        capacity = max(1, -(-rows // occupied))
+        bins_per_segment = -(-counts // capacity)
+        first_bin = torch.cumsum(bins_per_segment, 0) - bins_per_segment
+        rank = torch.arange(rows, device=segment.device) - (torch.cumsum(counts, 0) - counts)[sorted_segment]
+        total = int(bins_per_segment.sum())
+        self.table = torch.full((total * capacity,), rows, dtype=torch.int64, device=segment.device)
+        self.table[(first_bin[sorted_segment] + rank // capacity) * capacity + rank % capacity] = by_segment
+        self.table = self.table.reshape(total, capacity)
+        self.segment = torch.repeat_interleave(torch.arange(num_segments, device=segment.device), bins_per_segment)
+
+    def gather(self, values: torch.Tensor) -> torch.Tensor:
+        """Per-row ``values`` ``(M, ...)`` in bins, ``(bins, capacity, ...)``, zero where padded."""
+        return torch.cat([values, values.new_zeros(1, *values.shape[1:])])[self.table]
 
 
 def block_banded_cholesky(matrix: BlockBandedMatrix) -> torch.Tensor:
