@@ -197,8 +197,15 @@ def test_fixed_camera_projection_has_kornias_derivatives(model):
         return cam._project_safe(p, cam.intrinsics.unsqueeze(-2), cam.distortion_coeffs.unsqueeze(-2))
 
     assert torch.allclose(cam.project(points)[0], kornia_pixels(points), atol=1e-12)
-    forward = torch.func.jacfwd(lambda p: cam.project(p)[0])(points)
-    reverse = torch.func.jacrev(lambda p: cam.project(p)[0])(points)
+    inside = []
+
+    def pixels(p):
+        inside.append(cam._parameters_fixed())
+        return cam.project(p)[0]
+
+    forward = torch.func.jacfwd(pixels)(points)
+    reverse = torch.func.jacrev(pixels)(points)
+    assert inside == [True, True]  # torch.func transforms nest the linearised projection
     reference = torch.func.jacfwd(kornia_pixels)(points)
     assert torch.allclose(forward, reference, atol=1e-9) and torch.allclose(reverse, reference, atol=1e-9)
     assert torch.autograd.gradcheck(lambda p: cam.project(p)[0], (points.clone().requires_grad_(),), check_forward_ad=True)

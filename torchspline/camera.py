@@ -370,9 +370,10 @@ class CameraModel(nn.Module):
         return pixels, valid
 
     def _parameters_fixed(self) -> bool:
-        """Constant intrinsics and coefficients, and no torch.autograd.forward_ad dual level open (whose
-        dual tensors cannot nest the torch.func transform of :meth:`_project_linearised`)."""
-        if torch.autograd.forward_ad._current_level >= 0:
+        """Constant intrinsics and coefficients, and no torch.autograd.forward_ad dual level open outside
+        torch.func (whose dual tensors cannot nest the torch.func transform of
+        :meth:`_project_linearised`; inside ``torch.func.jvp`` the level is open too, and nesting works)."""
+        if torch.autograd.forward_ad._current_level >= 0 and torch._C._functorch.peek_interpreter_stack() is None:
             return False
         wrapped = torch._C._functorch.is_functorch_wrapped_tensor
         return not any(p.requires_grad or wrapped(p) for p in (self.intrinsics, self.distortion_coeffs))
