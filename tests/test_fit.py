@@ -12,7 +12,7 @@ from torchspline import SE3Spline, SplitSpline
 from torchspline.errors import ShapeError
 from torchspline.fit import fit_pose_spline, fit_rd_spline
 from torchspline.lie import exp_se3, exp_so3
-from torchspline.solvers import BlockBandedMatrix, block_banded_cholesky, block_banded_solve, bordered_solve
+from torchspline.solvers import BlockBandedMatrix, block_banded_cholesky, block_banded_cholesky_ex, block_banded_solve, bordered_solve
 from torchspline.solvers.banded import SegmentBins
 
 F64 = torch.float64
@@ -108,20 +108,45 @@ def test_rd_fit_reproduces_polynomials_of_its_degree(order):
     assert torch.allclose(got[..., : exact.shape[-1]], exact, atol=1e-7)
 
 
-def test_block_banded_solver_matches_dense():
+# (blocks, band width, blocks per dense step): one group, several with a partial last one, a group
+# smaller than the band (raised to W - 1), a band narrower than the group.
+@pytest.mark.parametrize(("k", "w", "group"), [(11, 4, 8), (5, 4, 8), (37, 4, 8), (21, 6, 2), (10, 2, 3)])
+def test_block_banded_solver_matches_dense(k, w, group):
     gen = torch.Generator().manual_seed(7)
-    k, w, b = 11, 4, 3
+    b = 3
     matrix = BlockBandedMatrix.zeros((2,), k, w, b, dtype=F64)
-    start = torch.randint(0, k - w + 1, (2, 40), generator=gen)
-    jac = torch.randn(2, 40, 5, w * b, generator=gen, dtype=F64)
+    start = torch.randint(0, k - w + 1, (2, 4 * k), generator=gen)
+    jac = torch.randn(2, 4 * k, 5, w * b, generator=gen, dtype=F64)
     matrix.add_local(start, jac.mT @ jac)
     matrix.add_diagonal(1e-3)
     dense = matrix.to_dense()
     assert torch.allclose(dense, dense.mT)
     rhs = torch.randn(2, k, b, generator=gen, dtype=F64)
-    x = block_banded_solve(block_banded_cholesky(matrix), rhs)
+    factor, ok = block_banded_cholesky_ex(matrix, group=group)
+    assert bool(ok.all())
+    x = block_banded_solve(factor, rhs)
     assert torch.allclose(x.flatten(-2), torch.linalg.solve(dense, rhs.flatten(-2)), atol=1e-9)
     assert torch.allclose(matrix.matvec(x), rhs, atol=1e-9)
+    # Several right-hand sides in front of the batch (as bordered_solve passes its border columns).
+    many = torch.randn(3, 2, k, b, generator=gen, dtype=F64)
+    expected = torch.linalg.solve(dense, many.flatten(-2).unsqueeze(-1)).squeeze(-1)
+    assert torch.allclose(block_banded_solve(factor, many).flatten(-2), expected, atol=1e-9)
+    assert torch.allclose(block_banded_solve(block_banded_cholesky(matrix), rhs), x, atol=1e-12)
+
+
+def test_block_banded_cholesky_flags_the_indefinite_element_of_a_batch():
+    gen = torch.Generator().manual_seed(3)
+    k, w, b = 19, 4, 2
+    matrix = BlockBandedMatrix.zeros((2,), k, w, b, dtype=F64)
+    jac = torch.randn(2, 80, 3, w * b, generator=gen, dtype=F64)
+    matrix.add_local(torch.randint(0, k - w + 1, (2, 80), generator=gen), jac.mT @ jac)
+    matrix.add_diagonal(1e-2)
+    matrix.band[1, 12, 0] -= 1e3 * torch.eye(b, dtype=F64)  # the second element's block 12 (group 1)
+    factor, ok = block_banded_cholesky_ex(matrix)
+    assert ok.tolist() == [True, False]
+    rhs = torch.randn(2, k, b, generator=gen, dtype=F64)
+    expected = torch.linalg.solve(matrix.to_dense()[0], rhs[0].flatten())
+    assert torch.allclose(block_banded_solve(factor, rhs)[0].flatten(), expected, atol=1e-9)
 
 
 def _dense_normal_equations(start, jac, r, k, b):

@@ -17,6 +17,7 @@ import torch
 from .._validation import check_shape
 
 __all__ = [
+    "BandedCholesky",
     "BlockBandedMatrix",
     "SegmentBins",
     "block_banded_cholesky",
@@ -147,14 +148,69 @@ class SegmentBins:
         return torch.cat([values, values.new_zeros(1, *values.shape[1:])])[self.table]
 
 
-def block_banded_cholesky(matrix: BlockBandedMatrix) -> torch.Tensor:
+@dataclass
+class BandedCholesky:
+    """The lower Cholesky factor of a block-banded matrix, its blocks grouped ``group`` at a time.
+
+    With ``group >= W - 1`` a band of ``W`` blocks couples only neighbouring groups, so the matrix is
+    block tridiagonal in groups and its factor is too: ``diagonal[i]`` the factor of group ``i``,
+    ``below[i]`` the coupling of group ``i + 1`` to group ``i``. Groups of 8 blocks (48 x 48 for
+    SE(3) control poses) make the factorisation and the solves loops over ``K / 8`` dense steps
+    instead of ``K`` steps of 6 x 6 blocks, whose cost was Python's, not arithmetic: factorising and
+    solving 16 right-hand sides took 254 ms block by block and 33 ms grouped for 1203 knots, 42 and
+    6 ms for 203, 72 and 48 ms for a batch of 8 x 203 (2-core CI VM; groups of 4 to 12 within 20 %
+    of each other). The last group is padded with identity blocks.
+
+    Attributes:
+        diagonal: ``(..., N, group b, group b)`` lower triangular.
+        below: ``(..., N - 1, group b, group b)``.
+        num_blocks: ``K``, the matrix's blocks before padding.
+        block: ``b``.
+    """
+
+    diagonal: torch.Tensor
+    below: torch.Tensor
+    num_blocks: int
+    block: int
+
+
+def _grouped(band: torch.Tensor, group: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """The group-diagonal ``(..., N, S b, S b)`` and group-subdiagonal ``(..., N, S b, S b)`` (the
+    last one unused) of the symmetric matrix whose upper band is ``band`` ``(..., K, W, b, b)``."""
+    *batch, k_total, w, b, _ = band.shape
+    groups = -(-k_total // group)
+    device = band.device
+    row = torch.arange(k_total, device=device).unsqueeze(-1).expand(k_total, w)
+    col = row + torch.arange(w, device=device)
+    inside = col < k_total  # entries past the last block are ignored
+    row, col, offset = row[inside], col[inside], torch.arange(w, device=device).expand(k_total, w)[inside]
+    values = band[..., row, offset, :, :]  # (..., P, b, b): block (row, col)
+    same = row // group == col // group
+    diagonal = band.new_zeros(*batch, groups, group, group, b, b)
+    below = band.new_zeros(*batch, groups, group, group, b, b)
+    diagonal[..., row[same] // group, row[same] % group, col[same] % group, :, :] = values[..., same, :, :]
+    mirror = same & (offset > 0)
+    diagonal[..., row[mirror] // group, col[mirror] % group, row[mirror] % group, :, :] = values[..., mirror, :, :].mT
+    # Block (row, col) with col in the next group: the lower block (col, row) of the coupling.
+    below[..., row[~same] // group, col[~same] % group, row[~same] % group, :, :] = values[..., ~same, :, :].mT
+    padding = torch.arange(k_total, groups * group, device=device)
+    eye = torch.eye(b, dtype=band.dtype, device=device)
+    diagonal[..., padding // group, padding % group, padding % group, :, :] = eye
+
+    def dense(x: torch.Tensor) -> torch.Tensor:
+        return x.transpose(-3, -2).reshape(*batch, groups, group * b, group * b)
+
+    return dense(diagonal), dense(below)
+
+
+def block_banded_cholesky(matrix: BlockBandedMatrix) -> BandedCholesky:
     """Lower Cholesky factor of a symmetric positive-definite block-banded matrix.
 
     Args:
         matrix: the upper band, ``(..., K, W, b, b)``.
 
     Returns:
-        ``(..., K, W, b, b)`` with ``[..., k, m]`` the factor's block at row ``k``, column ``k - m``.
+        A :class:`BandedCholesky`, for :func:`block_banded_solve`.
 
     Raises:
         torch.linalg.LinAlgError: when the matrix is not positive definite.
@@ -165,68 +221,68 @@ def block_banded_cholesky(matrix: BlockBandedMatrix) -> torch.Tensor:
     return factor
 
 
-def block_banded_cholesky_ex(matrix: BlockBandedMatrix) -> tuple[torch.Tensor, torch.Tensor]:
+def block_banded_cholesky_ex(matrix: BlockBandedMatrix, group: int = 8) -> tuple[BandedCholesky, torch.Tensor]:
     """:func:`block_banded_cholesky` that reports failure per batch element instead of raising.
 
     Batch elements never mix, so a matrix that is not positive definite spoils only its own factor.
 
     Args:
         matrix: the upper band, ``(..., K, W, b, b)``.
+        group: blocks per dense step (raised to ``W - 1`` when smaller).
 
     Returns:
-        ``(factor (..., K, W, b, b), ok (...))``: ``ok`` is False where the matrix is not positive
-        definite (that element's factor is then meaningless).
+        ``(factor, ok (...))``: ``ok`` is False where the matrix is not positive definite (that
+        element's factor is then meaningless).
     """
     band = matrix.band
     check_shape(band, "band", ("...", "K", "W", "b", "b"))
-    *batch, k_total, w, _, _ = band.shape
+    *batch, k_total, w, b, _ = band.shape
+    group = max(group, w - 1)
+    diagonal, coupling = _grouped(band, group)
     ok = torch.ones(batch, dtype=torch.bool, device=band.device)
-    factor = [[None] * w for _ in range(k_total)]
-    for k in range(k_total):
-        schur = band[..., k, 0, :, :]
-        for m in range(1, min(w, k + 1)):
-            lkm = factor[k][m]
-            schur = schur - lkm @ lkm.mT
-        diag, info = torch.linalg.cholesky_ex(schur)
+    factors, below = [], []
+    for i in range(diagonal.shape[-3]):
+        schur = diagonal[..., i, :, :]
+        if i:
+            schur = schur - below[-1] @ below[-1].mT
+        factor, info = torch.linalg.cholesky_ex(schur)
         ok = ok & (info == 0)
-        factor[k][0] = diag
-        for m in range(1, min(w, k_total - k)):
-            # L[k+m, k] = (H[k+m, k] - sum_i L[k+m, k-i] L[k, k-i]^T) L[k, k]^-T
-            block = band[..., k, m, :, :].mT
-            for i in range(1, w - m):
-                if k - i < 0:
-                    break
-                block = block - factor[k + m][m + i] @ factor[k][i].mT
-            factor[k + m][m] = torch.linalg.solve_triangular(diag, block.mT, upper=False).mT
-    zero = torch.zeros_like(band[..., 0, 0, :, :])
-    return torch.stack([torch.stack([b if b is not None else zero for b in row], dim=-3) for row in factor], dim=-4), ok
+        factors.append(factor)
+        if i + 1 < diagonal.shape[-3]:
+            # F_i = H[i+1, i] L_i^-T, from L_i F_i^T = H[i+1, i]^T.
+            below.append(torch.linalg.solve_triangular(factor, coupling[..., i, :, :].mT, upper=False).mT)
+    empty = diagonal.new_zeros(*batch, 0, group * b, group * b)
+    return BandedCholesky(torch.stack(factors, -3), torch.stack(below, -3) if below else empty, k_total, b), ok
 
 
-def block_banded_solve(factor: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+def block_banded_solve(factor: BandedCholesky, rhs: torch.Tensor) -> torch.Tensor:
     """Solve ``H x = rhs`` given the factor from :func:`block_banded_cholesky`.
 
     Args:
-        factor: ``(..., K, W, b, b)``.
-        rhs: ``(..., K, b)``.
+        factor: the factor of ``H``, batch shape ``(...)``.
+        rhs: ``(..., K, b)`` (leading dims broadcasting against the factor's).
 
     Returns:
         ``x``, shape ``(..., K, b)``.
     """
-    *_, k_total, w, b, _ = factor.shape
+    k_total, b = factor.num_blocks, factor.block
     check_shape(rhs, "rhs", ("...", k_total, b))
+    groups, size = factor.diagonal.shape[-3], factor.diagonal.shape[-1]
+    padded = torch.cat([rhs, rhs.new_zeros(*rhs.shape[:-2], groups * size // b - k_total, b)], -2)
+    padded = padded.reshape(*rhs.shape[:-2], groups, size, 1)
     y: list[torch.Tensor] = []
-    for k in range(k_total):
-        acc = rhs[..., k, :]
-        for m in range(1, min(w, k + 1)):
-            acc = acc - (factor[..., k, m, :, :] @ y[k - m].unsqueeze(-1)).squeeze(-1)
-        y.append(torch.linalg.solve_triangular(factor[..., k, 0, :, :], acc.unsqueeze(-1), upper=False).squeeze(-1))
-    x: list[torch.Tensor | None] = [None] * k_total
-    for k in range(k_total - 1, -1, -1):
-        acc = y[k]
-        for m in range(1, min(w, k_total - k)):
-            acc = acc - (factor[..., k + m, m, :, :].mT @ x[k + m].unsqueeze(-1)).squeeze(-1)  # type: ignore[union-attr]
-        x[k] = torch.linalg.solve_triangular(factor[..., k, 0, :, :].mT, acc.unsqueeze(-1), upper=True).squeeze(-1)
-    return torch.stack(x, dim=-2)  # type: ignore[arg-type]
+    for i in range(groups):
+        acc = padded[..., i, :, :]
+        if i:
+            acc = acc - factor.below[..., i - 1, :, :] @ y[-1]
+        y.append(torch.linalg.solve_triangular(factor.diagonal[..., i, :, :], acc, upper=False))
+    x: list[torch.Tensor] = [y[-1]] * groups
+    for i in range(groups - 1, -1, -1):
+        acc = y[i]
+        if i + 1 < groups:
+            acc = acc - factor.below[..., i, :, :].mT @ x[i + 1]
+        x[i] = torch.linalg.solve_triangular(factor.diagonal[..., i, :, :].mT, acc, upper=True)
+    return torch.stack(x, -3).reshape(*x[0].shape[:-2], groups * size // b, b)[..., :k_total, :]
 
 
 def bordered_solve(
