@@ -1,8 +1,10 @@
 """Where a spline problem's linearisation spends its time, and what the two-pass scheme saves.
 
 (a) The cost per operation of forward-mode autodiff in this torch: 200 elementwise operations on 3000
-    float64 values, plain, as one ``torch.func.jvp``, forward and backward, and forward with six
-    batched backward passes (one per output of a 6-row residual).
+    float64 values (``out * y + x``), plain, as one ``torch.func.jvp`` in ``x`` (``y`` a constant
+    without tangent, as a term's measurements are), the same with ``y`` given a zero tangent,
+    forward and backward, and forward with six batched backward passes (one per output of a 6-row
+    residual).
 (b) The spline outputs' derivatives at 16,000 queries (B = 8 sequences of 2000 IMU samples, cubic
     SE(3), derivatives 2): by reverse mode (one backward pass per output, 18 of them) against
     closed form (``SE3Spline.local_jacobians``); the evaluation alone for scale.
@@ -32,10 +34,10 @@ F64 = torch.float64
 def per_operation() -> None:
     x, y = torch.randn(2, 3000, dtype=F64)
 
-    def chain(a: torch.Tensor) -> torch.Tensor:
+    def chain(a: torch.Tensor, b: torch.Tensor = y) -> torch.Tensor:
         out = a
         for _ in range(100):
-            out = out * y + a
+            out = out * b + a
         return out
 
     def reverse(outputs: int) -> None:
@@ -49,6 +51,8 @@ def per_operation() -> None:
     print("(a) 200 elementwise operations on 3000 float64 values")
     print(f"    plain                           {1e3 * best_of(lambda: chain(x)):7.2f} ms")
     print(f"    torch.func.jvp                  {1e3 * best_of(lambda: torch.func.jvp(chain, (x,), (x,))):7.2f} ms")
+    zero = torch.zeros_like(y)
+    print(f"    the same, y with a zero tangent {1e3 * best_of(lambda: torch.func.jvp(chain, (x, y), (x, zero))):7.2f} ms")
     print(f"    forward + backward              {1e3 * best_of(lambda: reverse(1)):7.2f} ms")
     print(f"    forward + 6 batched backward    {1e3 * best_of(lambda: reverse(6)):7.2f} ms")
 

@@ -109,7 +109,8 @@ class _RecordingTrajectory(_TrajectoryView):
         query_time, t = t, t.detach()
         timed = t.is_floating_point()
         if isinstance(spline, SE3Spline):
-            segment, rotation, flat, d_local, d_time = spline.local_jacobians(t, derivatives, self.linearisation)
+            with torch.no_grad():  # values only, also while the dependency probe records a graph
+                segment, rotation, flat, d_local, d_time = spline.local_jacobians(t, derivatives, self.linearisation)
         else:
             queries = torch.broadcast_shapes(tuple(spline.batch_shape), tuple(t.shape[:-1])) + (t.shape[-1],)
             dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
@@ -122,7 +123,7 @@ class _RecordingTrajectory(_TrajectoryView):
                 jacobians = rowwise_jacobian(flat, [local, query_t] if timed else [local])
             flat, d_local, d_time = flat.detach(), jacobians[0].flatten(-2), jacobians[-1]
         self.records.append(_Record(t, derivatives, rotation, flat, d_local, d_time if timed else None, segment))
-        if timed and query_time.requires_grad:  # the dependency probe (_used_globals) follows the time too
+        if timed and query_time.requires_grad:  # the dependency probe (_reached_leaves) follows the time too
             flat = flat + d_time * (query_time - t).unsqueeze(-1)
         return _unflatten_evaluation(rotation, flat, derivatives)
 
