@@ -2,9 +2,10 @@ r"""Symmetric positive-definite block-banded systems: assembly, Cholesky factori
 
 A spline residual at a time in segment ``s`` touches only control points ``s … s + order - 1``, so the
 Gauss-Newton matrix :math:`J^\top J` of a spline fit is block-banded with ``order`` blocks on and
-above the diagonal. Its Cholesky factor keeps the band, so a solve costs
-:math:`O(K\,W^2 b^3)` for ``K`` blocks of size ``b`` and bandwidth ``W`` instead of the dense
-:math:`O((K b)^3)`. Leading batch dims are solved together.
+above the diagonal. Its Cholesky factor keeps the band; factorised in groups of ``S`` blocks
+(:class:`BandedCholesky`), a solve costs :math:`O(K\,S^2 b^3)` for ``K`` blocks of size ``b``
+instead of the dense :math:`O((K b)^3)`. Rows are summed into the band by segment
+(:class:`SegmentBins`). Leading batch dims are solved together.
 """
 
 from __future__ import annotations
