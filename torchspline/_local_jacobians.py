@@ -29,19 +29,18 @@ from __future__ import annotations
 
 import torch
 
-from .lie import ad_se3, exp_se3_parts, hat_so3, right_jacobian_se3
-
-
-def _adjoint_inverse(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
-    """``Ad(A^-1)`` ``(..., 6, 6)`` of ``A = (rotation (..., 3, 3), translation (..., 3))``, ``[upsilon, omega]`` order."""
-    rotation_t = rotation.mT
-    upper = torch.cat([rotation_t, -rotation_t @ hat_so3(translation)], -1)
-    lower = torch.cat([torch.zeros_like(rotation_t), rotation_t], -1)
-    return torch.cat([upper, lower], -2)
+from .lie import ad_se3, adjoint_se3_parts, exp_se3_parts, hat_so3, right_jacobian_se3
 
 
 def _mv(matrix: torch.Tensor, vector: torch.Tensor) -> torch.Tensor:
     return (matrix @ vector.unsqueeze(-1)).squeeze(-1)
+
+
+def _adjoint_inverse(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+    """``Ad(A^-1)`` ``(..., 6, 6)`` of ``A = (rotation (..., 3, 3), translation (..., 3))``: the adjoint of
+    ``A^-1 = (R^T, -R^T t)``."""
+    rotation_t = rotation.mT
+    return adjoint_se3_parts(rotation_t, -_mv(rotation_t, translation))
 
 
 def se3_local_jacobians(

@@ -5,11 +5,13 @@ outputs with respect to that row's own inputs. When row ``m`` of the outputs dep
 of the inputs, one backward pass per output component gives every row's Jacobian at once: the
 gradient of the sum over rows is the stack of the rows' gradients.
 
-Why reverse mode: in torch 2.13 every forward-mode (``torch.func.jvp`` / ``jacfwd``) operation runs
-a Python shape check, about 90 µs per operation against 2 µs for a plain one, and a spline
-linearisation is thousands of small operations. Measured on the 2-core CI VM, 200 elementwise
-operations on 3000 float64 values: 0.3 ms plain, 19 ms as one ``jvp``, 1.1 ms forward and
-backward, 2.2 ms with six batched backward passes (``benchmarks/linearisation.py``).
+Why reverse mode: in torch 2.13 a forward-mode (``torch.func.jvp`` / ``jacfwd``) operation between a
+tensor with a tangent and one without (a constant, a measurement, a Python number) computes the
+missing tangent's shape on the meta device through Python meta functions, about 90 µs per operation
+against 2 µs for a plain one, and a spline linearisation is thousands of such operations. Measured on
+the 2-core CI VM, 200 elementwise operations on 3000 float64 values: 0.3 ms plain, 19 ms as one
+``jvp`` (2 ms when the constant is given a zero tangent), 1.1 ms forward and backward, 2.2 ms with
+six batched backward passes (``benchmarks/linearisation.py``).
 """
 
 from __future__ import annotations

@@ -52,6 +52,7 @@ __all__ = [
     "ad_se3",
     "right_jacobian_se3",
     "adjoint_se3",
+    "adjoint_se3_parts",
     "bracket_se3",
     "cross3",
     "matvec",
@@ -312,8 +313,14 @@ def adjoint_se3(pose: torch.Tensor) -> torch.Tensor:
         shape ``(..., 6, 6)``.
     """
     check_shape(pose, "pose", ("...", 4, 4))
-    rotation = pose[..., :3, :3]
-    upper = torch.cat([rotation, hat_so3(pose[..., :3, 3]) @ rotation], dim=-1)
+    return adjoint_se3_parts(pose[..., :3, :3], pose[..., :3, 3])
+
+
+def adjoint_se3_parts(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+    """:func:`adjoint_se3` of the pose with ``rotation`` ``(..., 3, 3)`` and ``translation`` ``(..., 3)``."""
+    check_shape(rotation, "rotation", ("...", 3, 3))
+    check_shape(translation, "translation", ("...", 3))
+    upper = torch.cat([rotation, hat_so3(translation) @ rotation], dim=-1)
     lower = torch.cat([torch.zeros_like(rotation), rotation], dim=-1)
     return torch.cat([upper, lower], dim=-2)
 
