@@ -15,7 +15,9 @@ increments and its time: in closed form for :class:`~torchspline.SE3Spline`
 ``torch.func.jacfwd`` with respect to one increment of those outputs shared by every row and to the
 globals, the trajectory replayed as a first-order function of both; since each row depends only on
 its own query, that gives every row's Jacobian blocks in one pass through the term's own operations,
-and the chain rule through the recorded derivatives the control-pose blocks. (Forward mode through
+and the chain rule through the recorded derivatives the control-pose blocks. The first pass also
+records an autograd graph from the globals, and the second carries tangent directions only for the
+globals that graph reaches (a reprojection term never reads an IMU bias). (Forward mode through
 the spline itself, :class:`LocalTrajectory`, is what the unrolled solver differentiates; it gives the
 same blocks, tests/test_lm.py, at 2-3 times the cost.) Terms that never evaluate the trajectory
 (priors) contribute to the globals only.
