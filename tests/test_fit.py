@@ -89,9 +89,39 @@ def test_batched_fit_equals_looped():
         assert pose_error(batched.reference_poses[b], single.reference_poses) < 1e-8
 
 
+@pytest.mark.parametrize("cls", [SE3Spline, SplitSpline])
+def test_batched_fit_with_own_times_and_padding_equals_each_alone(cls):
+    # Two recordings on their own times, the second shorter: padded, its padding masked (and garbage).
+    truths = [cls.from_poses(random_walk_poses(14, seed=s), dt=0.1) for s in (7, 8)]
+    gen = torch.Generator().manual_seed(9)
+    t_a = torch.sort(torch.rand(120, generator=gen, dtype=F64) * 1.1)[0]
+    t_b = torch.sort(torch.rand(70, generator=gen, dtype=F64) * 0.8)[0] + 0.05
+    with torch.no_grad():
+        samples = [truths[0].evaluate(t_a, 0).pose, truths[1].evaluate(t_b, 0).pose]
+    samples[1] = exp_se3(torch.full((6,), 0.02, dtype=F64)) @ samples[1]  # not on a spline
+    t = torch.stack([t_a, torch.cat([t_b, torch.full((50,), math.nan, dtype=F64)])])
+    poses = torch.stack([samples[0], torch.cat([samples[1], torch.full((50, 4, 4), math.nan, dtype=F64)])])
+    mask = torch.arange(120) < torch.tensor([[120], [70]])
+    batched, report = fit_pose_spline(t, poses, 0.1, mask=mask, spline_type=cls, t0=0.0)
+    assert batched.batch_shape == (2,) and report.converged.all()
+    for b, (times, own) in enumerate(zip((t_a, t_b), samples)):
+        single, single_report = fit_pose_spline(times, own, 0.1, spline_type=cls, t0=0.0)
+        k = single.num_knots
+        assert k <= batched.num_knots
+        assert pose_error(batched.reference_poses[b, :k], single.reference_poses) < 1e-10
+        assert abs(float(report.rms_translation[b] - single_report.rms_translation)) < 1e-12
+        assert report.cost.shape[0] >= single_report.cost.shape[0]
+    with pytest.raises(ShapeError, match="at least one sample of every batch element"):
+        fit_pose_spline(t, poses, 0.1, mask=torch.stack([mask[0], torch.zeros(120, dtype=torch.bool)]))
+    with pytest.raises(ShapeError, match="mask must be a bool tensor"):
+        fit_pose_spline(t, poses, 0.1, mask=mask.to(F64))
+    with pytest.raises(ShapeError, match=r"mask must have shape \(M,\) or \(\.\.\., M\)"):
+        fit_pose_spline(t, poses, 0.1, mask=mask[:, :60])
+
+
 def test_fit_rejects_bad_input():
     t = torch.linspace(0, 1, 10, dtype=F64)
-    with pytest.raises(ShapeError, match=r"M = 10 \(the length of t\)"):
+    with pytest.raises(ShapeError, match=r"t must have shape \(M,\) or \(\.\.\., M\) with M = 9"):
         fit_pose_spline(t, torch.eye(4, dtype=F64).repeat(9, 1, 1), dt=0.1)
     with pytest.raises(ValueError, match="float64 seconds or int64 nanoseconds"):
         fit_pose_spline(t.float(), torch.eye(4, dtype=F64).repeat(10, 1, 1), dt=0.1)

@@ -48,15 +48,17 @@ class PoseFitReport:
     rms_rotation: torch.Tensor
 
 
-def _times_seconds(t: torch.Tensor) -> torch.Tensor:
-    check_shape(t, "t", ("M",), floating=False)
+def _times_seconds(t: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Float64 seconds from float64 seconds or int64 nanoseconds, ``(..., M)``; only the entries
+    where ``valid`` holds (default all) must be finite."""
+    check_shape(t, "t", ("...", "M"), floating=False)
     if t.dtype == torch.int64:
         return t.to(torch.float64) * 1e-9
     if t.dtype != torch.float64:
         raise ShapeError(f"t must be float64 seconds or int64 nanoseconds, got dtype {t.dtype}")
-    if not torch.isfinite(t).all():
-        bad = t[~torch.isfinite(t)][0].item()
-        raise TimeRangeError(f"sample times must be finite, got t = {bad}")
+    bad = ~torch.isfinite(t) if valid is None else valid & ~torch.isfinite(t)
+    if bad.any():
+        raise TimeRangeError(f"sample times must be finite, got t = {t[bad][0].item()}")
     return t
 
 
@@ -68,17 +70,23 @@ def _knot_layout(t: torch.Tensor, dt: float, t0: float | None, num_knots: int | 
     return start, num_knots
 
 
-def _initial_references(t: torch.Tensor, poses: torch.Tensor, t0: float, dt: float, num_knots: int, order: int) -> torch.Tensor:
-    # Control pose k weighs most at t0 + (k + 1 - order / 2) dt: start it at the nearest sample.
-    order_idx = torch.argsort(t)
-    sorted_t = t[order_idx]
+def _initial_references(
+    t: torch.Tensor, valid: torch.Tensor, poses: torch.Tensor, t0: float, dt: float, num_knots: int, order: int
+) -> torch.Tensor:
+    """Starting control poses ``(*batch, K, 4, 4)`` from samples at times ``t`` and mask ``valid``
+    ``(*batch, M)``, poses ``(*batch, M, 4, 4)``."""
+    # Control pose k weighs most at t0 + (k + 1 - order / 2) dt: start it at the nearest valid sample.
+    sorted_t, order_idx = torch.where(valid, t, math.inf).sort(-1)  # the masked samples last
+    count = valid.sum(-1, keepdim=True)
     centres = t0 + (torch.arange(num_knots, dtype=torch.float64, device=t.device) + 1 - order / 2) * dt
-    right = torch.searchsorted(sorted_t, centres).clamp(1, len(t) - 1)
+    centres = centres.expand(*t.shape[:-1], num_knots).contiguous()
+    right = torch.minimum(torch.searchsorted(sorted_t, centres).clamp_min(1), (count - 1).clamp_min(1))
     left = right - 1
-    nearest = torch.where((centres - sorted_t[left]).abs() <= (sorted_t[right] - centres).abs(), left, right)
-    if len(t) == 1:
-        nearest = torch.zeros_like(nearest)
-    return poses[..., order_idx[nearest], :, :]
+    gap_left = centres - sorted_t.gather(-1, left)
+    gap_right = sorted_t.gather(-1, right.clamp_max(t.shape[-1] - 1)) - centres
+    nearest = torch.where((gap_left.abs() <= gap_right.abs()) | (count == 1), left, right)
+    index = order_idx.gather(-1, nearest)
+    return poses.gather(-3, index[..., None, None].expand(*index.shape, 4, 4))
 
 
 def fit_pose_spline(
@@ -86,6 +94,7 @@ def fit_pose_spline(
     poses: torch.Tensor,
     dt: float,
     *,
+    mask: torch.Tensor | None = None,
     spline_type: type[SE3Spline] | type[SplitSpline] = SE3Spline,
     t0: float | None = None,
     num_knots: int | None = None,
@@ -98,10 +107,16 @@ def fit_pose_spline(
     """Fit a pose spline to sampled poses by least squares.
 
     Args:
-        t: sample times, ``(M,)``, float64 seconds (or int64 nanoseconds, converted to seconds; pass
-            times relative to a start so that float64 keeps nanoseconds).
+        t: sample times, ``(M,)`` shared by the batch or ``(..., M)`` one row per batch element,
+            float64 seconds (or int64 nanoseconds, converted to seconds; pass times relative to a start
+            so that float64 keeps nanoseconds).
         poses: sampled ``T_world_body``, ``(..., M, 4, 4)``; leading dims are fitted as a batch.
         dt: knot spacing in seconds.
+        mask: ``(M,)`` or ``(..., M)`` bool, True for the samples to fit (default: all). Batch elements
+            with fewer samples are padded to ``M`` and the padding masked out; masked times and poses
+            are never read. Every batch element shares the knots (``t0``, ``num_knots``), so an element
+            whose samples end early leaves its last control poses unreached: they keep their start,
+            the pose of its nearest sample, and do not change the fit of the others.
         spline_type: :class:`~torchspline.SE3Spline` or :class:`~torchspline.SplitSpline`.
         t0: spline start time (default: the first sample time).
         num_knots: number of control poses (default: just enough to cover the last sample).
@@ -115,7 +130,7 @@ def fit_pose_spline(
         The fitted spline (its ``control_tangent`` zero) and a :class:`PoseFitReport`.
 
     Raises:
-        ShapeError: bad shapes or dtypes.
+        ShapeError: bad shapes or dtypes, or a batch element without samples.
         TimeRangeError: samples outside the spline given by ``t0`` and ``num_knots``.
 
     Example:
@@ -126,23 +141,39 @@ def fit_pose_spline(
         >>> bool(report.rms_translation < 1e-3), spline.num_knots
         (True, 13)
     """
-    t = _times_seconds(t)
     sizes = check_shape(poses, "poses", ("...", "M", 4, 4))
-    if sizes["M"] != t.shape[0]:
-        raise ShapeError(f"poses must have shape (..., M, 4, 4) with M = {t.shape[0]} (the length of t), got {tuple(poses.shape)}")
+    batch = tuple(poses.shape[:-3])
+    for name, value in (("t", t), ("mask", mask)):
+        if value is not None and tuple(value.shape) not in ((sizes["M"],), (*batch, sizes["M"])):
+            raise ShapeError(
+                f"{name} must have shape (M,) or (..., M) with M = {sizes['M']} and ... = {batch} (those of poses), "
+                f"got {tuple(value.shape)}"
+            )
+    if mask is not None and mask.dtype != torch.bool:
+        raise ShapeError(f"mask must be a bool tensor, got dtype {mask.dtype}")
+    valid = torch.ones(sizes["M"], dtype=torch.bool, device=poses.device) if mask is None else mask
+    t = _times_seconds(t, valid)
+    t, valid = t.expand(*batch, sizes["M"]), valid.expand(*batch, sizes["M"])
+    count = valid.sum(-1)
+    if bool((count == 0).any()):
+        raise ShapeError("mask must keep at least one sample of every batch element, got a batch element without any")
+    # Masked samples take a valid one's time and pose, which their zero weight then ignores.
+    first = valid.to(torch.int64).argmax(-1, keepdim=True)
+    t = torch.where(valid, t, t.gather(-1, first))
+    poses = torch.where(valid[..., None, None], poses, poses.gather(-3, first[..., None, None].expand(*batch, 1, 4, 4)))
     t0, num_knots = _knot_layout(t, dt, t0, num_knots, order)
-    reference = _initial_references(t, poses, t0, dt, num_knots, order)
+    reference = _initial_references(t, valid, poses, t0, dt, num_knots, order)
     spline = spline_type(reference, dt, t0, order)
     measured_rotation, measured_position = poses[..., :3, :3], poses[..., :3, 3]
-    batch = poses.shape[:-3]
     weights = torch.tensor([translation_weight] * 3 + [rotation_weight] * 3, dtype=poses.dtype, device=poses.device)
-    segment = _kernels.locate(spline.normalised_time(t), spline.num_segments)[0]  # (M,): fixed, the knots do not move
+    row_weights = weights * valid.unsqueeze(-1).to(poses.dtype)  # (..., M, 6)
+    segment = _kernels.locate(spline.normalised_time(t), spline.num_segments)[0]  # (..., M): fixed, the knots do not move
     sequence = torch.arange(math.prod(batch), device=segment.device).reshape(*batch, 1)
     bins = SegmentBins((segment + sequence * num_knots).flatten(), math.prod(batch) * num_knots)
 
     def residuals(pose: torch.Tensor) -> torch.Tensor:
         rot_err = log_so3(pose[..., :3, :3].mT @ measured_rotation)
-        return torch.cat([measured_position - pose[..., :3, 3], rot_err], dim=-1) * weights
+        return torch.cat([measured_position - pose[..., :3, 3], rot_err], dim=-1) * row_weights
 
     @torch.no_grad()
     def cost_of(reference_full: torch.Tensor) -> torch.Tensor:
@@ -152,11 +183,13 @@ def fit_pose_spline(
     damping = torch.full(batch, 1e-4, dtype=poses.dtype, device=poses.device)
     converged = torch.zeros(batch, dtype=torch.bool, device=poses.device)
     for _ in range(max_iterations):
+        # A converged batch element keeps its poses, as it would alone (the loop stops there).
+        active = ~converged
         reference_full = spline.reference_poses
         with torch.no_grad():
             linearisation = spline.relative_linearisation()
         with torch.enable_grad():
-            delta = torch.zeros(*batch, t.shape[0], order, 6, dtype=poses.dtype, device=poses.device, requires_grad=True)
+            delta = torch.zeros(*batch, t.shape[-1], order, 6, dtype=poses.dtype, device=poses.device, requires_grad=True)
             # Each sample sees its own `order` control poses moved by its own rows of `delta`
             # (SE3Spline.evaluate_local), so that reverse mode gives every sample's Jacobian blocks at once.
             r = residuals(spline.evaluate_local(t, delta, derivatives=0, linearisation=linearisation)[0].pose)
@@ -177,8 +210,8 @@ def fit_pose_spline(
             step = -block_banded_solve(block_banded_cholesky(trial), gradient)
             candidate = pose_from_parts(*spline_type.apply_increments(step, reference_full))
             new_cost = cost_of(candidate)
-            better = torch.isfinite(new_cost) & (new_cost <= costs[-1])
-            if better.any() or bool((damping > 1e8).all()):
+            better = active & torch.isfinite(new_cost) & (new_cost <= costs[-1])
+            if better.any() or bool(((damping > 1e8) | ~active).all()):
                 break
             damping = damping * 10
         keep = better[..., None, None, None]
@@ -187,7 +220,7 @@ def fit_pose_spline(
         accepted_cost = torch.where(better, new_cost, costs[-1])
         decrease = (costs[-1] - accepted_cost) / costs[-1].clamp_min(torch.finfo(poses.dtype).tiny)
         converged = converged | (better & (decrease < tolerance)) | (accepted_cost == 0)
-        damping = torch.where(better, damping * 0.3, damping * 10).clamp(1e-12, 1e12)
+        damping = torch.where(better, damping * 0.3, torch.where(active, damping * 10, damping)).clamp(1e-12, 1e12)
         costs.append(accepted_cost)
         if bool(converged.all()):
             break
@@ -196,8 +229,8 @@ def fit_pose_spline(
     report = PoseFitReport(
         cost=torch.stack(costs),
         converged=converged,
-        rms_translation=final[..., :3].square().sum(-1).mean(-1).sqrt(),
-        rms_rotation=final[..., 3:].square().sum(-1).mean(-1).sqrt(),
+        rms_translation=(final[..., :3].square().sum((-1, -2)) / count).sqrt(),
+        rms_rotation=(final[..., 3:].square().sum((-1, -2)) / count).sqrt(),
     )
     return spline, report
 
@@ -234,6 +267,7 @@ def fit_rd_spline(
         >>> bool((spline.evaluate(t).value[:, 0] - t**3).abs().max() < 1e-6)
         True
     """
+    check_shape(t, "t", ("M",), floating=False)
     t = _times_seconds(t)
     sizes = check_shape(values, "values", ("...", "M", "D"))
     if sizes["M"] != t.shape[0]:
