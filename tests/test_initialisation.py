@@ -311,6 +311,21 @@ def test_time_offset_of_the_scene(scene, camera_spline):
     timeshift, rotation = refine_offset_and_rotation(camera_spline, t_imu, gyroscope, coarse, margin_s=KNOT_SPACING)
     assert abs(timeshift - TIMESHIFT) < 1e-3
     assert angle_deg(rotation, T_CAM_IMU[:3, :3]) < 0.5
+
+    # The search's answer is the minimum of the centred Kabsch residual, found here by a dense scan.
+    # (The samples it uses: inside the spline by the margin plus the searched 50 ms at the start.)
+    start, end = camera_spline.time_range
+    inside = (t_imu - coarse >= start + KNOT_SPACING + 0.05) & (t_imu - coarse <= end - KNOT_SPACING - 0.05)
+
+    def kabsch_residual(offset: float) -> float:
+        w_cam = camera_spline.evaluate(t_imu[inside] - offset, derivatives=1).angular_velocity_body.detach()
+        w_imu = gyroscope[inside].to(F64)
+        r = align_rotation(w_cam, w_imu, min_excitation=0.0)
+        return float(((w_cam - w_cam.mean(0)) - (w_imu - w_imu.mean(0)) @ r.mT).square().sum())
+
+    scan = [timeshift + 2e-6 * k for k in range(-30, 31)]
+    best = min(scan, key=kabsch_residual)
+    assert abs(best - timeshift) < 1.2e-5
     # The same with bias-free angular velocities from the true trajectory (a check of the method alone).
     t_true = t_imu[100:-100]
     speed = scene.trajectory.evaluate(t_true, derivatives=1).angular_velocity_body.detach().norm(dim=-1)

@@ -8,8 +8,10 @@ import pytest
 import torch
 import yaml
 
-from torchspline import MocapSequence, calibrate_imu_to_mocap
+from torchspline import MocapSequence, SE3Spline, calibrate_imu_to_mocap
 from torchspline.cli import main
+from torchspline.fit import fit_pose_spline
+from torchspline.initialisation import InitialisationError, initialise_imu_on_trajectory, initialise_imus_on_trajectories
 from torchspline.lie import log_so3
 from torchspline.sim import mocap_scenario, write_mocap_scenario
 
@@ -60,6 +62,39 @@ def test_sequential_gives_the_batched_answers(scenarios, batched):
         assert abs(a.timeshift_poses_imu - b.timeshift_poses_imu) < 1e-9
         assert torch.allclose(a.accelerometer_bias, b.accelerometer_bias, atol=1e-8)
         assert a.solver.iterations == b.solver.iterations
+
+
+def test_batched_initialisation_equals_one_sequence_at_a_time(scenarios):
+    # One pose fit with padding and masks, and the offset search of both sequences in lockstep.
+    t_rel = [s.t_poses_s - s.t_poses_s[0] for s in scenarios]
+    length = max(t.shape[0] for t in t_rel)
+    mask = torch.stack([torch.arange(length) < t.shape[0] for t in t_rel])
+    pad = lambda x: torch.cat([x, x[:1].expand(length - x.shape[0], *x.shape[1:])])  # noqa: E731
+    batched_spline, _ = fit_pose_spline(
+        torch.stack([pad(t) for t in t_rel]), torch.stack([pad(s.T_world_body) for s in scenarios]), 0.05, mask=mask, t0=0.0
+    )
+    alone = [fit_pose_spline(t, s.T_world_body, 0.05, t0=0.0)[0] for t, s in zip(t_rel, scenarios)]
+    assert alone[1].num_knots < batched_spline.num_knots  # the shorter sequence leaves knots unreached
+    views = [SE3Spline(batched_spline.reference_poses[b, : a.num_knots], 0.05, 0.0) for b, a in enumerate(alone)]
+    imu = [(s.imu_data.t_s - s.t_poses_s[0], s.imu_data.gyroscope, s.imu_data.accelerometer) for s in scenarios]
+    together = initialise_imus_on_trajectories(views, *map(list, zip(*imu)), knot_spacing_s=0.05, batched_trajectory=batched_spline)
+    for view, spline, (t, gyroscope, accelerometer), start, scenario in zip(views, alone, imu, together, scenarios):
+        assert (view.reference_poses - spline.reference_poses).abs().max() < 1e-12
+        single = initialise_imu_on_trajectory(spline, t, gyroscope, accelerometer, knot_spacing_s=0.05)
+        assert abs(start.timeshift_body_imu - single.timeshift_body_imu) < 1e-9
+        assert abs(start.timeshift_body_imu - scenario.imu.timeshift.item()) < 5e-3
+        assert (start.R_body_imu - single.R_body_imu).abs().max() < 1e-9
+        assert (start.gravity_world - single.gravity_world).abs().max() < 1e-8
+    # Errors name the sequence they come from.
+    far = (imu[1][0] + 100.0, imu[1][1], imu[1][2])
+    with pytest.raises(InitialisationError, match="^sequence 1: expected two non-constant signals"):
+        initialise_imus_on_trajectories(
+            views,
+            *map(list, zip(imu[0], far)),
+            knot_spacing_s=0.05,
+            batched_trajectory=batched_spline,
+            labels=["sequence 0: ", "sequence 1: "],
+        )
 
 
 def test_mocap_rejects_bad_arguments(scenarios):

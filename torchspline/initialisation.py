@@ -51,6 +51,7 @@ __all__ = [
     "initial_gyroscope_bias",
     "initialise_camera_imu",
     "initialise_imu_on_trajectory",
+    "initialise_imus_on_trajectories",
     "InitialImu",
 ]
 
@@ -364,21 +365,27 @@ def align_rotation(
     return _nearest_rotation(u @ vh)
 
 
-def _camera_at_imu_times(
-    camera_spline: SE3Spline | SplitSpline, t_imu_s: torch.Tensor, timeshift_cam_imu: float, margin_s: float
-) -> tuple[torch.Tensor, SplineEvaluation]:
-    """Which IMU samples ``(M,)`` fall inside the camera spline (at camera time ``t_imu - timeshift``,
-    ``margin_s`` from either end), and the spline's evaluation there (``derivatives=2``)."""
-    start, end = camera_spline.time_range
-    t_cam = t_imu_s - timeshift_cam_imu
-    inside = (t_cam >= start + margin_s) & (t_cam <= end - margin_s)
+def _inside_span(spline: SE3Spline | SplitSpline, t_imu_s: torch.Tensor, timeshift: float, margin_s: float) -> torch.Tensor:
+    """Which IMU samples ``(M,)`` fall inside the spline at its time ``t_imu - timeshift``, ``margin_s``
+    from either end; at least 3 or an InitialisationError."""
+    start, end = spline.time_range
+    t_spline = t_imu_s - timeshift
+    inside = (t_spline >= start + margin_s) & (t_spline <= end - margin_s)
     if int(inside.sum()) < 3:
         raise InitialisationError(
             f"expected IMU samples within the camera trajectory [{start + margin_s}, {end - margin_s}] s (camera "
-            f"time, t_cam = t_imu - {timeshift_cam_imu}), got {int(inside.sum())} of {t_imu_s.shape[0]}"
+            f"time, t_cam = t_imu - {timeshift}), got {int(inside.sum())} of {t_imu_s.shape[0]}"
         )
+    return inside
+
+
+def _camera_at_imu_times(
+    camera_spline: SE3Spline | SplitSpline, t_imu_s: torch.Tensor, timeshift_cam_imu: float, margin_s: float
+) -> tuple[torch.Tensor, SplineEvaluation]:
+    """:func:`_inside_span`'s mask ``(M,)`` and the spline's evaluation there (``derivatives=2``)."""
+    inside = _inside_span(camera_spline, t_imu_s, timeshift_cam_imu, margin_s)
     with torch.no_grad():
-        evaluation = camera_spline.evaluate(t_cam[inside], derivatives=2)
+        evaluation = camera_spline.evaluate((t_imu_s - timeshift_cam_imu)[inside], derivatives=2)
     return inside, evaluation
 
 
@@ -467,44 +474,101 @@ def refine_offset_and_rotation(
     search_s = _check_positive(search_s, "search_s", " of seconds")
     tolerance_s = _check_positive(tolerance_s, "tolerance_s", " of seconds")
     start = float(timeshift_cam_imu)
-    inside, _ = _camera_at_imu_times(camera_spline, t_imu_s, start, margin_s + search_s)
-    t_used, gyroscope_used = t_imu_s[inside], gyroscope[inside]
-
-    def fit(offset: float) -> tuple[float, torch.Tensor]:
-        with torch.no_grad():
-            w_cam = camera_spline.evaluate(t_used - offset, derivatives=1).angular_velocity_body
-        w_imu = gyroscope_used.to(w_cam.dtype)
-        rotation = align_rotation(w_cam, w_imu, min_excitation=0.0)
-        residual = (w_cam - w_cam.mean(0)) - (w_imu - w_imu.mean(0)) @ rotation.mT
-        return float(residual.square().sum()), rotation
-
-    steps = 25
-    grid = [start + search_s * (k / steps - 1.0) for k in range(2 * steps + 1)]
-    costs = [fit(offset)[0] for offset in grid]
-    best = min(range(len(grid)), key=costs.__getitem__)
-    if best in (0, len(grid) - 1):
-        raise InitialisationError(
-            f"the best offset lies on the edge of the searched range {start} ± {search_s} s: expected a starting "
-            "timeshift_cam_imu within search_s of the optimum; widen search_s or improve the start"
-        )
-    # Golden-section search on the bracket of the best grid point (Press et al., Numerical Recipes, 10.2).
-    low, high = grid[best - 1], grid[best + 1]
-    ratio = (math.sqrt(5.0) - 1.0) / 2.0
-    left, right = high - ratio * (high - low), low + ratio * (high - low)
-    cost_left, cost_right = fit(left)[0], fit(right)[0]
-    while high - low > tolerance_s:
-        if cost_left < cost_right:
-            high, right, cost_right = right, left, cost_left
-            left = high - ratio * (high - low)
-            cost_left = fit(left)[0]
-        else:
-            low, left, cost_left = left, right, cost_right
-            right = low + ratio * (high - low)
-            cost_right = fit(right)[0]
-    timeshift = 0.5 * (low + high)
+    inside = _inside_span(camera_spline, t_imu_s, start, margin_s + search_s)
+    valid = torch.ones(1, int(inside.sum()), dtype=torch.bool, device=t_imu_s.device)
+    start_t = torch.tensor([start], dtype=torch.float64, device=t_imu_s.device)
+    offsets, edge = _search_offsets(camera_spline, t_imu_s[inside][None], gyroscope[inside][None], valid, start_t, search_s, tolerance_s)
+    if bool(edge[0]):
+        raise InitialisationError(_edge_message(start, search_s))
+    timeshift = float(offsets[0])
     inside, evaluation = _camera_at_imu_times(camera_spline, t_imu_s, timeshift, margin_s)
     rotation = align_rotation(evaluation.angular_velocity_body, gyroscope[inside], min_excitation=min_excitation)
     return timeshift, rotation
+
+
+def _edge_message(start: float, search_s: float) -> str:
+    return (
+        f"the best offset lies on the edge of the searched range {start} ± {search_s} s: expected a starting "
+        "timeshift_cam_imu within search_s of the optimum; widen search_s or improve the start"
+    )
+
+
+def _alignment_costs(w_cam: torch.Tensor, w_imu: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Per sequence, the residual sum of squares of the centred Kabsch fit of :func:`align_rotation`
+    (without its excitation check), ``(..., B)`` from angular velocities ``(..., B, M, 3)`` whose rows
+    ``valid`` ``(B, M)`` holds."""
+    weight = valid.unsqueeze(-1).to(w_cam.dtype)
+    count = weight.sum(-2, keepdim=True)
+    w_imu = w_imu.to(w_cam.dtype)
+    a = (w_cam - (w_cam * weight).sum(-2, keepdim=True) / count) * weight
+    b = (w_imu - (w_imu * weight).sum(-2, keepdim=True) / count) * weight
+    u, _, vh = torch.linalg.svd(a.mT @ b)
+    rotation = _nearest_rotation(u @ vh)
+    return (a - b @ rotation.mT).square().sum((-1, -2))
+
+
+def _search_offsets(
+    spline: SE3Spline | SplitSpline,
+    t_imu_s: torch.Tensor,
+    gyroscope: torch.Tensor,
+    valid: torch.Tensor,
+    start: torch.Tensor,
+    search_s: float,
+    tolerance_s: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`refine_offset_and_rotation`'s search for ``B`` sequences in lockstep, one spline
+    evaluation per step for all of them.
+
+    Args:
+        spline: unbatched, or batch ``(B,)``: sequence ``b`` reads element ``b``.
+        t_imu_s: ``(B, M)``, each row padded with times inside its spline for every searched offset.
+        gyroscope: ``(B, M, 3)``.
+        valid: ``(B, M)``, False on the padding.
+        start: ``(B,)``, the starting offsets (s).
+        search_s, tolerance_s: as for :func:`refine_offset_and_rotation`.
+
+    Returns:
+        ``(offsets (B,), edge (B,))``: ``edge`` where the best grid offset is an end of the grid (the
+        offset is then meaningless).
+    """
+
+    def costs(offsets: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            w_cam = spline.evaluate(t_imu_s - offsets.unsqueeze(-1), derivatives=1).angular_velocity_body
+        return _alignment_costs(w_cam, gyroscope, valid)
+
+    steps = 25
+    fractions = torch.arange(2 * steps + 1, dtype=torch.float64, device=start.device) / steps - 1.0
+    grid = start + search_s * fractions.unsqueeze(-1)  # (2 steps + 1, B)
+    grid_costs = torch.stack([costs(offsets) for offsets in grid])
+    best = grid_costs.argmin(0)  # the first of equal costs
+    edge = (best == 0) | (best == 2 * steps)
+    best = best.clamp(1, 2 * steps - 1).unsqueeze(0)
+    # Golden-section search on the bracket of the best grid point (Press et al., Numerical Recipes, 10.2).
+    low, high = grid.gather(0, best - 1)[0], grid.gather(0, best + 1)[0]
+    ratio = (math.sqrt(5.0) - 1.0) / 2.0
+    left, right = high - ratio * (high - low), low + ratio * (high - low)
+    cost_left, cost_right = costs(left), costs(right)
+    while True:
+        open_ = high - low > tolerance_s
+        if not bool(open_.any()):
+            break
+        to_left = open_ & (cost_left < cost_right)  # the minimum is in [low, right]
+        to_right = open_ & ~(cost_left < cost_right)  # in [left, high]
+        high, right, cost_right, low, left, cost_left = (
+            torch.where(to_left, right, high),
+            torch.where(to_left, left, right),
+            torch.where(to_left, cost_left, cost_right),
+            torch.where(to_right, left, low),
+            torch.where(to_right, right, left),
+            torch.where(to_right, cost_right, cost_left),
+        )
+        left = torch.where(to_left, high - ratio * (high - low), left)
+        right = torch.where(to_right, low + ratio * (high - low), right)
+        probe = costs(torch.where(to_left, left, right))
+        cost_left = torch.where(to_left, probe, cost_left)
+        cost_right = torch.where(to_right, probe, cost_right)
+    return 0.5 * (low + high), edge
 
 
 # --------------------------------------------------------------------------------------------------
@@ -804,10 +868,108 @@ def initialise_imu_on_trajectory(
             two clocks, or an offset beyond ``max_offset_s``.
         IllConditionedError: motion that does not excite enough rotation axes.
     """
+    return initialise_imus_on_trajectories(
+        [trajectory], [t_imu_s], [gyroscope], [accelerometer], knot_spacing_s=knot_spacing_s, max_offset_s=max_offset_s
+    )[0]
+
+
+# The half-width of the offsets refine_offset_and_rotation searches around the correlation's, s.
+_SEARCH_S = 0.05
+
+
+def initialise_imus_on_trajectories(
+    trajectories: list[SE3Spline | SplitSpline],
+    t_imu_s: list[torch.Tensor],
+    gyroscope: list[torch.Tensor],
+    accelerometer: list[torch.Tensor],
+    *,
+    knot_spacing_s: float,
+    max_offset_s: float = 0.5,
+    batched_trajectory: SE3Spline | SplitSpline | None = None,
+    labels: list[str] | None = None,
+) -> list[InitialImu]:
+    """:func:`initialise_imu_on_trajectory` for ``B`` sequences, with the offset search of all of them
+    in lockstep (one spline evaluation per search step instead of one per step and sequence).
+
+    Args:
+        trajectories: each sequence's ``T_world_body`` in its body time.
+        t_imu_s, gyroscope, accelerometer: each sequence's IMU samples, as for
+            :func:`initialise_imu_on_trajectory`.
+        knot_spacing_s, max_offset_s: as for :func:`initialise_imu_on_trajectory`.
+        batched_trajectory: the same trajectories as one spline of batch ``(B,)`` (e.g. from one
+            batched :func:`~torchspline.fit.fit_pose_spline`; its element ``b`` must agree with
+            ``trajectories[b]`` wherever sequence ``b`` reads it). Default: the sequences' offsets are
+            searched one after another.
+        labels: a prefix per sequence for error messages (e.g. ``"sequence 3: "``).
+
+    Returns:
+        One :class:`InitialImu` per sequence.
+
+    Raises:
+        As :func:`initialise_imu_on_trajectory`, for the first sequence that fails, its message prefixed
+        with its label.
+    """
+    knot_spacing_s = _check_positive(knot_spacing_s, "knot_spacing_s", " of seconds")
+    labels = labels if labels is not None else [""] * len(trajectories)
+    if not len(trajectories) == len(t_imu_s) == len(gyroscope) == len(accelerometer) == len(labels):
+        raise ShapeError(
+            f"expected as many IMU time, gyroscope and accelerometer tensors and labels as trajectories ({len(trajectories)}), "
+            f"got {len(t_imu_s)}, {len(gyroscope)}, {len(accelerometer)} and {len(labels)}"
+        )
+
+    def labelled(b: int, error: InitialisationError) -> InitialisationError:
+        return type(error)(f"{labels[b]}{error}")
+
+    starts, used = [], []
+    for b, trajectory in enumerate(trajectories):
+        try:
+            starts.append(_first_offset(trajectory, t_imu_s[b], gyroscope[b], accelerometer[b], knot_spacing_s, max_offset_s))
+            used.append(_inside_span(trajectory, t_imu_s[b], starts[-1], knot_spacing_s + _SEARCH_S))
+        except InitialisationError as error:
+            raise labelled(b, error) from None
+    if batched_trajectory is None:
+        groups = [([b], trajectory) for b, trajectory in enumerate(trajectories)]
+    else:
+        groups = [(list(range(len(trajectories))), batched_trajectory)]
+    offsets = [0.0] * len(trajectories)
+    for members, spline in groups:
+        length = max(int(used[b].sum()) for b in members)
+        device = t_imu_s[members[0]].device
+        valid = torch.stack([torch.arange(length, device=device) < int(used[b].sum()) for b in members])
+        # Padding: a sequence's own first used sample (inside its spline at every searched offset).
+        times = torch.stack([_padded(t_imu_s[b][used[b]], length) for b in members])
+        gyro = torch.stack([_padded(gyroscope[b][used[b]].to(torch.float64), length) for b in members])
+        start = torch.tensor([starts[b] for b in members], dtype=torch.float64, device=device)
+        found, edge = _search_offsets(spline, times, gyro, valid, start, _SEARCH_S, 1e-5)
+        for i, b in enumerate(members):
+            if bool(edge[i]):
+                raise labelled(b, InitialisationError(_edge_message(starts[b], _SEARCH_S)))
+            offsets[b] = float(found[i])
+    out = []
+    for b, trajectory in enumerate(trajectories):
+        try:
+            out.append(_imu_at_offset(trajectory, t_imu_s[b], gyroscope[b], accelerometer[b], offsets[b], knot_spacing_s))
+        except InitialisationError as error:
+            raise labelled(b, error) from None
+    return out
+
+
+def _padded(values: torch.Tensor, length: int) -> torch.Tensor:
+    return torch.cat([values, values[:1].expand(length - values.shape[0], *values.shape[1:])])
+
+
+def _first_offset(
+    trajectory: SE3Spline | SplitSpline,
+    t_imu_s: torch.Tensor,
+    gyroscope: torch.Tensor,
+    accelerometer: torch.Tensor,
+    knot_spacing_s: float,
+    max_offset_s: float,
+) -> float:
+    """The arguments' checks and :func:`estimate_time_offset` of the angular-velocity magnitudes."""
     count = _check_times(t_imu_s, "t_imu_s", 3)
     check_shape(gyroscope, "gyroscope", (count, 3))
     check_shape(accelerometer, "accelerometer", (count, 3))
-    knot_spacing_s = _check_positive(knot_spacing_s, "knot_spacing_s", " of seconds")
     start, end = trajectory.time_range
     step = min(knot_spacing_s / 10.0, float((t_imu_s[-1] - t_imu_s[0]) / (count - 1)))
     # The spline's ends are the least constrained: with its first and last knot intervals, the RMS error
@@ -820,23 +982,34 @@ def initialise_imu_on_trajectory(
         )
     with torch.no_grad():
         w_body_grid = trajectory.evaluate(t_grid, derivatives=1).angular_velocity_body
-    gyroscope = gyroscope.to(w_body_grid.dtype)
-    accelerometer = accelerometer.to(w_body_grid.dtype)
     # Magnitudes first, which need no rotation. A gyroscope bias b_g changes |w| by about b_g . w / |w|,
     # which follows the motion: in simulated 8 s scenes (|b_g| = 0.027 rad/s) this start was 2 to 20 ms
     # off, and refine_offset_and_rotation brought it within 1.2 ms.
-    coarse = estimate_time_offset(t_grid, w_body_grid.norm(dim=-1), t_imu_s, gyroscope.norm(dim=-1), max_offset_s=max_offset_s)
-    timeshift, R_body_imu = refine_offset_and_rotation(trajectory, t_imu_s, gyroscope, coarse, margin_s=knot_spacing_s)
+    magnitude = gyroscope.to(w_body_grid.dtype).norm(dim=-1)
+    return estimate_time_offset(t_grid, w_body_grid.norm(dim=-1), t_imu_s, magnitude, max_offset_s=max_offset_s)
+
+
+def _imu_at_offset(
+    trajectory: SE3Spline | SplitSpline,
+    t_imu_s: torch.Tensor,
+    gyroscope: torch.Tensor,
+    accelerometer: torch.Tensor,
+    timeshift: float,
+    knot_spacing_s: float,
+) -> InitialImu:
+    """The rotation (:func:`align_rotation`), gravity and biases at the searched offset."""
     inside, evaluation = _camera_at_imu_times(trajectory, t_imu_s, timeshift, knot_spacing_s)
+    gyroscope = gyroscope.to(evaluation.pose.dtype)[inside]
+    R_body_imu = align_rotation(evaluation.angular_velocity_body, gyroscope)
     rotation_world_imu = evaluation.pose[..., :3, :3] @ R_body_imu
     gravity, accelerometer_bias, accelerometer_rms = initial_gravity_and_bias(
-        rotation_world_imu, evaluation.acceleration_world, accelerometer[inside]
+        rotation_world_imu, evaluation.acceleration_world, accelerometer.to(evaluation.pose.dtype)[inside]
     )
     return InitialImu(
         timeshift_body_imu=timeshift,
         R_body_imu=R_body_imu,
         gravity_world=gravity,
-        gyroscope_bias=initial_gyroscope_bias(evaluation.angular_velocity_body, gyroscope[inside], R_body_imu),
+        gyroscope_bias=initial_gyroscope_bias(evaluation.angular_velocity_body, gyroscope, R_body_imu),
         accelerometer_bias=accelerometer_bias,
         accelerometer_rms=accelerometer_rms,
     )

@@ -34,9 +34,9 @@ import torch
 from torch import nn
 
 from .calibration import data_margin_s
-from .fit import fit_pose_spline
+from .fit import _knot_layout, fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
-from .initialisation import InitialImu, InitialisationError, initialise_imu_on_trajectory
+from .initialisation import InitialImu, InitialisationError, initialise_imus_on_trajectories
 from .lie import log_so3, pose_from_parts
 from .records import ImuMeasurements, MocapSequence
 from .solvers.lm import SolverResult, levenberg_marquardt
@@ -106,29 +106,48 @@ class _Prepared:
     T_world_body: torch.Tensor
 
 
-def _prepare(sequence: MocapSequence, knot_spacing_s: float, index: int) -> _Prepared:
-    t_poses = sequence.t_poses_s
-    if not bool((t_poses[1:] > t_poses[:-1]).all()):
-        raise InitialisationError(f"sequence {index}: pose timestamps must strictly increase")
+def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, first_index: int, batched: bool) -> list[_Prepared]:
+    """Per sequence (numbered from ``first_index`` in messages), the spline fitted to its poses and the
+    IMU's initialisation on it; ``batched``: one batched pose fit and offset search for all of them."""
+    for index, sequence in enumerate(sequences, first_index):
+        t_poses = sequence.t_poses_s
+        if not bool((t_poses[1:] > t_poses[:-1]).all()):
+            raise InitialisationError(f"sequence {index}: pose timestamps must strictly increase")
     # Every sequence's spline starts at its first pose, so the batch shares t0 = 0 (and the knot times).
-    t_rel = t_poses - t_poses[0]
-    poses = sequence.T_world_body.to(torch.float64)
-    spline, _ = fit_pose_spline(t_rel, poses, knot_spacing_s, t0=0.0)
-    imu_t = sequence.imu.t_s - t_poses[0]
-    try:
-        initial = initialise_imu_on_trajectory(
-            spline, imu_t, sequence.imu.gyroscope, sequence.imu.accelerometer, knot_spacing_s=knot_spacing_s
-        )
-    except InitialisationError as error:
-        raise InitialisationError(f"sequence {index}: {error}") from None
-    start, end = spline.time_range
+    t_rel = [sequence.t_poses_s - sequence.t_poses_s[0] for sequence in sequences]
+    poses = [sequence.T_world_body.to(torch.float64) for sequence in sequences]
+    batched_spline = None
+    if batched and len(sequences) > 1:
+        t_padded, mask = _pad(t_rel, max(t.shape[0] for t in t_rel))
+        batched_spline, _ = fit_pose_spline(t_padded, _pad(poses, t_padded.shape[1])[0], knot_spacing_s, mask=mask, t0=0.0)
+        # Each sequence's own spline: the knots its poses reach (the batch's others are unreached).
+        own = [_knot_layout(t, knot_spacing_s, 0.0, None, batched_spline.order)[1] for t in t_rel]
+        splines = [SE3Spline(batched_spline.reference_poses[b, :k].clone(), knot_spacing_s, 0.0) for b, k in enumerate(own)]
+    else:
+        splines = [fit_pose_spline(t, pose, knot_spacing_s, t0=0.0)[0] for t, pose in zip(t_rel, poses)]
+    imu_t = [sequence.imu.t_s - sequence.t_poses_s[0] for sequence in sequences]
+    initial = initialise_imus_on_trajectories(
+        splines,
+        imu_t,
+        [sequence.imu.gyroscope for sequence in sequences],
+        [sequence.imu.accelerometer for sequence in sequences],
+        knot_spacing_s=knot_spacing_s,
+        batched_trajectory=batched_spline,
+        labels=[f"sequence {index}: " for index in range(first_index, first_index + len(sequences))],
+    )
+    prepared = []
     margin = data_margin_s(knot_spacing_s)
-    spline_time = imu_t - initial.timeshift_body_imu
-    keep = (spline_time > start + margin) & (spline_time < end - margin)
-    if int(keep.sum()) < 10:
-        raise InitialisationError(f"sequence {index}: expected IMU samples within the mocap poses' time span, got {int(keep.sum())}")
-    imu = ImuMeasurements(imu_t[keep], sequence.imu.gyroscope[keep].to(torch.float64), sequence.imu.accelerometer[keep].to(torch.float64))
-    return _Prepared(spline, initial, imu, t_rel, poses)
+    for index, sequence, spline, start, t, t_imu, pose in zip(
+        range(first_index, first_index + len(sequences)), sequences, splines, initial, t_rel, imu_t, poses
+    ):
+        begin, end = spline.time_range
+        spline_time = t_imu - start.timeshift_body_imu
+        keep = (spline_time > begin + margin) & (spline_time < end - margin)
+        if int(keep.sum()) < 10:
+            raise InitialisationError(f"sequence {index}: expected IMU samples within the mocap poses' time span, got {int(keep.sum())}")
+        gyroscope, accelerometer = sequence.imu.gyroscope[keep].to(torch.float64), sequence.imu.accelerometer[keep].to(torch.float64)
+        prepared.append(_Prepared(spline, start, ImuMeasurements(t_imu[keep], gyroscope, accelerometer), t, pose))
+    return prepared
 
 
 def _pad(values: list[torch.Tensor], length: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -316,8 +335,8 @@ def calibrate_imu_to_mocap(
     ):
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive number, got {value!r}")
-    prepared = [_prepare(sequence, knot_spacing_s, index) for index, sequence in enumerate(sequences)]
     settings = (noise, knot_spacing_s, position_sigma_m, rotation_sigma_rad, gravity_magnitude, max_iterations, noise_rounds, progress)
     if batched:
-        return _solve(prepared, *settings)
+        return _solve(_prepare(sequences, knot_spacing_s, 0, batched=True), *settings)
+    prepared = [p for index, sequence in enumerate(sequences) for p in _prepare([sequence], knot_spacing_s, index, batched=False)]
     return [result for p in prepared for result in _solve([p], *settings)]
