@@ -12,6 +12,8 @@
     IMU, the first Levenberg-Marquardt iteration's state), B = 1 and 8: the solver's two-pass
     scheme against forward mode through everything (``LocalTrajectory``, what the unrolled solver
     uses); the benchmark checks that both give the same normal equations.
+(d) The same linearisation (two-pass) with each term's rows in chunks of 4096 (the solver's), 1024, 512
+    and 256 per sequence: what a term costs whatever its rows, and what grows with them.
 
 Best of 5 after a warm-up. Run: ``python benchmarks/linearisation.py``.
 """
@@ -21,6 +23,7 @@ from __future__ import annotations
 import torch
 from common import best_of, cpu_name
 
+import torchspline.mocap as mocap
 import torchspline.solvers.lm as lm
 from torchspline import MocapSequence, SE3Spline, calibrate_imu_to_mocap
 from torchspline._rowwise import rowwise_jacobian
@@ -118,8 +121,21 @@ def linearisations() -> None:
         print(f"    B = {batch}: forward mode {forward_mode:6.3f} s, two-pass {two_pass:6.3f} s ({forward_mode / two_pass:.1f}x)")
 
 
+def chunked() -> None:
+    print("(d) the two-pass linearisation with each term's rows in chunks")
+    for rows in (4096, 1024, 512, 256):
+        mocap._CHUNK_ROWS = rows
+        for batch in (1, 8):
+            objective, spline, terms, globals_ = mocap_problem(batch)
+            with torch.no_grad():
+                seconds = best_of(lambda: _linearise(objective, spline, terms, globals_))
+            print(f"    {rows:4d} rows per chunk, {len(terms):2d} terms, B = {batch}: {1e3 * seconds:6.1f} ms")
+    mocap._CHUNK_ROWS = 4096
+
+
 if __name__ == "__main__":
     print(f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
     per_operation()
     output_derivatives()
     linearisations()
+    chunked()

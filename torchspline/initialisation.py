@@ -17,7 +17,8 @@ in the order Kalibr's ``kalibr_calibrate_imu_camera`` does:
 5. :func:`initial_gravity_and_bias` and :func:`initial_gyroscope_bias`: gravity in the target frame and
    constant biases by linear least squares.
 
-:func:`initialise_camera_imu` runs all five. The translation of ``T_cam_imu`` starts at zero: it is
+:func:`initialise_camera_imu` runs all five; :func:`initialise_imu_on_trajectory` steps 3 to 5 on a
+given trajectory, and :func:`initialise_imus_on_trajectories` the same for many sequences at once. The translation of ``T_cam_imu`` starts at zero: it is
 observable only through the accelerometer's lever-arm terms, which the joint refinement estimates.
 """
 

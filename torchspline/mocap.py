@@ -16,6 +16,9 @@ Initialisation, per sequence, from the data only: the spline fitted to the poses
 (:func:`~torchspline.fit.fit_pose_spline`), then :func:`~torchspline.initialisation.initialise_imu_on_trajectory`
 (clock offset by correlating angular-velocity magnitudes, ``R_body_imu`` by aligning angular
 velocities, gravity and biases by linear least squares; the IMU's position in the body starts at 0).
+A batched solve also initialises its sequences together: one masked pose fit for all of them and
+their clock-offset searches in lockstep
+(:func:`~torchspline.initialisation.initialise_imus_on_trajectories`).
 
 Several sequences are solved together by one batched Levenberg-Marquardt
 (:mod:`torchspline.solvers.lm`): shorter sequences are padded (masked rows, control poses no residual
