@@ -18,8 +18,9 @@ in the order Kalibr's ``kalibr_calibrate_imu_camera`` does:
    constant biases by linear least squares.
 
 :func:`initialise_camera_imu` runs all five; :func:`initialise_imu_on_trajectory` steps 3 to 5 on a
-given trajectory, and :func:`initialise_imus_on_trajectories` the same for many sequences at once. The translation of ``T_cam_imu`` starts at zero: it is
-observable only through the accelerometer's lever-arm terms, which the joint refinement estimates.
+given trajectory, and :func:`initialise_imus_on_trajectories` the same for many sequences at once.
+The translation of ``T_cam_imu`` starts at zero: it is observable only through the accelerometer's
+lever-arm terms, which the joint refinement estimates.
 """
 
 from __future__ import annotations

@@ -319,14 +319,11 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
             jac_l = jacobians[0].reshape(*batch, rows, d, -1).to(dtype) @ _per_row(record.d_local, residual, batch, 2)
         sequence = torch.arange(flat_batch, device=device).reshape(*batch, 1)
         bins = SegmentBins((rows_segment + sequence * k).flatten(), flat_batch * k)
-        jac_bins = bins.gather(jac_l.reshape(-1, d, order * 6)).flatten(1, 2)  # (N, C d, order 6)
-        band.add_local_flat(bins.segment, jac_bins.mT @ jac_bins)
-        index = (bins.segment.unsqueeze(-1) * 6 + torch.arange(order * 6, device=device)).flatten()
+        part = border.new_zeros(border.shape[0], columns.numel()) if used else None
+        jac_g_rows = jac_g.reshape(-1, d, columns.numel()) if used else None
+        bins.accumulate(band, grad_b, jac_l.reshape(-1, d, order * 6), r.reshape(-1, d), part, jac_g_rows)
         if used:
-            g_bins = bins.gather(jac_g.reshape(-1, d, columns.numel())).flatten(1, 2)
-            part = border.new_zeros(border.shape[0], columns.numel())
-            border[:, columns] += part.index_add_(0, index, (jac_bins.mT @ g_bins).reshape(-1, columns.numel()))
-        grad_b.index_add_(0, index, (jac_bins.mT @ bins.gather(r.reshape(-1, d)).flatten(1).unsqueeze(-1)).flatten())
+            border[:, columns] += part
     return band, border.reshape(*batch, k, 6, g_total), corner, grad_b.reshape(*batch, k, 6), grad_g, sizes
 
 

@@ -148,6 +148,36 @@ class SegmentBins:
         """Per-row ``values`` ``(M, ...)`` in bins, ``(bins, capacity, ...)``, zero where padded."""
         return torch.cat([values, values.new_zeros(1, *values.shape[1:])])[self.table]
 
+    def accumulate(
+        self,
+        band: BlockBandedMatrix,
+        gradient: torch.Tensor,
+        jacobian: torch.Tensor,
+        residual: torch.Tensor,
+        border: torch.Tensor | None = None,
+        global_jacobian: torch.Tensor | None = None,
+    ) -> None:
+        """Add the rows' Gauss-Newton sums: ``J^T J`` to ``band``, ``J^T r`` to ``gradient`` and, with
+        ``global_jacobian``, ``J^T J_g`` to ``border``, all in place.
+
+        Args:
+            band: the ``(..., K, W, b, b)`` band, its blocks counted as the segments are.
+            gradient: ``(S K b,)``, the band's rows flattened (``S`` sequences).
+            jacobian: ``(M, d, W b)``, each row's Jacobian with respect to the ``W`` blocks from its
+                segment on.
+            residual: ``(M, d)``.
+            border: ``(S K b, G)``.
+            global_jacobian: ``(M, d, G)``, the rows' Jacobians with respect to ``G`` other parameters.
+        """
+        width = jacobian.shape[-1]
+        jac_bins = self.gather(jacobian).flatten(1, 2)  # (bins, capacity d, W b)
+        band.add_local_flat(self.segment, jac_bins.mT @ jac_bins)
+        index = (self.segment.unsqueeze(-1) * band.band.shape[-1] + torch.arange(width, device=jacobian.device)).flatten()
+        gradient.index_add_(0, index, (jac_bins.mT @ self.gather(residual).flatten(1).unsqueeze(-1)).flatten())
+        if global_jacobian is not None and border is not None:
+            g_bins = self.gather(global_jacobian).flatten(1, 2)
+            border.index_add_(0, index, (jac_bins.mT @ g_bins).reshape(-1, global_jacobian.shape[-1]))
+
 
 @dataclass
 class BandedCholesky:
