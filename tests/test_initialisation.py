@@ -21,6 +21,7 @@ from torchspline.imu import ConstantBias, Gravity
 from torchspline.initialisation import (
     IllConditionedError,
     InitialisationError,
+    _reprojection,
     align_rotation,
     align_rotation_at_offset,
     estimate_time_offset,
@@ -170,6 +171,23 @@ def test_linear_start_is_exact_and_refinement_reduces_the_error(scene):
     linear, ok, _ = target_poses_pnp(clean, make_camera(), refine_iterations=0)
     assert bool(ok.all())
     assert (inverse_se3(scene.truth_cam_target[:10]) @ linear - torch.eye(4, dtype=F64)).abs().max() < 1e-9
+
+
+def test_refinement_stops_each_frame_at_its_optimum(scene):
+    # Frames stop on their own (relative decrease below 1e-12): each at a stationary point of its
+    # reprojection cost, and more allowed steps change nothing.
+    frames = TargetObservations(scene.t_cam[:40], scene.noisy.pixels[:40], scene.noisy.points_target[:40], scene.noisy.mask[:40])
+    poses, ok, _ = target_poses_pnp(frames, make_camera())
+    longer, _, _ = target_poses_pnp(frames, make_camera(), refine_iterations=40)
+    assert bool(ok.all()) and (poses - longer).abs().max() < 1e-8
+    linear, _, _ = target_poses_pnp(frames, make_camera(), refine_iterations=0)
+
+    def gradient(cam_target: torch.Tensor) -> torch.Tensor:
+        delta = torch.zeros(40, 6, dtype=F64, requires_grad=True)
+        residual, _ = _reprojection(make_camera(), cam_target, delta, frames.points_target, frames.pixels, frames.mask)
+        return torch.autograd.grad(residual.square().sum(), delta)[0].norm(dim=-1)
+
+    assert bool((gradient(poses) < 1e-6 * gradient(linear)).all())
 
 
 def test_kornia_dlt_rejects_the_planar_grid():
