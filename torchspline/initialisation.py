@@ -524,6 +524,10 @@ def _alignment_costs(w_cam: torch.Tensor, w_imu: torch.Tensor, valid: torch.Tens
     return (a - b @ rotation.mT).square().sum((-1, -2))
 
 
+# Spline queries per evaluation in the grid of offsets _search_offsets tries.
+_SEARCH_QUERIES = 65536
+
+
 def _search_offsets(
     spline: SE3Spline | SplitSpline,
     t_imu_s: torch.Tensor,
@@ -557,7 +561,10 @@ def _search_offsets(
     steps = 25
     fractions = torch.arange(2 * steps + 1, dtype=torch.float64, device=start.device) / steps - 1.0
     grid = start + search_s * fractions.unsqueeze(-1)  # (2 steps + 1, B)
-    grid_costs = torch.stack([costs(offsets) for offsets in grid])
+    # Several grid offsets per evaluation, up to _SEARCH_QUERIES times: one sequence's 51 offsets of
+    # 2000 IMU samples took 51 evaluations of 3-4 ms each, where two of 26 offsets take 35 ms each.
+    per_call = max(1, _SEARCH_QUERIES // t_imu_s.numel())
+    grid_costs = torch.cat([costs(offsets) for offsets in grid.split(per_call)])
     best = grid_costs.argmin(0)  # the first of equal costs
     edge = (best == 0) | (best == 2 * steps)
     best = best.clamp(1, 2 * steps - 1).unsqueeze(0)
