@@ -57,6 +57,16 @@ __all__ = [
     "InitialImu",
 ]
 
+# Relative cost decrease at which a starting pose-spline fit stops (Ceres' default function tolerance;
+# fit_pose_spline's own default is 1e-10). The joint solve refines every control pose, so the start
+# only needs to be close: at 1e-10 the fit to EuRoC V1_01_easy's 28,712 mocap poses ran all 30
+# iterations (17.5 s) for decreases of 1e-8 per step, all of them a last control pose that only the
+# final 5 ms of poses reach (u^3 / 6 <= 1.7e-4) drifting by 0.37 rad, while the other poses agreed to
+# 5e-12 after 3 iterations; the mocap calibration's results stayed the same to 1e-12 there. On EuRoC
+# imu_april the camera spline's fit stops after 5 iterations instead of 19 (0.77 -> 0.21 s) and
+# T_cam_imu moves by 8e-7 (the joint solve's own stopping level), no printed figure.
+START_TOLERANCE = 1e-6
+
 # Frames whose target points have a smallest-to-largest spread ratio below this are treated as planar
 # and initialised from a homography; kornia's DLT needs points well off any plane (see _initial_poses).
 _PLANARITY_RATIO = 1e-2
@@ -1142,7 +1152,7 @@ def initialise_camera_imu(
             f"(per-frame RMS reprojection errors: {rms_px.tolist()[:10]}...)"
         )
     t_cam = observations.t_cam_s[ok]
-    camera_spline, camera_fit = fit_pose_spline(t_cam, inverse_se3(cam_target[ok]), knot_spacing_s)
+    camera_spline, camera_fit = fit_pose_spline(t_cam, inverse_se3(cam_target[ok]), knot_spacing_s, tolerance=START_TOLERANCE)
     imu_start = initialise_imu_on_trajectory(
         camera_spline, t_imu_s, gyroscope, accelerometer, knot_spacing_s=knot_spacing_s, max_offset_s=max_offset_s
     )

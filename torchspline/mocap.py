@@ -39,7 +39,7 @@ from torch import nn
 from .calibration import data_margin_s
 from .fit import _knot_layout, fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
-from .initialisation import InitialImu, InitialisationError, initialise_imus_on_trajectories
+from .initialisation import START_TOLERANCE, InitialImu, InitialisationError, initialise_imus_on_trajectories
 from .lie import log_so3, pose_from_parts
 from .records import ImuMeasurements, MocapSequence
 from .solvers.lm import SolverResult, levenberg_marquardt
@@ -122,12 +122,14 @@ def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, first_in
     batched_spline = None
     if batched and len(sequences) > 1:
         t_padded, mask = _pad(t_rel, max(t.shape[0] for t in t_rel))
-        batched_spline, _ = fit_pose_spline(t_padded, _pad(poses, t_padded.shape[1])[0], knot_spacing_s, mask=mask, t0=0.0)
+        batched_spline, _ = fit_pose_spline(
+            t_padded, _pad(poses, t_padded.shape[1])[0], knot_spacing_s, mask=mask, t0=0.0, tolerance=START_TOLERANCE
+        )
         # Each sequence's own spline: the knots its poses reach (the batch's others are unreached).
         own = [_knot_layout(t, knot_spacing_s, 0.0, None, batched_spline.order)[1] for t in t_rel]
         splines = [SE3Spline(batched_spline.reference_poses[b, :k].clone(), knot_spacing_s, 0.0) for b, k in enumerate(own)]
     else:
-        splines = [fit_pose_spline(t, pose, knot_spacing_s, t0=0.0)[0] for t, pose in zip(t_rel, poses)]
+        splines = [fit_pose_spline(t, pose, knot_spacing_s, t0=0.0, tolerance=START_TOLERANCE)[0] for t, pose in zip(t_rel, poses)]
     imu_t = [sequence.imu.t_s - sequence.t_poses_s[0] for sequence in sequences]
     initial = initialise_imus_on_trajectories(
         splines,
