@@ -43,6 +43,14 @@ def _adjoint_inverse(rotation: torch.Tensor, translation: torch.Tensor) -> torch
     return adjoint_se3_parts(rotation_t, -_mv(rotation_t, translation))
 
 
+def _widened(base: torch.Tensor, width: int, first: int, local: torch.Tensor) -> torch.Tensor:
+    """``base`` ``(..., 6, w)`` zero-padded to ``width`` columns, with ``local`` ``(..., 6, c)`` added to
+    columns ``first … first + c - 1``."""
+    out = torch.nn.functional.pad(base, (0, width - base.shape[-1]))
+    out[..., first : first + local.shape[-1]] += local
+    return out
+
+
 def se3_local_jacobians(
     rotation: torch.Tensor,
     position: torch.Tensor,
@@ -77,41 +85,36 @@ def se3_local_jacobians(
     steps = relative.shape[-2]
     queries = rotation.shape[:-2]
     dtype, device = rotation.dtype, rotation.device
-    columns = 6 * (steps + 1)
-
-    def placed(j: int, earlier: torch.Tensor, later: torch.Tensor) -> torch.Tensor:
-        # D d_j as a (*Q, 6, 6N) matrix: columns of increment j and j + 1.
-        return torch.cat([earlier.new_zeros(*queries, 6, 6 * j), earlier, later, earlier.new_zeros(*queries, 6, columns - 6 * (j + 2))], -1)
-
+    # The derivatives with respect to the N increments are (*Q, 6, 6 N) matrices, but after step j
+    # only the first 6 (j + 2) columns can be non-zero, and D d_j (so eta_j) has only the 12 columns of
+    # increments j and j + 1: the products and sums below run on those columns alone (16,000 queries,
+    # derivatives 2: 246 -> 198 ms against full width, the same hour).
     zeros6 = torch.zeros(*queries, 6, dtype=dtype, device=device)
-    epsilon = torch.cat([_adjoint_inverse(rotation, position), zeros6.new_zeros(*queries, 6, columns - 6)], -1)
+    epsilon = _adjoint_inverse(rotation, position)  # columns of increment 0
     xi, dxi, ddxi = zeros6, zeros6, zeros6
-    d_xi = d_dxi = torch.zeros(*queries, 6, columns, dtype=dtype, device=device)
+    d_xi = d_dxi = torch.zeros(*queries, 6, 0, dtype=dtype, device=device)
     for j in range(steps):
+        first, width = 6 * j, 6 * j + 12  # D d_j's columns, and the columns reached after this step
         d = relative[..., j, :]
-        d_d = placed(j, jacobian_earlier[..., j, :, :], jacobian_later[..., j, :, :])
+        d_d = torch.cat([jacobian_earlier[..., j, :, :], jacobian_later[..., j, :, :]], -1)  # (*Q, 6, 12)
         step = lam[j].unsqueeze(-1) * d
         step_rotation, step_translation = exp_se3_parts(step)
         position = position + _mv(rotation, step_translation)
         rotation = rotation @ step_rotation
         inverse = _adjoint_inverse(step_rotation, step_translation)
         eta = lam[j][..., None, None] * (right_jacobian_se3(step) @ d_d)
-        epsilon = inverse @ epsilon + eta
+        epsilon = _widened(inverse @ epsilon, width, first, eta)
         carried = _mv(inverse, xi)
         xi_new = carried + dlam[j].unsqueeze(-1) * d
         if derivatives >= 1:
-            d_xi_new = inverse @ d_xi + ad_se3(carried) @ eta + dlam[j][..., None, None] * d_d
+            d_xi_new = _widened(inverse @ d_xi, width, first, ad_se3(carried) @ eta + dlam[j][..., None, None] * d_d)
             carried_dot = _mv(inverse, dxi)
             ad_xi_new = ad_se3(xi_new)
             dxi_new = carried_dot + ddlam[j].unsqueeze(-1) * d + dlam[j].unsqueeze(-1) * _mv(ad_xi_new, d)
             if derivatives >= 2:
                 ad_d = ad_se3(d)
-                d_dxi = (
-                    inverse @ d_dxi
-                    + ad_se3(carried_dot) @ eta
-                    + ddlam[j][..., None, None] * d_d
-                    + dlam[j][..., None, None] * (ad_xi_new @ d_d - ad_d @ d_xi_new)
-                )
+                local = ad_se3(carried_dot) @ eta + ddlam[j][..., None, None] * d_d + dlam[j][..., None, None] * (ad_xi_new @ d_d)
+                d_dxi = _widened(inverse @ d_dxi, width, first, local) - dlam[j][..., None, None] * (ad_d @ d_xi_new)
                 ddxi = (
                     _mv(inverse, ddxi)
                     - dlam[j].unsqueeze(-1) * _mv(ad_d, carried_dot)
