@@ -67,6 +67,11 @@ __all__ = [
 # T_cam_imu moves by 8e-7 (the joint solve's own stopping level), no printed figure.
 START_TOLERANCE = 1e-6
 
+# The half-width of the offsets the IMU initialisation searches around the correlation's (s), and the
+# spline queries per evaluation in the grid of offsets _search_offsets tries.
+_SEARCH_S = 0.05
+_SEARCH_QUERIES = 65536
+
 # Frames whose target points have a smallest-to-largest spread ratio below this are treated as planar
 # and initialised from a homography; kornia's DLT needs points well off any plane (see _initial_poses).
 _PLANARITY_RATIO = 1e-2
@@ -191,8 +196,8 @@ def _refine_poses(
     """Levenberg-Marquardt on a left increment of each frame's pose ``(F, 4, 4)``, at most ``iterations``
     steps per frame; returns the poses and their summed squared residuals ``(F,)`` (inf where an
     observed point lies behind the camera). A frame stops once a step lowers its cost by less than
-    1e-12 of it, its cost is zero or its damping reaches 1e9; the others go on without it (on EuRoC imu_april most
-    frames stop after 6 to 8 steps, where the 10 fixed steps before cost 2.3 s)."""
+    1e-12 of it, its cost is zero or its damping reaches 1e9; the others go on without it (on EuRoC
+    imu_april most frames stop after 6 to 8 steps, where the 10 fixed steps before cost 2.3 s)."""
 
     def cost_of(poses: torch.Tensor, frames: torch.Tensor) -> torch.Tensor:
         zero = poses.new_zeros(*poses.shape[:-2], 6)
@@ -532,10 +537,6 @@ def _alignment_costs(w_cam: torch.Tensor, w_imu: torch.Tensor, valid: torch.Tens
     u, _, vh = torch.linalg.svd(a.mT @ b)
     rotation = _nearest_rotation(u @ vh)
     return (a - b @ rotation.mT).square().sum((-1, -2))
-
-
-# Spline queries per evaluation in the grid of offsets _search_offsets tries.
-_SEARCH_QUERIES = 65536
 
 
 def _search_offsets(
@@ -907,10 +908,6 @@ def initialise_imu_on_trajectory(
     )[0]
 
 
-# The half-width of the offsets refine_offset_and_rotation searches around the correlation's, s.
-_SEARCH_S = 0.05
-
-
 def initialise_imus_on_trajectories(
     trajectories: list[SE3Spline | SplitSpline],
     t_imu_s: list[torch.Tensor],
@@ -967,13 +964,10 @@ def initialise_imus_on_trajectories(
         groups = [(list(range(len(trajectories))), batched_trajectory)]
     offsets = [0.0] * len(trajectories)
     for members, spline in groups:
-        length = max(int(used[b].sum()) for b in members)
-        device = t_imu_s[members[0]].device
-        valid = torch.stack([torch.arange(length, device=device) < int(used[b].sum()) for b in members])
         # Padding: a sequence's own first used sample (inside its spline at every searched offset).
-        times = torch.stack([_padded(t_imu_s[b][used[b]], length) for b in members])
-        gyro = torch.stack([_padded(gyroscope[b][used[b]].to(torch.float64), length) for b in members])
-        start = torch.tensor([starts[b] for b in members], dtype=torch.float64, device=device)
+        times, valid = stack_padded([t_imu_s[b][used[b]] for b in members])
+        gyro, _ = stack_padded([gyroscope[b][used[b]].to(torch.float64) for b in members])
+        start = torch.tensor([starts[b] for b in members], dtype=torch.float64, device=times.device)
         found, edge = _search_offsets(spline, times, gyro, valid, start, _SEARCH_S, 1e-5)
         for i, b in enumerate(members):
             if bool(edge[i]):
@@ -988,8 +982,13 @@ def initialise_imus_on_trajectories(
     return out
 
 
-def _padded(values: torch.Tensor, length: int) -> torch.Tensor:
-    return torch.cat([values, values[:1].expand(length - values.shape[0], *values.shape[1:])])
+def stack_padded(values: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack ``(n_i, ...)`` tensors to ``(B, max n_i, ...)``, each padded with copies of its first row,
+    and the mask ``(B, max n_i)`` of its own rows."""
+    length = max(v.shape[0] for v in values)
+    rows = [torch.cat([v, v[:1].expand(length - v.shape[0], *v.shape[1:])]) for v in values]
+    mask = torch.stack([torch.arange(length, device=v.device) < v.shape[0] for v in values])
+    return torch.stack(rows), mask
 
 
 def _first_offset(

@@ -39,7 +39,7 @@ from torch import nn
 from .calibration import data_margin_s
 from .fit import _knot_layout, fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
-from .initialisation import START_TOLERANCE, InitialImu, InitialisationError, initialise_imus_on_trajectories
+from .initialisation import START_TOLERANCE, InitialImu, InitialisationError, initialise_imus_on_trajectories, stack_padded
 from .lie import log_so3, pose_from_parts
 from .records import ImuMeasurements, MocapSequence
 from .solvers.lm import SolverResult, levenberg_marquardt
@@ -121,10 +121,8 @@ def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, first_in
     poses = [sequence.T_world_body.to(torch.float64) for sequence in sequences]
     batched_spline = None
     if batched and len(sequences) > 1:
-        t_padded, mask = _pad(t_rel, max(t.shape[0] for t in t_rel))
-        batched_spline, _ = fit_pose_spline(
-            t_padded, _pad(poses, t_padded.shape[1])[0], knot_spacing_s, mask=mask, t0=0.0, tolerance=START_TOLERANCE
-        )
+        t_padded, mask = stack_padded(t_rel)
+        batched_spline, _ = fit_pose_spline(t_padded, stack_padded(poses)[0], knot_spacing_s, mask=mask, t0=0.0, tolerance=START_TOLERANCE)
         # Each sequence's own spline: the knots its poses reach (the batch's others are unreached).
         own = [_knot_layout(t, knot_spacing_s, 0.0, None, batched_spline.order)[1] for t in t_rel]
         splines = [SE3Spline(batched_spline.reference_poses[b, :k].clone(), knot_spacing_s, 0.0) for b, k in enumerate(own)]
@@ -155,13 +153,6 @@ def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, first_in
     return prepared
 
 
-def _pad(values: list[torch.Tensor], length: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Stack ``(n_i, ...)`` tensors to ``(B, length, ...)`` repeating each one's first row; and the mask."""
-    rows = [torch.cat([v, v[:1].expand(length - v.shape[0], *v.shape[1:])]) for v in values]
-    mask = torch.stack([torch.arange(length, device=v.device) < v.shape[0] for v in values])
-    return torch.stack(rows), mask
-
-
 class _MocapObjective(nn.Module):
     def __init__(self, trajectory: SE3Spline, imu: ImuModel) -> None:
         super().__init__()
@@ -190,11 +181,11 @@ def _solve(
     references = [p.spline.reference_poses for p in prepared]
     references = torch.stack([torch.cat([r, r[-1:].expand(knots - r.shape[0], 4, 4)]) for r in references])
     trajectory = SE3Spline(references, knot_spacing_s, 0.0)
-    t_imu, imu_mask = _pad([p.imu.t_s for p in prepared], max(p.imu.t_s.shape[0] for p in prepared))
-    gyroscope, _ = _pad([p.imu.gyroscope for p in prepared], t_imu.shape[1])
-    accelerometer, _ = _pad([p.imu.accelerometer for p in prepared], t_imu.shape[1])
-    t_poses, pose_mask = _pad([p.t_poses_s for p in prepared], max(p.t_poses_s.shape[0] for p in prepared))
-    measured, _ = _pad([p.T_world_body for p in prepared], t_poses.shape[1])
+    t_imu, imu_mask = stack_padded([p.imu.t_s for p in prepared])
+    gyroscope, _ = stack_padded([p.imu.gyroscope for p in prepared])
+    accelerometer, _ = stack_padded([p.imu.accelerometer for p in prepared])
+    t_poses, pose_mask = stack_padded([p.t_poses_s for p in prepared])
+    measured, _ = stack_padded([p.T_world_body for p in prepared])
     initial = [p.initial for p in prepared]
     gravity = torch.stack([torch.nn.functional.normalize(i.gravity_world.to(torch.float64), dim=-1) for i in initial])
     device = references.device
