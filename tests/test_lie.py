@@ -169,3 +169,18 @@ def test_bad_shapes_raise_value_errors():
         lie.log_so3(torch.zeros(3, 4))
     with pytest.raises(ValueError, match="floating-point"):
         lie.exp_so3(torch.zeros(3, dtype=torch.int64))
+
+
+@pytest.mark.parametrize("leading", [(), (1,), (4, 16), (65,), (3, 70)])
+def test_small_matrix_products_equal_torch_matmul_on_both_paths(leading):
+    # matvec, mat_t_vec and matmul3 use torch.matmul up to _FEW_PRODUCTS products and elementwise
+    # components beyond: both give the products, with broadcasting of the leading dims.
+    gen = torch.Generator().manual_seed(len(leading) + sum(leading))
+    a = torch.randn(*leading, 3, 3, generator=gen, dtype=torch.float64)
+    b = torch.randn(*leading, 3, 3, generator=gen, dtype=torch.float64)
+    v = torch.randn(3, generator=gen, dtype=torch.float64)  # broadcast against every leading dim
+    assert torch.allclose(lie.matvec(a, v), torch.einsum("...ij,j->...i", a, v), atol=1e-14)
+    assert torch.allclose(lie.mat_t_vec(a, v), torch.einsum("...ji,j->...i", a, v), atol=1e-14)
+    first = b[..., :1, :, :] if len(leading) == 2 else b  # broadcast along a leading dim
+    assert torch.allclose(lie.matmul3(a, first), torch.matmul(a, first), atol=1e-14)
+    assert lie.matvec(a, v).shape == (*leading, 3) and lie.matmul3(a, first).shape == (*leading, 3, 3)

@@ -31,6 +31,8 @@ also fuse under torch.compile, which the spline kernels rely on.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from . import _soa
@@ -61,22 +63,41 @@ __all__ = [
 ]
 
 
+# At most this many products (the broadcast leading dims), matvec, mat_t_vec and matmul3 call
+# torch.matmul: one operation instead of 15 or 45, which is what counts for a few matrices, above all
+# inside forward-mode transforms (a calibration's extrinsic and gravity: one mocap linearisation of 47
+# terms of 64 rows took 1089 ms with the elementwise products, 831 ms with this; of 2 terms of 4096
+# rows 120 and 111 ms; the same normal equations to the last bit).
+_FEW_PRODUCTS = 64
+
+
+def _few(*leading: torch.Size) -> bool:
+    return math.prod(torch.broadcast_shapes(*leading)) <= _FEW_PRODUCTS
+
+
 def matvec(mat: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
     """``mat @ vec`` for ``(..., 3, 3)`` and ``(..., 3)``, leading dims broadcast.
 
     Elementwise on components (``torchspline._soa``) instead of ``torch.matmul``: batched 3x3
-    products are dominated by per-matrix overhead on CPU, and torch.compile fuses elementwise code.
+    products are dominated by per-matrix overhead on CPU, and torch.compile fuses elementwise code;
+    ``torch.matmul`` for a few products (``_FEW_PRODUCTS``).
     """
+    if _few(mat.shape[:-2], vec.shape[:-1]):
+        return (mat @ vec.unsqueeze(-1)).squeeze(-1)
     return _soa.stack_vec(_soa.matvec(_soa.unbind_mat(mat), _soa.unbind_vec(vec)))
 
 
 def mat_t_vec(mat: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
-    """``mat.mT @ vec`` for ``(..., 3, 3)`` and ``(..., 3)``, leading dims broadcast."""
+    """``mat.mT @ vec`` for ``(..., 3, 3)`` and ``(..., 3)``, leading dims broadcast (see :func:`matvec`)."""
+    if _few(mat.shape[:-2], vec.shape[:-1]):
+        return (mat.mT @ vec.unsqueeze(-1)).squeeze(-1)
     return _soa.stack_vec(_soa.mat_t_vec(_soa.unbind_mat(mat), _soa.unbind_vec(vec)))
 
 
 def matmul3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a @ b`` for ``(..., 3, 3)`` matrices, leading dims broadcast (see :func:`matvec`)."""
+    if _few(a.shape[:-2], b.shape[:-2]):
+        return a @ b
     return _soa.stack_mat(_soa.matmul(_soa.unbind_mat(a), _soa.unbind_mat(b)))
 
 
