@@ -12,8 +12,9 @@
     IMU, the first Levenberg-Marquardt iteration's state), B = 1 and 8: the solver's two-pass
     scheme against forward mode through everything (``LocalTrajectory``, what the unrolled solver
     uses); the benchmark checks that both give the same normal equations.
-(d) The same linearisation (two-pass) with each term's rows in chunks of 4096 (the solver's), 1024, 512
-    and 256 per sequence: what a term costs whatever its rows, and what grows with them.
+(d) The same linearisation (two-pass) with each term's rows in chunks of 4096, 1024, 512 and 256 per
+    sequence (the solver's: 4096 rows of the whole batch on CPU, so 4096 at B = 1 and 512 at B = 8):
+    what a term costs whatever its rows, and what grows with them.
 
 Best of 5 after a warm-up. Run: ``python benchmarks/linearisation.py``.
 """
@@ -124,8 +125,8 @@ def linearisations() -> None:
 def chunked() -> None:
     print("(d) the two-pass linearisation with each term's rows in chunks")
     for rows in (4096, 1024, 512, 256):
-        mocap._CHUNK_ROWS = rows
         for batch in (1, 8):
+            mocap._CHUNK_ROWS = rows * batch  # on CPU the chunk counts the rows of the whole batch
             objective, spline, terms, globals_ = mocap_problem(batch)
             with torch.no_grad():
                 seconds = best_of(lambda: _linearise(objective, spline, terms, globals_))

@@ -47,8 +47,13 @@ from .spline import SE3Spline
 
 __all__ = ["MocapCalibration", "calibrate_imu_to_mocap"]
 
-# Residual rows per solver term (per sequence of a batch).
+# Residual rows per solver term: per sequence of a batch on a GPU, and on CPU for the whole batch (but
+# at least _MIN_SEQUENCE_ROWS of each sequence). On the 2-core CPU a batch of 8 10 s sequences fitted
+# in 12.1 s with 512 rows of each per term against 13.1-13.4 s with 4096 of each (chunks of 256 were
+# slower again: each term costs about 17 ms whatever its rows, docs/benchmarks.md); on a GPU, where one
+# launch serves more rows for about the same time, the larger chunks are kept (not measured).
 _CHUNK_ROWS = 4096
+_MIN_SEQUENCE_ROWS = 256
 
 
 @dataclass
@@ -218,9 +223,10 @@ def _solve(
         return torch.cat(residuals, -1) * imu_weight[:, rows] / scale
 
     # Rows in chunks: the solver linearises one term at a time, so its working memory follows the chunk
-    # rather than the recording's length.
-    terms = [functools.partial(pose_term, rows=slice(i, i + _CHUNK_ROWS)) for i in range(0, t_poses.shape[1], _CHUNK_ROWS)]
-    terms += [functools.partial(imu_term, rows=slice(i, i + _CHUNK_ROWS)) for i in range(0, t_imu.shape[1], _CHUNK_ROWS)]
+    # rather than the recordings' lengths.
+    chunk = _CHUNK_ROWS if device.type != "cpu" else max(_MIN_SEQUENCE_ROWS, _CHUNK_ROWS // len(prepared))
+    terms = [functools.partial(pose_term, rows=slice(i, i + chunk)) for i in range(0, t_poses.shape[1], chunk)]
+    terms += [functools.partial(imu_term, rows=slice(i, i + chunk)) for i in range(0, t_imu.shape[1], chunk)]
 
     def block_rms() -> torch.Tensor:
         """Per sequence, the RMS per component of the four blocks' residuals in units of their
