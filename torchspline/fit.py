@@ -25,7 +25,7 @@ from ._validation import check_shape
 from .basis import basis_polynomials, blending_rows
 from .errors import ShapeError, TimeRangeError
 from .lie import log_so3, pose_from_parts
-from .solvers.banded import BlockBandedMatrix, SegmentBins, block_banded_cholesky, block_banded_solve
+from .solvers.banded import BlockBandedMatrix, SegmentBins, across_sequences, block_banded_cholesky, block_banded_solve
 from .spline import RdSpline, SE3Spline, SplitSpline
 
 __all__ = ["fit_pose_spline", "fit_rd_spline", "PoseFitReport"]
@@ -168,8 +168,7 @@ def fit_pose_spline(
     weights = torch.tensor([translation_weight] * 3 + [rotation_weight] * 3, dtype=poses.dtype, device=poses.device)
     row_weights = weights * valid.unsqueeze(-1).to(poses.dtype)  # (..., M, 6)
     segment = _kernels.locate(spline.normalised_time(t), spline.num_segments)[0]  # (..., M): fixed, the knots do not move
-    sequence = torch.arange(math.prod(batch), device=segment.device).reshape(*batch, 1)
-    bins = SegmentBins((segment + sequence * num_knots).flatten(), math.prod(batch) * num_knots)
+    bins = SegmentBins(across_sequences(segment, batch, num_knots), math.prod(batch) * num_knots)
 
     def residuals(pose: torch.Tensor) -> torch.Tensor:
         rot_err = log_so3(pose[..., :3, :3].mT @ measured_rotation)

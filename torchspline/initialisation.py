@@ -507,9 +507,9 @@ def refine_offset_and_rotation(
     tolerance_s = _check_positive(tolerance_s, "tolerance_s", " of seconds")
     start = float(timeshift_cam_imu)
     inside = _inside_span(camera_spline, t_imu_s, start, margin_s + search_s)
-    valid = torch.ones(1, int(inside.sum()), dtype=torch.bool, device=t_imu_s.device)
+    times, valid = stack_padded([t_imu_s[inside]])
     start_t = torch.tensor([start], dtype=torch.float64, device=t_imu_s.device)
-    offsets, edge = _search_offsets(camera_spline, t_imu_s[inside][None], gyroscope[inside][None], valid, start_t, search_s, tolerance_s)
+    offsets, edge = _search_offsets(camera_spline, times, gyroscope[inside][None], valid, start_t, search_s, tolerance_s)
     if bool(edge[0]):
         raise InitialisationError(_edge_message(start, search_s))
     timeshift = float(offsets[0])

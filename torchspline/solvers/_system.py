@@ -19,7 +19,7 @@ from .._rowwise import rowwise_jacobian
 from ..errors import ShapeError, TorchsplineError
 from ..lie import hat_so3, pose_from_parts, vee_so3
 from ..spline import SE3Spline, SplineEvaluation, SplitSpline
-from .banded import BlockBandedMatrix, SegmentBins
+from .banded import BlockBandedMatrix, SegmentBins, across_sequences
 
 Term = Callable[[nn.Module, object], torch.Tensor]
 
@@ -317,8 +317,7 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
             jac_l = jacobians[0].reshape(*batch, rows, d, order * 6)
         else:  # the chain rule through the recorded output Jacobians
             jac_l = jacobians[0].reshape(*batch, rows, d, -1).to(dtype) @ _per_row(record.d_local, residual, batch, 2)
-        sequence = torch.arange(flat_batch, device=device).reshape(*batch, 1)
-        bins = SegmentBins((rows_segment + sequence * k).flatten(), flat_batch * k)
+        bins = SegmentBins(across_sequences(rows_segment, batch, k), flat_batch * k)
         part = border.new_zeros(border.shape[0], columns.numel()) if used else None
         jac_g_rows = jac_g.reshape(-1, d, columns.numel()) if used else None
         bins.accumulate(band, grad_b, jac_l.reshape(-1, d, order * 6), r.reshape(-1, d), part, jac_g_rows)

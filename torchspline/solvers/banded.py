@@ -21,12 +21,21 @@ __all__ = [
     "BandedCholesky",
     "BlockBandedMatrix",
     "SegmentBins",
+    "across_sequences",
     "block_banded_cholesky",
     "block_banded_cholesky_ex",
     "block_banded_solve",
     "bordered_solve",
     "bordered_solve_ex",
 ]
+
+
+def across_sequences(index: torch.Tensor, batch: tuple[int, ...], num_blocks: int) -> torch.Tensor:
+    """Block indices ``(..., M)`` of each sequence of a batch ``batch`` (each counting its own
+    ``num_blocks`` blocks from 0) as one index over all sequences in order, flattened: sequence ``i``'s
+    block ``j`` is ``i * num_blocks + j``."""
+    sequence = torch.arange(math.prod(batch), device=index.device).reshape(*batch, 1)
+    return (index + sequence * num_blocks).flatten()
 
 
 @dataclass
@@ -62,8 +71,7 @@ class BlockBandedMatrix:
             local: ``(..., M, W * b, W * b)`` symmetric local matrices (e.g. ``J_i^T J_i``).
         """
         *batch, k, _, _, _ = self.band.shape
-        sequence = torch.arange(math.prod(batch), device=start.device).reshape(*batch, 1)
-        self.add_local_flat((start + sequence * k).flatten(), local.flatten(0, -3))
+        self.add_local_flat(across_sequences(start, tuple(batch), k), local.flatten(0, -3))
 
     def add_local_flat(self, start: torch.Tensor, local: torch.Tensor) -> None:
         """:meth:`add_local` with the batch flattened into the block index: ``start`` ``(N,)`` counts
