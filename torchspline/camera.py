@@ -389,16 +389,19 @@ class CameraModel(nn.Module):
         Second derivatives with respect to the points are not those of the projection (they are zero).
         """
         base = points_cam.detach()
-
-        def pixels_at(offset: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            out = self._project_safe(base + offset, intrinsics, coeffs)
-            return out, out
-
-        # Each pixel depends only on its own point: the Jacobian w.r.t. one offset shared by all points
-        # is every point's own 2x3 Jacobian.
-        with torch.no_grad():
-            jacobian, pixels = torch.func.jacfwd(pixels_at, has_aux=True)(base.new_zeros(3))
-        return pixels + (jacobian @ (points_cam - base).unsqueeze(-1)).squeeze(-1)
+        # Each pixel depends only on its own point, so one reverse pass per pixel coordinate, with that
+        # coordinate's cotangent 1 at every point, gives every point's own 2x3 Jacobian. Reverse mode
+        # rather than forward mode because kornia's models mix the point with constants (the
+        # coefficients, Python numbers): in forward mode each such operation gives the constant a zero
+        # tangent whose shape torch computes through Python meta functions, 100-200 us an operation in
+        # torch 2.13. Measured (benchmarks/linearisation.py (e), 4096 points inside a 31-direction
+        # jacfwd): radtan 12.3 -> 7.4 ms, equidistant 10.0 -> 7.1 ms, no distortion 5.8 -> 6.3 ms;
+        # torchspline demo 4.95-5.0 -> 4.34-4.36 s.
+        pixels, pullback = torch.func.vjp(lambda p: self._project_safe(p, intrinsics, coeffs), base)
+        cotangents = torch.eye(2, dtype=base.dtype, device=base.device).reshape(2, *([1] * (pixels.ndim - 1)), 2)
+        (rows,) = torch.func.vmap(pullback)(cotangents.expand(2, *pixels.shape))
+        jacobian = rows.movedim(0, -2)  # (..., N, 2, 3)
+        return pixels.detach() + (jacobian @ (points_cam - base).unsqueeze(-1)).squeeze(-1)
 
     def _project_safe(self, points_cam: torch.Tensor, intrinsics: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
         """Pixels of points with ``z`` already made safe, through kornia's distortion models."""
