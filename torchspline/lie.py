@@ -72,7 +72,17 @@ _FEW_PRODUCTS = 64
 
 
 def _few(*leading: torch.Size) -> bool:
-    return math.prod(torch.broadcast_shapes(*leading)) <= _FEW_PRODUCTS
+    """Whether to call torch's own product: for a few products, and inside a torch.func transform.
+
+    Inside forward mode (the solvers' ``jacfwd``), each elementwise operation that mixes a tangent-carrying
+    operand with a constant one (a reference rotation, a fixed extrinsic) gives the constant a zero
+    tangent whose shape torch 2.13 computes through Python meta functions, 100-200 us an operation;
+    ``torch.matmul`` or ``torch.linalg.cross`` pays that once instead of 9 to 45 times. Measured, the
+    two versions alternating in one process: ``torchspline demo``'s calibration 3.46-3.55 -> 3.13-3.23 s,
+    one linearisation of benchmarks/linearisation.py's mocap problem 106-109 -> 99-103 ms at B = 1 and
+    686-697 -> 628-672 ms at B = 8. Under torch.compile (no transform) the elementwise code stays.
+    """
+    return math.prod(torch.broadcast_shapes(*leading)) <= _FEW_PRODUCTS or torch._C._functorch.peek_interpreter_stack() is not None
 
 
 def matvec(mat: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
@@ -80,7 +90,7 @@ def matvec(mat: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
 
     Elementwise on components (``torchspline._soa``) instead of ``torch.matmul``: batched 3x3
     products are dominated by per-matrix overhead on CPU, and torch.compile fuses elementwise code;
-    ``torch.matmul`` for a few products (``_FEW_PRODUCTS``).
+    ``torch.matmul`` for a few products (``_FEW_PRODUCTS``) and inside torch.func transforms (:func:`_few`).
     """
     if _few(mat.shape[:-2], vec.shape[:-1]):
         return (mat @ vec.unsqueeze(-1)).squeeze(-1)
@@ -102,7 +112,9 @@ def matmul3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def cross3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Cross product of ``(..., 3)`` vectors, leading dims broadcast."""
+    """Cross product of ``(..., 3)`` vectors, leading dims broadcast (``torch.linalg.cross`` where :func:`_few` says so)."""
+    if _few(a.shape[:-1], b.shape[:-1]):
+        return torch.linalg.cross(*torch.broadcast_tensors(a, b))
     return _soa.stack_vec(_soa.cross(_soa.unbind_vec(a), _soa.unbind_vec(b)))
 
 
