@@ -16,6 +16,17 @@ Vec3 = tuple[torch.Tensor, torch.Tensor, torch.Tensor]
 Mat3 = tuple[torch.Tensor, ...]  # 9 entries, row-major
 
 
+# Products, quotients and sums with Python numbers in the exponential and logarithm, through the Scalar
+# overloads of the aten operators. Python's operators reach the Tensor overloads with the number wrapped
+# in a tensor, which inside forward mode (the solvers' jacfwd through a term: an extrinsic's exponential,
+# a pose residual's logarithm) gets a zero tangent whose shape torch 2.13 computes through Python meta
+# functions, 100-200 us an operation against 6 us this way (benchmarks/linearisation.py (a)). The same
+# values to the last bit: the same operations in the same order.
+_times = torch.ops.aten.mul.Scalar
+_over = torch.ops.aten.div.Scalar
+_plus = torch.ops.aten.add.Scalar
+
+
 def small_angle_threshold(dtype: torch.dtype) -> float:
     """theta**2 below which Taylor series replace closed forms.
 
@@ -70,11 +81,12 @@ def exp_coefficients(theta2: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, 
     safe2 = torch.where(small, torch.ones_like(theta2), theta2)
     theta = safe2.sqrt()
     sin = theta.sin()
-    half_sinc = torch.sin(0.5 * theta) / (0.5 * theta)  # b = half_sinc**2 / 2 has no cancellation
+    half_theta = _times(theta, 0.5)
+    half_sinc = torch.sin(half_theta) / half_theta  # b = half_sinc**2 / 2 has no cancellation
     t4 = theta2 * theta2
-    a = torch.where(small, 1.0 - theta2 / 6.0 + t4 / 120.0, sin / theta)
-    b = torch.where(small, 0.5 - theta2 / 24.0 + t4 / 720.0, 0.5 * half_sinc * half_sinc)
-    c = torch.where(small, 1.0 / 6.0 - theta2 / 120.0 + t4 / 5040.0, (theta - sin) / (safe2 * theta))
+    a = torch.where(small, 1.0 - _over(theta2, 6.0) + _over(t4, 120.0), sin / theta)
+    b = torch.where(small, 0.5 - _over(theta2, 24.0) + _over(t4, 720.0), _times(half_sinc, 0.5) * half_sinc)
+    c = torch.where(small, 1.0 / 6.0 - _over(theta2, 120.0) + _over(t4, 5040.0), (theta - sin) / (safe2 * theta))
     return a, b, c
 
 
@@ -111,20 +123,20 @@ def log_so3(m: Mat3) -> Vec3:
     """Rotation vector of a rotation matrix, angle in [0, pi] (see :func:`torchspline.lie.log_so3`)."""
     dtype = m[0].dtype
     tiny = torch.finfo(dtype).tiny
-    v = (0.5 * (m[7] - m[5]), 0.5 * (m[2] - m[6]), 0.5 * (m[3] - m[1]))
-    cos = 0.5 * (m[0] + m[4] + m[8] - 1.0)
+    v = (_times(m[7] - m[5], 0.5), _times(m[2] - m[6], 0.5), _times(m[3] - m[1], 0.5))
+    cos = _times(_plus(m[0] + m[4] + m[8], -1.0), 0.5)
     s2 = dot(v, v)
     sin = s2.clamp_min(tiny).sqrt()  # clamped: finite gradient even at exactly 0 or pi
     theta = torch.atan2(sin, cos)
     # Regular and small-angle branch: w = v theta / sin(theta), with asin(s)/s = 1 + s^2/6 + 3 s^4/40.
     small = (s2 < small_angle_threshold(dtype)) & (cos > 0)
-    ratio = torch.where(small, 1.0 + s2 / 6.0 + 0.075 * s2 * s2, theta / torch.where(small, torch.ones_like(sin), sin))
+    ratio = torch.where(small, _plus(_over(s2, 6.0), 1.0) + _times(s2, 0.075) * s2, theta / torch.where(small, torch.ones_like(sin), sin))
     # Near-pi branch: a a^T = (sym(R) - cos I) / (1 - cos); the axis is the column with the largest
     # diagonal entry (>= 1/3) over its square root, signed by v.
     near_pi = cos < -0.5
-    inv = 1.0 / torch.where(near_pi, 1.0 - cos, torch.ones_like(cos))
+    inv = torch.where(near_pi, 1.0 - cos, torch.ones_like(cos)).reciprocal()
     b00, b11, b22 = (m[0] - cos) * inv, (m[4] - cos) * inv, (m[8] - cos) * inv
-    b01, b02, b12 = 0.5 * (m[1] + m[3]) * inv, 0.5 * (m[2] + m[6]) * inv, 0.5 * (m[5] + m[7]) * inv
+    b01, b02, b12 = _times(m[1] + m[3], 0.5) * inv, _times(m[2] + m[6], 0.5) * inv, _times(m[5] + m[7], 0.5) * inv
     use0 = (b00 >= b11) & (b00 >= b22)
     use1 = ~use0 & (b11 >= b22)
     pivot = torch.where(use0, b00, torch.where(use1, b11, b22)).clamp_min(tiny).sqrt()
