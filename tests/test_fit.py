@@ -110,7 +110,9 @@ def test_batched_fit_with_own_times_and_padding_equals_each_alone(cls):
         assert k <= batched.num_knots
         assert pose_error(batched.reference_poses[b, :k], single.reference_poses) < 1e-10
         assert abs(float(report.rms_translation[b] - single_report.rms_translation)) < 1e-12
-        assert report.cost.shape[0] >= single_report.cost.shape[0]
+        # The same minimum. (Not the same iteration count: batched and alone differ in the last bits
+        # from the first step on, and near a cost of 1e-30 when each stops is rounding.)
+        assert abs(float(report.cost[-1, b] - single_report.cost[-1])) <= 1e-12 * float(single_report.cost[0])
     with pytest.raises(ShapeError, match="at least one sample of every batch element"):
         fit_pose_spline(t, poses, 0.1, mask=torch.stack([mask[0], torch.zeros(120, dtype=torch.bool)]))
     with pytest.raises(ShapeError, match="mask must be a bool tensor"):
