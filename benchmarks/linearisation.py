@@ -15,6 +15,9 @@
 (d) The same linearisation (two-pass) with each term's rows in chunks of 4096, 1024, 512 and 256 per
     sequence (the solver's: 4096 rows of the whole batch on CPU, so 4096 at B = 1 and 512 at B = 8):
     what a term costs whatever its rows, and what grows with them.
+(e) ``CameraModel.project`` (constant parameters) of 4096 points inside a ``jacfwd`` of 31 directions,
+    as in a camera term's second pass: the per-point 2x3 Jacobians by reverse mode (the library's)
+    against forward mode (before 2026-12-12, late).
 
 Best of 5 after a warm-up. Run: ``python benchmarks/linearisation.py``.
 """
@@ -26,7 +29,7 @@ from common import best_of, cpu_name
 
 import torchspline.mocap as mocap
 import torchspline.solvers.lm as lm
-from torchspline import MocapSequence, SE3Spline, calibrate_imu_to_mocap
+from torchspline import CameraModel, MocapSequence, SE3Spline, calibrate_imu_to_mocap
 from torchspline._rowwise import rowwise_jacobian
 from torchspline.lie import exp_se3
 from torchspline.sim import mocap_scenario
@@ -59,6 +62,18 @@ def per_operation() -> None:
     print(f"    the same, y with a zero tangent {1e3 * best_of(lambda: torch.func.jvp(chain, (x, y), (x, zero))):7.2f} ms")
     print(f"    forward + backward              {1e3 * best_of(lambda: reverse(1)):7.2f} ms")
     print(f"    forward + 6 batched backward    {1e3 * best_of(lambda: reverse(6)):7.2f} ms")
+
+    def by_number(a: torch.Tensor, times=lambda t: t * 0.999) -> torch.Tensor:
+        for _ in range(200):
+            a = times(a)
+        return a
+
+    def by_overload(a: torch.Tensor) -> torch.Tensor:
+        return by_number(a, lambda t: torch.ops.aten.mul.Scalar(t, 0.999))
+
+    print("    200 products with a Python number, as one torch.func.jvp:")
+    print(f"    a * 0.999                       {1e3 * best_of(lambda: torch.func.jvp(by_number, (x,), (x,))):7.2f} ms")
+    print(f"    torch.ops.aten.mul.Scalar       {1e3 * best_of(lambda: torch.func.jvp(by_overload, (x,), (x,))):7.2f} ms")
 
 
 def output_derivatives() -> None:
@@ -134,9 +149,55 @@ def chunked() -> None:
     mocap._CHUNK_ROWS = 4096
 
 
+def camera_projection() -> None:
+    """CameraModel.project with constant parameters inside a jacfwd of 31 directions, as a camera
+    term's second pass: its per-point 2x3 Jacobians by reverse mode (the library's) against forward mode."""
+    print("(e) 4096 points projected inside a jacfwd of 31 directions (per-point Jacobians: reverse / forward mode)")
+    euroc, fisheye = [458.654, 457.296, 367.215, 248.375], [190.97, 190.97, 254.93, 256.89]
+    models = {
+        "none": (euroc, None),
+        "radtan": (euroc, [-0.2834, 0.0740, 1.9e-4, 1.8e-5]),
+        "equidistant": (fisheye, [0.0034, 0.0007, -0.0020, 0.0002]),
+    }
+    gen = torch.Generator().manual_seed(0)
+    points = 0.3 * torch.randn(4096, 3, generator=gen, dtype=F64)
+    points[:, 2] = points[:, 2].abs() + 1.0
+    directions = torch.randn(31, 3, generator=gen, dtype=F64)
+
+    def forward_mode(self, points_cam, intrinsics, coeffs):
+        base = points_cam.detach()
+
+        def pixels_at(offset):
+            out = self._project_safe(base + offset, intrinsics, coeffs)
+            return out, out
+
+        jacobian, pixels = torch.func.jacfwd(pixels_at, has_aux=True)(base.new_zeros(3))
+        return pixels + (jacobian @ (points_cam - base).unsqueeze(-1)).squeeze(-1)
+
+    reverse_mode = CameraModel._project_linearised
+    for name, (intrinsics, coeffs) in models.items():
+        camera = CameraModel(torch.tensor(intrinsics, dtype=F64), name, None if coeffs is None else torch.tensor(coeffs, dtype=F64))
+
+        def run(camera=camera) -> torch.Tensor:
+            return torch.func.jacfwd(lambda x: camera.project(points + x @ directions)[0])(torch.zeros(31, dtype=F64))
+
+        times, results = [], []
+        for method in (reverse_mode, forward_mode):
+            CameraModel._project_linearised = method
+            try:
+                with torch.no_grad():
+                    results.append(run())
+                    times.append(best_of(run))
+            finally:
+                CameraModel._project_linearised = reverse_mode
+        assert (results[0] - results[1]).abs().max() <= 1e-9 * results[1].abs().max()
+        print(f"    {name:12s} {1e3 * times[0]:6.1f} / {1e3 * times[1]:6.1f} ms")
+
+
 if __name__ == "__main__":
     print(f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
     per_operation()
     output_derivatives()
     linearisations()
     chunked()
+    camera_projection()
