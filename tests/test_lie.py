@@ -184,3 +184,45 @@ def test_small_matrix_products_equal_torch_matmul_on_both_paths(leading):
     first = b[..., :1, :, :] if len(leading) == 2 else b  # broadcast along a leading dim
     assert torch.allclose(lie.matmul3(a, first), torch.matmul(a, first), atol=1e-14)
     assert lie.matvec(a, v).shape == (*leading, 3) and lie.matmul3(a, first).shape == (*leading, 3, 3)
+
+
+@pytest.mark.grad
+@pytest.mark.parametrize("broadcast", [False, True])
+def test_products_inside_jacfwd_equal_torch_with_a_constant_operand(broadcast):
+    # Inside torch.func transforms matvec, mat_t_vec, matmul3 and cross3 take torch's own products
+    # where no operand is broadcast, elementwise components otherwise: both give the products and their
+    # forward-mode derivatives, here with one constant operand (the case the torch path is for).
+    gen = torch.Generator().manual_seed(11 + broadcast)
+    n = 100  # above _FEW_PRODUCTS
+    constant = torch.randn(1 if broadcast else n, 3, 3, generator=gen, dtype=torch.float64)
+    base = torch.randn(n, 3, 3, generator=gen, dtype=torch.float64)
+    directions = torch.randn(5, 9, generator=gen, dtype=torch.float64)
+
+    def products(x, ours):
+        moving = base + (x @ directions).reshape(3, 3)
+        matvec, mat_t_vec, matmul3, cross3 = (
+            (lie.matvec, lie.mat_t_vec, lie.matmul3, lie.cross3)
+            if ours
+            else (
+                lambda m, v: (m @ v.unsqueeze(-1)).squeeze(-1),
+                lambda m, v: (m.mT @ v.unsqueeze(-1)).squeeze(-1),
+                torch.matmul,
+                lambda a, b: torch.linalg.cross(*torch.broadcast_tensors(a, b)),
+            )
+        )
+        return torch.cat(
+            [
+                matvec(constant, moving[..., 0]),
+                mat_t_vec(constant, moving[..., 1]),
+                matmul3(constant, moving).flatten(-2),
+                matmul3(moving, constant).flatten(-2),
+                cross3(constant[..., 0], moving[..., 2]),
+            ],
+            -1,
+        )
+
+    zero = torch.zeros(5, dtype=torch.float64)
+    ours, reference = (torch.func.jacfwd(lambda x, o=o: products(x, o))(zero) for o in (True, False))
+    assert ours.shape == (n, 27, 5)
+    assert torch.allclose(ours, reference, atol=1e-13)
+    assert torch.allclose(products(zero, True), products(zero, False), atol=1e-13)

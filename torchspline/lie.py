@@ -72,17 +72,24 @@ _FEW_PRODUCTS = 64
 
 
 def _few(*leading: torch.Size) -> bool:
-    """Whether to call torch's own product: for a few products, and inside a torch.func transform.
+    """Whether to call torch's own product: for a few products, and inside a torch.func transform
+    where no operand is broadcast.
 
     Inside forward mode (the solvers' ``jacfwd``), each elementwise operation that mixes a tangent-carrying
-    operand with a constant one (a reference rotation, a fixed extrinsic) gives the constant a zero
+    operand with a constant one (a recorded rotation, a fixed extrinsic) gives the constant a zero
     tangent whose shape torch 2.13 computes through Python meta functions, 100-200 us an operation;
-    ``torch.matmul`` or ``torch.linalg.cross`` pays that once instead of 9 to 45 times. Measured, the
-    two versions alternating in one process: ``torchspline demo``'s calibration 3.46-3.55 -> 3.13-3.23 s,
-    one linearisation of benchmarks/linearisation.py's mocap problem 106-109 -> 99-103 ms at B = 1 and
-    686-697 -> 628-672 ms at B = 8. Under torch.compile (no transform) the elementwise code stays.
+    ``torch.matmul`` or ``torch.linalg.cross`` pays that once instead of 9 to 45 times. Where a matrix is
+    broadcast (a frame's rotation against its corners), torch.matmul copies it once per product, which
+    costs more than it saves: with broadcast operands included, EuRoC imu_april's calibration took
+    11.4-11.8 -> 13.2-13.9 s. Measured as it is, the two versions alternating in one process:
+    ``torchspline demo``'s calibration 3.48-3.57 -> 3.28-3.31 s, imu_april 11.5-11.6 -> 11.5-12.1 s, one
+    linearisation of benchmarks/linearisation.py's mocap problem 101-105 -> 98 ms at B = 1 and 639-672
+    -> 632-648 ms at B = 8. Under torch.compile (no transform) the elementwise code stays.
     """
-    return math.prod(torch.broadcast_shapes(*leading)) <= _FEW_PRODUCTS or torch._C._functorch.peek_interpreter_stack() is not None
+    products = math.prod(torch.broadcast_shapes(*leading))
+    if products <= _FEW_PRODUCTS:
+        return True
+    return torch._C._functorch.peek_interpreter_stack() is not None and all(math.prod(shape) == products for shape in leading)
 
 
 def matvec(mat: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
