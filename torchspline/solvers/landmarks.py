@@ -52,6 +52,7 @@ from ._system import (
     _RecordingTrajectory,
     observed_or_one,
 )
+from .banded import SegmentBins
 
 __all__ = ["LandmarkTerm", "landmark_levenberg_marquardt"]
 
@@ -109,12 +110,22 @@ class _System:
         self, jac_x: torch.Tensor, columns: torch.Tensor, jac_l: torch.Tensor, landmark: torch.Tensor, residual: torch.Tensor
     ) -> None:
         """Rows' contributions: ``jac_x`` ``(n, d, C)`` at ``columns`` ``(n, C)`` (repeats add up),
-        ``jac_l`` ``(n, d)`` at ``landmark`` ``(n,)``, ``residual`` ``(n, d)``."""
+        ``jac_l`` ``(n, d)`` at ``landmark`` ``(n,)``, ``residual`` ``(n, d)``.
+
+        Rows with the same columns (the same two segments) are summed in bins before they are
+        scattered (:class:`~torchspline.solvers.banded.SegmentBins`): ``C x C`` per bin instead of per
+        row. A chunk of 4096 observations of the fusion problem has 170-330 distinct column sets;
+        one row at a time, these scatters were 29 % of the linearisation (docs/benchmarks.md).
+        """
         n_all = self.h_xx.shape[0]
-        outer = jac_x.mT @ jac_x  # (n, C, C)
-        flat = columns.unsqueeze(-1) * n_all + columns.unsqueeze(-2)
-        self.h_xx.view(-1).index_add_(0, flat.flatten(), outer.flatten())
-        self.g_x.index_add_(0, columns.flatten(), (jac_x.mT @ residual.unsqueeze(-1)).flatten())
+        sets, which = torch.unique(columns, dim=0, return_inverse=True)
+        bins = SegmentBins(which, sets.shape[0])
+        jac_bins = bins.gather(jac_x).flatten(1, 2)  # (bins, capacity d, C)
+        bin_columns = sets[bins.segment]  # (bins, C)
+        flat = bin_columns.unsqueeze(-1) * n_all + bin_columns.unsqueeze(-2)
+        self.h_xx.view(-1).index_add_(0, flat.flatten(), (jac_bins.mT @ jac_bins).flatten())
+        residual_bins = bins.gather(residual).flatten(1).unsqueeze(-1)
+        self.g_x.index_add_(0, bin_columns.flatten(), (jac_bins.mT @ residual_bins).flatten())
         self.h_ll.index_add_(0, landmark, jac_l.square().sum(-1))
         self.g_l.index_add_(0, landmark, (jac_l * residual).sum(-1))
         coupling = (jac_l.unsqueeze(-2) @ jac_x).squeeze(-2)  # (n, C)
