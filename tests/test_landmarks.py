@@ -19,12 +19,15 @@ from torchspline.spline import SE3Spline
 F64 = torch.float64
 
 
-def test_schur_step_is_the_damped_step_of_the_full_system():
+@pytest.mark.parametrize("column_sets", [40, 6])
+def test_schur_step_is_the_damped_step_of_the_full_system(column_sets):
+    # 40 rows with their own columns, or sharing 6 column sets (which add_rows sums in bins).
     generator = torch.Generator().manual_seed(0)
     n, landmarks, rows, d, columns = 12, 5, 40, 2, 4
     system = _System(n, landmarks, F64, torch.device("cpu"))
     jac_x = torch.randn(rows, d, columns, generator=generator, dtype=F64)
-    cols = torch.randint(0, n, (rows, columns), generator=generator)
+    sets = torch.randint(0, n, (column_sets, columns), generator=generator)
+    cols = sets[torch.randint(0, column_sets, (rows,), generator=generator)] if column_sets < rows else sets
     cols[:, 0] = cols[:, 1]  # a repeated column adds up
     jac_l = torch.randn(rows, d, generator=generator, dtype=F64)
     landmark = torch.randint(0, landmarks - 1, (rows,), generator=generator)  # the last landmark unseen
