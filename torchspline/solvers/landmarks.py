@@ -49,6 +49,7 @@ from ._system import (
     _global_parameters,
     _linearise,
     _LinearisedTrajectory,
+    _reached_leaves,
     _RecordingTrajectory,
     observed_or_one,
 )
@@ -168,7 +169,7 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
     zero_deltas = tuple(torch.zeros_like(v) for v in values)
     zero_depth = torch.zeros((), dtype=inverse_depth.dtype, device=device)
     depth = inverse_depth.detach()
-    global_columns = torch.arange(6 * k, n, device=device)
+    offsets = [6 * k + sum(sizes[:i]) for i in range(len(sizes))]
     with torch.no_grad():
         linearisation = spline.relative_linearisation()
     for term in landmark_terms:
@@ -179,22 +180,29 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
             landmark = term.landmark[rows]
 
             # Two passes, as in solvers._system._linearise: both trajectories' outputs with their
-            # derivatives per query, then forward mode through the term's own operations with both
-            # replayed as first-order functions of one increment each.
+            # derivatives per query and which globals the term reads at all, then forward mode through
+            # the term's own operations with both trajectories replayed as first-order functions of
+            # one increment each, carrying tangent directions for the globals it reads only (the
+            # reprojection term of fuse_tracks reads none of the IMU biases: 43 directions -> 37).
             recorders = (_RecordingTrajectory(spline, linearisation), _RecordingTrajectory(spline, linearisation))
-            with torch.no_grad():
-                bound(*recorders, rows, depth[landmark])
+            leaves = tuple(value.detach().requires_grad_(True) for value in values)
+            with torch.enable_grad():
+                probe = torch.func.functional_call(bound, dict(zip(names, leaves)), (*recorders, rows, depth[landmark]), strict=False)
+            used = [i for i, reached in enumerate(_reached_leaves(probe, leaves)) if reached]
+            del probe
             if any(len(r.records) != 1 for r in recorders):
                 raise TorchsplineError(
                     "a landmark term must evaluate each trajectory exactly once (one query per row), "
                     f"got {len(recorders[0].records)} and {len(recorders[1].records)} evaluations"
                 )
-            record_a, record_b = recorders[0].records[0], recorders[1].records[0]
+            records = record_a, record_b = recorders[0].records[0], recorders[1].records[0]
 
-            def f(increment_a, increment_b, delta_depth, *deltas, rows=rows, landmark=landmark, bound=bound, records=(record_a, record_b)):
+            def f(increment_a, increment_b, delta_depth, *deltas, rows=rows, landmark=landmark, bound=bound, records=records, used=used):
                 reference = _LinearisedTrajectory(spline, records[0], increment_a)
                 trajectory = _LinearisedTrajectory(spline, records[1], increment_b)
-                swapped = {name: value + delta for name, value, delta in zip(names, values, deltas)}
+                swapped = dict(zip(names, values))
+                for i, delta in zip(used, deltas):
+                    swapped[names[i]] = values[i] + delta
                 residual = torch.func.functional_call(
                     bound, swapped, (reference, trajectory, rows, depth[landmark] + delta_depth), strict=False
                 )
@@ -202,8 +210,8 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
 
             with torch.no_grad():
                 inputs = (record_a.value.new_zeros(record_a.value.shape[-1]), record_b.value.new_zeros(record_b.value.shape[-1]))
-                jacobians, residual = torch.func.jacfwd(f, argnums=tuple(range(3 + len(values))), has_aux=True)(
-                    *inputs, zero_depth, *zero_deltas
+                jacobians, residual = torch.func.jacfwd(f, argnums=tuple(range(3 + len(used))), has_aux=True)(
+                    *inputs, zero_depth, *(zero_deltas[i] for i in used)
                 )
             segment_a, segment_b = record_a.segment, record_b.segment
             rows_n, d = residual.shape
@@ -218,8 +226,9 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
                 jacobians[1].reshape(rows_n, d, -1).to(dtype) @ record_b.d_local.reshape(rows_n, -1, order * 6),
             ]
             columns = [segment_a.unsqueeze(-1) * 6 + local, segment_b.unsqueeze(-1) * 6 + local]
-            if values:
+            if used:
                 pieces.append(torch.cat([j.reshape(rows_n, d, -1) for j in jacobians[3:]], -1))
+                global_columns = torch.cat([torch.arange(offsets[i], offsets[i] + sizes[i], device=device) for i in used])
                 columns.append(global_columns.expand(rows_n, -1))
             system.add_rows(
                 torch.cat(pieces, -1).to(dtype),
