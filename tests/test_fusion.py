@@ -10,6 +10,7 @@ import torch
 from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fusion import (
     FusionInitialisationError,
+    _prefix_products,
     attitude_from_gravity,
     closed_form_initialisation,
     gravity_in_imu,
@@ -299,3 +300,13 @@ def test_initialise_recording_chains_windows_within_centimetres():
     assert (found.accelerometer_bias - scenario.imu.accelerometer_bias.value.detach()).norm() < 0.1
     with pytest.raises(TorchsplineError, match="step_s must be in"):
         initialise_recording(scenario.imu_data, scenario.observations, scenario.rig, step_s=3.0)
+
+
+@pytest.mark.parametrize("count", [1, 2, 3, 8, 9, 200])
+def test_prefix_products_equal_the_running_product(count):
+    # The preintegration's rotations by doubling equal M_0 M_1 ... M_k taken one after another.
+    matrices = exp_so3(0.3 * torch.randn(count, 3, generator=torch.Generator().manual_seed(count), dtype=F64))
+    running = [matrices[0]]
+    for m in matrices[1:]:
+        running.append(running[-1] @ m)
+    torch.testing.assert_close(_prefix_products(matrices), torch.stack(running), rtol=0, atol=1e-13)
