@@ -125,6 +125,8 @@ def test_fit_rejects_bad_input():
     t = torch.linspace(0, 1, 10, dtype=F64)
     with pytest.raises(ShapeError, match=r"t must have shape \(M,\) or \(\.\.\., M\) with M = 9"):
         fit_pose_spline(t, torch.eye(4, dtype=F64).repeat(9, 1, 1), dt=0.1)
+    with pytest.raises(ShapeError, match=r"t must have shape \(M,\) or \(\.\.\., M\) with M = 10 .*, got list"):
+        fit_pose_spline(t.tolist(), torch.eye(4, dtype=F64).repeat(10, 1, 1), dt=0.1)
     with pytest.raises(ValueError, match="float64 seconds or int64 nanoseconds"):
         fit_pose_spline(t.float(), torch.eye(4, dtype=F64).repeat(10, 1, 1), dt=0.1)
 

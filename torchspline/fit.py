@@ -48,10 +48,10 @@ class PoseFitReport:
     rms_rotation: torch.Tensor
 
 
-def _times_seconds(t: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
-    """Float64 seconds from float64 seconds or int64 nanoseconds, ``(..., M)``; only the entries
+def _times_seconds(t: torch.Tensor, dims: tuple[str, ...], valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Float64 seconds from float64 seconds or int64 nanoseconds of shape ``dims``; only the entries
     where ``valid`` holds (default all) must be finite."""
-    check_shape(t, "t", ("...", "M"), floating=False)
+    check_shape(t, "t", dims, floating=False)
     if t.dtype == torch.int64:
         return t.to(torch.float64) * 1e-9
     if t.dtype != torch.float64:
@@ -144,15 +144,17 @@ def fit_pose_spline(
     sizes = check_shape(poses, "poses", ("...", "M", 4, 4))
     batch = tuple(poses.shape[:-3])
     for name, value in (("t", t), ("mask", mask)):
-        if value is not None and tuple(value.shape) not in ((sizes["M"],), (*batch, sizes["M"])):
+        if value is None:
+            continue
+        shape = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+        if shape not in ((sizes["M"],), (*batch, sizes["M"])):
             raise ShapeError(
-                f"{name} must have shape (M,) or (..., M) with M = {sizes['M']} and ... = {batch} (those of poses), "
-                f"got {tuple(value.shape)}"
+                f"{name} must have shape (M,) or (..., M) with M = {sizes['M']} and ... = {batch} (those of poses), got {shape}"
             )
     if mask is not None and mask.dtype != torch.bool:
         raise ShapeError(f"mask must be a bool tensor, got dtype {mask.dtype}")
     valid = torch.ones(sizes["M"], dtype=torch.bool, device=poses.device) if mask is None else mask
-    t = _times_seconds(t, valid)
+    t = _times_seconds(t, ("...", "M"), valid)
     t, valid = t.expand(*batch, sizes["M"]), valid.expand(*batch, sizes["M"])
     count = valid.sum(-1)
     if bool((count == 0).any()):
@@ -263,8 +265,7 @@ def fit_rd_spline(
         >>> bool((spline.evaluate(t).value[:, 0] - t**3).abs().max() < 1e-6)
         True
     """
-    check_shape(t, "t", ("M",), floating=False)
-    t = _times_seconds(t)
+    t = _times_seconds(t, ("M",))
     sizes = check_shape(values, "values", ("...", "M", "D"))
     if sizes["M"] != t.shape[0]:
         raise ShapeError(f"values must have shape (..., M, D) with M = {t.shape[0]} (the length of t), got {tuple(values.shape)}")
