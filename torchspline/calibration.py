@@ -122,7 +122,7 @@ def calibrate_camera_imu(
     shift = float(initial.timeshift_cam_imu)
     cam_start, cam_end = initial.camera_spline.time_range
     # The IMU trajectory covers the camera spline's span moved to IMU time.
-    t_samples = torch.arange(cam_start + shift, cam_end + shift, knot_spacing_s / 5, dtype=torch.float64)
+    t_samples = torch.arange(cam_start + shift, cam_end + shift, knot_spacing_s / 5, dtype=torch.float64, device=imu.t_s.device)
     with torch.no_grad():
         world_imu = initial.camera_spline.evaluate((t_samples - shift).clamp(cam_start, cam_end), derivatives=0).pose
         world_imu = world_imu @ initial.T_cam_imu.to(world_imu.dtype)
@@ -156,7 +156,7 @@ def calibrate_camera_imu(
 
     with torch.no_grad():
         plain = ReprojectionResidual(rig, sigma_px=1.0)(trajectory, frames)
-        used = frames.mask if frames.mask is not None else torch.ones(plain.shape[:-1], dtype=torch.bool)
+        used = frames.mask if frames.mask is not None else torch.ones(plain.shape[:-1], dtype=torch.bool, device=plain.device)
         reprojection_rms = float(plain[used].square().sum(-1).mean().sqrt())
         r_gyro, r_accel = model.residuals(trajectory, imu_used.t_s, imu_used.gyroscope, imu_used.accelerometer)
         gyro_rms = float((r_gyro * noise.gyroscope_sigma).square().mean().sqrt())

@@ -110,7 +110,7 @@ def gravity_in_imu(
         gyroscope = gyroscope - gyroscope_bias
     # R_0k by integrating the gyroscope (midpoint rule), then the rotated average of the specific force.
     increments = exp_so3(0.5 * (gyroscope[1:] + gyroscope[:-1]) * (t[1:] - t[:-1]).unsqueeze(-1))
-    rotation = torch.eye(3, dtype=accelerometer.dtype)
+    rotation = torch.eye(3, dtype=accelerometer.dtype, device=accelerometer.device)
     total = accelerometer[0].clone()
     for k in range(count - 1):
         rotation = rotation @ increments[k]
@@ -240,14 +240,18 @@ def triangulate_tracks(
     ref_ray, obs_ray = rays(ref_world_cam, tracks.reference_pixels), rays(obs_world_cam, tracks.pixels[used])
     directions = torch.cat([ref_ray, obs_ray])
     centres = torch.cat([ref_world_cam[:, :3, 3], obs_world_cam[:, :3, 3]])
-    index = torch.cat([torch.arange(count), landmark])
-    eye = torch.eye(3, dtype=directions.dtype)
+    index = torch.cat([torch.arange(count, device=landmark.device), landmark])
+    eye = torch.eye(3, dtype=directions.dtype, device=directions.device)
     projector = eye - directions.unsqueeze(-1) * directions.unsqueeze(-2)  # (R, 3, 3)
-    system = torch.zeros(count, 3, 3, dtype=directions.dtype).index_add_(0, index, projector)
-    right = torch.zeros(count, 3, dtype=directions.dtype).index_add_(0, index, (projector @ centres.unsqueeze(-1)).squeeze(-1))
+    system = torch.zeros(count, 3, 3, dtype=directions.dtype, device=directions.device).index_add_(0, index, projector)
+    right = torch.zeros(count, 3, dtype=directions.dtype, device=directions.device).index_add_(
+        0, index, (projector @ centres.unsqueeze(-1)).squeeze(-1)
+    )
 
     cosine = (obs_ray * ref_ray[landmark]).sum(-1).clamp(-1.0, 1.0)
-    parallax = torch.zeros(count, dtype=directions.dtype).scatter_reduce(0, landmark, torch.arccos(cosine), "amax", include_self=True)
+    parallax = torch.zeros(count, dtype=directions.dtype, device=directions.device).scatter_reduce(
+        0, landmark, torch.arccos(cosine), "amax", include_self=True
+    )
     enough = parallax >= min_parallax_rad
     # Tracks without parallax have a singular system: solve a regularised one there and mark them invalid.
     points = torch.linalg.solve(torch.where(enough[:, None, None], system, system + eye), right)
@@ -256,7 +260,7 @@ def triangulate_tracks(
         cam_world = inverse_se3(world_cam)
         return (cam_world[:, 2, :3] * points[which]).sum(-1) + cam_world[:, 2, 3]
 
-    ref_depth = depth_in(ref_world_cam, torch.arange(count))
+    ref_depth = depth_in(ref_world_cam, torch.arange(count, device=landmark.device))
     nearest = ref_depth.clone().scatter_reduce(0, landmark, depth_in(obs_world_cam, landmark), "amin", include_self=True)
     valid = enough & (nearest >= min_depth_m)
     inverse_depth = torch.where(valid, 1.0 / torch.where(valid, ref_depth, torch.ones_like(ref_depth)), fallback_inverse_depth)
@@ -302,7 +306,7 @@ def _cubic_interpolation(t_nodes: torch.Tensor, values: torch.Tensor, t_query: t
     """Four-point Lagrange interpolation of ``values`` ``(N, 3)`` at ``t_nodes`` ``(N,)`` to ``t_query``
     ``(Q,)``, which lie in the intervals ``[t_i, t_{i+1}]`` of ``interval`` ``(Q,)``: ``(Q, 3)``."""
     first = (interval - 1).clamp(0, len(t_nodes) - 4)
-    stencil = first.unsqueeze(-1) + torch.arange(4)  # (Q, 4)
+    stencil = first.unsqueeze(-1) + torch.arange(4, device=first.device)  # (Q, 4)
     nodes = t_nodes[stencil]
     weights = torch.ones_like(nodes)
     for j in range(4):
@@ -336,18 +340,18 @@ def _preintegrate(t: torch.Tensor, gyroscope: torch.Tensor, accelerometer: torch
     """
     count = len(t)
     step = t[1:] - t[:-1]
-    interval = torch.arange(count - 1)
+    interval = torch.arange(count - 1, device=t.device)
     offset = math.sqrt(3.0) / 6.0
     gauss = torch.stack([t[:-1] + (0.5 - offset) * step, t[:-1] + (0.5 + offset) * step])  # (2, N-1)
     omega = [_cubic_interpolation(t, gyroscope, gauss[i], interval) for i in range(2)]
     h = step.unsqueeze(-1)
     magnus = 0.5 * h * (omega[0] + omega[1]) + (math.sqrt(3.0) / 12.0) * h * h * torch.linalg.cross(omega[0], omega[1])
-    rotation = torch.cat([torch.eye(3, dtype=t.dtype).unsqueeze(0), _prefix_products(exp_so3(magnus))])
+    rotation = torch.cat([torch.eye(3, dtype=t.dtype, device=t.device).unsqueeze(0), _prefix_products(exp_so3(magnus))])
     force = (rotation @ accelerometer.unsqueeze(-1)).squeeze(-1)
     force_at = [_cubic_interpolation(t, force, gauss[i], interval) for i in range(2)]
     dv = 0.5 * h * (force_at[0] + force_at[1])
     dp = 0.5 * h * ((t[1:] - gauss[0]).unsqueeze(-1) * force_at[0] + (t[1:] - gauss[1]).unsqueeze(-1) * force_at[1])
-    zero = torch.zeros(1, 3, dtype=t.dtype)
+    zero = torch.zeros(1, 3, dtype=t.dtype, device=t.device)
     velocity = torch.cat([zero, dv.cumsum(0)])
     position = torch.cat([zero, (dp + h * velocity[:-1]).cumsum(0)])
     return rotation, position, velocity
@@ -514,7 +518,7 @@ def closed_form_initialisation(
     f64 = torch.float64
     t = imu.t_s[inside]
     gyroscope, accelerometer = imu.gyroscope[inside].to(f64), imu.accelerometer[inside].to(f64)
-    bias = torch.zeros(6, dtype=f64)
+    bias = torch.zeros(6, dtype=f64, device=t.device)
     for name, value, part in (("gyroscope_bias", gyroscope_bias, slice(0, 3)), ("accelerometer_bias", accelerometer_bias, slice(3, 6))):
         if value is not None:
             check_shape(value, name, (3,))
@@ -524,9 +528,9 @@ def closed_form_initialisation(
     count = tracks.reference_t_cam_s.shape[-1]
     used = torch.ones_like(tracks.landmark, dtype=torch.bool) if tracks.mask is None else tracks.mask
     pixels = torch.cat([tracks.reference_pixels, tracks.pixels[used]]).to(f64)
-    track = torch.cat([torch.arange(count), tracks.landmark[used]])
+    track = torch.cat([torch.arange(count, device=t.device), tracks.landmark[used]])
     source = torch.cat(
-        [torch.full((count,), -1, dtype=torch.int64), torch.nonzero(used).squeeze(-1)]
+        [torch.full((count,), -1, dtype=torch.int64, device=t.device), torch.nonzero(used).squeeze(-1)]
     )  # observation of each ray, -1 for references
     t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s[used]]), pixels[:, 1]).detach()
     in_window = (t_ray >= t[0]) & (t_ray <= t[-1])
@@ -545,13 +549,13 @@ def closed_form_initialisation(
         return direction, centre, (rotation, delta_p, delta_v)
 
     # Usable tracks: enough rays and parallax (rays compared in the start frame), the longest first.
-    direction, _, _ = geometry(bias, torch.arange(len(track)))
+    direction, _, _ = geometry(bias, torch.arange(len(track), device=t.device))
     rays = torch.bincount(track, minlength=count)
     order = torch.argsort(t_ray)
-    first = torch.full((count,), -1, dtype=torch.int64)
+    first = torch.full((count,), -1, dtype=torch.int64, device=t.device)
     first[track[order].flip(0)] = order.flip(0)  # the earliest ray of each track (the last write wins)
     cosine = (direction * direction[first.clamp(min=0)[track]]).sum(-1).clamp(-1.0, 1.0)
-    parallax = torch.zeros(count, dtype=f64).scatter_reduce(0, track, torch.arccos(cosine), "amax", include_self=True)
+    parallax = torch.zeros(count, dtype=f64, device=t.device).scatter_reduce(0, track, torch.arccos(cosine), "amax", include_self=True)
     candidates = torch.nonzero((first >= 0) & (rays >= 2) & (parallax >= min_parallax_rad)).squeeze(-1)
     if len(candidates) < min_tracks:
         raise FusionInitialisationError(
@@ -560,14 +564,14 @@ def closed_form_initialisation(
         )
     ranking = torch.argsort(rays[candidates].to(f64) + parallax[candidates] / (2 * math.pi), descending=True, stable=True)
     track_ids = candidates[ranking[:max_tracks]].sort().values
-    slot = torch.full((count,), -1, dtype=torch.int64)
-    slot[track_ids] = torch.arange(len(track_ids))
+    slot = torch.full((count,), -1, dtype=torch.int64, device=t.device)
+    slot[track_ids] = torch.arange(len(track_ids), device=t.device)
     kept = torch.nonzero(slot[track] >= 0).squeeze(-1)
     index, tau = slot[track[kept]], (t_ray[kept] - t[0]).unsqueeze(-1)
     landmarks = len(track_ids)
 
     # θ = (v0, g, biases estimated); a ray's centre is c = b + M (v0, g) with M = [τ I, τ²/2 I].
-    eye = torch.eye(3, dtype=f64)
+    eye = torch.eye(3, dtype=f64, device=t.device)
     design = torch.cat([tau.unsqueeze(-1) * eye, 0.5 * (tau * tau).unsqueeze(-1) * eye], -1)  # (R, 3, 6)
     # The biases estimated (indices into (gyroscope, accelerometer)); θ carries them only after the linear solves.
     estimated = [i for i, flag in enumerate([estimate_gyroscope_bias] * 3 + [estimate_accelerometer_bias] * 3) if flag]
@@ -609,11 +613,11 @@ def closed_form_initialisation(
             columns.append(((plus - minus) / (2 * steps[which])).unsqueeze(-1))
         jacobian_theta = torch.cat(columns, -1)  # (R, 3, size)
         jx_t = jacobian_x.transpose(-1, -2)
-        block = torch.zeros(landmarks, 3, 3, dtype=f64).index_add_(0, index, jx_t @ jacobian_x)
+        block = torch.zeros(landmarks, 3, 3, dtype=f64, device=t.device).index_add_(0, index, jx_t @ jacobian_x)
         # Depth along a ray is constrained by parallax alone: a whisker of damping keeps the block regular.
         block = block + 1e-9 * block.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None] * eye
-        coupling = torch.zeros(landmarks, 3, size, dtype=f64).index_add_(0, index, jx_t @ jacobian_theta)
-        right_x = -torch.zeros(landmarks, 3, dtype=f64).index_add_(0, index, (jx_t @ residual.unsqueeze(-1)).squeeze(-1))
+        coupling = torch.zeros(landmarks, 3, size, dtype=f64, device=t.device).index_add_(0, index, jx_t @ jacobian_theta)
+        right_x = -torch.zeros(landmarks, 3, dtype=f64, device=t.device).index_add_(0, index, (jx_t @ residual.unsqueeze(-1)).squeeze(-1))
         jt_t = jacobian_theta.transpose(-1, -2)
         normal = (jt_t @ jacobian_theta).sum(0)
         right_theta = -(jt_t @ residual.unsqueeze(-1)).squeeze(-1).sum(0)
@@ -629,7 +633,7 @@ def closed_form_initialisation(
         else:
             # The step's quadratic in absolute θ, minimised with the other unknowns free and |g| = magnitude.
             absolute_right = reduced_right + reduced @ theta
-            g, o = torch.tensor([3, 4, 5]), torch.tensor([i for i in range(size) if i not in (3, 4, 5)])
+            g, o = torch.tensor([3, 4, 5], device=t.device), torch.tensor([i for i in range(size) if i not in (3, 4, 5)], device=t.device)
             s_oo, s_og, s_gg = reduced[o][:, o], reduced[o][:, g], reduced[g][:, g]
             gravity_matrix = s_gg - s_og.T @ torch.linalg.solve(s_oo, s_og)
             gravity_right = absolute_right[g] - s_og.T @ torch.linalg.solve(s_oo, absolute_right[o])
@@ -641,8 +645,8 @@ def closed_form_initialisation(
         return points + points_step, theta + theta_step
 
     # The linear solve with the given biases, reweighted, then Gauss-Newton on the angular residuals.
-    linear = torch.ones(len(kept), dtype=f64)
-    points, theta = torch.zeros(landmarks, 3, dtype=f64), torch.zeros(6, dtype=f64)
+    linear = torch.ones(len(kept), dtype=f64, device=t.device)
+    points, theta = torch.zeros(landmarks, 3, dtype=f64, device=t.device), torch.zeros(6, dtype=f64, device=t.device)
     for _ in range(reweighting_steps + 1):
         points, theta = step(points, theta, linear, None)
         weighted, _, offset = residuals(points, theta, linear)
@@ -696,7 +700,7 @@ def closed_form_initialisation(
     elapsed = (t - t[0]).unsqueeze(-1)
     position = velocity0 * elapsed + 0.5 * gravity * elapsed**2 + delta_p
     velocity = velocity0 + gravity * elapsed + delta_v
-    T_world_imu = torch.eye(4, dtype=f64).repeat(samples, 1, 1)
+    T_world_imu = torch.eye(4, dtype=f64, device=t.device).repeat(samples, 1, 1)
     T_world_imu[:, :3, :3] = world_start @ rotation
     T_world_imu[:, :3, 3] = position @ world_start.T
     return WindowInitialisation(
@@ -849,13 +853,18 @@ def consistent_observations(
     f64 = torch.float64
     count = tracks.reference_t_cam_s.shape[-1]
     pixels = torch.cat([tracks.reference_pixels, tracks.pixels]).to(f64)
-    track = torch.cat([torch.arange(count), tracks.landmark])
+    track = torch.cat([torch.arange(count, device=tracks.landmark.device), tracks.landmark])
     t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s]), pixels[:, 1]).detach()
     t = imu.t_s
     rotation, _, _ = _preintegrate(t, imu.gyroscope.to(f64), torch.zeros_like(imu.gyroscope, dtype=f64))
     covered = (t_ray >= t[0]) & (t_ray <= t[-1])
     rotation_ray, _ = _at_times(
-        t, imu.gyroscope.to(f64), rotation, torch.zeros(len(t), 3, dtype=f64), torch.zeros(len(t), 3, dtype=f64), t_ray.clamp(t[0], t[-1])
+        t,
+        imu.gyroscope.to(f64),
+        rotation,
+        torch.zeros(len(t), 3, dtype=f64, device=t.device),
+        torch.zeros(len(t), 3, dtype=f64, device=t.device),
+        t_ray.clamp(t[0], t[-1]),
     )
     cam_imu = rig.T_cam_imu().detach().to(f64)
     rotation_ci = cam_imu[:3, :3]
@@ -877,13 +886,13 @@ def consistent_observations(
     bad = (distance > gate) & both_covered  # (P,)
 
     rays = len(t_ray)
-    bad_next = torch.zeros(rays, dtype=torch.bool)  # pair (ray, its successor) inconsistent
-    bad_prev = torch.zeros(rays, dtype=torch.bool)
-    has_next = torch.zeros(rays, dtype=torch.bool)
-    has_prev = torch.zeros(rays, dtype=torch.bool)
+    bad_next = torch.zeros(rays, dtype=torch.bool, device=t_ray.device)  # pair (ray, its successor) inconsistent
+    bad_prev = torch.zeros(rays, dtype=torch.bool, device=t_ray.device)
+    has_next = torch.zeros(rays, dtype=torch.bool, device=t_ray.device)
+    has_prev = torch.zeros(rays, dtype=torch.bool, device=t_ray.device)
     bad_next[a], bad_prev[b], has_next[a], has_prev[b] = bad, bad, True, True
-    successor = torch.full((rays,), -1, dtype=torch.int64)
-    predecessor = torch.full((rays,), -1, dtype=torch.int64)
+    successor = torch.full((rays,), -1, dtype=torch.int64, device=t_ray.device)
+    predecessor = torch.full((rays,), -1, dtype=torch.int64, device=t_ray.device)
     successor[a], predecessor[b] = b, a
     # The neighbour's other pair: consistent (False) or inconsistent, and missing (a two-ray track) counts as inconsistent.
     next_other_bad = torch.where(has_next, bad_next[successor.clamp(min=0)] | ~has_next[successor.clamp(min=0)], torch.ones_like(has_next))

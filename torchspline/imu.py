@@ -214,10 +214,11 @@ class SplineBias(nn.Module):
     def random_walk_residuals(self, random_walk: float) -> torch.Tensor:
         """Whitened prior residuals, ``(..., Q, 3)`` with ``Q = (order - 1) · segments``."""
         spline = self.spline
-        nodes, weights = torch.tensor(_gauss_legendre(spline.order - 1), dtype=torch.float64).unbind(0)
-        segments = torch.arange(spline.num_segments, dtype=torch.float64)
+        device = spline.control_points.device
+        nodes, weights = torch.tensor(_gauss_legendre(spline.order - 1), dtype=torch.float64, device=device).unbind(0)
+        segments = torch.arange(spline.num_segments, dtype=torch.float64, device=device)
         u = (0.5 * (nodes + 1)).unsqueeze(0) + segments.unsqueeze(1)  # (S, Q) in knot units
-        t = (spline.t0 + u * spline.dt).flatten().to(spline.control_points.device)
+        t = (spline.t0 + u * spline.dt).flatten()
         rate = spline.evaluate(t, derivatives=1).first_derivative
         scale = (0.5 * weights * spline.dt).repeat(spline.num_segments).sqrt().to(rate)
         return rate * scale.unsqueeze(-1) / max(random_walk, 1e-300)
@@ -240,12 +241,13 @@ class ImuIntrinsics(nn.Module):
     Args:
         batch: leading dims of the parameters.
         dtype: their dtype.
+        device: their device (None: torch's default).
     """
 
-    def __init__(self, batch: tuple[int, ...] = (), dtype: torch.dtype = torch.float64) -> None:
+    def __init__(self, batch: tuple[int, ...] = (), dtype: torch.dtype = torch.float64, device: torch.device | str | None = None) -> None:
         super().__init__()
-        self.gyroscope = nn.Parameter(torch.zeros(*batch, 9, dtype=dtype))
-        self.accelerometer = nn.Parameter(torch.zeros(*batch, 6, dtype=dtype))
+        self.gyroscope = nn.Parameter(torch.zeros(*batch, 9, dtype=dtype, device=device))
+        self.accelerometer = nn.Parameter(torch.zeros(*batch, 6, dtype=dtype, device=device))
 
     def gyroscope_matrix(self) -> torch.Tensor:
         """``I + S_g``, ``(..., 3, 3)``."""
@@ -290,6 +292,9 @@ class ImuModel(nn.Module):
         intrinsics: optional :class:`ImuIntrinsics`.
         estimate_extrinsic: whether ``body_imu_tangent`` requires grad.
         estimate_timeshift: whether ``timeshift`` requires grad.
+        dtype: of the defaults (zero biases, identity extrinsic, standard gravity).
+        device: of the defaults; None: that of the given ``T_body_imu``, gravity or biases (in this
+            order), else torch's default device.
     """
 
     def __init__(
@@ -305,14 +310,19 @@ class ImuModel(nn.Module):
         estimate_extrinsic: bool = False,
         estimate_timeshift: bool = False,
         dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
     ) -> None:
         super().__init__()
         self.noise = noise
-        zero = torch.zeros(3, dtype=dtype)
-        self.gravity = gravity if gravity is not None else Gravity(torch.tensor([0.0, 0.0, -STANDARD_GRAVITY], dtype=dtype))
+        if device is None:  # the device of the parts given, so that defaults are created beside them
+            parts = [part for part in (gravity, gyroscope_bias, accelerometer_bias) if part is not None]
+            given = [T_body_imu] + [t for part in parts for t in part.parameters()]
+            device = next((t.device for t in given if t is not None), None)
+        zero = torch.zeros(3, dtype=dtype, device=device)
+        self.gravity = gravity if gravity is not None else Gravity(torch.tensor([0.0, 0.0, -STANDARD_GRAVITY], dtype=dtype, device=device))
         self.gyroscope_bias = gyroscope_bias if gyroscope_bias is not None else ConstantBias(zero)
         self.accelerometer_bias = accelerometer_bias if accelerometer_bias is not None else ConstantBias(zero)
-        reference = torch.eye(4, dtype=dtype) if T_body_imu is None else T_body_imu.detach().clone()
+        reference = torch.eye(4, dtype=dtype, device=device) if T_body_imu is None else T_body_imu.detach().clone()
         check_shape(reference, "T_body_imu", ("...", 4, 4))
         self.register_buffer("body_imu_reference", reference)
         self.body_imu_tangent = nn.Parameter(

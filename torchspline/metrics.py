@@ -85,7 +85,7 @@ def associate(t_a_ns: torch.Tensor, t_b_ns: torch.Tensor, max_difference_ns: int
     check_shape(t_a_ns, "t_a_ns", ("N",), floating=False)
     check_shape(t_b_ns, "t_b_ns", ("M",), floating=False)
     if t_b_ns.numel() == 0:
-        empty = torch.zeros(0, dtype=torch.int64)
+        empty = torch.zeros(0, dtype=torch.int64, device=t_a_ns.device)
         return empty, empty
     after = torch.searchsorted(t_b_ns, t_a_ns).clamp(max=len(t_b_ns) - 1)
     before = (after - 1).clamp(min=0)

@@ -63,8 +63,9 @@ class CameraRig(nn.Module):
         self.cam_imu_tangent = nn.Parameter(
             torch.zeros(*T_cam_imu.shape[:-2], 6, dtype=T_cam_imu.dtype, device=T_cam_imu.device), requires_grad=estimate_extrinsic
         )
-        self.timeshift = nn.Parameter(torch.tensor(float(timeshift_cam_imu), dtype=torch.float64), requires_grad=estimate_timeshift)
-        self.line_delay = nn.Parameter(torch.tensor(float(line_delay), dtype=torch.float64), requires_grad=estimate_line_delay)
+        scalar = {"dtype": torch.float64, "device": T_cam_imu.device}
+        self.timeshift = nn.Parameter(torch.tensor(float(timeshift_cam_imu), **scalar), requires_grad=estimate_timeshift)
+        self.line_delay = nn.Parameter(torch.tensor(float(line_delay), **scalar), requires_grad=estimate_line_delay)
         self._global_shutter = float(line_delay) == 0.0 and not estimate_line_delay
 
     def T_cam_imu(self) -> torch.Tensor:
