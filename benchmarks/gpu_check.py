@@ -29,7 +29,7 @@ import torch
 from common import cpu_name
 
 import torchspline as ts
-from torchspline import ImuMeasurements, MocapSequence, calibrate_imu_to_mocap
+from torchspline import MocapSequence, calibrate_imu_to_mocap
 from torchspline.lie import exp_se3
 from torchspline.sim import mocap_scenario
 
@@ -93,20 +93,11 @@ def spline_evaluation(device: torch.device, queries: int) -> list[dict]:
     return rows
 
 
-def to_device(sequence: MocapSequence, device: torch.device) -> MocapSequence:
-    imu = sequence.imu
-    return MocapSequence(
-        ImuMeasurements(imu.t_s.to(device), imu.gyroscope.to(device), imu.accelerometer.to(device)),
-        sequence.t_poses_s.to(device),
-        sequence.T_world_body.to(device),
-    )
-
-
 def batched_fits(device: torch.device, sizes: list[int], sequential_up_to: int) -> dict:
     scenarios = [mocap_scenario(duration_s=10.0, seed=seed) for seed in range(max(sizes))]
     noise = scenarios[0].imu.noise
     sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
-    on_device = [to_device(s, device) for s in sequences]
+    on_device = [s.to(device) for s in sequences]
     cpu = calibrate_imu_to_mocap(sequences[:2], noise)
     dev = calibrate_imu_to_mocap(on_device[:2], noise)
     agreement = dict(

@@ -14,7 +14,7 @@ import contextlib
 import pytest
 import torch
 
-from torchspline import ConstantBias, Gravity, ImuIntrinsics, ImuModel, MocapSequence, SplineBias, calibrate_imu_to_mocap
+from torchspline import ConstantBias, Gravity, ImuIntrinsics, ImuMeasurements, ImuModel, MocapSequence, SplineBias, calibrate_imu_to_mocap
 from torchspline.calibration import calibrate_camera_imu
 from torchspline.fit import fit_pose_spline, fit_rd_spline
 from torchspline.fuse import fuse_tracks
@@ -102,6 +102,17 @@ def test_implicit_gradient_spline_bias_and_imu_intrinsics():
         parameters = result.parameters
         (gradient,) = torch.autograd.grad(parameters["imu.accelerometer_bias.value"].sum(), weight)
     assert on_cpu(gradient)
+
+
+def test_records_move_to_a_device():
+    s = mocap_scenario(duration_s=1.0)
+    moved = MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body).to("meta")
+    tensors = [moved.imu.t_s, moved.imu.gyroscope, moved.imu.accelerometer, moved.t_poses_s, moved.T_world_body]
+    assert isinstance(moved.imu, ImuMeasurements) and all(t.device.type == "meta" for t in tensors)
+    assert moved.imu.t_s.dtype == moved.t_poses_s.dtype == F64 and moved.imu.mask is None
+    tracks = tracks_scenario(duration_s=1.0, landmarks=50).observations
+    assert all(getattr(tracks.to("meta"), name).device.type == "meta" for name in ("t_cam_s", "pixels", "landmark", "reference_pixels"))
+    assert tracks.to("meta").landmark.dtype == torch.int64
 
 
 def test_associate_without_matches():

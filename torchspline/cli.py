@@ -138,6 +138,16 @@ def _mocap_yaml(result) -> dict:
     }
 
 
+def _device(name: str) -> torch.device:
+    """The torch device ``name`` names, checked to be usable here."""
+    try:
+        device = torch.device(name)
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError) as error:  # torch raises AssertionError for CUDA in a CPU build
+        raise ValueError(f"--device {name}: expected a device this machine has (cpu, or cuda where a GPU is), got: {error}") from None
+    return device
+
+
 def mocap(args: argparse.Namespace) -> int:
     from .mocap import calibrate_imu_to_mocap
 
@@ -146,8 +156,9 @@ def mocap(args: argparse.Namespace) -> int:
         raise ValueError(
             f"expected as many --poses as --imu (one pair per sequence), got {len(args.imu)} --imu and {len(args.poses)} --poses"
         )
+    device = _device(args.device)
     noise = io.read_imu_yaml(args.imu_config)
-    sequences = [io.read_mocap_recording(imu, poses)[0] for imu, poses in zip(args.imu, args.poses)]
+    sequences = [io.read_mocap_recording(imu, poses)[0].to(device) for imu, poses in zip(args.imu, args.poses)]
     print(
         f"read {len(sequences)} sequence(s): " + ", ".join(f"{len(s.imu.t_s)} IMU samples and {len(s.t_poses_s)} poses" for s in sequences),
         file=sys.stderr,
@@ -314,6 +325,7 @@ def _parser() -> argparse.ArgumentParser:
     moc.add_argument("--output", required=True, help="output yaml (imu0:, or sequences: for several pairs)")
     moc.add_argument("--sequential", action="store_true", help="fit the sequences one after another instead of batched")
     moc.add_argument("--knot-spacing", type=float, default=0.05, help="spline knot spacing in seconds (default 0.05)")
+    moc.add_argument("--device", default="cpu", help="torch device of the fit, e.g. cuda or cuda:1 (default cpu)")
     moc.set_defaults(run=mocap)
     fus = sub.add_parser("fuse", help="estimate the trajectory from feature tracks and an IMU, without a calibration target")
     fus.add_argument("--imu", required=True, help="IMU csv, EuRoC layout (plain or gzip)")

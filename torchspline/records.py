@@ -7,6 +7,7 @@ masked (``mask`` True where a measurement exists).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import torch
@@ -22,8 +23,21 @@ def _check_time(t: torch.Tensor, name: str) -> None:
         raise ShapeError(f"{name} must be float64 seconds, got dtype {t.dtype}")
 
 
+class _Record:
+    """``to(device)`` for the records: a copy with every tensor (and nested record) on ``device``,
+    dtypes kept (times stay float64)."""
+
+    def to(self, device: torch.device | str):
+        def moved(value):
+            if isinstance(value, torch.Tensor):
+                return value.to(device)
+            return value.to(device) if isinstance(value, _Record) else value
+
+        return dataclasses.replace(self, **{f.name: moved(getattr(self, f.name)) for f in dataclasses.fields(self)})
+
+
 @dataclass
-class ImuMeasurements:
+class ImuMeasurements(_Record):
     """IMU samples.
 
     Attributes:
@@ -48,7 +62,7 @@ class ImuMeasurements:
 
 
 @dataclass
-class TargetObservations:
+class TargetObservations(_Record):
     """Detections of known target points (world frame = target frame) in camera frames.
 
     Attributes:
@@ -78,7 +92,7 @@ class TargetObservations:
 
 
 @dataclass
-class FeatureTracks:
+class FeatureTracks(_Record):
     """Observations of unknown landmarks, each parametrised in its reference observation.
 
     Attributes:
@@ -122,7 +136,7 @@ class FeatureTracks:
 
 
 @dataclass
-class MocapSequence:
+class MocapSequence(_Record):
     """One recording: IMU samples and motion-capture poses on a common time base (seconds from a start).
 
     Attributes:
