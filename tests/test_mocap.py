@@ -8,7 +8,7 @@ import pytest
 import torch
 import yaml
 
-from torchspline import MocapSequence, SE3Spline, calibrate_imu_to_mocap
+from torchspline import MocapSequence, SE3Spline, calibrate_imu_to_mocap, mocap
 from torchspline.cli import main
 from torchspline.fit import fit_pose_spline
 from torchspline.initialisation import InitialisationError, initialise_imu_on_trajectory, initialise_imus_on_trajectories
@@ -63,6 +63,20 @@ def test_sequential_gives_the_batched_answers(scenarios, batched):
         assert torch.allclose(a.accelerometer_bias, b.accelerometer_bias, atol=1e-8)
         assert a.solver.iterations == b.solver.iterations
 
+
+
+def test_loose_early_rounds_give_the_tight_answers(scenarios, batched, monkeypatch):
+    # The noise rounds before the last stop at a relative decrease of 1e-7: every round at 1e-10 gives
+    # the same calibration (far below its errors, ~1e-3) in more iterations.
+    monkeypatch.setattr(mocap, "_ROUND_TOLERANCE", 1e-10)
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    tight = calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05)
+    for a, b in zip(batched, tight):
+        assert torch.allclose(a.T_body_imu, b.T_body_imu, atol=1e-8)
+        assert abs(a.timeshift_poses_imu - b.timeshift_poses_imu) < 1e-8
+        assert torch.allclose(a.gyroscope_bias, b.gyroscope_bias, atol=1e-8)
+        assert a.noise_inflation == pytest.approx(b.noise_inflation, rel=1e-6)
+        assert a.solver.iterations < b.solver.iterations
 
 def test_batched_initialisation_equals_one_sequence_at_a_time(scenarios):
     # One pose fit with padding and masks, and the offset search of both sequences in lockstep.

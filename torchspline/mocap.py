@@ -55,6 +55,13 @@ __all__ = ["MocapCalibration", "calibrate_imu_to_mocap"]
 _CHUNK_ROWS = 4096
 _MIN_SEQUENCE_ROWS = 256
 
+# The solver's relative-cost tolerance in the rounds before the last: they only set the noise inflation
+# (the residuals' RMS per block), which a cost converged to 1e-7 gives to far better than the
+# variance-component estimate itself; the last round, at the default 1e-10, polishes the parameters.
+# Measured on 4 simulated 10 s sequences (seeds 0-3): 15 -> 12 iterations batched, 14-15 -> 12-13 per
+# sequence alone; T_body_imu moves by 1.4e-10, the time shift by 1e-10 s, the inflations not in 4 digits.
+_ROUND_TOLERANCE = 1e-7
+
 
 @dataclass
 class MocapCalibration:
@@ -250,7 +257,8 @@ def _solve(
             # Never below the configured noise: a fit that absorbs part of the noise would otherwise
             # shrink the sigmas round after round.
             inflation = block_rms().clamp_min(1.0)
-        result = levenberg_marquardt(objective, trajectory, terms, max_iterations=max_iterations, callback=progress)
+        tolerance = {} if round_ == noise_rounds else {"tolerance": _ROUND_TOLERANCE}
+        result = levenberg_marquardt(objective, trajectory, terms, max_iterations=max_iterations, callback=progress, **tolerance)
         results.append(result.sequences if result.sequences else [result])
     sequences = [_merge([round_[b] for round_ in results]) for b in range(len(prepared))]
 
@@ -317,7 +325,8 @@ def calibrate_imu_to_mocap(
             variance-component estimate, never below the configured values). Real flights need it: on
             EuRoC V1_01_easy the accelerometer residuals are ~30x the datasheet noise (vibration the
             spline cannot follow), and at the datasheet weights the accelerometer alone would set
-            ``T_body_imu``. 0 keeps the configured sigmas.
+            ``T_body_imu``. 0 keeps the configured sigmas. The rounds before the last stop at a
+            relative cost decrease of 1e-7, the last at the solver's default 1e-10.
         progress: called with (iteration, total cost) after each iteration that accepted a step.
 
     Returns:
