@@ -60,6 +60,7 @@ _MIN_SEQUENCE_ROWS = 256
 # variance-component estimate itself; the last round, at the default 1e-10, polishes the parameters.
 # Measured on 4 simulated 10 s sequences (seeds 0-3): 15 -> 12 iterations batched, 14-15 -> 12-13 per
 # sequence alone; T_body_imu moves by 1.4e-10, the time shift by 1e-10 s, the inflations not in 4 digits.
+# On the whole EuRoC V1_01_easy flight 35 -> 33 iterations, T_body_imu moves by 2e-7, the time shift by 1e-7 s.
 _ROUND_TOLERANCE = 1e-7
 
 
