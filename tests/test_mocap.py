@@ -64,7 +64,6 @@ def test_sequential_gives_the_batched_answers(scenarios, batched):
         assert a.solver.iterations == b.solver.iterations
 
 
-
 def test_loose_early_rounds_give_the_tight_answers(scenarios, batched, monkeypatch):
     # The noise rounds before the last stop at a relative decrease of 1e-7: every round at 1e-10 gives
     # the same calibration (far below its errors, ~1e-3) in more iterations.
@@ -77,6 +76,7 @@ def test_loose_early_rounds_give_the_tight_answers(scenarios, batched, monkeypat
         assert torch.allclose(a.gyroscope_bias, b.gyroscope_bias, atol=1e-8)
         assert a.noise_inflation == pytest.approx(b.noise_inflation, rel=1e-6)
         assert a.solver.iterations < b.solver.iterations
+
 
 def test_batched_initialisation_equals_one_sequence_at_a_time(scenarios):
     # One pose fit with padding and masks, and the offset search of both sequences in lockstep.
