@@ -180,3 +180,49 @@ def test_two_pass_linearisation_with_nanosecond_times_and_a_twice_evaluating_ter
             reference = _linearise(objective, spline, terms, globals_, graph=True)
             for got, expected in zip((fast[0].band, *fast[1:5]), (reference[0].band, *reference[1:5])):
                 assert (got - expected).abs().max() <= 1e-10 * expected.abs().max().clamp_min(1.0)
+
+
+def test_two_pass_linearisation_carries_only_the_outputs_a_term_moves_with(monkeypatch):
+    # The second pass carries increments only for the flattened spline outputs the term's residuals
+    # have a non-zero derivative in at this point ([e, p, w, v, alpha, a], 18 for derivatives 2): the
+    # IMU term never reads the position or the world-frame velocity. A derivative that is zero only at
+    # this point (velocity * offset with offset 0) is left out there and carried once it is not; the
+    # normal equations equal forward mode through everything either way.
+    from torch import nn
+
+    import torchspline.solvers._system as system
+
+    read = []
+    original = system._read_outputs
+    monkeypatch.setattr(system, "_read_outputs", lambda output, record: read.append(original(output, record)) or read[-1])
+
+    objective, spline, rig, imu, terms, _ = calibration_problem(perturb=True)
+    globals_ = system._global_parameters(objective, spline)
+    with torch.no_grad():
+        system._linearise(objective, spline, terms[1:], globals_)  # the IMU term
+    # Rotation, angular velocity, acceleration; not the angular acceleration either: the IMU sits at
+    # the body origin (no lever arm), so its derivative is zero here.
+    assert [r.tolist() for r in read] == [[0, 1, 2, 6, 7, 8, 15, 16, 17]]
+
+    gen = torch.Generator().manual_seed(7)
+    spline = SE3Spline.from_poses(exp_se3(0.3 * torch.randn(12, 6, generator=gen, dtype=F64)), dt=0.1)
+    objective = nn.Module()
+    objective.trajectory = spline
+    objective.offset = nn.Parameter(torch.zeros(3, dtype=F64))
+    t = torch.linspace(0.0, 0.85, 40, dtype=F64)
+
+    def term(obj, traj):
+        out = traj.evaluate(t, 1)
+        return out.pose[..., :3, 3] - 1.0 + out.velocity_world * obj.offset
+
+    globals_ = system._global_parameters(objective, spline)
+    with torch.no_grad():
+        spline.control_tangent.normal_(0.0, 1e-3, generator=gen)
+        for offset, outputs in ((0.0, [3, 4, 5]), (0.5, [3, 4, 5, 9, 10, 11])):
+            objective.offset.fill_(offset)
+            read.clear()
+            fast = system._linearise(objective, spline, [term], globals_)
+            reference = system._linearise(objective, spline, [term], globals_, graph=True)
+            assert [r.tolist() for r in read] == [outputs]
+            for got, expected in zip((fast[0].band, *fast[1:5]), (reference[0].band, *reference[1:5])):
+                assert (got - expected).abs().max() <= 1e-10 * expected.abs().max().clamp_min(1.0)

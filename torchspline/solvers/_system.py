@@ -91,6 +91,7 @@ class _Record:
     d_local: torch.Tensor  # (*Q, n, order * 6): with respect to the query's own local increment
     d_time: torch.Tensor | None  # (*Q, n): with respect to its time (None for int64 times)
     segment: torch.Tensor  # (*Q,)
+    probe_value: torch.Tensor  # (*Q, n): ``value`` as the leaf the term's probe read, for _read_outputs
 
 
 class _RecordingTrajectory(_TrajectoryView):
@@ -122,7 +123,9 @@ class _RecordingTrajectory(_TrajectoryView):
                 rotation, flat = _flatten_evaluation(out, derivatives)
                 jacobians = rowwise_jacobian(flat, [local, query_t] if timed else [local])
             flat, d_local, d_time = flat.detach(), jacobians[0].flatten(-2), jacobians[-1]
-        self.records.append(_Record(t, derivatives, rotation, flat, d_local, d_time if timed else None, segment))
+        leaf = flat.detach().requires_grad_(torch.is_grad_enabled())
+        self.records.append(_Record(t, derivatives, rotation, flat, d_local, d_time if timed else None, segment, leaf))
+        flat = leaf
         if timed and query_time.requires_grad:  # the dependency probe (_reached_leaves) follows the time too
             flat = flat + d_time * (query_time - t).unsqueeze(-1)
         return _unflatten_evaluation(rotation, flat, derivatives)
@@ -134,16 +137,25 @@ class _LinearisedTrajectory(_TrajectoryView):
     ``torch.func.jacfwd`` runs through the term's own operations only; the chain rule through the
     recorded output Jacobians then gives the control-pose blocks."""
 
-    def __init__(self, spline: SE3Spline | SplitSpline, record: _Record, output_increment: torch.Tensor) -> None:
+    def __init__(
+        self, spline: SE3Spline | SplitSpline, record: _Record, output_increment: torch.Tensor, outputs: torch.Tensor | None = None
+    ) -> None:
         super().__init__(spline)
         self.record = record
+        # The increment of the flattened outputs ``outputs`` (int64, ``(k,)``) only, the others held
+        # at their values (a term whose residuals do not move with them); None: all ``(n,)``.
         self.output_increment = output_increment
+        self.outputs = outputs
 
     def evaluate(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
         record = self.record
         if self.segments or record.derivatives != derivatives:
             raise TorchsplineError("a term must evaluate the trajectory the same way on every call during a linearisation")
-        flat = record.value + self.output_increment
+        increment = self.output_increment
+        if self.outputs is not None:
+            selector = torch.nn.functional.one_hot(self.outputs, record.value.shape[-1]).to(record.value.dtype)  # (k, n)
+            increment = increment @ selector
+        flat = record.value + increment
         if record.d_time is not None:
             flat = flat + record.d_time * (t - record.t).unsqueeze(-1)
         self.segments.append(record.segment)
@@ -236,6 +248,26 @@ def _reached_leaves(output: torch.Tensor, leaves: tuple[torch.Tensor, ...]) -> l
     return reached
 
 
+def _read_outputs(output: torch.Tensor, record: _Record) -> torch.Tensor:
+    """The flattened spline outputs ``(k,)`` (int64 indices into ``record.value``'s last dim) that
+    ``output`` has a non-zero derivative in at this point, from one backward pass with fixed weights in
+    [0.5, 1.5] (a cancellation to exactly zero would need weights tuned to the Jacobian). The others'
+    Jacobian columns are zero here, so the second pass leaves them out exactly; an IMU term never
+    reads the position and the world-frame velocity (6 of its 18)."""
+    leaf = record.probe_value
+    n = leaf.shape[-1]
+    if not (output.requires_grad and leaf.requires_grad):
+        return torch.arange(n, device=leaf.device)
+    weights = 1.0 + 0.5 * torch.sin(torch.arange(output.numel(), dtype=output.dtype, device=output.device) * 12.9898)
+    try:
+        (gradient,) = torch.autograd.grad(output, leaf, weights.reshape(output.shape), allow_unused=True)
+    except RuntimeError:  # an operation without a backward formula: carry every output, as forward mode can
+        return torch.arange(n, device=leaf.device)
+    if gradient is None:
+        return torch.zeros(0, dtype=torch.int64, device=leaf.device)
+    return torch.nonzero(gradient.ne(0).reshape(-1, n).any(0)).squeeze(-1)
+
+
 def _linearise(objective, spline, terms, globals_, values=None, graph=False):
     """The Gauss-Newton system at the current state: band, border, corner, gradients and global sizes.
 
@@ -265,7 +297,7 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
     offsets_g = [sum(sizes[:i]) for i in range(len(sizes))]
     for term in terms:
         bound = _Bound(objective, term)
-        record = None
+        record, outputs = None, None
         used = list(range(len(values)))
         if not graph:
             # First pass: the spline's outputs and their derivatives per query (_RecordingTrajectory),
@@ -276,14 +308,15 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
             with torch.enable_grad():
                 probe = torch.func.functional_call(bound, dict(zip(names, leaves)), (recorder,), strict=False)
             used = [i for i, reached in enumerate(_reached_leaves(probe, leaves)) if reached]
-            del probe
             record = recorder.records[0] if len(recorder.records) == 1 else None
+            outputs = _read_outputs(probe, record) if record is not None else None
+            del probe
 
-        def f(local, *deltas, bound=bound, record=record, used=used):
+        def f(local, *deltas, bound=bound, record=record, used=used, outputs=outputs):
             if record is None:
                 trajectory = LocalTrajectory(spline, local, linearisation)
             else:
-                trajectory = _LinearisedTrajectory(spline, record, local)
+                trajectory = _LinearisedTrajectory(spline, record, local, outputs)
             swapped = dict(zip(names, values))
             for i, delta in zip(used, deltas):
                 swapped[names[i]] = values[i] + delta
@@ -293,7 +326,7 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
             segment = trajectory.segments[-1] if trajectory.segments else residual.new_zeros(0, dtype=torch.int64)
             return residual, (residual, segment)
 
-        first = zero_local if record is None else record.value.new_zeros(record.value.shape[-1])
+        first = zero_local if record is None else record.value.new_zeros(len(outputs))
         with no_graph():  # forward mode only: no autograd graph unless unrolling
             jacobian_of = torch.func.jacfwd(f, argnums=tuple(range(len(used) + 1)), has_aux=True)
             jacobians, (residual, segment) = jacobian_of(first, *(zero_deltas[i] for i in used))
@@ -316,7 +349,7 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
         if record is None:
             jac_l = jacobians[0].reshape(*batch, rows, d, order * 6)
         else:  # the chain rule through the recorded output Jacobians
-            jac_l = jacobians[0].reshape(*batch, rows, d, -1).to(dtype) @ _per_row(record.d_local, residual, batch, 2)
+            jac_l = jacobians[0].reshape(*batch, rows, d, -1).to(dtype) @ _per_row(record.d_local[..., outputs, :], residual, batch, 2)
         bins = SegmentBins(across_sequences(rows_segment, batch, k), flat_batch * k)
         part = border.new_zeros(border.shape[0], columns.numel()) if used else None
         jac_g_rows = jac_g.reshape(-1, d, columns.numel()) if used else None

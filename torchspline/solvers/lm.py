@@ -17,7 +17,10 @@ globals, the trajectory replayed as a first-order function of both; since each r
 its own query, that gives every row's Jacobian blocks in one pass through the term's own operations,
 and the chain rule through the recorded derivatives the control-pose blocks. The first pass also
 records an autograd graph from the globals, and the second carries tangent directions only for the
-globals that graph reaches (a reprojection term never reads an IMU bias). (Forward mode through
+globals that graph reaches (a reprojection term never reads an IMU bias), and for the spline outputs
+in which one backward pass through that graph finds a non-zero derivative at this point (an IMU term
+never reads the position or the world-frame velocity; the others' Jacobian columns are zero here, so
+leaving them out is exact). (Forward mode through
 the spline itself, :class:`LocalTrajectory`, is what the unrolled solver differentiates; it gives the
 same blocks, tests/test_lm.py, at 2-3 times the cost.) Terms that never evaluate the trajectory
 (priors) contribute to the globals only.
