@@ -87,11 +87,10 @@ class _Record:
     t: torch.Tensor  # the query times as the term passed them
     derivatives: int
     rotation: torch.Tensor  # (*Q, 3, 3)
-    value: torch.Tensor  # (*Q, n): _flatten_evaluation's vector
+    value: torch.Tensor  # (*Q, n): _flatten_evaluation's vector; in a probe, the leaf it read (_read_outputs)
     d_local: torch.Tensor  # (*Q, n, order * 6): with respect to the query's own local increment
     d_time: torch.Tensor | None  # (*Q, n): with respect to its time (None for int64 times)
     segment: torch.Tensor  # (*Q,)
-    probe_value: torch.Tensor  # (*Q, n): ``value`` as the leaf the term's probe read, for _read_outputs
 
 
 class _RecordingTrajectory(_TrajectoryView):
@@ -123,9 +122,8 @@ class _RecordingTrajectory(_TrajectoryView):
                 rotation, flat = _flatten_evaluation(out, derivatives)
                 jacobians = rowwise_jacobian(flat, [local, query_t] if timed else [local])
             flat, d_local, d_time = flat.detach(), jacobians[0].flatten(-2), jacobians[-1]
-        leaf = flat.detach().requires_grad_(torch.is_grad_enabled())
-        self.records.append(_Record(t, derivatives, rotation, flat, d_local, d_time if timed else None, segment, leaf))
-        flat = leaf
+        flat = flat.detach().requires_grad_(torch.is_grad_enabled())
+        self.records.append(_Record(t, derivatives, rotation, flat, d_local, d_time if timed else None, segment))
         if timed and query_time.requires_grad:  # the dependency probe (_reached_leaves) follows the time too
             flat = flat + d_time * (query_time - t).unsqueeze(-1)
         return _unflatten_evaluation(rotation, flat, derivatives)
@@ -254,7 +252,7 @@ def _read_outputs(output: torch.Tensor, record: _Record) -> torch.Tensor:
     [0.5, 1.5] (a cancellation to exactly zero would need weights tuned to the Jacobian). The others'
     Jacobian columns are zero here, so the second pass leaves them out exactly; an IMU term never
     reads the position and the world-frame velocity (6 of its 18)."""
-    leaf = record.probe_value
+    leaf = record.value
     n = leaf.shape[-1]
     if not (output.requires_grad and leaf.requires_grad):
         return torch.arange(n, device=leaf.device)
