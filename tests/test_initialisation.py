@@ -14,7 +14,7 @@ import torch
 from helpers import EUROC_CAM0, EUROC_IMU_NOISE
 from kornia.geometry.calibration import solve_pnp_dlt
 
-from torchspline import CameraModel, CameraRig, ImuModel, ImuNoise, SE3Spline
+from torchspline import CameraModel, CameraRig, ImuModel, ImuNoise, SE3Spline, initialisation
 from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fit import fit_pose_spline
 from torchspline.imu import ConstantBias, Gravity
@@ -353,6 +353,63 @@ def test_time_offset_of_the_scene(scene, camera_spline):
     assert torch.allclose(same, rotation, atol=1e-12)
     with pytest.raises(InitialisationError, match="edge of the searched range"):
         refine_offset_and_rotation(camera_spline, t_imu, gyroscope, TIMESHIFT + 0.1, search_s=0.02, margin_s=KNOT_SPACING)
+
+
+def _direct_lagged_sums(t_a, values_a, t_b, values_b, start, resolution, length, lags):
+    """_lagged_sums's sums by their definition, one lag at a time, on the whole grid at once."""
+    grid = start + resolution * torch.arange(length, dtype=F64)
+    a, ma = initialisation._resample(t_a, values_a, grid)
+    b, mb = initialisation._resample(t_b, values_b, grid)
+    a, b = a - torch.where(ma.unsqueeze(-1), values_a.mean(0), 0.0), b - torch.where(mb.unsqueeze(-1), values_b.mean(0), 0.0)
+    ma, mb = ma.to(F64).unsqueeze(-1), mb.to(F64).unsqueeze(-1)
+    pad = lambda x: torch.cat([x.new_zeros(lags, x.shape[-1]), x, x.new_zeros(lags, x.shape[-1])])  # noqa: E731
+    b_pad, mb_pad = pad(b), pad(mb)
+    rows = []
+    for k in range(-lags, lags + 1):
+        bk, mbk = b_pad[lags + k : lags + k + length], mb_pad[lags + k : lags + k + length]
+        products = [a * bk, a * mbk, ma * bk, a * a * mbk, ma * bk * bk, ma * mbk]
+        rows.append(torch.cat([p.sum(0) for p in products]))
+    return torch.stack(rows, -1), float(ma.sum()), float(mb.sum())
+
+
+@pytest.mark.parametrize("group_points", [1 << 14, 1 << 20])
+def test_lagged_sums_in_chunks_equal_their_definition(monkeypatch, group_points):
+    # A grid of 40,001 points at 60 lags: transforms of 2^14 points, 3 chunks of a's grid; with
+    # 2^14 points per group each chunk is transformed alone, with 2^20 all three together.
+    monkeypatch.setattr(initialisation, "_GROUP_POINTS", group_points)
+    sizes = []
+    rfft = torch.fft.rfft
+    monkeypatch.setattr(torch.fft, "rfft", lambda x, n, *args: sizes.append(x.shape[:-2].numel() * n) or rfft(x, n, *args))
+    gen = torch.Generator().manual_seed(3)
+    t_a = torch.sort(torch.rand(900, generator=gen, dtype=F64) * 3.6 + 0.2).values
+    t_b = torch.arange(0.013, 4.1, 0.005, dtype=F64)
+    values_a, values_b = torch.randn(900, 2, generator=gen, dtype=F64), torch.randn(t_b.shape[0], 2, generator=gen, dtype=F64)
+    start, resolution, length, lags = 0.1, 1e-4, 40001, 60
+    got, points_a, points_b = initialisation._lagged_sums(
+        (t_a, values_a, values_a.mean(0)), (t_b, values_b, values_b.mean(0)), start, resolution, length, lags
+    )
+    expected, expected_a, expected_b = _direct_lagged_sums(t_a, values_a, t_b, values_b, start, resolution, length, lags)
+    assert got.shape == (11, 2 * lags + 1)
+    assert torch.allclose(got, expected, rtol=1e-10, atol=1e-8 * float(expected.abs().max()))
+    assert (points_a, points_b) == (expected_a, expected_b)
+    # The working memory follows the group, not the grid: no transform of more points than it holds.
+    assert len(sizes) == 2 * math.ceil(3 / max(1, group_points >> 14)) and max(sizes) <= max(group_points, 1 << 14)
+
+
+def test_time_offset_of_a_long_recording_is_the_same_in_chunks(monkeypatch):
+    # 200 s at 0.1 ms: a 2M-point grid, in groups of 2^20 or 2^16 points, against one group of all.
+    gen = torch.Generator().manual_seed(5)
+    t_b = torch.arange(0.0, 200.0, 0.005, dtype=F64)
+    t_a = torch.arange(1.0, 198.0, 0.05, dtype=F64)
+    freqs, phases = torch.rand(12, generator=gen, dtype=F64) * 4, torch.rand(12, generator=gen, dtype=F64) * 6
+    signal = lambda s: torch.sin(s.unsqueeze(-1) * freqs + phases).sum(-1)  # noqa: E731
+    noisy_b = signal(t_b - 0.0213) + 0.05 * torch.randn(t_b.shape[0], generator=gen, dtype=F64)
+    estimates = []
+    for points in (1 << 16, 1 << 20, 1 << 23):
+        monkeypatch.setattr(initialisation, "_GROUP_POINTS", points)
+        estimates.append(estimate_time_offset(t_a, signal(t_a), t_b, noisy_b))
+    assert estimates[0] == pytest.approx(0.0213, abs=2e-4)
+    assert max(estimates) - min(estimates) < 1e-12
 
 
 def test_time_offset_rejects_what_it_cannot_resolve():

@@ -612,7 +612,7 @@ def _search_offsets(
 
 def _resample(t: torch.Tensor, values: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Linear interpolation of ``values`` ``(M, C)`` sampled at increasing ``t`` ``(M,)`` on ``grid``
-    ``(L,)``; zero outside ``[t[0], t[-1]]``. Returns the values ``(L, C)`` and the inside mask ``(L,)``."""
+    ``(...)``; zero outside ``[t[0], t[-1]]``. Returns the values ``(..., C)`` and the inside mask ``(...)``."""
     inside = (grid >= t[0]) & (grid <= t[-1])
     right = torch.searchsorted(t, grid).clamp(1, t.shape[0] - 1)
     left = right - 1
@@ -621,24 +621,71 @@ def _resample(t: torch.Tensor, values: torch.Tensor, grid: torch.Tensor) -> tupl
     return torch.where(inside.unsqueeze(-1), resampled, torch.zeros_like(resampled)), inside
 
 
-def _masked_correlations(a: torch.Tensor, mask_a: torch.Tensor, b: torch.Tensor, mask_b: torch.Tensor, lags: int) -> torch.Tensor:
-    """The sums over ``n`` of ``a[n] b[n + k]``, ``a[n] mb[n + k]``, ``ma[n] b[n + k]``, ``a²[n] mb[n + k]``,
-    ``ma[n] b²[n + k]`` (``C`` rows each) and ``ma[n] mb[n + k]`` (one row) for ``k = -lags..lags``, from
-    channels ``a``, ``b`` ``(C, L)`` and masks ``(L,)``: ``(5 C + 1, 2 lags + 1)``.
+# Grid points per row that one group of chunks of _lagged_sums transforms at once, which bounds its
+# working memory. With one transform over the whole grid instead, the coarse offset of a simulated
+# 600 s mocap recording (6M points at 0.1 ms, a 2^24-point transform) took 6.8 s and 2.2 GB of peak
+# memory more; in chunks 0.9 s and under 50 MB, the same offset to 1e-13 s (2-core VM; 2^18 to 2^21
+# points per group: 1.09, 0.99, 0.93, 1.16 s).
+_GROUP_POINTS = 1 << 20
 
-    By FFT, zero-padded so that nothing wraps around, with all rows in two forward transforms and one
-    inverse (one batched transform took 10 ms where a single 1-D one of the same length took 30 ms).
+
+def _lagged_sums(
+    a: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    b: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    start: float,
+    resolution: float,
+    length: int,
+    lags: int,
+) -> tuple[torch.Tensor, float, float]:
+    """The masked lagged sums of two signals resampled on the grid ``start + resolution * i``,
+    ``i < length``, for :func:`estimate_time_offset`.
+
+    Args:
+        a, b: ``(t (M,), values (M, C), mean (C,))`` each: the samples, and what to subtract from the
+            resampled values inside their span (zero outside).
+
+    Returns:
+        The sums over ``n`` of ``a[n] b[n + k]``, ``a[n] mb[n + k]``, ``ma[n] b[n + k]``, ``a²[n] mb[n + k]``,
+        ``ma[n] b²[n + k]`` (``C`` rows each) and ``ma[n] mb[n + k]`` (one row) for ``k = -lags..lags``
+        (``(5 C + 1, 2 lags + 1)``, ``ma``, ``mb`` the inside masks, ``b`` zero off the grid), and the
+        grid points inside each span.
+
+    The grid is cut into chunks, ``a`` on each correlated by FFT with the points of ``b`` it can
+    meet (the chunk and ``lags`` more on either side) (Padfield, IEEE TIP 2012, for the masked sums), the
+    transform sized so that nothing wraps around; groups of chunks share one batched transform (one
+    batched transform took 10 ms where a single 1-D one of the same length took 30 ms), and the
+    working memory follows :data:`_GROUP_POINTS`, not the recording's length.
     """
-    channels = a.shape[0]
-    size = 1 << math.ceil(math.log2(2 * a.shape[-1]))
-    ma, mb = mask_a.to(a.dtype).unsqueeze(0), mask_b.to(b.dtype).unsqueeze(0)
-    fa = torch.fft.rfft(torch.cat([a, ma, a * a]), size).conj()
-    fb = torch.fft.rfft(torch.cat([b, mb, b * b]), size)
-    fa_a, fa_m, fa_aa = fa[:channels], fa[channels : channels + 1], fa[channels + 1 :]
-    fb_b, fb_m, fb_bb = fb[:channels], fb[channels : channels + 1], fb[channels + 1 :]
-    products = torch.cat([fa_a * fb_b, fa_a * fb_m, fa_m * fb_b, fa_aa * fb_m, fa_m * fb_bb, fa_m * fb_m])
-    full = torch.fft.irfft(products, size)
-    return torch.cat([full[..., size - lags :], full[..., : lags + 1]], dim=-1)
+    window = 2 * lags + 1
+    size = 1 << math.ceil(math.log2(min(length + 2 * lags, max(4 * window, 1 << 14))))
+    step = size - 2 * lags  # a's points per chunk; with b's 2 lags more they fill the transform
+    chunks = math.ceil(length / step)
+    group = max(1, _GROUP_POINTS // size)
+    device = a[0].device
+    total, count_a, count_b = None, 0.0, 0.0
+
+    def resampled(samples, index):
+        t, values, mean = samples
+        out, inside = _resample(t, values, start + resolution * index.to(torch.float64))
+        inside = inside & (index >= 0) & (index < length)
+        out = torch.where(inside.unsqueeze(-1), out - mean, torch.zeros_like(out))
+        return out.mT, inside.to(out.dtype).unsqueeze(-2)  # (G, C, n), (G, 1, n)
+
+    for first in range(0, chunks, group):
+        offsets = step * torch.arange(first, min(first + group, chunks), device=device).unsqueeze(-1)  # (G, 1)
+        values_a, mask_a = resampled(a, offsets + torch.arange(step, device=device))
+        values_b, mask_b = resampled(b, offsets + torch.arange(-lags, step + lags, device=device))
+        count_a += float(mask_a.sum())
+        count_b += float(mask_b[..., lags : lags + step].sum())
+        channels = values_a.shape[-2]
+        fa = torch.fft.rfft(torch.cat([values_a, mask_a, values_a * values_a], -2), size).conj()
+        fb = torch.fft.rfft(torch.cat([values_b, mask_b, values_b * values_b], -2), size)
+        fa_a, fa_m, fa_aa = fa[:, :channels], fa[:, channels : channels + 1], fa[:, channels + 1 :]
+        fb_b, fb_m, fb_bb = fb[:, :channels], fb[:, channels : channels + 1], fb[:, channels + 1 :]
+        products = torch.cat([fa_a * fb_b, fa_a * fb_m, fa_m * fb_b, fa_aa * fb_m, fa_m * fb_bb, fa_m * fb_m], -2)
+        sums = torch.fft.irfft(products, size)[..., :window].sum(0)  # lag k at index k + lags
+        total = sums if total is None else total + sums
+    return total, count_a, count_b
 
 
 def estimate_time_offset(
@@ -709,22 +756,22 @@ def estimate_time_offset(
     lags = int(round(max_offset_s / resolution_s))
     # Only b within max_offset_s of a's span can meet a.
     start, end = float(t_a[0]) - max_offset_s, float(t_a[-1]) + max_offset_s
-    grid = start + resolution_s * torch.arange(int(math.ceil((end - start) / resolution_s)) + 1, dtype=torch.float64, device=t_a.device)
-    a, mask_a = _resample(t_a, signal_a.reshape(count_a, -1).to(torch.float64), grid)
-    b, mask_b = _resample(t_b, signal_b.reshape(count_b, -1).to(torch.float64), grid)
-    # Means removed first: the coefficient is invariant to them, and the sums below lose less to rounding.
-    a = torch.where(mask_a.unsqueeze(-1), a - a[mask_a].mean(0), a)
-    if bool(mask_b.any()):
-        b = torch.where(mask_b.unsqueeze(-1), b - b[mask_b].mean(0), b)
-    channels = a.shape[-1]
-    sums = _masked_correlations(a.mT, mask_a, b.mT, mask_b, lags)
+    length = int(math.ceil((end - start) / resolution_s)) + 1
+    values_a = signal_a.reshape(count_a, -1).to(torch.float64)
+    values_b = signal_b.reshape(count_b, -1).to(torch.float64)
+    # Means removed first: the coefficient is invariant to them, and the sums lose less to rounding
+    # (the means of the samples: all of a's, b's on the grid's span, where they can meet a).
+    near = (t_b >= start) & (t_b <= end)
+    mean_b = values_b[near].mean(0) if bool(near.any()) else values_b.new_zeros(values_b.shape[-1])
+    sums, points_a, points_b = _lagged_sums((t_a, values_a, values_a.mean(0)), (t_b, values_b, mean_b), start, resolution_s, length, lags)
+    channels = values_a.shape[-1]
     sum_ab, sum_a, sum_b, sum_aa, sum_bb = sums[:-1].unflatten(0, (5, channels))
     overlap = sums[-1].round()
     n = overlap.clamp_min(1.0)
     covariance = (sum_ab - sum_a * sum_b / n).sum(0)
     variance_a = (sum_aa - sum_a.square() / n).sum(0).clamp_min(0.0)
     variance_b = (sum_bb - sum_b.square() / n).sum(0).clamp_min(0.0)
-    enough = overlap >= min_overlap * min(float(mask_a.sum()), float(mask_b.sum()))
+    enough = overlap >= min_overlap * min(points_a, points_b)
     valid = enough & (variance_a * variance_b > 0)
     if not bool(valid.any()):
         raise InitialisationError(
