@@ -9,6 +9,7 @@ import torch
 from helpers import pose_error, random_walk_poses
 
 from torchspline import SE3Spline, SplitSpline
+from torchspline import fit as fit_module
 from torchspline.errors import ShapeError
 from torchspline.fit import fit_pose_spline, fit_rd_spline
 from torchspline.lie import exp_se3, exp_so3
@@ -119,6 +120,30 @@ def test_batched_fit_with_own_times_and_padding_equals_each_alone(cls):
         fit_pose_spline(t, poses, 0.1, mask=mask.to(F64))
     with pytest.raises(ShapeError, match=r"mask must have shape \(M,\) or \(\.\.\., M\)"):
         fit_pose_spline(t, poses, 0.1, mask=mask[:, :60])
+
+
+@pytest.mark.parametrize("cls", [SE3Spline, SplitSpline])
+def test_fit_in_chunks_of_samples_equals_one_chunk(monkeypatch, cls):
+    # The batch of test_batched_fit_with_own_times_and_padding... in chunks of 16 samples per sequence
+    # (8 chunks, the last one short) against all 120 at once: the same sums, so the same fit.
+    truths = [cls.from_poses(random_walk_poses(14, seed=s), dt=0.1) for s in (7, 8)]
+    gen = torch.Generator().manual_seed(9)
+    t = torch.sort(torch.rand(2, 120, generator=gen, dtype=F64) * 1.1)[0]
+    with torch.no_grad():
+        poses = torch.stack([truth.evaluate(t[b], 0).pose for b, truth in enumerate(truths)])
+    poses = exp_se3(0.01 * torch.randn(2, 120, 6, generator=gen, dtype=F64)) @ poses  # noisy: not on a spline
+    calls = []
+    jacobian = fit_module.rowwise_jacobian
+    monkeypatch.setattr(fit_module, "rowwise_jacobian", lambda r, inputs: calls.append(r.shape) or jacobian(r, inputs))
+    whole, whole_report = fit_pose_spline(t, poses, 0.1, spline_type=cls, t0=0.0)
+    assert {shape[-2] for shape in calls} == {120}
+    monkeypatch.setattr(fit_module, "_CHUNK_ROWS", 32)
+    monkeypatch.setattr(fit_module, "_MIN_CHUNK_SAMPLES", 16)
+    calls.clear()
+    chunked, chunked_report = fit_pose_spline(t, poses, 0.1, spline_type=cls, t0=0.0)
+    assert [shape[-2] for shape in calls[:8]] == [16] * 7 + [8]
+    assert pose_error(chunked.reference_poses, whole.reference_poses) < 1e-12
+    assert torch.allclose(chunked_report.cost, whole_report.cost, rtol=1e-12, atol=0.0)
 
 
 def test_fit_rejects_bad_input():
