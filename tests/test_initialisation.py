@@ -162,6 +162,23 @@ def test_pnp_with_pixel_noise(scene, noisy_poses):
     assert translation_mm.max() < 6.0 and rotation_deg.max() < 1.0
 
 
+def test_pnp_in_chunks_of_frames_gives_the_same_poses(monkeypatch, scene, noisy_poses):
+    # Each frame is solved on its own: chunks of 7 frames (the last one short) give the poses of one chunk.
+    monkeypatch.setattr(initialisation, "_PNP_CHUNK_FRAMES", 7)
+    refined = []
+    refine = initialisation._refine_poses
+    monkeypatch.setattr(
+        initialisation, "_refine_poses", lambda camera, start, *args: refined.append(start.shape[0]) or refine(camera, start, *args)
+    )
+    cam_target, ok, rms_px = target_poses_pnp(scene.noisy, make_camera())
+    frames = scene.t_cam.shape[0]
+    assert refined == [7] * (frames // 7) + ([frames % 7] if frames % 7 else []) and len(refined) > 1
+    whole_cam_target, whole_ok, whole_rms_px = noisy_poses
+    assert torch.equal(ok, whole_ok)
+    # Not to the last bit: batched kernels round by batch, and a frame near its stopping test may take one step more (1.3e-9 here).
+    assert (cam_target - whole_cam_target).abs().max() < 1e-8 and (rms_px - whole_rms_px).abs().max() < 1e-8
+
+
 def test_linear_start_is_exact_and_refinement_reduces_the_error(scene):
     frames = TargetObservations(scene.t_cam[:10], scene.noisy.pixels[:10], scene.noisy.points_target[:10], scene.noisy.mask[:10])
     _, _, linear_rms = target_poses_pnp(frames, make_camera(), refine_iterations=0)

@@ -242,6 +242,12 @@ def _refine_poses(
     return cam_target, cost
 
 
+# Frames per chunk of target_poses_pnp: on EuRoC imu_april (1416 frames, 2-core VM) 480 MB of peak
+# memory more than the inputs in one chunk, about 370 MB in chunks of 1024, 130 MB in chunks of 256
+# (0.6 s slower); the time otherwise within its noise.
+_PNP_CHUNK_FRAMES = 1024
+
+
 @torch.no_grad()
 def target_poses_pnp(
     observations: TargetObservations,
@@ -320,10 +326,9 @@ def target_poses_pnp(
     solvable = (count >= min_points) & ((ratio < _PLANARITY_RATIO) | (count >= 6))
     cam_target = torch.full((frames, 4, 4), math.nan, dtype=torch.float64, device=pixels.device)
     rms_px = torch.full((frames,), math.nan, dtype=torch.float64, device=pixels.device)
-    index = solvable.nonzero().squeeze(-1)
-    if index.numel() > 0:
-        sub = (points[index], normalized[index], mask[index])
-        start = _initial_poses(*sub)
+    # In chunks of frames, each solved on its own (so the same poses), and the working memory follows the chunk.
+    for index in solvable.nonzero().squeeze(-1).split(_PNP_CHUNK_FRAMES):
+        start = _initial_poses(points[index], normalized[index], mask[index])
         refined, cost = _refine_poses(camera, start, points[index], pixels[index], mask[index], refine_iterations)
         cam_target[index] = refined.to(torch.float64)
         rms_px[index] = (cost / count[index].to(cost.dtype)).sqrt().to(torch.float64)
