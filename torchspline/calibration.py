@@ -30,6 +30,10 @@ from .spline import SE3Spline
 
 __all__ = ["CameraImuCalibration", "calibrate_camera_imu", "data_margin_s"]
 
+# Target corners (of whole frames) and IMU samples per solver term.
+_CHUNK_CORNERS = 32768
+_CHUNK_IMU_SAMPLES = 4096
+
 
 def data_margin_s(knot_spacing_s: float) -> float:
     """Seconds at either end of a trajectory that the joint solves leave without data: room for the
@@ -148,10 +152,16 @@ def calibrate_camera_imu(
         imu=ImuResidual(model),
         target=ReprojectionResidual(rig, sigma_px=sigma_px, kernel=Huber(huber_sigmas)),
     )
-    terms = [
-        lambda obj, traj: obj.target(traj, frames),
-        lambda obj, traj: torch.cat(obj.imu(traj, imu_used)[:2], -1),
+    # One solver term per chunk of whole frames and of IMU samples: the solver linearises one term at a
+    # time, so its working memory follows the chunk rather than the recording (_CHUNK_CORNERS).
+    per_term = max(1, _CHUNK_CORNERS // max(frames.pixels.shape[-2], 1))
+    frame_chunks = [frames.select(slice(i, i + per_term)) for i in range(0, frames.t_cam_s.shape[-1], per_term)]
+    imu_chunks = [
+        ImuMeasurements(imu_used.t_s[rows], imu_used.gyroscope[rows], imu_used.accelerometer[rows])
+        for rows in (slice(i, i + _CHUNK_IMU_SAMPLES) for i in range(0, imu_used.t_s.shape[-1], _CHUNK_IMU_SAMPLES))
     ]
+    terms = [lambda obj, traj, chunk=chunk: obj.target(traj, chunk) for chunk in frame_chunks]
+    terms += [lambda obj, traj, chunk=chunk: torch.cat(obj.imu(traj, chunk)[:2], -1) for chunk in imu_chunks]
     result = levenberg_marquardt(objective, trajectory, terms, max_iterations=max_iterations, callback=progress)
 
     with torch.no_grad():

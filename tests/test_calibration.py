@@ -1,0 +1,38 @@
+"""Tests of the camera-IMU calibration's set-up (torchspline.calibration); its accuracy is tested on
+EuRoC (tests/test_euroc.py) and on the demo's simulation (tests/test_cli.py)."""
+
+from __future__ import annotations
+
+import torch
+
+from torchspline import calibration
+from torchspline.sim import camera_imu_scenario
+
+
+def test_terms_in_chunks_give_the_same_calibration(monkeypatch):
+    # The solver's sums do not depend on how the rows are cut into terms: frames in chunks of about
+    # 500 corners and IMU samples in chunks of 150 against the default chunks (one term each here).
+    s = camera_imu_scenario(duration_s=4.0, rolling_shutter=True)
+    terms = []
+    solve = calibration.levenberg_marquardt
+    monkeypatch.setattr(
+        calibration,
+        "levenberg_marquardt",
+        lambda objective, trajectory, t, **kw: terms.append(len(t)) or solve(objective, trajectory, t, **kw),
+    )
+
+    def calibrate():
+        return calibration.calibrate_camera_imu(
+            s.imu_data, s.observations, s.rig.camera, s.imu.noise, rolling_shutter=True, max_iterations=4
+        )
+
+    whole = calibrate()
+    monkeypatch.setattr(calibration, "_CHUNK_CORNERS", 500)
+    monkeypatch.setattr(calibration, "_CHUNK_IMU_SAMPLES", 150)
+    chunked = calibrate()
+    assert terms[0] == 2 and terms[1] > 10, terms
+    assert whole.solver.iterations == chunked.solver.iterations
+    assert (chunked.T_cam_imu - whole.T_cam_imu).abs().max() < 1e-10
+    assert abs(chunked.timeshift_cam_imu - whole.timeshift_cam_imu) < 1e-12
+    assert abs(chunked.line_delay - whole.line_delay) < 1e-14
+    assert torch.allclose(chunked.accelerometer_bias, whole.accelerometer_bias, atol=1e-10, rtol=0.0)
