@@ -628,10 +628,10 @@ def _resample(t: torch.Tensor, values: torch.Tensor, grid: torch.Tensor) -> tupl
 
 # Grid points per row that one group of chunks of _lagged_sums transforms at once, which bounds its
 # working memory. With one transform over the whole grid instead, the coarse offset of a simulated
-# 600 s mocap recording (6M points at 0.1 ms, a 2^24-point transform) took 6.8 s and 2.2 GB of peak
-# memory more; in chunks 0.9 s and under 50 MB, the same offset to 1e-13 s (2-core VM; 2^18 to 2^21
-# points per group: 1.09, 0.99, 0.93, 1.16 s).
-_GROUP_POINTS = 1 << 20
+# 600 s mocap recording (6M points at 0.1 ms, a 2^24-point transform) took 6.8 s and 2.5 GB of peak
+# memory more than the process held; in groups of 2^18 points 1.0-1.1 s and under 30 MB (2^19: 130-140
+# MB, 2^20: 320 MB, in the same time), the same offset to 1e-13 s (2-core VM).
+_GROUP_POINTS = 1 << 18
 
 
 def _lagged_sums(
