@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -42,8 +43,11 @@ def scenarios():
 
 @pytest.fixture(scope="module")
 def batched(scenarios):
+    # One batch of both (padding and masks), though 6 s is short of 0.8 of 8 s in rows.
     sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
-    return calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(mocap, "_BATCH_LENGTH_RATIO", 0.0)
+        return calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05)
 
 
 def test_batched_fit_recovers_each_sequence_from_the_data(scenarios, batched):
@@ -64,10 +68,28 @@ def test_sequential_gives_the_batched_answers(scenarios, batched):
         assert a.solver.iterations == b.solver.iterations
 
 
+def test_batches_group_sequences_of_similar_lengths(scenarios, batched, monkeypatch):
+    lengths = [100, 85, 79, 200, 170, 50]  # rows: IMU samples + poses
+    fake = [SimpleNamespace(imu=SimpleNamespace(t_s=torch.zeros(n - 10)), t_poses_s=torch.zeros(10)) for n in lengths]
+    assert mocap._similar_lengths(fake) == [[3, 4], [0, 1], [2], [5]]
+    # 8 s and 6 s (0.75 of the rows) in batches of their own, in input order, with the one batch's answers.
+    solved = []
+    solve = mocap._solve
+    monkeypatch.setattr(mocap, "_solve", lambda prepared, *args: solved.append(len(prepared)) or solve(prepared, *args))
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    grouped = calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05)
+    assert solved == [1, 1]
+    for a, b in zip(batched, grouped):
+        assert torch.allclose(a.T_body_imu, b.T_body_imu, atol=1e-8)
+        assert abs(a.timeshift_poses_imu - b.timeshift_poses_imu) < 1e-9
+        assert a.imu_samples_used == b.imu_samples_used
+
+
 def test_loose_early_rounds_give_the_tight_answers(scenarios, batched, monkeypatch):
     # The noise rounds before the last stop at a relative decrease of 1e-7: every round at 1e-10 gives
     # the same calibration (far below its errors, ~1e-3) in more iterations.
     monkeypatch.setattr(mocap, "_ROUND_TOLERANCE", 1e-10)
+    monkeypatch.setattr(mocap, "_BATCH_LENGTH_RATIO", 0.0)
     sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
     tight = calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05)
     for a, b in zip(batched, tight):

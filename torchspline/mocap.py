@@ -20,10 +20,10 @@ A batched solve also initialises its sequences together: one masked pose fit for
 their clock-offset searches in lockstep
 (:func:`~torchspline.initialisation.initialise_imus_on_trajectories`).
 
-Several sequences are solved together by one batched Levenberg-Marquardt
-(:mod:`torchspline.solvers.lm`): shorter sequences are padded (masked rows, control poses no residual
-touches), and each sequence keeps its own damping and stops on its own, so ``batched=False`` (one solve
-after another) gives the same answers.
+Several sequences are solved together by batched Levenberg-Marquardt (:mod:`torchspline.solvers.lm`),
+one batch per group of similar lengths: shorter sequences are padded (masked rows, control poses no
+residual touches), and each sequence keeps its own damping and stops on its own, so ``batched=False``
+(one solve after another) gives the same answers.
 """
 
 from __future__ import annotations
@@ -54,6 +54,12 @@ __all__ = ["MocapCalibration", "calibrate_imu_to_mocap"]
 # launch serves more rows for about the same time, the larger chunks are kept (not measured).
 _CHUNK_ROWS = 4096
 _MIN_SEQUENCE_ROWS = 256
+
+# A batch pads its sequences to the longest (masked rows, knots no residual reaches), and the padding
+# costs as much work as data: a batched solve takes sequences of at least this fraction of the longest
+# one's rows, and the others go to batches of their own. Measured, 3 simulated 10 s sequences and one
+# of 40 s: in one batch 31.5 s, one after another 17.3 s.
+_BATCH_LENGTH_RATIO = 0.8
 
 # The solver's relative-cost tolerance in the rounds before the last: they only set the noise inflation
 # (the residuals' RMS per block), which a cost converged to 1e-7 gives to far better than the
@@ -113,6 +119,19 @@ def _merge(rounds: list[SolverResult]) -> SolverResult:
     )
 
 
+def _similar_lengths(sequences: Sequence[MocapSequence]) -> list[list[int]]:
+    """The sequences' indices in batches of similar length (:data:`_BATCH_LENGTH_RATIO`), each in input
+    order, the longest batch first; length counts residual rows (IMU samples and poses)."""
+    rows = [int(s.imu.t_s.shape[-1]) + int(s.t_poses_s.shape[-1]) for s in sequences]
+    groups: list[list[int]] = []
+    for i in sorted(range(len(sequences)), key=lambda i: -rows[i]):
+        if groups and rows[i] >= _BATCH_LENGTH_RATIO * rows[groups[-1][0]]:
+            groups[-1].append(i)
+        else:
+            groups.append([i])
+    return [sorted(group) for group in groups]
+
+
 @dataclass
 class _Prepared:
     spline: SE3Spline
@@ -122,10 +141,10 @@ class _Prepared:
     T_world_body: torch.Tensor
 
 
-def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, first_index: int, batched: bool) -> list[_Prepared]:
-    """Per sequence (numbered from ``first_index`` in messages), the spline fitted to its poses and the
+def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, numbers: Sequence[int], batched: bool) -> list[_Prepared]:
+    """Per sequence (numbered ``numbers`` in messages), the spline fitted to its poses and the
     IMU's initialisation on it; ``batched``: one batched pose fit and offset search for all of them."""
-    for index, sequence in enumerate(sequences, first_index):
+    for index, sequence in zip(numbers, sequences):
         t_poses = sequence.t_poses_s
         if not bool((t_poses[1:] > t_poses[:-1]).all()):
             raise InitialisationError(f"sequence {index}: pose timestamps must strictly increase")
@@ -149,13 +168,11 @@ def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, first_in
         [sequence.imu.accelerometer for sequence in sequences],
         knot_spacing_s=knot_spacing_s,
         batched_trajectory=batched_spline,
-        labels=[f"sequence {index}: " for index in range(first_index, first_index + len(sequences))],
+        labels=[f"sequence {index}: " for index in numbers],
     )
     prepared = []
     margin = data_margin_s(knot_spacing_s)
-    for index, sequence, spline, start, t, t_imu, pose in zip(
-        range(first_index, first_index + len(sequences)), sequences, splines, initial, t_rel, imu_t, poses
-    ):
+    for index, sequence, spline, start, t, t_imu, pose in zip(numbers, sequences, splines, initial, t_rel, imu_t, poses):
         begin, end = spline.time_range
         spline_time = t_imu - start.timeshift_body_imu
         keep = (spline_time > begin + margin) & (spline_time < end - margin)
@@ -312,8 +329,9 @@ def calibrate_imu_to_mocap(
         sequences: the recordings (each on its own time base).
         noise: the IMUs' noise densities (whitening), shared by all sequences.
         knot_spacing_s: knot spacing of the body trajectories, seconds.
-        batched: solve all sequences in one batched solve (True) or one after another (False); the
-            answers agree.
+        batched: solve the sequences in batched solves (True), one per group of similar lengths
+            (each at least 0.8 of its group's longest in rows, since a batch pads to its longest), or
+            one after another (False); the answers agree.
         position_sigma_m: mocap position noise, m: a floor, raised by the noise rounds to the residuals'
             level where they exceed it (so it is better set too low than too high).
         rotation_sigma_rad: mocap rotation noise, rad, likewise. On the first 30 s of EuRoC V1_01_easy,
@@ -349,6 +367,11 @@ def calibrate_imu_to_mocap(
             raise ValueError(f"{name} must be a positive number, got {value!r}")
     settings = (noise, knot_spacing_s, position_sigma_m, rotation_sigma_rad, gravity_magnitude, max_iterations, noise_rounds, progress)
     if batched:
-        return _solve(_prepare(sequences, knot_spacing_s, 0, batched=True), *settings)
-    prepared = [p for index, sequence in enumerate(sequences) for p in _prepare([sequence], knot_spacing_s, index, batched=False)]
+        results: list[MocapCalibration | None] = [None] * len(sequences)
+        for group in _similar_lengths(sequences):
+            prepared = _prepare([sequences[i] for i in group], knot_spacing_s, group, batched=True)
+            for i, result in zip(group, _solve(prepared, *settings)):
+                results[i] = result
+        return results  # type: ignore[return-value]
+    prepared = [p for index, sequence in enumerate(sequences) for p in _prepare([sequence], knot_spacing_s, [index], batched=False)]
     return [result for p in prepared for result in _solve([p], *settings)]
