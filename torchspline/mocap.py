@@ -366,12 +366,11 @@ def calibrate_imu_to_mocap(
         if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive number, got {value!r}")
     settings = (noise, knot_spacing_s, position_sigma_m, rotation_sigma_rad, gravity_magnitude, max_iterations, noise_rounds, progress)
-    if batched:
-        results: list[MocapCalibration | None] = [None] * len(sequences)
-        for group in _similar_lengths(sequences):
-            prepared = _prepare([sequences[i] for i in group], knot_spacing_s, group, batched=True)
-            for i, result in zip(group, _solve(prepared, *settings)):
-                results[i] = result
-        return results  # type: ignore[return-value]
+    if batched:  # every batch initialised before any is solved, so that bad input fails first
+        batches = [
+            (group, _prepare([sequences[i] for i in group], knot_spacing_s, group, batched=True)) for group in _similar_lengths(sequences)
+        ]
+        results = {i: result for group, prepared in batches for i, result in zip(group, _solve(prepared, *settings))}
+        return [results[i] for i in range(len(sequences))]
     prepared = [p for index, sequence in enumerate(sequences) for p in _prepare([sequence], knot_spacing_s, [index], batched=False)]
     return [result for p in prepared for result in _solve([p], *settings)]
