@@ -60,7 +60,7 @@ def test_v1_01_easy_mocap_is_consistent_with_the_data():
 
     start = time.perf_counter()
     sequence, _ = io.read_mocap_recording(V1 / "imu0.csv.gz", V1 / "groundtruth.txt.gz")
-    # The first 60 s of ground truth (the whole 145 s flight takes 8 minutes; docs/benchmarks.md has it).
+    # The first 60 s of ground truth (the whole 145 s flight takes 70-74 s, too long for CI; docs/benchmarks.md has it).
     t_end = float(sequence.t_poses_s[0]) + 60.0
     poses = sequence.t_poses_s < t_end
     samples = sequence.imu.t_s < t_end + 0.5
