@@ -783,3 +783,14 @@ def test_real_v1_01_easy(euroc):
     rotation = truth.T_world_body[:, :3, :3]
     identity = torch.eye(3, dtype=F64).expand_as(rotation)
     assert (rotation.transpose(-1, -2) @ rotation - identity).abs().max().item() < 1e-12
+
+
+def test_imu_measurements_select_keeps_rows_and_mask():
+    t = torch.arange(6, dtype=torch.float64) * 0.005
+    data = ImuMeasurements(
+        t, torch.randn(6, 3, dtype=torch.float64), torch.randn(6, 3, dtype=torch.float64), torch.tensor([1, 1, 0, 1, 0, 1]).bool()
+    )
+    part = data.select(slice(2, 5))
+    assert torch.equal(part.t_s, t[2:5]) and torch.equal(part.gyroscope, data.gyroscope[2:5])
+    assert torch.equal(part.accelerometer, data.accelerometer[2:5]) and part.mask.tolist() == [False, True, False]
+    assert ImuMeasurements(t, data.gyroscope, data.accelerometer).select(t > 0.01).mask is None

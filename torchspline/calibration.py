@@ -156,10 +156,7 @@ def calibrate_camera_imu(
     # time, so its working memory follows the chunk rather than the recording (_CHUNK_CORNERS).
     per_term = max(1, _CHUNK_CORNERS // max(frames.pixels.shape[-2], 1))
     frame_chunks = [frames.select(slice(i, i + per_term)) for i in range(0, frames.t_cam_s.shape[-1], per_term)]
-    imu_chunks = [
-        ImuMeasurements(imu_used.t_s[rows], imu_used.gyroscope[rows], imu_used.accelerometer[rows])
-        for rows in (slice(i, i + _CHUNK_IMU_SAMPLES) for i in range(0, imu_used.t_s.shape[-1], _CHUNK_IMU_SAMPLES))
-    ]
+    imu_chunks = [imu_used.select(slice(i, i + _CHUNK_IMU_SAMPLES)) for i in range(0, imu_used.t_s.shape[-1], _CHUNK_IMU_SAMPLES)]
     terms = [lambda obj, traj, chunk=chunk: obj.target(traj, chunk) for chunk in frame_chunks]
     terms += [lambda obj, traj, chunk=chunk: torch.cat(obj.imu(traj, chunk)[:2], -1) for chunk in imu_chunks]
     result = levenberg_marquardt(objective, trajectory, terms, max_iterations=max_iterations, callback=progress)

@@ -52,6 +52,11 @@ class ImuMeasurements(_Record):
     accelerometer: torch.Tensor
     mask: torch.Tensor | None = None
 
+    def select(self, samples: torch.Tensor | slice) -> ImuMeasurements:
+        """The samples ``samples`` (a bool mask, indices or a slice over M) of unbatched measurements."""
+        mask = None if self.mask is None else self.mask[samples]
+        return ImuMeasurements(self.t_s[samples], self.gyroscope[samples], self.accelerometer[samples], mask)
+
     def __post_init__(self) -> None:
         _check_time(self.t_s, "t_s")
         m = self.t_s.shape[-1]
