@@ -121,7 +121,7 @@ class _RecordingTrajectory(_TrajectoryView):
                 out, segment = spline.evaluate_local(query_t, local, derivatives, self.linearisation)
                 rotation, flat = _flatten_evaluation(out, derivatives)
                 jacobians = rowwise_jacobian(flat, [local, query_t] if timed else [local])
-            flat, d_local, d_time = flat.detach(), jacobians[0].flatten(-2), jacobians[-1]
+            d_local, d_time = jacobians[0].flatten(-2), jacobians[-1]
         flat = flat.detach().requires_grad_(torch.is_grad_enabled())
         self.records.append(_Record(t, derivatives, rotation, flat, d_local, d_time if timed else None, segment))
         if timed and query_time.requires_grad:  # the dependency probe (_reached_leaves) follows the time too
