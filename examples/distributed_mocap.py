@@ -81,6 +81,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"wall time {wall_s:.2f} s, {len(results)} sequences, {world_size} processes, backend {backend}")
             if args.output:
                 torch.save(results, args.output)
+        if launched:
+            # Every rank done with the group before any tears it down: a rank whose peer destroys its
+            # gloo connections while it is still finishing can abort at exit ("terminate called without
+            # an active exception", seen once in CI with rank 0 still saving and rank 1 already gone).
+            dist.barrier()
     finally:
         if launched:
             dist.destroy_process_group()

@@ -53,6 +53,7 @@ gradients = [torch.full((2, 3), float(rank)), (rank + 1.0) * torch.arange(6.0).r
 all_reduce_mean_(gradients)
 saved = {"world_size": dist.get_world_size(), "shard": shard(sequences), "everything": everything, "first_only": first_only}
 torch.save({**saved, "error": error, "gradients": gradients}, f"{out}/rank{rank}.pt")
+dist.barrier()  # as in the example: no rank tears the group down while another still uses it
 dist.destroy_process_group()
 """
 

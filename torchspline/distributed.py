@@ -8,7 +8,9 @@ with :func:`torch.distributed.all_gather_object`, on the CPU). Use the ``gloo`` 
 processes and ``nccl`` for one GPU per process (``torch.cuda.set_device(local_rank)`` before
 ``init_process_group``, as ``all_gather_object`` on nccl uses the current device). Launch with
 ``torchrun --nproc_per_node W script.py``: it sets ``RANK``, ``WORLD_SIZE``, ``MASTER_ADDR`` and
-``MASTER_PORT``, which ``torch.distributed.init_process_group(backend)`` reads. Without an initialised
+``MASTER_PORT``, which ``torch.distributed.init_process_group(backend)`` reads; end with
+``dist.barrier()`` and then ``dist.destroy_process_group()`` on every rank, so that no rank tears down
+its connections while another still uses them (``examples/distributed_mocap.py``). Without an initialised
 process group everything here runs as one process and gives the same answers.
 """
 
