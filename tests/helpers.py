@@ -12,6 +12,7 @@ import torch
 from kornia.geometry.liegroup import Se3, So3
 
 from torchspline.lie import exp_se3, log_se3
+from torchspline.records import ImuMeasurements
 
 
 def random_walk_poses(
@@ -106,3 +107,14 @@ EUROC_IMU_NOISE = dict(
     update_rate=200.0,
 )
 EUROC_CAM0 = dict(intrinsics=[458.654, 457.296, 367.215, 248.375], coeffs=[-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05])
+
+
+def masked_garbage(imu: ImuMeasurements, every: int = 7) -> tuple[ImuMeasurements, ImuMeasurements]:
+    """``imu`` with every ``every``-th sample replaced by nonsense (30 rad/s, 300 m/s²) and masked absent,
+    and ``imu`` without those samples: a function that honours the mask gives the same answer on both."""
+    absent = torch.zeros_like(imu.t_s, dtype=torch.bool)
+    absent[every // 2 :: every] = True
+    gyroscope, accelerometer = imu.gyroscope.clone(), imu.accelerometer.clone()
+    gyroscope[absent], accelerometer[absent] = 30.0, 300.0
+    removed = ImuMeasurements(imu.t_s[~absent], imu.gyroscope[~absent], imu.accelerometer[~absent])
+    return ImuMeasurements(imu.t_s, gyroscope, accelerometer, ~absent), removed

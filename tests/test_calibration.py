@@ -4,6 +4,7 @@ EuRoC (tests/test_euroc.py) and on the demo's simulation (tests/test_cli.py)."""
 from __future__ import annotations
 
 import torch
+from helpers import masked_garbage
 
 from torchspline import calibration
 from torchspline.sim import camera_imu_scenario
@@ -36,3 +37,19 @@ def test_terms_in_chunks_give_the_same_calibration(monkeypatch):
     assert abs(chunked.timeshift_cam_imu - whole.timeshift_cam_imu) < 1e-12
     assert abs(chunked.line_delay - whole.line_delay) < 1e-14
     assert torch.allclose(chunked.accelerometer_bias, whole.accelerometer_bias, atol=1e-10, rtol=0.0)
+
+
+def test_samples_masked_absent_are_left_out():
+    # Nonsense in every 7th IMU sample, masked absent: the calibration of the samples without them.
+    s = camera_imu_scenario(duration_s=4.0)
+    masked, removed = masked_garbage(s.imu_data)
+
+    def calibrate(imu):
+        return calibration.calibrate_camera_imu(imu, s.observations, s.rig.camera, s.imu.noise, max_iterations=3)
+
+    got, expected = calibrate(masked), calibrate(removed)
+    assert got.imu_samples_used == expected.imu_samples_used < 0.9 * s.imu_data.t_s.shape[-1]
+    # Equal inputs, equal answers up to rounding (kernels may round differently by the data's alignment).
+    assert torch.allclose(got.T_cam_imu, expected.T_cam_imu, rtol=0.0, atol=1e-12)
+    assert abs(got.timeshift_cam_imu - expected.timeshift_cam_imu) < 1e-13
+    assert abs(got.gyroscope_rms - expected.gyroscope_rms) < 1e-12 and got.gyroscope_rms < 0.1

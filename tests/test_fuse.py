@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 import yaml
+from helpers import masked_garbage
 
 from torchspline import io
 from torchspline.cli import main
@@ -86,6 +87,19 @@ def test_fuse_tracks_rolling_against_global_shutter_model_with_wrong_matches():
     assert ate[True] < 15.0
     assert ate[False] > 3 * ate[True]
     assert rejected_good[True] < 0.01 and rejected_good[False] < 0.02
+
+
+def test_fuse_tracks_leaves_out_imu_samples_masked_absent():
+    # Nonsense in every 7th IMU sample, masked absent: the fusion of the samples without them (its gate,
+    # initialisation and solves all see the same samples).
+    s = tracks_scenario(duration_s=3.0, seed=1, landmarks=150)
+    masked, removed = masked_garbage(s.imu_data)
+    got, expected = (fuse_tracks(imu, s.observations, s.rig, s.imu.noise, max_iterations=3) for imu in (masked, removed))
+    assert torch.equal(got.inlier, expected.inlier)
+    # Equal inputs, equal answers up to rounding (kernels may round differently by the data's alignment).
+    assert torch.allclose(got.inverse_depth, expected.inverse_depth, rtol=1e-10, atol=0.0)
+    assert torch.allclose(got.trajectory.reference_poses, expected.trajectory.reference_poses, rtol=0.0, atol=1e-10)
+    assert ate_mm(s, got) < 20.0
 
 
 @pytest.mark.slow

@@ -794,3 +794,17 @@ def test_imu_measurements_select_keeps_rows_and_mask():
     assert torch.equal(part.t_s, t[2:5]) and torch.equal(part.gyroscope, data.gyroscope[2:5])
     assert torch.equal(part.accelerometer, data.accelerometer[2:5]) and part.mask.tolist() == [False, True, False]
     assert ImuMeasurements(t, data.gyroscope, data.accelerometer).select(t > 0.01).mask is None
+
+
+def test_imu_measurements_present_drops_the_absent_samples():
+    t = torch.arange(6, dtype=torch.float64) * 0.005
+    mask = torch.tensor([1, 1, 0, 1, 0, 1]).bool()
+    data = ImuMeasurements(t, torch.randn(6, 3, dtype=torch.float64), torch.randn(6, 3, dtype=torch.float64), mask)
+    kept = data.present()
+    assert kept.mask is None and torch.equal(kept.t_s, t[mask])
+    assert torch.equal(kept.gyroscope, data.gyroscope[mask]) and torch.equal(kept.accelerometer, data.accelerometer[mask])
+    unmasked = ImuMeasurements(t, data.gyroscope, data.accelerometer)
+    assert unmasked.present() is unmasked
+    batched = ImuMeasurements(t.expand(2, 6), data.gyroscope.expand(2, 6, 3), data.accelerometer.expand(2, 6, 3), mask.expand(2, 6))
+    with pytest.raises(ShapeError, match=r"unbatched samples.*\(2, 6\)"):
+        batched.present()

@@ -8,6 +8,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 import yaml
+from helpers import masked_garbage
 
 from torchspline import MocapSequence, SE3Spline, calibrate_imu_to_mocap, mocap
 from torchspline.cli import main
@@ -131,6 +132,21 @@ def test_batched_initialisation_equals_one_sequence_at_a_time(scenarios):
             batched_trajectory=batched_spline,
             labels=["sequence 0: ", "sequence 1: "],
         )
+
+
+def test_samples_masked_absent_are_left_out(scenarios):
+    # Nonsense in every 7th IMU sample of the 6 s sequence, masked absent: the answer without them.
+    s = scenarios[1]
+    masked, removed = masked_garbage(s.imu_data)
+    got, expected = (
+        calibrate_imu_to_mocap([MocapSequence(imu, s.t_poses_s, s.T_world_body)], s.imu.noise, knot_spacing_s=0.05)[0]
+        for imu in (masked, removed)
+    )
+    # Equal inputs, equal answers up to rounding (kernels may round differently by the data's alignment).
+    assert torch.allclose(got.T_body_imu, expected.T_body_imu, rtol=0.0, atol=1e-12)
+    assert abs(got.timeshift_poses_imu - expected.timeshift_poses_imu) < 1e-13
+    assert got.gyroscope_rms == pytest.approx(expected.gyroscope_rms, rel=1e-10)
+    check_against_truth(got, s)
 
 
 def test_mocap_rejects_bad_arguments(scenarios):

@@ -100,7 +100,8 @@ def calibrate_camera_imu(
     """Calibrate a camera to an IMU from target detections and IMU readings.
 
     Args:
-        imu: IMU samples, times in seconds on the IMU clock relative to a common start.
+        imu: IMU samples, times in seconds on the IMU clock relative to a common start; those its mask
+            marks absent are left out.
         observations: target corner detections, frame times on the camera clock (same start).
         camera: intrinsics and distortion (held fixed).
         noise: the IMU's noise densities (whitening).
@@ -122,6 +123,7 @@ def calibrate_camera_imu(
         InitialisationError: too few usable frames, no time overlap, or motion that does not excite
             the rotation.
     """
+    imu = imu.present()
     initial = initialise_camera_imu(observations, camera, imu.t_s, imu.gyroscope, imu.accelerometer, knot_spacing_s=initial_knot_spacing_s)
     shift = float(initial.timeshift_cam_imu)
     cam_start, cam_end = initial.camera_spline.time_range
@@ -136,7 +138,7 @@ def calibrate_camera_imu(
     frame_time = observations.t_cam_s + shift
     frames = observations.select((frame_time > start + margin) & (frame_time < end - margin))
     keep = (imu.t_s > start + margin) & (imu.t_s < end - margin)
-    imu_used = ImuMeasurements(imu.t_s[keep], imu.gyroscope[keep], imu.accelerometer[keep])
+    imu_used = imu.select(keep)
 
     model = ImuModel(
         noise,

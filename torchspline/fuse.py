@@ -133,7 +133,8 @@ def fuse_tracks(
     """Estimate the trajectory, the landmarks and the IMU biases from feature tracks and IMU samples.
 
     Args:
-        imu: unbatched IMU samples (IMU clock, the same time base as ``tracks``).
+        imu: unbatched IMU samples (IMU clock, the same time base as ``tracks``); those its mask marks
+            absent are left out.
         tracks: unbatched feature tracks (camera clock).
         rig: the camera, ``T_cam_imu``, ``timeshift_cam_imu`` and line delay to start from (copied, not
             changed); with ``rolling_shutter`` False its line delay is replaced by 0.
@@ -168,6 +169,7 @@ def fuse_tracks(
         estimate_timeshift=refine_calibration,
         estimate_line_delay=refine_calibration and rolling_shutter,
     )
+    imu = imu.present()
     consistent = consistent_observations(imu, tracks, rig)
     if tracks.mask is not None:
         consistent &= tracks.mask
@@ -190,7 +192,7 @@ def fuse_tracks(
             f"no feature observation or IMU sample inside the initialised trajectory's range [{start:.3f}, {end:.3f}] s "
             f"({int(inside.sum())} observations, {int(keep.sum())} IMU samples)"
         )
-    imu_used = ImuMeasurements(imu.t_s[keep], imu.gyroscope[keep], imu.accelerometer[keep])
+    imu_used = imu.select(keep)
 
     triangulation = triangulate_tracks(trajectory, rig, screened.select(selected))
     model = ImuModel(

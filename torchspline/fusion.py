@@ -836,7 +836,8 @@ def consistent_observations(
     others are parametrised on it). Rays whose exposure lies outside the IMU samples are kept.
 
     Args:
-        imu: unbatched IMU samples (the gyroscope; its bias matters little over a frame interval).
+        imu: unbatched IMU samples (the gyroscope; its bias matters little over a frame interval); those
+            its mask marks absent are left out.
         tracks: unbatched feature tracks.
         rig: the camera rig (intrinsics, ``T_cam_imu``, time shift, line delay).
         gate_factor: the gate in medians of the pair distances.
@@ -855,6 +856,7 @@ def consistent_observations(
     pixels = torch.cat([tracks.reference_pixels, tracks.pixels]).to(f64)
     track = torch.cat([torch.arange(count, device=tracks.landmark.device), tracks.landmark])
     t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s]), pixels[:, 1]).detach()
+    imu = imu.present()
     t = imu.t_s
     rotation, _, _ = _preintegrate(t, imu.gyroscope.to(f64), torch.zeros_like(imu.gyroscope, dtype=f64))
     covered = (t_ray >= t[0]) & (t_ray <= t[-1])

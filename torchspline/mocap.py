@@ -160,25 +160,26 @@ def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, numbers:
         splines = [SE3Spline(batched_spline.reference_poses[b, :k].clone(), knot_spacing_s, 0.0) for b, k in enumerate(own)]
     else:
         splines = [fit_pose_spline(t, pose, knot_spacing_s, t0=0.0, tolerance=START_TOLERANCE)[0] for t, pose in zip(t_rel, poses)]
-    imu_t = [sequence.imu.t_s - sequence.t_poses_s[0] for sequence in sequences]
+    imus = [sequence.imu.present() for sequence in sequences]
+    imu_t = [imu.t_s - sequence.t_poses_s[0] for imu, sequence in zip(imus, sequences)]
     initial = initialise_imus_on_trajectories(
         splines,
         imu_t,
-        [sequence.imu.gyroscope for sequence in sequences],
-        [sequence.imu.accelerometer for sequence in sequences],
+        [imu.gyroscope for imu in imus],
+        [imu.accelerometer for imu in imus],
         knot_spacing_s=knot_spacing_s,
         batched_trajectory=batched_spline,
         labels=[f"sequence {index}: " for index in numbers],
     )
     prepared = []
     margin = data_margin_s(knot_spacing_s)
-    for index, sequence, spline, start, t, t_imu, pose in zip(numbers, sequences, splines, initial, t_rel, imu_t, poses):
+    for index, imu, spline, start, t, t_imu, pose in zip(numbers, imus, splines, initial, t_rel, imu_t, poses):
         begin, end = spline.time_range
         spline_time = t_imu - start.timeshift_body_imu
         keep = (spline_time > begin + margin) & (spline_time < end - margin)
         if int(keep.sum()) < 10:
             raise InitialisationError(f"sequence {index}: expected IMU samples within the mocap poses' time span, got {int(keep.sum())}")
-        gyroscope, accelerometer = sequence.imu.gyroscope[keep].to(torch.float64), sequence.imu.accelerometer[keep].to(torch.float64)
+        gyroscope, accelerometer = imu.gyroscope[keep].to(torch.float64), imu.accelerometer[keep].to(torch.float64)
         prepared.append(_Prepared(spline, start, ImuMeasurements(t_imu[keep], gyroscope, accelerometer), t, pose))
     return prepared
 
@@ -326,7 +327,8 @@ def calibrate_imu_to_mocap(
     """Calibrate IMUs against motion-capture trajectories, one result per sequence in input order.
 
     Args:
-        sequences: the recordings (each on its own time base).
+        sequences: the recordings (each on its own time base); IMU samples whose mask marks them absent
+            are left out.
         noise: the IMUs' noise densities (whitening), shared by all sequences.
         knot_spacing_s: knot spacing of the body trajectories, seconds.
         batched: solve the sequences in batched solves (True), one per group of similar lengths

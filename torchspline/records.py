@@ -44,7 +44,8 @@ class ImuMeasurements(_Record):
         t_s: IMU timestamps, float64 seconds, ``(..., M)``.
         gyroscope: angular velocity, rad/s, ``(..., M, 3)``.
         accelerometer: specific force, m/s², ``(..., M, 3)``.
-        mask: ``(..., M)`` bool, or None for all present.
+        mask: ``(..., M)`` bool, or None for all present. The calibrations and the fusion leave out the
+            samples it marks absent (they start with :meth:`present`).
     """
 
     t_s: torch.Tensor
@@ -56,6 +57,19 @@ class ImuMeasurements(_Record):
         """The samples ``samples`` (a bool mask, indices or a slice over M) of unbatched measurements."""
         mask = None if self.mask is None else self.mask[samples]
         return ImuMeasurements(self.t_s[samples], self.gyroscope[samples], self.accelerometer[samples], mask)
+
+    def present(self) -> ImuMeasurements:
+        """The unbatched samples that ``mask`` marks present (all of them, ``self``, without a mask), with
+        no mask.
+
+        Raises:
+            ShapeError: batched measurements with a mask (their rows would keep different counts).
+        """
+        if self.mask is None:
+            return self
+        if self.t_s.ndim != 1:
+            raise ShapeError(f"present() needs unbatched samples, t_s of shape (M,), got {tuple(self.t_s.shape)}")
+        return ImuMeasurements(self.t_s[self.mask], self.gyroscope[self.mask], self.accelerometer[self.mask])
 
     def __post_init__(self) -> None:
         _check_time(self.t_s, "t_s")
