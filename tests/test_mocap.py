@@ -71,8 +71,10 @@ def test_sequential_gives_the_batched_answers(scenarios, batched):
 
 def test_batches_group_sequences_of_similar_lengths(scenarios, batched, monkeypatch):
     lengths = [100, 85, 79, 200, 170, 50]  # rows: IMU samples + poses
-    fake = [SimpleNamespace(imu=SimpleNamespace(t_s=torch.zeros(n - 10)), t_poses_s=torch.zeros(10)) for n in lengths]
+    fake = [SimpleNamespace(imu=SimpleNamespace(t_s=torch.zeros(n - 10), mask=None), t_poses_s=torch.zeros(10)) for n in lengths]
     assert mocap._similar_lengths(fake) == [[3, 4], [0, 1], [2], [5]]
+    fake[1].imu.mask = torch.arange(75) >= 20  # 65 rows present: with the 79, not the 100
+    assert mocap._similar_lengths(fake) == [[3, 4], [0], [1, 2], [5]]
     # 8 s and 6 s (0.75 of the rows) in batches of their own, in input order, with the one batch's answers.
     solved = []
     solve = mocap._solve

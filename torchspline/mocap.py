@@ -121,8 +121,9 @@ def _merge(rounds: list[SolverResult]) -> SolverResult:
 
 def _similar_lengths(sequences: Sequence[MocapSequence]) -> list[list[int]]:
     """The sequences' indices in batches of similar length (:data:`_BATCH_LENGTH_RATIO`), each in input
-    order, the longest batch first; length counts residual rows (IMU samples and poses)."""
-    rows = [int(s.imu.t_s.shape[-1]) + int(s.t_poses_s.shape[-1]) for s in sequences]
+    order, the longest batch first; length counts residual rows (IMU samples present and poses)."""
+    samples = [int(s.imu.t_s.shape[-1]) if s.imu.mask is None else int(s.imu.mask.sum()) for s in sequences]
+    rows = [m + int(s.t_poses_s.shape[-1]) for m, s in zip(samples, sequences)]
     groups: list[list[int]] = []
     for i in sorted(range(len(sequences)), key=lambda i: -rows[i]):
         if groups and rows[i] >= _BATCH_LENGTH_RATIO * rows[groups[-1][0]]:
