@@ -82,9 +82,9 @@ def main(argv: list[str] | None = None) -> int:
             if args.output:
                 torch.save(results, args.output)
         if launched:
-            # Every rank done with the group before any tears it down: a rank whose peer destroys its
-            # gloo connections while it is still finishing can abort at exit ("terminate called without
-            # an active exception", seen once in CI with rank 0 still saving and rank 1 already gone).
+            # Every rank done with the group before any tears it down (CI saw rank 1, with nothing
+            # left to do, abort at exit with "terminate called without an active exception" while
+            # rank 0 was still printing and saving; not reproduced in 400 runs, with or without this).
             dist.barrier()
     finally:
         if launched:
