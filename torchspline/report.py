@@ -25,7 +25,7 @@ def write_calibration_report(
 
     Args:
         result: what :func:`~torchspline.calibration.calibrate_camera_imu` returned.
-        imu: the IMU samples it was given.
+        imu: the IMU samples it was given (those its mask marks absent are not plotted).
         observations: the target observations it was given.
         path: the PNG to write (written to a temporary name, then renamed).
         title: a title line.
@@ -44,6 +44,7 @@ def write_calibration_report(
     start, end = trajectory.time_range
     margin = data_margin_s(trajectory.dt)  # where the calibration used no data
     start, end = start + margin, end - margin
+    imu = imu.present()  # the samples the calibration used
     keep = (imu.t_s - result.imu.timeshift.detach() > start) & (imu.t_s - result.imu.timeshift.detach() < end)
     t = imu.t_s[keep]
     with torch.no_grad():
