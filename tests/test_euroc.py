@@ -2,23 +2,27 @@
 
 from __future__ import annotations
 
+import gzip
 import math
 import time
 from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
-from torchspline import io
+from torchspline import MocapSequence, calibrate_imu_to_mocap, io
 from torchspline.calibration import calibrate_camera_imu
+from torchspline.cli import main
 from torchspline.lie import log_so3
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
 APRIL = DATA / "imu_april"
 
 
-@pytest.mark.slow
-def test_imu_april_calibration_matches_the_published_one():
+@pytest.fixture(scope="module")
+def april_calibration():
+    """imu_april calibrated as recorded, and the seconds it took (reading included)."""
     if not APRIL.is_dir():
         pytest.skip(f"EuRoC sample data not found at {APRIL}")
     start = time.perf_counter()
@@ -30,7 +34,12 @@ def test_imu_april_calibration_matches_the_published_one():
         data.noise,
         knot_spacing_s=0.1,
     )
-    elapsed = time.perf_counter() - start
+    return result, time.perf_counter() - start
+
+
+@pytest.mark.slow
+def test_imu_april_calibration_matches_the_published_one(april_calibration):
+    result, elapsed = april_calibration
     reference = io.read_transform(APRIL / "reference.yaml")
     error = torch.linalg.inv(reference) @ result.T_cam_imu
     rotation_deg = log_so3(error[:3, :3]).norm().item() * 180 / math.pi
@@ -43,6 +52,7 @@ def test_imu_april_calibration_matches_the_published_one():
 
 
 V1 = DATA / "V1_01_easy"
+V1_NOISE = APRIL / "imu.yaml"  # the same ADIS16448 as in imu_april
 
 
 def _noise_floor(x: torch.Tensor) -> float:
@@ -51,33 +61,35 @@ def _noise_floor(x: torch.Tensor) -> float:
     return float(d2.square().mean().sqrt() / math.sqrt(6.0))
 
 
-@pytest.mark.slow
-def test_v1_01_easy_mocap_is_consistent_with_the_data():
+@pytest.fixture(scope="module")
+def v1_window() -> MocapSequence:
+    """The first 60 s of V1_01_easy's ground truth with the IMU samples beside them (the whole 145 s
+    flight takes 70-74 s, too long for CI; docs/benchmarks.md has it)."""
     if not V1.is_dir():
         pytest.skip(f"EuRoC sample data not found at {V1}")
-    from torchspline import MocapSequence, calibrate_imu_to_mocap
-    from torchspline.records import ImuMeasurements
-
-    start = time.perf_counter()
     sequence, _ = io.read_mocap_recording(V1 / "imu0.csv.gz", V1 / "groundtruth.txt.gz")
-    # The first 60 s of ground truth (the whole 145 s flight takes 70-74 s, too long for CI; docs/benchmarks.md has it).
     t_end = float(sequence.t_poses_s[0]) + 60.0
     poses = sequence.t_poses_s < t_end
-    samples = sequence.imu.t_s < t_end + 0.5
-    imu = sequence.imu
-    window = MocapSequence(
-        ImuMeasurements(imu.t_s[samples], imu.gyroscope[samples], imu.accelerometer[samples]),
-        sequence.t_poses_s[poses],
-        sequence.T_world_body[poses],
-    )
-    noise = io.read_imu_yaml(APRIL / "imu.yaml")  # the same ADIS16448 as in imu_april
-    (result,) = calibrate_imu_to_mocap([window], noise)
-    elapsed = time.perf_counter() - start
+    return MocapSequence(sequence.imu.select(sequence.imu.t_s < t_end + 0.5), sequence.t_poses_s[poses], sequence.T_world_body[poses])
+
+
+@pytest.fixture(scope="module")
+def v1_calibration(v1_window):
+    """The window calibrated as recorded, and the seconds the calibration took."""
+    start = time.perf_counter()
+    (result,) = calibrate_imu_to_mocap([v1_window], io.read_imu_yaml(V1_NOISE))
+    return result, time.perf_counter() - start
+
+
+@pytest.mark.slow
+def test_v1_01_easy_mocap_is_consistent_with_the_data(v1_window, v1_calibration):
+    result, elapsed = v1_calibration
+    imu = v1_window.imu
     down = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
     gravity_deg = math.degrees(math.acos(float(torch.nn.functional.cosine_similarity(result.gravity_world, down, dim=0))))
     rotation_deg = math.degrees(log_so3(result.T_body_imu[:3, :3]).norm().item())
     translation_mm = result.T_body_imu[:3, 3].norm().item() * 1e3
-    floor_gyro, floor_accel = _noise_floor(imu.gyroscope[samples]), _noise_floor(imu.accelerometer[samples])
+    floor_gyro, floor_accel = _noise_floor(imu.gyroscope), _noise_floor(imu.accelerometer)
     print(
         f"V1_01_easy 60 s: gravity {gravity_deg:.3f} deg from -z, T_body_imu {rotation_deg:.3f} deg {translation_mm:.1f} mm, "
         f"timeshift {result.timeshift_poses_imu * 1e3:.3f} ms, gyroscope RMS {result.gyroscope_rms:.4f} (floor {floor_gyro:.4f}) rad/s, "
@@ -93,3 +105,43 @@ def test_v1_01_easy_mocap_is_consistent_with_the_data():
     # gravity or clock offset would show above it.
     assert result.gyroscope_rms < 1.1 * floor_gyro
     assert result.accelerometer_rms < 1.1 * floor_accel
+
+
+# Clock conventions on real data, written down by Kalibr and fixed by the issues: t_imu = t_cam +
+# timeshift_cam_imu and t_imu = t_poses + timeshift_poses_imu. Both EuRoC recordings have offsets of
+# about zero, which cannot tell a sign; stamping the same data 10 ms later on the camera's (the
+# mocap's) clock must lower the estimate by exactly those 10 ms and leave everything else alone.
+CLOCK_SHIFT_NS = 10_000_000
+
+
+@pytest.mark.slow
+def test_imu_april_timeshift_follows_the_camera_clock(april_calibration, tmp_path):
+    unshifted, _ = april_calibration
+    corners = tmp_path / "cam0_corners.csv"
+    with gzip.open(APRIL / "cam0_corners.csv.gz", "rt") as source, corners.open("w") as target:
+        for line in source:
+            if not line.startswith("#"):
+                stamp, rest = line.split(",", 1)
+                line = f"{int(stamp) + CLOCK_SHIFT_NS},{rest}"
+            target.write(line)
+    output = tmp_path / "camchain-imucam.yaml"
+    argv = ["calibrate", "--imu", str(APRIL / "imu0.csv.gz"), "--corners", str(corners), "--camera", str(APRIL / "camchain.yaml")]
+    assert main([*argv, "--imu-config", str(APRIL / "imu.yaml"), "--output", str(output)]) == 0
+    cam0 = yaml.safe_load(output.read_text())["cam0"]
+    expected = unshifted.timeshift_cam_imu - CLOCK_SHIFT_NS * 1e-9
+    print(f"imu_april, corners stamped 10 ms later: timeshift {cam0['timeshift_cam_imu'] * 1e3:.4f} ms, expected {expected * 1e3:.4f} ms")
+    assert abs(cam0["timeshift_cam_imu"] - expected) < 1e-5
+    T_cam_imu = torch.tensor(cam0["T_cam_imu"], dtype=torch.float64)
+    assert torch.allclose(T_cam_imu, unshifted.T_cam_imu, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_v1_01_easy_timeshift_follows_the_mocap_clock(v1_window, v1_calibration):
+    unshifted, _ = v1_calibration
+    later = MocapSequence(v1_window.imu, v1_window.t_poses_s + CLOCK_SHIFT_NS * 1e-9, v1_window.T_world_body)
+    (result,) = calibrate_imu_to_mocap([later], io.read_imu_yaml(V1_NOISE))
+    expected = unshifted.timeshift_poses_imu - CLOCK_SHIFT_NS * 1e-9
+    print(f"V1_01_easy, poses stamped 10 ms later: timeshift {result.timeshift_poses_imu * 1e3:.4f} ms, expected {expected * 1e3:.4f} ms")
+    assert abs(result.timeshift_poses_imu - expected) < 1e-5
+    assert torch.allclose(result.T_body_imu, unshifted.T_body_imu, atol=1e-5)
+    assert torch.allclose(result.gravity_world, unshifted.gravity_world, atol=1e-5)
