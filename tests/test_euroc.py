@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import math
 import time
@@ -20,20 +21,18 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
 APRIL = DATA / "imu_april"
 
 
+def _read_april():
+    return io.read_calibration_recording(APRIL / "imu0.csv.gz", APRIL / "cam0_corners.csv.gz", APRIL / "camchain.yaml", APRIL / "imu.yaml")
+
+
 @pytest.fixture(scope="module")
 def april_calibration():
     """imu_april calibrated as recorded, and the seconds it took (reading included)."""
     if not APRIL.is_dir():
         pytest.skip(f"EuRoC sample data not found at {APRIL}")
     start = time.perf_counter()
-    data = io.read_calibration_recording(APRIL / "imu0.csv.gz", APRIL / "cam0_corners.csv.gz", APRIL / "camchain.yaml", APRIL / "imu.yaml")
-    result = calibrate_camera_imu(
-        data.imu,
-        data.observations,
-        data.camera.camera,
-        data.noise,
-        knot_spacing_s=0.1,
-    )
+    data = _read_april()
+    result = calibrate_camera_imu(data.imu, data.observations, data.camera.camera, data.noise, knot_spacing_s=0.1)
     return result, time.perf_counter() - start
 
 
@@ -145,3 +144,87 @@ def test_v1_01_easy_timeshift_follows_the_mocap_clock(v1_window, v1_calibration)
     assert abs(result.timeshift_poses_imu - expected) < 1e-5
     assert torch.allclose(result.T_body_imu, unshifted.T_body_imu, atol=1e-5)
     assert torch.allclose(result.gravity_world, unshifted.gravity_world, atol=1e-5)
+
+
+def _transform(axis: int, angle_deg: float, translation_m: tuple[float, float, float]) -> torch.Tensor:
+    """A 4x4 rigid transform: a rotation about coordinate axis ``axis``, then ``translation_m``."""
+    c, s = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
+    i, j = [k for k in range(3) if k != axis]
+    transform = torch.eye(4, dtype=torch.float64)
+    transform[i, i], transform[i, j], transform[j, i], transform[j, j] = c, -s, s, c
+    transform[:3, 3] = torch.tensor(translation_m, dtype=torch.float64)
+    return transform
+
+
+@pytest.mark.slow
+def test_v1_01_easy_frames_follow_the_mocap_frames(v1_window, v1_calibration):
+    """The frame conventions on real data: ``T_body_imu`` is the IMU's pose in the body frame and
+    ``gravity_world`` is in the mocap's world frame. V1_01_easy's body is the IMU and its world is
+    z-up, which cannot tell ``T_body_imu`` from its inverse nor a world-frame gravity from a fixed
+    guess; the same flight in a y-up world (as OptiTrack's) with the body frame moved must move the
+    answers by exactly those transforms."""
+    unshifted, _ = v1_calibration
+    T_newbody_body = _transform(2, 30.0, (0.05, -0.10, 0.02))
+    T_newworld_world = _transform(0, -90.0, (1.0, 2.0, 0.5))  # z-up -> y-up
+    moved = MocapSequence(v1_window.imu, v1_window.t_poses_s, T_newworld_world @ v1_window.T_world_body @ torch.linalg.inv(T_newbody_body))
+    (result,) = calibrate_imu_to_mocap([moved], io.read_imu_yaml(V1_NOISE))
+    error = torch.linalg.inv(T_newbody_body @ unshifted.T_body_imu) @ result.T_body_imu
+    rotation_deg = math.degrees(log_so3(error[:3, :3]).norm().item())
+    translation_mm = error[:3, 3].norm().item() * 1e3
+    gravity = T_newworld_world[:3, :3] @ unshifted.gravity_world
+    gravity_deg = math.degrees(math.acos(min(1.0, float(torch.nn.functional.cosine_similarity(result.gravity_world, gravity, dim=0)))))
+    print(
+        f"V1_01_easy in a y-up world, body frame moved: T_body_imu {rotation_deg:.4f} deg {translation_mm:.2f} mm, "
+        f"gravity {gravity_deg:.4f} deg from the moved answers"
+    )
+    # Not exact: the spline now follows the moved body's path, 0.11 m off the IMU's.
+    assert rotation_deg < 0.05 and translation_mm < 2.0
+    assert gravity_deg < 0.01
+    assert abs(result.timeshift_poses_imu - unshifted.timeshift_poses_imu) < 1e-4
+
+
+@pytest.mark.slow
+def test_imu_april_gravity_follows_the_target_frame(april_calibration):
+    """``gravity_world`` is in the target frame: the same corners in a target frame turned by 120
+    degrees and moved must turn gravity with it and leave ``T_cam_imu`` and the time shift alone."""
+    unshifted, _ = april_calibration
+    data = _read_april()
+    T_new_target = _transform(1, 120.0, (0.3, -0.2, 1.0))
+    points = data.observations.points_target @ T_new_target[:3, :3].mT + T_new_target[:3, 3]
+    moved = dataclasses.replace(data.observations, points_target=points)
+    result = calibrate_camera_imu(data.imu, moved, data.camera.camera, data.noise, knot_spacing_s=0.1)
+    error = torch.linalg.inv(unshifted.T_cam_imu) @ result.T_cam_imu
+    rotation_deg = math.degrees(log_so3(error[:3, :3]).norm().item())
+    translation_mm = error[:3, 3].norm().item() * 1e3
+    gravity = T_new_target[:3, :3] @ unshifted.gravity_world
+    gravity_deg = math.degrees(math.acos(min(1.0, float(torch.nn.functional.cosine_similarity(result.gravity_world, gravity, dim=0)))))
+    print(
+        f"imu_april, target frame moved: T_cam_imu {rotation_deg:.4f} deg {translation_mm:.3f} mm, "
+        f"gravity {gravity_deg:.4f} deg from the moved answers"
+    )
+    assert rotation_deg < 0.01 and translation_mm < 0.1
+    assert gravity_deg < 0.01
+    assert abs(result.timeshift_cam_imu - unshifted.timeshift_cam_imu) < 1e-5
+
+
+@pytest.mark.slow
+def test_imu_april_extrinsic_follows_the_imu_frame(april_calibration):
+    """``T_cam_imu`` maps IMU-frame points to the camera frame, whatever the IMU's mounting: the same
+    readings in an IMU frame turned by 150 degrees about an oblique axis (the raw-data initialisation
+    must find that rotation, nothing near the truth is given) must move ``T_cam_imu`` by exactly that
+    rotation and turn the biases with it."""
+    unshifted, _ = april_calibration
+    data = _read_april()
+    T_new_imu = _transform(0, 150.0, (0.0, 0.0, 0.0)) @ _transform(2, 40.0, (0.0, 0.0, 0.0))
+    R_new_imu = T_new_imu[:3, :3]
+    imu = data.imu
+    turned = dataclasses.replace(imu, gyroscope=imu.gyroscope @ R_new_imu.mT, accelerometer=imu.accelerometer @ R_new_imu.mT)
+    result = calibrate_camera_imu(turned, data.observations, data.camera.camera, data.noise, knot_spacing_s=0.1)
+    error = torch.linalg.inv(unshifted.T_cam_imu @ torch.linalg.inv(T_new_imu)) @ result.T_cam_imu
+    rotation_deg = math.degrees(log_so3(error[:3, :3]).norm().item())
+    translation_mm = error[:3, 3].norm().item() * 1e3
+    print(f"imu_april, IMU frame turned: T_cam_imu {rotation_deg:.4f} deg {translation_mm:.3f} mm from the turned answer")
+    assert rotation_deg < 0.01 and translation_mm < 0.1
+    assert abs(result.timeshift_cam_imu - unshifted.timeshift_cam_imu) < 1e-5
+    assert torch.allclose(result.gyroscope_bias, R_new_imu @ unshifted.gyroscope_bias, atol=1e-6)
+    assert torch.allclose(result.accelerometer_bias, R_new_imu @ unshifted.accelerometer_bias, atol=1e-5)
