@@ -228,3 +228,25 @@ def test_imu_april_extrinsic_follows_the_imu_frame(april_calibration):
     assert abs(result.timeshift_cam_imu - unshifted.timeshift_cam_imu) < 1e-5
     assert torch.allclose(result.gyroscope_bias, R_new_imu @ unshifted.gyroscope_bias, atol=1e-6)
     assert torch.allclose(result.accelerometer_bias, R_new_imu @ unshifted.accelerometer_bias, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_imu_april_rolling_shutter_model_finds_a_global_shutter(april_calibration):
+    """EuRoC's cameras are global shutter: the rolling-shutter calibration on the same recording must
+    find a line delay of about zero (a phone's is 10-30 us/row) and the same extrinsic."""
+    global_shutter, _ = april_calibration
+    data = _read_april()
+    result = calibrate_camera_imu(data.imu, data.observations, data.camera.camera, data.noise, knot_spacing_s=0.1, rolling_shutter=True)
+    reference = io.read_transform(APRIL / "reference.yaml")
+    error = torch.linalg.inv(reference) @ result.T_cam_imu
+    rotation_deg = math.degrees(log_so3(error[:3, :3]).norm().item())
+    translation_mm = error[:3, 3].norm().item() * 1e3
+    rows = data.camera.camera.resolution[1]
+    print(
+        f"imu_april, rolling-shutter model: line delay {result.line_delay * 1e6:.3f} us/row "
+        f"({result.line_delay * rows * 1e3:.3f} ms over {rows} rows), {rotation_deg:.3f} deg, {translation_mm:.2f} mm, "
+        f"timeshift {result.timeshift_cam_imu * 1e3:.3f} ms"
+    )
+    assert abs(result.line_delay) < 2e-6
+    assert rotation_deg < 0.5 and translation_mm < 15.0
+    assert abs(result.timeshift_cam_imu - global_shutter.timeshift_cam_imu) < 1e-3
