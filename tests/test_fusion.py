@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import pytest
@@ -18,7 +19,7 @@ from torchspline.fusion import (
     triangulate_tracks,
 )
 from torchspline.imu import ConstantBias, ImuModel, ImuNoise
-from torchspline.lie import exp_so3
+from torchspline.lie import exp_so3, log_so3
 from torchspline.records import FeatureTracks, ImuMeasurements
 from torchspline.residuals import InverseDepthReprojectionResidual
 from torchspline.sim import simulate_imu
@@ -310,3 +311,29 @@ def test_prefix_products_equal_the_running_product(count):
     for m in matrices[1:]:
         running.append(running[-1] @ m)
     torch.testing.assert_close(_prefix_products(matrices), torch.stack(running), rtol=0, atol=1e-13)
+
+
+def test_initialise_recording_holds_a_window_it_cannot_solve():
+    # The view lost for 2 s (no observation in [1.8, 3.8] s): the window at 1.8 s has no tracks, with its
+    # own biases or the others' median, so it is taken as held still and the chain goes on past it.
+    scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
+    tracks = scenario.observations
+    lost = (tracks.t_cam_s >= 1.8) & (tracks.t_cam_s <= 3.8)
+    blind = dataclasses.replace(tracks, mask=~lost)
+    found = initialise_recording(scenario.imu_data, blind, scenario.rig)
+    assert found.status == ["solved", "held still", "solved", "solved"]
+    held = found.windows[1]
+    assert held.observations_used == 0 and bool((held.velocity_world == 0).all())
+    assert bool((held.T_world_imu[:, :3, 3] == 0).all())
+    # Its rotation is the gyroscope's: the rotation over the window matches the truth's to a few mrad.
+    with torch.no_grad():
+        truth = scenario.trajectory.evaluate(held.t_s[[0, -1]], derivatives=0).pose[:, :3, :3]
+    relative_truth = truth[0].T @ truth[1]
+    relative_held = held.T_world_imu[0, :3, :3].T @ held.T_world_imu[-1, :3, :3]
+    assert log_so3(relative_truth.T @ relative_held).norm() < 5e-3
+    # The last window (from 3.95 s) sees what it sees in the full recording, and is solved the same.
+    full = initialise_recording(scenario.imu_data, tracks, scenario.rig)
+    assert full.status == ["solved"] * 4
+    assert torch.allclose(found.windows[3].T_world_imu, full.windows[3].T_world_imu)
+    start, end = found.trajectory.time_range
+    assert end > float(scenario.imu_data.t_s[-1]) - 0.1

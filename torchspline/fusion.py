@@ -728,6 +728,10 @@ class RecordingInitialisation(NamedTuple):
         gyroscope_bias: rad/s, ``(3,)``, the median of the windows' estimates.
         accelerometer_bias: m/s², ``(3,)``, likewise.
         windows: each window's :class:`WindowInitialisation`, in its own world.
+        status: how each window was solved: ``"solved"`` (biases estimated), ``"biases held"`` (solved
+            again with the biases held at the median of the solved windows, its own estimate having
+            failed the checks of :func:`initialise_recording`) or ``"held still"`` (no usable solve: the
+            gyroscope's rotation with the position held, zero velocity, no landmarks).
     """
 
     trajectory: SE3Spline
@@ -735,6 +739,7 @@ class RecordingInitialisation(NamedTuple):
     gyroscope_bias: torch.Tensor
     accelerometer_bias: torch.Tensor
     windows: list[WindowInitialisation]
+    status: list[str]
 
 
 def initialise_recording(
@@ -748,6 +753,8 @@ def initialise_recording(
     end_s: float | None = None,
     knot_spacing_s: float = 0.1,
     gravity_magnitude: float = 9.80665,
+    max_residual_rad: float = 0.01,
+    bias_gate: float = 6.0,
 ) -> RecordingInitialisation:
     """A truth-free starting trajectory of a whole recording from overlapping closed-form windows.
 
@@ -760,6 +767,18 @@ def initialise_recording(
     position error at the joint, measured 1-6 cm per 2 s window with 0.5 px noise); the joint
     refinement is left to the solver.
 
+    A window's solve is checked before it joins the chain, since one bad window moves everything after
+    it: its RMS ray angle must be at most ``max_residual_rad``, and its biases within
+    ``bias_gate`` robust deviations (1.4826 times the median absolute deviation, at least 2 mrad/s and
+    0.05 m/s²) of the median over the solved windows, the biases being about constant over a recording
+    (where at least 5 windows were solved).
+    A window that fails (or whose solve raised :class:`FusionInitialisationError`) is solved again with
+    the biases held at that median. Where that fails too, the window is taken as held still: the
+    gyroscope's rotation, the position held and zero velocity. That is what such windows are on real
+    recordings: a rig at rest has no parallax, and the closed form's biases then wander (EuRoC's
+    imu_april ends with 7 s at rest, where they reached 800 m/s²), or the view is lost for a moment;
+    the joint refinement then moves the position.
+
     Args:
         imu: unbatched IMU samples.
         tracks: unbatched feature tracks.
@@ -770,13 +789,16 @@ def initialise_recording(
         end_s: the last window ends at or before this (default: 0.05 s before the last IMU sample).
         knot_spacing_s: the spline's knot spacing, s.
         gravity_magnitude: m/s².
+        max_residual_rad: the largest RMS ray angle of a usable window, rad (0.01 rad is 5 px at
+            EuRoC's focal length; clean windows end at 0.5-1.5 mrad).
+        bias_gate: how many robust deviations from the windows' median a usable window's biases may be.
 
     Returns:
         A :class:`RecordingInitialisation`.
 
     Raises:
         TorchsplineError: ``step_s`` not in ``(0, window_s]`` or no window fits in the recording.
-        FusionInitialisationError: from a window that cannot be solved.
+        FusionInitialisationError: no window of the recording can be solved.
     """
     from .fit import fit_pose_spline
 
@@ -790,12 +812,51 @@ def initialise_recording(
     starts = [first + k * step_s for k in range(count)]
     if last - (starts[-1] + window_s) > 0.1 * step_s:  # one more window, ending at the end, so the tail is covered
         starts.append(last - window_s)
-    windows, times, poses = [], None, None
+    solves: list[WindowInitialisation | None] = []
     for window_start in starts:
-        window = closed_form_initialisation(
-            imu, tracks, rig, t_start_s=window_start, t_end_s=window_start + window_s, gravity_magnitude=gravity_magnitude
-        )
+        try:
+            solves.append(
+                closed_form_initialisation(
+                    imu, tracks, rig, t_start_s=window_start, t_end_s=window_start + window_s, gravity_magnitude=gravity_magnitude
+                )
+            )
+        except FusionInitialisationError:
+            solves.append(None)
+    solved = [w for w in solves if w is not None]
+    if not solved:
+        raise FusionInitialisationError(f"none of the {len(starts)} windows of {window_s} s could be solved")
+    biases = torch.stack([torch.cat([w.gyroscope_bias, w.accelerometer_bias]) for w in solved])  # (W, 6)
+    median = biases.median(0).values
+    spread = 1.4826 * (biases - median).abs().median(0).values
+    floor = torch.tensor([2e-3] * 3 + [0.05] * 3, dtype=median.dtype, device=median.device)
+    gate = bias_gate * torch.maximum(spread, floor)
+
+    def usable(window: WindowInitialisation | None) -> bool:
+        if window is None or not window.residual_rms_rad <= max_residual_rad:
+            return False
+        if len(solved) < 5:  # too few windows for their median and spread to say much
+            return True
+        deviation = torch.cat([window.gyroscope_bias, window.accelerometer_bias]) - median
+        return bool((deviation.abs() <= gate).all())
+
+    windows, status, times, poses = [], [], None, None
+    for window_start, window in zip(starts, solves):
+        state = "solved"
+        if not usable(window):
+            state = "biases held"
+            try:
+                window = closed_form_initialisation(
+                    imu, tracks, rig, t_start_s=window_start, t_end_s=window_start + window_s, gravity_magnitude=gravity_magnitude,
+                    gyroscope_bias=median[:3], accelerometer_bias=median[3:],
+                    estimate_gyroscope_bias=False, estimate_accelerometer_bias=False,
+                )  # fmt: skip
+            except FusionInitialisationError:
+                window = None
+            if window is None or not window.residual_rms_rad <= max_residual_rad:
+                state = "held still"
+                window = _held_still(imu, window_start, window_start + window_s, median, gravity_magnitude)
         windows.append(window)
+        status.append(state)
         if times is None:
             times, poses = window.t_s, window.T_world_imu
             continue
@@ -805,12 +866,50 @@ def initialise_recording(
         times, poses = torch.cat([times[keep], window.t_s]), torch.cat([poses[keep], moved])
     trajectory, _ = fit_pose_spline(times, poses, knot_spacing_s, t0=float(times[0]))
     dtype = poses.dtype
+    estimated = [torch.cat([w.gyroscope_bias, w.accelerometer_bias]) for w, state in zip(windows, status) if state == "solved"]
+    final = torch.stack(estimated).median(0).values if estimated else median
     return RecordingInitialisation(
         trajectory=trajectory,
         gravity_world=torch.tensor([0.0, 0.0, -gravity_magnitude], dtype=dtype, device=poses.device),
-        gyroscope_bias=torch.stack([w.gyroscope_bias for w in windows]).median(0).values,
-        accelerometer_bias=torch.stack([w.accelerometer_bias for w in windows]).median(0).values,
+        gyroscope_bias=final[:3],
+        accelerometer_bias=final[3:],
         windows=windows,
+        status=status,
+    )
+
+
+def _held_still(
+    imu: ImuMeasurements, t_start_s: float, t_end_s: float, biases: torch.Tensor, gravity_magnitude: float
+) -> WindowInitialisation:
+    """A window taken as held still (:func:`initialise_recording`): the rotation of the gyroscope less
+    ``biases[:3]``, the position at the origin and zero velocity; gravity from the mean specific force
+    less ``biases[3:]`` in the start frame (the rig at rest), no landmarks."""
+    inside = (imu.t_s >= t_start_s) & (imu.t_s <= t_end_s)
+    if imu.mask is not None:
+        inside = inside & imu.mask
+    if int(inside.sum()) < 2:
+        raise FusionInitialisationError(f"expected at least 2 IMU samples in [{t_start_s}, {t_end_s}] s, got {int(inside.sum())}")
+    f64 = torch.float64
+    t = imu.t_s[inside]
+    accelerometer = imu.accelerometer[inside].to(f64) - biases[3:]
+    rotation, _, _ = _preintegrate(t, imu.gyroscope[inside].to(f64) - biases[:3], accelerometer)
+    gravity = -(rotation @ accelerometer.unsqueeze(-1)).squeeze(-1).mean(0)
+    gravity = gravity * (gravity_magnitude / gravity.norm().clamp(min=1e-9))
+    world_start = attitude_from_gravity(gravity)
+    T_world_imu = torch.eye(4, dtype=f64, device=t.device).repeat(len(t), 1, 1)
+    T_world_imu[:, :3, :3] = world_start @ rotation
+    return WindowInitialisation(
+        t_s=t,
+        T_world_imu=T_world_imu,
+        velocity_world=torch.zeros(len(t), 3, dtype=f64, device=t.device),
+        gravity_start=gravity,
+        unconstrained_gravity_start=gravity,
+        gyroscope_bias=biases[:3].clone(),
+        accelerometer_bias=biases[3:].clone(),
+        track_ids=torch.zeros(0, dtype=torch.int64, device=t.device),
+        landmarks_world=torch.zeros(0, 3, dtype=f64, device=t.device),
+        residual_rms_rad=math.nan,
+        observations_used=0,
     )
 
 
