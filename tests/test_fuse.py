@@ -191,3 +191,64 @@ def test_read_fusion_recording_shares_one_time_base(recording):
     assert float(found.imu.t_s[0]) == 0.0
     assert math.isclose(float(found.frame_t_cam_s[1] - found.frame_t_cam_s[0]), 0.05, abs_tol=1e-9)
     assert len(found.track_ids) == len(found.tracks.reference_t_cam_s)
+
+
+# Real recordings: a camera that starts with its IMU, and solves that have not settled everywhere.
+
+
+def test_tracks_referenced_before_the_trajectory_are_anchored_inside_it():
+    from torchspline.fuse import _anchored_inside
+    from torchspline.sim import euroc_like_rig
+
+    rig = euroc_like_rig(rolling_shutter=False)
+    # Landmark 0: referenced at 0.0 s, outside (0.3, 2.0); observed at 0.1 (outside), 0.5 and 0.4 s.
+    # Landmark 1: referenced inside, at 0.6 s. Landmark 2: referenced outside, observed outside only.
+    # Landmark 3: referenced outside, its earliest inside observation (0.7 s) failed the gate, so 0.9 s.
+    t = torch.tensor([0.1, 0.5, 0.4, 0.8, 2.5, 0.7, 0.9, 1.1], dtype=F64)
+    landmark = torch.tensor([0, 0, 0, 1, 2, 3, 3, 3])
+    pixels = torch.arange(16, dtype=F64).reshape(8, 2) + 100.0
+    reference_t = torch.tensor([0.0, 0.6, 0.2, 0.05], dtype=F64)
+    reference_pixels = torch.full((4, 2), 50.0, dtype=F64)
+    tracks = FeatureTracks(t, pixels, landmark, reference_t, reference_pixels)
+    consistent = torch.tensor([True, True, True, True, True, False, True, True])
+    anchored, inside = _anchored_inside(tracks, consistent, rig, 0.3, 2.0)
+    assert anchored.reference_t_cam_s.tolist() == [0.4, 0.6, 0.2, 0.9]
+    assert torch.equal(anchored.reference_pixels[0], pixels[2]) and torch.equal(anchored.reference_pixels[3], pixels[6])
+    assert torch.equal(anchored.reference_pixels[1], reference_pixels[1])
+    # The new references are no longer observations; landmark 2 keeps none; the failed one stays (for the gate).
+    assert inside.tolist() == [False, True, False, True, False, True, False, True]
+    assert tracks.reference_t_cam_s.tolist() == [0.0, 0.6, 0.2, 0.05]  # the input is left as it was
+
+
+def test_gate_keeps_frames_whose_observations_mostly_miss():
+    from torchspline.fuse import _gated
+
+    # Frame 0.0: one wrong match among four. Frame 0.1: three of four miss (not settled yet). Frame 0.2:
+    # an observation the first gate rejected is back within the gate.
+    t = torch.tensor([0.0] * 4 + [0.1] * 4 + [0.2] * 2, dtype=F64)
+    errors = torch.tensor([0.5, 0.4, 9.0, 0.3, 5.0, 6.0, 0.2, 7.0, 0.1, 0.3], dtype=F64)
+    before = torch.tensor([True] * 8 + [True, False])
+    kept = _gated(errors, 2.0, t, before)
+    assert kept.tolist() == [True, True, False, True, True, True, True, True, True, True]
+    errors[4] = math.inf  # behind the camera
+    assert _gated(errors, 2.0, t, before)[4]  # an unsettled frame keeps its flags whatever the errors
+
+
+def test_fuse_tracks_uses_the_tracks_seen_before_the_trajectory_starts():
+    """The camera starts with the IMU, and the trajectory 0.3 s later (the initialisation's first
+    window): the tracks referenced before it are anchored inside it, not dropped."""
+    scenario = tracks_scenario(duration_s=5.0, seed=2, landmarks=250)
+    imu, tracks = scenario.imu_data, scenario.observations
+    fusion = fuse_tracks(imu, tracks, scenario.rig, scenario.imu.noise, rolling_shutter=True)
+    start = float(fusion.trajectory.time_range[0])
+    early = tracks.reference_t_cam_s[tracks.landmark[fusion.observation_index]] < start
+    # Measured: 53 of the 392 tracks, 8.8 % of the observations used; ATE 12.6 mm.
+    assert int(tracks.landmark[fusion.observation_index][early].unique().numel()) > 10
+    anchors = tracks.landmark[fusion.observation_index][early].unique()
+    with torch.no_grad():
+        exposed = fusion.rig.exposure_time(fusion.tracks.reference_t_cam_s[anchors], fusion.tracks.reference_pixels[anchors, 1])
+    assert bool((exposed > start).all())
+    t_imu, estimate = frame_poses(fusion, torch.unique(tracks.t_cam_s))
+    with torch.no_grad():
+        truth = scenario.trajectory.evaluate(t_imu, derivatives=0).pose
+    assert align_positions(estimate[:, :3, 3], truth[:, :3, 3]).rms_m < 0.02

@@ -59,8 +59,9 @@ class TrackFusion:
         trajectory: ``T_world_imu`` in IMU time.
         rig: the camera rig, refined where asked (its parameters are the result's).
         imu: the IMU model: its constant biases are estimated, gravity ``(0, 0, -|g|)``.
-        tracks: the observations used (inside the trajectory's time range), ``O`` of them, the references
-            of every track kept.
+        tracks: the observations used (inside the trajectory's time range), ``O`` of them, and every
+            track's reference: the input's, or where that lies outside the range, the track's earliest
+            observation inside it (no longer among the observations).
         observation_index: which of the input's observations they are, int64 ``(O,)``.
         inverse_depth: each track's inverse depth along its reference ray, 1/m, ``(L,)``.
         inlier: the observations the reprojection gate kept, bool ``(O,)`` (over ``tracks``).
@@ -102,6 +103,56 @@ def frame_poses(fusion: TrackFusion, t_cam_s: torch.Tensor) -> tuple[torch.Tenso
         start, end = fusion.trajectory.time_range
         t_imu = t_imu[(t_imu >= start) & (t_imu <= end)]
         return t_imu, fusion.trajectory.evaluate(t_imu, derivatives=0).pose
+
+
+@torch.no_grad()
+def _gated(errors: torch.Tensor, gate_px: float, t_cam_s: torch.Tensor, before: torch.Tensor) -> torch.Tensor:
+    """The observations within ``gate_px`` of their prediction, bool ``(O,)``, except in frames (``t_cam_s``
+    ``(O,)``) where the gate would reject most: those keep their flags ``before``. Wrong matches are a
+    few of a frame's observations; where most miss, the trajectory has not converged there yet (on
+    EuRoC's imu_april the first solve left the last 5 s, at rest, 0.1-0.2 m off), and rejecting them
+    would leave the IMU alone to hold it."""
+    inlier = torch.isfinite(errors) & (errors <= gate_px)
+    frames, frame = torch.unique(t_cam_s, return_inverse=True)
+    observed = torch.zeros(len(frames), dtype=errors.dtype, device=errors.device).index_add_(0, frame, before.to(errors.dtype))
+    kept = torch.zeros_like(observed).index_add_(0, frame, (inlier & before).to(errors.dtype))
+    unsettled = (kept < 0.5 * observed)[frame]
+    return torch.where(unsettled, before, inlier)
+
+
+@torch.no_grad()
+def _anchored_inside(
+    tracks: FeatureTracks, consistent: torch.Tensor, rig: CameraRig, start: float, end: float
+) -> tuple[FeatureTracks, torch.Tensor]:
+    """The tracks with every reference inside the IMU time range ``(start, end)``, and which of their
+    observations lie inside it too, bool ``(O,)``.
+
+    A track whose reference is exposed outside the range (a real recording's camera starts with its
+    IMU, and the trajectory begins a little later: every track seen in the first frames) is anchored
+    instead at its earliest observation inside it that ``consistent`` (bool ``(O,)``) keeps; that
+    observation then serves as the reference and not as an observation. A track with none loses its
+    observations."""
+    t_obs = rig.exposure_time(tracks.t_cam_s, tracks.pixels[:, 1])
+    t_ref = rig.exposure_time(tracks.reference_t_cam_s, tracks.reference_pixels[:, 1])
+    observed = (t_obs > start) & (t_obs < end)
+    anchored = (t_ref > start) & (t_ref < end)
+    candidate = observed & consistent & ~anchored[tracks.landmark]
+    count = t_ref.shape[0]
+    earliest = torch.full((count,), math.inf, dtype=t_obs.dtype, device=t_obs.device)
+    earliest.scatter_reduce_(0, tracks.landmark[candidate], t_obs[candidate], "amin")
+    index = torch.arange(t_obs.shape[0], device=t_obs.device)
+    first = candidate & (t_obs == earliest[tracks.landmark])
+    new_reference = torch.full((count,), t_obs.shape[0], dtype=torch.int64, device=t_obs.device)
+    new_reference.scatter_reduce_(0, tracks.landmark[first], index[first], "amin")
+    moved = ~anchored & (new_reference < t_obs.shape[0])
+    if bool(moved.any()):
+        landmarks, source = moved.nonzero().squeeze(-1), new_reference[moved]
+        reference_t_cam_s, reference_pixels = tracks.reference_t_cam_s.clone(), tracks.reference_pixels.clone()
+        reference_t_cam_s[landmarks], reference_pixels[landmarks] = tracks.t_cam_s[source], tracks.pixels[source]
+        tracks = dataclasses.replace(tracks, reference_t_cam_s=reference_t_cam_s, reference_pixels=reference_pixels)
+    is_reference = torch.zeros_like(observed)
+    is_reference[new_reference[moved]] = True
+    return tracks, observed & (anchored | moved)[tracks.landmark] & ~is_reference
 
 
 def _reprojection_errors(residual: InverseDepthReprojectionResidual, trajectory: SE3Spline, tracks: FeatureTracks) -> torch.Tensor:
@@ -179,10 +230,7 @@ def fuse_tracks(
     start, end = trajectory.time_range
     # Room for the time shift and line delay to move while refined: 2 knot spacings at either end.
     margin = 0.02 + (2 * knot_spacing_s if refine_calibration else 0.0)
-    with torch.no_grad():
-        t_obs = rig.exposure_time(tracks.t_cam_s, tracks.pixels[:, 1])
-        t_ref = rig.exposure_time(tracks.reference_t_cam_s, tracks.reference_pixels[:, 1])[tracks.landmark]
-    inside = (t_obs > start + margin) & (t_obs < end - margin) & (t_ref > start + margin) & (t_ref < end - margin)
+    tracks, inside = _anchored_inside(tracks, consistent, rig, start + margin, end - margin)
     selected = inside.nonzero().squeeze(-1)
     used = tracks.select(selected)
     inlier = consistent[selected]
@@ -194,7 +242,7 @@ def fuse_tracks(
         )
     imu_used = imu.select(keep)
 
-    triangulation = triangulate_tracks(trajectory, rig, screened.select(selected))
+    triangulation = triangulate_tracks(trajectory, rig, dataclasses.replace(used, mask=inlier))
     model = ImuModel(
         noise,
         gravity=Gravity(initial.gravity_world),
@@ -222,7 +270,7 @@ def fuse_tracks(
     errors = _reprojection_errors(residual, trajectory, used)
     finite = errors[torch.isfinite(errors) & inlier]
     estimated = float((finite.square().median() / _CHI2_2_MEDIAN).sqrt()) if finite.numel() else sigma_px
-    inlier = torch.isfinite(errors) & (errors <= gate_sigmas * estimated)
+    inlier = _gated(errors, gate_sigmas * estimated, used.t_cam_s, inlier)
     residual.sigma_px = estimated
     solves.append(solve(inlier))
     errors = _reprojection_errors(residual, trajectory, used)
