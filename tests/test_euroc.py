@@ -250,3 +250,53 @@ def test_imu_april_rolling_shutter_model_finds_a_global_shutter(april_calibratio
     assert abs(result.line_delay) < 2e-6
     assert rotation_deg < 0.5 and translation_mm < 15.0
     assert abs(result.timeshift_cam_imu - global_shutter.timeshift_cam_imu) < 1e-3
+
+
+@pytest.mark.slow
+def test_imu_april_target_free_fusion_follows_the_target(tmp_path):
+    """Target-free fusion on real data: the AprilGrid's corners taken as feature tracks of unknown
+    landmarks (no target geometry), the last 20 s of imu_april (which end with 7 s at rest, and whose
+    tracks all start with the camera), against the camera poses from the target (PnP) and the published
+    extrinsic."""
+    from torchspline.fuse import fuse_tracks
+    from torchspline.initialisation import target_poses_pnp
+    from torchspline.metrics import align_positions
+    from torchspline.rig import CameraRig
+
+    data = _read_april()
+    first_ns = data.start_ns + 52 * 10**9
+    imu_csv, tracks_csv, camchain = tmp_path / "imu0.csv", tmp_path / "tracks.csv", tmp_path / "camchain.yaml"
+    with gzip.open(APRIL / "imu0.csv.gz", "rt") as source, imu_csv.open("w") as target:
+        target.writelines(line for line in source if line.startswith("#") or int(line.split(",", 1)[0]) >= first_ns)
+    with gzip.open(APRIL / "cam0_corners.csv.gz", "rt") as source, tracks_csv.open("w") as target:
+        target.write("#timestamp [ns],track_id,u,v\n")
+        for line in source:
+            if not line.startswith("#"):
+                stamp, tag, corner, u, v = line.split(",")[:5]
+                if int(stamp) >= first_ns:
+                    target.write(f"{stamp},{int(tag) * 4 + int(corner)},{u},{v}\n")
+    chain = yaml.safe_load((APRIL / "camchain.yaml").read_text())
+    chain["cam0"]["T_cam_imu"] = yaml.safe_load((APRIL / "reference.yaml").read_text())["T_cam_imu"]
+    chain["cam0"]["timeshift_cam_imu"] = 0.0
+    camchain.write_text(yaml.safe_dump(chain))
+    recording = io.read_fusion_recording(imu_csv, tracks_csv, camchain, APRIL / "imu.yaml")
+    entry = recording.camera
+    rig = CameraRig(entry.camera, entry.T_cam_imu, timeshift_cam_imu=entry.timeshift_cam_imu)
+    fusion = fuse_tracks(recording.imu, recording.tracks, rig, recording.noise, rolling_shutter=False)
+
+    frames = (data.observations.t_cam_s >= 52.0).nonzero().squeeze(-1)
+    T_cam_target, ok, _ = target_poses_pnp(data.observations.select(frames), data.camera.camera)
+    t_frames = data.observations.t_cam_s[frames][ok] + (data.start_ns - recording.start_ns) * 1e-9
+    start, end = fusion.trajectory.time_range
+    inside = (t_frames > start) & (t_frames < end)
+    with torch.no_grad():
+        estimate = fusion.trajectory.evaluate(t_frames[inside], derivatives=0).pose[:, :3, 3]
+    truth = (torch.linalg.inv(T_cam_target[ok][inside]) @ rig.T_cam_imu().detach())[:, :3, 3]
+    alignment = align_positions(estimate, truth)
+    print(
+        f"imu_april 52-72 s, target-free: ATE {alignment.rms_m * 1e3:.1f} mm over {int(inside.sum())} frames, "
+        f"reprojection RMS {fusion.reprojection_rms_px:.3f} px, {int(fusion.inlier.sum())} of {fusion.inlier.numel()} "
+        f"observations kept, windows {fusion.initial.status}"
+    )
+    assert alignment.rms_m < 0.02
+    assert fusion.reprojection_rms_px < 1.0
