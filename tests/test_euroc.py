@@ -268,13 +268,16 @@ def test_imu_april_target_free_fusion_follows_the_target(tmp_path):
     imu_csv, tracks_csv, camchain = tmp_path / "imu0.csv", tmp_path / "tracks.csv", tmp_path / "camchain.yaml"
     with gzip.open(APRIL / "imu0.csv.gz", "rt") as source, imu_csv.open("w") as target:
         target.writelines(line for line in source if line.startswith("#") or int(line.split(",", 1)[0]) >= first_ns)
+    grid: dict[int, list[float]] = {}  # track id -> the corner in the target frame, m
     with gzip.open(APRIL / "cam0_corners.csv.gz", "rt") as source, tracks_csv.open("w") as target:
         target.write("#timestamp [ns],track_id,u,v\n")
         for line in source:
             if not line.startswith("#"):
-                stamp, tag, corner, u, v = line.split(",")[:5]
+                stamp, tag, corner, u, v, *point = line.split(",")
                 if int(stamp) >= first_ns:
-                    target.write(f"{stamp},{int(tag) * 4 + int(corner)},{u},{v}\n")
+                    track = int(tag) * 4 + int(corner)
+                    grid[track] = [float(x) for x in point]
+                    target.write(f"{stamp},{track},{u},{v}\n")
     chain = yaml.safe_load((APRIL / "camchain.yaml").read_text())
     chain["cam0"]["T_cam_imu"] = yaml.safe_load((APRIL / "reference.yaml").read_text())["T_cam_imu"]
     chain["cam0"]["timeshift_cam_imu"] = 0.0
@@ -293,10 +296,22 @@ def test_imu_april_target_free_fusion_follows_the_target(tmp_path):
         estimate = fusion.trajectory.evaluate(t_frames[inside], derivatives=0).pose[:, :3, 3]
     truth = (torch.linalg.inv(T_cam_target[ok][inside]) @ rig.T_cam_imu().detach())[:, :3, 3]
     alignment = align_positions(estimate, truth)
+    # The landmarks against the grid, rigidly: their metric scale comes from the accelerometer alone.
+    tracks = fusion.tracks
+    solved = tracks.landmark[fusion.inlier].unique()
+    with torch.no_grad():
+        exposed = rig.exposure_time(tracks.reference_t_cam_s[solved], tracks.reference_pixels[solved, 1])
+        world_cam = fusion.trajectory.evaluate(exposed, derivatives=0).pose @ torch.linalg.inv(rig.T_cam_imu().detach())
+        in_camera = rig.camera.unproject(tracks.reference_pixels[solved]) / fusion.inverse_depth[solved].unsqueeze(-1)
+        landmarks = (world_cam[:, :3, :3] @ in_camera.unsqueeze(-1)).squeeze(-1) + world_cam[:, :3, 3]
+    corners = torch.tensor([grid[int(i)] for i in recording.track_ids[solved]], dtype=torch.float64)
+    structure = align_positions(landmarks, corners)
     print(
         f"imu_april 52-72 s, target-free: ATE {alignment.rms_m * 1e3:.1f} mm over {int(inside.sum())} frames, "
+        f"landmarks {structure.rms_m * 1e3:.1f} mm RMS from the grid ({len(corners)} corners), "
         f"reprojection RMS {fusion.reprojection_rms_px:.3f} px, {int(fusion.inlier.sum())} of {fusion.inlier.numel()} "
         f"observations kept, windows {fusion.initial.status}"
     )
     assert alignment.rms_m < 0.02
+    assert structure.rms_m < 0.01
     assert fusion.reprojection_rms_px < 1.0

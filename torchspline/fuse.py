@@ -208,7 +208,7 @@ def fuse_tracks(
 
     Raises:
         TorchsplineError: no observation or IMU sample inside the initialised trajectory's range.
-        FusionInitialisationError: a window of the initialisation cannot be solved.
+        FusionInitialisationError: no window of the initialisation can be solved.
     """
     line_delay = float(rig.line_delay.detach()) if rolling_shutter else 0.0
     rig = CameraRig(
