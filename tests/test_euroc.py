@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import gzip
+import importlib.util
 import math
 import time
 from pathlib import Path
@@ -19,6 +20,7 @@ from torchspline.lie import log_so3
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc"
 APRIL = DATA / "imu_april"
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def _read_april():
@@ -255,47 +257,31 @@ def test_imu_april_rolling_shutter_model_finds_a_global_shutter(april_calibratio
 @pytest.mark.slow
 def test_imu_april_target_free_fusion_follows_the_target(tmp_path):
     """Target-free fusion on real data: the AprilGrid's corners taken as feature tracks of unknown
-    landmarks (no target geometry), the last 20 s of imu_april (which end with 7 s at rest, and whose
-    tracks all start with the camera), against the camera poses from the target (PnP) and the published
-    extrinsic."""
+    landmarks (no target geometry; examples/euroc_corners_as_tracks.py), the last 20 s of imu_april
+    (which end with 7 s at rest, and whose tracks all start with the camera), against the camera poses
+    from the target (PnP) and the published extrinsic."""
     from torchspline.fuse import fuse_tracks
-    from torchspline.initialisation import target_poses_pnp
     from torchspline.metrics import align_positions
     from torchspline.rig import CameraRig
 
-    data = _read_april()
-    first_ns = data.start_ns + 52 * 10**9
-    imu_csv, tracks_csv, camchain = tmp_path / "imu0.csv", tmp_path / "tracks.csv", tmp_path / "camchain.yaml"
-    with gzip.open(APRIL / "imu0.csv.gz", "rt") as source, imu_csv.open("w") as target:
-        target.writelines(line for line in source if line.startswith("#") or int(line.split(",", 1)[0]) >= first_ns)
-    grid: dict[int, list[float]] = {}  # track id -> the corner in the target frame, m
-    with gzip.open(APRIL / "cam0_corners.csv.gz", "rt") as source, tracks_csv.open("w") as target:
-        target.write("#timestamp [ns],track_id,u,v\n")
-        for line in source:
-            if not line.startswith("#"):
-                stamp, tag, corner, u, v, *point = line.split(",")
-                if int(stamp) >= first_ns:
-                    track = int(tag) * 4 + int(corner)
-                    grid[track] = [float(x) for x in point]
-                    target.write(f"{stamp},{track},{u},{v}\n")
-    chain = yaml.safe_load((APRIL / "camchain.yaml").read_text())
-    chain["cam0"]["T_cam_imu"] = yaml.safe_load((APRIL / "reference.yaml").read_text())["T_cam_imu"]
-    chain["cam0"]["timeshift_cam_imu"] = 0.0
-    camchain.write_text(yaml.safe_dump(chain))
-    recording = io.read_fusion_recording(imu_csv, tracks_csv, camchain, APRIL / "imu.yaml")
+    if not APRIL.is_dir():
+        pytest.skip(f"EuRoC sample data not found at {APRIL}")
+    spec = importlib.util.spec_from_file_location("euroc_corners_as_tracks", EXAMPLES / "euroc_corners_as_tracks.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    paths = example.write_recording(tmp_path, APRIL, start_s=52.0)
+    recording = io.read_fusion_recording(paths["imu"], paths["tracks"], paths["camchain"], APRIL / "imu.yaml")
     entry = recording.camera
     rig = CameraRig(entry.camera, entry.T_cam_imu, timeshift_cam_imu=entry.timeshift_cam_imu)
     fusion = fuse_tracks(recording.imu, recording.tracks, rig, recording.noise, rolling_shutter=False)
 
-    frames = (data.observations.t_cam_s >= 52.0).nonzero().squeeze(-1)
-    T_cam_target, ok, _ = target_poses_pnp(data.observations.select(frames), data.camera.camera)
-    t_frames = data.observations.t_cam_s[frames][ok] + (data.start_ns - recording.start_ns) * 1e-9
+    truth = io.read_poses(paths["truth"])
+    t_truth = (truth.t_ns - recording.start_ns).to(torch.float64) * 1e-9
     start, end = fusion.trajectory.time_range
-    inside = (t_frames > start) & (t_frames < end)
+    inside = (t_truth > start) & (t_truth < end)
     with torch.no_grad():
-        estimate = fusion.trajectory.evaluate(t_frames[inside], derivatives=0).pose[:, :3, 3]
-    truth = (torch.linalg.inv(T_cam_target[ok][inside]) @ rig.T_cam_imu().detach())[:, :3, 3]
-    alignment = align_positions(estimate, truth)
+        estimate = fusion.trajectory.evaluate(t_truth[inside], derivatives=0).pose[:, :3, 3]
+    alignment = align_positions(estimate, truth.T_world_body[inside][:, :3, 3])
     # The landmarks against the grid, rigidly: their metric scale comes from the accelerometer alone.
     tracks = fusion.tracks
     solved = tracks.landmark[fusion.inlier].unique()
@@ -304,6 +290,8 @@ def test_imu_april_target_free_fusion_follows_the_target(tmp_path):
         world_cam = fusion.trajectory.evaluate(exposed, derivatives=0).pose @ torch.linalg.inv(rig.T_cam_imu().detach())
         in_camera = rig.camera.unproject(tracks.reference_pixels[solved]) / fusion.inverse_depth[solved].unsqueeze(-1)
         landmarks = (world_cam[:, :3, :3] @ in_camera.unsqueeze(-1)).squeeze(-1) + world_cam[:, :3, 3]
+    rows = [line.split(",") for line in paths["grid"].read_text().splitlines()[1:]]
+    grid = {int(row[0]): [float(x) for x in row[1:]] for row in rows}
     corners = torch.tensor([grid[int(i)] for i in recording.track_ids[solved]], dtype=torch.float64)
     structure = align_positions(landmarks, corners)
     print(
