@@ -27,6 +27,17 @@ def _read_april():
     return io.read_calibration_recording(APRIL / "imu0.csv.gz", APRIL / "cam0_corners.csv.gz", APRIL / "camchain.yaml", APRIL / "imu.yaml")
 
 
+def _pose_difference(expected: torch.Tensor, found: torch.Tensor) -> tuple[float, float]:
+    """The rotation (degrees) and translation (mm) of ``inv(expected) @ found``, 4x4 transforms."""
+    error = torch.linalg.inv(expected) @ found
+    return math.degrees(log_so3(error[:3, :3]).norm().item()), error[:3, 3].norm().item() * 1e3
+
+
+def _angle_deg(a: torch.Tensor, b: torch.Tensor) -> float:
+    """The angle between two 3-vectors, degrees."""
+    return math.degrees(math.acos(min(1.0, float(torch.nn.functional.cosine_similarity(a, b, dim=0)))))
+
+
 @pytest.fixture(scope="module")
 def april_calibration():
     """imu_april calibrated as recorded, and the seconds it took (reading included)."""
@@ -41,10 +52,7 @@ def april_calibration():
 @pytest.mark.slow
 def test_imu_april_calibration_matches_the_published_one(april_calibration):
     result, elapsed = april_calibration
-    reference = io.read_transform(APRIL / "reference.yaml")
-    error = torch.linalg.inv(reference) @ result.T_cam_imu
-    rotation_deg = log_so3(error[:3, :3]).norm().item() * 180 / math.pi
-    translation_mm = error[:3, 3].norm().item() * 1e3
+    rotation_deg, translation_mm = _pose_difference(io.read_transform(APRIL / "reference.yaml"), result.T_cam_imu)
     print(f"imu_april: {rotation_deg:.3f} deg, {translation_mm:.2f} mm, timeshift {result.timeshift_cam_imu * 1e3:.3f} ms, {elapsed:.0f} s")
     assert rotation_deg < 0.5
     assert translation_mm < 15.0
@@ -87,7 +95,7 @@ def test_v1_01_easy_mocap_is_consistent_with_the_data(v1_window, v1_calibration)
     result, elapsed = v1_calibration
     imu = v1_window.imu
     down = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)
-    gravity_deg = math.degrees(math.acos(float(torch.nn.functional.cosine_similarity(result.gravity_world, down, dim=0))))
+    gravity_deg = _angle_deg(result.gravity_world, down)
     rotation_deg = math.degrees(log_so3(result.T_body_imu[:3, :3]).norm().item())
     translation_mm = result.T_body_imu[:3, 3].norm().item() * 1e3
     floor_gyro, floor_accel = _noise_floor(imu.gyroscope), _noise_floor(imu.accelerometer)
@@ -170,11 +178,8 @@ def test_v1_01_easy_frames_follow_the_mocap_frames(v1_window, v1_calibration):
     T_newworld_world = _transform(0, -90.0, (1.0, 2.0, 0.5))  # z-up -> y-up
     moved = MocapSequence(v1_window.imu, v1_window.t_poses_s, T_newworld_world @ v1_window.T_world_body @ torch.linalg.inv(T_newbody_body))
     (result,) = calibrate_imu_to_mocap([moved], io.read_imu_yaml(V1_NOISE))
-    error = torch.linalg.inv(T_newbody_body @ unshifted.T_body_imu) @ result.T_body_imu
-    rotation_deg = math.degrees(log_so3(error[:3, :3]).norm().item())
-    translation_mm = error[:3, 3].norm().item() * 1e3
-    gravity = T_newworld_world[:3, :3] @ unshifted.gravity_world
-    gravity_deg = math.degrees(math.acos(min(1.0, float(torch.nn.functional.cosine_similarity(result.gravity_world, gravity, dim=0)))))
+    rotation_deg, translation_mm = _pose_difference(T_newbody_body @ unshifted.T_body_imu, result.T_body_imu)
+    gravity_deg = _angle_deg(result.gravity_world, T_newworld_world[:3, :3] @ unshifted.gravity_world)
     print(
         f"V1_01_easy in a y-up world, body frame moved: T_body_imu {rotation_deg:.4f} deg {translation_mm:.2f} mm, "
         f"gravity {gravity_deg:.4f} deg from the moved answers"
@@ -195,11 +200,8 @@ def test_imu_april_gravity_follows_the_target_frame(april_calibration):
     points = data.observations.points_target @ T_new_target[:3, :3].mT + T_new_target[:3, 3]
     moved = dataclasses.replace(data.observations, points_target=points)
     result = calibrate_camera_imu(data.imu, moved, data.camera.camera, data.noise, knot_spacing_s=0.1)
-    error = torch.linalg.inv(unshifted.T_cam_imu) @ result.T_cam_imu
-    rotation_deg = math.degrees(log_so3(error[:3, :3]).norm().item())
-    translation_mm = error[:3, 3].norm().item() * 1e3
-    gravity = T_new_target[:3, :3] @ unshifted.gravity_world
-    gravity_deg = math.degrees(math.acos(min(1.0, float(torch.nn.functional.cosine_similarity(result.gravity_world, gravity, dim=0)))))
+    rotation_deg, translation_mm = _pose_difference(unshifted.T_cam_imu, result.T_cam_imu)
+    gravity_deg = _angle_deg(result.gravity_world, T_new_target[:3, :3] @ unshifted.gravity_world)
     print(
         f"imu_april, target frame moved: T_cam_imu {rotation_deg:.4f} deg {translation_mm:.3f} mm, "
         f"gravity {gravity_deg:.4f} deg from the moved answers"
@@ -222,9 +224,7 @@ def test_imu_april_extrinsic_follows_the_imu_frame(april_calibration):
     imu = data.imu
     turned = dataclasses.replace(imu, gyroscope=imu.gyroscope @ R_new_imu.mT, accelerometer=imu.accelerometer @ R_new_imu.mT)
     result = calibrate_camera_imu(turned, data.observations, data.camera.camera, data.noise, knot_spacing_s=0.1)
-    error = torch.linalg.inv(unshifted.T_cam_imu @ torch.linalg.inv(T_new_imu)) @ result.T_cam_imu
-    rotation_deg = math.degrees(log_so3(error[:3, :3]).norm().item())
-    translation_mm = error[:3, 3].norm().item() * 1e3
+    rotation_deg, translation_mm = _pose_difference(unshifted.T_cam_imu @ torch.linalg.inv(T_new_imu), result.T_cam_imu)
     print(f"imu_april, IMU frame turned: T_cam_imu {rotation_deg:.4f} deg {translation_mm:.3f} mm from the turned answer")
     assert rotation_deg < 0.01 and translation_mm < 0.1
     assert abs(result.timeshift_cam_imu - unshifted.timeshift_cam_imu) < 1e-5
@@ -239,10 +239,7 @@ def test_imu_april_rolling_shutter_model_finds_a_global_shutter(april_calibratio
     global_shutter, _ = april_calibration
     data = _read_april()
     result = calibrate_camera_imu(data.imu, data.observations, data.camera.camera, data.noise, knot_spacing_s=0.1, rolling_shutter=True)
-    reference = io.read_transform(APRIL / "reference.yaml")
-    error = torch.linalg.inv(reference) @ result.T_cam_imu
-    rotation_deg = math.degrees(log_so3(error[:3, :3]).norm().item())
-    translation_mm = error[:3, 3].norm().item() * 1e3
+    rotation_deg, translation_mm = _pose_difference(io.read_transform(APRIL / "reference.yaml"), result.T_cam_imu)
     rows = data.camera.camera.resolution[1]
     print(
         f"imu_april, rolling-shutter model: line delay {result.line_delay * 1e6:.3f} us/row "
