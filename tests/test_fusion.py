@@ -337,3 +337,26 @@ def test_initialise_recording_holds_a_window_it_cannot_solve():
     assert torch.allclose(found.windows[3].T_world_imu, full.windows[3].T_world_imu)
     start, end = found.trajectory.time_range
     assert end > float(scenario.imu_data.t_s[-1]) - 0.1
+
+
+def test_rays_of_a_rig_at_rest_agree_once_the_gyroscope_bias_is_taken_out():
+    from torchspline.fusion import _still_rms_rad
+    from torchspline.sim import euroc_like_rig
+
+    rig = euroc_like_rig(rolling_shutter=False)
+    t = torch.arange(0.0, 2.0, 0.005, dtype=F64)
+    turning = torch.tensor([0.0, 0.0, 0.1], dtype=F64).expand(len(t), 3)
+    imu = ImuMeasurements(t, turning.clone(), torch.tensor([0.0, 0.0, 9.81], dtype=F64).expand(len(t), 3).clone())
+    # Three tracks whose pixels never move, observed every 0.1 s: a camera at rest.
+    frames = torch.arange(0.1, 1.95, 0.1, dtype=F64)
+    reference_pixels = torch.tensor([[100.0, 120.0], [400.0, 250.0], [600.0, 400.0]], dtype=F64)
+    landmark = torch.arange(3).repeat(len(frames))
+    references = torch.full((3,), 0.05, dtype=F64)
+    tracks = FeatureTracks(frames.repeat_interleave(3), reference_pixels[landmark], landmark, references, reference_pixels)
+    window = (0.0, 1.99)
+    # The gyroscope's 0.1 rad/s is all bias: the rays agree exactly.
+    assert _still_rms_rad(imu, tracks, rig, *window, torch.cat([turning[0], torch.zeros(3, dtype=F64)])) < 1e-9
+    # Taken as a turn of 0.19 rad against pixels that stay put: 27 mrad RMS, beyond the 10 mrad gate.
+    assert _still_rms_rad(imu, tracks, rig, *window, torch.zeros(6, dtype=F64)) > 0.02
+    # No track with two rays in the window: nothing to agree.
+    assert _still_rms_rad(imu, tracks, rig, 1.96, 1.99, torch.zeros(6, dtype=F64)) == math.inf

@@ -730,8 +730,9 @@ class RecordingInitialisation(NamedTuple):
         windows: each window's :class:`WindowInitialisation`, in its own world.
         status: how each window was solved: ``"solved"`` (biases estimated), ``"biases held"`` (solved
             again with the biases held at the median of the solved windows, its own estimate having
-            failed the checks of :func:`initialise_recording`) or ``"held still"`` (no usable solve: the
-            gyroscope's rotation with the position held, zero velocity, no landmarks).
+            failed the checks of :func:`initialise_recording`) or ``"held still"`` (the rays agree with
+            a rig at rest, or no usable solve: the gyroscope's rotation with the position held, zero
+            velocity, no landmarks).
     """
 
     trajectory: SE3Spline
@@ -772,12 +773,15 @@ def initialise_recording(
     ``bias_gate`` robust deviations (1.4826 times the median absolute deviation, at least 2 mrad/s and
     0.05 m/s²) of the median over the solved windows, the biases being about constant over a recording
     (where at least 5 windows were solved).
-    A window that fails (or whose solve raised :class:`FusionInitialisationError`) is solved again with
-    the biases held at that median. Where that fails too, the window is taken as held still: the
-    gyroscope's rotation, the position held and zero velocity. That is what such windows are on real
+    A window that fails (or whose solve raised :class:`FusionInitialisationError`) is taken as held
+    still (the gyroscope's rotation less the median bias, the position held, zero velocity) where its
+    rays agree: each track's rays, turned into the window's first IMU frame by that rotation, within
+    ``max_residual_rad`` RMS of their mean direction. Otherwise it is solved again with the biases held
+    at the median, and held still where that fails too. That is what such windows are on real
     recordings: a rig at rest has no parallax, and the closed form's biases then wander (EuRoC's
-    imu_april ends with 7 s at rest, where they reached 800 m/s²), or the view is lost for a moment;
-    the joint refinement then moves the position.
+    imu_april ends with 7 s at rest, where they reached 800 m/s²; with the biases held its solves
+    there were 0.1-0.2 m off), or the view is lost for a moment; the joint refinement then moves the
+    position.
 
     Args:
         imu: unbatched IMU samples.
@@ -842,7 +846,9 @@ def initialise_recording(
     windows, status, times, poses = [], [], None, None
     for window_start, window in zip(starts, solves):
         state = "solved"
-        if not usable(window):
+        if not usable(window) and _still_rms_rad(imu, tracks, rig, window_start, window_start + window_s, median) <= max_residual_rad:
+            state, window = "held still", _held_still(imu, window_start, window_start + window_s, median, gravity_magnitude)
+        elif not usable(window):
             state = "biases held"
             try:
                 window = closed_form_initialisation(
@@ -876,6 +882,43 @@ def initialise_recording(
         windows=windows,
         status=status,
     )
+
+
+def _still_rms_rad(
+    imu: ImuMeasurements, tracks: FeatureTracks, rig: CameraRig, t_start_s: float, t_end_s: float, biases: torch.Tensor
+) -> float:
+    """How far a window's rays are from a rig at rest: the RMS angle (rad) between each ray (references
+    and the observations ``tracks.mask`` keeps, exposed in the window), turned into the window's first
+    IMU frame by the gyroscope less ``biases[:3]``, and its track's mean direction, over tracks with at
+    least two rays; ``inf`` where there are none. The camera's lever arm is left out (millimetres)."""
+    inside = (imu.t_s >= t_start_s) & (imu.t_s <= t_end_s)
+    if imu.mask is not None:
+        inside = inside & imu.mask
+    if int(inside.sum()) < 8:
+        return math.inf
+    f64 = torch.float64
+    t = imu.t_s[inside]
+    gyroscope, accelerometer = imu.gyroscope[inside].to(f64) - biases[:3], imu.accelerometer[inside].to(f64)
+    count = tracks.reference_t_cam_s.shape[-1]
+    used = torch.ones_like(tracks.landmark, dtype=torch.bool) if tracks.mask is None else tracks.mask
+    pixels = torch.cat([tracks.reference_pixels, tracks.pixels[used]]).to(f64)
+    track = torch.cat([torch.arange(count, device=t.device), tracks.landmark[used]])
+    t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s[used]]), pixels[:, 1]).detach()
+    in_window = (t_ray >= t[0]) & (t_ray <= t[-1])
+    pixels, track, t_ray = pixels[in_window], track[in_window], t_ray[in_window]
+    rays = torch.bincount(track, minlength=count)
+    kept = rays[track] >= 2
+    if not bool(kept.any()):
+        return math.inf
+    rotation, delta_p, delta_v = _preintegrate(t, gyroscope, accelerometer)
+    rotation_ray, _ = _at_times(t, gyroscope, rotation, delta_p, delta_v, t_ray[kept])
+    imu_cam = inverse_se3(rig.T_cam_imu().detach().to(f64))
+    direction = (rotation_ray @ imu_cam[:3, :3] @ rig.camera.unproject(pixels[kept]).detach().to(f64).unsqueeze(-1)).squeeze(-1)
+    direction = torch.nn.functional.normalize(direction, dim=-1)
+    mean = torch.zeros(count, 3, dtype=f64, device=t.device).index_add_(0, track[kept], direction)
+    mean = torch.nn.functional.normalize(mean, dim=-1)[track[kept]]
+    angle = torch.linalg.cross(direction, mean).norm(dim=-1).clamp(max=1.0).asin()
+    return float(angle.square().mean().sqrt())
 
 
 def _held_still(
