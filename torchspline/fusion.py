@@ -396,6 +396,23 @@ def _magnitude_constrained(matrix: torch.Tensor, right: torch.Tensor, magnitude:
     return gravity * (magnitude / gravity.norm())
 
 
+def _window_rays(
+    tracks: FeatureTracks, rig: CameraRig, t_first: float, t_last: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The rays exposed in ``[t_first, t_last]`` (IMU clock): the references, then the observations
+    ``tracks.mask`` keeps, as ``(pixels (R, 2) float64, track (R,), t_ray (R,) float64 s, source (R,))``,
+    ``source`` being each ray's observation index, -1 for a reference."""
+    count = tracks.reference_t_cam_s.shape[-1]
+    device = tracks.landmark.device
+    used = torch.ones_like(tracks.landmark, dtype=torch.bool) if tracks.mask is None else tracks.mask
+    pixels = torch.cat([tracks.reference_pixels, tracks.pixels[used]]).to(torch.float64)
+    track = torch.cat([torch.arange(count, device=device), tracks.landmark[used]])
+    source = torch.cat([torch.full((count,), -1, dtype=torch.int64, device=device), torch.nonzero(used).squeeze(-1)])
+    t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s[used]]), pixels[:, 1]).detach()
+    inside = (t_ray >= t_first) & (t_ray <= t_last)
+    return pixels[inside], track[inside], t_ray[inside], source[inside]
+
+
 @torch.no_grad()
 def closed_form_initialisation(
     imu: ImuMeasurements,
@@ -527,14 +544,7 @@ def closed_form_initialisation(
     # Rays: the references first, then the observations, each at its row's IMU time.
     count = tracks.reference_t_cam_s.shape[-1]
     used = torch.ones_like(tracks.landmark, dtype=torch.bool) if tracks.mask is None else tracks.mask
-    pixels = torch.cat([tracks.reference_pixels, tracks.pixels[used]]).to(f64)
-    track = torch.cat([torch.arange(count, device=t.device), tracks.landmark[used]])
-    source = torch.cat(
-        [torch.full((count,), -1, dtype=torch.int64, device=t.device), torch.nonzero(used).squeeze(-1)]
-    )  # observation of each ray, -1 for references
-    t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s[used]]), pixels[:, 1]).detach()
-    in_window = (t_ray >= t[0]) & (t_ray <= t[-1])
-    pixels, track, t_ray, source = pixels[in_window], track[in_window], t_ray[in_window], source[in_window]
+    pixels, track, t_ray, source = _window_rays(tracks, rig, float(t[0]), float(t[-1]))
     imu_cam = inverse_se3(rig.T_cam_imu().detach().to(f64))
     ray_imu = imu_cam[:3, :3] @ rig.camera.unproject(pixels).detach().to(f64).unsqueeze(-1)  # (R, 3, 1)
 
@@ -900,12 +910,7 @@ def _still_rms_rad(
     t = imu.t_s[inside]
     gyroscope, accelerometer = imu.gyroscope[inside].to(f64) - biases[:3], imu.accelerometer[inside].to(f64)
     count = tracks.reference_t_cam_s.shape[-1]
-    used = torch.ones_like(tracks.landmark, dtype=torch.bool) if tracks.mask is None else tracks.mask
-    pixels = torch.cat([tracks.reference_pixels, tracks.pixels[used]]).to(f64)
-    track = torch.cat([torch.arange(count, device=t.device), tracks.landmark[used]])
-    t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s[used]]), pixels[:, 1]).detach()
-    in_window = (t_ray >= t[0]) & (t_ray <= t[-1])
-    pixels, track, t_ray = pixels[in_window], track[in_window], t_ray[in_window]
+    pixels, track, t_ray, _ = _window_rays(tracks, rig, float(t[0]), float(t[-1]))
     rays = torch.bincount(track, minlength=count)
     kept = rays[track] >= 2
     if not bool(kept.any()):
