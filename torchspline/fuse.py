@@ -17,7 +17,11 @@ track's reference at their own row's exposure time (rolling shutter) or at the f
    pixel sigma;
 3. the reprojection gate: the pixel sigma re-estimated from the residuals (median-based, so outliers do
    not inflate it), every observation (those the first gate rejected included) beyond ``gate_sigmas`` of
-   it rejected, and the joint solve repeated at the estimated sigma.
+   it rejected, except in frames where that would reject most (not settled yet, they keep their flags),
+   and the joint solve repeated at the estimated sigma.
+
+Tracks whose reference lies before the trajectory's start (a camera that starts with its IMU) are
+anchored at their first observation inside it.
 
 Gauge: the world is the initialisation's, z up (gravity ``(0, 0, -|g|)`` held; the trajectory's attitude
 carries the gravity direction), origin and yaw where the first window put them; they are not
