@@ -251,6 +251,14 @@ def test_imu_april_rolling_shutter_model_finds_a_global_shutter(april_calibratio
     assert abs(result.timeshift_cam_imu - global_shutter.timeshift_cam_imu) < 1e-3
 
 
+def _corners_as_tracks():
+    """examples/euroc_corners_as_tracks.py, imported."""
+    spec = importlib.util.spec_from_file_location("euroc_corners_as_tracks", EXAMPLES / "euroc_corners_as_tracks.py")
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    return example
+
+
 @pytest.mark.slow
 def test_imu_april_target_free_fusion_follows_the_target(tmp_path):
     """Target-free fusion on real data: the AprilGrid's corners taken as feature tracks of unknown
@@ -263,10 +271,7 @@ def test_imu_april_target_free_fusion_follows_the_target(tmp_path):
 
     if not APRIL.is_dir():
         pytest.skip(f"EuRoC sample data not found at {APRIL}")
-    spec = importlib.util.spec_from_file_location("euroc_corners_as_tracks", EXAMPLES / "euroc_corners_as_tracks.py")
-    example = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(example)
-    paths = example.write_recording(tmp_path, APRIL, start_s=52.0)
+    paths = _corners_as_tracks().write_recording(tmp_path, APRIL, start_s=52.0)
     recording = io.read_fusion_recording(paths["imu"], paths["tracks"], paths["camchain"], APRIL / "imu.yaml")
     entry = recording.camera
     rig = CameraRig(entry.camera, entry.T_cam_imu, timeshift_cam_imu=entry.timeshift_cam_imu)
@@ -300,3 +305,36 @@ def test_imu_april_target_free_fusion_follows_the_target(tmp_path):
     assert alignment.rms_m < 0.02
     assert structure.rms_m < 0.01
     assert fusion.reprojection_rms_px < 1.0
+
+
+@pytest.mark.slow
+def test_imu_april_target_free_fusion_refines_a_wrong_calibration(tmp_path):
+    """Camera-IMU calibration without the target's geometry: 20 s of imu_april (20-40 s, moving) as
+    feature tracks, started 2.1 deg, 21 mm and 4 ms from the published calibration, must land within
+    the bounds the target-based calibration is held to (0.5 deg, 15 mm, 2 ms)."""
+    from torchspline.fuse import fuse_tracks
+    from torchspline.lie import exp_so3
+    from torchspline.rig import CameraRig
+
+    if not APRIL.is_dir():
+        pytest.skip(f"EuRoC sample data not found at {APRIL}")
+    paths = _corners_as_tracks().write_recording(tmp_path, APRIL, start_s=20.0)
+    recording = io.read_fusion_recording(paths["imu"], paths["tracks"], paths["camchain"], APRIL / "imu.yaml")
+    imu, tracks = recording.imu.select(recording.imu.t_s < 20.0), recording.tracks.select(recording.tracks.t_cam_s < 19.9)
+    published = recording.camera.T_cam_imu.to(torch.float64)
+    offset = torch.eye(4, dtype=torch.float64)
+    offset[:3, :3] = exp_so3(torch.tensor([0.02, -0.03, 0.01], dtype=torch.float64))
+    offset[:3, 3] = torch.tensor([0.01, -0.015, 0.01], dtype=torch.float64)
+    start = CameraRig(recording.camera.camera, offset @ published, timeshift_cam_imu=0.004)
+    fusion = fuse_tracks(imu, tracks, start, recording.noise, rolling_shutter=False, refine_calibration=True)
+    rotation_deg, translation_mm = _pose_difference(published, fusion.rig.T_cam_imu().detach())
+    start_deg, start_mm = _pose_difference(published, offset @ published)
+    timeshift_ms = float(fusion.rig.timeshift.detach()) * 1e3
+    print(
+        f"imu_april 20-40 s, target-free calibration from {start_deg:.2f} deg, {start_mm:.1f} mm, 4 ms off: "
+        f"{rotation_deg:.3f} deg, {translation_mm:.1f} mm, timeshift {timeshift_ms:.3f} ms, reprojection RMS "
+        f"{fusion.reprojection_rms_px:.3f} px"
+    )
+    assert start_deg > 2.0 and start_mm > 20.0
+    assert rotation_deg < 0.5 and translation_mm < 15.0
+    assert abs(timeshift_ms) < 2.0
