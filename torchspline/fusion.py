@@ -856,21 +856,8 @@ def initialise_recording(
     windows, status, times, poses = [], [], None, None
     for window_start, window in zip(starts, solves):
         state = "solved"
-        if not usable(window) and _still_rms_rad(imu, tracks, rig, window_start, window_start + window_s, median) <= max_residual_rad:
-            state, window = "held still", _held_still(imu, window_start, window_start + window_s, median, gravity_magnitude)
-        elif not usable(window):
-            state = "biases held"
-            try:
-                window = closed_form_initialisation(
-                    imu, tracks, rig, t_start_s=window_start, t_end_s=window_start + window_s, gravity_magnitude=gravity_magnitude,
-                    gyroscope_bias=median[:3], accelerometer_bias=median[3:],
-                    estimate_gyroscope_bias=False, estimate_accelerometer_bias=False,
-                )  # fmt: skip
-            except FusionInitialisationError:
-                window = None
-            if window is None or not window.residual_rms_rad <= max_residual_rad:
-                state = "held still"
-                window = _held_still(imu, window_start, window_start + window_s, median, gravity_magnitude)
+        if not usable(window):
+            state, window = _fallback(imu, tracks, rig, window_start, window_start + window_s, median, gravity_magnitude, max_residual_rad)
         windows.append(window)
         status.append(state)
         if times is None:
@@ -892,6 +879,32 @@ def initialise_recording(
         windows=windows,
         status=status,
     )
+
+
+def _fallback(
+    imu: ImuMeasurements,
+    tracks: FeatureTracks,
+    rig: CameraRig,
+    t_start_s: float,
+    t_end_s: float,
+    biases: torch.Tensor,
+    gravity_magnitude: float,
+    max_residual_rad: float,
+) -> tuple[str, WindowInitialisation]:
+    """A window whose own solve failed (:func:`initialise_recording`): held still where its rays agree
+    with a rig at rest, else solved with ``biases`` ``(6,)`` held, else held still; ``(status, window)``."""
+    if _still_rms_rad(imu, tracks, rig, t_start_s, t_end_s, biases) <= max_residual_rad:
+        return "held still", _held_still(imu, t_start_s, t_end_s, biases, gravity_magnitude)
+    try:
+        window = closed_form_initialisation(
+            imu, tracks, rig, t_start_s=t_start_s, t_end_s=t_end_s, gravity_magnitude=gravity_magnitude,
+            gyroscope_bias=biases[:3], accelerometer_bias=biases[3:], estimate_gyroscope_bias=False, estimate_accelerometer_bias=False,
+        )  # fmt: skip
+    except FusionInitialisationError:
+        window = None
+    if window is not None and window.residual_rms_rad <= max_residual_rad:
+        return "biases held", window
+    return "held still", _held_still(imu, t_start_s, t_end_s, biases, gravity_magnitude)
 
 
 def _still_rms_rad(
