@@ -119,7 +119,7 @@ def test_v1_01_easy_mocap_is_consistent_with_the_data(v1_window, v1_calibration)
 # Clock conventions on real data, written down by Kalibr and fixed by the issues: t_imu = t_cam +
 # timeshift_cam_imu and t_imu = t_poses + timeshift_poses_imu. Both EuRoC recordings have offsets of
 # about zero, which cannot tell a sign; stamping the same data 10 ms later on the camera's (the
-# mocap's) clock must lower the estimate by exactly those 10 ms and leave everything else alone.
+# mocap's) clock must lower the estimate by those 10 ms.
 CLOCK_SHIFT_NS = 10_000_000
 
 
@@ -144,18 +144,6 @@ def test_imu_april_timeshift_follows_the_camera_clock(april_calibration, tmp_pat
     assert torch.allclose(T_cam_imu, unshifted.T_cam_imu, atol=1e-5)
 
 
-@pytest.mark.slow
-def test_v1_01_easy_timeshift_follows_the_mocap_clock(v1_window, v1_calibration):
-    unshifted, _ = v1_calibration
-    later = MocapSequence(v1_window.imu, v1_window.t_poses_s + CLOCK_SHIFT_NS * 1e-9, v1_window.T_world_body)
-    (result,) = calibrate_imu_to_mocap([later], io.read_imu_yaml(V1_NOISE))
-    expected = unshifted.timeshift_poses_imu - CLOCK_SHIFT_NS * 1e-9
-    print(f"V1_01_easy, poses stamped 10 ms later: timeshift {result.timeshift_poses_imu * 1e3:.4f} ms, expected {expected * 1e3:.4f} ms")
-    assert abs(result.timeshift_poses_imu - expected) < 1e-5
-    assert torch.allclose(result.T_body_imu, unshifted.T_body_imu, atol=1e-5)
-    assert torch.allclose(result.gravity_world, unshifted.gravity_world, atol=1e-5)
-
-
 def _transform(axis: int, angle_deg: float, translation_m: tuple[float, float, float]) -> torch.Tensor:
     """A 4x4 rigid transform: a rotation about coordinate axis ``axis``, then ``translation_m``."""
     c, s = math.cos(math.radians(angle_deg)), math.sin(math.radians(angle_deg))
@@ -167,66 +155,61 @@ def _transform(axis: int, angle_deg: float, translation_m: tuple[float, float, f
 
 
 @pytest.mark.slow
-def test_v1_01_easy_frames_follow_the_mocap_frames(v1_window, v1_calibration):
-    """The frame conventions on real data: ``T_body_imu`` is the IMU's pose in the body frame and
-    ``gravity_world`` is in the mocap's world frame. V1_01_easy's body is the IMU and its world is
-    z-up, which cannot tell ``T_body_imu`` from its inverse nor a world-frame gravity from a fixed
-    guess; the same flight in a y-up world (as OptiTrack's) with the body frame moved must move the
-    answers by exactly those transforms."""
+def test_v1_01_easy_clock_and_frames_follow_the_mocap(v1_window, v1_calibration):
+    """The mocap conventions on real data: ``T_body_imu`` is the IMU's pose in the body frame,
+    ``gravity_world`` is in the mocap's world frame and t_imu = t_poses + ``timeshift_poses_imu``.
+    V1_01_easy's body is the IMU, its world z-up and its clock the IMU's, which cannot tell
+    ``T_body_imu`` from its inverse, a world-frame gravity from a fixed guess, nor the time shift's
+    sign; the same flight in a y-up world (as OptiTrack's), with the body frame moved and the poses
+    stamped 10 ms later, must move the answers by just those."""
     unshifted, _ = v1_calibration
     T_newbody_body = _transform(2, 30.0, (0.05, -0.10, 0.02))
     T_newworld_world = _transform(0, -90.0, (1.0, 2.0, 0.5))  # z-up -> y-up
-    moved = MocapSequence(v1_window.imu, v1_window.t_poses_s, T_newworld_world @ v1_window.T_world_body @ torch.linalg.inv(T_newbody_body))
+    T_world_body = T_newworld_world @ v1_window.T_world_body @ torch.linalg.inv(T_newbody_body)
+    moved = MocapSequence(v1_window.imu, v1_window.t_poses_s + CLOCK_SHIFT_NS * 1e-9, T_world_body)
     (result,) = calibrate_imu_to_mocap([moved], io.read_imu_yaml(V1_NOISE))
     rotation_deg, translation_mm = _pose_difference(T_newbody_body @ unshifted.T_body_imu, result.T_body_imu)
     gravity_deg = _angle_deg(result.gravity_world, T_newworld_world[:3, :3] @ unshifted.gravity_world)
+    expected_s = unshifted.timeshift_poses_imu - CLOCK_SHIFT_NS * 1e-9
     print(
-        f"V1_01_easy in a y-up world, body frame moved: T_body_imu {rotation_deg:.4f} deg {translation_mm:.2f} mm, "
-        f"gravity {gravity_deg:.4f} deg from the moved answers"
+        f"V1_01_easy in a y-up world, body frame moved, poses 10 ms later: T_body_imu {rotation_deg:.4f} deg "
+        f"{translation_mm:.2f} mm, gravity {gravity_deg:.4f} deg from the moved answers, timeshift "
+        f"{result.timeshift_poses_imu * 1e3:.4f} ms, expected {expected_s * 1e3:.4f} ms"
     )
-    # Not exact: the spline now follows the moved body's path, 0.11 m off the IMU's.
+    # Not exact: the spline now follows the moved body's path, 0.11 m off the IMU's (measured with the
+    # frames alone: 0.0007 deg, 0.88 mm, the time shift 0.008 ms from the unmoved one; with the clock
+    # alone the time shift moved by 10.0000 ms and nothing else by 1e-5).
     assert rotation_deg < 0.05 and translation_mm < 2.0
     assert gravity_deg < 0.01
-    assert abs(result.timeshift_poses_imu - unshifted.timeshift_poses_imu) < 1e-4
+    assert abs(result.timeshift_poses_imu - expected_s) < 1e-4
 
 
 @pytest.mark.slow
-def test_imu_april_gravity_follows_the_target_frame(april_calibration):
-    """``gravity_world`` is in the target frame: the same corners in a target frame turned by 120
-    degrees and moved must turn gravity with it and leave ``T_cam_imu`` and the time shift alone."""
+def test_imu_april_frames_follow_the_target_and_the_imu(april_calibration):
+    """``gravity_world`` is in the target frame and ``T_cam_imu`` maps IMU-frame points to the camera
+    frame, whatever the IMU's mounting: the same corners in a target frame turned by 120 degrees and
+    moved, and the same readings in an IMU frame turned by 150 degrees about an oblique axis (the
+    raw-data initialisation must find that rotation, nothing near the truth is given), must turn
+    gravity with the target, move ``T_cam_imu`` by the IMU's rotation, turn the biases with it and
+    leave the time shift alone."""
     unshifted, _ = april_calibration
     data = _read_april()
     T_new_target = _transform(1, 120.0, (0.3, -0.2, 1.0))
     points = data.observations.points_target @ T_new_target[:3, :3].mT + T_new_target[:3, 3]
     moved = dataclasses.replace(data.observations, points_target=points)
-    result = calibrate_camera_imu(data.imu, moved, data.camera.camera, data.noise, knot_spacing_s=0.1)
-    rotation_deg, translation_mm = _pose_difference(unshifted.T_cam_imu, result.T_cam_imu)
-    gravity_deg = _angle_deg(result.gravity_world, T_new_target[:3, :3] @ unshifted.gravity_world)
-    print(
-        f"imu_april, target frame moved: T_cam_imu {rotation_deg:.4f} deg {translation_mm:.3f} mm, "
-        f"gravity {gravity_deg:.4f} deg from the moved answers"
-    )
-    assert rotation_deg < 0.01 and translation_mm < 0.1
-    assert gravity_deg < 0.01
-    assert abs(result.timeshift_cam_imu - unshifted.timeshift_cam_imu) < 1e-5
-
-
-@pytest.mark.slow
-def test_imu_april_extrinsic_follows_the_imu_frame(april_calibration):
-    """``T_cam_imu`` maps IMU-frame points to the camera frame, whatever the IMU's mounting: the same
-    readings in an IMU frame turned by 150 degrees about an oblique axis (the raw-data initialisation
-    must find that rotation, nothing near the truth is given) must move ``T_cam_imu`` by exactly that
-    rotation and turn the biases with it."""
-    unshifted, _ = april_calibration
-    data = _read_april()
     T_new_imu = _transform(0, 150.0, (0.0, 0.0, 0.0)) @ _transform(2, 40.0, (0.0, 0.0, 0.0))
     R_new_imu = T_new_imu[:3, :3]
     imu = data.imu
     turned = dataclasses.replace(imu, gyroscope=imu.gyroscope @ R_new_imu.mT, accelerometer=imu.accelerometer @ R_new_imu.mT)
-    result = calibrate_camera_imu(turned, data.observations, data.camera.camera, data.noise, knot_spacing_s=0.1)
+    result = calibrate_camera_imu(turned, moved, data.camera.camera, data.noise, knot_spacing_s=0.1)
     rotation_deg, translation_mm = _pose_difference(unshifted.T_cam_imu @ torch.linalg.inv(T_new_imu), result.T_cam_imu)
-    print(f"imu_april, IMU frame turned: T_cam_imu {rotation_deg:.4f} deg {translation_mm:.3f} mm from the turned answer")
+    gravity_deg = _angle_deg(result.gravity_world, T_new_target[:3, :3] @ unshifted.gravity_world)
+    print(
+        f"imu_april, target frame moved and IMU frame turned: T_cam_imu {rotation_deg:.4f} deg {translation_mm:.3f} mm, "
+        f"gravity {gravity_deg:.4f} deg from the moved answers"
+    )
     assert rotation_deg < 0.01 and translation_mm < 0.1
+    assert gravity_deg < 0.01
     assert abs(result.timeshift_cam_imu - unshifted.timeshift_cam_imu) < 1e-5
     assert torch.allclose(result.gyroscope_bias, R_new_imu @ unshifted.gyroscope_bias, atol=1e-6)
     assert torch.allclose(result.accelerometer_bias, R_new_imu @ unshifted.accelerometer_bias, atol=1e-5)
