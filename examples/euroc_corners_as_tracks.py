@@ -42,8 +42,8 @@ def write_recording(output: Path, data: Path = APRIL, start_s: float = 0.0) -> d
     """Write the files listed in the module docstring into ``output`` (created if missing); returns their
     paths by name (``imu``, ``tracks``, ``camchain``, ``truth``, ``grid``)."""
     output.mkdir(parents=True, exist_ok=True)
-    paths = {name: output / file for name, file in [("imu", "imu0.csv"), ("tracks", "tracks.csv"), ("camchain", "camchain.yaml")]}
-    paths |= {"truth": output / "truth.txt", "grid": output / "grid.csv"}
+    names = {"imu": "imu0.csv", "tracks": "tracks.csv", "camchain": "camchain.yaml", "truth": "truth.txt", "grid": "grid.csv"}
+    paths = {name: output / file for name, file in names.items()}
     recording = io.read_calibration_recording(data / "imu0.csv.gz", data / "cam0_corners.csv.gz", data / "camchain.yaml", data / "imu.yaml")
     first_ns = recording.start_ns + round(start_s * 1e9)
     with gzip.open(data / "imu0.csv.gz", "rt") as source, paths["imu"].open("w") as target:

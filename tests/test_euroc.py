@@ -23,10 +23,6 @@ APRIL = DATA / "imu_april"
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
-def _read_april():
-    return io.read_calibration_recording(APRIL / "imu0.csv.gz", APRIL / "cam0_corners.csv.gz", APRIL / "camchain.yaml", APRIL / "imu.yaml")
-
-
 def _pose_difference(expected: torch.Tensor, found: torch.Tensor) -> tuple[float, float]:
     """The rotation (degrees) and translation (mm) of ``inv(expected) @ found``, 4x4 transforms."""
     error = torch.linalg.inv(expected) @ found
@@ -39,14 +35,22 @@ def _angle_deg(a: torch.Tensor, b: torch.Tensor) -> float:
 
 
 @pytest.fixture(scope="module")
-def april_calibration():
-    """imu_april calibrated as recorded, and the seconds it took (reading included)."""
+def april():
+    """The imu_april recording as read, and the seconds the reading took."""
     if not APRIL.is_dir():
         pytest.skip(f"EuRoC sample data not found at {APRIL}")
     start = time.perf_counter()
-    data = _read_april()
+    data = io.read_calibration_recording(APRIL / "imu0.csv.gz", APRIL / "cam0_corners.csv.gz", APRIL / "camchain.yaml", APRIL / "imu.yaml")
+    return data, time.perf_counter() - start
+
+
+@pytest.fixture(scope="module")
+def april_calibration(april):
+    """imu_april calibrated as recorded, and the seconds it took (reading included)."""
+    data, reading_s = april
+    start = time.perf_counter()
     result = calibrate_camera_imu(data.imu, data.observations, data.camera.camera, data.noise, knot_spacing_s=0.1)
-    return result, time.perf_counter() - start
+    return result, reading_s + time.perf_counter() - start
 
 
 @pytest.mark.slow
@@ -185,7 +189,7 @@ def test_v1_01_easy_clock_and_frames_follow_the_mocap(v1_window, v1_calibration)
 
 
 @pytest.mark.slow
-def test_imu_april_frames_follow_the_target_and_the_imu(april_calibration):
+def test_imu_april_frames_follow_the_target_and_the_imu(april, april_calibration):
     """``gravity_world`` is in the target frame and ``T_cam_imu`` maps IMU-frame points to the camera
     frame, whatever the IMU's mounting: the same corners in a target frame turned by 120 degrees and
     moved, and the same readings in an IMU frame turned by 150 degrees about an oblique axis (the
@@ -193,7 +197,7 @@ def test_imu_april_frames_follow_the_target_and_the_imu(april_calibration):
     gravity with the target, move ``T_cam_imu`` by the IMU's rotation, turn the biases with it and
     leave the time shift alone."""
     unshifted, _ = april_calibration
-    data = _read_april()
+    data, _ = april
     T_new_target = _transform(1, 120.0, (0.3, -0.2, 1.0))
     points = data.observations.points_target @ T_new_target[:3, :3].mT + T_new_target[:3, 3]
     moved = dataclasses.replace(data.observations, points_target=points)
@@ -216,11 +220,11 @@ def test_imu_april_frames_follow_the_target_and_the_imu(april_calibration):
 
 
 @pytest.mark.slow
-def test_imu_april_rolling_shutter_model_finds_a_global_shutter(april_calibration):
+def test_imu_april_rolling_shutter_model_finds_a_global_shutter(april, april_calibration):
     """EuRoC's cameras are global shutter: the rolling-shutter calibration on the same recording must
     find a line delay of about zero (a phone's is 10-30 us/row) and the same extrinsic."""
     global_shutter, _ = april_calibration
-    data = _read_april()
+    data, _ = april
     result = calibrate_camera_imu(data.imu, data.observations, data.camera.camera, data.noise, knot_spacing_s=0.1, rolling_shutter=True)
     rotation_deg, translation_mm = _pose_difference(io.read_transform(APRIL / "reference.yaml"), result.T_cam_imu)
     rows = data.camera.camera.resolution[1]
