@@ -11,6 +11,7 @@ import torch
 from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fusion import (
     FusionInitialisationError,
+    _earliest_rays,
     _prefix_products,
     attitude_from_gravity,
     closed_form_initialisation,
@@ -223,6 +224,35 @@ def test_closed_form_initialisation_recovers_the_window(noisy_scenario, window):
     assert bool((found.T_world_imu[0, :3, 3] == 0).all()) and found.T_world_imu.shape == (len(found.t_s), 4, 4)
     assert found.t_s[0] >= window[0] and found.t_s[-1] <= window[1] and len(found.track_ids) == 150
     assert 0.5 / 460 < found.residual_rms_rad < 2.0 / 460
+
+
+def test_earliest_rays_are_the_first_in_time_and_then_in_index():
+    # Tracks 0 and 2 have two rays at their earliest time (a reference and its observation): the lower
+    # index; track 1 has none; track 3 one.
+    track = torch.tensor([2, 0, 2, 0, 0, 3, 2])
+    t_ray = torch.tensor([0.5, 0.3, 0.2, 0.1, 0.1, 0.9, 0.2], dtype=F64)
+    assert _earliest_rays(track, t_ray, 4).tolist() == [3, -1, 2, 5]
+    shuffled = torch.randperm(len(track), generator=torch.Generator().manual_seed(0))
+    first = _earliest_rays(track[shuffled], t_ray[shuffled], 4)
+    assert t_ray[shuffled][first[[0, 2, 3]]].tolist() == [0.1, 0.2, 0.9]
+
+
+def test_closed_form_initialisation_does_not_depend_on_the_thread_count():
+    # Each track's earliest ray was an indexed assignment with repeated indices, whose winning write
+    # the threads decided: on one thread and on two another ray, another parallax, other tracks chosen
+    # and a window 1.6 mm apart; the initialisation then differed from run to run.
+    scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
+    data = (scenario.imu_data, scenario.observations, scenario.rig)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = closed_form_initialisation(*data, t_start_s=3.945, t_end_s=5.945)
+        torch.set_num_threads(2)
+        two = closed_form_initialisation(*data, t_start_s=3.945, t_end_s=5.945)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one.track_ids, two.track_ids)
+    torch.testing.assert_close(one.T_world_imu, two.T_world_imu, rtol=0, atol=1e-9)
 
 
 def test_closed_form_initialisation_with_biases_held_at_zero(noisy_scenario):

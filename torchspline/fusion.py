@@ -414,6 +414,19 @@ def _window_rays(
 
 
 @torch.no_grad()
+def _earliest_rays(track: torch.Tensor, t_ray: torch.Tensor, count: int) -> torch.Tensor:
+    """Each track's earliest ray ``(count,)``: the index into the rays ``track`` ``(R,)`` with the smallest
+    ``t_ray`` ``(R,)``, the lowest index among equal times, -1 for a track without rays. By minima, which
+    do not depend on the order of the writes: an indexed assignment with repeated indices leaves which
+    write wins to the threads (it changed with the thread count, and then the tracks chosen)."""
+    earliest = torch.full((count,), math.inf, dtype=t_ray.dtype, device=t_ray.device).scatter_reduce(0, track, t_ray, "amin")
+    at_earliest = t_ray == earliest[track]
+    index = torch.arange(len(track), device=track.device)
+    first = torch.full((count,), len(track), dtype=torch.int64, device=track.device)
+    first = first.scatter_reduce(0, track[at_earliest], index[at_earliest], "amin")
+    return torch.where(first < len(track), first, torch.full_like(first, -1))
+
+
 def closed_form_initialisation(
     imu: ImuMeasurements,
     tracks: FeatureTracks,
@@ -561,9 +574,7 @@ def closed_form_initialisation(
     # Usable tracks: enough rays and parallax (rays compared in the start frame), the longest first.
     direction, _, _ = geometry(bias, torch.arange(len(track), device=t.device))
     rays = torch.bincount(track, minlength=count)
-    order = torch.argsort(t_ray)
-    first = torch.full((count,), -1, dtype=torch.int64, device=t.device)
-    first[track[order].flip(0)] = order.flip(0)  # the earliest ray of each track (the last write wins)
+    first = _earliest_rays(track, t_ray, count)
     cosine = (direction * direction[first.clamp(min=0)[track]]).sum(-1).clamp(-1.0, 1.0)
     parallax = torch.zeros(count, dtype=f64, device=t.device).scatter_reduce(0, track, torch.arccos(cosine), "amax", include_self=True)
     candidates = torch.nonzero((first >= 0) & (rays >= 2) & (parallax >= min_parallax_rad)).squeeze(-1)
