@@ -808,3 +808,17 @@ def test_imu_measurements_present_drops_the_absent_samples():
     batched = ImuMeasurements(t.expand(2, 6), data.gyroscope.expand(2, 6, 3), data.accelerometer.expand(2, 6, 3), mask.expand(2, 6))
     with pytest.raises(ShapeError, match=r"unbatched samples.*\(2, 6\)"):
         batched.present()
+
+
+def test_imu_measurements_between_keeps_the_present_samples_in_the_interval():
+    t = torch.arange(6, dtype=torch.float64) * 0.005
+    mask = torch.tensor([1, 1, 0, 1, 0, 1]).bool()
+    data = ImuMeasurements(t, torch.randn(6, 3, dtype=torch.float64), torch.randn(6, 3, dtype=torch.float64), mask)
+    window = data.between(0.005, 0.02)  # both ends inclusive: samples 1 to 4, of which 2 and 4 absent
+    assert window.mask is None and window.t_s.tolist() == [t[1].item(), t[3].item()]
+    assert torch.equal(window.gyroscope, data.gyroscope[[1, 3]]) and torch.equal(window.accelerometer, data.accelerometer[[1, 3]])
+    assert ImuMeasurements(t, data.gyroscope, data.accelerometer).between(0.005, 0.02).t_s.numel() == 4
+    assert data.between(0.1, 0.2).t_s.numel() == 0
+    batched = ImuMeasurements(t.expand(2, 6), data.gyroscope.expand(2, 6, 3), data.accelerometer.expand(2, 6, 3))
+    with pytest.raises(ShapeError, match=r"unbatched samples.*\(2, 6\)"):
+        batched.between(0.0, 1.0)

@@ -98,13 +98,8 @@ def gravity_in_imu(
     if not window_s > 0:
         raise TorchsplineError(f"window_s must be positive, got {window_s}")
     start = float(imu.t_s[0]) if start_s is None else float(start_s)
-    inside = (imu.t_s >= start) & (imu.t_s <= start + window_s)
-    if imu.mask is not None:
-        inside = inside & imu.mask
-    count = int(inside.sum())
-    if count < 2:
-        raise FusionInitialisationError(f"expected at least 2 IMU samples in [{start}, {start + window_s}] s, got {count}")
-    t, gyroscope, accelerometer = imu.t_s[inside], imu.gyroscope[inside], imu.accelerometer[inside]
+    window = _window_samples(imu, start, start + window_s, 2)
+    t, gyroscope, accelerometer, count = window.t_s, window.gyroscope, window.accelerometer, len(window.t_s)
     if gyroscope_bias is not None:
         check_shape(gyroscope_bias, "gyroscope_bias", (3,))
         gyroscope = gyroscope - gyroscope_bias
@@ -116,6 +111,18 @@ def gravity_in_imu(
         rotation = rotation @ increments[k]
         total += rotation @ accelerometer[k + 1]
     return -total / count
+
+
+def _window_samples(imu: ImuMeasurements, t_start_s: float, t_end_s: float, minimum: int) -> ImuMeasurements:
+    """:meth:`~torchspline.records.ImuMeasurements.between`, at least ``minimum`` samples of them.
+
+    Raises:
+        FusionInitialisationError: fewer samples.
+    """
+    window = imu.between(t_start_s, t_end_s)
+    if len(window.t_s) < minimum:
+        raise FusionInitialisationError(f"expected at least {minimum} IMU samples in [{t_start_s}, {t_end_s}] s, got {len(window.t_s)}")
+    return window
 
 
 def attitude_from_gravity(gravity_imu: torch.Tensor) -> torch.Tensor:
@@ -539,15 +546,9 @@ def closed_form_initialisation(
         raise ShapeError(f"imu.t_s and tracks.t_cam_s must be unbatched, got {tuple(imu.t_s.shape)} and {tuple(tracks.t_cam_s.shape)}")
     if not t_end_s > t_start_s:
         raise TorchsplineError(f"t_end_s must be after t_start_s, got {t_start_s} and {t_end_s}")
-    inside = (imu.t_s >= t_start_s) & (imu.t_s <= t_end_s)
-    if imu.mask is not None:
-        inside = inside & imu.mask
-    samples = int(inside.sum())
-    if samples < 8:
-        raise FusionInitialisationError(f"expected at least 8 IMU samples in [{t_start_s}, {t_end_s}] s, got {samples}")
+    window = _window_samples(imu, t_start_s, t_end_s, 8)
     f64 = torch.float64
-    t = imu.t_s[inside]
-    gyroscope, accelerometer = imu.gyroscope[inside].to(f64), imu.accelerometer[inside].to(f64)
+    t, gyroscope, accelerometer = window.t_s, window.gyroscope.to(f64), window.accelerometer.to(f64)
     bias = torch.zeros(6, dtype=f64, device=t.device)
     for name, value, part in (("gyroscope_bias", gyroscope_bias, slice(0, 3)), ("accelerometer_bias", accelerometer_bias, slice(3, 6))):
         if value is not None:
@@ -721,7 +722,7 @@ def closed_form_initialisation(
     elapsed = (t - t[0]).unsqueeze(-1)
     position = velocity0 * elapsed + 0.5 * gravity * elapsed**2 + delta_p
     velocity = velocity0 + gravity * elapsed + delta_v
-    T_world_imu = torch.eye(4, dtype=f64, device=t.device).repeat(samples, 1, 1)
+    T_world_imu = torch.eye(4, dtype=f64, device=t.device).repeat(len(t), 1, 1)
     T_world_imu[:, :3, :3] = world_start @ rotation
     T_world_imu[:, :3, 3] = position @ world_start.T
     return WindowInitialisation(
@@ -926,14 +927,11 @@ def _still_rms_rad(
     and the observations ``tracks.mask`` keeps, exposed in the window), turned into the window's first
     IMU frame by the gyroscope less ``biases[:3]``, and its track's mean direction, over tracks with at
     least two rays; ``inf`` where there are none. The camera's lever arm is left out (millimetres)."""
-    inside = (imu.t_s >= t_start_s) & (imu.t_s <= t_end_s)
-    if imu.mask is not None:
-        inside = inside & imu.mask
-    if int(inside.sum()) < 8:
+    window = imu.between(t_start_s, t_end_s)
+    if len(window.t_s) < 8:
         return math.inf
     f64 = torch.float64
-    t = imu.t_s[inside]
-    gyroscope, accelerometer = imu.gyroscope[inside].to(f64) - biases[:3], imu.accelerometer[inside].to(f64)
+    t, gyroscope, accelerometer = window.t_s, window.gyroscope.to(f64) - biases[:3], window.accelerometer.to(f64)
     count = tracks.reference_t_cam_s.shape[-1]
     pixels, track, t_ray, _ = _window_rays(tracks, rig, float(t[0]), float(t[-1]))
     rays = torch.bincount(track, minlength=count)
@@ -957,15 +955,11 @@ def _held_still(
     """A window taken as held still (:func:`initialise_recording`): the rotation of the gyroscope less
     ``biases[:3]``, the position at the origin and zero velocity; gravity from the mean specific force
     less ``biases[3:]`` in the start frame (the rig at rest), no landmarks."""
-    inside = (imu.t_s >= t_start_s) & (imu.t_s <= t_end_s)
-    if imu.mask is not None:
-        inside = inside & imu.mask
-    if int(inside.sum()) < 2:
-        raise FusionInitialisationError(f"expected at least 2 IMU samples in [{t_start_s}, {t_end_s}] s, got {int(inside.sum())}")
+    window = _window_samples(imu, t_start_s, t_end_s, 2)
     f64 = torch.float64
-    t = imu.t_s[inside]
-    accelerometer = imu.accelerometer[inside].to(f64) - biases[3:]
-    rotation, _, _ = _preintegrate(t, imu.gyroscope[inside].to(f64) - biases[:3], accelerometer)
+    t = window.t_s
+    accelerometer = window.accelerometer.to(f64) - biases[3:]
+    rotation, _, _ = _preintegrate(t, window.gyroscope.to(f64) - biases[:3], accelerometer)
     gravity = -(rotation @ accelerometer.unsqueeze(-1)).squeeze(-1).mean(0)
     gravity = gravity * (gravity_magnitude / gravity.norm().clamp(min=1e-9))
     world_start = attitude_from_gravity(gravity)

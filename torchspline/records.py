@@ -58,6 +58,19 @@ class ImuMeasurements(_Record):
         mask = None if self.mask is None else self.mask[samples]
         return ImuMeasurements(self.t_s[samples], self.gyroscope[samples], self.accelerometer[samples], mask)
 
+    def between(self, t_start_s: float, t_end_s: float) -> ImuMeasurements:
+        """The unbatched samples that ``mask`` marks present with ``t_start_s <= t_s <= t_end_s``, with no mask.
+
+        Raises:
+            ShapeError: batched measurements (``t_s`` not ``(M,)``).
+        """
+        if self.t_s.ndim != 1:
+            raise ShapeError(f"between() needs unbatched samples, t_s of shape (M,), got {tuple(self.t_s.shape)}")
+        inside = (self.t_s >= t_start_s) & (self.t_s <= t_end_s)
+        if self.mask is not None:
+            inside = inside & self.mask
+        return ImuMeasurements(self.t_s[inside], self.gyroscope[inside], self.accelerometer[inside])
+
     def present(self) -> ImuMeasurements:
         """The unbatched samples that ``mask`` marks present (all of them, ``self``, without a mask), with
         no mask.
