@@ -420,7 +420,6 @@ def _window_rays(
     return pixels[inside], track[inside], t_ray[inside], source[inside]
 
 
-@torch.no_grad()
 def _earliest_rays(track: torch.Tensor, t_ray: torch.Tensor, count: int) -> torch.Tensor:
     """Each track's earliest ray ``(count,)``: the index into the rays ``track`` ``(R,)`` with the smallest
     ``t_ray`` ``(R,)``, the lowest index among equal times, -1 for a track without rays. By minima, which
@@ -434,6 +433,7 @@ def _earliest_rays(track: torch.Tensor, t_ray: torch.Tensor, count: int) -> torc
     return torch.where(first < len(track), first, torch.full_like(first, -1))
 
 
+@torch.no_grad()
 def closed_form_initialisation(
     imu: ImuMeasurements,
     tracks: FeatureTracks,
