@@ -309,18 +309,32 @@ class WindowInitialisation(NamedTuple):
     observations_used: int
 
 
-def _cubic_interpolation(t_nodes: torch.Tensor, values: torch.Tensor, t_query: torch.Tensor, interval: torch.Tensor) -> torch.Tensor:
-    """Four-point Lagrange interpolation of ``values`` ``(N, 3)`` at ``t_nodes`` ``(N,)`` to ``t_query``
-    ``(Q,)``, which lie in the intervals ``[t_i, t_{i+1}]`` of ``interval`` ``(Q,)``: ``(Q, 3)``."""
+class _Lookup(NamedTuple):
+    """Four-point Lagrange interpolation from sample times to query times, by the times alone: the samples
+    used ``stencil`` int64 ``(*Q, 4)`` and their ``weights`` ``(*Q, 4)``. Computed once per window, since
+    the closed form re-integrates on the same times at every Gauss-Newton step (the weights were half of
+    that integration's time)."""
+
+    stencil: torch.Tensor
+    weights: torch.Tensor
+
+    def __call__(self, values: torch.Tensor) -> torch.Tensor:
+        """``values`` ``(N, 3)`` at the samples, interpolated: ``(*Q, 3)``."""
+        return (self.weights.unsqueeze(-1) * values[self.stencil]).sum(-2)
+
+
+def _cubic_lookup(t_nodes: torch.Tensor, t_query: torch.Tensor, interval: torch.Tensor) -> _Lookup:
+    """The :class:`_Lookup` from samples at ``t_nodes`` ``(N,)`` to ``t_query`` ``(*Q,)``, which lie in the
+    intervals ``[t_i, t_{i+1}]`` of ``interval`` ``(Q,)`` (broadcast against ``t_query``)."""
     first = (interval - 1).clamp(0, len(t_nodes) - 4)
     stencil = first.unsqueeze(-1) + torch.arange(4, device=first.device)  # (Q, 4)
     nodes = t_nodes[stencil]
-    weights = torch.ones_like(nodes)
+    weights = torch.ones(*t_query.shape, 4, dtype=t_nodes.dtype, device=t_nodes.device)
     for j in range(4):
         for m in range(4):
             if m != j:
-                weights[:, j] *= (t_query - nodes[:, m]) / (nodes[:, j] - nodes[:, m])
-    return (weights.unsqueeze(-1) * values[stencil]).sum(-2)
+                weights[..., j] *= (t_query - nodes[..., m]) / (nodes[..., j] - nodes[..., m])
+    return _Lookup(stencil.expand(weights.shape), weights)
 
 
 def _prefix_products(matrices: torch.Tensor) -> torch.Tensor:
@@ -336,26 +350,41 @@ def _prefix_products(matrices: torch.Tensor) -> torch.Tensor:
     return out
 
 
-def _preintegrate(t: torch.Tensor, gyroscope: torch.Tensor, accelerometer: torch.Tensor):
+class _Samples(NamedTuple):
+    """What :func:`_preintegrate` needs of the sample times ``t`` ``(N,)`` alone: the steps ``(N - 1,)``,
+    each interval's two Gauss-Legendre points ``gauss`` ``(2, N - 1)`` and the :class:`_Lookup` to them."""
+
+    t: torch.Tensor
+    step: torch.Tensor
+    gauss: torch.Tensor
+    lookup: _Lookup
+
+
+def _samples(t: torch.Tensor) -> _Samples:
+    """The :class:`_Samples` of sample times ``t`` ``(N,)``, N >= 4."""
+    step = t[1:] - t[:-1]
+    offset = math.sqrt(3.0) / 6.0
+    gauss = torch.stack([t[:-1] + (0.5 - offset) * step, t[:-1] + (0.5 + offset) * step])  # (2, N-1)
+    return _Samples(t, step, gauss, _cubic_lookup(t, gauss, torch.arange(len(t) - 1, device=t.device)))
+
+
+def _preintegrate(samples: _Samples, gyroscope: torch.Tensor, accelerometer: torch.Tensor):
     """``R_0k`` ``(N, 3, 3)`` and the double and single integrals of the rotated specific force,
-    ``Δp_k`` and ``Δv_k`` ``(N, 3)``, from the first sample, by fourth-order schemes.
+    ``Δp_k`` and ``Δv_k`` ``(N, 3)``, from the first sample, by fourth-order schemes; ``gyroscope`` and
+    ``accelerometer`` ``(N, 3)`` at the times of ``samples``.
 
     The rotation takes 4th-order Magnus steps (Iserles and Nørsett 1999) on the gyroscope interpolated to
     each interval's two Gauss-Legendre points; the rotated specific force is interpolated there too, and
     the 2-point Gauss rule integrates it once and twice (the kernel ``t_{k+1} - s``), so with 200 Hz
     samples the integration error stays in the micrometres over seconds.
     """
-    count = len(t)
-    step = t[1:] - t[:-1]
-    interval = torch.arange(count - 1, device=t.device)
-    offset = math.sqrt(3.0) / 6.0
-    gauss = torch.stack([t[:-1] + (0.5 - offset) * step, t[:-1] + (0.5 + offset) * step])  # (2, N-1)
-    omega = [_cubic_interpolation(t, gyroscope, gauss[i], interval) for i in range(2)]
-    h = step.unsqueeze(-1)
+    t, gauss = samples.t, samples.gauss
+    omega = samples.lookup(gyroscope)  # (2, N-1, 3)
+    h = samples.step.unsqueeze(-1)
     magnus = 0.5 * h * (omega[0] + omega[1]) + (math.sqrt(3.0) / 12.0) * h * h * torch.linalg.cross(omega[0], omega[1])
     rotation = torch.cat([torch.eye(3, dtype=t.dtype, device=t.device).unsqueeze(0), _prefix_products(exp_so3(magnus))])
     force = (rotation @ accelerometer.unsqueeze(-1)).squeeze(-1)
-    force_at = [_cubic_interpolation(t, force, gauss[i], interval) for i in range(2)]
+    force_at = samples.lookup(force)
     dv = 0.5 * h * (force_at[0] + force_at[1])
     dp = 0.5 * h * ((t[1:] - gauss[0]).unsqueeze(-1) * force_at[0] + (t[1:] - gauss[1]).unsqueeze(-1) * force_at[1])
     zero = torch.zeros(1, 3, dtype=t.dtype, device=t.device)
@@ -364,17 +393,41 @@ def _preintegrate(t: torch.Tensor, gyroscope: torch.Tensor, accelerometer: torch
     return rotation, position, velocity
 
 
-def _at_times(t, gyroscope, rotation, position, velocity, t_query):
-    """``R_0(t)`` ``(Q, 3, 3)`` and ``Δp(t)`` ``(Q, 3)`` at times inside the samples' span: a midpoint
-    rotation step from the sample before, and the cubic Hermite of ``Δp`` with slopes ``Δv``."""
+class _Queries(NamedTuple):
+    """What :func:`_at_times` needs of query times ``(Q,)`` alone: the interval of samples each lies in
+    ``(Q,)``, the time since its start ``s`` and its length ``h`` ``(Q, 1)``, the :class:`_Lookup` to the
+    midpoints of ``[t_i, t]``, and the cubic Hermite basis ``(4, Q, 1)``."""
+
+    interval: torch.Tensor
+    s: torch.Tensor
+    h: torch.Tensor
+    midpoint: _Lookup
+    hermite: torch.Tensor
+
+    def select(self, index: torch.Tensor) -> _Queries:
+        """The queries ``index`` (int64 ``(K,)``)."""
+        midpoint = _Lookup(self.midpoint.stencil[index], self.midpoint.weights[index])
+        return _Queries(self.interval[index], self.s[index], self.h[index], midpoint, self.hermite[:, index])
+
+
+def _queries(t: torch.Tensor, t_query: torch.Tensor) -> _Queries:
+    """The :class:`_Queries` of ``t_query`` ``(Q,)`` inside the span of sample times ``t`` ``(N,)``."""
     interval = (torch.searchsorted(t, t_query, right=True) - 1).clamp(0, len(t) - 2)
     start = t[interval]
     s = (t_query - start).unsqueeze(-1)
-    omega = _cubic_interpolation(t, gyroscope, start + 0.5 * s.squeeze(-1), interval)
-    rotation_q = rotation[interval] @ exp_so3(omega * s)
     h = (t[interval + 1] - start).unsqueeze(-1)
     u = s / h
-    h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+    hermite = torch.stack([2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2])
+    return _Queries(interval, s, h, _cubic_lookup(t, start + 0.5 * s.squeeze(-1), interval), hermite)
+
+
+def _at_times(queries: _Queries, gyroscope, rotation, position, velocity):
+    """``R_0(t)`` ``(Q, 3, 3)`` and ``Δp(t)`` ``(Q, 3)`` at the ``queries``' times: a midpoint rotation step
+    from the sample before, and the cubic Hermite of ``Δp`` with slopes ``Δv`` (the samples' ``(N, 3)``
+    ``gyroscope``, and their ``rotation``, ``position`` and ``velocity`` from :func:`_preintegrate`)."""
+    interval, s, h = queries.interval, queries.s, queries.h
+    rotation_q = rotation[interval] @ exp_so3(queries.midpoint(gyroscope) * s)
+    h00, h10, h01, h11 = queries.hermite
     position_q = h00 * position[interval] + h10 * h * velocity[interval] + h01 * position[interval + 1] + h11 * h * velocity[interval + 1]
     return rotation_q, position_q
 
@@ -562,18 +615,21 @@ def closed_form_initialisation(
     imu_cam = inverse_se3(rig.T_cam_imu().detach().to(f64))
     ray_imu = imu_cam[:3, :3] @ rig.camera.unproject(pixels).detach().to(f64).unsqueeze(-1)  # (R, 3, 1)
 
-    def geometry(bias: torch.Tensor, rays: torch.Tensor):
+    samples, every_ray = _samples(t), _queries(t, t_ray)
+
+    def geometry(bias: torch.Tensor, rays: torch.Tensor, queries: _Queries):
         """Unit rays ``d`` and camera centres ``b = Δp + R_0 t_ic`` (the centre less ``M θ``) in the start
-        frame, and the integrals at the samples, for the biases ``bias`` = (gyroscope, accelerometer)."""
+        frame of the rays ``rays`` (their ``queries``), and the integrals at the samples, for the biases
+        ``bias`` = (gyroscope, accelerometer)."""
         gyro = gyroscope - bias[:3]
-        rotation, delta_p, delta_v = _preintegrate(t, gyro, accelerometer - bias[3:])
-        rotation_ray, delta_p_ray = _at_times(t, gyro, rotation, delta_p, delta_v, t_ray[rays])
+        rotation, delta_p, delta_v = _preintegrate(samples, gyro, accelerometer - bias[3:])
+        rotation_ray, delta_p_ray = _at_times(queries, gyro, rotation, delta_p, delta_v)
         direction = torch.nn.functional.normalize((rotation_ray @ ray_imu[rays]).squeeze(-1), dim=-1)
         centre = delta_p_ray + (rotation_ray @ imu_cam[:3, 3].unsqueeze(-1)).squeeze(-1)
         return direction, centre, (rotation, delta_p, delta_v)
 
     # Usable tracks: enough rays and parallax (rays compared in the start frame), the longest first.
-    direction, _, _ = geometry(bias, torch.arange(len(track), device=t.device))
+    direction, _, _ = geometry(bias, torch.arange(len(track), device=t.device), every_ray)
     rays = torch.bincount(track, minlength=count)
     first = _earliest_rays(track, t_ray, count)
     cosine = (direction * direction[first.clamp(min=0)[track]]).sum(-1).clamp(-1.0, 1.0)
@@ -589,6 +645,7 @@ def closed_form_initialisation(
     slot = torch.full((count,), -1, dtype=torch.int64, device=t.device)
     slot[track_ids] = torch.arange(len(track_ids), device=t.device)
     kept = torch.nonzero(slot[track] >= 0).squeeze(-1)
+    kept_rays = every_ray.select(kept)
     index, tau = slot[track[kept]], (t_ray[kept] - t[0]).unsqueeze(-1)
     landmarks = len(track_ids)
 
@@ -610,7 +667,7 @@ def closed_form_initialisation(
         With ``weight`` the linear residual w^½ P r; else the angular one P r / |r|, whose Jacobian is
         P (I - r̂ r̂ᵀ) / |r| and which, unlike the linear one, has no pull towards shorter rays from the
         pixel noise."""
-        direction, centre, _ = geometry(biases_of(theta) if biases is None else biases, kept)
+        direction, centre, _ = geometry(biases_of(theta) if biases is None else biases, kept, kept_rays)
         projector = eye - direction.unsqueeze(-1) * direction.unsqueeze(-2)
         offset = points[index] - centre - (design @ theta[:6].unsqueeze(-1)).squeeze(-1)
         if weight is not None:
@@ -717,7 +774,7 @@ def closed_form_initialisation(
         except FusionInitialisationError:  # the weights left too little: keep the plain solve
             pass
 
-    _, _, (rotation, delta_p, delta_v) = geometry(final_bias, kept[:0])
+    _, _, (rotation, delta_p, delta_v) = geometry(final_bias, kept[:0], kept_rays.select(kept[:0]))
     world_start = attitude_from_gravity(gravity)
     elapsed = (t - t[0]).unsqueeze(-1)
     position = velocity0 * elapsed + 0.5 * gravity * elapsed**2 + delta_p
@@ -938,8 +995,8 @@ def _still_rms_rad(
     kept = rays[track] >= 2
     if not bool(kept.any()):
         return math.inf
-    rotation, delta_p, delta_v = _preintegrate(t, gyroscope, accelerometer)
-    rotation_ray, _ = _at_times(t, gyroscope, rotation, delta_p, delta_v, t_ray[kept])
+    rotation, delta_p, delta_v = _preintegrate(_samples(t), gyroscope, accelerometer)
+    rotation_ray, _ = _at_times(_queries(t, t_ray[kept]), gyroscope, rotation, delta_p, delta_v)
     imu_cam = inverse_se3(rig.T_cam_imu().detach().to(f64))
     direction = (rotation_ray @ imu_cam[:3, :3] @ rig.camera.unproject(pixels[kept]).detach().to(f64).unsqueeze(-1)).squeeze(-1)
     direction = torch.nn.functional.normalize(direction, dim=-1)
@@ -959,7 +1016,7 @@ def _held_still(
     f64 = torch.float64
     t = window.t_s
     accelerometer = window.accelerometer.to(f64) - biases[3:]
-    rotation, _, _ = _preintegrate(t, window.gyroscope.to(f64) - biases[:3], accelerometer)
+    rotation, _, _ = _preintegrate(_samples(t), window.gyroscope.to(f64) - biases[:3], accelerometer)
     gravity = -(rotation @ accelerometer.unsqueeze(-1)).squeeze(-1).mean(0)
     gravity = gravity * (gravity_magnitude / gravity.norm().clamp(min=1e-9))
     world_start = attitude_from_gravity(gravity)
@@ -1024,16 +1081,10 @@ def consistent_observations(
     t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s]), pixels[:, 1]).detach()
     imu = imu.present()
     t = imu.t_s
-    rotation, _, _ = _preintegrate(t, imu.gyroscope.to(f64), torch.zeros_like(imu.gyroscope, dtype=f64))
+    rotation, _, _ = _preintegrate(_samples(t), imu.gyroscope.to(f64), torch.zeros_like(imu.gyroscope, dtype=f64))
     covered = (t_ray >= t[0]) & (t_ray <= t[-1])
-    rotation_ray, _ = _at_times(
-        t,
-        imu.gyroscope.to(f64),
-        rotation,
-        torch.zeros(len(t), 3, dtype=f64, device=t.device),
-        torch.zeros(len(t), 3, dtype=f64, device=t.device),
-        t_ray.clamp(t[0], t[-1]),
-    )
+    zero = torch.zeros(len(t), 3, dtype=f64, device=t.device)
+    rotation_ray, _ = _at_times(_queries(t, t_ray.clamp(t[0], t[-1])), imu.gyroscope.to(f64), rotation, zero, zero)
     cam_imu = rig.T_cam_imu().detach().to(f64)
     rotation_ci = cam_imu[:3, :3]
     ray_start = rotation_ray @ (rotation_ci.T @ rig.camera.unproject(pixels).detach().to(f64).unsqueeze(-1))  # (R, 3, 1)
