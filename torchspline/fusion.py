@@ -378,19 +378,32 @@ def _preintegrate(samples: _Samples, gyroscope: torch.Tensor, accelerometer: tor
     the 2-point Gauss rule integrates it once and twice (the kernel ``t_{k+1} - s``), so with 200 Hz
     samples the integration error stays in the micrometres over seconds.
     """
-    t, gauss = samples.t, samples.gauss
+    rotation = _rotations(samples, gyroscope)
+    position, velocity = _integrals(samples, (rotation @ accelerometer.unsqueeze(-1)).squeeze(-1))
+    return rotation, position, velocity
+
+
+def _rotations(samples: _Samples, gyroscope: torch.Tensor) -> torch.Tensor:
+    """:func:`_preintegrate`'s ``R_0k`` ``(N, 3, 3)``."""
+    t = samples.t
     omega = samples.lookup(gyroscope)  # (2, N-1, 3)
     h = samples.step.unsqueeze(-1)
     magnus = 0.5 * h * (omega[0] + omega[1]) + (math.sqrt(3.0) / 12.0) * h * h * torch.linalg.cross(omega[0], omega[1])
-    rotation = torch.cat([torch.eye(3, dtype=t.dtype, device=t.device).unsqueeze(0), _prefix_products(exp_so3(magnus))])
-    force = (rotation @ accelerometer.unsqueeze(-1)).squeeze(-1)
+    return torch.cat([torch.eye(3, dtype=t.dtype, device=t.device).unsqueeze(0), _prefix_products(exp_so3(magnus))])
+
+
+def _integrals(samples: _Samples, force: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_preintegrate`'s double and single integrals of ``force`` ``(N, C)`` at the samples, ``(N, C)``
+    each: linear in ``force``."""
+    t, gauss = samples.t, samples.gauss
+    h = samples.step.unsqueeze(-1)
     force_at = samples.lookup(force)
     dv = 0.5 * h * (force_at[0] + force_at[1])
     dp = 0.5 * h * ((t[1:] - gauss[0]).unsqueeze(-1) * force_at[0] + (t[1:] - gauss[1]).unsqueeze(-1) * force_at[1])
-    zero = torch.zeros(1, 3, dtype=t.dtype, device=t.device)
+    zero = torch.zeros(1, force.shape[-1], dtype=t.dtype, device=t.device)
     velocity = torch.cat([zero, dv.cumsum(0)])
     position = torch.cat([zero, (dp + h * velocity[:-1]).cumsum(0)])
-    return rotation, position, velocity
+    return position, velocity
 
 
 class _Queries(NamedTuple):
@@ -425,11 +438,15 @@ def _at_times(queries: _Queries, gyroscope, rotation, position, velocity):
     """``R_0(t)`` ``(Q, 3, 3)`` and ``Δp(t)`` ``(Q, 3)`` at the ``queries``' times: a midpoint rotation step
     from the sample before, and the cubic Hermite of ``Δp`` with slopes ``Δv`` (the samples' ``(N, 3)``
     ``gyroscope``, and their ``rotation``, ``position`` and ``velocity`` from :func:`_preintegrate`)."""
-    interval, s, h = queries.interval, queries.s, queries.h
-    rotation_q = rotation[interval] @ exp_so3(queries.midpoint(gyroscope) * s)
+    rotation_q = rotation[queries.interval] @ exp_so3(queries.midpoint(gyroscope) * queries.s)
+    return rotation_q, _hermite(queries, position, velocity)
+
+
+def _hermite(queries: _Queries, position: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
+    """:func:`_at_times`'s cubic Hermite of ``position`` ``(N, C)`` with slopes ``velocity`` ``(N, C)``: ``(Q, C)``."""
+    interval, h = queries.interval, queries.h
     h00, h10, h01, h11 = queries.hermite
-    position_q = h00 * position[interval] + h10 * h * velocity[interval] + h01 * position[interval + 1] + h11 * h * velocity[interval + 1]
-    return rotation_q, position_q
+    return h00 * position[interval] + h10 * h * velocity[interval] + h01 * position[interval + 1] + h11 * h * velocity[interval + 1]
 
 
 def _magnitude_constrained(matrix: torch.Tensor, right: torch.Tensor, magnitude: float) -> torch.Tensor:
@@ -537,7 +554,8 @@ def closed_form_initialisation(
     The linear solve holds the biases at the given values (zero by default). A few Gauss-Newton steps then
     minimise the angular residuals :math:`(I - d d^\top)\,r / |r|`, :math:`r = x_l - c`, over landmarks,
     :math:`v_0`, :math:`g` and, as Kaiser et al. do for the gyroscope, the biases (their columns of the
-    Jacobian by central differences of a re-integration). The angular residual matters: with pixel noise
+    Jacobian by central differences of a re-integration for the gyroscope, in closed form for the
+    accelerometer, on which the camera centres depend linearly). The angular residual matters: with pixel noise
     the linear one (even reweighted) pulls the solution towards shorter rays, and over a 2 s window the
     metric scale is weakly observable (handheld motion accelerates smoothly), so that pull cost 10-40 cm;
     and a bias of 5 mrad/s or 0.1 m/s² left uncorrected costs 5-50 cm of position over 2 s on
@@ -654,7 +672,7 @@ def closed_form_initialisation(
     design = torch.cat([tau.unsqueeze(-1) * eye, 0.5 * (tau * tau).unsqueeze(-1) * eye], -1)  # (R, 3, 6)
     # The biases estimated (indices into (gyroscope, accelerometer)); θ carries them only after the linear solves.
     estimated = [i for i, flag in enumerate([estimate_gyroscope_bias] * 3 + [estimate_accelerometer_bias] * 3) if flag]
-    steps = [1e-4] * 3 + [1e-3] * 3  # finite-difference steps of the biases, rad/s and m/s²
+    steps = [1e-4] * 3  # finite-difference steps of the gyroscope bias, rad/s
 
     def biases_of(theta: torch.Tensor) -> torch.Tensor:
         full = bias.clone()
@@ -683,7 +701,15 @@ def closed_form_initialisation(
         residual, jacobian_x, _ = residuals(points, theta, weight)
         columns = [-jacobian_x @ design]
         size = len(theta)
+        if size > 6 and max(estimated) >= 3:
+            # The accelerometer bias moves the camera centres alone, linearly: Δp less (∬ R) b_a, so
+            # the offsets x - c by (∬ R) b_a. Its columns in closed form; the gyroscope's turn the rays too.
+            rotation_integral, slope = _integrals(samples, _rotations(samples, gyroscope - biases_of(theta)[:3]).flatten(-2))
+            offset_by_bias = _hermite(kept_rays, rotation_integral, slope).unflatten(-1, (3, 3))  # (R, 3, 3)
         for which in estimated if size > 6 else []:
+            if which >= 3:
+                columns.append(jacobian_x @ offset_by_bias[..., which - 3 : which - 2])
+                continue
             shift = torch.zeros_like(bias)
             shift[which] = steps[which]
             biases = biases_of(theta)
