@@ -12,6 +12,7 @@ from torchspline.imu import ConstantBias, ImuModel
 from torchspline.records import ImuMeasurements
 from torchspline.residuals import ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective
 from torchspline.sim_tracks import tracks_scenario
+from torchspline.solvers import _system
 from torchspline.solvers._system import _global_parameters
 from torchspline.solvers.landmarks import LandmarkTerm, _linearise_landmarks, _System, landmark_levenberg_marquardt
 from torchspline.spline import SE3Spline
@@ -112,6 +113,35 @@ def test_linearisation_gradient_matches_autograd(problem):
     # Gauss-Newton matrix: symmetric, and the landmark diagonal the squared column norms.
     torch.testing.assert_close(system.h_xx, system.h_xx.T)
     assert bool((system.h_ll >= 0).all())
+
+
+@pytest.mark.parametrize("line_delay", [None, 0.0], ids=["rolling", "global"])
+def test_repeated_query_times_give_the_system_of_one_evaluation_per_row(problem, monkeypatch, line_delay):
+    # Each observation's reference, and with a global shutter every row of a frame, queries the
+    # trajectory at a time other rows query too; the first pass evaluates each distinct time once.
+    objective, spline, terms, landmark_terms, residual, tracks, imu = problem
+    objective = copy.deepcopy(objective)
+    spline, residual = objective.trajectory, objective.tracks
+    if line_delay is not None:
+        with torch.no_grad():
+            residual.rig.line_delay.fill_(line_delay)
+    globals_ = [(n, p) for n, p in _global_parameters(objective, spline) if p is not residual.inverse_depth]
+    distinct = _system._distinct_times
+    shrunk = []
+    monkeypatch.setattr(_system, "_distinct_times", lambda s, t: shrunk.append((len(distinct(s, t)[0]), len(t))) or distinct(s, t))
+    once = _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, residual.inverse_depth)
+    monkeypatch.setattr(_system, "_distinct_times", lambda s, t: (t, None))
+    per_row = _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, residual.inverse_depth)
+    # The IMU's 400 times are distinct; per chunk of 700 observations (two chunks) the references have
+    # 67 and 36 distinct row times, and with a global shutter the references and the observations
+    # 14-25 distinct frame times.
+    fewer = [(a, b) for a, b in shrunk if a < b]
+    assert len(fewer) >= (len(shrunk) - 1) // 2 and all(a <= 150 for a, _ in fewer)
+    if line_delay is not None:
+        assert len(fewer) == len(shrunk) - 1 and max(a for a, _ in fewer) <= 30
+    for name in ("h_xx", "g_x", "h_ll", "g_l", "h_lx"):
+        expected = getattr(per_row, name)
+        torch.testing.assert_close(getattr(once, name), expected, rtol=1e-12, atol=1e-12 * float(expected.abs().max()))
 
 
 def test_solver_reaches_the_noise_floor_from_a_perturbed_start(problem):

@@ -110,7 +110,9 @@ class _RecordingTrajectory(_TrajectoryView):
         timed = t.is_floating_point()
         if isinstance(spline, SE3Spline):
             with torch.no_grad():  # values only, also while the dependency probe records a graph
-                segment, rotation, flat, d_local, d_time = spline.local_jacobians(t, derivatives, self.linearisation)
+                distinct, inverse = _distinct_times(spline, t)
+                outputs = spline.local_jacobians(distinct, derivatives, self.linearisation)
+                segment, rotation, flat, d_local, d_time = outputs if inverse is None else (x[inverse] for x in outputs)
         else:
             queries = torch.broadcast_shapes(tuple(spline.batch_shape), tuple(t.shape[:-1])) + (t.shape[-1],)
             dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
@@ -127,6 +129,20 @@ class _RecordingTrajectory(_TrajectoryView):
         if timed and query_time.requires_grad:  # the dependency probe (_reached_leaves) follows the time too
             flat = flat + d_time * (query_time - t).unsqueeze(-1)
         return _unflatten_evaluation(rotation, flat, derivatives)
+
+
+def _distinct_times(spline: SE3Spline, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``(distinct, inverse)`` with ``distinct[inverse] == t`` for the query times ``t`` ``(M,)`` of an
+    unbatched spline that repeat (every row of a global-shutter frame, each observation's reference),
+    so that the spline's outputs and their Jacobians are computed once per time; ``(t, None)`` otherwise.
+    On imu_april's corners as tracks, a chunk of 4096 observations has about 30 distinct frame times
+    and fewer reference times."""
+    if tuple(spline.batch_shape) or t.ndim != 1 or t.numel() < 2:
+        return t, None
+    distinct, inverse = torch.unique(t, sorted=True, return_inverse=True)
+    if 2 * distinct.numel() > t.numel():  # the gathers would cost about what they save
+        return t, None
+    return distinct, inverse
 
 
 class _LinearisedTrajectory(_TrajectoryView):
