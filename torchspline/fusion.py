@@ -319,7 +319,7 @@ class _Lookup(NamedTuple):
     weights: torch.Tensor
 
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
-        """``values`` ``(N, 3)`` at the samples, interpolated: ``(*Q, 3)``."""
+        """``values`` ``(N, C)`` at the samples, interpolated: ``(*Q, C)``."""
         return (self.weights.unsqueeze(-1) * values[self.stencil]).sum(-2)
 
 
@@ -1042,7 +1042,7 @@ def _held_still(
     f64 = torch.float64
     t = window.t_s
     accelerometer = window.accelerometer.to(f64) - biases[3:]
-    rotation, _, _ = _preintegrate(_samples(t), window.gyroscope.to(f64) - biases[:3], accelerometer)
+    rotation = _rotations(_samples(t), window.gyroscope.to(f64) - biases[:3])
     gravity = -(rotation @ accelerometer.unsqueeze(-1)).squeeze(-1).mean(0)
     gravity = gravity * (gravity_magnitude / gravity.norm().clamp(min=1e-9))
     world_start = attitude_from_gravity(gravity)
@@ -1107,7 +1107,7 @@ def consistent_observations(
     t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s]), pixels[:, 1]).detach()
     imu = imu.present()
     t = imu.t_s
-    rotation, _, _ = _preintegrate(_samples(t), imu.gyroscope.to(f64), torch.zeros_like(imu.gyroscope, dtype=f64))
+    rotation = _rotations(_samples(t), imu.gyroscope.to(f64))
     covered = (t_ray >= t[0]) & (t_ray <= t[-1])
     zero = torch.zeros(len(t), 3, dtype=f64, device=t.device)
     rotation_ray, _ = _at_times(_queries(t, t_ray.clamp(t[0], t[-1])), imu.gyroscope.to(f64), rotation, zero, zero)
