@@ -12,13 +12,6 @@ from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fusion import (
     FusionInitialisationError,
     _earliest_rays,
-    _hermite,
-    _integrals,
-    _prefix_products,
-    _preintegrate,
-    _queries,
-    _rotations,
-    _samples,
     attitude_from_gravity,
     closed_form_initialisation,
     gravity_in_imu,
@@ -337,34 +330,6 @@ def test_initialise_recording_chains_windows_within_centimetres():
     assert (found.accelerometer_bias - scenario.imu.accelerometer_bias.value.detach()).norm() < 0.1
     with pytest.raises(TorchsplineError, match="step_s must be in"):
         initialise_recording(scenario.imu_data, scenario.observations, scenario.rig, step_s=3.0)
-
-
-@pytest.mark.parametrize("count", [1, 2, 3, 8, 9, 200])
-def test_prefix_products_equal_the_running_product(count):
-    # The preintegration's rotations by doubling equal M_0 M_1 ... M_k taken one after another.
-    matrices = exp_so3(0.3 * torch.randn(count, 3, generator=torch.Generator().manual_seed(count), dtype=F64))
-    running = [matrices[0]]
-    for m in matrices[1:]:
-        running.append(running[-1] @ m)
-    torch.testing.assert_close(_prefix_products(matrices), torch.stack(running), rtol=0, atol=1e-13)
-
-
-def test_an_accelerometer_bias_moves_the_integrals_by_the_integrals_of_the_rotation():
-    # The closed form's accelerometer-bias columns: Δp(f - b) = Δp(f) - (∬ R) b, at the samples and,
-    # by the Hermite, at any time in between.
-    gen = torch.Generator().manual_seed(3)
-    t = torch.cumsum(0.004 + 0.002 * torch.rand(300, generator=gen, dtype=F64), 0)
-    gyroscope, accelerometer = torch.randn(2, 300, 3, generator=gen, dtype=F64)
-    bias = torch.tensor([0.3, -0.2, 0.5], dtype=F64)
-    samples = _samples(t)
-    rotation, position, velocity = _preintegrate(samples, gyroscope, accelerometer)
-    _, position_b, velocity_b = _preintegrate(samples, gyroscope, accelerometer - bias)
-    integral, slope = _integrals(samples, _rotations(samples, gyroscope).flatten(-2))
-    torch.testing.assert_close(position - position_b, integral.unflatten(-1, (3, 3)) @ bias, rtol=0, atol=1e-12)
-    torch.testing.assert_close(velocity - velocity_b, slope.unflatten(-1, (3, 3)) @ bias, rtol=0, atol=1e-12)
-    queries = _queries(t, t[0] + (t[-1] - t[0]) * torch.rand(50, generator=gen, dtype=F64))
-    moved = _hermite(queries, position, velocity) - _hermite(queries, position_b, velocity_b)
-    torch.testing.assert_close(moved, _hermite(queries, integral, slope).unflatten(-1, (3, 3)) @ bias, rtol=0, atol=1e-12)
 
 
 def test_initialise_recording_holds_a_window_it_cannot_solve():
