@@ -147,8 +147,13 @@ def _at_times(queries: _Queries, gyroscope, rotation, position, velocity):
     """``R_0(t)`` ``(Q, 3, 3)`` and ``Δp(t)`` ``(Q, 3)`` at the ``queries``' times: a midpoint rotation step
     from the sample before, and the cubic Hermite of ``Δp`` with slopes ``Δv`` (the samples' ``(N, 3)``
     ``gyroscope``, and their ``rotation``, ``position`` and ``velocity`` from :func:`_preintegrate`)."""
-    rotation_q = rotation[queries.interval] @ exp_so3(queries.midpoint(gyroscope) * queries.s)
-    return rotation_q, _hermite(queries, position, velocity)
+    return _rotations_at(queries, gyroscope, rotation), _hermite(queries, position, velocity)
+
+
+def _rotations_at(queries: _Queries, gyroscope: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
+    """:func:`_at_times`'s ``R_0(t)`` ``(Q, 3, 3)`` alone, from the samples' ``gyroscope`` ``(N, 3)`` and
+    ``rotation`` ``(N, 3, 3)`` (:func:`_rotations`)."""
+    return rotation[queries.interval] @ exp_so3(queries.midpoint(gyroscope) * queries.s)
 
 
 def _hermite(queries: _Queries, position: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:

@@ -38,7 +38,7 @@ from typing import NamedTuple
 
 import torch
 
-from ._preintegration import _at_times, _hermite, _integrals, _preintegrate, _Queries, _queries, _rotations, _samples
+from ._preintegration import _at_times, _hermite, _integrals, _preintegrate, _Queries, _queries, _rotations, _rotations_at, _samples
 from ._validation import check_shape
 from .errors import ShapeError, TorchsplineError
 from .lie import exp_so3, inverse_se3
@@ -875,15 +875,14 @@ def _still_rms_rad(
     if len(window.t_s) < 8:
         return math.inf
     f64 = torch.float64
-    t, gyroscope, accelerometer = window.t_s, window.gyroscope.to(f64) - biases[:3], window.accelerometer.to(f64)
+    t, gyroscope = window.t_s, window.gyroscope.to(f64) - biases[:3]
     count = tracks.reference_t_cam_s.shape[-1]
     pixels, track, t_ray, _ = _window_rays(tracks, rig, float(t[0]), float(t[-1]))
     rays = torch.bincount(track, minlength=count)
     kept = rays[track] >= 2
     if not bool(kept.any()):
         return math.inf
-    rotation, delta_p, delta_v = _preintegrate(_samples(t), gyroscope, accelerometer)
-    rotation_ray, _ = _at_times(_queries(t, t_ray[kept]), gyroscope, rotation, delta_p, delta_v)
+    rotation_ray = _rotations_at(_queries(t, t_ray[kept]), gyroscope, _rotations(_samples(t), gyroscope))
     imu_cam = inverse_se3(rig.T_cam_imu().detach().to(f64))
     direction = (rotation_ray @ imu_cam[:3, :3] @ rig.camera.unproject(pixels[kept]).detach().to(f64).unsqueeze(-1)).squeeze(-1)
     direction = torch.nn.functional.normalize(direction, dim=-1)
@@ -968,10 +967,9 @@ def consistent_observations(
     t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s]), pixels[:, 1]).detach()
     imu = imu.present()
     t = imu.t_s
-    rotation = _rotations(_samples(t), imu.gyroscope.to(f64))
+    gyroscope = imu.gyroscope.to(f64)
     covered = (t_ray >= t[0]) & (t_ray <= t[-1])
-    zero = torch.zeros(len(t), 3, dtype=f64, device=t.device)
-    rotation_ray, _ = _at_times(_queries(t, t_ray.clamp(t[0], t[-1])), imu.gyroscope.to(f64), rotation, zero, zero)
+    rotation_ray = _rotations_at(_queries(t, t_ray.clamp(t[0], t[-1])), gyroscope, _rotations(_samples(t), gyroscope))
     cam_imu = rig.T_cam_imu().detach().to(f64)
     rotation_ci = cam_imu[:3, :3]
     ray_start = rotation_ray @ (rotation_ci.T @ rig.camera.unproject(pixels).detach().to(f64).unsqueeze(-1))  # (R, 3, 1)
