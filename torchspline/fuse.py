@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import torch
 
 from .errors import TorchsplineError
-from .fusion import RecordingInitialisation, consistent_observations, initialise_recording, triangulate_tracks
+from .fusion import RecordingInitialisation, _earliest_rays, consistent_observations, initialise_recording, triangulate_tracks
 from .imu import ConstantBias, Gravity, ImuModel, ImuNoise
 from .records import FeatureTracks, ImuMeasurements
 from .residuals import Huber, ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective
@@ -140,15 +140,10 @@ def _anchored_inside(
     t_ref = rig.exposure_time(tracks.reference_t_cam_s, tracks.reference_pixels[:, 1])
     observed = (t_obs > start) & (t_obs < end)
     anchored = (t_ref > start) & (t_ref < end)
-    candidate = observed & consistent & ~anchored[tracks.landmark]
-    count = t_ref.shape[0]
-    earliest = torch.full((count,), math.inf, dtype=t_obs.dtype, device=t_obs.device)
-    earliest.scatter_reduce_(0, tracks.landmark[candidate], t_obs[candidate], "amin")
-    index = torch.arange(t_obs.shape[0], device=t_obs.device)
-    first = candidate & (t_obs == earliest[tracks.landmark])
-    new_reference = torch.full((count,), t_obs.shape[0], dtype=torch.int64, device=t_obs.device)
-    new_reference.scatter_reduce_(0, tracks.landmark[first], index[first], "amin")
-    moved = ~anchored & (new_reference < t_obs.shape[0])
+    candidate = (observed & consistent & ~anchored[tracks.landmark]).nonzero().squeeze(-1)
+    first = _earliest_rays(tracks.landmark[candidate], t_obs[candidate], t_ref.shape[0])  # into candidate, -1: none
+    new_reference = torch.cat([candidate, candidate.new_zeros(1)])[first]  # -1 (none) reads the padding, unused
+    moved = ~anchored & (first >= 0)
     if bool(moved.any()):
         landmarks, source = moved.nonzero().squeeze(-1), new_reference[moved]
         reference_t_cam_s, reference_pixels = tracks.reference_t_cam_s.clone(), tracks.reference_pixels.clone()

@@ -352,7 +352,8 @@ def _window_rays(
 
 
 def _earliest_rays(track: torch.Tensor, t_ray: torch.Tensor, count: int) -> torch.Tensor:
-    """Each track's earliest ray ``(count,)``: the index into the rays ``track`` ``(R,)`` with the smallest
+    """Each track's earliest ray ``(count,)`` (or observation, as :func:`~torchspline.fuse.fuse_tracks`
+    anchors tracks): the index into the rays ``track`` ``(R,)`` with the smallest
     ``t_ray`` ``(R,)``, the lowest index among equal times, -1 for a track without rays. By minima, which
     do not depend on the order of the writes: an indexed assignment with repeated indices leaves which
     write wins to the threads (it changed with the thread count, and then the tracks chosen)."""
