@@ -52,7 +52,11 @@ def test_fit_over_many_turns(cls):
     with torch.no_grad():
         samples = truth.evaluate(t, derivatives=0).pose
     spline, report = fit_pose_spline(t, samples, dt=dt, spline_type=cls)
+    # Exact samples: the cost falls to float rounding (about 1e-29) in four steps; the step test
+    # stops it there, where steps still round the cost down by 1e-5 to 1e-2 of itself and the
+    # relative-decrease test alone ran all 30 iterations (SplitSpline, 2026-12-20, AMD EPYC).
     assert bool(report.converged.all())
+    assert len(report.cost) <= 8
     assert pose_error(spline.evaluate(t, derivatives=0).pose, samples) < 1e-8
 
 

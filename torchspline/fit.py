@@ -44,7 +44,7 @@ class PoseFitReport:
 
     Attributes:
         cost: weighted sum of squared residuals per iteration, ``(iterations + 1, *batch)``.
-        converged: per batch element, whether the relative cost decrease fell below the tolerance.
+        converged: per batch element, whether the relative cost decrease or the step fell below its tolerance.
         rms_translation: RMS position residual (m) at the end, ``batch``.
         rms_rotation: RMS rotation residual (rad) at the end, ``batch``.
     """
@@ -110,6 +110,7 @@ def fit_pose_spline(
     translation_weight: float = 1.0,
     max_iterations: int = 30,
     tolerance: float = 1e-10,
+    step_tolerance: float = 1e-12,
 ) -> tuple[SE3Spline | SplitSpline, PoseFitReport]:
     """Fit a pose spline to sampled poses by least squares.
 
@@ -131,7 +132,12 @@ def fit_pose_spline(
         rotation_weight: weight of rotation residuals (1/rad).
         translation_weight: weight of position residuals (1/m).
         max_iterations: Levenberg-Marquardt iterations at most.
-        tolerance: stop when the relative cost decrease of every batch element is below this.
+        tolerance: a batch element stops when the relative cost decrease of an accepted step is below this.
+        step_tolerance: or when no increment of an accepted step exceeds this times the element's
+            parameter scale (the largest of 1 and its control poses' positions, in metres), as in
+            :func:`~torchspline.solvers.levenberg_marquardt`: on exact samples the cost ends at the
+            level of float rounding, where steps that round it down by a few percent would go on to
+            ``max_iterations``.
 
     Returns:
         The fitted spline (its ``control_tangent`` zero) and a :class:`PoseFitReport`.
@@ -228,7 +234,11 @@ def fit_pose_spline(
             spline.reference_poses.copy_(torch.where(keep, candidate, reference_full))
         accepted_cost = torch.where(better, new_cost, costs[-1])
         decrease = (costs[-1] - accepted_cost) / costs[-1].clamp_min(torch.finfo(poses.dtype).tiny)
-        converged = converged | (better & (decrease < tolerance)) | (accepted_cost == 0)
+        nb = len(batch)
+        step_max = step.abs().flatten(nb).amax(-1)
+        scale = reference_full[..., :3, 3].abs().flatten(nb).amax(-1).clamp_min(1.0)
+        small_step = step_max <= step_tolerance * scale
+        converged = converged | (better & ((decrease < tolerance) | small_step)) | (accepted_cost == 0)
         damping = torch.where(better, damping * 0.3, torch.where(active, damping * 10, damping)).clamp(1e-12, 1e12)
         costs.append(accepted_cost)
         if bool(converged.all()):
