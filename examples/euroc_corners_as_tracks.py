@@ -8,7 +8,7 @@ into ``--output``:
 - ``imu0.csv`` and ``tracks.csv``: the IMU samples and the tracks from ``--start`` seconds on;
 - ``camchain.yaml``: cam0's intrinsics with the published ``T_cam_imu`` (``reference.yaml``), time shift 0;
 - ``truth.txt``: the reference trajectory, TUM: each frame's camera pose from the target
-  (:func:`torchspline.initialisation.target_poses_pnp`) with the published extrinsic, the IMU's pose
+  (:func:`torchspline.target_poses.target_poses_pnp`) with the published extrinsic, the IMU's pose
   in the target frame;
 - ``grid.csv``: each track's corner in the target frame (``track_id,x,y,z``, metres), to compare the
   fused landmarks with.
@@ -33,7 +33,7 @@ import torch
 import yaml
 
 from torchspline import io
-from torchspline.initialisation import target_poses_pnp
+from torchspline.target_poses import target_poses_pnp
 
 APRIL = Path(__file__).resolve().parents[2] / "shared" / "data" / "euroc" / "imu_april"
 

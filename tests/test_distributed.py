@@ -31,7 +31,7 @@ import torch.distributed as dist
 
 from torchspline import MocapSequence
 from torchspline.distributed import all_reduce_mean_, calibrate_imu_to_mocap_distributed, shard
-from torchspline.initialisation import InitialisationError
+from torchspline.errors import InitialisationError
 from torchspline.sim import mocap_scenario
 
 out, duration_s, seeds = sys.argv[1], float(sys.argv[2]), [int(s) for s in sys.argv[3].split(",")]

@@ -1,4 +1,5 @@
-"""Tests of the camera-IMU initialisation (torchspline.initialisation).
+"""Tests of the camera-IMU initialisation (torchspline.initialisation, with its steps in
+torchspline.target_poses and torchspline.time_alignment).
 
 Every estimate is computed from simulated measurements only; the simulation's true values appear in
 assertions, never as inputs of the functions under test.
@@ -14,26 +15,16 @@ import torch
 from helpers import EUROC_CAM0, EUROC_IMU_NOISE
 from kornia.geometry.calibration import solve_pnp_dlt
 
-from torchspline import CameraModel, CameraRig, ImuModel, ImuNoise, SE3Spline, initialisation
-from torchspline.errors import ShapeError, TorchsplineError
+from torchspline import CameraModel, CameraRig, ImuModel, ImuNoise, SE3Spline, target_poses, time_alignment
+from torchspline.errors import IllConditionedError, InitialisationError, ShapeError, TorchsplineError
 from torchspline.fit import fit_pose_spline
 from torchspline.imu import ConstantBias, Gravity
-from torchspline.initialisation import (
-    IllConditionedError,
-    InitialisationError,
-    _reprojection,
-    align_rotation,
-    align_rotation_at_offset,
-    estimate_time_offset,
-    initial_gravity_and_bias,
-    initial_gyroscope_bias,
-    initialise_camera_imu,
-    refine_offset_and_rotation,
-    target_poses_pnp,
-)
+from torchspline.initialisation import initial_gravity_and_bias, initial_gyroscope_bias, initialise_camera_imu
 from torchspline.lie import exp_se3, exp_so3, inverse_se3, log_so3, matvec
 from torchspline.records import TargetObservations
 from torchspline.sim import grid_target, simulate_imu, simulate_target_observations
+from torchspline.target_poses import _reprojection, target_poses_pnp
+from torchspline.time_alignment import align_rotation, align_rotation_at_offset, estimate_time_offset, refine_offset_and_rotation
 
 F64 = torch.float64
 NOISE = ImuNoise(**EUROC_IMU_NOISE)
@@ -164,11 +155,11 @@ def test_pnp_with_pixel_noise(scene, noisy_poses):
 
 def test_pnp_in_chunks_of_frames_gives_the_same_poses(monkeypatch, scene, noisy_poses):
     # Each frame is solved on its own: chunks of 7 frames (the last one short) give the poses of one chunk.
-    monkeypatch.setattr(initialisation, "_PNP_CHUNK_FRAMES", 7)
+    monkeypatch.setattr(target_poses, "_PNP_CHUNK_FRAMES", 7)
     refined = []
-    refine = initialisation._refine_poses
+    refine = target_poses._refine_poses
     monkeypatch.setattr(
-        initialisation, "_refine_poses", lambda camera, start, *args: refined.append(start.shape[0]) or refine(camera, start, *args)
+        target_poses, "_refine_poses", lambda camera, start, *args: refined.append(start.shape[0]) or refine(camera, start, *args)
     )
     cam_target, ok, rms_px = target_poses_pnp(scene.noisy, make_camera())
     frames = scene.t_cam.shape[0]
@@ -375,8 +366,8 @@ def test_time_offset_of_the_scene(scene, camera_spline):
 def _direct_lagged_sums(t_a, values_a, t_b, values_b, start, resolution, length, lags):
     """_lagged_sums's sums by their definition, one lag at a time, on the whole grid at once."""
     grid = start + resolution * torch.arange(length, dtype=F64)
-    a, ma = initialisation._resample(t_a, values_a, grid)
-    b, mb = initialisation._resample(t_b, values_b, grid)
+    a, ma = time_alignment._resample(t_a, values_a, grid)
+    b, mb = time_alignment._resample(t_b, values_b, grid)
     a, b = a - torch.where(ma.unsqueeze(-1), values_a.mean(0), 0.0), b - torch.where(mb.unsqueeze(-1), values_b.mean(0), 0.0)
     ma, mb = ma.to(F64).unsqueeze(-1), mb.to(F64).unsqueeze(-1)
     pad = lambda x: torch.cat([x.new_zeros(lags, x.shape[-1]), x, x.new_zeros(lags, x.shape[-1])])  # noqa: E731
@@ -393,7 +384,7 @@ def _direct_lagged_sums(t_a, values_a, t_b, values_b, start, resolution, length,
 def test_lagged_sums_in_chunks_equal_their_definition(monkeypatch, group_points):
     # A grid of 40,001 points at 60 lags: transforms of 2^14 points, 3 chunks of a's grid; with
     # 2^14 points per group each chunk is transformed alone, with 2^20 all three together.
-    monkeypatch.setattr(initialisation, "_GROUP_POINTS", group_points)
+    monkeypatch.setattr(time_alignment, "_GROUP_POINTS", group_points)
     sizes = []
     rfft = torch.fft.rfft
     monkeypatch.setattr(torch.fft, "rfft", lambda x, n, *args: sizes.append(x.shape[:-2].numel() * n) or rfft(x, n, *args))
@@ -402,7 +393,7 @@ def test_lagged_sums_in_chunks_equal_their_definition(monkeypatch, group_points)
     t_b = torch.arange(0.013, 4.1, 0.005, dtype=F64)
     values_a, values_b = torch.randn(900, 2, generator=gen, dtype=F64), torch.randn(t_b.shape[0], 2, generator=gen, dtype=F64)
     start, resolution, length, lags = 0.1, 1e-4, 40001, 60
-    got, points_a, points_b = initialisation._lagged_sums(
+    got, points_a, points_b = time_alignment._lagged_sums(
         (t_a, values_a, values_a.mean(0)), (t_b, values_b, values_b.mean(0)), start, resolution, length, lags
     )
     expected, expected_a, expected_b = _direct_lagged_sums(t_a, values_a, t_b, values_b, start, resolution, length, lags)
@@ -423,7 +414,7 @@ def test_time_offset_of_a_long_recording_is_the_same_in_chunks(monkeypatch):
     noisy_b = signal(t_b - 0.0213) + 0.05 * torch.randn(t_b.shape[0], generator=gen, dtype=F64)
     estimates = []
     for points in (1 << 16, 1 << 20, 1 << 23):
-        monkeypatch.setattr(initialisation, "_GROUP_POINTS", points)
+        monkeypatch.setattr(time_alignment, "_GROUP_POINTS", points)
         estimates.append(estimate_time_offset(t_a, signal(t_a), t_b, noisy_b))
     assert estimates[0] == pytest.approx(0.0213, abs=2e-4)
     assert max(estimates) - min(estimates) < 1e-12

@@ -226,3 +226,25 @@ def test_products_inside_jacfwd_equal_torch_with_a_constant_operand(broadcast):
     assert ours.shape == (n, 27, 5)
     assert torch.allclose(ours, reference, atol=1e-13)
     assert torch.allclose(products(zero, True), products(zero, False), atol=1e-13)
+
+
+def test_nearest_rotation_is_the_closest_proper_rotation():
+    gen = torch.Generator().manual_seed(3)
+    rotation = lie.exp_so3(torch.randn(5, 3, generator=gen, dtype=torch.float64))
+    noisy = rotation + 0.05 * torch.randn(5, 3, 3, generator=gen, dtype=torch.float64)
+    nearest = lie.nearest_rotation(noisy)
+    eye = torch.eye(3, dtype=torch.float64)
+    assert torch.allclose(nearest.mT @ nearest, eye.expand(5, 3, 3), atol=1e-12)
+    assert torch.allclose(torch.linalg.det(nearest), torch.ones(5, dtype=torch.float64), atol=1e-12)
+    # A rotation and any positive multiple of it come back as the rotation.
+    assert torch.allclose(lie.nearest_rotation(2.5 * rotation), rotation, atol=1e-12)
+    # Closer to the matrix than rotations near it: small perturbations of the answer only move away.
+    distance = (nearest - noisy).flatten(-2).norm(dim=-1)
+    for _ in range(20):
+        moved = lie.exp_so3(1e-3 * torch.randn(5, 3, generator=gen, dtype=torch.float64)) @ nearest
+        assert bool(((moved - noisy).flatten(-2).norm(dim=-1) > distance).all())
+    # A reflection's nearest proper rotation: det +1, not the reflection itself.
+    reflection = torch.diag(torch.tensor([1.0, 1.0, -1.0], dtype=torch.float64)) @ rotation[0]
+    assert float(torch.linalg.det(lie.nearest_rotation(reflection))) == pytest.approx(1.0)
+    with pytest.raises(ShapeError, match=r"matrix must have shape \(\.\.\., 3, 3\)"):
+        lie.nearest_rotation(torch.zeros(3, 4, dtype=torch.float64))

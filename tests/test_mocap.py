@@ -12,8 +12,9 @@ from helpers import masked_garbage
 
 from torchspline import MocapSequence, SE3Spline, calibrate_imu_to_mocap, mocap
 from torchspline.cli import main
+from torchspline.errors import InitialisationError
 from torchspline.fit import fit_pose_spline
-from torchspline.initialisation import InitialisationError, initialise_imu_on_trajectory, initialise_imus_on_trajectories
+from torchspline.initialisation import initialise_imu_on_trajectory, initialise_imus_on_trajectories
 from torchspline.lie import log_so3
 from torchspline.sim import mocap_scenario, write_mocap_scenario
 

@@ -1,14 +1,16 @@
-"""The single shape-validation helper: docstring shapes and runtime checks use the same notation."""
+"""Argument validation: the single shape helper (docstring shapes and runtime checks use the same
+notation), and the checks of positive numbers and increasing times built on it."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
 
-from .errors import ShapeError
+from .errors import ShapeError, TorchsplineError
 
-__all__ = ["check_shape", "shape_str"]
+__all__ = ["check_shape", "shape_str", "check_positive", "check_increasing_seconds"]
 
 Spec = Sequence[int | str]
 
@@ -80,3 +82,27 @@ def check_shape(
     if floating and not tensor.is_floating_point():
         raise ShapeError(f"{name} must be a floating-point tensor, got dtype {tensor.dtype}")
     return {k: v for k, v in known.items() if k in {s for s in fixed if isinstance(s, str)} or k in (sizes or {})}
+
+
+def check_positive(value: object, name: str, unit: str, error: type[TorchsplineError]) -> float:
+    """``value`` as a positive, finite Python float, else ``error`` naming ``name`` and ``unit`` (e.g.
+    ``" of seconds"``); a bool is refused."""
+    try:
+        number = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        number = math.nan
+    if isinstance(value, bool) or not math.isfinite(number) or number <= 0:
+        raise error(f"{name} must be a positive number{unit}, got {value!r}")
+    return number
+
+
+def check_increasing_seconds(t: torch.Tensor, name: str, minimum: int, error: type[TorchsplineError]) -> int:
+    """The count of times ``t`` ``(M,)``, float64 seconds, at least ``minimum`` of them: a
+    :class:`~torchspline.errors.ShapeError` for the shape or dtype, ``error`` unless finite and strictly
+    increasing."""
+    count = check_shape(t, name, ("M",), minimum={"M": minimum})["M"]
+    if t.dtype != torch.float64:
+        raise ShapeError(f"{name} must be float64 seconds, got dtype {t.dtype}")
+    if not bool(torch.isfinite(t).all()) or not bool((t[1:] > t[:-1]).all()):
+        raise error(f"{name} must be finite and strictly increasing, got {t.tolist()[:8]}...")
+    return count

@@ -6,7 +6,7 @@ Every error raised on bad user input subclasses :class:`ValueError` (as kornia 0
 
 from __future__ import annotations
 
-__all__ = ["TorchsplineError", "ShapeError", "TimeRangeError"]
+__all__ = ["TorchsplineError", "ShapeError", "TimeRangeError", "InitialisationError", "IllConditionedError"]
 
 
 class TorchsplineError(ValueError):
@@ -19,3 +19,11 @@ class ShapeError(TorchsplineError):
 
 class TimeRangeError(TorchsplineError):
     """A query time lies outside the time range a spline is valid on."""
+
+
+class InitialisationError(TorchsplineError):
+    """The data, or an argument, do not allow an initial calibration to be computed."""
+
+
+class IllConditionedError(InitialisationError):
+    """The motion does not determine the quantity asked for (too little excitation of some axis)."""

@@ -60,6 +60,7 @@ __all__ = [
     "matvec",
     "mat_t_vec",
     "matmul3",
+    "nearest_rotation",
 ]
 
 
@@ -338,6 +339,28 @@ def compose_se3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     check_shape(b, "b", ("...", 4, 4))
     ra, rb = a[..., :3, :3], b[..., :3, :3]
     return pose_from_parts(matmul3(ra, rb), matvec(ra, b[..., :3, 3]) + a[..., :3, 3])
+
+
+def nearest_rotation(matrix: torch.Tensor) -> torch.Tensor:
+    r"""The rotation nearest ``matrix`` in the Frobenius norm: :math:`U \mathrm{diag}(1, 1, \det(UV^\top)) V^\top`
+    of the SVD :math:`U S V^\top`, so that a reflection's nearest proper rotation comes back, not the
+    reflection (the Kabsch fix).
+
+    Args:
+        matrix: shape ``(..., 3, 3)``.
+
+    Returns:
+        Rotations (orthonormal, determinant +1), shape ``(..., 3, 3)``.
+
+    Example:
+        >>> rotation = exp_so3(torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64))
+        >>> bool(torch.allclose(nearest_rotation(1.5 * rotation), rotation))
+        True
+    """
+    check_shape(matrix, "matrix", ("...", 3, 3))
+    u, _, vh = torch.linalg.svd(matrix)
+    sign = torch.linalg.det(u @ vh)
+    return u @ torch.diag_embed(torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], -1)) @ vh
 
 
 def adjoint_se3(pose: torch.Tensor) -> torch.Tensor:

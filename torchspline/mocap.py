@@ -37,11 +37,12 @@ import torch
 from torch import nn
 
 from .calibration import data_margin_s
+from .errors import InitialisationError
 from .fit import _knot_layout, fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
-from .initialisation import START_TOLERANCE, InitialImu, InitialisationError, initialise_imus_on_trajectories, stack_padded
+from .initialisation import START_TOLERANCE, InitialImu, initialise_imus_on_trajectories
 from .lie import log_so3, pose_from_parts
-from .records import ImuMeasurements, MocapSequence
+from .records import ImuMeasurements, MocapSequence, stack_padded
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
 

@@ -15,12 +15,21 @@ import torch
 from ._validation import check_shape
 from .errors import ShapeError
 
-__all__ = ["ImuMeasurements", "TargetObservations", "FeatureTracks", "MocapSequence"]
+__all__ = ["ImuMeasurements", "TargetObservations", "FeatureTracks", "MocapSequence", "stack_padded"]
 
 
 def _check_time(t: torch.Tensor, name: str) -> None:
     if t.dtype != torch.float64:
         raise ShapeError(f"{name} must be float64 seconds, got dtype {t.dtype}")
+
+
+def stack_padded(values: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stack ``(n_i, ...)`` tensors to ``(B, max n_i, ...)``, each padded with copies of its first row,
+    and the mask ``(B, max n_i)`` of its own rows."""
+    length = max(v.shape[0] for v in values)
+    rows = [torch.cat([v, v[:1].expand(length - v.shape[0], *v.shape[1:])]) for v in values]
+    mask = torch.stack([torch.arange(length, device=v.device) < v.shape[0] for v in values])
+    return torch.stack(rows), mask
 
 
 class _Record:
