@@ -332,30 +332,129 @@ def test_initialise_recording_chains_windows_within_centimetres():
         initialise_recording(scenario.imu_data, scenario.observations, scenario.rig, step_s=3.0)
 
 
-def test_initialise_recording_holds_a_window_it_cannot_solve():
+def test_initialise_recording_propagates_a_window_it_cannot_solve():
     # The view lost for 2 s (no observation in [1.8, 3.8] s): the window at 1.8 s has no tracks, with its
-    # own biases or the others' median, so it is taken as held still and the chain goes on past it.
+    # own biases or the others' median, so the IMU is integrated from the chain's state at 1.8 s and the
+    # chain goes on past it.
+    from torchspline.metrics import align_positions
+
     scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
     tracks = scenario.observations
     lost = (tracks.t_cam_s >= 1.8) & (tracks.t_cam_s <= 3.8)
     blind = dataclasses.replace(tracks, mask=~lost)
     found = initialise_recording(scenario.imu_data, blind, scenario.rig)
-    assert found.status == ["solved", "held still", "solved", "solved"]
-    held = found.windows[1]
-    assert held.observations_used == 0 and bool((held.velocity_world == 0).all())
-    assert bool((held.T_world_imu[:, :3, 3] == 0).all())
+    assert found.status == ["solved", "propagated", "solved", "solved"]
+    before, propagated = found.windows[:2]
+    assert propagated.observations_used == 0 and len(propagated.track_ids) == 0
+    # It starts with the chain's velocity there (in the IMU frame: the worlds differ by a rigid motion).
+    at = int(torch.searchsorted(before.t_s, propagated.t_s[0]))
+    v_before = before.T_world_imu[at, :3, :3].T @ before.velocity_world[at]
+    v_start = propagated.T_world_imu[0, :3, :3].T @ propagated.velocity_world[0]
+    assert torch.allclose(v_start, v_before, atol=1e-9)
     # Its rotation is the gyroscope's: the rotation over the window matches the truth's to a few mrad.
     with torch.no_grad():
-        truth = scenario.trajectory.evaluate(held.t_s[[0, -1]], derivatives=0).pose[:, :3, :3]
+        truth = scenario.trajectory.evaluate(propagated.t_s[[0, -1]], derivatives=0).pose[:, :3, :3]
     relative_truth = truth[0].T @ truth[1]
-    relative_held = held.T_world_imu[0, :3, :3].T @ held.T_world_imu[-1, :3, :3]
+    relative_held = propagated.T_world_imu[0, :3, :3].T @ propagated.T_world_imu[-1, :3, :3]
     assert log_so3(relative_truth.T @ relative_held).norm() < 5e-3
+    # The chain against the truth: measured 187 mm (the first window's attitude is 40 mrad off the
+    # vertical at 1.8 s, which the integration turns into 0.4 m/s^2); holding the window still, as
+    # before, left 599 mm (the rig moves 1.5 m in those 2 s).
+    start, end = found.trajectory.time_range
+    assert end > float(scenario.imu_data.t_s[-1]) - 0.1
+    t = torch.arange(start, end, 0.05, dtype=F64)
+    with torch.no_grad():
+        estimate = found.trajectory.evaluate(t, derivatives=0).pose[:, :3, 3]
+        truth_positions = scenario.trajectory.evaluate(t, derivatives=0).pose[:, :3, 3]
+    assert align_positions(estimate, truth_positions).rms_m < 0.3
     # The last window (from 3.95 s) sees what it sees in the full recording, and is solved the same.
     full = initialise_recording(scenario.imu_data, tracks, scenario.rig)
     assert full.status == ["solved"] * 4
     assert torch.allclose(found.windows[3].T_world_imu, full.windows[3].T_world_imu)
-    start, end = found.trajectory.time_range
-    assert end > float(scenario.imu_data.t_s[-1]) - 0.1
+
+
+def test_initialise_recording_holds_a_first_window_it_cannot_solve_still():
+    # No chain to integrate from: the view lost over the first window leaves it held still.
+    scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
+    tracks = scenario.observations
+    blind = dataclasses.replace(tracks, mask=tracks.t_cam_s > 2.3)
+    found = initialise_recording(scenario.imu_data, blind, scenario.rig)
+    assert found.status[0] == "held still"
+    held = found.windows[0]
+    assert held.observations_used == 0 and bool((held.velocity_world == 0).all())
+    assert bool((held.T_world_imu[:, :3, 3] == 0).all())
+
+
+def test_a_window_continues_the_chain_with_its_velocity_held_or_by_the_imu():
+    from torchspline.fusion import _Chain, _continued
+
+    scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
+    tracks = scenario.observations
+    first = closed_form_initialisation(scenario.imu_data, tracks, scenario.rig, t_start_s=0.3, t_end_s=2.3)
+    chain = _Chain.start(first, 9.80665)
+    biases = torch.cat([first.gyroscope_bias, first.accelerometer_bias])
+    limits = (0.01, 0.05)
+    state, window = _continued(scenario.imu_data, tracks, scenario.rig, chain, 1.8, 3.8, biases, 9.80665, limits)
+    assert state == "velocity held" and window.observations_used > 0
+    at = int(torch.searchsorted(first.t_s, window.t_s[0]))
+    v_chain = first.T_world_imu[at, :3, :3].T @ first.velocity_world[at]
+    assert torch.allclose(window.T_world_imu[0, :3, :3].T @ window.velocity_world[0], v_chain, atol=1e-6)
+    assert chain.overlap_m(window) <= 0.05
+    joined = chain.joined(window)
+    assert torch.equal(joined.t_s[joined.t_s < 1.8], first.t_s[first.t_s < 1.8]) and joined.t_s[-1] == window.t_s[-1]
+    # No tracks in the window: the IMU alone, from the chain's velocity.
+    blind = dataclasses.replace(tracks, mask=(tracks.t_cam_s < 1.8) | (tracks.t_cam_s > 3.8))
+    state, window = _continued(scenario.imu_data, blind, scenario.rig, chain, 1.8, 3.8, biases, 9.80665, limits)
+    assert state == "propagated" and window.observations_used == 0
+    assert torch.allclose(window.T_world_imu[0, :3, :3].T @ window.velocity_world[0], v_chain, atol=1e-9)
+
+
+def test_propagated_window_follows_the_imu_from_the_true_state():
+    from torchspline.fusion import _propagated
+
+    scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
+    biases = torch.cat([scenario.imu.gyroscope_bias.value.detach(), scenario.imu.accelerometer_bias.value.detach()]).to(F64)
+    with torch.no_grad():
+        start = scenario.trajectory.evaluate(torch.tensor([1.8], dtype=F64), derivatives=1)
+    window = _propagated(scenario.imu_data, 1.8, 3.8, biases, start.pose[0, :3, :3], start.velocity_world[0], 9.80665)
+    with torch.no_grad():
+        truth = scenario.trajectory.evaluate(window.t_s, derivatives=1)
+    # Measured 6.7 mm and 3e-4 over the 2 s (the IMU's noise): a sign or frame slip costs metres.
+    moved = truth.pose[:, :3, 3] - truth.pose[0, :3, 3]
+    assert float((window.T_world_imu[:, :3, 3] - moved).norm(dim=-1).max()) < 0.02
+    assert float((window.T_world_imu[:, :3, :3] - truth.pose[:, :3, :3]).abs().max()) < 1e-3
+    assert float((window.velocity_world - truth.velocity_world).norm(dim=-1).max()) < 0.02
+
+
+def test_closed_form_holds_a_given_start_velocity():
+    scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
+    with torch.no_grad():
+        start = scenario.trajectory.evaluate(torch.tensor([1.8], dtype=F64), derivatives=1)
+    true_velocity = start.pose[0, :3, :3].T @ start.velocity_world[0]  # in the IMU frame at 1.8 s
+
+    def solve(velocity):
+        return closed_form_initialisation(
+            scenario.imu_data, scenario.observations, scenario.rig, t_start_s=1.8, t_end_s=3.8, velocity_start=velocity
+        )
+
+    def start_velocity(window):
+        return window.T_world_imu[0, :3, :3].T @ window.velocity_world[0]
+
+    free = solve(None)
+    for shift in (0.0, 0.1):
+        given = true_velocity + shift
+        held = solve(given)
+        # Held to 2e-10 (1.9e-8 shifted); the free solve's own estimate is 0.032 m/s off the truth.
+        assert float((start_velocity(held) - given).norm()) < 1e-6
+        # The true velocity fits the rays as well as the free solve (1.413 against 1.413 mrad); a wrong
+        # one, held, worse (1.83 mrad).
+        if shift == 0.0:
+            assert held.residual_rms_rad == pytest.approx(free.residual_rms_rad, rel=1e-2)
+        else:
+            assert held.residual_rms_rad > 1.2 * free.residual_rms_rad
+    assert float((start_velocity(free) - true_velocity).norm()) > 0.01
+    with pytest.raises(ShapeError, match=r"velocity_start must have shape \(3,\)"):
+        solve(torch.zeros(2, dtype=F64))
 
 
 def test_rays_of_a_rig_at_rest_agree_once_the_gyroscope_bias_is_taken_out():

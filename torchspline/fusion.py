@@ -387,6 +387,7 @@ def closed_form_initialisation(
     outlier_gate_factor: float = 6.0,
     min_outlier_gate_rad: float = 0.01,
     cauchy_reweighting: bool = False,
+    velocity_start: torch.Tensor | None = None,
 ) -> WindowInitialisation:
     r"""A time window's velocity, gravity, poses and landmarks from the IMU and tracks alone: closed form, then Gauss-Newton.
 
@@ -457,6 +458,11 @@ def closed_form_initialisation(
             ``min_outlier_gate_rad`` (a wrong match that the gate cannot single out because it broke the
             whole solve), the plain solve kept where the weighted one is singular; not by default, since
             it cost some windows of clean recordings their accuracy (5 mrad instead of 1.4).
+        velocity_start: the IMU's velocity at the window's first sample in its own frame there
+            (:math:`v_0`), m/s, ``(3,)``, held at that value (a prior of 10^4 times the system's largest
+            diagonal entry) instead of estimated: the metric scale then comes from it, where a rig that
+            barely accelerates leaves the window without it (:func:`initialise_recording` passes the
+            chain's velocity); None to estimate it.
 
     Returns:
         A :class:`WindowInitialisation`: ``N`` samples, ``L`` tracks.
@@ -482,6 +488,9 @@ def closed_form_initialisation(
     window = _window_samples(imu, t_start_s, t_end_s, 8)
     f64 = torch.float64
     t, gyroscope, accelerometer = window.t_s, window.gyroscope.to(f64), window.accelerometer.to(f64)
+    if velocity_start is not None:
+        check_shape(velocity_start, "velocity_start", (3,))
+        known_velocity = velocity_start.detach().to(f64)
     bias = torch.zeros(6, dtype=f64, device=t.device)
     for name, value, part in (("gyroscope_bias", gyroscope_bias, slice(0, 3)), ("accelerometer_bias", accelerometer_bias, slice(3, 6))):
         if value is not None:
@@ -592,6 +601,11 @@ def closed_form_initialisation(
         coupling_t = coupling.transpose(-1, -2)
         reduced = normal - (coupling_t @ block_inverse @ coupling).sum(0)
         reduced_right = right_theta - (coupling_t @ block_inverse @ right_x.unsqueeze(-1)).squeeze(-1).sum(0)
+        if velocity_start is not None:  # v0 held: a stiff prior on θ's first three entries
+            stiffness = 1e4 * float(reduced.diagonal().max())
+            reduced = reduced + torch.diag(torch.tensor([stiffness] * 3 + [0.0] * (size - 3), dtype=f64, device=t.device))
+            reduced_right = reduced_right.clone()
+            reduced_right[:3] += stiffness * (known_velocity - theta[:3])
         eigenvalues = torch.linalg.eigvalsh(reduced)
         if not bool(eigenvalues[0] > 1e-12 * eigenvalues[-1]):
             raise FusionInitialisationError(f"the system for velocity, gravity and biases is singular (eigenvalues {eigenvalues.tolist()})")
@@ -646,7 +660,7 @@ def closed_form_initialisation(
         gravity_magnitude=gravity_magnitude, max_tracks=max_tracks, min_tracks=min_tracks, min_parallax_rad=min_parallax_rad,
         reweighting_steps=reweighting_steps, gauss_newton_steps=gauss_newton_steps, estimate_gyroscope_bias=estimate_gyroscope_bias,
         estimate_accelerometer_bias=estimate_accelerometer_bias, outlier_rounds=outlier_rounds, outlier_gate_factor=outlier_gate_factor,
-        min_outlier_gate_rad=min_outlier_gate_rad, cauchy_reweighting=cauchy_reweighting,
+        min_outlier_gate_rad=min_outlier_gate_rad, cauchy_reweighting=cauchy_reweighting, velocity_start=velocity_start,
     )  # fmt: skip
     outlying = angle > max(min_outlier_gate_rad, outlier_gate_factor * float(angle.median()))
     if outlier_rounds > 0 and bool(outlying.any()):
@@ -698,8 +712,12 @@ class RecordingInitialisation(NamedTuple):
         windows: each window's :class:`WindowInitialisation`, in its own world.
         status: how each window was solved: ``"solved"`` (biases estimated), ``"biases held"`` (solved
             again with the biases held at the median of the solved windows, its own estimate having
-            failed the checks of :func:`initialise_recording`) or ``"held still"`` (the rays agree with
-            a rig at rest, or no usable solve: the gyroscope's rotation with the position held, zero
+            failed the checks of :func:`initialise_recording`), ``"velocity held"`` (no usable solve
+            with the biases held, or one that disagrees with the chain where they overlap: solved again
+            with the chain's velocity at its start held too), ``"propagated"`` (where that fails as
+            well: the IMU integrated from the chain's attitude and velocity at the window's start, with
+            the median biases, no landmarks) or ``"held still"`` (the rays agree with a rig at rest, or
+            no usable solve in the first window: the gyroscope's rotation with the position held, zero
             velocity, no landmarks).
     """
 
@@ -724,6 +742,7 @@ def initialise_recording(
     gravity_magnitude: float = 9.80665,
     max_residual_rad: float = 0.01,
     bias_gate: float = 6.0,
+    max_overlap_m: float = 0.05,
 ) -> RecordingInitialisation:
     """A truth-free starting trajectory of a whole recording from overlapping closed-form windows.
 
@@ -745,11 +764,18 @@ def initialise_recording(
     still (the gyroscope's rotation less the median bias, the position held, zero velocity) where its
     rays agree: each track's rays, turned into the window's first IMU frame by that rotation, within
     ``max_residual_rad`` RMS of their mean direction. Otherwise it is solved again with the biases held
-    at the median, and held still where that fails too. That is what such windows are on real
+    at the median; that solve is kept where its positions agree with the chain's over the windows'
+    overlap to ``max_overlap_m``. Otherwise (or where it fails) it is solved again with the chain's
+    velocity at its start held as well (:func:`closed_form_initialisation`'s ``velocity_start``), kept on
+    the same two checks, and where that fails too the window is propagated: the IMU, less the median
+    biases, integrated from the chain's attitude and velocity at the window's start (a first window,
+    with no chain to start from, is held still). That is what such windows are on real
     recordings: a rig at rest has no parallax, and the closed form's biases then wander (EuRoC's
     imu_april ends with 7 s at rest, where they reached 800 m/s²; with the biases held its solves
-    there were 0.1-0.2 m off), or the view is lost for a moment; the joint refinement then moves the
-    position.
+    there were 0.1-0.2 m off), a rig slowing down has too little of it for the scale (there, at 65 s,
+    a held-bias solve put the chain 10 cm off the previous window within their 0.5 s of overlap, where
+    the solved windows agree to 1-18 mm; with the chain's velocity held, 6 mm), or the view is lost for
+    a moment; the joint refinement then moves the positions.
 
     Args:
         imu: unbatched IMU samples.
@@ -764,6 +790,8 @@ def initialise_recording(
         max_residual_rad: the largest RMS ray angle of a usable window, rad (0.01 rad is 5 px at
             EuRoC's focal length; clean windows end at 0.5-1.5 mrad).
         bias_gate: how many robust deviations from the windows' median a usable window's biases may be.
+        max_overlap_m: the largest distance, m, between a held-bias solve's positions and the chain's
+            over their overlap (after the rigid motion that joins them) at which it is kept.
 
     Returns:
         A :class:`RecordingInitialisation`.
@@ -811,20 +839,22 @@ def initialise_recording(
         deviation = torch.cat([window.gyroscope_bias, window.accelerometer_bias]) - median
         return bool((deviation.abs() <= gate).all())
 
-    windows, status, times, poses = [], [], None, None
+    windows, status = [], []
+    chain: _Chain | None = None
     for window_start, window in zip(starts, solves):
+        window_end = window_start + window_s
         state = "solved"
         if not usable(window):
-            state, window = _fallback(imu, tracks, rig, window_start, window_start + window_s, median, gravity_magnitude, max_residual_rad)
+            state, window = _fallback(imu, tracks, rig, window_start, window_end, median, gravity_magnitude, max_residual_rad)
+            if chain is not None and (window is None or (state == "biases held" and chain.overlap_m(window) > max_overlap_m)):
+                limits = (max_residual_rad, max_overlap_m)
+                state, window = _continued(imu, tracks, rig, chain, window_start, window_end, median, gravity_magnitude, limits)
+            elif window is None:
+                state, window = "held still", _held_still(imu, window_start, window_end, median, gravity_magnitude)
         windows.append(window)
         status.append(state)
-        if times is None:
-            times, poses = window.t_s, window.T_world_imu
-            continue
-        join = int(torch.searchsorted(times, window.t_s[0]).clamp(max=len(times) - 1))
-        moved = poses[join] @ inverse_se3(window.T_world_imu[0]) @ window.T_world_imu
-        keep = times < window.t_s[0]
-        times, poses = torch.cat([times[keep], window.t_s]), torch.cat([poses[keep], moved])
+        chain = _Chain.start(window, gravity_magnitude) if chain is None else chain.joined(window)
+    times, poses = chain.t_s, chain.T_world_imu
     trajectory, _ = fit_pose_spline(times, poses, knot_spacing_s, t0=float(times[0]))
     dtype = poses.dtype
     estimated = [torch.cat([w.gyroscope_bias, w.accelerometer_bias]) for w, state in zip(windows, status) if state == "solved"]
@@ -848,9 +878,10 @@ def _fallback(
     biases: torch.Tensor,
     gravity_magnitude: float,
     max_residual_rad: float,
-) -> tuple[str, WindowInitialisation]:
+) -> tuple[str, WindowInitialisation | None]:
     """A window whose own solve failed (:func:`initialise_recording`): held still where its rays agree
-    with a rig at rest, else solved with ``biases`` ``(6,)`` held, else held still; ``(status, window)``."""
+    with a rig at rest, else solved with ``biases`` ``(6,)`` held; ``(status, window)``, the window None
+    where that solve fails too."""
     if _still_rms_rad(imu, tracks, rig, t_start_s, t_end_s, biases) <= max_residual_rad:
         return "held still", _held_still(imu, t_start_s, t_end_s, biases, gravity_magnitude)
     try:
@@ -862,7 +893,133 @@ def _fallback(
         window = None
     if window is not None and window.residual_rms_rad <= max_residual_rad:
         return "biases held", window
-    return "held still", _held_still(imu, t_start_s, t_end_s, biases, gravity_magnitude)
+    return "", None
+
+
+def _continued(
+    imu: ImuMeasurements,
+    tracks: FeatureTracks,
+    rig: CameraRig,
+    chain: _Chain,
+    t_start_s: float,
+    t_end_s: float,
+    biases: torch.Tensor,
+    gravity_magnitude: float,
+    limits: tuple[float, float],
+) -> tuple[str, WindowInitialisation]:
+    """A window that neither its own solve nor one with ``biases`` ``(6,)`` held can join the ``chain``
+    with (:func:`initialise_recording`): solved with the chain's velocity at its start held too, kept
+    within ``limits`` = (the largest RMS ray angle, rad; the largest distance from the chain over the
+    overlap, m), else the IMU integrated from the chain's state; ``(status, window)``."""
+    rotation, velocity = chain.state_at(t_start_s)
+    max_residual_rad, max_overlap_m = limits
+    with contextlib.suppress(FusionInitialisationError):
+        held = closed_form_initialisation(
+            imu, tracks, rig, t_start_s=t_start_s, t_end_s=t_end_s, gravity_magnitude=gravity_magnitude,
+            gyroscope_bias=biases[:3], accelerometer_bias=biases[3:], estimate_gyroscope_bias=False,
+            estimate_accelerometer_bias=False, velocity_start=rotation.mT @ velocity,
+        )  # fmt: skip
+        if held.residual_rms_rad <= max_residual_rad and chain.overlap_m(held) <= max_overlap_m:
+            return "velocity held", held
+    return "propagated", _propagated(imu, t_start_s, t_end_s, biases, rotation, velocity, gravity_magnitude)
+
+
+class _Chain(NamedTuple):
+    """The windows chained so far (:func:`initialise_recording`): IMU times ``t_s`` ``(N,)``, poses
+    ``T_world_imu`` ``(N, 4, 4)`` and velocities ``velocity_world`` ``(N, 3)`` in the first window's world,
+    and gravity there as the last window has it, ``gravity_world`` ``(3,)``: every window's world is
+    z-up, but the rigid motions that join them carry each window's attitude error at its start, so
+    the chain's own z axis drifts from the vertical (a propagated window that took it for the vertical
+    on imu_april's 43rd window gained 0.9 m/s in 2 s)."""
+
+    t_s: torch.Tensor
+    T_world_imu: torch.Tensor
+    velocity_world: torch.Tensor
+    gravity_world: torch.Tensor
+
+    @staticmethod
+    def start(window: WindowInitialisation, gravity_magnitude: float) -> _Chain:
+        gravity = torch.tensor([0.0, 0.0, -gravity_magnitude], dtype=window.T_world_imu.dtype, device=window.t_s.device)
+        return _Chain(window.t_s, window.T_world_imu, window.velocity_world, gravity)
+
+    def _join(self, window: WindowInitialisation) -> tuple[int, torch.Tensor]:
+        """The chain's sample at the window's first time and the rigid motion ``(4, 4)`` that puts the
+        window's first pose on the chain's pose there."""
+        join = int(torch.searchsorted(self.t_s, window.t_s[0]).clamp(max=len(self.t_s) - 1))
+        return join, self.T_world_imu[join] @ inverse_se3(window.T_world_imu[0])
+
+    def joined(self, window: WindowInitialisation) -> _Chain:
+        """The chain with ``window``, moved onto it, replacing it from the window's first time on."""
+        _, move = self._join(window)
+        velocity = (move[:3, :3] @ window.velocity_world.unsqueeze(-1)).squeeze(-1)
+        keep = self.t_s < window.t_s[0]
+        return _Chain(
+            torch.cat([self.t_s[keep], window.t_s]),
+            torch.cat([self.T_world_imu[keep], move @ window.T_world_imu]),
+            torch.cat([self.velocity_world[keep], velocity]),
+            move[:3, 2] * -self.gravity_world.norm(),  # the window's gravity (0, 0, -|g|), moved
+        )
+
+    def overlap_m(self, window: WindowInitialisation) -> float:
+        """The largest distance, m, between the window's positions (moved onto the chain) and the
+        chain's at the same times, over their overlap; 0 where they do not overlap."""
+        _, move = self._join(window)
+        index = torch.searchsorted(self.t_s, window.t_s).clamp(max=len(self.t_s) - 1)
+        shared = self.t_s[index] == window.t_s
+        if not bool(shared.any()):
+            return 0.0
+        moved = (move @ window.T_world_imu[shared])[:, :3, 3]
+        return float((moved - self.T_world_imu[index[shared], :3, 3]).norm(dim=-1).max())
+
+    def state_at(self, t_s: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The attitude ``R_world_imu`` ``(3, 3)`` and velocity ``(3,)`` (m/s) of the chain's last sample
+        at or before ``t_s``, in a z-up world (the chain's turned so that its gravity points down)."""
+        index = int((torch.searchsorted(self.t_s, torch.tensor(t_s, dtype=self.t_s.dtype), right=True) - 1).clamp(min=0))
+        level = attitude_from_gravity(self.gravity_world)
+        return level @ self.T_world_imu[index, :3, :3], level @ self.velocity_world[index]
+
+
+def _propagated(
+    imu: ImuMeasurements,
+    t_start_s: float,
+    t_end_s: float,
+    biases: torch.Tensor,
+    rotation_world_start: torch.Tensor,
+    velocity_world_start: torch.Tensor,
+    gravity_magnitude: float,
+) -> WindowInitialisation:
+    """A window integrated from the IMU alone (:func:`initialise_recording`): the gyroscope and
+    accelerometer less ``biases`` ``(6,)`` from the attitude ``rotation_world_start`` ``(3, 3)`` and the
+    velocity ``velocity_world_start`` ``(3,)`` (m/s) at the window's start, in a z-up world with
+    gravity ``(0, 0, -gravity_magnitude)`` and its origin at the first sample: ``R_k = R_0 R_0k``,
+    ``v_k = v_0 + g t_k + R_0 Δv_k``, ``p_k = v_0 t_k + g t_k² / 2 + R_0 Δp_k`` with ``t_k`` from the
+    first sample. No landmarks."""
+    window = _window_samples(imu, t_start_s, t_end_s, 4)
+    f64 = torch.float64
+    t = window.t_s
+    gyroscope, accelerometer = window.gyroscope.to(f64) - biases[:3], window.accelerometer.to(f64) - biases[3:]
+    rotation, delta_p, delta_v = _preintegrate(_samples(t), gyroscope, accelerometer)
+    start = rotation_world_start.to(f64)
+    gravity = torch.tensor([0.0, 0.0, -gravity_magnitude], dtype=f64, device=t.device)
+    elapsed = (t - t[0]).unsqueeze(-1)
+    velocity = velocity_world_start.to(f64) + gravity * elapsed + delta_v @ start.mT
+    T_world_imu = torch.eye(4, dtype=f64, device=t.device).repeat(len(t), 1, 1)
+    T_world_imu[:, :3, :3] = start @ rotation
+    T_world_imu[:, :3, 3] = velocity_world_start.to(f64) * elapsed + 0.5 * gravity * elapsed.square() + delta_p @ start.mT
+    gravity_start = start.mT @ gravity
+    return WindowInitialisation(
+        t_s=t,
+        T_world_imu=T_world_imu,
+        velocity_world=velocity,
+        gravity_start=gravity_start,
+        unconstrained_gravity_start=gravity_start,
+        gyroscope_bias=biases[:3].clone(),
+        accelerometer_bias=biases[3:].clone(),
+        track_ids=torch.zeros(0, dtype=torch.int64, device=t.device),
+        landmarks_world=torch.zeros(0, 3, dtype=f64, device=t.device),
+        residual_rms_rad=math.nan,
+        observations_used=0,
+    )
 
 
 def _still_rms_rad(
