@@ -311,22 +311,27 @@ def test_closed_form_initialisation_fails_loudly(exact_scenario):
 # initialise_recording: chained windows over a whole recording, against the truth by ATE.
 
 
-def test_initialise_recording_chains_windows_within_centimetres():
+def _chain_ate_m(found, scenario) -> float:
+    """The initialisation's positions every 50 ms against the truth after an SE(3) alignment (m), its
+    trajectory checked to reach the recording's end."""
     from torchspline.metrics import align_positions
 
-    scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
-    found = initialise_recording(scenario.imu_data, scenario.observations, scenario.rig)
-    # Windows at 0.3, 1.8 and 3.3 s, and one ending 0.05 s before the last IMU sample (its first sample at 3.95 s) so the tail is covered.
-    assert [round(float(w.t_s[0]), 3) for w in found.windows] == [0.3, 1.8, 3.3, 3.95]
     start, end = found.trajectory.time_range
     assert end > float(scenario.imu_data.t_s[-1]) - 0.1
     t = torch.arange(start, end, 0.05, dtype=F64)
     with torch.no_grad():
         estimate = found.trajectory.evaluate(t, derivatives=0).pose[:, :3, 3]
         truth = scenario.trajectory.evaluate(t, derivatives=0).pose[:, :3, 3]
-    alignment = align_positions(estimate, truth)
+    return align_positions(estimate, truth).rms_m
+
+
+def test_initialise_recording_chains_windows_within_centimetres():
+    scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
+    found = initialise_recording(scenario.imu_data, scenario.observations, scenario.rig)
+    # Windows at 0.3, 1.8 and 3.3 s, and one ending 0.05 s before the last IMU sample (its first sample at 3.95 s) so the tail is covered.
+    assert [round(float(w.t_s[0]), 3) for w in found.windows] == [0.3, 1.8, 3.3, 3.95]
     # Measured 7.8 mm here (13.7 mm on 20 s, but 115 mm on 20 s with seed 1); nothing from the truth.
-    assert alignment.rms_m < 0.03, alignment.rms_m
+    assert _chain_ate_m(found, scenario) < 0.03
     assert (found.accelerometer_bias - scenario.imu.accelerometer_bias.value.detach()).norm() < 0.1
     with pytest.raises(TorchsplineError, match="step_s must be in"):
         initialise_recording(scenario.imu_data, scenario.observations, scenario.rig, step_s=3.0)
@@ -336,8 +341,6 @@ def test_initialise_recording_propagates_a_window_it_cannot_solve():
     # The view lost for 2 s (no observation in [1.8, 3.8] s): the window at 1.8 s has no tracks, with its
     # own biases or the others' median, so the IMU is integrated from the chain's state at 1.8 s and the
     # chain goes on past it.
-    from torchspline.metrics import align_positions
-
     scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
     tracks = scenario.observations
     lost = (tracks.t_cam_s >= 1.8) & (tracks.t_cam_s <= 3.8)
@@ -360,13 +363,7 @@ def test_initialise_recording_propagates_a_window_it_cannot_solve():
     # The chain against the truth: measured 187 mm (the first window's attitude is 40 mrad off the
     # vertical at 1.8 s, which the integration turns into 0.4 m/s^2); holding the window still, as
     # before, left 599 mm (the rig moves 1.5 m in those 2 s).
-    start, end = found.trajectory.time_range
-    assert end > float(scenario.imu_data.t_s[-1]) - 0.1
-    t = torch.arange(start, end, 0.05, dtype=F64)
-    with torch.no_grad():
-        estimate = found.trajectory.evaluate(t, derivatives=0).pose[:, :3, 3]
-        truth_positions = scenario.trajectory.evaluate(t, derivatives=0).pose[:, :3, 3]
-    assert align_positions(estimate, truth_positions).rms_m < 0.3
+    assert _chain_ate_m(found, scenario) < 0.3
     # The last window (from 3.95 s) sees what it sees in the full recording, and is solved the same.
     full = initialise_recording(scenario.imu_data, tracks, scenario.rig)
     assert full.status == ["solved"] * 4

@@ -1006,17 +1006,24 @@ def _propagated(
     T_world_imu = torch.eye(4, dtype=f64, device=t.device).repeat(len(t), 1, 1)
     T_world_imu[:, :3, :3] = start @ rotation
     T_world_imu[:, :3, 3] = velocity_world_start.to(f64) * elapsed + 0.5 * gravity * elapsed.square() + delta_p @ start.mT
-    gravity_start = start.mT @ gravity
+    return _without_landmarks(t, T_world_imu, velocity, start.mT @ gravity, biases)
+
+
+def _without_landmarks(
+    t: torch.Tensor, T_world_imu: torch.Tensor, velocity_world: torch.Tensor, gravity_start: torch.Tensor, biases: torch.Tensor
+) -> WindowInitialisation:
+    """A :class:`WindowInitialisation` of the IMU alone (:func:`_propagated`, :func:`_held_still`): no
+    tracks, no residual, ``biases`` ``(6,)`` as given."""
     return WindowInitialisation(
         t_s=t,
         T_world_imu=T_world_imu,
-        velocity_world=velocity,
+        velocity_world=velocity_world,
         gravity_start=gravity_start,
         unconstrained_gravity_start=gravity_start,
         gyroscope_bias=biases[:3].clone(),
         accelerometer_bias=biases[3:].clone(),
         track_ids=torch.zeros(0, dtype=torch.int64, device=t.device),
-        landmarks_world=torch.zeros(0, 3, dtype=f64, device=t.device),
+        landmarks_world=torch.zeros(0, 3, dtype=T_world_imu.dtype, device=t.device),
         residual_rms_rad=math.nan,
         observations_used=0,
     )
@@ -1066,19 +1073,7 @@ def _held_still(
     world_start = attitude_from_gravity(gravity)
     T_world_imu = torch.eye(4, dtype=f64, device=t.device).repeat(len(t), 1, 1)
     T_world_imu[:, :3, :3] = world_start @ rotation
-    return WindowInitialisation(
-        t_s=t,
-        T_world_imu=T_world_imu,
-        velocity_world=torch.zeros(len(t), 3, dtype=f64, device=t.device),
-        gravity_start=gravity,
-        unconstrained_gravity_start=gravity,
-        gyroscope_bias=biases[:3].clone(),
-        accelerometer_bias=biases[3:].clone(),
-        track_ids=torch.zeros(0, dtype=torch.int64, device=t.device),
-        landmarks_world=torch.zeros(0, 3, dtype=f64, device=t.device),
-        residual_rms_rad=math.nan,
-        observations_used=0,
-    )
+    return _without_landmarks(t, T_world_imu, torch.zeros(len(t), 3, dtype=f64, device=t.device), gravity, biases)
 
 
 @torch.no_grad()
