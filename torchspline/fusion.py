@@ -942,15 +942,14 @@ class _Chain(NamedTuple):
         gravity = torch.tensor([0.0, 0.0, -gravity_magnitude], dtype=window.T_world_imu.dtype, device=window.t_s.device)
         return _Chain(window.t_s, window.T_world_imu, window.velocity_world, gravity)
 
-    def _join(self, window: WindowInitialisation) -> tuple[int, torch.Tensor]:
-        """The chain's sample at the window's first time and the rigid motion ``(4, 4)`` that puts the
-        window's first pose on the chain's pose there."""
+    def _move(self, window: WindowInitialisation) -> torch.Tensor:
+        """The rigid motion ``(4, 4)`` that puts the window's first pose on the chain's pose at that time."""
         join = int(torch.searchsorted(self.t_s, window.t_s[0]).clamp(max=len(self.t_s) - 1))
-        return join, self.T_world_imu[join] @ inverse_se3(window.T_world_imu[0])
+        return self.T_world_imu[join] @ inverse_se3(window.T_world_imu[0])
 
     def joined(self, window: WindowInitialisation) -> _Chain:
         """The chain with ``window``, moved onto it, replacing it from the window's first time on."""
-        _, move = self._join(window)
+        move = self._move(window)
         velocity = (move[:3, :3] @ window.velocity_world.unsqueeze(-1)).squeeze(-1)
         keep = self.t_s < window.t_s[0]
         return _Chain(
@@ -963,7 +962,7 @@ class _Chain(NamedTuple):
     def overlap_m(self, window: WindowInitialisation) -> float:
         """The largest distance, m, between the window's positions (moved onto the chain) and the
         chain's at the same times, over their overlap; 0 where they do not overlap."""
-        _, move = self._join(window)
+        move = self._move(window)
         index = torch.searchsorted(self.t_s, window.t_s).clamp(max=len(self.t_s) - 1)
         shared = self.t_s[index] == window.t_s
         if not bool(shared.any()):
@@ -974,7 +973,8 @@ class _Chain(NamedTuple):
     def state_at(self, t_s: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The attitude ``R_world_imu`` ``(3, 3)`` and velocity ``(3,)`` (m/s) of the chain's last sample
         at or before ``t_s``, in a z-up world (the chain's turned so that its gravity points down)."""
-        index = int((torch.searchsorted(self.t_s, torch.tensor(t_s, dtype=self.t_s.dtype), right=True) - 1).clamp(min=0))
+        at = torch.tensor(t_s, dtype=self.t_s.dtype, device=self.t_s.device)
+        index = int((torch.searchsorted(self.t_s, at, right=True) - 1).clamp(min=0))
         level = attitude_from_gravity(self.gravity_world)
         return level @ self.T_world_imu[index, :3, :3], level @ self.velocity_world[index]
 
