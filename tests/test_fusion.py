@@ -390,8 +390,8 @@ def test_a_window_continues_the_chain_with_its_velocity_held_or_by_the_imu():
     first = closed_form_initialisation(scenario.imu_data, tracks, scenario.rig, t_start_s=0.3, t_end_s=2.3)
     chain = _Chain.start(first, 9.80665)
     biases = torch.cat([first.gyroscope_bias, first.accelerometer_bias])
-    limits = (0.01, 0.05)
-    state, window = _continued(scenario.imu_data, tracks, scenario.rig, chain, 1.8, 3.8, biases, 9.80665, limits)
+    limits = dict(max_residual_rad=0.01, max_overlap_m=0.05)
+    state, window = _continued(scenario.imu_data, tracks, scenario.rig, chain, 1.8, 3.8, biases, 9.80665, **limits)
     assert state == "velocity held" and window.observations_used > 0
     at = int(torch.searchsorted(first.t_s, window.t_s[0]))
     v_chain = first.T_world_imu[at, :3, :3].T @ first.velocity_world[at]
@@ -401,7 +401,7 @@ def test_a_window_continues_the_chain_with_its_velocity_held_or_by_the_imu():
     assert torch.equal(joined.t_s[joined.t_s < 1.8], first.t_s[first.t_s < 1.8]) and joined.t_s[-1] == window.t_s[-1]
     # No tracks in the window: the IMU alone, from the chain's velocity.
     blind = dataclasses.replace(tracks, mask=(tracks.t_cam_s < 1.8) | (tracks.t_cam_s > 3.8))
-    state, window = _continued(scenario.imu_data, blind, scenario.rig, chain, 1.8, 3.8, biases, 9.80665, limits)
+    state, window = _continued(scenario.imu_data, blind, scenario.rig, chain, 1.8, 3.8, biases, 9.80665, **limits)
     assert state == "propagated" and window.observations_used == 0
     assert torch.allclose(window.T_world_imu[0, :3, :3].T @ window.velocity_world[0], v_chain, atol=1e-9)
 

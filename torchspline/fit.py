@@ -234,9 +234,8 @@ def fit_pose_spline(
             spline.reference_poses.copy_(torch.where(keep, candidate, reference_full))
         accepted_cost = torch.where(better, new_cost, costs[-1])
         decrease = (costs[-1] - accepted_cost) / costs[-1].clamp_min(torch.finfo(poses.dtype).tiny)
-        nb = len(batch)
-        step_max = step.abs().flatten(nb).amax(-1)
-        scale = reference_full[..., :3, 3].abs().flatten(nb).amax(-1).clamp_min(1.0)
+        step_max = step.abs().flatten(len(batch)).amax(-1)
+        scale = reference_full[..., :3, 3].abs().flatten(len(batch)).amax(-1).clamp_min(1.0)
         small_step = step_max <= step_tolerance * scale
         converged = converged | (better & ((decrease < tolerance) | small_step)) | (accepted_cost == 0)
         damping = torch.where(better, damping * 0.3, torch.where(active, damping * 10, damping)).clamp(1e-12, 1e12)

@@ -678,16 +678,11 @@ def closed_form_initialisation(
 
     _, _, (rotation, delta_p, delta_v) = geometry(final_bias, kept[:0], kept_rays.select(kept[:0]))
     world_start = attitude_from_gravity(gravity)
-    elapsed = (t - t[0]).unsqueeze(-1)
-    position = velocity0 * elapsed + 0.5 * gravity * elapsed**2 + delta_p
-    velocity = velocity0 + gravity * elapsed + delta_v
-    T_world_imu = torch.eye(4, dtype=f64, device=t.device).repeat(len(t), 1, 1)
-    T_world_imu[:, :3, :3] = world_start @ rotation
-    T_world_imu[:, :3, 3] = position @ world_start.T
+    T_world_imu, velocity_world = _window_motion(t, (rotation, delta_p, delta_v), velocity0, gravity, world_start)
     return WindowInitialisation(
         t_s=t,
         T_world_imu=T_world_imu,
-        velocity_world=velocity @ world_start.T,
+        velocity_world=velocity_world,
         gravity_start=gravity,
         unconstrained_gravity_start=unconstrained_gravity,
         gyroscope_bias=final_bias[:3],
@@ -697,6 +692,28 @@ def closed_form_initialisation(
         residual_rms_rad=residual_rms,
         observations_used=len(kept),
     )
+
+
+def _window_motion(
+    t: torch.Tensor,
+    integrals: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    velocity_start: torch.Tensor,
+    gravity_start: torch.Tensor,
+    world_start: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""``(T_world_imu (N, 4, 4), velocity_world (N, 3))`` of a window's samples ``t`` ``(N,)`` from the
+    preintegrated ``integrals`` = (``R_0k``, ``Δp_k``, ``Δv_k``), the velocity and gravity in the IMU frame
+    at the first sample ``(3,)`` and ``world_start`` = ``R_world_imu`` there ``(3, 3)``:
+    :math:`p = v_0 \tau + g \tau^2 / 2 + \Delta p`, :math:`v = v_0 + g \tau + \Delta v` in that frame,
+    the origin at the first sample."""
+    rotation, delta_p, delta_v = integrals
+    elapsed = (t - t[0]).unsqueeze(-1)
+    position = velocity_start * elapsed + 0.5 * gravity_start * elapsed**2 + delta_p
+    velocity = velocity_start + gravity_start * elapsed + delta_v
+    T_world_imu = torch.eye(4, dtype=rotation.dtype, device=t.device).repeat(len(t), 1, 1)
+    T_world_imu[:, :3, :3] = world_start @ rotation
+    T_world_imu[:, :3, 3] = position @ world_start.T
+    return T_world_imu, velocity @ world_start.T
 
 
 class RecordingInitialisation(NamedTuple):
@@ -847,8 +864,10 @@ def initialise_recording(
         if not usable(window):
             state, window = _fallback(imu, tracks, rig, window_start, window_end, median, gravity_magnitude, max_residual_rad)
             if chain is not None and (window is None or (state == "biases held" and chain.overlap_m(window) > max_overlap_m)):
-                limits = (max_residual_rad, max_overlap_m)
-                state, window = _continued(imu, tracks, rig, chain, window_start, window_end, median, gravity_magnitude, limits)
+                state, window = _continued(
+                    imu, tracks, rig, chain, window_start, window_end, median, gravity_magnitude,
+                    max_residual_rad=max_residual_rad, max_overlap_m=max_overlap_m,
+                )  # fmt: skip
             elif window is None:
                 state, window = "held still", _held_still(imu, window_start, window_end, median, gravity_magnitude)
         windows.append(window)
@@ -905,14 +924,15 @@ def _continued(
     t_end_s: float,
     biases: torch.Tensor,
     gravity_magnitude: float,
-    limits: tuple[float, float],
+    *,
+    max_residual_rad: float,
+    max_overlap_m: float,
 ) -> tuple[str, WindowInitialisation]:
     """A window that neither its own solve nor one with ``biases`` ``(6,)`` held can join the ``chain``
     with (:func:`initialise_recording`): solved with the chain's velocity at its start held too, kept
-    within ``limits`` = (the largest RMS ray angle, rad; the largest distance from the chain over the
-    overlap, m), else the IMU integrated from the chain's state; ``(status, window)``."""
+    within ``max_residual_rad`` RMS ray angle and ``max_overlap_m`` from the chain over the overlap,
+    else the IMU integrated from the chain's state; ``(status, window)``."""
     rotation, velocity = chain.state_at(t_start_s)
-    max_residual_rad, max_overlap_m = limits
     with contextlib.suppress(FusionInitialisationError):
         held = closed_form_initialisation(
             imu, tracks, rig, t_start_s=t_start_s, t_end_s=t_end_s, gravity_magnitude=gravity_magnitude,
@@ -998,15 +1018,11 @@ def _propagated(
     f64 = torch.float64
     t = window.t_s
     gyroscope, accelerometer = window.gyroscope.to(f64) - biases[:3], window.accelerometer.to(f64) - biases[3:]
-    rotation, delta_p, delta_v = _preintegrate(_samples(t), gyroscope, accelerometer)
+    integrals = _preintegrate(_samples(t), gyroscope, accelerometer)
     start = rotation_world_start.to(f64)
-    gravity = torch.tensor([0.0, 0.0, -gravity_magnitude], dtype=f64, device=t.device)
-    elapsed = (t - t[0]).unsqueeze(-1)
-    velocity = velocity_world_start.to(f64) + gravity * elapsed + delta_v @ start.mT
-    T_world_imu = torch.eye(4, dtype=f64, device=t.device).repeat(len(t), 1, 1)
-    T_world_imu[:, :3, :3] = start @ rotation
-    T_world_imu[:, :3, 3] = velocity_world_start.to(f64) * elapsed + 0.5 * gravity * elapsed.square() + delta_p @ start.mT
-    return _without_landmarks(t, T_world_imu, velocity, start.mT @ gravity, biases)
+    gravity_start = start.mT @ torch.tensor([0.0, 0.0, -gravity_magnitude], dtype=f64, device=t.device)
+    T_world_imu, velocity = _window_motion(t, integrals, start.mT @ velocity_world_start.to(f64), gravity_start, start)
+    return _without_landmarks(t, T_world_imu, velocity, gravity_start, biases)
 
 
 def _without_landmarks(
