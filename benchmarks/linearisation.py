@@ -10,10 +10,11 @@
     closed form (``SE3Spline.local_jacobians``); the evaluation alone for scale.
 (c) One linearisation of ``calibrate_imu_to_mocap``'s problem (10 s sequences, 100 Hz poses, 200 Hz
     IMU, the first Levenberg-Marquardt iteration's state), B = 1 and 8: the solver's two-pass
-    scheme against forward mode through everything (``LocalTrajectory``, what the unrolled solver
-    uses); the benchmark checks that both give the same normal equations.
+    scheme (the IMU term in closed form, ``ImuModel.linearised_residuals``, and by forward mode
+    through the term) against forward mode through everything (``LocalTrajectory``, what the
+    unrolled solver uses); the benchmark checks that they give the same normal equations.
 (d) The same linearisation (two-pass) with each term's rows in chunks of 4096, 1024, 512 and 256 per
-    sequence (the solver's: 4096 rows of the whole batch on CPU, so 4096 at B = 1 and 512 at B = 8):
+    sequence (the solver's: 8192 rows of the whole batch on CPU, so 8192 at B = 1 and 1024 at B = 8):
     what a term costs whatever its rows, and what grows with them.
 (e) ``CameraModel.project`` (constant parameters) of 4096 points inside a ``jacfwd`` of 31 directions,
     as in a camera term's second pass: the per-point 2x3 Jacobians by reverse mode (the library's)
@@ -31,6 +32,7 @@ import torchspline.mocap as mocap
 import torchspline.solvers.lm as lm
 from torchspline import CameraModel, MocapSequence, SE3Spline, calibrate_imu_to_mocap
 from torchspline._rowwise import rowwise_jacobian
+from torchspline._term_linearisation import ClosedFormTerm
 from torchspline.lie import exp_se3
 from torchspline.sim import mocap_scenario
 from torchspline.solvers._system import _flatten_evaluation, _global_parameters, _linearise
@@ -132,13 +134,19 @@ def linearisations() -> None:
             forward = _linearise(objective, spline, terms, globals_, graph=True)
             for got, expected in zip((fast[0].band, *fast[1:5]), (forward[0].band, *forward[1:5])):
                 assert (got - expected).abs().max() <= 1e-9 * expected.abs().max()
+            plain = [t.residuals if isinstance(t, ClosedFormTerm) else t for t in terms]  # every term by forward mode
             two_pass = best_of(lambda: _linearise(objective, spline, terms, globals_))
+            two_pass_forward = best_of(lambda: _linearise(objective, spline, plain, globals_))
             forward_mode = best_of(lambda: _linearise(objective, spline, terms, globals_, graph=True))
-        print(f"    B = {batch}: forward mode {forward_mode:6.3f} s, two-pass {two_pass:6.3f} s ({forward_mode / two_pass:.1f}x)")
+        print(
+            f"    B = {batch}: forward mode {forward_mode:6.3f} s, two-pass {two_pass_forward:6.3f} s, "
+            f"two-pass with the IMU term in closed form {two_pass:6.3f} s ({forward_mode / two_pass:.1f}x)"
+        )
 
 
 def chunked() -> None:
     print("(d) the two-pass linearisation with each term's rows in chunks")
+    default = mocap._CHUNK_ROWS
     for rows in (4096, 1024, 512, 256):
         for batch in (1, 8):
             mocap._CHUNK_ROWS = rows * batch  # on CPU the chunk counts the rows of the whole batch
@@ -146,7 +154,7 @@ def chunked() -> None:
             with torch.no_grad():
                 seconds = best_of(lambda: _linearise(objective, spline, terms, globals_))
             print(f"    {rows:4d} rows per chunk, {len(terms):2d} terms, B = {batch}: {1e3 * seconds:6.1f} ms")
-    mocap._CHUNK_ROWS = 4096
+    mocap._CHUNK_ROWS = default
 
 
 def camera_projection() -> None:

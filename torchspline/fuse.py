@@ -43,7 +43,7 @@ from .errors import TorchsplineError
 from .fusion import RecordingInitialisation, _earliest_rays, consistent_observations, initialise_recording, triangulate_tracks
 from .imu import ConstantBias, Gravity, ImuModel, ImuNoise
 from .records import FeatureTracks, ImuMeasurements
-from .residuals import Huber, ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective
+from .residuals import Huber, ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective, imu_term
 from .rig import CameraRig
 from .solvers.landmarks import LandmarkTerm, landmark_levenberg_marquardt
 from .solvers.lm import SolverResult
@@ -251,7 +251,7 @@ def fuse_tracks(
     model.gravity.tangent.requires_grad_(False)  # gauge: the trajectory's attitude carries gravity's direction
     residual = InverseDepthReprojectionResidual(rig, triangulation.inverse_depth, sigma_px=sigma_px, kernel=Huber(huber_sigmas))
     objective = SplineFusionObjective(trajectory, imu=ImuResidual(model), tracks=residual)
-    imu_terms = [lambda o, t: torch.cat(o.imu(t, imu_used)[:2], -1)]
+    imu_terms = [imu_term(imu_used)]
 
     def solve(inlier: torch.Tensor) -> SolverResult:
         gated = dataclasses.replace(used, mask=inlier)

@@ -25,9 +25,10 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
+from ._term_linearisation import TermLinearisation, own_jacobians
 from ._validation import check_shape
 from .errors import TorchsplineError
-from .lie import cross3, exp_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts
+from .lie import cross3, exp_so3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, vee_so3
 from .spline import RdSpline, SE3Spline, SplitSpline
 
 __all__ = [
@@ -395,6 +396,96 @@ class ImuModel(nn.Module):
         r_gyro = pred.angular_velocity_imu + self.gyroscope_bias(t_imu).to(dtype) - gyroscope
         r_accel = pred.specific_force_imu + self.accelerometer_bias(t_imu).to(dtype) - accelerometer
         return r_gyro / self.noise.gyroscope_sigma, r_accel / self.noise.accelerometer_sigma
+
+    def linearised_residuals(
+        self, trajectory: SE3Spline | SplitSpline, t_imu: torch.Tensor, gyroscope: torch.Tensor, accelerometer: torch.Tensor
+    ) -> TermLinearisation | None:
+        r""":meth:`residuals` as one ``(..., M, 6)`` tensor (gyroscope, then accelerometer) with its
+        Jacobians in closed form, for the solvers (:class:`~torchspline._term_linearisation.ClosedFormTerm`):
+        about ten products per row instead of forward mode's 27 tangent directions through every
+        operation (mocap problem, 4,096 rows: 75 -> 8 ms, docs/benchmarks.md).
+
+        With ``R = R_0 (I + [e]_\times)``, :math:`z = R_0^\top (a - g)`, the lever acceleration
+        :math:`c = \alpha \times r + \omega \times (\omega \times r)` and :math:`y = z + c`:
+        :math:`r_g = (R_{bi}^\top \omega + b_g - \omega_m) / \sigma_g` and
+        :math:`r_a = (R_{bi}^\top y + b_a - a_m) / \sigma_a`, so
+        :math:`\partial y / \partial e = [z]_\times`, :math:`\partial y / \partial a = R_0^\top = -\partial y / \partial g`,
+        :math:`\partial y / \partial \alpha = -[r]_\times`,
+        :math:`\partial y / \partial \omega = -[\omega \times r]_\times - [\omega]_\times [r]_\times`,
+        :math:`\partial y / \partial r = [\alpha]_\times + [\omega]_\times^2`, and a left rotation
+        :math:`\epsilon` of :math:`R_{bi}` moves :math:`R_{bi}^\top x` by :math:`R_{bi}^\top [x]_\times \epsilon`.
+        The extrinsic's and gravity's own parametrisations enter through their per-sequence Jacobians
+        (forward mode on a few numbers, :func:`~torchspline._term_linearisation.own_jacobians`).
+
+        Args:
+            as for :meth:`residuals`.
+
+        Returns:
+            A :class:`~torchspline._term_linearisation.TermLinearisation` over the parameters that
+            require grad, or None with IMU intrinsics or a :class:`SplineBias` (no closed form here).
+        """
+        constant = isinstance(self.gyroscope_bias, ConstantBias) and isinstance(self.accelerometer_bias, ConstantBias)
+        if self.intrinsics is not None or not constant:
+            return None
+        check_shape(gyroscope, "gyroscope", ("...", t_imu.shape[-1], 3))
+        check_shape(accelerometer, "accelerometer", ("...", t_imu.shape[-1], 3))
+        out = trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2)
+        rotation_wb = out.pose[..., :3, :3]
+        omega, alpha = out.angular_velocity_body, out.angular_acceleration_body
+        dtype = rotation_wb.dtype
+        body_imu = self.T_body_imu().detach().to(dtype)
+        rotation_ib = body_imu[..., None, :3, :3].mT  # R_bi^T, (*B, 1, 3, 3)
+        lever = body_imu[..., None, :3, 3]
+        gravity = self.gravity().detach().to(dtype).unsqueeze(-2)
+        z = mat_t_vec(rotation_wb, out.acceleration_world - gravity)
+        omega_lever = cross3(omega, lever)
+        y = z + cross3(alpha, lever) + cross3(omega, omega_lever)
+        sigma_g, sigma_a = self.noise.gyroscope_sigma, self.noise.accelerometer_sigma
+        b_g, b_a = self.gyroscope_bias.value.detach().to(dtype), self.accelerometer_bias.value.detach().to(dtype)
+        r_gyro = (matvec(rotation_ib, omega) + b_g.unsqueeze(-2) - gyroscope) / sigma_g
+        r_accel = (matvec(rotation_ib, y) + b_a.unsqueeze(-2) - accelerometer) / sigma_a
+        residual = torch.cat([r_gyro, r_accel], -1)
+        rows = residual.shape[:-1]
+
+        hat_lever, hat_omega = hat_so3(lever), hat_so3(omega)
+        d_acceleration = rotation_ib @ rotation_wb.mT / sigma_a  # also minus the gravity's
+        zeros = residual.new_zeros(*rows, 3, 3)
+        gyro_omega = (rotation_ib / sigma_g).expand(*rows, 3, 3)
+        accel_e = rotation_ib @ hat_so3(z) / sigma_a
+        accel_omega = -(rotation_ib @ (hat_so3(omega_lever) + hat_omega @ hat_lever)) / sigma_a
+        accel_alpha = (-(rotation_ib @ hat_lever) / sigma_a).expand(*rows, 3, 3)
+        d_outputs = torch.cat(
+            [torch.cat([zeros, gyro_omega, zeros, zeros], -1), torch.cat([accel_e, accel_omega, accel_alpha, d_acceleration], -1)], -2
+        )
+
+        batch_dims = self.body_imu_tangent.ndim - 1
+        parameters: list[tuple[nn.Parameter, torch.Tensor]] = []
+        if self.body_imu_tangent.requires_grad:
+            (d_pose,) = own_jacobians(self, lambda m: m.T_body_imu(), ["body_imu_tangent"], batch_dims)
+            d_pose = d_pose.to(dtype).unsqueeze(-4)  # (*B, 1, 4, 4, 6)
+            # The left rotation of R_bi per tangent component: vee(dR R^T).
+            spin = torch.einsum("...ijk,...lj->...ilk", d_pose[..., :3, :3, :], body_imu[..., None, :3, :3])
+            epsilon = vee_so3(spin.movedim(-1, -3)).mT
+            d_lever = rotation_ib @ (hat_so3(alpha) + hat_omega @ hat_omega) / sigma_a
+            gyro_extrinsic = rotation_ib @ hat_omega @ epsilon / sigma_g
+            accel_extrinsic = rotation_ib @ hat_so3(y) @ epsilon / sigma_a + d_lever @ d_pose[..., :3, 3, :]
+            parameters.append((self.body_imu_tangent, torch.cat([gyro_extrinsic, accel_extrinsic], -2)))
+        gravity_names = [name for name, p in self.gravity.named_parameters() if p.requires_grad]
+        d_gravity = own_jacobians(self.gravity, lambda m: m(), gravity_names, batch_dims)
+        for name, jacobian in zip(gravity_names, d_gravity):
+            parameter = self.gravity.get_parameter(name)
+            jacobian = jacobian.to(dtype).reshape(*jacobian.shape[: batch_dims + 1], -1).unsqueeze(-3)  # (*B, 1, 3, size)
+            accel_gravity = -(d_acceleration @ jacobian)
+            full = torch.cat([accel_gravity.new_zeros(accel_gravity.shape), accel_gravity], -2)
+            parameters.append((parameter, full.reshape(*full.shape[:-1], *parameter.shape[batch_dims:])))
+        eye = torch.eye(3, dtype=dtype, device=residual.device)
+        for bias, sigma, first in ((self.gyroscope_bias.value, sigma_g, True), (self.accelerometer_bias.value, sigma_a, False)):
+            if bias.requires_grad:
+                block = (eye / sigma).expand(*rows, 3, 3)
+                zero = block.new_zeros(block.shape)
+                parameters.append((bias, torch.cat([block, zero] if first else [zero, block], -2)))
+        query_time = [(self.timeshift, residual.new_full(rows, -1.0))] if self.timeshift.requires_grad else []
+        return TermLinearisation(residual, d_outputs, (0, 1, 2, 6, 7, 8, 12, 13, 14, 15, 16, 17), parameters, query_time)
 
     def bias_prior_residuals(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Whitened random-walk residuals of the gyroscope and accelerometer biases, ``(..., Q, 3)``

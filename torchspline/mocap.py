@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ._term_linearisation import ClosedFormTerm, TermLinearisation
 from .calibration import data_margin_s
 from .errors import InitialisationError
 from .fit import _knot_layout, fit_pose_spline
@@ -49,11 +50,13 @@ from .spline import SE3Spline
 __all__ = ["MocapCalibration", "calibrate_imu_to_mocap"]
 
 # Residual rows per solver term: per sequence of a batch on a GPU, and on CPU for the whole batch (but
-# at least _MIN_SEQUENCE_ROWS of each sequence). On the 2-core CPU a batch of 8 10 s sequences fitted
-# in 12.1 s with 512 rows of each per term against 13.1-13.4 s with 4096 of each (chunks of 256 were
-# slower again: each term costs about 17 ms whatever its rows, docs/benchmarks.md); on a GPU, where one
-# launch serves more rows for about the same time, the larger chunks are kept (not measured).
-_CHUNK_ROWS = 4096
+# at least _MIN_SEQUENCE_ROWS of each sequence). On the 2-core CPU, with the IMU term linearised in
+# closed form (ImuModel.linearised_residuals), a batch of 8 10 s sequences fitted in 9.05 and 7.13 s
+# with 1024 rows of each per term against 10.21 and 8.08 s with 512 (two alternating runs; 8.93 and
+# 8.43 s with 2048). Under forward mode through the IMU term, 512 had been the fastest (its 27 tangent
+# directions multiplied the working memory). On a GPU, where one launch serves more rows for about the
+# same time, the larger chunks are kept (not measured).
+_CHUNK_ROWS = 8192
 _MIN_SEQUENCE_ROWS = 256
 
 # A batch pads its sequences to the longest (masked rows, knots no residual reaches), and the padding
@@ -250,11 +253,16 @@ def _solve(
         residuals = obj.imu.residuals(traj, t_imu[:, rows], gyroscope[:, rows], accelerometer[:, rows])
         return torch.cat(residuals, -1) * imu_weight[:, rows] / scale
 
+    def imu_linearisation(obj: _MocapObjective, traj, rows: slice) -> TermLinearisation | None:
+        found = obj.imu.linearised_residuals(traj, t_imu[:, rows], gyroscope[:, rows], accelerometer[:, rows])
+        return None if found is None else found.scaled(imu_weight[:, rows] / inflation[:, None, [2, 2, 2, 3, 3, 3]])
+
     # Rows in chunks: the solver linearises one term at a time, so its working memory follows the chunk
     # rather than the recordings' lengths.
     chunk = _CHUNK_ROWS if device.type != "cpu" else max(_MIN_SEQUENCE_ROWS, _CHUNK_ROWS // len(prepared))
     terms = [functools.partial(pose_term, rows=slice(i, i + chunk)) for i in range(0, t_poses.shape[1], chunk)]
-    terms += [functools.partial(imu_term, rows=slice(i, i + chunk)) for i in range(0, t_imu.shape[1], chunk)]
+    imu_rows = [slice(i, i + chunk) for i in range(0, t_imu.shape[1], chunk)]
+    terms += [ClosedFormTerm(functools.partial(imu_term, rows=r), functools.partial(imu_linearisation, rows=r)) for r in imu_rows]
 
     def block_rms() -> torch.Tensor:
         """Per sequence, the RMS per component of the four blocks' residuals in units of their

@@ -19,6 +19,7 @@ from typing import Literal, NamedTuple
 import torch
 from torch import nn
 
+from ._term_linearisation import ClosedFormTerm, TermLinearisation
 from .imu import ImuModel
 from .lie import inverse_se3
 from .records import FeatureTracks, ImuMeasurements, TargetObservations
@@ -34,6 +35,7 @@ __all__ = [
     "ReprojectionResidual",
     "InverseDepthReprojectionResidual",
     "SplineFusionObjective",
+    "imu_term",
     "reduce_residuals",
 ]
 
@@ -133,6 +135,29 @@ class ImuResidual(nn.Module):
         gyro = reduce_residuals(_robust(gyro, self.kernel), data.mask, self.reduction)
         accel = reduce_residuals(_robust(accel, self.kernel), data.mask, self.reduction)
         return ImuResiduals(gyro, accel, reduce_residuals(prior, None, self.reduction))
+
+    def linearised(self, trajectory: SE3Spline | SplitSpline, data: ImuMeasurements) -> TermLinearisation | None:
+        """:meth:`forward`'s gyroscope and accelerometer residuals as one ``(..., M, 6)`` tensor with
+        their Jacobians in closed form (:meth:`~torchspline.imu.ImuModel.linearised_residuals`); None
+        with a robust kernel or a reduction, or where the IMU model has no closed form."""
+        if self.kernel is not None or self.reduction != "none":
+            return None
+        found = self.imu.linearised_residuals(trajectory, data.t_s, data.gyroscope, data.accelerometer)
+        return found if found is None or data.mask is None else found.masked(data.mask)
+
+
+def imu_term(data: ImuMeasurements) -> ClosedFormTerm:
+    """The solver term (:mod:`torchspline.solvers.lm`) of the gyroscope and accelerometer residuals of
+    ``data``, for an objective whose ``imu`` is an :class:`ImuResidual`; linearised in closed form
+    where :meth:`ImuResidual.linearised` has one."""
+
+    def residuals(objective: nn.Module, trajectory) -> torch.Tensor:
+        return torch.cat(objective.imu(trajectory, data)[:2], -1)
+
+    def linearise(objective: nn.Module, trajectory) -> TermLinearisation | None:
+        return objective.imu.linearised(trajectory, data)
+
+    return ClosedFormTerm(residuals, linearise)
 
 
 class ReprojectionResidual(nn.Module):

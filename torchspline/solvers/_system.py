@@ -301,76 +301,141 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
     corner = torch.zeros(*batch, g_total, g_total, dtype=dtype, device=device)
     grad_b = torch.zeros(flat_batch * k * 6, dtype=dtype, device=device)
     grad_g = torch.zeros(*batch, g_total, dtype=dtype, device=device)
-    zero_local = torch.zeros(order, 6, dtype=dtype, device=device)
-    zero_deltas = tuple(torch.zeros(shape, dtype=p.dtype, device=p.device) for shape, (_, p) in zip(shapes, globals_))
-    names = ["objective." + n for n, _ in globals_]
+    # Closed forms (ClosedFormTerm) read the globals' current values and build no graph.
+    closed_forms = not graph and values is None
     values = tuple(p.detach() for _, p in globals_) if values is None else tuple(values)
     no_graph = contextlib.nullcontext if graph else torch.no_grad
     with no_graph():
         linearisation = spline.relative_linearisation()
     offsets_g = [sum(sizes[:i]) for i in range(len(sizes))]
     for term in terms:
-        bound = _Bound(objective, term)
-        record, outputs = None, None
-        used = list(range(len(values)))
-        if not graph:
-            # First pass: the spline's outputs and their derivatives per query (_RecordingTrajectory),
-            # and which globals the term depends on at all, so that the second pass carries tangent
-            # directions for those only (a camera term never reads an IMU bias).
-            recorder = _RecordingTrajectory(spline, linearisation)
-            leaves = tuple(value.detach().requires_grad_(True) for value in values)
-            with torch.enable_grad():
-                probe = torch.func.functional_call(bound, dict(zip(names, leaves)), (recorder,), strict=False)
-            used = [i for i, reached in enumerate(_reached_leaves(probe, leaves)) if reached]
-            record = recorder.records[0] if len(recorder.records) == 1 else None
-            outputs = _read_outputs(probe, record) if record is not None else None
-            del probe
-
-        def f(local, *deltas, bound=bound, record=record, used=used, outputs=outputs):
-            if record is None:
-                trajectory = LocalTrajectory(spline, local, linearisation)
-            else:
-                trajectory = _LinearisedTrajectory(spline, record, local, outputs)
-            swapped = dict(zip(names, values))
-            for i, delta in zip(used, deltas):
-                swapped[names[i]] = values[i] + delta
-            residual = torch.func.functional_call(bound, swapped, (trajectory,), strict=False)
-            # A term that never evaluates the trajectory (a prior) has no segments: an empty stand-in,
-            # since jacfwd's auxiliary outputs must be tensors.
-            segment = trajectory.segments[-1] if trajectory.segments else residual.new_zeros(0, dtype=torch.int64)
-            return residual, (residual, segment)
-
-        first = zero_local if record is None else record.value.new_zeros(len(outputs))
-        with no_graph():  # forward mode only: no autograd graph unless unrolling
-            jacobian_of = torch.func.jacfwd(f, argnums=tuple(range(len(used) + 1)), has_aux=True)
-            jacobians, (residual, segment) = jacobian_of(first, *(zero_deltas[i] for i in used))
-        residual = residual.to(dtype)
-        if tuple(residual.shape[:nb]) != batch:
-            raise TorchsplineError(f"a term's residuals must lead with the spline's batch shape {batch}, got shape {tuple(residual.shape)}")
-        d = residual.shape[-1]
-        r = residual.reshape(*batch, -1, d)  # (*B, M, d)
-        rows = r.shape[-2]
+        closed = _closed_form_jacobians(term, objective, spline, linearisation, globals_) if closed_forms else None
+        if closed is None:
+            closed = _forward_jacobians(term, objective, spline, linearisation, globals_, values, shapes, graph)
+        r, jac_l, jac_g, used, segment = closed
+        rows, d = r.shape[-2], r.shape[-1]
         if rows == 0:  # e.g. the random-walk prior of a constant bias
             continue
         # The columns of the globals the term depends on.
         columns = torch.tensor([offsets_g[i] + c for i in used for c in range(sizes[i])], dtype=torch.int64, device=device)
-        jac_g = torch.cat([j.reshape(*batch, rows, d, -1) for j in jacobians[1:]], -1) if used else r.new_zeros(*batch, rows, d, 0)
         corner[..., columns[:, None], columns] += torch.einsum("...mdg,...mdh->...gh", jac_g, jac_g)
         grad_g[..., columns] += torch.einsum("...mdg,...md->...g", jac_g, r)
-        if segment.numel() == 0:
+        if jac_l is None:
             continue
-        rows_segment = _per_row(segment, residual, batch, 0)  # (*B, M): each row's segment
-        if record is None:
-            jac_l = jacobians[0].reshape(*batch, rows, d, order * 6)
-        else:  # the chain rule through the recorded output Jacobians
-            jac_l = jacobians[0].reshape(*batch, rows, d, -1).to(dtype) @ _per_row(record.d_local[..., outputs, :], residual, batch, 2)
-        bins = SegmentBins(across_sequences(rows_segment, batch, k), flat_batch * k)
+        bins = SegmentBins(across_sequences(segment, batch, k), flat_batch * k)
         part = border.new_zeros(border.shape[0], columns.numel()) if used else None
         jac_g_rows = jac_g.reshape(-1, d, columns.numel()) if used else None
         bins.accumulate(band, grad_b, jac_l.reshape(-1, d, order * 6), r.reshape(-1, d), part, jac_g_rows)
         if used:
             border[:, columns] += part
     return band, border.reshape(*batch, k, 6, g_total), corner, grad_b.reshape(*batch, k, 6), grad_g, sizes
+
+
+def _closed_form_jacobians(term, objective, spline, linearisation, globals_):
+    """A :class:`~torchspline._term_linearisation.ClosedFormTerm`'s Jacobians, as
+    :func:`_forward_jacobians` returns them, through the spline outputs' recorded Jacobians; None for
+    other terms, other splines, and where the term has no closed form."""
+    linearise = getattr(term, "linearise", None)
+    if linearise is None or not isinstance(spline, SE3Spline):
+        return None
+    recorder = _RecordingTrajectory(spline, linearisation)
+    with torch.no_grad():
+        found = linearise(objective, recorder)
+    if found is None:
+        return None
+    if len(recorder.records) != 1:
+        raise TorchsplineError(f"a closed-form term must evaluate the trajectory once, it did {len(recorder.records)} times")
+    batch = tuple(spline.batch_shape)
+    nb = len(batch)
+    dtype = spline.control_tangent.dtype
+    record = recorder.records[0]
+    residual = found.residual.to(dtype)
+    d = residual.shape[-1]
+    r = residual.reshape(*batch, -1, d)
+    rows = r.shape[-2]
+    outputs = torch.tensor(found.outputs, dtype=torch.int64, device=residual.device)
+    d_outputs = found.d_outputs.to(dtype).reshape(*batch, rows, d, outputs.numel())
+    jac_l = d_outputs @ _per_row(record.d_local[..., outputs, :], residual, batch, 2)
+    d_time = None
+    if found.query_time and record.d_time is not None:  # the residuals' derivative in their query time
+        d_time = (d_outputs @ _per_row(record.d_time[..., outputs], residual, batch, 1).unsqueeze(-1)).squeeze(-1)
+    direct = {id(p): j for p, j in found.parameters}
+    through_time = {id(p): j for p, j in found.query_time} if d_time is not None else {}
+    used, blocks = [], []
+    for i, (_, p) in enumerate(globals_):
+        size = math.prod(p.shape[nb:])
+        block = direct[id(p)].to(dtype).reshape(*batch, rows, d, size) if id(p) in direct else None
+        if id(p) in through_time:
+            shifted = d_time.unsqueeze(-1) * through_time[id(p)].to(dtype).reshape(*batch, rows, 1, size)
+            block = shifted if block is None else block + shifted
+        if block is not None:
+            used.append(i)
+            blocks.append(block)
+    jac_g = torch.cat(blocks, -1) if blocks else r.new_zeros(*batch, rows, d, 0)
+    return r, jac_l, jac_g, used, _per_row(record.segment, residual, batch, 0)
+
+
+def _forward_jacobians(term, objective, spline, linearisation, globals_, values, shapes, graph):
+    """One term's whitened residuals and Jacobians at the current state, by forward mode through the
+    term (module docstring of :mod:`~torchspline.solvers.lm`): ``(r (*B, M, d), jac_l (*B, M, d,
+    order * 6) or None for a term that never evaluates the trajectory, jac_g (*B, M, d, G_used),
+    used (the indices of the globals in jac_g), segment (*B, M))``."""
+    batch = tuple(spline.batch_shape)
+    nb = len(batch)
+    order = spline.order
+    dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
+    names = ["objective." + n for n, _ in globals_]
+    zero_local = torch.zeros(order, 6, dtype=dtype, device=device)
+    zero_deltas = tuple(torch.zeros(shape, dtype=p.dtype, device=p.device) for shape, (_, p) in zip(shapes, globals_))
+    no_graph = contextlib.nullcontext if graph else torch.no_grad
+    bound = _Bound(objective, term)
+    record, outputs = None, None
+    used = list(range(len(values)))
+    if not graph:
+        # First pass: the spline's outputs and their derivatives per query (_RecordingTrajectory),
+        # and which globals the term depends on at all, so that the second pass carries tangent
+        # directions for those only (a camera term never reads an IMU bias).
+        recorder = _RecordingTrajectory(spline, linearisation)
+        leaves = tuple(value.detach().requires_grad_(True) for value in values)
+        with torch.enable_grad():
+            probe = torch.func.functional_call(bound, dict(zip(names, leaves)), (recorder,), strict=False)
+        used = [i for i, reached in enumerate(_reached_leaves(probe, leaves)) if reached]
+        record = recorder.records[0] if len(recorder.records) == 1 else None
+        outputs = _read_outputs(probe, record) if record is not None else None
+        del probe
+
+    def f(local, *deltas):
+        if record is None:
+            trajectory = LocalTrajectory(spline, local, linearisation)
+        else:
+            trajectory = _LinearisedTrajectory(spline, record, local, outputs)
+        swapped = dict(zip(names, values))
+        for i, delta in zip(used, deltas):
+            swapped[names[i]] = values[i] + delta
+        residual = torch.func.functional_call(bound, swapped, (trajectory,), strict=False)
+        # A term that never evaluates the trajectory (a prior) has no segments: an empty stand-in,
+        # since jacfwd's auxiliary outputs must be tensors.
+        segment = trajectory.segments[-1] if trajectory.segments else residual.new_zeros(0, dtype=torch.int64)
+        return residual, (residual, segment)
+
+    first = zero_local if record is None else record.value.new_zeros(len(outputs))
+    with no_graph():  # forward mode only: no autograd graph unless unrolling
+        jacobian_of = torch.func.jacfwd(f, argnums=tuple(range(len(used) + 1)), has_aux=True)
+        jacobians, (residual, segment) = jacobian_of(first, *(zero_deltas[i] for i in used))
+    residual = residual.to(dtype)
+    if tuple(residual.shape[:nb]) != batch:
+        raise TorchsplineError(f"a term's residuals must lead with the spline's batch shape {batch}, got shape {tuple(residual.shape)}")
+    d = residual.shape[-1]
+    r = residual.reshape(*batch, -1, d)  # (*B, M, d)
+    rows = r.shape[-2]
+    jac_g = torch.cat([j.reshape(*batch, rows, d, -1) for j in jacobians[1:]], -1) if used else r.new_zeros(*batch, rows, d, 0)
+    if segment.numel() == 0 or rows == 0:
+        return r, None, jac_g, used, segment
+    if record is None:
+        jac_l = jacobians[0].reshape(*batch, rows, d, order * 6)
+    else:  # the chain rule through the recorded output Jacobians
+        jac_l = jacobians[0].reshape(*batch, rows, d, -1).to(dtype) @ _per_row(record.d_local[..., outputs, :], residual, batch, 2)
+    return r, jac_l, jac_g, used, _per_row(segment, residual, batch, 0)
 
 
 def _cost(objective, spline, terms) -> torch.Tensor:

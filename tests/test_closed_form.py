@@ -1,0 +1,140 @@
+"""Closed-form linearisation of solver terms (``ClosedFormTerm``), against forward mode through the term."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch import nn
+
+from torchspline import SE3Spline
+from torchspline._term_linearisation import ClosedFormTerm
+from torchspline.errors import TorchsplineError
+from torchspline.imu import ConstantBias, Gravity, ImuIntrinsics, ImuModel, ImuNoise, SplineBias
+from torchspline.lie import exp_se3
+from torchspline.records import ImuMeasurements
+from torchspline.residuals import ImuResidual, imu_term
+from torchspline.solvers._system import _global_parameters, _linearise
+from torchspline.spline import RdSpline
+
+F64 = torch.float64
+NOISE = ImuNoise(2.0e-3, 3.0e-3, 1.7e-4, 2.0e-5, 200.0)
+
+
+def imu_problem(batch: tuple[int, ...], free_gravity: bool = False, bias: str = "constant", intrinsics: bool = False, seed: int = 0):
+    """A spline of batch shape ``batch`` away from its references, and an IMU with every parameter
+    estimated and away from zero: a lever arm, a rotated extrinsic with a non-zero tangent, a time
+    shift, a tilted gravity, biases; measurements that do not fit (residuals of all sizes)."""
+    gen = torch.Generator().manual_seed(seed)
+    knots, samples = 14, 120
+    poses = exp_se3(0.4 * torch.randn(*batch, knots, 6, generator=gen, dtype=F64))
+    spline = SE3Spline.from_poses(poses, dt=0.1)
+    with torch.no_grad():
+        spline.control_tangent.normal_(0.0, 1e-2, generator=gen)
+    extrinsic = exp_se3(torch.tensor([0.05, -0.03, 0.02, 0.3, 0.2, -0.1], dtype=F64)).expand(*batch, 4, 4)
+    gravity = torch.tensor([0.5, -0.3, -9.78], dtype=F64).expand(*batch, 3)
+    if bias == "constant":
+        biases = [ConstantBias(0.05 * torch.randn(*batch, 3, generator=gen, dtype=F64)) for _ in range(2)]
+    else:
+        biases = [SplineBias(RdSpline(0.05 * torch.randn(*batch, 8, 3, generator=gen, dtype=F64), dt=0.25, t0=-0.2)) for _ in range(2)]
+    imu = ImuModel(
+        NOISE,
+        gravity=Gravity(gravity, free=free_gravity),
+        gyroscope_bias=biases[0],
+        accelerometer_bias=biases[1],
+        T_body_imu=extrinsic,
+        timeshift_spline_imu=torch.full(batch, 0.004, dtype=F64) if batch else 0.004,
+        intrinsics=ImuIntrinsics(batch) if intrinsics else None,
+        estimate_extrinsic=True,
+        estimate_timeshift=True,
+    )
+    with torch.no_grad():
+        imu.body_imu_tangent.normal_(0.0, 1e-2, generator=gen)
+        for p in imu.gravity.parameters():
+            p.add_(1e-2 * torch.randn(p.shape, generator=gen, dtype=F64))
+        if intrinsics:
+            imu.intrinsics.gyroscope.normal_(0.0, 1e-2, generator=gen)
+    start, end = spline.time_range
+    t = torch.linspace(start + 0.05, end - 0.05, samples, dtype=F64).expand(*batch, samples)
+    mask = torch.rand(*batch, samples, generator=gen) > 0.2
+    data = ImuMeasurements(
+        t, torch.randn(*batch, samples, 3, generator=gen, dtype=F64), 9.0 * torch.randn(*batch, samples, 3, generator=gen, dtype=F64), mask
+    )
+    objective = nn.Module()
+    objective.trajectory = spline
+    objective.imu = ImuResidual(imu)
+    return objective, spline, imu, data
+
+
+def assert_same_systems(objective, spline, closed, forward):
+    globals_ = _global_parameters(objective, spline)
+    with torch.no_grad():
+        got = _linearise(objective, spline, [closed], globals_)
+        expected = _linearise(objective, spline, [forward], globals_)
+    assert got[5] == expected[5]
+    for a, b in zip((got[0].band, *got[1:5]), (expected[0].band, *expected[1:5])):
+        assert (a - b).abs().max() <= 1e-12 * b.abs().max()
+
+
+@pytest.mark.parametrize("batch", [(), (3,)], ids=["single", "batch"])
+@pytest.mark.parametrize("free_gravity", [False, True], ids=["direction", "free"])
+def test_closed_form_imu_term_gives_the_forward_mode_system(batch, free_gravity):
+    # Masked rows, the extrinsic's tangent away from zero with a lever arm (the angular acceleration
+    # and the rotation of the extrinsic both enter), the time shift through the query times.
+    objective, spline, imu, data = imu_problem(batch, free_gravity=free_gravity)
+    term = imu_term(data)
+    assert objective.imu.linearised(spline, data) is not None
+
+    def forward(objective, trajectory):
+        return term(objective, trajectory)  # the same residuals, without the closed form
+
+    assert_same_systems(objective, spline, term, forward)
+
+
+def test_closed_form_imu_term_with_frozen_parameters():
+    # Parameters that do not require grad are not globals: no columns for them.
+    objective, spline, imu, data = imu_problem((2,))
+    imu.body_imu_tangent.requires_grad_(False)
+    imu.timeshift.requires_grad_(False)
+    imu.gyroscope_bias.value.requires_grad_(False)
+    term = imu_term(data)
+    assert len(_global_parameters(objective, spline)) == 2
+    assert_same_systems(objective, spline, term, lambda objective, trajectory: term(objective, trajectory))
+
+
+@pytest.mark.parametrize("case", ["spline bias", "intrinsics", "robust kernel"])
+def test_no_closed_form_falls_back_to_forward_mode(case):
+    from torchspline import Huber
+
+    objective, spline, imu, data = imu_problem((), bias="spline" if case == "spline bias" else "constant", intrinsics=case == "intrinsics")
+    if case == "robust kernel":
+        objective.imu = ImuResidual(imu, kernel=Huber(1.0))
+    assert objective.imu.linearised(spline, data) is None
+    term = imu_term(data)
+    assert_same_systems(objective, spline, term, lambda objective, trajectory: term(objective, trajectory))
+
+
+def test_a_closed_form_term_must_evaluate_the_trajectory_once():
+    objective, spline, imu, data = imu_problem(())
+
+    def twice(objective, trajectory):
+        trajectory.evaluate(data.t_s, 0)
+        return objective.imu.linearised(trajectory, data)
+
+    term = ClosedFormTerm(imu_term(data).residuals, twice)
+    with pytest.raises(TorchsplineError, match="once"):
+        _linearise(objective, spline, [term], _global_parameters(objective, spline))
+
+
+def test_scaled_and_masked_linearisations():
+    objective, spline, imu, data = imu_problem((2,))
+    found = imu.linearised_residuals(spline, data.t_s, data.gyroscope, data.accelerometer)
+    factor = torch.rand(found.residual.shape, dtype=F64)
+    scaled = found.scaled(factor)
+    assert torch.equal(scaled.residual, found.residual * factor)
+    assert torch.equal(scaled.d_outputs, found.d_outputs * factor.unsqueeze(-1))
+    for (p, a), (q, b) in zip(scaled.parameters, found.parameters):
+        assert p is q and torch.allclose(a, b * factor.reshape(*factor.shape, *([1] * (b.ndim - 3))))
+    poisoned = found._replace(residual=found.residual.masked_fill(~data.mask.unsqueeze(-1), float("nan")))
+    masked = poisoned.masked(data.mask)
+    assert torch.isfinite(masked.residual).all() and (masked.residual[~data.mask] == 0).all()
+    assert torch.equal(masked.residual[data.mask], found.residual[data.mask])

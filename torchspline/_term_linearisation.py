@@ -1,0 +1,115 @@
+"""A term's residuals with their Jacobians in closed form, for the solvers' linearisation.
+
+The solvers (:mod:`torchspline.solvers._system`) linearise a term by forward mode through its
+operations, one tangent direction per spline output and per global parameter component. A term that
+knows its Jacobians can return them instead (a :class:`ClosedFormTerm`); the solver then applies the
+chain rule through the spline outputs' recorded Jacobians as it does for forward mode. The spline
+outputs are those of one trajectory evaluation, flattened as the solver records them:
+``[e, position, angular_velocity_body, velocity_world, angular_acceleration_body,
+acceleration_world]`` up to the derivatives asked for (6, 12 or 18 numbers), with ``e`` the body-frame
+rotation error, ``R = R_0 (I + [e]x)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+
+class TermLinearisation(NamedTuple):
+    """Residuals and their first derivatives at the current state.
+
+    Attributes:
+        residual: ``(*B, M, d)``.
+        d_outputs: ``(*B, M, d, k)``, with respect to the flattened spline outputs ``outputs`` of the
+            row's query (the others' derivatives are zero).
+        outputs: ``k`` indices into the flattened outputs.
+        parameters: ``(parameter, (*B, M, d, *E))`` per parameter the residuals depend on other than
+            through the query time, ``E`` the parameter's shape after the batch dims.
+        query_time: ``(parameter, (*B, M, *E))``: the derivative of each row's query time (s).
+    """
+
+    residual: torch.Tensor
+    d_outputs: torch.Tensor
+    outputs: tuple[int, ...]
+    parameters: list[tuple[nn.Parameter, torch.Tensor]]
+    query_time: list[tuple[nn.Parameter, torch.Tensor]]
+
+    def scaled(self, factor: torch.Tensor) -> TermLinearisation:
+        """The linearisation of ``residual * factor`` for a constant ``factor`` ``(*B, M, d)`` (weights, masks)."""
+        parameters = [(p, j * factor.reshape(*factor.shape, *([1] * (j.ndim - factor.ndim)))) for p, j in self.parameters]
+        return self._replace(residual=self.residual * factor, d_outputs=self.d_outputs * factor.unsqueeze(-1), parameters=parameters)
+
+    def masked(self, mask: torch.Tensor) -> TermLinearisation:
+        """Rows where ``mask`` ``(*B, M)`` is False zeroed, values and derivatives (``torch.where``:
+        whatever they held)."""
+
+        def keep(x: torch.Tensor) -> torch.Tensor:
+            return torch.where(mask.reshape(*mask.shape, *([1] * (x.ndim - mask.ndim))), x, torch.zeros_like(x))
+
+        return self._replace(
+            residual=keep(self.residual), d_outputs=keep(self.d_outputs), parameters=[(p, keep(j)) for p, j in self.parameters]
+        )
+
+
+class ClosedFormTerm:
+    """A solver term (``term(objective, trajectory) -> (*B, M, d)``) with a closed-form linearisation.
+
+    Args:
+        residuals: the term itself.
+        linearise: ``linearise(objective, trajectory) -> TermLinearisation | None``, evaluating the
+            trajectory once; None where it has no closed form for the objective's configuration (the
+            solver then uses forward mode).
+    """
+
+    def __init__(
+        self,
+        residuals: Callable[[nn.Module, object], torch.Tensor],
+        linearise: Callable[[nn.Module, object], TermLinearisation | None],
+    ) -> None:
+        self.residuals = residuals
+        self.linearise = linearise
+
+    def __call__(self, objective: nn.Module, trajectory: object) -> torch.Tensor:
+        return self.residuals(objective, trajectory)
+
+
+class _Method(nn.Module):
+    """``forward()`` calls ``method(module)``: lets ``functional_call`` swap the module's parameters."""
+
+    def __init__(self, module: nn.Module, method: Callable[[nn.Module], torch.Tensor]) -> None:
+        super().__init__()
+        self.module = module
+        self.method = method
+
+    def forward(self) -> torch.Tensor:
+        return self.method(self.module)
+
+
+def own_jacobians(module: nn.Module, method: Callable[[nn.Module], torch.Tensor], names: list[str], batch_dims: int) -> list[torch.Tensor]:
+    """Per batch element, the Jacobians of ``method(module)`` ``(*B, *O)`` with respect to the module's
+    parameters ``names`` ``(*B, *E)``: ``(*B, *O, *E)``. For small per-sequence quantities (an
+    extrinsic, gravity) whose element ``b`` reads only element ``b`` of each parameter: forward mode
+    with one increment shared by the batch.
+
+    Args:
+        module: holds the parameters.
+        method: computes the output from the module.
+        names: the parameters' names in ``module``, each leading with the ``batch_dims`` batch dims.
+        batch_dims: the number of batch dims.
+    """
+    if not names:
+        return []
+    own = dict(module.named_parameters())
+    values = [own[name].detach() for name in names]
+    wrapper = _Method(module, method)
+
+    def shifted(*increments: torch.Tensor) -> torch.Tensor:
+        swapped = {"module." + name: value + increment for name, value, increment in zip(names, values, increments)}
+        return torch.func.functional_call(wrapper, swapped, (), strict=False)
+
+    zeros = [torch.zeros(value.shape[batch_dims:], dtype=value.dtype, device=value.device) for value in values]
+    return list(torch.func.jacfwd(shifted, argnums=tuple(range(len(zeros))))(*zeros))
