@@ -276,3 +276,21 @@ def test_noise_configuration_errors():
         ImuNoise.from_kalibr({**config, "accelerometer_random_walk": "fast"})
     with pytest.raises(ValueError, match="finite"):
         ImuNoise.from_kalibr({**config, "accelerometer_random_walk": float("nan")})
+
+
+@pytest.mark.parametrize("tangent", [(0.0, 0.0), (1e-9, -2e-9), (0.3, -0.2), (2.0, 1.0)], ids=["zero", "tiny", "moderate", "large"])
+def test_gravity_jacobian_matches_forward_mode(tangent):
+    # Gravity.jacobian (closed form, SO(3)'s left Jacobian) against torch.func.jacfwd of the gravity in
+    # its tangent, small angles (the series branch) and large ones included; a batch of two.
+    gravity = Gravity(torch.tensor([[0.5, -0.3, -9.78], [0.0, 0.0, -9.81]], dtype=torch.float64))
+    with torch.no_grad():
+        gravity.tangent.copy_(torch.tensor([tangent, tangent[::-1]], dtype=torch.float64))
+    value = gravity.tangent.detach().clone()
+
+    def at(t):
+        return torch.func.functional_call(gravity, {"tangent": t}, ())
+
+    expected = torch.stack([torch.func.jacfwd(at)(value)[b, :, b, :] for b in range(2)])
+    assert torch.allclose(gravity.jacobian(), expected, rtol=0, atol=1e-12)
+    free = Gravity(torch.tensor([0.5, -0.3, -9.78], dtype=torch.float64), free=True)
+    assert torch.equal(free.jacobian(), torch.eye(3, dtype=torch.float64))

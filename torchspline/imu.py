@@ -25,10 +25,11 @@ from typing import NamedTuple
 import torch
 from torch import nn
 
-from ._term_linearisation import TermLinearisation, own_jacobians
+from ._soa import exp_coefficients
+from ._term_linearisation import TermLinearisation
 from ._validation import check_shape
 from .errors import TorchsplineError
-from .lie import cross3, exp_so3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, vee_so3
+from .lie import cross3, exp_so3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, right_jacobian_se3
 from .spline import RdSpline, SE3Spline, SplitSpline
 
 __all__ = [
@@ -169,6 +170,21 @@ class Gravity(nn.Module):
             return self.vector
         rotation = exp_so3((self.tangent.unsqueeze(-1) * self.basis).sum(-2))
         return self.magnitude * matvec(rotation, self.direction)
+
+    def jacobian(self) -> torch.Tensor:
+        r"""The gravity's derivative in its parameter: the identity ``(..., 3, 3)`` when ``free``, else
+        ``(..., 3, 2)`` in ``tangent``: with :math:`w = \delta_1 b_1 + \delta_2 b_2`,
+        :math:`\exp(w + B d) = \exp(J_l(w) B d) \exp(w)` to first order, so the derivative is
+        :math:`-[g]_\times J_l(w) B` with SO(3)'s left Jacobian
+        :math:`J_l(w) = I + \frac{1 - \cos\theta}{\theta^2} [w]_\times + \frac{\theta - \sin\theta}{\theta^3} [w]_\times^2`."""
+        if self.free:
+            return torch.eye(3, dtype=self.vector.dtype, device=self.vector.device).expand(*self.vector.shape, 3)
+        basis_t = self.basis.mT  # (..., 3, 2)
+        w = (basis_t @ self.tangent.unsqueeze(-1)).squeeze(-1)
+        _, b, c = exp_coefficients(w.square().sum(-1))
+        hat_w = hat_so3(w)
+        left = torch.eye(3, dtype=w.dtype, device=w.device) + b[..., None, None] * hat_w + c[..., None, None] * (hat_w @ hat_w)
+        return -hat_so3(self()) @ left @ basis_t
 
 
 class ConstantBias(nn.Module):
@@ -414,8 +430,8 @@ class ImuModel(nn.Module):
         :math:`\partial y / \partial \omega = -[\omega \times r]_\times - [\omega]_\times [r]_\times`,
         :math:`\partial y / \partial r = [\alpha]_\times + [\omega]_\times^2`, and a left rotation
         :math:`\epsilon` of :math:`R_{bi}` moves :math:`R_{bi}^\top x` by :math:`R_{bi}^\top [x]_\times \epsilon`.
-        The extrinsic's and gravity's own parametrisations enter through their per-sequence Jacobians
-        (forward mode on a few numbers, :func:`~torchspline._term_linearisation.own_jacobians`).
+        The extrinsic's tangent enters through SE(3)'s left Jacobian (a tangent step is the left
+        perturbation :math:`J_l(\phi)\,\delta` of ``T_body_imu``), gravity's through :meth:`Gravity.jacobian`.
 
         Args:
             as for :meth:`residuals`.
@@ -458,26 +474,20 @@ class ImuModel(nn.Module):
             [torch.cat([zeros, gyro_omega, zeros, zeros], -1), torch.cat([accel_e, accel_omega, accel_alpha, d_acceleration], -1)], -2
         )
 
-        batch_dims = self.body_imu_tangent.ndim - 1
         parameters: list[tuple[nn.Parameter, torch.Tensor]] = []
         if self.body_imu_tangent.requires_grad:
-            (d_pose,) = own_jacobians(self, lambda m: m.T_body_imu(), ["body_imu_tangent"], batch_dims)
-            d_pose = d_pose.to(dtype).unsqueeze(-4)  # (*B, 1, 4, 4, 6)
-            # The left rotation of R_bi per tangent component: vee(dR R^T).
-            spin = torch.einsum("...ijk,...lj->...ilk", d_pose[..., :3, :3, :], body_imu[..., None, :3, :3])
-            epsilon = vee_so3(spin.movedim(-1, -3)).mT
+            # exp(phi + d) = exp(J_l(phi) d) exp(phi): a tangent step's left perturbation of T_body_imu,
+            # which turns R_bi by its rotation part and moves the lever by [-[r]x, I] of it.
+            left = right_jacobian_se3(-self.body_imu_tangent.detach()).to(dtype).unsqueeze(-3)  # J_l(phi), (*B, 1, 6, 6)
+            epsilon = left[..., 3:, :]
             d_lever = rotation_ib @ (hat_so3(alpha) + hat_omega @ hat_omega) / sigma_a
             gyro_extrinsic = rotation_ib @ hat_omega @ epsilon / sigma_g
-            accel_extrinsic = rotation_ib @ hat_so3(y) @ epsilon / sigma_a + d_lever @ d_pose[..., :3, 3, :]
+            accel_extrinsic = rotation_ib @ hat_so3(y) @ epsilon / sigma_a + d_lever @ (left[..., :3, :] - hat_lever @ epsilon)
             parameters.append((self.body_imu_tangent, torch.cat([gyro_extrinsic, accel_extrinsic], -2)))
-        gravity_names = [name for name, p in self.gravity.named_parameters() if p.requires_grad]
-        d_gravity = own_jacobians(self.gravity, lambda m: m(), gravity_names, batch_dims)
-        for name, jacobian in zip(gravity_names, d_gravity):
-            parameter = self.gravity.get_parameter(name)
-            jacobian = jacobian.to(dtype).reshape(*jacobian.shape[: batch_dims + 1], -1).unsqueeze(-3)  # (*B, 1, 3, size)
-            accel_gravity = -(d_acceleration @ jacobian)
-            full = torch.cat([accel_gravity.new_zeros(accel_gravity.shape), accel_gravity], -2)
-            parameters.append((parameter, full.reshape(*full.shape[:-1], *parameter.shape[batch_dims:])))
+        gravity_parameter = self.gravity.vector if self.gravity.free else self.gravity.tangent
+        if gravity_parameter.requires_grad:
+            accel_gravity = -(d_acceleration @ self.gravity.jacobian().detach().to(dtype).unsqueeze(-3))
+            parameters.append((gravity_parameter, torch.cat([accel_gravity.new_zeros(accel_gravity.shape), accel_gravity], -2)))
         eye = torch.eye(3, dtype=dtype, device=residual.device)
         for bias, sigma, first in ((self.gyroscope_bias.value, sigma_g, True), (self.accelerometer_bias.value, sigma_a, False)):
             if bias.requires_grad:

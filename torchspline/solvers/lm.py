@@ -23,7 +23,9 @@ never reads the position or the world-frame velocity; the others' Jacobian colum
 leaving them out is exact). (Forward mode through
 the spline itself, :class:`LocalTrajectory`, is what the unrolled solver differentiates; it gives the
 same blocks, tests/test_lm.py, at 2-3 times the cost.) Terms that never evaluate the trajectory
-(priors) contribute to the globals only.
+(priors) contribute to the globals only. A term that knows its Jacobians in the spline outputs and
+the globals (a :class:`~torchspline._term_linearisation.ClosedFormTerm`, such as the IMU's,
+:func:`~torchspline.residuals.imu_term`) returns them in place of the second pass.
 
 Steps that raise the cost, produce non-finite values or leave the spline's time range are rejected
 and the damping raised; the result records why the solver stopped.
