@@ -138,3 +138,15 @@ def test_scaled_and_masked_linearisations():
     masked = poisoned.masked(data.mask)
     assert torch.isfinite(masked.residual).all() and (masked.residual[~data.mask] == 0).all()
     assert torch.equal(masked.residual[data.mask], found.residual[data.mask])
+
+
+def test_a_closed_form_term_must_lead_with_the_batch_shape():
+    objective, spline, imu, data = imu_problem((2,))
+
+    def first_sequence(objective, trajectory):
+        found = objective.imu.linearised(trajectory, data)
+        return found._replace(residual=found.residual[0])
+
+    term = ClosedFormTerm(imu_term(data).residuals, first_sequence)
+    with pytest.raises(TorchsplineError, match="batch shape"):
+        _linearise(objective, spline, [term], _global_parameters(objective, spline))

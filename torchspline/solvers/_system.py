@@ -331,6 +331,11 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
     return band, border.reshape(*batch, k, 6, g_total), corner, grad_b.reshape(*batch, k, 6), grad_g, sizes
 
 
+def _check_batch(residual: torch.Tensor, batch: tuple[int, ...]) -> None:
+    if tuple(residual.shape[: len(batch)]) != batch:
+        raise TorchsplineError(f"a term's residuals must lead with the spline's batch shape {batch}, got shape {tuple(residual.shape)}")
+
+
 def _closed_form_jacobians(term, objective, spline, linearisation, globals_):
     """A :class:`~torchspline._term_linearisation.ClosedFormTerm`'s Jacobians, as
     :func:`_forward_jacobians` returns them, through the spline outputs' recorded Jacobians; None for
@@ -350,6 +355,7 @@ def _closed_form_jacobians(term, objective, spline, linearisation, globals_):
     dtype = spline.control_tangent.dtype
     record = recorder.records[0]
     residual = found.residual.to(dtype)
+    _check_batch(residual, batch)
     d = residual.shape[-1]
     r = residual.reshape(*batch, -1, d)
     rows = r.shape[-2]
@@ -381,7 +387,6 @@ def _forward_jacobians(term, objective, spline, linearisation, globals_, values,
     order * 6) or None for a term that never evaluates the trajectory, jac_g (*B, M, d, G_used),
     used (the indices of the globals in jac_g), segment (*B, M))``."""
     batch = tuple(spline.batch_shape)
-    nb = len(batch)
     order = spline.order
     dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
     names = ["objective." + n for n, _ in globals_]
@@ -423,8 +428,7 @@ def _forward_jacobians(term, objective, spline, linearisation, globals_, values,
         jacobian_of = torch.func.jacfwd(f, argnums=tuple(range(len(used) + 1)), has_aux=True)
         jacobians, (residual, segment) = jacobian_of(first, *(zero_deltas[i] for i in used))
     residual = residual.to(dtype)
-    if tuple(residual.shape[:nb]) != batch:
-        raise TorchsplineError(f"a term's residuals must lead with the spline's batch shape {batch}, got shape {tuple(residual.shape)}")
+    _check_batch(residual, batch)
     d = residual.shape[-1]
     r = residual.reshape(*batch, -1, d)  # (*B, M, d)
     rows = r.shape[-2]
