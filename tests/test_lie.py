@@ -248,3 +248,25 @@ def test_nearest_rotation_is_the_closest_proper_rotation():
     assert float(torch.linalg.det(lie.nearest_rotation(reflection))) == pytest.approx(1.0)
     with pytest.raises(ShapeError, match=r"matrix must have shape \(\.\.\., 3, 3\)"):
         lie.nearest_rotation(torch.zeros(3, 4, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_right_jacobian_inverse_so3(dtype):
+    # Against forward mode of log(exp(w) exp(d)) at d = 0 (float64), over angles from 1e-8 rad through
+    # both sides of the series threshold to near pi; and the inverse of the right Jacobian (SE(3)'s
+    # rotation block) at every angle.
+    gen = torch.Generator().manual_seed(4)
+    axes = torch.nn.functional.normalize(torch.randn(9, 3, generator=gen, dtype=torch.float64), dim=-1)
+    angles = torch.tensor([1e-8, 1e-4, 0.05, 0.0999, 0.1001, 0.54, 0.56, 1.5, 3.1], dtype=torch.float64)
+    omega = angles[:, None] * axes
+    expected = torch.stack(
+        [torch.func.jacfwd(lambda d, w=w: lie.log_so3(lie.exp_so3(w) @ lie.exp_so3(d)))(torch.zeros(3, dtype=torch.float64)) for w in omega]
+    )
+    got = lie.right_jacobian_inverse_so3(omega.to(dtype)).to(torch.float64)
+    atol = 1e-12 if dtype == torch.float64 else 2e-5
+    assert (got - expected).abs().max() <= atol
+    jacobian = lie.right_jacobian_se3(torch.cat([torch.zeros_like(omega), omega], -1))[..., 3:, 3:]
+    assert (got @ jacobian - torch.eye(3, dtype=torch.float64)).abs().max() <= atol
+    assert lie.right_jacobian_inverse_so3(torch.zeros(2, 5, 3, dtype=dtype)).shape == (2, 5, 3, 3)
+    with pytest.raises(ShapeError):
+        lie.right_jacobian_inverse_so3(torch.zeros(4, dtype=dtype))

@@ -222,3 +222,31 @@ def test_cli_mocap_bad_input(files, tmp_path, capsys):
         err = capsys.readouterr().err
         assert f"--device {device}: expected a device this machine has" in err and "Traceback" not in err
     assert out.read_text() == "keep me\n"
+
+
+def test_closed_form_terms_give_the_forward_mode_system(monkeypatch):
+    # The mocap solve's pose and IMU terms are ClosedFormTerms: at the second round's state of a
+    # batch of two sequences of different lengths (padding, inflated sigmas, every global away from
+    # its start), their normal equations equal those of forward mode through the same terms.
+    from torchspline._term_linearisation import ClosedFormTerm
+    from torchspline.solvers import lm
+
+    captured = []
+    original = lm._linearise
+    monkeypatch.setattr(lm, "_linearise", lambda *args, **kwargs: captured.append(args) or original(*args, **kwargs))
+    scenarios = [mocap_scenario(duration_s=6.0, seed=0), mocap_scenario(duration_s=5.0, seed=2)]
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, max_iterations=2, noise_rounds=1)
+    objective, spline, terms, globals_ = captured[-1]
+    assert spline.batch_shape == (2,) and all(isinstance(t, ClosedFormTerm) for t in terms)
+    assert float(objective.imu.body_imu_tangent.detach().abs().max()) > 0
+    with torch.no_grad():
+        got = original(objective, spline, terms, globals_)
+        expected = original(objective, spline, [t.residuals for t in terms], globals_)
+    for a, b in zip((got[0].band, *got[1:3]), (expected[0].band, *expected[1:3])):  # band, border, corner
+        assert (a - b).abs().max() <= 1e-13 * b.abs().max()
+    # The gradients J^T r near the optimum are small sums of large terms: the residuals' last-bit
+    # differences (the closed form adds the lever acceleration in the body frame, forward mode in the
+    # world frame) show at 1e-12 of them.
+    for a, b in zip(got[3:5], expected[3:5]):
+        assert (a - b).abs().max() <= 1e-9 * b.abs().max()

@@ -53,6 +53,7 @@ __all__ = [
     "compose_se3",
     "ad_se3",
     "right_jacobian_se3",
+    "right_jacobian_inverse_so3",
     "adjoint_se3",
     "adjoint_se3_parts",
     "bracket_se3",
@@ -482,3 +483,41 @@ def right_jacobian_se3(xi: torch.Tensor) -> torch.Tensor:
     eye = torch.eye(6, dtype=xi.dtype, device=xi.device)
     coefficient = [c.unsqueeze(-1).unsqueeze(-1) for c in (c1, c2, c3, c4)]
     return eye - coefficient[0] * a1 + coefficient[1] * a2 - coefficient[2] * a3 + coefficient[3] * (a2 @ a2)
+
+
+def right_jacobian_inverse_so3(omega: torch.Tensor) -> torch.Tensor:
+    r"""Inverse of SO(3)'s right Jacobian: :math:`\log(\exp(\omega) \exp(\delta)) = \omega + J_r^{-1}(\omega)\,\delta`
+    to first order, the derivative of a rotation residual ``log(R_a^T R)`` in a body-frame error of ``R``.
+
+    .. math:: J_r^{-1} = I + \tfrac12 [\omega]_\times + c\,[\omega]_\times^2, \qquad
+              c = \frac{1}{\theta^2} - \frac{\cot(\theta/2)}{2\theta}
+              = \frac{1}{12} + \frac{\theta^2}{720} + \frac{\theta^4}{30240} + \frac{\theta^6}{1209600} + \dots
+
+    with the series below :math:`\theta^2 = 10^{-2}` (float64; 0.3 in float32), where the closed form
+    cancels; finite up to :math:`\theta = \pi` and beyond (``c = 1/\pi^2`` there; singular at :math:`2\pi`).
+    (kornia's ``So3`` has the right Jacobian, not its inverse.)
+
+    Args:
+        omega: rotation vectors, shape ``(..., 3)``.
+
+    Returns:
+        shape ``(..., 3, 3)``.
+
+    Example:
+        >>> omega = torch.tensor([0.3, -0.2, 0.5], dtype=torch.float64)
+        >>> delta = 1e-7 * torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64)
+        >>> exact = log_so3(exp_so3(omega) @ exp_so3(delta)) - omega
+        >>> bool(torch.allclose(exact, right_jacobian_inverse_so3(omega) @ delta, atol=1e-13))
+        True
+    """
+    check_shape(omega, "omega", ("...", 3))
+    theta2 = omega.square().sum(-1)
+    small = theta2 < (1e-2 if omega.dtype == torch.float64 else 0.3)
+    safe2 = torch.where(small, torch.ones_like(theta2), theta2)
+    theta = safe2.sqrt()
+    half = 0.5 * theta
+    series = 1.0 / 12.0 + theta2 / 720.0 + theta2 * theta2 / 30240.0 + theta2 * theta2 * theta2 / 1209600.0
+    c = torch.where(small, series, 1.0 / safe2 - half.cos() / (2.0 * theta * half.sin()))
+    hat = hat_so3(omega)
+    eye = torch.eye(3, dtype=omega.dtype, device=omega.device)
+    return eye + 0.5 * hat + c[..., None, None] * (hat @ hat)

@@ -42,7 +42,7 @@ from .errors import InitialisationError
 from .fit import _knot_layout, fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
 from .initialisation import START_TOLERANCE, InitialImu, initialise_imus_on_trajectories
-from .lie import log_so3, pose_from_parts
+from .lie import log_so3, pose_from_parts, right_jacobian_inverse_so3
 from .records import ImuMeasurements, MocapSequence, stack_padded
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
@@ -248,6 +248,18 @@ def _solve(
         scale = inflation[:, None, [0, 0, 0, 1, 1, 1]]
         return _pose_residuals(pose, measured[:, rows], position_sigma_m, rotation_sigma_rad) * pose_weight[:, rows] / scale
 
+    def pose_linearisation(obj: _MocapObjective, traj, rows: slice) -> TermLinearisation:
+        # In the rotation error e (R = R_0 (I + [e]x)) and the position: log(R_m^T R_0 exp(e)) moves
+        # by J_r^-1(log(R_m^T R_0)) e.
+        pose, measured_rows = traj.evaluate(t_poses[:, rows], derivatives=0).pose, measured[:, rows]
+        residual = _pose_residuals(pose, measured_rows, position_sigma_m, rotation_sigma_rad)
+        rotation = right_jacobian_inverse_so3(residual[..., 3:] * rotation_sigma_rad) / rotation_sigma_rad
+        position = torch.eye(3, dtype=residual.dtype, device=residual.device).expand_as(rotation) / position_sigma_m
+        zeros = torch.zeros_like(rotation)
+        d_outputs = torch.cat([torch.cat([zeros, position], -1), torch.cat([rotation, zeros], -1)], -2)
+        found = TermLinearisation(residual, d_outputs, (0, 1, 2, 3, 4, 5), [], [])
+        return found.scaled(pose_weight[:, rows] / inflation[:, None, [0, 0, 0, 1, 1, 1]])
+
     def imu_term(obj: _MocapObjective, traj, rows: slice) -> torch.Tensor:
         scale = inflation[:, None, [2, 2, 2, 3, 3, 3]]
         residuals = obj.imu.residuals(traj, t_imu[:, rows], gyroscope[:, rows], accelerometer[:, rows])
@@ -260,7 +272,8 @@ def _solve(
     # Rows in chunks: the solver linearises one term at a time, so its working memory follows the chunk
     # rather than the recordings' lengths.
     chunk = _CHUNK_ROWS if device.type != "cpu" else max(_MIN_SEQUENCE_ROWS, _CHUNK_ROWS // len(prepared))
-    terms = [functools.partial(pose_term, rows=slice(i, i + chunk)) for i in range(0, t_poses.shape[1], chunk)]
+    pose_rows = [slice(i, i + chunk) for i in range(0, t_poses.shape[1], chunk)]
+    terms = [ClosedFormTerm(functools.partial(pose_term, rows=r), functools.partial(pose_linearisation, rows=r)) for r in pose_rows]
     imu_rows = [slice(i, i + chunk) for i in range(0, t_imu.shape[1], chunk)]
     terms += [ClosedFormTerm(functools.partial(imu_term, rows=r), functools.partial(imu_linearisation, rows=r)) for r in imu_rows]
 
