@@ -10,8 +10,8 @@
     closed form (``SE3Spline.local_jacobians``); the evaluation alone for scale.
 (c) One linearisation of ``calibrate_imu_to_mocap``'s problem (10 s sequences, 100 Hz poses, 200 Hz
     IMU, the first Levenberg-Marquardt iteration's state), B = 1 and 8: the solver's two-pass
-    scheme (the IMU term in closed form, ``ImuModel.linearised_residuals``, and by forward mode
-    through the term) against forward mode through everything (``LocalTrajectory``, what the
+    scheme (the pose and IMU terms in closed form, ``ImuModel.linearised_residuals``, and by
+    forward mode through the terms) against forward mode through everything (``LocalTrajectory``, what the
     unrolled solver uses); the benchmark checks that they give the same normal equations.
 (d) The same linearisation (two-pass) with each term's rows in chunks of 4096, 1024, 512 and 256 per
     sequence (the solver's: 8192 rows of the whole batch on CPU, so 8192 at B = 1 and 1024 at B = 8):
@@ -134,13 +134,13 @@ def linearisations() -> None:
             forward = _linearise(objective, spline, terms, globals_, graph=True)
             for got, expected in zip((fast[0].band, *fast[1:5]), (forward[0].band, *forward[1:5])):
                 assert (got - expected).abs().max() <= 1e-9 * expected.abs().max()
-            plain = [t.residuals if isinstance(t, ClosedFormTerm) else t for t in terms]  # every term by forward mode
+            plain = [t.residuals if isinstance(t, ClosedFormTerm) else t for t in terms]  # forward mode through every term
             two_pass = best_of(lambda: _linearise(objective, spline, terms, globals_))
             two_pass_forward = best_of(lambda: _linearise(objective, spline, plain, globals_))
             forward_mode = best_of(lambda: _linearise(objective, spline, terms, globals_, graph=True))
         print(
             f"    B = {batch}: forward mode {forward_mode:6.3f} s, two-pass {two_pass_forward:6.3f} s, "
-            f"two-pass with the IMU term in closed form {two_pass:6.3f} s ({forward_mode / two_pass:.1f}x)"
+            f"two-pass with the closed-form terms {two_pass:6.3f} s ({forward_mode / two_pass:.1f}x)"
         )
 
 
