@@ -23,14 +23,14 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
+from kornia.geometry.liegroup import So3
 from torch import nn
 
-from ._soa import exp_coefficients
 from ._term_linearisation import TermLinearisation
 from ._validation import check_shape
 from .errors import TorchsplineError
 from .lie import cross3, exp_so3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, right_jacobian_se3
-from .spline import RdSpline, SE3Spline, SplitSpline
+from .spline import RdSpline, SE3Spline, SplineEvaluation, SplitSpline
 
 __all__ = [
     "ImuConfigError",
@@ -175,16 +175,12 @@ class Gravity(nn.Module):
         r"""The gravity's derivative in its parameter: the identity ``(..., 3, 3)`` when ``free``, else
         ``(..., 3, 2)`` in ``tangent``: with :math:`w = \delta_1 b_1 + \delta_2 b_2`,
         :math:`\exp(w + B d) = \exp(J_l(w) B d) \exp(w)` to first order, so the derivative is
-        :math:`-[g]_\times J_l(w) B` with SO(3)'s left Jacobian
-        :math:`J_l(w) = I + \frac{1 - \cos\theta}{\theta^2} [w]_\times + \frac{\theta - \sin\theta}{\theta^3} [w]_\times^2`."""
+        :math:`-[g]_\times J_l(w) B` with SO(3)'s left Jacobian (kornia's ``So3.left_jacobian``)."""
         if self.free:
             return torch.eye(3, dtype=self.vector.dtype, device=self.vector.device).expand(*self.vector.shape, 3)
         basis_t = self.basis.mT  # (..., 3, 2)
         w = (basis_t @ self.tangent.unsqueeze(-1)).squeeze(-1)
-        _, b, c = exp_coefficients(w.square().sum(-1))
-        hat_w = hat_so3(w)
-        left = torch.eye(3, dtype=w.dtype, device=w.device) + b[..., None, None] * hat_w + c[..., None, None] * (hat_w @ hat_w)
-        return -hat_so3(self()) @ left @ basis_t
+        return -hat_so3(self()) @ So3.left_jacobian(w) @ basis_t
 
 
 class ConstantBias(nn.Module):
@@ -291,6 +287,24 @@ class ImuPrediction(NamedTuple):
     specific_force_imu: torch.Tensor
 
 
+class _Kinematics(NamedTuple):
+    """:meth:`ImuModel.predict`'s result with what its closed-form Jacobians read: the spline
+    evaluation, ``R_body_imu`` and the lever ``(*B, 1, 3, 3)`` / ``(*B, 1, 3)``, gravity ``(*B, 1, 3)``
+    and the specific force in the body frame ``(..., M, 3)``."""
+
+    prediction: ImuPrediction
+    evaluation: SplineEvaluation
+    rotation_bi: torch.Tensor
+    lever: torch.Tensor
+    gravity: torch.Tensor
+    specific_force_body: torch.Tensor
+
+
+def _check_measurements(t_imu: torch.Tensor, gyroscope: torch.Tensor, accelerometer: torch.Tensor) -> None:
+    check_shape(gyroscope, "gyroscope", ("...", t_imu.shape[-1], 3))
+    check_shape(accelerometer, "accelerometer", ("...", t_imu.shape[-1], 3))
+
+
 class ImuModel(nn.Module):
     """An IMU rigidly attached to a trajectory's body, with its noise, biases, gravity and clock.
 
@@ -376,6 +390,10 @@ class ImuModel(nn.Module):
         Raises:
             TimeRangeError: an IMU time whose spline time lies outside the trajectory.
         """
+        return self._kinematics(trajectory, t_imu).prediction
+
+    def _kinematics(self, trajectory: SE3Spline | SplitSpline, t_imu: torch.Tensor) -> _Kinematics:
+        """:meth:`predict` with the spline evaluation and the quantities its closed-form Jacobians read."""
         out = trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2)
         rotation_wb = out.pose[..., :3, :3]
         omega, alpha = out.angular_velocity_body, out.angular_acceleration_body
@@ -386,7 +404,8 @@ class ImuModel(nn.Module):
         acceleration_imu_world = out.acceleration_world + matvec(rotation_wb, lever_acc)
         gravity = self.gravity().to(rotation_wb.dtype).unsqueeze(-2)
         specific_force_body = mat_t_vec(rotation_wb, acceleration_imu_world - gravity)
-        return ImuPrediction(mat_t_vec(rotation_bi, omega), mat_t_vec(rotation_bi, specific_force_body))
+        prediction = ImuPrediction(mat_t_vec(rotation_bi, omega), mat_t_vec(rotation_bi, specific_force_body))
+        return _Kinematics(prediction, out, rotation_bi, lever, gravity, specific_force_body)
 
     def residuals(
         self, trajectory: SE3Spline | SplitSpline, t_imu: torch.Tensor, gyroscope: torch.Tensor, accelerometer: torch.Tensor
@@ -402,9 +421,13 @@ class ImuModel(nn.Module):
         Returns:
             ``(r_gyroscope, r_accelerometer)``, each ``(..., M, 3)``, in units of the discrete sigma.
         """
-        check_shape(gyroscope, "gyroscope", ("...", t_imu.shape[-1], 3))
-        check_shape(accelerometer, "accelerometer", ("...", t_imu.shape[-1], 3))
-        pred = self.predict(trajectory, t_imu)
+        _check_measurements(t_imu, gyroscope, accelerometer)
+        return self._whitened(self.predict(trajectory, t_imu), t_imu, gyroscope, accelerometer)
+
+    def _whitened(
+        self, pred: ImuPrediction, t_imu: torch.Tensor, gyroscope: torch.Tensor, accelerometer: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`residuals` from the prediction."""
         dtype = pred.angular_velocity_imu.dtype
         if self.intrinsics is not None:
             gyroscope = matvec(self.intrinsics.gyroscope_matrix().to(dtype).unsqueeze(-3), gyroscope)
@@ -419,7 +442,8 @@ class ImuModel(nn.Module):
         r""":meth:`residuals` as one ``(..., M, 6)`` tensor (gyroscope, then accelerometer) with its
         Jacobians in closed form, for the solvers (:class:`~torchspline._term_linearisation.ClosedFormTerm`):
         about ten products per row instead of forward mode's 27 tangent directions through every
-        operation (mocap problem, 4,096 rows: 75 -> 8 ms, docs/benchmarks.md).
+        operation (one chunk of 4,096 rows of the batched mocap problem, beyond the spline's first pass:
+        75 ms by forward mode, 4.8-5.5 ms this way, docs/benchmarks.md).
 
         With ``R = R_0 (I + [e]_\times)``, :math:`z = R_0^\top (a - g)`, the lever acceleration
         :math:`c = \alpha \times r + \omega \times (\omega \times r)` and :math:`y = z + c`:
@@ -443,25 +467,16 @@ class ImuModel(nn.Module):
         constant = isinstance(self.gyroscope_bias, ConstantBias) and isinstance(self.accelerometer_bias, ConstantBias)
         if self.intrinsics is not None or not constant:
             return None
-        check_shape(gyroscope, "gyroscope", ("...", t_imu.shape[-1], 3))
-        check_shape(accelerometer, "accelerometer", ("...", t_imu.shape[-1], 3))
-        out = trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2)
-        rotation_wb = out.pose[..., :3, :3]
-        omega, alpha = out.angular_velocity_body, out.angular_acceleration_body
-        dtype = rotation_wb.dtype
-        body_imu = self.T_body_imu().detach().to(dtype)
-        rotation_ib = body_imu[..., None, :3, :3].mT  # R_bi^T, (*B, 1, 3, 3)
-        lever = body_imu[..., None, :3, 3]
-        gravity = self.gravity().detach().to(dtype).unsqueeze(-2)
-        z = mat_t_vec(rotation_wb, out.acceleration_world - gravity)
+        _check_measurements(t_imu, gyroscope, accelerometer)
+        kinematics = self._kinematics(trajectory, t_imu)
+        residual = torch.cat(self._whitened(kinematics.prediction, t_imu, gyroscope, accelerometer), -1)
+        out, lever, y = kinematics.evaluation, kinematics.lever, kinematics.specific_force_body
+        rotation_wb, omega, alpha = out.pose[..., :3, :3], out.angular_velocity_body, out.angular_acceleration_body
+        rotation_ib = kinematics.rotation_bi.mT  # R_bi^T, (*B, 1, 3, 3)
+        z = mat_t_vec(rotation_wb, out.acceleration_world - kinematics.gravity)
         omega_lever = cross3(omega, lever)
-        y = z + cross3(alpha, lever) + cross3(omega, omega_lever)
         sigma_g, sigma_a = self.noise.gyroscope_sigma, self.noise.accelerometer_sigma
-        b_g, b_a = self.gyroscope_bias.value.detach().to(dtype), self.accelerometer_bias.value.detach().to(dtype)
-        r_gyro = (matvec(rotation_ib, omega) + b_g.unsqueeze(-2) - gyroscope) / sigma_g
-        r_accel = (matvec(rotation_ib, y) + b_a.unsqueeze(-2) - accelerometer) / sigma_a
-        residual = torch.cat([r_gyro, r_accel], -1)
-        rows = residual.shape[:-1]
+        dtype, rows = residual.dtype, residual.shape[:-1]
 
         hat_lever, hat_omega = hat_so3(lever), hat_so3(omega)
         d_acceleration = rotation_ib @ rotation_wb.mT / sigma_a  # also minus the gravity's
