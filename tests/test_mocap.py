@@ -245,8 +245,7 @@ def test_closed_form_terms_give_the_forward_mode_system(monkeypatch):
         expected = original(objective, spline, [t.residuals for t in terms], globals_)
     for a, b in zip((got[0].band, *got[1:3]), (expected[0].band, *expected[1:3])):  # band, border, corner
         assert (a - b).abs().max() <= 1e-13 * b.abs().max()
-    # The gradients J^T r near the optimum are small sums of large terms: the residuals' last-bit
-    # differences (the closed form adds the lever acceleration in the body frame, forward mode in the
-    # world frame) show at 1e-12 of them.
+    # The gradients J^T r near the optimum are small sums of large terms: the Jacobians' last-bit
+    # differences show at about 1e-13 of them.
     for a, b in zip(got[3:5], expected[3:5]):
-        assert (a - b).abs().max() <= 1e-9 * b.abs().max()
+        assert (a - b).abs().max() <= 1e-11 * b.abs().max()

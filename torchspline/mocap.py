@@ -243,31 +243,36 @@ def _solve(
     # inflated by (variance components, see calibrate_imu_to_mocap); 1 to start.
     inflation = torch.ones(len(prepared), 4, dtype=torch.float64, device=device)
 
+    def pose_factor(rows: slice) -> torch.Tensor:
+        """The pose rows' mask over their inflated sigmas, ``(B, rows, 6)``."""
+        return pose_weight[:, rows] / inflation[:, None, [0, 0, 0, 1, 1, 1]]
+
+    def imu_factor(rows: slice) -> torch.Tensor:
+        """The IMU rows' mask over their inflated sigmas, ``(B, rows, 6)``."""
+        return imu_weight[:, rows] / inflation[:, None, [2, 2, 2, 3, 3, 3]]
+
     def pose_term(obj: _MocapObjective, traj, rows: slice) -> torch.Tensor:
         pose = traj.evaluate(t_poses[:, rows], derivatives=0).pose
-        scale = inflation[:, None, [0, 0, 0, 1, 1, 1]]
-        return _pose_residuals(pose, measured[:, rows], position_sigma_m, rotation_sigma_rad) * pose_weight[:, rows] / scale
+        return _pose_residuals(pose, measured[:, rows], position_sigma_m, rotation_sigma_rad) * pose_factor(rows)
 
     def pose_linearisation(obj: _MocapObjective, traj, rows: slice) -> TermLinearisation:
         # In the rotation error e (R = R_0 (I + [e]x)) and the position: log(R_m^T R_0 exp(e)) moves
         # by J_r^-1(log(R_m^T R_0)) e.
-        pose, measured_rows = traj.evaluate(t_poses[:, rows], derivatives=0).pose, measured[:, rows]
-        residual = _pose_residuals(pose, measured_rows, position_sigma_m, rotation_sigma_rad)
+        pose = traj.evaluate(t_poses[:, rows], derivatives=0).pose
+        residual = _pose_residuals(pose, measured[:, rows], position_sigma_m, rotation_sigma_rad)
         rotation = right_jacobian_inverse_so3(residual[..., 3:] * rotation_sigma_rad) / rotation_sigma_rad
         position = torch.eye(3, dtype=residual.dtype, device=residual.device).expand_as(rotation) / position_sigma_m
         zeros = torch.zeros_like(rotation)
         d_outputs = torch.cat([torch.cat([zeros, position], -1), torch.cat([rotation, zeros], -1)], -2)
-        found = TermLinearisation(residual, d_outputs, (0, 1, 2, 3, 4, 5), [], [])
-        return found.scaled(pose_weight[:, rows] / inflation[:, None, [0, 0, 0, 1, 1, 1]])
+        return TermLinearisation(residual, d_outputs, (0, 1, 2, 3, 4, 5), [], []).scaled(pose_factor(rows))
 
     def imu_term(obj: _MocapObjective, traj, rows: slice) -> torch.Tensor:
-        scale = inflation[:, None, [2, 2, 2, 3, 3, 3]]
         residuals = obj.imu.residuals(traj, t_imu[:, rows], gyroscope[:, rows], accelerometer[:, rows])
-        return torch.cat(residuals, -1) * imu_weight[:, rows] / scale
+        return torch.cat(residuals, -1) * imu_factor(rows)
 
     def imu_linearisation(obj: _MocapObjective, traj, rows: slice) -> TermLinearisation | None:
         found = obj.imu.linearised_residuals(traj, t_imu[:, rows], gyroscope[:, rows], accelerometer[:, rows])
-        return None if found is None else found.scaled(imu_weight[:, rows] / inflation[:, None, [2, 2, 2, 3, 3, 3]])
+        return None if found is None else found.scaled(imu_factor(rows))
 
     # Rows in chunks: the solver linearises one term at a time, so its working memory follows the chunk
     # rather than the recordings' lengths.
