@@ -270,3 +270,25 @@ def test_right_jacobian_inverse_so3(dtype):
     assert lie.right_jacobian_inverse_so3(torch.zeros(2, 5, 3, dtype=dtype)).shape == (2, 5, 3, 3)
     with pytest.raises(ShapeError):
         lie.right_jacobian_inverse_so3(torch.zeros(4, dtype=dtype))
+
+
+@pytest.mark.grad
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_right_jacobian_inverse_se3(dtype):
+    # Against forward mode of log(exp(xi) exp(d)) at d = 0 (float64), over rotation angles from 1e-8 rad
+    # through both sides of the series threshold to near pi, with translations of up to 2 m; and the
+    # product with the right Jacobian is the identity.
+    gen = torch.Generator().manual_seed(5)
+    axes = torch.nn.functional.normalize(torch.randn(9, 3, generator=gen, dtype=torch.float64), dim=-1)
+    angles = torch.tensor([1e-8, 1e-4, 0.05, 0.0999, 0.1001, 0.54, 0.56, 1.5, 3.1], dtype=torch.float64)
+    xi = torch.cat([2.0 * torch.randn(9, 3, generator=gen, dtype=torch.float64), angles[:, None] * axes], -1)
+    expected = torch.stack(
+        [torch.func.jacfwd(lambda d, x=x: lie.log_se3(lie.exp_se3(x) @ lie.exp_se3(d)))(torch.zeros(6, dtype=torch.float64)) for x in xi]
+    )
+    got = lie.right_jacobian_inverse_se3(xi.to(dtype)).to(torch.float64)
+    atol = 1e-11 if dtype == torch.float64 else 1e-4
+    assert (got - expected).abs().max() <= atol
+    assert (got @ lie.right_jacobian_se3(xi) - torch.eye(6, dtype=torch.float64)).abs().max() <= atol
+    assert lie.right_jacobian_inverse_se3(torch.zeros(2, 5, 6, dtype=dtype)).shape == (2, 5, 6, 6)
+    with pytest.raises(ShapeError):
+        lie.right_jacobian_inverse_se3(torch.zeros(3, dtype=dtype))

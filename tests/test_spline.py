@@ -161,6 +161,39 @@ def test_evaluate_local_gives_the_control_pose_jacobian_blocks(cls, order, batch
 
 
 @pytest.mark.grad
+@pytest.mark.parametrize("cls", CLASSES)
+@pytest.mark.parametrize("motion", ["random", "still", "near_pi"])
+def test_relative_linearisation_equals_autodiff(cls, motion):
+    # The closed-form Jacobians of the blended vectors against forward mode of pair_tangents through
+    # apply_increments of both poses: random steps, identical neighbours (relative vectors zero) and
+    # relative rotations of 3.1 rad; batched (2, K).
+    if motion == "random":
+        poses = random_walk_poses(7, step=0.6, seed=3, batch=(2,))
+    elif motion == "still":
+        poses = exp_se3(torch.tensor([0.3, -0.2, 0.1, 0.4, 0.5, -0.6], dtype=F64)).expand(2, 7, 4, 4)
+    else:
+        turns = torch.zeros(2, 7, 6, dtype=F64)
+        turns[..., 4] = 3.1 * torch.arange(7, dtype=F64)
+        turns[..., 1] = 0.7 * torch.arange(7, dtype=F64)
+        poses = exp_se3(turns)
+    spline = cls.from_poses(poses, dt=0.2)
+    linearisation = spline.relative_linearisation()
+    earlier, later = spline.reference_poses[:, :-1], spline.reference_poses[:, 1:]
+
+    def pair(increment_a, increment_b):
+        return spline.pair_tangents(*spline.apply_increments(increment_a, earlier), *spline.apply_increments(increment_b, later))
+
+    zero = torch.zeros(2, 6, 6, dtype=F64)
+    d_a, d_b = torch.func.jacfwd(pair, argnums=(0, 1))(zero, zero)
+    # Each pair depends only on its own increments: the diagonal of (2, 6, 6, 2, 6, 6).
+    d_a = d_a.diagonal(dim1=0, dim2=3).diagonal(dim1=0, dim2=2).permute(2, 3, 0, 1)
+    d_b = d_b.diagonal(dim1=0, dim2=3).diagonal(dim1=0, dim2=2).permute(2, 3, 0, 1)
+    assert torch.allclose(linearisation.relative, pair(zero, zero), atol=1e-14)
+    assert (linearisation.jacobian_earlier - d_a).abs().max() < 1e-11
+    assert (linearisation.jacobian_later - d_b).abs().max() < 1e-11
+
+
+@pytest.mark.grad
 @pytest.mark.parametrize("order", [2, 4, 5])
 @pytest.mark.parametrize("batch", [(), (2,)])
 @pytest.mark.parametrize("derivatives", [0, 1, 2])

@@ -54,6 +54,7 @@ __all__ = [
     "ad_se3",
     "right_jacobian_se3",
     "right_jacobian_inverse_so3",
+    "right_jacobian_inverse_se3",
     "adjoint_se3",
     "adjoint_se3_parts",
     "bracket_se3",
@@ -521,3 +522,34 @@ def right_jacobian_inverse_so3(omega: torch.Tensor) -> torch.Tensor:
     hat = hat_so3(omega)
     eye = torch.eye(3, dtype=omega.dtype, device=omega.device)
     return eye + 0.5 * hat + c[..., None, None] * (hat @ hat)
+
+
+def right_jacobian_inverse_se3(xi: torch.Tensor) -> torch.Tensor:
+    r"""Inverse of SE(3)'s right Jacobian: :math:`\log(\exp(\xi) \exp(\delta)) = \xi + J_r^{-1}(\xi)\,\delta`
+    to first order, in ``[upsilon, omega]`` order.
+
+    :func:`right_jacobian_se3` is block upper-triangular, :math:`\begin{bmatrix} J & Q \\ 0 & J \end{bmatrix}`
+    with :math:`J` SO(3)'s right Jacobian of :math:`\omega`, so its inverse is
+    :math:`\begin{bmatrix} J^{-1} & -J^{-1} Q J^{-1} \\ 0 & J^{-1} \end{bmatrix}`, with :math:`J^{-1}` from
+    :func:`right_jacobian_inverse_so3` (its series below :math:`\theta^2 = 10^{-2}`, finite up to and beyond
+    :math:`\theta = \pi`; singular at :math:`2\pi`).
+
+    Args:
+        xi: ``[upsilon, omega]``, shape ``(..., 6)``.
+
+    Returns:
+        shape ``(..., 6, 6)``.
+
+    Example:
+        >>> xi = torch.tensor([0.1, 0.2, -0.3, 0.4, -0.5, 0.6], dtype=torch.float64)
+        >>> delta = 1e-7 * torch.tensor([1.0, -2.0, 0.5, 0.3, 0.2, -1.0], dtype=torch.float64)
+        >>> exact = log_se3(exp_se3(xi) @ exp_se3(delta)) - xi
+        >>> bool(torch.allclose(exact, right_jacobian_inverse_se3(xi) @ delta, atol=1e-13))
+        True
+    """
+    check_shape(xi, "xi", ("...", 6))
+    inverse = right_jacobian_inverse_so3(xi[..., 3:])
+    coupling = -inverse @ right_jacobian_se3(xi)[..., :3, 3:] @ inverse
+    upper = torch.cat([inverse, coupling], dim=-1)
+    lower = torch.cat([torch.zeros_like(inverse), inverse], dim=-1)
+    return torch.cat([upper, lower], dim=-2)

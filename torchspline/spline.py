@@ -37,11 +37,22 @@ from torch import nn
 
 from . import _kernels
 from ._local_jacobians import se3_local_jacobians
-from ._rowwise import rowwise_jacobian
 from ._validation import check_shape
 from .basis import basis_polynomials, blending_rows
 from .errors import ShapeError, TimeRangeError
-from .lie import cross3, exp_so3, left_perturb_parts, log_se3_parts, log_so3, mat_t_vec, matmul3, pose_from_parts
+from .lie import (
+    adjoint_se3_parts,
+    cross3,
+    exp_so3,
+    left_perturb_parts,
+    log_se3_parts,
+    log_so3,
+    mat_t_vec,
+    matmul3,
+    pose_from_parts,
+    right_jacobian_inverse_se3,
+    right_jacobian_inverse_so3,
+)
 
 __all__ = ["SplineEvaluation", "RdEvaluation", "SE3Spline", "SplitSpline", "RdSpline", "compiled_kernels"]
 
@@ -401,32 +412,20 @@ class _LieSpline(_UniformSpline):
 
     def _relative_jacobians(self, rotation_k: torch.Tensor, position_k: torch.Tensor) -> RelativeLinearisation:
         """The relative vectors ``(..., K - 1, 6)`` and their Jacobians ``(..., K - 1, 6, 6)`` with respect to
-        left increments of the earlier and of the later control pose, every knot at once (differentiable
-        when the control poses are).
+        left increments of the earlier and of the later control pose, every knot at once, in closed form
+        (:meth:`pair_jacobian_later`; differentiable when the control poses are, and inside ``torch.func``
+        transforms). The increments enter ``T_a^-1 T_b`` as ``T_a^-1 exp(-delta_a) exp(delta_b) T_b``, so
+        the earlier pose's Jacobian is the later one's negated.
 
-        Reverse mode (:func:`~torchspline._rowwise.rowwise_jacobian`; 4x faster than forward mode
-        for 200 knots, measured: 10 against 40 ms), except inside a ``torch.func`` transform (a caller's
-        ``jacfwd`` around :meth:`evaluate_local`), where a backward pass cannot run. When the control
-        poses carry a graph (the unrolled solver) the Jacobians keep it (double backward; three unrolled
-        steps on the 10 s problem of ``benchmarks/implicit_gradient.py`` took 3.4-3.9 s this way and
-        3.4 s with forward mode inside autograd).
+        Reverse mode through :meth:`pair_tangents` gave the same numbers (tests/test_spline.py compares
+        them with forward mode) and took 9.2 ms for 200 knots and 20 ms for 8 x 200 on the 2-core CI VM,
+        against 2.0-2.6 and 6-8 ms for the closed form (medians of 30, 2026-12-21).
         """
-        earlier = pose_from_parts(rotation_k[..., :-1, :, :], position_k[..., :-1, :])
-        later = pose_from_parts(rotation_k[..., 1:, :, :], position_k[..., 1:, :])
-
-        def pair(increment_earlier: torch.Tensor, increment_later: torch.Tensor) -> torch.Tensor:
-            return self.pair_tangents(*self.apply_increments(increment_earlier, earlier), *self.apply_increments(increment_later, later))
-
-        differentiable = torch.is_grad_enabled() and (rotation_k.requires_grad or position_k.requires_grad)
-        if torch._C._functorch.peek_interpreter_stack() is not None:  # inside a torch.func transform
-            zero = rotation_k.new_zeros(6)
-            jacobians, relative = torch.func.jacfwd(lambda a, b: (pair(a, b),) * 2, argnums=(0, 1), has_aux=True)(zero, zero)
-            return RelativeLinearisation(relative, *jacobians)
-        with torch.enable_grad():
-            increments = [rotation_k.new_zeros(earlier.shape[:-2] + (6,), requires_grad=True) for _ in range(2)]
-            relative = pair(*increments)
-            jacobian_prev, jacobian_next = rowwise_jacobian(relative, increments, create_graph=differentiable)
-        return RelativeLinearisation(relative if differentiable else relative.detach(), jacobian_prev, jacobian_next)
+        rotation_a, position_a = rotation_k[..., :-1, :, :], position_k[..., :-1, :]
+        rotation_b, position_b = rotation_k[..., 1:, :, :], position_k[..., 1:, :]
+        relative = self.pair_tangents(rotation_a, position_a, rotation_b, position_b)
+        jacobian_later = self.pair_jacobian_later(relative, rotation_b, position_b)
+        return RelativeLinearisation(relative, -jacobian_later, jacobian_later)
 
     @staticmethod
     def first_order_increment(tangent: torch.Tensor, rotation: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -439,6 +438,12 @@ class _LieSpline(_UniformSpline):
         rotation_a: torch.Tensor, position_a: torch.Tensor, rotation_b: torch.Tensor, position_b: torch.Tensor
     ) -> torch.Tensor:
         """The vector ``(..., 6)`` the product formula blends between consecutive control poses a and b."""
+        raise NotImplementedError
+
+    @staticmethod
+    def pair_jacobian_later(relative: torch.Tensor, rotation_b: torch.Tensor, position_b: torch.Tensor) -> torch.Tensor:
+        """The derivative ``(..., 6, 6)`` of :meth:`pair_tangents` ``relative`` ``(..., 6)`` with respect to a
+        left increment (:meth:`apply_increments`) of pose b (rotation ``(..., 3, 3)``, position ``(..., 3)``)."""
         raise NotImplementedError
 
     def forward(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
@@ -485,6 +490,12 @@ class SE3Spline(_LieSpline):
     ) -> torch.Tensor:
         # log(T_a^-1 T_b): R = R_a^T R_b, t = R_a^T (p_b - p_a).
         return log_se3_parts(matmul3(rotation_a.mT, rotation_b), mat_t_vec(rotation_a, position_b - position_a))
+
+    @staticmethod
+    def pair_jacobian_later(relative: torch.Tensor, rotation_b: torch.Tensor, position_b: torch.Tensor) -> torch.Tensor:
+        # T_a^-1 exp(delta) T_b = exp(relative) exp(Ad(T_b^-1) delta): J_r^-1(relative) Ad(T_b^-1).
+        rotation_t = rotation_b.mT
+        return right_jacobian_inverse_se3(relative) @ adjoint_se3_parts(rotation_t, -mat_t_vec(rotation_b, position_b))
 
     def local_jacobians(
         self, t: torch.Tensor, derivatives: int = 2, linearisation: RelativeLinearisation | None = None
@@ -558,6 +569,15 @@ class SplitSpline(_LieSpline):
         rotation_a: torch.Tensor, position_a: torch.Tensor, rotation_b: torch.Tensor, position_b: torch.Tensor
     ) -> torch.Tensor:
         return torch.cat([position_b - position_a, log_so3(matmul3(rotation_a.mT, rotation_b))], dim=-1)
+
+    @staticmethod
+    def pair_jacobian_later(relative: torch.Tensor, rotation_b: torch.Tensor, position_b: torch.Tensor) -> torch.Tensor:
+        # The position difference moves by the increment's translation; R_a^T exp(w) R_b is
+        # exp(relative_w) exp(R_b^T w): J_r^-1(relative_w) R_b^T.
+        eye = torch.eye(3, dtype=relative.dtype, device=relative.device).expand_as(rotation_b)
+        zeros = torch.zeros_like(rotation_b)
+        rotation = right_jacobian_inverse_so3(relative[..., 3:]) @ rotation_b.mT
+        return torch.cat([torch.cat([eye, zeros], -1), torch.cat([zeros, rotation], -1)], -2)
 
 
 class RdSpline(_UniformSpline):
