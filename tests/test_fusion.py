@@ -80,7 +80,7 @@ def test_gravity_rejects_short_windows_and_batches():
     samples = ImuMeasurements(t, torch.zeros(3, 3, dtype=F64), torch.zeros(3, 3, dtype=F64))
     with pytest.raises(FusionInitialisationError, match="expected at least 2 IMU samples"):
         gravity_in_imu(samples, window_s=0.001)
-    with pytest.raises(ValueError, match="window_s must be positive"):
+    with pytest.raises(ValueError, match="window_s must be a positive number of seconds"):
         gravity_in_imu(samples, window_s=0.0)
     batched = ImuMeasurements(t.expand(2, 3), torch.zeros(2, 3, 3, dtype=F64), torch.zeros(2, 3, 3, dtype=F64))
     with pytest.raises(ShapeError, match=r"imu.t_s must have shape \(M,\)"):

@@ -152,7 +152,7 @@ def test_room_landmarks_lie_on_the_walls_and_floor():
 @pytest.mark.parametrize(
     "kwargs, pattern",
     [
-        ({"duration_s": 0.0}, "duration_s and frame_rate_hz must be positive"),
+        ({"duration_s": 0.0}, "duration_s must be a positive number of seconds"),
         ({"outlier_fraction": 1.0}, r"outlier_fraction must be in \[0, 1\)"),
         ({"pixel_noise_px": -0.1}, "pixel_noise_px must be >= 0"),
         ({"max_track_frames": 1}, "max_track_frames >= 2"),

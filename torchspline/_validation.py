@@ -10,7 +10,7 @@ import torch
 
 from .errors import ShapeError, TorchsplineError
 
-__all__ = ["check_shape", "shape_str", "check_positive", "check_increasing_seconds"]
+__all__ = ["check_shape", "shape_str", "as_finite_float", "check_positive", "check_increasing_seconds"]
 
 Spec = Sequence[int | str]
 
@@ -84,14 +84,22 @@ def check_shape(
     return {k: v for k, v in known.items() if k in {s for s in fixed if isinstance(s, str)} or k in (sizes or {})}
 
 
+def as_finite_float(value: object) -> float:
+    """``value`` (a number, numpy scalar or one-element tensor) as a Python float; NaN for a bool or
+    anything not convertible, so that one finiteness test refuses both."""
+    if isinstance(value, bool):
+        return math.nan
+    try:
+        return float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError, RuntimeError):
+        return math.nan
+
+
 def check_positive(value: object, name: str, unit: str, error: type[TorchsplineError]) -> float:
     """``value`` as a positive, finite Python float, else ``error`` naming ``name`` and ``unit`` (e.g.
     ``" of seconds"``); a bool is refused."""
-    try:
-        number = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        number = math.nan
-    if isinstance(value, bool) or not math.isfinite(number) or number <= 0:
+    number = as_finite_float(value)
+    if not math.isfinite(number) or number <= 0:
         raise error(f"{name} must be a positive number{unit}, got {value!r}")
     return number
 

@@ -61,7 +61,7 @@ from kornia.geometry.camera import (
 )
 from torch import nn
 
-from ._validation import check_shape, shape_str
+from ._validation import check_positive, check_shape, shape_str
 from .errors import ShapeError, TorchsplineError
 
 __all__ = ["CameraModel", "CameraModelError"]
@@ -216,11 +216,9 @@ class CameraModel(nn.Module):
         focal = intrinsics[..., :2].detach()
         if not bool((focal > 0).all()) or not bool(torch.isfinite(intrinsics.detach()).all()):
             raise CameraModelError(f"intrinsics [fu, fv, pu, pv] must be finite with fu, fv > 0, got {intrinsics.detach().tolist()}")
-        if isinstance(min_depth, bool) or not isinstance(min_depth, numbers.Real) or not min_depth > 0:
-            raise CameraModelError(f"min_depth must be a positive number of metres, got {min_depth!r}")
+        self.min_depth = check_positive(min_depth, "min_depth", " of metres", CameraModelError)
         self.distortion_model = distortion_model
         self.resolution = None if resolution is None else _check_resolution(resolution)
-        self.min_depth = float(min_depth)
         self.estimate_intrinsics = estimate_intrinsics
         if estimate_intrinsics:
             self.intrinsics = nn.Parameter(intrinsics.detach().clone())

@@ -39,7 +39,7 @@ from typing import NamedTuple
 import torch
 
 from ._preintegration import _at_times, _hermite, _integrals, _preintegrate, _Queries, _queries, _rotations, _rotations_at, _samples
-from ._validation import check_shape
+from ._validation import check_positive, check_shape
 from .errors import ShapeError, TorchsplineError
 from .lie import exp_so3, inverse_se3
 from .records import FeatureTracks, ImuMeasurements
@@ -96,8 +96,7 @@ def gravity_in_imu(
     """
     if imu.t_s.ndim != 1:
         raise ShapeError(f"imu.t_s must have shape (M,) (unbatched samples), got {tuple(imu.t_s.shape)}")
-    if not window_s > 0:
-        raise TorchsplineError(f"window_s must be positive, got {window_s}")
+    window_s = check_positive(window_s, "window_s", " of seconds", TorchsplineError)
     start = float(imu.t_s[0]) if start_s is None else float(start_s)
     window = _window_samples(imu, start, start + window_s, 2)
     t, gyroscope, accelerometer, count = window.t_s, window.gyroscope, window.accelerometer, len(window.t_s)

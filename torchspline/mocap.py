@@ -37,8 +37,9 @@ import torch
 from torch import nn
 
 from ._term_linearisation import ClosedFormTerm, TermLinearisation
+from ._validation import check_positive
 from .calibration import data_margin_s
-from .errors import InitialisationError
+from .errors import InitialisationError, TorchsplineError
 from .fit import _knot_layout, fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
 from .initialisation import START_TOLERANCE, InitialImu, initialise_imus_on_trajectories
@@ -388,13 +389,9 @@ def calibrate_imu_to_mocap(
     """
     if not sequences:
         raise ValueError("expected at least one mocap sequence, got none")
-    for name, value in (
-        ("knot_spacing_s", knot_spacing_s),
-        ("position_sigma_m", position_sigma_m),
-        ("rotation_sigma_rad", rotation_sigma_rad),
-    ):
-        if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-            raise ValueError(f"{name} must be a positive number, got {value!r}")
+    knot_spacing_s = check_positive(knot_spacing_s, "knot_spacing_s", " of seconds", TorchsplineError)
+    position_sigma_m = check_positive(position_sigma_m, "position_sigma_m", " of metres", TorchsplineError)
+    rotation_sigma_rad = check_positive(rotation_sigma_rad, "rotation_sigma_rad", " of radians", TorchsplineError)
     settings = (noise, knot_spacing_s, position_sigma_m, rotation_sigma_rad, gravity_magnitude, max_iterations, noise_rounds, progress)
     if batched:  # every batch initialised before any is solved, so that bad input fails first
         batches = [

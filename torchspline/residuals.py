@@ -13,13 +13,14 @@ the number of valid measurements.
 
 from __future__ import annotations
 
-import math
 from typing import Literal, NamedTuple
 
 import torch
 from torch import nn
 
 from ._term_linearisation import ClosedFormTerm, TermLinearisation
+from ._validation import check_positive
+from .errors import TorchsplineError
 from .imu import ImuModel
 from .lie import inverse_se3
 from .records import FeatureTracks, ImuMeasurements, TargetObservations
@@ -62,9 +63,7 @@ class Huber(RobustKernel):
     """Quadratic up to ``delta`` sigmas, linear beyond: :math:`\\rho = s` or :math:`2\\delta\\sqrt s - \\delta^2`."""
 
     def __init__(self, delta: float = 1.345) -> None:
-        if not delta > 0:
-            raise ValueError(f"Huber delta must be positive, got {delta!r}")
-        self.delta = float(delta)
+        self.delta = check_positive(delta, "Huber delta", "", TorchsplineError)
 
     def rho(self, s: torch.Tensor) -> torch.Tensor:
         d = self.delta
@@ -75,9 +74,7 @@ class Cauchy(RobustKernel):
     """:math:`\\rho = c^2 \\log(1 + s / c^2)`."""
 
     def __init__(self, c: float = 2.3849) -> None:
-        if not c > 0:
-            raise ValueError(f"Cauchy scale must be positive, got {c!r}")
-        self.c = float(c)
+        self.c = check_positive(c, "Cauchy scale", "", TorchsplineError)
 
     def rho(self, s: torch.Tensor) -> torch.Tensor:
         c2 = self.c * self.c
@@ -181,10 +178,8 @@ class ReprojectionResidual(nn.Module):
         row_time: RowTime = "measured",
     ) -> None:
         super().__init__()
-        if not (isinstance(sigma_px, (int, float)) and math.isfinite(sigma_px) and sigma_px > 0):
-            raise ValueError(f"sigma_px must be a positive number of pixels, got {sigma_px!r}")
         self.rig = rig
-        self.sigma_px = float(sigma_px)
+        self.sigma_px = check_positive(sigma_px, "sigma_px", " of pixels", TorchsplineError)
         self.kernel = kernel
         self.reduction = reduction
         self.row_time = row_time

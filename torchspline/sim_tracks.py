@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ._validation import check_positive
 from .errors import TorchsplineError
 from .imu import ImuModel
 from .records import FeatureTracks, ImuMeasurements
@@ -203,8 +204,8 @@ def tracks_scenario(
     from .imu import STANDARD_GRAVITY
     from .sim import euroc_like_imu, euroc_like_rig, simulate_imu, simulate_target_observations
 
-    if not duration_s > 0 or not frame_rate_hz > 0:
-        raise TorchsplineError(f"duration_s and frame_rate_hz must be positive, got {duration_s} and {frame_rate_hz}")
+    duration_s = check_positive(duration_s, "duration_s", " of seconds", TorchsplineError)
+    frame_rate_hz = check_positive(frame_rate_hz, "frame_rate_hz", " of hertz", TorchsplineError)
     if not pixel_noise_px >= 0:
         raise TorchsplineError(f"pixel_noise_px must be >= 0, got {pixel_noise_px}")
     if not 0 <= outlier_fraction < 1:

@@ -37,7 +37,7 @@ from torch import nn
 
 from . import _kernels
 from ._local_jacobians import se3_local_jacobians
-from ._validation import check_shape
+from ._validation import as_finite_float, check_positive, check_shape
 from .basis import basis_polynomials, blending_rows
 from .errors import ShapeError, TimeRangeError
 from .lie import (
@@ -160,13 +160,11 @@ def _check_derivatives(derivatives: int) -> None:
 
 def _as_seconds(value: object, name: str, positive: bool) -> float:
     """A Python float from a number, numpy scalar or one-element tensor, or a ShapeError."""
-    try:
-        seconds = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError, RuntimeError):
-        seconds = math.nan
-    if isinstance(value, bool) or not math.isfinite(seconds) or (positive and seconds <= 0):
-        kind = "a positive" if positive else "a finite"
-        raise ShapeError(f"{name} must be {kind} number of seconds, got {value!r}")
+    if positive:
+        return check_positive(value, name, " of seconds", ShapeError)
+    seconds = as_finite_float(value)
+    if not math.isfinite(seconds):
+        raise ShapeError(f"{name} must be a finite number of seconds, got {value!r}")
     return seconds
 
 
