@@ -38,7 +38,18 @@ from typing import NamedTuple
 
 import torch
 
-from ._preintegration import _at_times, _hermite, _integrals, _preintegrate, _Queries, _queries, _rotations, _rotations_at, _samples
+from ._preintegration import (
+    _at_times,
+    _hermite,
+    _integrals,
+    _prefix_products,
+    _preintegrate,
+    _Queries,
+    _queries,
+    _rotations,
+    _rotations_at,
+    _samples,
+)
 from ._validation import check_positive, check_shape
 from .errors import ShapeError, TorchsplineError
 from .lie import exp_so3, inverse_se3
@@ -105,11 +116,8 @@ def gravity_in_imu(
         gyroscope = gyroscope - gyroscope_bias
     # R_0k by integrating the gyroscope (midpoint rule), then the rotated average of the specific force.
     increments = exp_so3(0.5 * (gyroscope[1:] + gyroscope[:-1]) * (t[1:] - t[:-1]).unsqueeze(-1))
-    rotation = torch.eye(3, dtype=accelerometer.dtype, device=accelerometer.device)
-    total = accelerometer[0].clone()
-    for k in range(count - 1):
-        rotation = rotation @ increments[k]
-        total += rotation @ accelerometer[k + 1]
+    rotation = _prefix_products(increments)  # R_0k, k = 1 ... count - 1
+    total = accelerometer[0] + (rotation @ accelerometer[1:].unsqueeze(-1)).squeeze(-1).sum(0)
     return -total / count
 
 
