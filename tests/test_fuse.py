@@ -1,4 +1,4 @@
-"""Target-free fusion (fuse.py, the outlier gates of fusion.py, `torchspline fuse`): accuracy against the truth."""
+"""Target-free fusion (fuse.py, the outlier gates of torchspline.fusion, `torchspline fuse`): accuracy against the truth."""
 
 from __future__ import annotations
 

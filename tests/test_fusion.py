@@ -1,4 +1,4 @@
-"""Starting points of target-free fusion (fusion.py): gravity from the IMU, attitude, triangulated landmarks."""
+"""Starting points of target-free fusion (torchspline.fusion): gravity from the IMU, attitude, triangulated landmarks."""
 
 from __future__ import annotations
 
@@ -11,13 +11,13 @@ import torch
 from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fusion import (
     FusionInitialisationError,
-    _earliest_rays,
     attitude_from_gravity,
     closed_form_initialisation,
     gravity_in_imu,
     initialise_recording,
     triangulate_tracks,
 )
+from torchspline.fusion.window import _earliest_rays
 from torchspline.imu import ConstantBias, ImuModel, ImuNoise
 from torchspline.lie import exp_so3, log_so3
 from torchspline.records import FeatureTracks, ImuMeasurements
@@ -383,7 +383,7 @@ def test_initialise_recording_holds_a_first_window_it_cannot_solve_still():
 
 
 def test_a_window_continues_the_chain_with_its_velocity_held_or_by_the_imu():
-    from torchspline.fusion import _Chain, _continued
+    from torchspline.fusion.recording import _Chain, _continued
 
     scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
     tracks = scenario.observations
@@ -407,7 +407,7 @@ def test_a_window_continues_the_chain_with_its_velocity_held_or_by_the_imu():
 
 
 def test_propagated_window_follows_the_imu_from_the_true_state():
-    from torchspline.fusion import _propagated
+    from torchspline.fusion.recording import _propagated
 
     scenario = tracks_scenario(duration_s=6.0, rolling_shutter=True, seed=0)
     biases = torch.cat([scenario.imu.gyroscope_bias.value.detach(), scenario.imu.accelerometer_bias.value.detach()]).to(F64)
@@ -455,7 +455,7 @@ def test_closed_form_holds_a_given_start_velocity():
 
 
 def test_rays_of_a_rig_at_rest_agree_once_the_gyroscope_bias_is_taken_out():
-    from torchspline.fusion import _still_rms_rad
+    from torchspline.fusion.recording import _still_rms_rad
     from torchspline.sim import euroc_like_rig
 
     rig = euroc_like_rig(rolling_shutter=False)

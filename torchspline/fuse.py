@@ -40,7 +40,8 @@ from dataclasses import dataclass, field
 import torch
 
 from .errors import TorchsplineError
-from .fusion import RecordingInitialisation, _earliest_rays, consistent_observations, initialise_recording, triangulate_tracks
+from .fusion import RecordingInitialisation, consistent_observations, initialise_recording, triangulate_tracks
+from .fusion.window import _earliest_rays
 from .imu import ConstantBias, Gravity, ImuModel, ImuNoise
 from .records import FeatureTracks, ImuMeasurements
 from .residuals import Huber, ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective, imu_term

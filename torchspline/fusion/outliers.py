@@ -1,0 +1,106 @@
+"""The gate against gross tracking outliers before anything is estimated (:func:`consistent_observations`)."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from .._preintegration import (
+    _queries,
+    _rotations,
+    _rotations_at,
+    _samples,
+)
+from ..errors import ShapeError
+from ..records import FeatureTracks, ImuMeasurements
+from ..rig import CameraRig
+
+__all__ = ["consistent_observations"]
+
+
+@torch.no_grad()
+def consistent_observations(
+    imu: ImuMeasurements,
+    tracks: FeatureTracks,
+    rig: CameraRig,
+    *,
+    gate_factor: float = 8.0,
+    min_gate_px: float = 15.0,
+) -> torch.Tensor:
+    r"""The observations consistent with their track's neighbours under the gyroscope's rotation.
+
+    For consecutive rays :math:`a, b` of a track (references included, in time order) the pixel of
+    :math:`a` moved by the rotation alone, :math:`\hat u_b = \pi(R_{ci} R_0(t_b)^\top R_0(t_a) R_{ic}\,
+    \pi^{-1}(u_a))` with :math:`R_0` the integrated gyroscope at the rows' exposure times, differs from
+    :math:`u_b` by the parallax of the translation between the frames (a few pixels at 20 Hz); a pair is
+    inconsistent beyond ``max(min_gate_px, gate_factor × median)`` of these distances. An observation is
+    rejected when both its pairs are inconsistent, or, at either end of its track, when its one pair is
+    and its neighbour's other pair is not (then the end, not the neighbour, is the odd one; a track of
+    two inconsistent rays loses its observation). A rejected reference rejects its whole track (the
+    others are parametrised on it). Rays whose exposure lies outside the IMU samples are kept.
+
+    Args:
+        imu: unbatched IMU samples (the gyroscope; its bias matters little over a frame interval); those
+            its mask marks absent are left out.
+        tracks: unbatched feature tracks.
+        rig: the camera rig (intrinsics, ``T_cam_imu``, time shift, line delay).
+        gate_factor: the gate in medians of the pair distances.
+        min_gate_px: the smallest gate, px.
+
+    Returns:
+        bool ``(O,)``: True for the observations kept (``tracks.mask`` is not consulted).
+
+    Raises:
+        ShapeError: batched tracks.
+    """
+    if tracks.t_cam_s.ndim != 1:
+        raise ShapeError(f"tracks.t_cam_s must have shape (O,) (unbatched tracks), got {tuple(tracks.t_cam_s.shape)}")
+    f64 = torch.float64
+    count = tracks.reference_t_cam_s.shape[-1]
+    pixels = torch.cat([tracks.reference_pixels, tracks.pixels]).to(f64)
+    track = torch.cat([torch.arange(count, device=tracks.landmark.device), tracks.landmark])
+    t_ray = rig.exposure_time(torch.cat([tracks.reference_t_cam_s, tracks.t_cam_s]), pixels[:, 1]).detach()
+    imu = imu.present()
+    t = imu.t_s
+    gyroscope = imu.gyroscope.to(f64)
+    covered = (t_ray >= t[0]) & (t_ray <= t[-1])
+    rotation_ray = _rotations_at(_queries(t, t_ray.clamp(t[0], t[-1])), gyroscope, _rotations(_samples(t), gyroscope))
+    cam_imu = rig.T_cam_imu().detach().to(f64)
+    rotation_ci = cam_imu[:3, :3]
+    ray_start = rotation_ray @ (rotation_ci.T @ rig.camera.unproject(pixels).detach().to(f64).unsqueeze(-1))  # (R, 3, 1)
+
+    # Rays by track, then time; pairs of neighbours within a track.
+    by_time = torch.argsort(t_ray, stable=True)
+    order = by_time[torch.argsort(track[by_time], stable=True)]
+    same = track[order[1:]] == track[order[:-1]]
+    a, b = order[:-1][same], order[1:][same]
+    moved = rotation_ci @ rotation_ray[b].mT @ ray_start[a]
+    predicted, valid = rig.camera.project(moved.squeeze(-1))
+    distance = torch.where(valid, (predicted.detach() - pixels[b]).norm(dim=-1), torch.full_like(t_ray[b], math.inf))
+    both_covered = covered[a] & covered[b]
+    if bool(both_covered.any()):
+        gate = max(min_gate_px, gate_factor * float(distance[both_covered & torch.isfinite(distance)].median()))
+    else:
+        gate = math.inf
+    bad = (distance > gate) & both_covered  # (P,)
+
+    rays = len(t_ray)
+    bad_next = torch.zeros(rays, dtype=torch.bool, device=t_ray.device)  # pair (ray, its successor) inconsistent
+    bad_prev = torch.zeros(rays, dtype=torch.bool, device=t_ray.device)
+    has_next = torch.zeros(rays, dtype=torch.bool, device=t_ray.device)
+    has_prev = torch.zeros(rays, dtype=torch.bool, device=t_ray.device)
+    bad_next[a], bad_prev[b], has_next[a], has_prev[b] = bad, bad, True, True
+    successor = torch.full((rays,), -1, dtype=torch.int64, device=t_ray.device)
+    predecessor = torch.full((rays,), -1, dtype=torch.int64, device=t_ray.device)
+    successor[a], predecessor[b] = b, a
+    # The neighbour's other pair: consistent (False) or inconsistent, and missing (a two-ray track) counts as inconsistent.
+    next_other_bad = torch.where(has_next, bad_next[successor.clamp(min=0)] | ~has_next[successor.clamp(min=0)], torch.ones_like(has_next))
+    prev_other_bad = torch.where(
+        has_prev, bad_prev[predecessor.clamp(min=0)] | ~has_prev[predecessor.clamp(min=0)], torch.ones_like(has_prev)
+    )
+    rejected = (bad_prev & bad_next) | (bad_next & ~has_prev & ~next_other_bad) | (bad_prev & ~has_next & ~prev_other_bad)
+    # A two-ray track whose pair is inconsistent: neither end can be blamed, so its observation goes.
+    rejected |= bad_prev & ~has_next & prev_other_bad & ~has_prev[predecessor.clamp(min=0)]
+    reference_rejected = rejected[:count]
+    return ~rejected[count:] & ~reference_rejected[tracks.landmark]
