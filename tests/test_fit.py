@@ -137,17 +137,38 @@ def test_fit_in_chunks_of_samples_equals_one_chunk(monkeypatch, cls):
         poses = torch.stack([truth.evaluate(t[b], 0).pose for b, truth in enumerate(truths)])
     poses = exp_se3(0.01 * torch.randn(2, 120, 6, generator=gen, dtype=F64)) @ poses  # noisy: not on a spline
     calls = []
-    jacobian = fit_module.rowwise_jacobian
-    monkeypatch.setattr(fit_module, "rowwise_jacobian", lambda r, inputs: calls.append(r.shape) or jacobian(r, inputs))
+    name = "_pose_rows_closed_form" if cls is SE3Spline else "_pose_rows_reverse_mode"
+    rows = getattr(fit_module, name)
+    monkeypatch.setattr(fit_module, name, lambda spline, t, *rest: calls.append(t.shape) or rows(spline, t, *rest))
     whole, whole_report = fit_pose_spline(t, poses, 0.1, spline_type=cls, t0=0.0)
-    assert {shape[-2] for shape in calls} == {120}
+    assert {shape[-1] for shape in calls} == {120}
     monkeypatch.setattr(fit_module, "_CHUNK_ROWS", 32)
     monkeypatch.setattr(fit_module, "_MIN_CHUNK_SAMPLES", 16)
     calls.clear()
     chunked, chunked_report = fit_pose_spline(t, poses, 0.1, spline_type=cls, t0=0.0)
-    assert [shape[-2] for shape in calls[:8]] == [16] * 7 + [8]
+    assert [shape[-1] for shape in calls[:8]] == [16] * 7 + [8]
     assert pose_error(chunked.reference_poses, whole.reference_poses) < 1e-12
     assert torch.allclose(chunked_report.cost, whole_report.cost, rtol=1e-12, atol=0.0)
+
+
+@pytest.mark.grad
+@pytest.mark.parametrize("batch", [(), (2,)])
+def test_pose_rows_in_closed_form_equal_reverse_mode(batch):
+    # fit_pose_spline's SE(3) residual Jacobians against reverse mode through evaluate_local, at
+    # rotation errors from 0 to about 2.8 rad.
+    spline = SE3Spline.from_poses(random_walk_poses(9, step=0.5, seed=4, batch=batch), dt=0.1)
+    gen = torch.Generator().manual_seed(5)
+    t = spline.t0 + torch.rand(*batch, 40, generator=gen, dtype=F64) * (spline.time_range[1] - spline.t0)
+    with torch.no_grad():
+        pose = spline.evaluate(t, 0).pose
+    offsets = torch.randn(*batch, 40, 6, generator=gen, dtype=F64) * torch.linspace(0.0, 1.6, 40, dtype=F64).unsqueeze(-1)
+    measured = exp_se3(offsets) @ pose
+    linearisation = spline.relative_linearisation()
+    arguments = (spline, t, measured[..., :3, :3], measured[..., :3, 3], linearisation)
+    closed_r, closed_jac = fit_module._pose_rows_closed_form(*arguments)
+    reverse_r, reverse_jac = fit_module._pose_rows_reverse_mode(*arguments)
+    assert (closed_r - reverse_r).abs().max() < 1e-12
+    assert (closed_jac - reverse_jac).abs().max() < 1e-10
 
 
 def test_fit_rejects_bad_input():

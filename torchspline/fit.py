@@ -24,9 +24,9 @@ from ._rowwise import rowwise_jacobian
 from ._validation import check_shape
 from .basis import basis_polynomials, blending_rows
 from .errors import ShapeError, TimeRangeError
-from .lie import log_so3, pose_from_parts
+from .lie import log_so3, pose_from_parts, right_jacobian_inverse_so3
 from .solvers.banded import BlockBandedMatrix, SegmentBins, across_sequences, block_banded_cholesky, block_banded_solve
-from .spline import RdSpline, SE3Spline, SplitSpline
+from .spline import RdSpline, RelativeLinearisation, SE3Spline, SplitSpline
 
 __all__ = ["fit_pose_spline", "fit_rd_spline", "PoseFitReport"]
 
@@ -94,6 +94,45 @@ def _initial_references(
     nearest = torch.where((gap_left.abs() <= gap_right.abs()) | (count == 1), left, right)
     index = order_idx.gather(-1, nearest)
     return poses.gather(-3, index[..., None, None].expand(*index.shape, 4, 4))
+
+
+def _pose_rows_closed_form(
+    spline: SE3Spline,
+    t: torch.Tensor,
+    measured_rotation: torch.Tensor,
+    measured_position: torch.Tensor,
+    linearisation: RelativeLinearisation,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`fit_pose_spline`'s unweighted residuals ``[p_m - p, log(R^T R_m)]`` ``(..., M, 6)`` at times
+    ``t`` ``(..., M)`` against ``measured_rotation`` ``(..., M, 3, 3)`` and ``measured_position``
+    ``(..., M, 3)``, and their Jacobians ``(..., M, 6, 6 N)`` in the increments of the ``N`` control poses
+    each sample reads, in closed form (:meth:`~torchspline.SE3Spline.local_jacobians`): with
+    ``R = R_0 exp(e)``, ``log(exp(-e) exp(r_0))`` moves by ``-J_l^-1(r_0) e = -J_r^-1(-r_0) e``."""
+    with torch.no_grad():
+        _, rotation, value, d_local, _ = spline.local_jacobians(t, 0, linearisation)
+    rotation_error = log_so3(rotation.mT @ measured_rotation)
+    r = torch.cat([measured_position - value[..., 3:6], rotation_error], dim=-1)
+    return r, torch.cat([-d_local[..., 3:6, :], -right_jacobian_inverse_so3(-rotation_error) @ d_local[..., :3, :]], dim=-2)
+
+
+def _pose_rows_reverse_mode(
+    spline: SE3Spline | SplitSpline,
+    t: torch.Tensor,
+    measured_rotation: torch.Tensor,
+    measured_position: torch.Tensor,
+    linearisation: RelativeLinearisation,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_pose_rows_closed_form` for any Lie spline, by reverse mode through
+    :meth:`~torchspline.SE3Spline.evaluate_local` (the way for :class:`~torchspline.SplitSpline`)."""
+    with torch.enable_grad():
+        delta = torch.zeros(*t.shape, spline.order, 6, dtype=measured_position.dtype, device=measured_position.device, requires_grad=True)
+        # Each sample sees its own `order` control poses moved by its own rows of `delta`, so that
+        # reverse mode gives every sample's Jacobian blocks at once.
+        pose = spline.evaluate_local(t, delta, derivatives=0, linearisation=linearisation)[0].pose
+        rotation_error = log_so3(pose[..., :3, :3].mT @ measured_rotation)
+        r = torch.cat([measured_position - pose[..., :3, 3], rotation_error], dim=-1)
+        jac = rowwise_jacobian(r, [delta])[0].flatten(-2)  # (..., M, 6, 6N)
+    return r.detach(), jac
 
 
 def fit_pose_spline(
@@ -192,6 +231,12 @@ def fit_pose_spline(
         rot_err = log_so3(pose[..., :3, :3].mT @ measured_rotation[..., rows, :, :])
         return torch.cat([measured_position[..., rows, :] - pose[..., :3, 3], rot_err], dim=-1) * row_weights[..., rows, :]
 
+    def linearised(rows: slice, linearisation: RelativeLinearisation) -> tuple[torch.Tensor, torch.Tensor]:
+        pose_rows = _pose_rows_closed_form if isinstance(spline, SE3Spline) else _pose_rows_reverse_mode
+        r, jac = pose_rows(spline, t[..., rows], measured_rotation[..., rows, :, :], measured_position[..., rows, :], linearisation)
+        weight = row_weights[..., rows, :]
+        return r * weight, jac * weight.unsqueeze(-1)
+
     @torch.no_grad()
     def cost_of(reference_full: torch.Tensor) -> torch.Tensor:
         return residuals(spline_type(reference_full, dt, t0, order).evaluate(t, 0).pose).square().sum((-1, -2))
@@ -208,14 +253,8 @@ def fit_pose_spline(
         normal = BlockBandedMatrix.zeros(tuple(batch), num_knots, order, 6, dtype=poses.dtype, device=poses.device)
         gradient = torch.zeros(math.prod(batch) * num_knots * 6, dtype=poses.dtype, device=poses.device)
         for rows, rows_bins in zip(chunks, bins):
-            t_rows = t[..., rows]
-            with torch.enable_grad():
-                delta = torch.zeros(*t_rows.shape, order, 6, dtype=poses.dtype, device=poses.device, requires_grad=True)
-                # Each sample sees its own `order` control poses moved by its own rows of `delta`
-                # (SE3Spline.evaluate_local), so that reverse mode gives every sample's Jacobian blocks at once.
-                r = residuals(spline.evaluate_local(t_rows, delta, derivatives=0, linearisation=linearisation)[0].pose, rows)
-                jac = rowwise_jacobian(r, [delta])[0].flatten(-2)  # (..., M, 6, 6N)
-            rows_bins.accumulate(normal, gradient, jac.reshape(-1, 6, 6 * order), r.detach().reshape(-1, 6))
+            r, jac = linearised(rows, linearisation)
+            rows_bins.accumulate(normal, gradient, jac.reshape(-1, 6, 6 * order), r.reshape(-1, 6))
         gradient = gradient.reshape(*batch, num_knots, 6)
         diag = normal.diagonal().clone()
         floor = 1e-9 * diag.amax(dim=(-1, -2), keepdim=True).clamp_min(1e-12)

@@ -1,0 +1,143 @@
+"""The C loop of the closed-form spline Jacobians (torchspline._native) against the eager code, its
+fallbacks, and its build."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+from helpers import random_walk_poses
+
+from torchspline import SE3Spline, SplitSpline, _native
+from torchspline.lie import exp_se3
+
+F64 = torch.float64
+needs_compiler = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+
+
+def _spline(order: int, batch: tuple[int, ...], motion: str) -> SE3Spline:
+    if motion == "random":
+        poses = random_walk_poses(order + 6, step=0.6, seed=order, batch=batch)
+    elif motion == "still":
+        poses = exp_se3(torch.tensor([0.3, -0.2, 0.1, 0.4, 0.5, -0.6], dtype=F64)).expand(*batch, order + 6, 4, 4)
+    else:  # 3 rad about x between neighbours: near pi
+        turns = torch.zeros(*batch, order + 6, 6, dtype=F64)
+        turns[..., 3] = 3.0 * torch.arange(order + 6, dtype=F64)
+        turns[..., 0] = 0.2 * torch.arange(order + 6, dtype=F64)
+        poses = exp_se3(turns)
+    return SE3Spline.from_poses(poses, dt=0.2, t0=0.1, order=order)
+
+
+@needs_compiler
+def test_the_native_loop_is_built_where_a_compiler_is():
+    # Where cc exists (the CI machine), a broken C source must fail here, not fall back in silence.
+    assert _native.available()
+
+
+@needs_compiler
+@pytest.mark.parametrize("order", [2, 3, 4, 5, 8])
+@pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
+@pytest.mark.parametrize("derivatives", [0, 1, 2])
+@pytest.mark.parametrize("motion", ["random", "still", "half_turns"])
+def test_native_local_jacobians_equal_the_eager_code(order, batch, derivatives, motion, monkeypatch):
+    spline = _spline(order, batch, motion)
+    start, end = spline.time_range
+    t = torch.linspace(start, end, 37, dtype=F64)
+    with torch.no_grad():
+        native = spline.local_jacobians(t, derivatives)
+        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+        eager = spline.local_jacobians(t, derivatives)
+    assert torch.equal(native[0], eager[0])
+    for got, expected in zip(native[1:], eager[1:]):
+        assert got.shape == expected.shape and got.dtype == F64
+        scale = float(expected.abs().max().clamp_min(1.0))
+        assert (got - expected).abs().max() <= 1e-12 * scale
+
+
+class _Counting:
+    """The compiled library, counting the calls of each C function."""
+
+    def __init__(self, library):
+        self.library, self.calls = library, []
+
+    def __getattr__(self, name):
+        self.calls.append(name)
+        return getattr(self.library, name)
+
+
+@needs_compiler
+def test_native_loops_fall_back_where_they_do_not_apply(monkeypatch):
+    spline = _spline(4, (), "random")
+    t = torch.linspace(*spline.time_range, 11, dtype=F64)
+    assert _native.available()
+    library = _Counting(_native._library)
+    monkeypatch.setattr(_native, "_library", library)
+    with torch.no_grad():
+        spline.local_jacobians(t, 2)
+        spline.evaluate(t, 2)
+    assert library.calls == ["torchspline_se3_local_jacobians", "torchspline_se3_evaluate"]
+    # A graph through the control poses (grad mode on): eager, and the results carry it.
+    assert spline.local_jacobians(t, 2)[3].requires_grad and spline.evaluate(t, 2).pose.requires_grad
+    # Inside torch.func (wrapped tensors), float32, a SplitSpline, switched off, or an order above the
+    # C loop's 8: eager.
+    torch.func.jacfwd(lambda c: torch.func.functional_call(spline, {"control_tangent": c}, (t, 2)).pose)(spline.control_tangent)
+    with torch.no_grad():
+        rotation_k, position_k = spline._control_parts()
+        segment, u = torch.zeros(11, dtype=torch.int64), torch.full((11,), 0.5, dtype=F64)
+        basis = [[u] * 3] * 4
+        refused, linearisation = [], spline.relative_linearisation()
+        torch.func.vmap(lambda r: refused.append(_native.se3_local_jacobians(segment, basis, r, position_k, linearisation, 2)) or r.sum())(
+            rotation_k.unsqueeze(0)
+        )
+        assert refused == [None]
+        single = SE3Spline.from_poses(spline.reference_poses.float(), dt=0.2, t0=0.1)
+        single.local_jacobians(t, 2), single.evaluate(t, 2)
+        split = SplitSpline.from_poses(spline.reference_poses, dt=0.2, t0=0.1)
+        split.evaluate(t, 2)
+        long_order = _spline(9, (), "random")
+        long_order.local_jacobians(torch.linspace(*long_order.time_range, 5, dtype=F64), 2)
+        long_order.evaluate(torch.linspace(*long_order.time_range, 5, dtype=F64), 2)
+        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+        spline.local_jacobians(t, 2), spline.evaluate(t, 2)
+    assert len(library.calls) == 2
+
+
+@needs_compiler
+@pytest.mark.parametrize("order", [2, 4, 8])
+@pytest.mark.parametrize("batch", [(), (3,)])
+@pytest.mark.parametrize("derivatives", [0, 1, 2])
+def test_native_evaluation_equals_the_eager_code(order, batch, derivatives, monkeypatch):
+    spline = _spline(order, batch, "random")
+    start, end = spline.time_range
+    # Batched times against batched control poses, and times shared by the batch; the range's ends.
+    for t in (torch.linspace(start, end, 29, dtype=F64), torch.linspace(start, end, 29, dtype=F64).expand(*batch, 29) + 0.0):
+        with torch.no_grad():
+            native = spline.evaluate(t, derivatives)
+            monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+            eager = spline.evaluate(t, derivatives)
+            monkeypatch.delenv("TORCHSPLINE_NATIVE")
+        for got, expected in zip(native, eager):
+            assert (got is None) == (expected is None)
+            if got is not None:
+                assert got.shape == expected.shape
+                assert (got - expected).abs().max() <= 1e-12 * float(expected.abs().max().clamp_min(1.0))
+
+
+@needs_compiler
+def test_native_loop_builds_into_an_empty_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCHSPLINE_CACHE", str(tmp_path))
+    monkeypatch.setattr(_native, "_library", False)
+    assert _native.available()
+    assert [p.suffix for p in tmp_path.iterdir()] == [".so"]
+
+
+def test_no_compiler_means_the_eager_code(tmp_path, monkeypatch):
+    monkeypatch.setenv("TORCHSPLINE_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "no-such-compiler")
+    monkeypatch.setattr(_native, "_library", False)
+    assert not _native.available()
+    spline = _spline(4, (), "random")
+    with torch.no_grad():
+        out = spline.local_jacobians(torch.linspace(*spline.time_range, 5, dtype=F64), 2)
+    assert out[3].shape == (5, 18, 24)

@@ -1,0 +1,211 @@
+"""The closed-form spline Jacobians (:func:`torchspline._local_jacobians.se3_local_jacobians`) as one C loop.
+
+The eager code runs as some 80 batched 6 x 6 matrix products and 130 concatenations per call, each
+over all queries, so its time goes to memory traffic and per-matrix overhead rather than arithmetic:
+8,192 queries with two derivatives took about 150 ms on the 2-core CI VM. The same recurrences written
+per query in C (``_native_kernels.c``, compiled by the system's C compiler on first use and
+cached) keep each query's matrices in registers and L1 cache (measured in
+``benchmarks/linearisation.py``). Nothing requires it: without a C compiler, with
+``TORCHSPLINE_NATIVE=0``, for float32, on a GPU, or when an input carries a graph, the eager code
+runs, and tests/test_native.py holds the two to the same numbers.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+
+from ._kernels import Outputs, _components
+from .basis import Rows
+
+__all__ = ["available", "se3_evaluate", "se3_local_jacobians"]
+
+_SOURCE = Path(__file__).with_name("_native_kernels.c")
+# -march=native: 8,192 queries with two derivatives in 19 against 27 ms with the baseline instruction
+# set (the same VM, the same hour); the cache key holds the CPU's flags, so that a cache shared by
+# different machines never loads code built for another CPU. Without OpenMP (Apple's clang) the loop
+# runs on one thread.
+_FLAGS = [["-O3", "-march=native", "-fopenmp"], ["-O3", "-march=native"], ["-O3"]]
+_COMMON = ["-shared", "-fPIC", "-std=c99"]
+_MAX_ORDER = 8  # MAX_ORDER in the C source
+_library: ctypes.CDLL | None | bool = False  # False: not tried yet; None: unavailable
+
+
+def _cache_dir() -> Path:
+    return Path(os.environ.get("TORCHSPLINE_CACHE", Path.home() / ".cache" / "torchspline"))
+
+
+def _cpu_flags() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((line for line in f if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        return platform.processor()
+
+
+def _compile(compiler: str, target: Path) -> None:
+    """Build the library at ``target`` with the first set of flags that compiles."""
+    target.parent.mkdir(parents=True, exist_ok=True)
+    errors = []
+    # Built under a temporary name and renamed: processes that build at once (torchrun) never load a
+    # half-written file.
+    with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
+        built = Path(scratch) / target.name
+        for flags in _FLAGS:
+            done = subprocess.run([compiler, *flags, *_COMMON, str(_SOURCE), "-o", str(built), "-lm"], capture_output=True, timeout=120)
+            if done.returncode == 0:
+                os.replace(built, target)
+                return
+            errors.append(done.stderr.decode(errors="replace")[-300:])
+    raise OSError(" / ".join(errors))
+
+
+def _build() -> ctypes.CDLL | None:
+    """The compiled library, built into the cache directory when absent; None without a C compiler or
+    when the build fails (with a warning)."""
+    compiler = shutil.which(os.environ.get("CC", "cc"))
+    if compiler is None:
+        return None
+    try:
+        source = _SOURCE.read_bytes()
+        key = hashlib.sha1(b"\n".join([source, repr((compiler, _FLAGS, _COMMON, platform.machine(), _cpu_flags())).encode()]))
+        target = _cache_dir() / f"kernels-{key.hexdigest()[:16]}.so"
+        if not target.exists():
+            _compile(compiler, target)
+        library = ctypes.CDLL(str(target))
+    except (OSError, subprocess.SubprocessError) as error:
+        warnings.warn(f"torchspline: the native spline Jacobians could not be built ({error}); using the eager code", stacklevel=3)
+        return None
+    sizes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int, ctypes.c_int]  # queries ... threads
+    for name, pointers in (("torchspline_se3_local_jacobians", 11), ("torchspline_se3_evaluate", 10)):
+        function = getattr(library, name)
+        function.restype = ctypes.c_int
+        function.argtypes = sizes + [ctypes.c_void_p] * pointers
+    return library
+
+
+def available() -> bool:
+    """Whether the native loop is built and enabled (``TORCHSPLINE_NATIVE`` unset or not ``0``)."""
+    global _library
+    if os.environ.get("TORCHSPLINE_NATIVE", "1") == "0":
+        return False
+    if _library is False:
+        _library = _build()
+    return _library is not None
+
+
+def _applies(inputs: list[torch.Tensor], order: int) -> bool:
+    """Whether the C loops can take ``inputs``: float64 on the CPU, no graph to keep, no tangents."""
+    return (
+        order <= _MAX_ORDER
+        and all(x.dtype == torch.float64 and x.device.type == "cpu" for x in inputs)
+        and not (torch.is_grad_enabled() and any(x.requires_grad for x in inputs))
+        and torch._C._functorch.peek_interpreter_stack() is None  # inside torch.func: wrapped tensors
+        and torch.autograd.forward_ad._current_level < 0  # a dual level open: inputs may carry tangents
+        and available()
+    )
+
+
+def _checked(segment: torch.Tensor, last: int) -> torch.Tensor:
+    """``segment`` after checking that every query's control poses exist (the C loops read them
+    unchecked; :func:`torchspline._kernels.locate` clamps, so this never fails on its output)."""
+    if segment.numel() and not (int(segment.min()) >= 0 and int(segment.max()) <= last):
+        raise ValueError(f"segments must lie in [0, {last}], got [{int(segment.min())}, {int(segment.max())}]")
+    return segment
+
+
+def se3_evaluate(
+    x: torch.Tensor, rotation_k: torch.Tensor, position_k: torch.Tensor, relative_k: torch.Tensor, rows: Rows, dt: float, derivatives: int
+) -> Outputs | None:
+    """:func:`torchspline._kernels.evaluate_lie` of kind ``"se3"`` (same arguments and results) by the
+    C loop, or None where it does not apply (as :func:`se3_local_jacobians`)."""
+    order = len(rows)
+    if not _applies([x, rotation_k, position_k, relative_k], order):
+        return None
+    knots = rotation_k.shape[-3]
+    batch = torch.broadcast_shapes(rotation_k.shape[:-3], x.shape[:-1])
+    per_batch = x.shape[-1]
+    segment, lam, dlam, ddlam = _components(x, rows, knots - order + 1, dt, derivatives, torch.float64)
+    zeros = [torch.zeros_like(lam[0])] * (order - 1)
+    basis = torch.stack([torch.stack([b.expand(*batch, per_batch) for b in values]) for values in (lam, dlam or zeros, ddlam or zeros)])
+    segment = _checked(segment.expand(*batch, per_batch).contiguous(), knots - order)
+    control = [c.expand(*batch, *c.shape[c.ndim - tail :]).contiguous() for c, tail in ((rotation_k, 3), (position_k, 2), (relative_k, 2))]
+    queries = (*batch, per_batch)
+    pose = torch.empty(*queries, 4, 4, dtype=torch.float64, device="cpu")
+    vectors = [torch.empty(*queries, 3, dtype=torch.float64, device="cpu") for _ in range(4)]  # w, dw, velocity, acceleration
+    status = _library.torchspline_se3_evaluate(  # type: ignore[union-attr]
+        segment.numel(),
+        per_batch,
+        knots,
+        order - 1,
+        derivatives,
+        torch.get_num_threads(),
+        *(t.data_ptr() for t in (segment, basis.contiguous(), *control, pose, *vectors)),
+    )
+    if status != 0:
+        raise RuntimeError(f"native se3_evaluate refused order={order}, derivatives={derivatives}")
+    angular_velocity, angular_acceleration, velocity, acceleration = vectors
+    if derivatives == 0:
+        return pose, None, None, None, None
+    if derivatives == 1:
+        return pose, angular_velocity, None, velocity, None
+    return pose, angular_velocity, angular_acceleration, velocity, acceleration
+
+
+def se3_local_jacobians(
+    segment: torch.Tensor,
+    basis: list[list[torch.Tensor]],
+    rotation_k: torch.Tensor,
+    position_k: torch.Tensor,
+    linearisation: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+    derivatives: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    """:func:`torchspline._local_jacobians.se3_local_jacobians` at queries in segments ``segment``
+    ``(*Bt, M)`` (int64) of a spline with control rotations ``rotation_k`` ``(*B, K, 3, 3)``, positions
+    ``position_k`` ``(*B, K, 3)`` and :meth:`~torchspline.SE3Spline.relative_linearisation`
+    ``linearisation``, by the C loop (which also does the gathers); ``basis``: the cumulative basis
+    values and their first three time derivatives, four lists of ``N - 1`` tensors ``(*Bt, M)``. The
+    same results as the eager function, ``(*broadcast(B, Bt), M, ...)``, or None where the C loop does
+    not apply: not :func:`available`, not float64 on the CPU, an order above 8, inputs that require
+    grad while grad mode is on, or inside ``torch.func`` transforms and forward-mode levels (whose
+    tensors carry tangents a C loop would drop)."""
+    relative_k, earlier_k, later_k = linearisation
+    order = len(basis[0]) + 1
+    inputs = [rotation_k, position_k, relative_k, earlier_k, later_k, *(b for values in basis for b in values)]
+    if not _applies(inputs, order):
+        return None
+    knots = rotation_k.shape[-3]
+    batch = torch.broadcast_shapes(rotation_k.shape[:-3], segment.shape[:-1])
+    queries = (*batch, segment.shape[-1])
+    stacked = torch.stack([torch.stack([b.expand(queries) for b in values]) for values in basis]).contiguous()
+    control = [
+        c.expand(*batch, *c.shape[c.ndim - tail :]).contiguous()
+        for c, tail in ((rotation_k, 3), (position_k, 2), (relative_k, 2), (earlier_k, 3), (later_k, 3))
+    ]
+    n, width = 6 * (1 + derivatives), 6 * order
+    rotation = torch.empty(*queries, 3, 3, dtype=torch.float64, device="cpu")
+    value = torch.empty(*queries, n, dtype=torch.float64, device="cpu")
+    d_local = torch.empty(*queries, n, width, dtype=torch.float64, device="cpu")
+    d_time = torch.empty(*queries, n, dtype=torch.float64, device="cpu")
+    segment = _checked(segment.expand(queries).contiguous(), knots - order)
+    status = _library.torchspline_se3_local_jacobians(  # type: ignore[union-attr]
+        segment.numel(),
+        segment.shape[-1],
+        knots,
+        order - 1,
+        derivatives,
+        torch.get_num_threads(),
+        *(x.data_ptr() for x in (segment, stacked, *control, rotation, value, d_local, d_time)),
+    )
+    if status != 0:
+        raise RuntimeError(f"native se3_local_jacobians refused order={order}, derivatives={derivatives}")
+    return rotation, value, d_local, d_time

@@ -1,0 +1,424 @@
+/* se3_local_jacobians of torchspline/_local_jacobians.py, one query per loop iteration, float64.
+ *
+ * The same recurrences, formulas and small-angle thresholds as the eager code (its docstring has the
+ * mathematics); tests/test_native.py compares the two. Matrices are row-major; a Jacobian block has
+ * 6 * N columns (N control poses), of which only the first 6 (j + 2) can be non-zero after step j.
+ *
+ * Per query (Q queries, S = N - 1 steps): its first control pose's rotation (3, 3) and position (3),
+ * the S relative vectors (S, 6) and their Jacobians (S, 6, 6) it reads, and basis (4, S, Q): the
+ * cumulative basis values and their first three time derivatives; out_rotation (Q, 3, 3), out_value
+ * (Q, n), out_local (Q, n, 6 N), out_time (Q, n), n = 6 (1 + derivatives).
+ */
+#include <math.h>
+#include <string.h>
+
+#define MAX_ORDER 8
+#define MAX_W (6 * MAX_ORDER)
+
+static void exp_se3(const double *xi, double *r, double *t) {
+    const double *u = xi, *w = xi + 3;
+    double theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+    double a, b, c;
+    if (theta2 < 1e-5) {
+        double t4 = theta2 * theta2;
+        a = 1.0 - theta2 / 6.0 + t4 / 120.0;
+        b = 0.5 - theta2 / 24.0 + t4 / 720.0;
+        c = 1.0 / 6.0 - theta2 / 120.0 + t4 / 5040.0;
+    } else {
+        double theta = sqrt(theta2), s = sin(theta), half = 0.5 * theta;
+        double half_sinc = sin(half) / half;
+        a = s / theta;
+        b = half_sinc * 0.5 * half_sinc;
+        c = (theta - s) / (theta2 * theta);
+    }
+    double x = w[0], y = w[1], z = w[2], co = 1.0 - b * theta2;
+    double ax = a * x, ay = a * y, az = a * z, bx = b * x, by = b * y;
+    double bxy = bx * y, bxz = bx * z, byz = by * z;
+    r[0] = co + bx * x; r[1] = bxy - az;      r[2] = bxz + ay;
+    r[3] = bxy + az;    r[4] = co + by * y;   r[5] = byz - ax;
+    r[6] = bxz - ay;    r[7] = byz + ax;      r[8] = co + b * z * z;
+    double wu[3] = {w[1] * u[2] - w[2] * u[1], w[2] * u[0] - w[0] * u[2], w[0] * u[1] - w[1] * u[0]};
+    double wwu[3] = {w[1] * wu[2] - w[2] * wu[1], w[2] * wu[0] - w[0] * wu[2], w[0] * wu[1] - w[1] * wu[0]};
+    for (int i = 0; i < 3; i++) t[i] = u[i] + b * wu[i] + c * wwu[i];
+}
+
+/* ad_xi (6 x 6) in [upsilon, omega] order: [[w^, v^], [0, w^]]. */
+static void ad(const double *xi, double *m) {
+    const double *v = xi, *w = xi + 3;
+    memset(m, 0, 36 * sizeof(double));
+    double wh[9] = {0, -w[2], w[1], w[2], 0, -w[0], -w[1], w[0], 0};
+    double vh[9] = {0, -v[2], v[1], v[2], 0, -v[0], -v[1], v[0], 0};
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++) {
+            m[i * 6 + k] = wh[i * 3 + k];
+            m[i * 6 + 3 + k] = vh[i * 3 + k];
+            m[(i + 3) * 6 + 3 + k] = wh[i * 3 + k];
+        }
+}
+
+/* c = a b for 6 x 6 matrices. */
+static void mul66(const double *a, const double *b, double *c) {
+    for (int i = 0; i < 6; i++)
+        for (int j = 0; j < 6; j++) {
+            double s = 0.0;
+            for (int k = 0; k < 6; k++) s += a[i * 6 + k] * b[k * 6 + j];
+            c[i * 6 + j] = s;
+        }
+}
+
+static void right_jacobian_se3(const double *xi, double *jr) {
+    const double *w = xi + 3;
+    double theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+    double c1, c2, c3, c4;
+    double t4 = theta2 * theta2, t6 = t4 * theta2;
+    if (theta2 < 1e-2) {
+        c1 = 0.5 - t4 / 720.0 + t6 / 20160.0;
+        c2 = 1.0 / 6.0 - t4 / 5040.0 + t6 / 181440.0;
+        c3 = 1.0 / 24.0 - theta2 / 360.0 + t4 / 13440.0 - t6 / 907200.0;
+        c4 = 1.0 / 120.0 - theta2 / 2520.0 + t4 / 120960.0 - t6 / 9979200.0;
+    } else {
+        double theta = sqrt(theta2), s = sin(theta), co = cos(theta);
+        c1 = (4.0 - theta * s - 4.0 * co) / (2.0 * theta2);
+        c2 = (4.0 * theta - 5.0 * s + theta * co) / (2.0 * theta2 * theta);
+        c3 = (2.0 - theta * s - 2.0 * co) / (2.0 * theta2 * theta2);
+        c4 = (2.0 * theta - 3.0 * s + theta * co) / (2.0 * theta2 * theta2 * theta);
+    }
+    double a1[36], a2[36], a3[36], a4[36];
+    ad(xi, a1);
+    mul66(a1, a1, a2);
+    mul66(a2, a1, a3);
+    mul66(a2, a2, a4);
+    for (int i = 0; i < 36; i++) jr[i] = -c1 * a1[i] + c2 * a2[i] - c3 * a3[i] + c4 * a4[i];
+    for (int i = 0; i < 6; i++) jr[i * 7] += 1.0;
+}
+
+/* Ad(A^-1) of A = (r, t): [[r^T, [s]x r^T], [0, r^T]] with s = -r^T t. */
+static void adjoint_inverse(const double *r, const double *t, double *m) {
+    double rt[9], s[3];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++) rt[i * 3 + k] = r[k * 3 + i];
+    for (int i = 0; i < 3; i++) s[i] = -(rt[i * 3] * t[0] + rt[i * 3 + 1] * t[1] + rt[i * 3 + 2] * t[2]);
+    double sh[9] = {0, -s[2], s[1], s[2], 0, -s[0], -s[1], s[0], 0};
+    memset(m, 0, 36 * sizeof(double));
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++) {
+            double v = 0.0;
+            for (int l = 0; l < 3; l++) v += sh[i * 3 + l] * rt[l * 3 + k];
+            m[i * 6 + k] = rt[i * 3 + k];
+            m[i * 6 + 3 + k] = v;
+            m[(i + 3) * 6 + 3 + k] = rt[i * 3 + k];
+        }
+}
+
+/* out (6 x W, stride W) = m (6 x 6) x (6 x cols of in, stride W); columns from cols to W - 1 zeroed. */
+static void mul6w(const double *m, const double *in, double *out, int cols, int stride) {
+    for (int i = 0; i < 6; i++) {
+        for (int j = 0; j < cols; j++) {
+            double s = 0.0;
+            for (int k = 0; k < 6; k++) s += m[i * 6 + k] * in[k * stride + j];
+            out[i * stride + j] = s;
+        }
+        for (int j = cols; j < stride; j++) out[i * stride + j] = 0.0;
+    }
+}
+
+static void mv6(const double *m, const double *x, double *y) {
+    for (int i = 0; i < 6; i++) {
+        double s = 0.0;
+        for (int k = 0; k < 6; k++) s += m[i * 6 + k] * x[k];
+        y[i] = s;
+    }
+}
+
+static void cross(const double *a, const double *b, double *c) {
+    c[0] = a[1] * b[2] - a[2] * b[1];
+    c[1] = a[2] * b[0] - a[0] * b[2];
+    c[2] = a[0] * b[1] - a[1] * b[0];
+}
+
+/* out (3 x W) = r (3 x 3) x in (3 x W), in and out with stride W. */
+static void rot3w(const double *r, const double *in, double *out, int cols, int stride) {
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < cols; j++)
+            out[i * stride + j] = r[i * 3] * in[j] + r[i * 3 + 1] * in[stride + j] + r[i * 3 + 2] * in[2 * stride + j];
+}
+
+/* out (3 x W) += a x (each column of in (3 x W)), times sign. */
+static void add_cross_cols(const double *a, const double *in, double *out, int cols, int stride, double sign) {
+    for (int j = 0; j < cols; j++) {
+        double x = in[j], y = in[stride + j], z = in[2 * stride + j];
+        out[j] += sign * (a[1] * z - a[2] * y);
+        out[stride + j] += sign * (a[2] * x - a[0] * z);
+        out[2 * stride + j] += sign * (a[0] * y - a[1] * x);
+    }
+}
+
+static void one_query(int steps, int derivatives, const double *rotation0, const double *position0, const double *relative,
+                      const double *earlier, const double *later, const double *basis, long q, long queries,
+                      double *out_rotation, double *out_value, double *out_local, double *out_time) {
+    const int n_poses = steps + 1, wmax = 6 * n_poses;
+    double rotation[9], position[3];
+    memcpy(rotation, rotation0, sizeof rotation);
+    memcpy(position, position0, sizeof position);
+    double eps[6 * MAX_W], d_xi[6 * MAX_W], d_dxi[6 * MAX_W], tmp[6 * MAX_W];
+    double xi[6] = {0}, dxi[6] = {0}, ddxi[6] = {0};
+    double inverse[36], jr[36], dd[72], eta[72], m[36], local[72];
+    int eps_cols = 6, dxi_cols = 0;
+    {   /* epsilon = Ad(T_s^-1), the columns of increment 0 */
+        adjoint_inverse(rotation, position, m);
+        for (int i = 0; i < 6; i++) {
+            for (int j = 0; j < 6; j++) eps[i * wmax + j] = m[i * 6 + j];
+            for (int j = 6; j < wmax; j++) eps[i * wmax + j] = 0.0;
+        }
+    }
+    for (int j = 0; j < steps; j++) {
+        const int first = 6 * j, width = 6 * j + 12;
+        const double *d = relative + j * 6;
+        const double lam = basis[(0 * steps + j) * queries + q], dlam = basis[(1 * steps + j) * queries + q];
+        const double ddlam = basis[(2 * steps + j) * queries + q], dddlam = basis[(3 * steps + j) * queries + q];
+        for (int i = 0; i < 6; i++)
+            for (int k = 0; k < 6; k++) {
+                dd[i * 12 + k] = earlier[j * 36 + i * 6 + k];
+                dd[i * 12 + 6 + k] = later[j * 36 + i * 6 + k];
+            }
+        double step[6], step_rotation[9], step_translation[3];
+        for (int i = 0; i < 6; i++) step[i] = lam * d[i];
+        exp_se3(step, step_rotation, step_translation);
+        double r_new[9];
+        for (int i = 0; i < 3; i++) {
+            position[i] += rotation[i * 3] * step_translation[0] + rotation[i * 3 + 1] * step_translation[1] + rotation[i * 3 + 2] * step_translation[2];
+            for (int k = 0; k < 3; k++)
+                r_new[i * 3 + k] = rotation[i * 3] * step_rotation[k] + rotation[i * 3 + 1] * step_rotation[3 + k] + rotation[i * 3 + 2] * step_rotation[6 + k];
+        }
+        memcpy(rotation, r_new, sizeof rotation);
+        adjoint_inverse(step_rotation, step_translation, inverse);
+        right_jacobian_se3(step, jr);
+        for (int i = 0; i < 6; i++)
+            for (int k = 0; k < 12; k++) {
+                double s = 0.0;
+                for (int l = 0; l < 6; l++) s += jr[i * 6 + l] * dd[l * 12 + k];
+                eta[i * 12 + k] = lam * s;
+            }
+        mul6w(inverse, eps, tmp, eps_cols, wmax);
+        for (int i = 0; i < 6; i++)
+            for (int k = 0; k < 12; k++) tmp[i * wmax + first + k] += eta[i * 12 + k];
+        memcpy(eps, tmp, sizeof(double) * 6 * wmax);
+        eps_cols = width;
+        double carried[6], xi_new[6];
+        mv6(inverse, xi, carried);
+        for (int i = 0; i < 6; i++) xi_new[i] = carried[i] + dlam * d[i];
+        if (derivatives >= 1) {
+            double d_xi_new[6 * MAX_W], carried_dot[6], adxn[36], dxi_new[6], v[6];
+            mul6w(inverse, d_xi, d_xi_new, dxi_cols, wmax);
+            ad(carried, m);
+            for (int i = 0; i < 6; i++)
+                for (int k = 0; k < 12; k++) {
+                    double s = 0.0;
+                    for (int l = 0; l < 6; l++) s += m[i * 6 + l] * eta[l * 12 + k];
+                    d_xi_new[i * wmax + first + k] += s + dlam * dd[i * 12 + k];
+                }
+            mv6(inverse, dxi, carried_dot);
+            ad(xi_new, adxn);
+            mv6(adxn, d, v);
+            for (int i = 0; i < 6; i++) dxi_new[i] = carried_dot[i] + ddlam * d[i] + dlam * v[i];
+            if (derivatives >= 2) {
+                double ad_d[36], d_dxi_new[6 * MAX_W], w1[6], w2[6], w3[6];
+                ad(d, ad_d);
+                ad(carried_dot, m);
+                for (int i = 0; i < 6; i++)
+                    for (int k = 0; k < 12; k++) {
+                        double s1 = 0.0, s2 = 0.0;
+                        for (int l = 0; l < 6; l++) {
+                            s1 += m[i * 6 + l] * eta[l * 12 + k];
+                            s2 += adxn[i * 6 + l] * dd[l * 12 + k];
+                        }
+                        local[i * 12 + k] = s1 + ddlam * dd[i * 12 + k] + dlam * s2;
+                    }
+                mul6w(inverse, d_dxi, d_dxi_new, dxi_cols, wmax);
+                for (int i = 0; i < 6; i++)
+                    for (int k = 0; k < 12; k++) d_dxi_new[i * wmax + first + k] += local[i * 12 + k];
+                for (int i = 0; i < 6; i++)
+                    for (int k = 0; k < width; k++) {
+                        double s = 0.0;
+                        for (int l = 0; l < 6; l++) s += ad_d[i * 6 + l] * d_xi_new[l * wmax + k];
+                        d_dxi_new[i * wmax + k] -= dlam * s;
+                    }
+                memcpy(d_dxi, d_dxi_new, sizeof(double) * 6 * wmax);
+                mv6(inverse, ddxi, w1);
+                mv6(ad_d, carried_dot, w2);
+                ad(dxi_new, m);
+                mv6(m, d, w3);
+                for (int i = 0; i < 6; i++) ddxi[i] = w1[i] - dlam * w2[i] + dddlam * d[i] + ddlam * v[i] + dlam * w3[i];
+            }
+            memcpy(d_xi, d_xi_new, sizeof(double) * 6 * wmax);
+            memcpy(dxi, dxi_new, sizeof dxi);
+            dxi_cols = width;
+        }
+        memcpy(xi, xi_new, sizeof xi);
+    }
+
+    const int n = 6 * (1 + derivatives);
+    const double *v_body = xi, *omega = xi + 3;
+    const double *e_local = eps + 3 * wmax, *p_local = eps;
+    double *value = out_value, *dl = out_local, *dt = out_time;
+    memcpy(out_rotation, rotation, sizeof rotation);
+    double rv[3];
+    for (int i = 0; i < 3; i++) {
+        value[i] = 0.0;
+        value[3 + i] = position[i];
+        rv[i] = rotation[i * 3] * v_body[0] + rotation[i * 3 + 1] * v_body[1] + rotation[i * 3 + 2] * v_body[2];
+        dt[i] = omega[i];
+        dt[3 + i] = rv[i];
+    }
+    memcpy(dl, e_local, sizeof(double) * 3 * wmax);
+    rot3w(rotation, p_local, dl + 3 * wmax, wmax, wmax);
+    if (derivatives >= 1) {
+        const double *dv_body = dxi, *domega = dxi + 3;
+        double u[3], ru[3], block[3 * MAX_W];
+        cross(omega, v_body, u);
+        for (int i = 0; i < 3; i++) u[i] += dv_body[i];
+        for (int i = 0; i < 3; i++) {
+            ru[i] = rotation[i * 3] * u[0] + rotation[i * 3 + 1] * u[1] + rotation[i * 3 + 2] * u[2];
+            value[6 + i] = omega[i];
+            value[9 + i] = rv[i];
+            dt[6 + i] = domega[i];
+            dt[9 + i] = ru[i];
+        }
+        memcpy(dl + 6 * wmax, d_xi + 3 * wmax, sizeof(double) * 3 * wmax);
+        memcpy(block, d_xi, sizeof(double) * 3 * wmax);
+        add_cross_cols(v_body, e_local, block, wmax, wmax, -1.0);
+        rot3w(rotation, block, dl + 9 * wmax, wmax, wmax);
+        if (derivatives >= 2) {
+            const double *ddv_body = ddxi, *ddomega = ddxi + 3;
+            double u_dot[3], c1[3], c2[3], ou[3];
+            cross(domega, v_body, c1);
+            cross(omega, dv_body, c2);
+            for (int i = 0; i < 3; i++) u_dot[i] = c1[i] + c2[i] + ddv_body[i];
+            cross(omega, u, ou);
+            for (int i = 0; i < 3; i++) ou[i] += u_dot[i];
+            for (int i = 0; i < 3; i++) {
+                value[12 + i] = domega[i];
+                value[15 + i] = ru[i];
+                dt[12 + i] = ddomega[i];
+                dt[15 + i] = rotation[i * 3] * ou[0] + rotation[i * 3 + 1] * ou[1] + rotation[i * 3 + 2] * ou[2];
+            }
+            memcpy(dl + 12 * wmax, d_dxi + 3 * wmax, sizeof(double) * 3 * wmax);
+            memcpy(block, d_dxi, sizeof(double) * 3 * wmax);
+            add_cross_cols(u, e_local, block, wmax, wmax, -1.0);
+            add_cross_cols(v_body, d_xi + 3 * wmax, block, wmax, wmax, -1.0);
+            add_cross_cols(omega, d_xi, block, wmax, wmax, 1.0);
+            rot3w(rotation, block, dl + 15 * wmax, wmax, wmax);
+        }
+    }
+    (void)n;
+}
+
+/* Queries q = 0 .. Q - 1 belong to batch element q / per_batch and read control poses segment[q] ...
+ * segment[q] + S of rotation_k (B, K, 3, 3) and position_k (B, K, 3), and relative vectors and
+ * Jacobians segment[q] ... segment[q] + S - 1 of relative_k (B, K - 1, 6), earlier_k and later_k
+ * (B, K - 1, 6, 6). */
+int torchspline_se3_local_jacobians(long queries, long per_batch, long knots, int steps, int derivatives, int threads,
+                                    const long *segment, const double *basis, const double *rotation_k, const double *position_k,
+                                    const double *relative_k, const double *earlier_k, const double *later_k,
+                                    double *out_rotation, double *out_value, double *out_local, double *out_time) {
+    if (steps + 1 > MAX_ORDER || steps < 1 || derivatives < 0 || derivatives > 2 || per_batch < 1) return 1;
+    const int n = 6 * (1 + derivatives), wmax = 6 * (steps + 1);
+#pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
+    for (long q = 0; q < queries; q++) {
+        const long b = q / per_batch, s = segment[q], pose = b * knots + s, pair = b * (knots - 1) + s;
+        one_query(steps, derivatives, rotation_k + pose * 9, position_k + pose * 3, relative_k + pair * 6, earlier_k + pair * 36,
+                  later_k + pair * 36, basis, q, queries, out_rotation + q * 9, out_value + q * n, out_local + q * n * wmax,
+                  out_time + q * n);
+    }
+    return 0;
+}
+
+/* _kernels.evaluate_lie for kind "se3" (_kernels._se3), one query per loop iteration, float64.
+ *
+ * Queries q = 0 .. Q - 1 belong to batch element q / per_batch; segment (Q,) and basis (3, S, Q) come
+ * from _kernels._components. Control data: rotation_k (B, K, 3, 3), position_k (B, K, 3), relative_k
+ * (B, K - 1, 6). Outputs: pose (Q, 4, 4); with derivatives >= 1 angular velocity (body) and velocity
+ * (world), with 2 also angular acceleration (body) and acceleration (world), each (Q, 3).
+ */
+static void mat_t_vec3(const double *r, const double *v, double *out) {
+    for (int i = 0; i < 3; i++) out[i] = r[i] * v[0] + r[3 + i] * v[1] + r[6 + i] * v[2];
+}
+
+/* Ad(A^-1) [v; w] = [R^T (v - t x w); R^T w] for A = (R, t). */
+static void adjoint_inverse_apply(const double *r, const double *t, double *v, double *w) {
+    double c[3], a[3];
+    cross(t, w, c);
+    for (int i = 0; i < 3; i++) a[i] = v[i] - c[i];
+    mat_t_vec3(r, a, v);
+    double w_old[3] = {w[0], w[1], w[2]};
+    mat_t_vec3(r, w_old, w);
+}
+
+int torchspline_se3_evaluate(long queries, long per_batch, long knots, int steps, int derivatives, int threads, const long *segment,
+                             const double *basis, const double *rotation_k, const double *position_k, const double *relative_k,
+                             double *out_pose, double *out_angular_velocity, double *out_angular_acceleration,
+                             double *out_velocity, double *out_acceleration) {
+    if (steps < 1 || derivatives < 0 || derivatives > 2 || per_batch < 1) return 1;
+#pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
+    for (long q = 0; q < queries; q++) {
+        const long b = q / per_batch, s = segment[q];
+        const double *r0 = rotation_k + (b * knots + s) * 9, *p0 = position_k + (b * knots + s) * 3;
+        double rotation[9], position[3], v[3] = {0}, w[3] = {0}, dv[3] = {0}, dw[3] = {0};
+        memcpy(rotation, r0, sizeof rotation);
+        memcpy(position, p0, sizeof position);
+        for (int j = 0; j < steps; j++) {
+            const double *d = relative_k + (b * (knots - 1) + s + j) * 6, *d_v = d, *d_w = d + 3;
+            const double lam = basis[(0 * steps + j) * queries + q];
+            double step[6], step_rotation[9], step_translation[3], r_new[9];
+            for (int i = 0; i < 6; i++) step[i] = lam * d[i];
+            exp_se3(step, step_rotation, step_translation);
+            for (int i = 0; i < 3; i++) {
+                position[i] += rotation[i * 3] * step_translation[0] + rotation[i * 3 + 1] * step_translation[1] + rotation[i * 3 + 2] * step_translation[2];
+                for (int k = 0; k < 3; k++)
+                    r_new[i * 3 + k] = rotation[i * 3] * step_rotation[k] + rotation[i * 3 + 1] * step_rotation[3 + k] + rotation[i * 3 + 2] * step_rotation[6 + k];
+            }
+            memcpy(rotation, r_new, sizeof rotation);
+            if (derivatives < 1) continue;
+            const double dlam = basis[(1 * steps + j) * queries + q];
+            if (j > 0) adjoint_inverse_apply(step_rotation, step_translation, v, w);
+            for (int i = 0; i < 3; i++) {
+                v[i] += dlam * d_v[i];
+                w[i] += dlam * d_w[i];
+            }
+            if (derivatives < 2) continue;
+            const double ddlam = basis[(2 * steps + j) * queries + q];
+            double c1[3], c2[3], c3[3];
+            cross(w, d_v, c1);
+            cross(v, d_w, c2);
+            cross(w, d_w, c3);
+            if (j > 0) adjoint_inverse_apply(step_rotation, step_translation, dv, dw);
+            for (int i = 0; i < 3; i++) {
+                dv[i] += ddlam * d_v[i] + dlam * (c1[i] + c2[i]);
+                dw[i] += ddlam * d_w[i] + dlam * c3[i];
+            }
+        }
+        double *pose = out_pose + q * 16;
+        for (int i = 0; i < 3; i++) {
+            for (int k = 0; k < 3; k++) pose[i * 4 + k] = rotation[i * 3 + k];
+            pose[i * 4 + 3] = position[i];
+            pose[12 + i] = 0.0;
+        }
+        pose[15] = 1.0;
+        if (derivatives >= 1) {
+            for (int i = 0; i < 3; i++) {
+                out_angular_velocity[q * 3 + i] = w[i];
+                out_velocity[q * 3 + i] = rotation[i * 3] * v[0] + rotation[i * 3 + 1] * v[1] + rotation[i * 3 + 2] * v[2];
+            }
+        }
+        if (derivatives >= 2) {
+            double a[3];
+            cross(w, v, a);
+            for (int i = 0; i < 3; i++) a[i] += dv[i];
+            for (int i = 0; i < 3; i++) {
+                out_angular_acceleration[q * 3 + i] = dw[i];
+                out_acceleration[q * 3 + i] = rotation[i * 3] * a[0] + rotation[i * 3 + 1] * a[1] + rotation[i * 3 + 2] * a[2];
+            }
+        }
+    }
+    return 0;
+}
