@@ -115,12 +115,36 @@ def _applies(inputs: list[torch.Tensor], order: int) -> bool:
     )
 
 
-def _checked(segment: torch.Tensor, last: int) -> torch.Tensor:
-    """``segment`` after checking that every query's control poses exist (the C loops read them
-    unchecked; :func:`torchspline._kernels.locate` clamps, so this never fails on its output)."""
-    if segment.numel() and not (int(segment.min()) >= 0 and int(segment.max()) <= last):
-        raise ValueError(f"segments must lie in [0, {last}], got [{int(segment.min())}, {int(segment.max())}]")
-    return segment
+def _run(
+    name: str,
+    segment: torch.Tensor,
+    batch: torch.Size,
+    basis: list[list[torch.Tensor]],
+    control: list[tuple[torch.Tensor, int]],
+    outputs: list[torch.Tensor],
+    order: int,
+    derivatives: int,
+) -> None:
+    """Call the C function ``name`` for queries ``(*batch, M)`` in segments ``segment`` ``(*Bt, M)``:
+    ``basis`` lists of ``(*Bt, M)`` tensors, ``control`` the per-knot data ``(*B, K', *E)`` with the
+    number of their trailing dims ``E`` (broadcast to ``batch`` here), ``outputs`` the empty results.
+    The C loops read control data unchecked, so the segments are checked first
+    (:func:`torchspline._kernels.locate` clamps them, so this never fails on its output)."""
+    queries = (*batch, segment.shape[-1])
+    knots = control[0][0].shape[-3]
+    segment = segment.expand(queries).contiguous()
+    if segment.numel() and not (int(segment.min()) >= 0 and int(segment.max()) <= knots - order):
+        raise ValueError(f"segments must lie in [0, {knots - order}], got [{int(segment.min())}, {int(segment.max())}]")
+    stacked = torch.stack([torch.stack([b.expand(queries) for b in values]) for values in basis]).contiguous()
+    data = [c.expand(*batch, *c.shape[c.ndim - tail :]).contiguous() for c, tail in control]
+    sizes = (segment.numel(), segment.shape[-1], knots, order - 1, derivatives, torch.get_num_threads())
+    status = getattr(_library, name)(*sizes, *(x.data_ptr() for x in (segment, stacked, *data, *outputs)))
+    if status != 0:
+        raise RuntimeError(f"native {name} refused order={order}, derivatives={derivatives}")
+
+
+def _empty(*shape: int) -> torch.Tensor:
+    return torch.empty(*shape, dtype=torch.float64, device="cpu")
 
 
 def se3_evaluate(
@@ -131,29 +155,15 @@ def se3_evaluate(
     order = len(rows)
     if not _applies([x, rotation_k, position_k, relative_k], order):
         return None
-    knots = rotation_k.shape[-3]
     batch = torch.broadcast_shapes(rotation_k.shape[:-3], x.shape[:-1])
-    per_batch = x.shape[-1]
-    segment, lam, dlam, ddlam = _components(x, rows, knots - order + 1, dt, derivatives, torch.float64)
+    queries = (*batch, x.shape[-1])
+    segment, lam, dlam, ddlam = _components(x, rows, rotation_k.shape[-3] - order + 1, dt, derivatives, torch.float64)
     zeros = [torch.zeros_like(lam[0])] * (order - 1)
-    basis = torch.stack([torch.stack([b.expand(*batch, per_batch) for b in values]) for values in (lam, dlam or zeros, ddlam or zeros)])
-    segment = _checked(segment.expand(*batch, per_batch).contiguous(), knots - order)
-    control = [c.expand(*batch, *c.shape[c.ndim - tail :]).contiguous() for c, tail in ((rotation_k, 3), (position_k, 2), (relative_k, 2))]
-    queries = (*batch, per_batch)
-    pose = torch.empty(*queries, 4, 4, dtype=torch.float64, device="cpu")
-    vectors = [torch.empty(*queries, 3, dtype=torch.float64, device="cpu") for _ in range(4)]  # w, dw, velocity, acceleration
-    status = _library.torchspline_se3_evaluate(  # type: ignore[union-attr]
-        segment.numel(),
-        per_batch,
-        knots,
-        order - 1,
-        derivatives,
-        torch.get_num_threads(),
-        *(t.data_ptr() for t in (segment, basis.contiguous(), *control, pose, *vectors)),
-    )
-    if status != 0:
-        raise RuntimeError(f"native se3_evaluate refused order={order}, derivatives={derivatives}")
-    angular_velocity, angular_acceleration, velocity, acceleration = vectors
+    pose = _empty(*queries, 4, 4)
+    angular_velocity, angular_acceleration, velocity, acceleration = (_empty(*queries, 3) for _ in range(4))
+    control = [(rotation_k, 3), (position_k, 2), (relative_k, 2)]
+    outputs = [pose, angular_velocity, angular_acceleration, velocity, acceleration]
+    _run("torchspline_se3_evaluate", segment, batch, [lam, dlam or zeros, ddlam or zeros], control, outputs, order, derivatives)
     if derivatives == 0:
         return pose, None, None, None, None
     if derivatives == 1:
@@ -180,32 +190,12 @@ def se3_local_jacobians(
     tensors carry tangents a C loop would drop)."""
     relative_k, earlier_k, later_k = linearisation
     order = len(basis[0]) + 1
-    inputs = [rotation_k, position_k, relative_k, earlier_k, later_k, *(b for values in basis for b in values)]
-    if not _applies(inputs, order):
+    if not _applies([rotation_k, position_k, relative_k, earlier_k, later_k, *(b for values in basis for b in values)], order):
         return None
-    knots = rotation_k.shape[-3]
     batch = torch.broadcast_shapes(rotation_k.shape[:-3], segment.shape[:-1])
-    queries = (*batch, segment.shape[-1])
-    stacked = torch.stack([torch.stack([b.expand(queries) for b in values]) for values in basis]).contiguous()
-    control = [
-        c.expand(*batch, *c.shape[c.ndim - tail :]).contiguous()
-        for c, tail in ((rotation_k, 3), (position_k, 2), (relative_k, 2), (earlier_k, 3), (later_k, 3))
-    ]
-    n, width = 6 * (1 + derivatives), 6 * order
-    rotation = torch.empty(*queries, 3, 3, dtype=torch.float64, device="cpu")
-    value = torch.empty(*queries, n, dtype=torch.float64, device="cpu")
-    d_local = torch.empty(*queries, n, width, dtype=torch.float64, device="cpu")
-    d_time = torch.empty(*queries, n, dtype=torch.float64, device="cpu")
-    segment = _checked(segment.expand(queries).contiguous(), knots - order)
-    status = _library.torchspline_se3_local_jacobians(  # type: ignore[union-attr]
-        segment.numel(),
-        segment.shape[-1],
-        knots,
-        order - 1,
-        derivatives,
-        torch.get_num_threads(),
-        *(x.data_ptr() for x in (segment, stacked, *control, rotation, value, d_local, d_time)),
-    )
-    if status != 0:
-        raise RuntimeError(f"native se3_local_jacobians refused order={order}, derivatives={derivatives}")
+    queries, n = (*batch, segment.shape[-1]), 6 * (1 + derivatives)
+    outputs = [_empty(*queries, 3, 3), _empty(*queries, n), _empty(*queries, n, 6 * order), _empty(*queries, n)]
+    control = [(rotation_k, 3), (position_k, 2), (relative_k, 2), (earlier_k, 3), (later_k, 3)]
+    _run("torchspline_se3_local_jacobians", segment, batch, basis, control, outputs, order, derivatives)
+    rotation, value, d_local, d_time = outputs
     return rotation, value, d_local, d_time

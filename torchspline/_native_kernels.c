@@ -257,7 +257,6 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
         memcpy(xi, xi_new, sizeof xi);
     }
 
-    const int n = 6 * (1 + derivatives);
     const double *v_body = xi, *omega = xi + 3;
     const double *e_local = eps + 3 * wmax, *p_local = eps;
     double *value = out_value, *dl = out_local, *dt = out_time;
@@ -310,7 +309,6 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
             rot3w(rotation, block, dl + 15 * wmax, wmax, wmax);
         }
     }
-    (void)n;
 }
 
 /* Queries q = 0 .. Q - 1 belong to batch element q / per_batch and read control poses segment[q] ...
