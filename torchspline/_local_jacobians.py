@@ -6,7 +6,9 @@ to left increments ``delta_0 … delta_{N-1}`` of the ``N`` control poses the qu
 derivatives with respect to the query time. Autodiff gives the same numbers (tests/test_spline.py
 compares them), but one backward pass per output through the evaluation kernel costs 33 times the
 evaluation itself and this about 10 times (measured at 16,000 queries: 985 and 288 ms against 30 ms,
-``benchmarks/linearisation.py``).
+``benchmarks/linearisation.py``). For float64 on the CPU without a graph,
+:meth:`~torchspline.SE3Spline.local_jacobians` runs the same recurrences as a C loop instead
+(:mod:`torchspline._native`, 7-9x faster); this function is the reference and the path for the rest.
 
 The kernel's recurrences (:mod:`torchspline._kernels`, Sommer et al., CVPR 2020), with
 :math:`A_j = \exp(\lambda_j d_j)`, body twist :math:`\xi_j = [\upsilon_j; \omega_j]`,
