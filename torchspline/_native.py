@@ -1,13 +1,20 @@
-"""The closed-form spline Jacobians (:func:`torchspline._local_jacobians.se3_local_jacobians`) as one C loop.
+"""Two per-query C loops: the closed-form spline Jacobians and SE(3) spline evaluation.
 
-The eager code runs as some 80 batched 6 x 6 matrix products and 130 concatenations per call, each
-over all queries, so its time goes to memory traffic and per-matrix overhead rather than arithmetic:
-8,192 queries with two derivatives took about 150 ms on the 2-core CI VM. The same recurrences written
-per query in C (``_native_kernels.c``, compiled by the system's C compiler on first use and
-cached) keep each query's matrices in registers and L1 cache (measured in
-``benchmarks/linearisation.py``). Nothing requires it: without a C compiler, with
-``TORCHSPLINE_NATIVE=0``, for float32, on a GPU, or when an input carries a graph, the eager code
-runs, and tests/test_native.py holds the two to the same numbers.
+:func:`torchspline._local_jacobians.se3_local_jacobians` runs eagerly as some 80 batched 6 x 6
+matrix products and 130 concatenations per call over all queries, so its time goes to memory traffic
+and per-matrix overhead rather than arithmetic (8,192 queries with two derivatives: about 150 ms on
+the 2-core CI VM). The same recurrences written per query in C (``_native_kernels.c``, which also
+gathers each query's control data) keep a query's matrices in L1 cache: 7-9x faster; SE(3)
+evaluation (:func:`torchspline._kernels.evaluate_lie`) the same way, 2-3x
+(``benchmarks/native_kernels.py``). The source is compiled by the system's C compiler on first use
+(about 1 s) and cached. Nothing requires it: without a C compiler, with ``TORCHSPLINE_NATIVE=0``, for
+float32, on a GPU, under ``compiled_kernels()`` or when an input carries a graph or a tangent, the
+eager code runs, and tests/test_native.py holds the two to the same numbers.
+
+The loops run on ``torch.get_num_threads()`` OpenMP threads, so they share torch's own behaviour
+after ``fork``: a forked child that keeps the parent's threads hangs in torch's kernels and in
+these alike (measured on the CI VM), and works after ``torch.set_num_threads(1)``, as DataLoader
+workers set it.
 """
 
 from __future__ import annotations
