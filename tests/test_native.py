@@ -43,16 +43,19 @@ def test_the_native_loop_is_built_where_a_compiler_is():
 def test_native_local_jacobians_equal_the_eager_code(order, batch, derivatives, motion, monkeypatch):
     spline = _spline(order, batch, motion)
     start, end = spline.time_range
-    t = torch.linspace(start, end, 37, dtype=F64)
-    with torch.no_grad():
-        native = spline.local_jacobians(t, derivatives)
-        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
-        eager = spline.local_jacobians(t, derivatives)
-    assert torch.equal(native[0], eager[0])
-    for got, expected in zip(native[1:], eager[1:]):
-        assert got.shape == expected.shape and got.dtype == F64
-        scale = float(expected.abs().max().clamp_min(1.0))
-        assert (got - expected).abs().max() <= 1e-12 * scale
+    shared = torch.linspace(start, end, 37, dtype=F64)
+    # Times shared by the batch, and two rows of times broadcast against the spline's batch.
+    for t in (shared, torch.stack([shared, shared.flip(0)]).reshape(2, *([1] * len(batch)), 37)):
+        with torch.no_grad():
+            native = spline.local_jacobians(t, derivatives)
+            monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+            eager = spline.local_jacobians(t, derivatives)
+            monkeypatch.delenv("TORCHSPLINE_NATIVE")
+        assert torch.equal(native[0], eager[0])
+        for got, expected in zip(native[1:], eager[1:]):
+            assert got.shape == expected.shape and got.dtype == F64
+            scale = float(expected.abs().max().clamp_min(1.0))
+            assert (got - expected).abs().max() <= 1e-12 * scale
 
 
 class _Counting:
@@ -110,8 +113,12 @@ def test_native_loops_fall_back_where_they_do_not_apply(monkeypatch):
 def test_native_evaluation_equals_the_eager_code(order, batch, derivatives, monkeypatch):
     spline = _spline(order, batch, "random")
     start, end = spline.time_range
-    # Batched times against batched control poses, and times shared by the batch; the range's ends.
-    for t in (torch.linspace(start, end, 29, dtype=F64), torch.linspace(start, end, 29, dtype=F64).expand(*batch, 29) + 0.0):
+    # Times shared by the batch, one row of times per batch element, and two rows of times (broadcast
+    # against an unbatched spline, or against a batch of 3 as (2, 1) rows); the range's ends included.
+    shared = torch.linspace(start, end, 29, dtype=F64)
+    rows = shared.expand(*batch, 29) + 0.0
+    two = torch.stack([shared, shared.flip(0)]).reshape(2, *([1] * len(batch)), 29)
+    for t in (shared, rows, two):
         with torch.no_grad():
             native = spline.evaluate(t, derivatives)
             monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
