@@ -90,7 +90,7 @@ def _build() -> ctypes.CDLL | None:
             _compile(compiler, target)
         library = ctypes.CDLL(str(target))
     except (OSError, subprocess.SubprocessError) as error:
-        warnings.warn(f"torchspline: the native spline Jacobians could not be built ({error}); using the eager code", stacklevel=3)
+        warnings.warn(f"torchspline: the native spline loops could not be built ({error}); using the eager code", stacklevel=3)
         return None
     sizes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int, ctypes.c_int]  # queries ... threads
     for name, pointers in (("torchspline_se3_local_jacobians", 11), ("torchspline_se3_evaluate", 10)):

@@ -42,6 +42,27 @@ static void exp_se3(const double *xi, double *r, double *t) {
     for (int i = 0; i < 3; i++) t[i] = u[i] + b * wu[i] + c * wwu[i];
 }
 
+/* out = r v for a row-major 3 x 3 r. */
+static void mat_vec3(const double *r, const double *v, double *out) {
+    for (int i = 0; i < 3; i++) out[i] = r[i * 3] * v[0] + r[i * 3 + 1] * v[1] + r[i * 3 + 2] * v[2];
+}
+
+/* One step of the product formula, T <- T exp(lam d): the step's tangent, rotation and translation
+ * are written out, the pose (rotation, position) is updated in place. */
+static void advance(double lam, const double *d, double *rotation, double *position, double *step, double *step_rotation,
+                    double *step_translation) {
+    double moved[3], r_new[9];
+    for (int i = 0; i < 6; i++) step[i] = lam * d[i];
+    exp_se3(step, step_rotation, step_translation);
+    mat_vec3(rotation, step_translation, moved);
+    for (int i = 0; i < 3; i++) {
+        position[i] += moved[i];
+        for (int k = 0; k < 3; k++)
+            r_new[i * 3 + k] = rotation[i * 3] * step_rotation[k] + rotation[i * 3 + 1] * step_rotation[3 + k] + rotation[i * 3 + 2] * step_rotation[6 + k];
+    }
+    memcpy(rotation, r_new, sizeof r_new);
+}
+
 /* ad_xi (6 x 6) in [upsilon, omega] order: [[w^, v^], [0, w^]]. */
 static void ad(const double *xi, double *m) {
     const double *v = xi, *w = xi + 3;
@@ -182,15 +203,7 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
                 dd[i * 12 + 6 + k] = later[j * 36 + i * 6 + k];
             }
         double step[6], step_rotation[9], step_translation[3];
-        for (int i = 0; i < 6; i++) step[i] = lam * d[i];
-        exp_se3(step, step_rotation, step_translation);
-        double r_new[9];
-        for (int i = 0; i < 3; i++) {
-            position[i] += rotation[i * 3] * step_translation[0] + rotation[i * 3 + 1] * step_translation[1] + rotation[i * 3 + 2] * step_translation[2];
-            for (int k = 0; k < 3; k++)
-                r_new[i * 3 + k] = rotation[i * 3] * step_rotation[k] + rotation[i * 3 + 1] * step_rotation[3 + k] + rotation[i * 3 + 2] * step_rotation[6 + k];
-        }
-        memcpy(rotation, r_new, sizeof rotation);
+        advance(lam, d, rotation, position, step, step_rotation, step_translation);
         adjoint_inverse(step_rotation, step_translation, inverse);
         right_jacobian_se3(step, jr);
         for (int i = 0; i < 6; i++)
@@ -262,10 +275,10 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
     double *value = out_value, *dl = out_local, *dt = out_time;
     memcpy(out_rotation, rotation, sizeof rotation);
     double rv[3];
+    mat_vec3(rotation, v_body, rv);
     for (int i = 0; i < 3; i++) {
         value[i] = 0.0;
         value[3 + i] = position[i];
-        rv[i] = rotation[i * 3] * v_body[0] + rotation[i * 3 + 1] * v_body[1] + rotation[i * 3 + 2] * v_body[2];
         dt[i] = omega[i];
         dt[3 + i] = rv[i];
     }
@@ -276,8 +289,8 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
         double u[3], ru[3], block[3 * MAX_W];
         cross(omega, v_body, u);
         for (int i = 0; i < 3; i++) u[i] += dv_body[i];
+        mat_vec3(rotation, u, ru);
         for (int i = 0; i < 3; i++) {
-            ru[i] = rotation[i * 3] * u[0] + rotation[i * 3 + 1] * u[1] + rotation[i * 3 + 2] * u[2];
             value[6 + i] = omega[i];
             value[9 + i] = rv[i];
             dt[6 + i] = domega[i];
@@ -289,17 +302,18 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
         rot3w(rotation, block, dl + 9 * wmax, wmax, wmax);
         if (derivatives >= 2) {
             const double *ddv_body = ddxi, *ddomega = ddxi + 3;
-            double u_dot[3], c1[3], c2[3], ou[3];
+            double u_dot[3], c1[3], c2[3], ou[3], rou[3];
             cross(domega, v_body, c1);
             cross(omega, dv_body, c2);
             for (int i = 0; i < 3; i++) u_dot[i] = c1[i] + c2[i] + ddv_body[i];
             cross(omega, u, ou);
             for (int i = 0; i < 3; i++) ou[i] += u_dot[i];
+            mat_vec3(rotation, ou, rou);
             for (int i = 0; i < 3; i++) {
                 value[12 + i] = domega[i];
                 value[15 + i] = ru[i];
                 dt[12 + i] = ddomega[i];
-                dt[15 + i] = rotation[i * 3] * ou[0] + rotation[i * 3 + 1] * ou[1] + rotation[i * 3 + 2] * ou[2];
+                dt[15 + i] = rou[i];
             }
             memcpy(dl + 12 * wmax, d_dxi + 3 * wmax, sizeof(double) * 3 * wmax);
             memcpy(block, d_dxi, sizeof(double) * 3 * wmax);
@@ -367,15 +381,8 @@ int torchspline_se3_evaluate(long queries, long per_batch, long knots, int steps
         for (int j = 0; j < steps; j++) {
             const double *d = relative_k + (b * (knots - 1) + s + j) * 6, *d_v = d, *d_w = d + 3;
             const double lam = basis[(0 * steps + j) * queries + q];
-            double step[6], step_rotation[9], step_translation[3], r_new[9];
-            for (int i = 0; i < 6; i++) step[i] = lam * d[i];
-            exp_se3(step, step_rotation, step_translation);
-            for (int i = 0; i < 3; i++) {
-                position[i] += rotation[i * 3] * step_translation[0] + rotation[i * 3 + 1] * step_translation[1] + rotation[i * 3 + 2] * step_translation[2];
-                for (int k = 0; k < 3; k++)
-                    r_new[i * 3 + k] = rotation[i * 3] * step_rotation[k] + rotation[i * 3 + 1] * step_rotation[3 + k] + rotation[i * 3 + 2] * step_rotation[6 + k];
-            }
-            memcpy(rotation, r_new, sizeof rotation);
+            double step[6], step_rotation[9], step_translation[3];
+            advance(lam, d, rotation, position, step, step_rotation, step_translation);
             if (derivatives < 1) continue;
             const double dlam = basis[(1 * steps + j) * queries + q];
             if (j > 0) adjoint_inverse_apply(step_rotation, step_translation, v, w);
@@ -403,19 +410,15 @@ int torchspline_se3_evaluate(long queries, long per_batch, long knots, int steps
         }
         pose[15] = 1.0;
         if (derivatives >= 1) {
-            for (int i = 0; i < 3; i++) {
-                out_angular_velocity[q * 3 + i] = w[i];
-                out_velocity[q * 3 + i] = rotation[i * 3] * v[0] + rotation[i * 3 + 1] * v[1] + rotation[i * 3 + 2] * v[2];
-            }
+            memcpy(out_angular_velocity + q * 3, w, sizeof w);
+            mat_vec3(rotation, v, out_velocity + q * 3);
         }
         if (derivatives >= 2) {
             double a[3];
             cross(w, v, a);
             for (int i = 0; i < 3; i++) a[i] += dv[i];
-            for (int i = 0; i < 3; i++) {
-                out_angular_acceleration[q * 3 + i] = dw[i];
-                out_acceleration[q * 3 + i] = rotation[i * 3] * a[0] + rotation[i * 3 + 1] * a[1] + rotation[i * 3 + 2] * a[2];
-            }
+            memcpy(out_angular_acceleration + q * 3, dw, sizeof dw);
+            mat_vec3(rotation, a, out_acceleration + q * 3);
         }
     }
     return 0;
