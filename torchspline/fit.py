@@ -96,6 +96,14 @@ def _initial_references(
     return poses.gather(-3, index[..., None, None].expand(*index.shape, 4, 4))
 
 
+def _pose_residuals(
+    rotation: torch.Tensor, position: torch.Tensor, measured_rotation: torch.Tensor, measured_position: torch.Tensor
+) -> torch.Tensor:
+    """:func:`fit_pose_spline`'s unweighted residuals ``[p_m - p, log(R^T R_m)]`` ``(..., M, 6)`` of poses
+    (rotation ``(..., M, 3, 3)``, position ``(..., M, 3)``) against the measured ones."""
+    return torch.cat([measured_position - position, log_so3(rotation.mT @ measured_rotation)], dim=-1)
+
+
 def _pose_rows_closed_form(
     spline: SE3Spline,
     t: torch.Tensor,
@@ -103,16 +111,14 @@ def _pose_rows_closed_form(
     measured_position: torch.Tensor,
     linearisation: RelativeLinearisation,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`fit_pose_spline`'s unweighted residuals ``[p_m - p, log(R^T R_m)]`` ``(..., M, 6)`` at times
-    ``t`` ``(..., M)`` against ``measured_rotation`` ``(..., M, 3, 3)`` and ``measured_position``
-    ``(..., M, 3)``, and their Jacobians ``(..., M, 6, 6 N)`` in the increments of the ``N`` control poses
+    """:func:`_pose_residuals` at times ``t`` ``(..., M)`` against ``measured_rotation`` ``(..., M, 3, 3)``
+    and ``measured_position`` ``(..., M, 3)``, and their Jacobians ``(..., M, 6, 6 N)`` in the increments of the ``N`` control poses
     each sample reads, in closed form (:meth:`~torchspline.SE3Spline.local_jacobians`): with
     ``R = R_0 exp(e)``, ``log(exp(-e) exp(r_0))`` moves by ``-J_l^-1(r_0) e = -J_r^-1(-r_0) e``."""
     with torch.no_grad():
         _, rotation, value, d_local, _ = spline.local_jacobians(t, 0, linearisation)
-    rotation_error = log_so3(rotation.mT @ measured_rotation)
-    r = torch.cat([measured_position - value[..., 3:6], rotation_error], dim=-1)
-    return r, torch.cat([-d_local[..., 3:6, :], -right_jacobian_inverse_so3(-rotation_error) @ d_local[..., :3, :]], dim=-2)
+    r = _pose_residuals(rotation, value[..., 3:6], measured_rotation, measured_position)
+    return r, torch.cat([-d_local[..., 3:6, :], -right_jacobian_inverse_so3(-r[..., 3:]) @ d_local[..., :3, :]], dim=-2)
 
 
 def _pose_rows_reverse_mode(
@@ -129,8 +135,7 @@ def _pose_rows_reverse_mode(
         # Each sample sees its own `order` control poses moved by its own rows of `delta`, so that
         # reverse mode gives every sample's Jacobian blocks at once.
         pose = spline.evaluate_local(t, delta, derivatives=0, linearisation=linearisation)[0].pose
-        rotation_error = log_so3(pose[..., :3, :3].mT @ measured_rotation)
-        r = torch.cat([measured_position - pose[..., :3, 3], rotation_error], dim=-1)
+        r = _pose_residuals(pose[..., :3, :3], pose[..., :3, 3], measured_rotation, measured_position)
         jac = rowwise_jacobian(r, [delta])[0].flatten(-2)  # (..., M, 6, 6N)
     return r.detach(), jac
 
@@ -227,9 +232,8 @@ def fit_pose_spline(
     chunks = [slice(i, i + chunk) for i in range(0, t.shape[-1], chunk)]
     bins = [SegmentBins(across_sequences(segment[..., rows], batch, num_knots), math.prod(batch) * num_knots) for rows in chunks]
 
-    def residuals(pose: torch.Tensor, rows: slice = slice(None)) -> torch.Tensor:
-        rot_err = log_so3(pose[..., :3, :3].mT @ measured_rotation[..., rows, :, :])
-        return torch.cat([measured_position[..., rows, :] - pose[..., :3, 3], rot_err], dim=-1) * row_weights[..., rows, :]
+    def residuals(pose: torch.Tensor) -> torch.Tensor:
+        return _pose_residuals(pose[..., :3, :3], pose[..., :3, 3], measured_rotation, measured_position) * row_weights
 
     def linearised(rows: slice, linearisation: RelativeLinearisation) -> tuple[torch.Tensor, torch.Tensor]:
         pose_rows = _pose_rows_closed_form if isinstance(spline, SE3Spline) else _pose_rows_reverse_mode
