@@ -8,7 +8,7 @@ compares them), but one backward pass per output through the evaluation kernel c
 evaluation itself and this about 10 times (measured at 16,000 queries: 985 and 288 ms against 30 ms,
 ``benchmarks/linearisation.py``). For float64 on the CPU without a graph,
 :meth:`~torchspline.SE3Spline.local_jacobians` runs the same recurrences as a C loop instead
-(:mod:`torchspline._native`, 7-9x faster); this function is the reference and the path for the rest.
+(:mod:`torchspline._native`, 5-10x faster); this function is the reference and the path for the rest.
 
 The kernel's recurrences (:mod:`torchspline._kernels`, Sommer et al., CVPR 2020), with
 :math:`A_j = \exp(\lambda_j d_j)`, body twist :math:`\xi_j = [\upsilon_j; \omega_j]`,

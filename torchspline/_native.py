@@ -4,8 +4,8 @@
 matrix products and 130 concatenations per call over all queries, so its time goes to memory traffic
 and per-matrix overhead rather than arithmetic (8,192 queries with two derivatives: about 150 ms on
 the 2-core CI VM). The same recurrences written per query in C (``_native_kernels.c``, which also
-gathers each query's control data) keep a query's matrices in L1 cache: 7-9x faster; SE(3)
-evaluation (:func:`torchspline._kernels.evaluate_lie`) the same way, 2-3x
+gathers each query's control data) keep a query's matrices in L1 cache: 5-10x faster; SE(3)
+evaluation (:func:`torchspline._kernels.evaluate_lie`) the same way, 1.6-3x
 (``benchmarks/native_kernels.py``). The source is compiled by the system's C compiler on first use
 (about 1 s) and cached. Nothing requires it: without a C compiler, with ``TORCHSPLINE_NATIVE=0``, for
 float32, on a GPU, under ``compiled_kernels()`` or when an input carries a graph or a tangent, the

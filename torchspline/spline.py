@@ -517,7 +517,7 @@ class SE3Spline(_LieSpline):
         u = u.to(rotation_k.dtype)
         rows = blending_rows(self.order, True)
         basis = [[b * (1.0 / self.dt**k) for b in basis_polynomials(u, rows, k)] for k in range(4)]
-        # The C loop where it applies (float64 on the CPU, no graph): the same numbers, 6-9x faster.
+        # The C loop where it applies (float64 on the CPU, no graph): the same numbers, 5-10x faster.
         native = _native.se3_local_jacobians(segment, basis, rotation_k, position_k, linearisation, derivatives)
         if native is not None:
             return (segment, *native)
