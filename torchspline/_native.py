@@ -1,4 +1,5 @@
-"""Two per-query C loops: the closed-form spline Jacobians and SE(3) spline evaluation.
+"""C loops for the hot paths: the closed-form spline Jacobians, SE(3) spline evaluation, and the
+solvers' Gauss-Newton sums and block-banded solves.
 
 :func:`torchspline._local_jacobians.se3_local_jacobians` runs eagerly as some 80 batched 6 x 6
 matrix products and 130 concatenations per call over all queries, so its time goes to memory traffic
@@ -6,10 +7,13 @@ and per-matrix overhead rather than arithmetic (8,192 queries with two derivativ
 the 2-core CI VM). The same recurrences written per query in C (``_native_kernels.c``, which also
 gathers each query's control data) keep a query's matrices in L1 cache: 5-10x faster; SE(3)
 evaluation (:func:`torchspline._kernels.evaluate_lie`) the same way, 1.6-3x
-(``benchmarks/native_kernels.py``). The source is compiled by the system's C compiler on first use
-(about 1 s) and cached. Nothing requires it: without a C compiler, with ``TORCHSPLINE_NATIVE=0``, for
-float32, on a GPU, under ``compiled_kernels()`` or when an input carries a graph or a tangent, the
-eager code runs, and tests/test_native.py holds the two to the same numbers.
+(``benchmarks/native_kernels.py``). The solvers' sums over residual rows (:func:`normal_equations`,
+``_native_normal.c``) and their banded Cholesky solves (:func:`banded_solve`, ``_native_banded.c``)
+replace per-bin and per-group torch calls the same way. The sources are compiled by the system's C
+compiler on first use (about 2 s) and cached. Nothing requires them: without a C compiler, with
+``TORCHSPLINE_NATIVE=0``, for float32, on a GPU, under ``compiled_kernels()`` (the spline loops) or when an input
+carries a graph or a tangent, the torch code runs, and tests/test_native.py and
+tests/test_native_solvers.py hold the two to the same numbers.
 
 The loops run on ``torch.get_num_threads()`` OpenMP threads, so they share torch's own behaviour
 after ``fork``: a forked child that keeps the parent's threads hangs in torch's kernels and in
@@ -34,9 +38,9 @@ import torch
 from ._kernels import Outputs, _components
 from .basis import Rows
 
-__all__ = ["available", "se3_evaluate", "se3_local_jacobians"]
+__all__ = ["available", "banded_solve", "normal_equations", "se3_evaluate", "se3_local_jacobians"]
 
-_SOURCE = Path(__file__).with_name("_native_kernels.c")
+_SOURCES = [Path(__file__).with_name(name) for name in ("_native_kernels.c", "_native_banded.c", "_native_normal.c")]
 # -march=native: 8,192 queries with two derivatives in 19 against 27 ms with the baseline instruction
 # set (the same VM, the same hour); the cache key holds the CPU's flags, so that a cache shared by
 # different machines never loads code built for another CPU. Without OpenMP (Apple's clang) the loop
@@ -68,7 +72,8 @@ def _compile(compiler: str, target: Path) -> None:
     with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
         built = Path(scratch) / target.name
         for flags in _FLAGS:
-            done = subprocess.run([compiler, *flags, *_COMMON, str(_SOURCE), "-o", str(built), "-lm"], capture_output=True, timeout=120)
+            command = [compiler, *flags, *_COMMON, *map(str, _SOURCES), "-o", str(built), "-lm"]
+            done = subprocess.run(command, capture_output=True, timeout=120)
             if done.returncode == 0:
                 os.replace(built, target)
                 return
@@ -83,8 +88,8 @@ def _build() -> ctypes.CDLL | None:
     if compiler is None:
         return None
     try:
-        source = _SOURCE.read_bytes()
-        key = hashlib.sha1(b"\n".join([source, repr((compiler, _FLAGS, _COMMON, platform.machine(), _cpu_flags())).encode()]))
+        sources = [source.read_bytes() for source in _SOURCES]
+        key = hashlib.sha1(b"\n".join([*sources, repr((compiler, _FLAGS, _COMMON, platform.machine(), _cpu_flags())).encode()]))
         target = _cache_dir() / f"kernels-{key.hexdigest()[:16]}.so"
         if not target.exists():
             _compile(compiler, target)
@@ -97,6 +102,11 @@ def _build() -> ctypes.CDLL | None:
         function = getattr(library, name)
         function.restype = ctypes.c_int
         function.argtypes = sizes + [ctypes.c_void_p] * pointers
+    library.torchspline_banded_solve.restype = ctypes.c_int
+    library.torchspline_banded_solve.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int, ctypes.c_long, ctypes.c_int]
+    library.torchspline_banded_solve.argtypes += [ctypes.c_void_p] * 4
+    library.torchspline_normal_equations.restype = ctypes.c_int
+    library.torchspline_normal_equations.argtypes = [ctypes.c_long] * 3 + [ctypes.c_int] * 4 + [ctypes.c_void_p] * 9
     return library
 
 
@@ -206,3 +216,89 @@ def se3_local_jacobians(
     _run("torchspline_se3_local_jacobians", segment, batch, basis, control, outputs, order, derivatives)
     rotation, value, d_local, d_time = outputs
     return rotation, value, d_local, d_time
+
+
+def banded_solve(band: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """``H^-1 rhs`` for the symmetric positive-definite matrices ``H`` whose upper block band is ``band``
+    ``(*B, K, W, b, b)`` (:class:`~torchspline.solvers.banded.BlockBandedMatrix`), for ``C``
+    right-hand sides ``rhs`` ``(*B, K, b, C)``, by a scalar band Cholesky factorisation in C
+    (``_native_banded.c``); ``(x (*B, K, b, C), ok (*B,))`` with ``ok`` False (and ``x`` NaN) where
+    ``H`` is not positive definite, or None where the C code does not apply (as for
+    :func:`se3_local_jacobians`; the order limit aside).
+
+    The grouped factorisation in torch (:func:`~torchspline.solvers.banded.block_banded_cholesky_ex`)
+    spends its time on per-step overhead and on the zeros of its dense 48 x 48 groups:
+    ``bordered_solve_ex`` of 8 x 203 knots with 16 columns took 27 ms that way (docs/benchmarks.md has
+    this one's figure).
+    """
+    if not _applies([band, rhs], 1):
+        return None
+    *batch, knots, width, block, _ = band.shape
+    if tuple(rhs.shape[:-1]) != (*batch, knots, block):
+        raise ValueError(f"expected rhs of shape {(*batch, knots, block, 'C')}, got {tuple(rhs.shape)}")
+    columns = rhs.shape[-1]
+    band, rhs = band.contiguous(), rhs.contiguous()
+    x = _empty(*rhs.shape)
+    ok = torch.empty(batch, dtype=torch.int64, device="cpu")
+    elements = ok.numel()
+    status = _library.torchspline_banded_solve(
+        elements, knots, width, block, columns, torch.get_num_threads(), band.data_ptr(), rhs.data_ptr(), x.data_ptr(), ok.data_ptr()
+    )
+    if status != 0:
+        raise RuntimeError(f"native banded solve failed with status {status}")
+    return x, ok.bool()
+
+
+def normal_equations(
+    segment: torch.Tensor,
+    jacobian: torch.Tensor,
+    residual: torch.Tensor,
+    global_jacobian: torch.Tensor,
+    band: torch.Tensor,
+    gradient: torch.Tensor,
+    border: torch.Tensor,
+    corner: torch.Tensor,
+    global_gradient: torch.Tensor,
+) -> bool:
+    """Add residual rows' Gauss-Newton sums in place by the C loop (``_native_normal.c``): ``J^T J``
+    to ``band``, ``J^T r`` to ``gradient``, ``J^T J_g`` to ``border``, ``J_g^T J_g`` to ``corner``
+    and ``J_g^T r`` to ``global_gradient``; False (nothing added) where the C code does not apply (as
+    for :func:`se3_local_jacobians`).
+
+    What :class:`~torchspline.solvers.banded.SegmentBins` and two einsums do for the solvers in
+    torch, without binning the rows (gathers, padding) or forming the ``(6 N)^2`` products per bin:
+    rows of a segment are summed where they come, consecutive rows of one segment into one local
+    matrix.
+
+    Args:
+        segment: int64 ``(B, R)``, each row's first control pose, in ``[0, K - N]``.
+        jacobian: ``(B, R, d, 6 N)``, with respect to the ``N`` control poses from the segment on.
+        residual: ``(B, R, d)``.
+        global_jacobian: ``(B, R, d, G)``, with respect to ``G`` other parameters (``G`` may be 0).
+        band: ``(B, K, N, 6, 6)`` (:class:`~torchspline.solvers.banded.BlockBandedMatrix`), contiguous.
+        gradient: ``(B, 6 K)``, contiguous.
+        border: ``(B, 6 K, G)``, contiguous.
+        corner: ``(B, G, G)``, contiguous.
+        global_gradient: ``(B, G)``, contiguous.
+
+    Raises:
+        ValueError: a segment outside ``[0, K - N]``, or outputs of other shapes or not contiguous.
+    """
+    outputs = [band, gradient, border, corner, global_gradient]
+    if not _applies([jacobian, residual, global_jacobian, *outputs], 1):
+        return False
+    batch, rows, d, width = jacobian.shape
+    knots, order, g = band.shape[1], width // 6, global_jacobian.shape[-1]
+    expected = [(batch, knots, order, 6, 6), (batch, 6 * knots), (batch, 6 * knots, g), (batch, g, g), (batch, g)]
+    for out, shape, name in zip(outputs, expected, ("band", "gradient", "border", "corner", "global_gradient")):
+        if tuple(out.shape) != shape or not out.is_contiguous():
+            raise ValueError(f"expected {name} contiguous of shape {shape}, got {tuple(out.shape)} (contiguous: {out.is_contiguous()})")
+    inputs = [x.contiguous() for x in (segment.expand(batch, rows), jacobian, residual, global_jacobian)]
+    status = _library.torchspline_normal_equations(
+        batch, rows, knots, order, d, g, torch.get_num_threads(), *(x.data_ptr() for x in (*inputs, *outputs))
+    )
+    if status == 3:
+        raise ValueError(f"segments must lie in [0, {knots - order}], got [{int(segment.min())}, {int(segment.max())}]")
+    if status != 0:
+        raise RuntimeError(f"native normal equations failed with status {status}")
+    return True

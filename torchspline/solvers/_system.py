@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
+from .. import _native
 from .._rowwise import rowwise_jacobian
 from ..errors import ShapeError, TorchsplineError
 from ..lie import hat_so3, pose_from_parts, vee_so3
@@ -318,6 +319,8 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
             continue
         # The columns of the globals the term depends on.
         columns = torch.tensor([offsets_g[i] + c for i in used for c in range(sizes[i])], dtype=torch.int64, device=device)
+        if jac_l is not None and _native_sums(band, grad_b, border, corner, grad_g, columns, r, jac_l, jac_g, segment, batch):
+            continue
         corner[..., columns[:, None], columns] += torch.einsum("...mdg,...mdh->...gh", jac_g, jac_g)
         grad_g[..., columns] += torch.einsum("...mdg,...md->...g", jac_g, r)
         if jac_l is None:
@@ -329,6 +332,25 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
         if used:
             border[:, columns] += part
     return band, border.reshape(*batch, k, 6, g_total), corner, grad_b.reshape(*batch, k, 6), grad_g, sizes
+
+
+def _native_sums(band, grad_b, border, corner, grad_g, columns, r, jac_l, jac_g, segment, batch) -> bool:
+    """A term's Gauss-Newton sums added by the C loop (:func:`torchspline._native.normal_equations`),
+    as the binned sums and einsums of :func:`_linearise` add them; False (nothing added) where it does
+    not apply. The globals' sums go to compact copies over ``columns`` first, then to theirs."""
+    flat, (rows, d), g = math.prod(batch), r.shape[-2:], columns.numel()
+    k = band.band.shape[-4]
+    parts = (border.new_zeros(flat, 6 * k, g), corner.new_zeros(flat, g, g), grad_g.new_zeros(flat, g))
+    rows_of = (segment.expand(*batch, rows).reshape(flat, rows), jac_l.reshape(flat, rows, d, -1), r.reshape(flat, rows, d))
+    rows_of += (jac_g.reshape(flat, rows, d, g),)
+    if not _native.normal_equations(*rows_of, band.band.view(flat, *band.band.shape[-4:]), grad_b.view(flat, -1), *parts):
+        return False
+    if g == 0:
+        return True
+    border[:, columns] += parts[0].reshape(-1, g)
+    corner[..., columns[:, None], columns] += parts[1].reshape(*batch, g, g)
+    grad_g[..., columns] += parts[2].reshape(*batch, g)
+    return True
 
 
 def _check_batch(residual: torch.Tensor, batch: tuple[int, ...]) -> None:

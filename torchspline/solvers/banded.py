@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .. import _native
 from .._validation import check_shape
 
 __all__ = [
@@ -25,6 +26,7 @@ __all__ = [
     "block_banded_cholesky",
     "block_banded_cholesky_ex",
     "block_banded_solve",
+    "block_banded_solve_columns",
     "bordered_solve",
     "bordered_solve_ex",
 ]
@@ -212,6 +214,13 @@ class BandedCholesky:
     num_blocks: int
     block: int
 
+    def expanded(self, batch: tuple[int, ...]) -> BandedCholesky:
+        """The factor broadcast to the batch shape ``batch`` (views, no copies)."""
+        if tuple(self.diagonal.shape[:-3]) == tuple(batch):
+            return self
+        diagonal = self.diagonal.expand(*batch, *self.diagonal.shape[-3:])
+        return BandedCholesky(diagonal, self.below.expand(*batch, *self.below.shape[-3:]), self.num_blocks, self.block)
+
 
 def _grouped(band: torch.Tensor, group: int) -> tuple[torch.Tensor, torch.Tensor]:
     """The group-diagonal ``(..., N, S b, S b)`` and group-subdiagonal ``(..., N, S b, S b)`` (the
@@ -306,9 +315,29 @@ def block_banded_solve(factor: BandedCholesky, rhs: torch.Tensor) -> torch.Tenso
     """
     k_total, b = factor.num_blocks, factor.block
     check_shape(rhs, "rhs", ("...", k_total, b))
+    batch = tuple(factor.diagonal.shape[:-3])
+    full = torch.broadcast_shapes(tuple(rhs.shape[:-2]), batch)
+    batch = full[len(full) - len(batch) :]
+    # The right-hand sides beyond the factor's batch as columns of one solve.
+    columns = rhs.expand(*full, k_total, b).reshape(-1, *batch, k_total, b).movedim(0, -1)
+    return block_banded_solve_columns(factor.expanded(batch), columns).movedim(-1, 0).reshape(*full, k_total, b)
+
+
+def block_banded_solve_columns(factor: BandedCholesky, rhs: torch.Tensor) -> torch.Tensor:
+    """:func:`block_banded_solve` for ``C`` right-hand sides as columns, ``rhs`` ``(..., K, b, C)`` with
+    the factor's batch shape ``(...)``; returns ``x`` ``(..., K, b, C)``.
+
+    Columns rather than leading dims: each step is then one batched ``(S b) x (S b)`` by ``(S b) x C``
+    product, where a leading dim of right-hand sides broadcast the factor, which matmul copies per
+    right-hand side (``bordered_solve_ex`` of a batch of 8 x 203 knots with 16 columns: 39 ms
+    broadcast, docs/benchmarks.md has the columns' figure).
+    """
+    k_total, b = factor.num_blocks, factor.block
+    batch = tuple(factor.diagonal.shape[:-3])
+    check_shape(rhs, "rhs", (*batch, k_total, b, "C"))
     groups, size = factor.diagonal.shape[-3], factor.diagonal.shape[-1]
-    padded = torch.cat([rhs, rhs.new_zeros(*rhs.shape[:-2], groups * size // b - k_total, b)], -2)
-    padded = padded.reshape(*rhs.shape[:-2], groups, size, 1)
+    c = rhs.shape[-1]
+    padded = torch.cat([rhs, rhs.new_zeros(*batch, groups * size // b - k_total, b, c)], -3).reshape(*batch, groups, size, c)
     y: list[torch.Tensor] = []
     for i in range(groups):
         acc = padded[..., i, :, :]
@@ -321,7 +350,7 @@ def block_banded_solve(factor: BandedCholesky, rhs: torch.Tensor) -> torch.Tenso
         if i + 1 < groups:
             acc = acc - factor.below[..., i, :, :].mT @ x[i + 1]
         x[i] = torch.linalg.solve_triangular(factor.diagonal[..., i, :, :].mT, acc, upper=True)
-    return torch.stack(x, -3).reshape(*x[0].shape[:-2], groups * size // b, b)[..., :k_total, :]
+    return torch.stack(x, -3).reshape(*batch, groups * size // b, b, c)[..., :k_total, :, :]
 
 
 def bordered_solve(
@@ -369,10 +398,16 @@ def bordered_solve_ex(
     check_shape(border, "border", ("...", k, b, g))
     check_shape(rhs_band, "rhs_band", ("...", k, b))
     check_shape(rhs_border, "rhs_border", ("...", g))
-    factor, ok = block_banded_cholesky_ex(band)
-    # H_bb^-1 [H_bg, g_b]: the G border columns and the right-hand side as one batch of solves.
-    columns = torch.cat([border, rhs_band.unsqueeze(-1)], dim=-1).movedim(-1, 0)  # (G + 1, ..., K, b)
-    solved = block_banded_solve(factor, columns).movedim(0, -1)  # (..., K, b, G + 1)
+    # H_bb^-1 [H_bg, g_b]: the G border columns and the right-hand side as the columns of one solve.
+    columns = torch.cat([border, rhs_band.unsqueeze(-1)], dim=-1)
+    batch = torch.broadcast_shapes(tuple(columns.shape[:-3]), tuple(band.band.shape[:-4]))
+    columns = columns.expand(*batch, *columns.shape[-3:])  # (..., K, b, G + 1)
+    found = _native.banded_solve(band.band.expand(*batch, *band.band.shape[-4:]), columns)
+    if found is None:
+        factor, ok = block_banded_cholesky_ex(band)
+        solved = block_banded_solve_columns(factor.expanded(batch), columns)
+    else:
+        solved, ok = found
     inv_border, inv_rhs = solved[..., :g], solved[..., g]
     schur = corner - torch.einsum("...kbg,...kbh->...gh", border, inv_border)
     reduced = rhs_border - torch.einsum("...kbg,...kb->...g", border, inv_rhs)

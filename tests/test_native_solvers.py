@@ -1,0 +1,132 @@
+"""The solvers' C loops (torchspline._native.banded_solve and normal_equations) against the torch code
+they stand in for: the grouped block-banded Cholesky solve and the binned Gauss-Newton sums."""
+
+from __future__ import annotations
+
+import shutil
+
+import pytest
+import torch
+
+from torchspline import _native
+from torchspline.solvers import BlockBandedMatrix, block_banded_cholesky_ex, bordered_solve_ex
+from torchspline.solvers.banded import SegmentBins, across_sequences, block_banded_solve_columns
+
+F64 = torch.float64
+pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+
+
+def _band(batch: tuple[int, ...], knots: int, width: int, block: int, seed: int = 0) -> BlockBandedMatrix:
+    gen = torch.Generator().manual_seed(seed)
+    matrix = BlockBandedMatrix.zeros(batch, knots, width, block, dtype=F64)
+    if knots >= width:
+        rows = torch.randn(*batch, 3 * knots, 2 * block, width * block, generator=gen, dtype=F64)
+        start = torch.randint(0, knots - width + 1, (*batch, 3 * knots), generator=gen)
+        matrix.add_local(start, rows.mT @ rows)
+    matrix.add_diagonal(0.5)
+    return matrix
+
+
+@pytest.fixture
+def threads():
+    before = torch.get_num_threads()
+    yield lambda n: torch.set_num_threads(n)
+    torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
+@pytest.mark.parametrize(("knots", "width", "block"), [(1, 4, 6), (5, 4, 6), (23, 4, 6), (9, 2, 6), (11, 3, 3)])
+@pytest.mark.parametrize("columns", [1, 7])
+def test_native_banded_solve_equals_the_dense_and_grouped_solves(batch, knots, width, block, columns, threads):
+    matrix = _band(batch, knots, width, block)
+    rhs = torch.randn(*batch, knots, block, columns, generator=torch.Generator().manual_seed(1), dtype=F64)
+    dense = torch.linalg.solve(matrix.to_dense(), rhs.flatten(-3, -2)).unflatten(-2, (knots, block))
+    factor, ok = block_banded_cholesky_ex(matrix)
+    grouped = block_banded_solve_columns(factor, rhs)
+    for n in (1, 2):
+        threads(n)
+        x, native_ok = _native.banded_solve(matrix.band, rhs)
+        assert native_ok.shape == batch and bool(native_ok.all()) and bool(ok.all())
+        assert (x - dense).abs().max() <= 1e-10 * dense.abs().max()
+        assert (x - grouped).abs().max() <= 1e-12 * grouped.abs().max()
+
+
+def test_native_banded_solve_flags_the_indefinite_element_only():
+    matrix = _band((3,), 12, 4, 6)
+    matrix.band[1, 7, 0, 2, 2] = -1e6  # one element no longer positive definite
+    rhs = torch.randn(3, 12, 6, 2, dtype=F64)
+    x, ok = _native.banded_solve(matrix.band, rhs)
+    assert ok.tolist() == [True, False, True]
+    assert bool(x[1].isnan().all()) and bool(x[[0, 2]].isfinite().all())
+    dense = torch.linalg.solve(matrix.to_dense()[[0, 2]], rhs[[0, 2]].flatten(-3, -2)).unflatten(-2, (12, 6))
+    assert (x[[0, 2]] - dense).abs().max() <= 1e-10 * dense.abs().max()
+
+
+def test_bordered_solve_agrees_with_and_without_the_native_solve(monkeypatch):
+    gen = torch.Generator().manual_seed(2)
+    matrix = _band((4,), 30, 4, 6)
+    border = 0.1 * torch.randn(4, 30, 6, 5, generator=gen, dtype=F64)
+    corner = torch.eye(5, dtype=F64).expand(4, 5, 5) * 50.0
+    rhs_b, rhs_g = torch.randn(4, 30, 6, generator=gen, dtype=F64), torch.randn(4, 5, generator=gen, dtype=F64)
+    native = bordered_solve_ex(matrix, border, corner, rhs_b, rhs_g)
+    monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+    torch_only = bordered_solve_ex(matrix, border, corner, rhs_b, rhs_g)
+    assert torch.equal(native[2], torch_only[2]) and bool(native[2].all())
+    for got, expected in zip(native[:2], torch_only[:2]):
+        assert (got - expected).abs().max() <= 1e-12 * expected.abs().max()
+
+
+def _binned_sums(segment, jac, residual, jac_g, knots):
+    """The sums as the solvers form them in torch: SegmentBins for the band, einsums for the globals."""
+    batch, rows, d, width = jac.shape
+    g = jac_g.shape[-1]
+    band = BlockBandedMatrix.zeros((batch,), knots, width // 6, 6, dtype=F64)
+    gradient, border = torch.zeros(batch * knots * 6, dtype=F64), torch.zeros(batch * knots * 6, g, dtype=F64)
+    bins = SegmentBins(across_sequences(segment, (batch,), knots), batch * knots)
+    global_rows = jac_g.reshape(batch * rows, d, g) if g else None
+    bins.accumulate(band, gradient, jac.reshape(-1, d, width), residual.reshape(-1, d), border, global_rows)
+    corner = torch.einsum("bmdg,bmdh->bgh", jac_g, jac_g)
+    global_gradient = torch.einsum("bmdg,bmd->bg", jac_g, residual)
+    return band.band, gradient.reshape(batch, -1), border.reshape(batch, knots * 6, g), corner, global_gradient
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+@pytest.mark.parametrize("order", [2, 4])
+@pytest.mark.parametrize("globals_", [0, 5])
+@pytest.mark.parametrize("sorted_rows", [True, False])
+def test_native_normal_equations_equal_the_binned_sums(batch, order, globals_, sorted_rows, threads):
+    gen = torch.Generator().manual_seed(3)
+    knots, rows, d = 17, 200, 6
+    segment = torch.randint(0, knots - order + 1, (batch, rows), generator=gen)
+    if sorted_rows:
+        segment = segment.sort(-1).values
+    segment[:, :20] = 0  # runs at both ends of the band
+    segment[:, -20:] = knots - order
+    jac = torch.randn(batch, rows, d, 6 * order, generator=gen, dtype=F64)
+    jac[:, 5:9] = 0.0  # rows masked out, as padding is
+    residual = torch.randn(batch, rows, d, generator=gen, dtype=F64)
+    jac_g = torch.randn(batch, rows, d, globals_, generator=gen, dtype=F64)
+    expected = _binned_sums(segment, jac, residual, jac_g, knots)
+    # One thread; two threads over batch elements (batch 3) or over one element's rows (batch 1).
+    for n in (1, 2):
+        threads(n)
+        outputs = [torch.ones_like(x) for x in expected]  # added to: start from ones
+        assert _native.normal_equations(segment, jac, residual, jac_g, *outputs)
+        for got, want in zip(outputs, expected):
+            assert got.shape == want.shape
+            if want.numel():
+                assert (got - 1.0 - want).abs().max() <= 1e-12 * want.abs().max().clamp_min(1.0)
+
+
+def test_native_normal_equations_check_segments_and_fall_back_for_float32():
+    jac, residual, jac_g = torch.randn(1, 4, 6, 24, dtype=F64), torch.randn(1, 4, 6, dtype=F64), torch.randn(1, 4, 6, 2, dtype=F64)
+    outputs = [torch.zeros(1, 5, 4, 6, 6, dtype=F64), torch.zeros(1, 30, dtype=F64), torch.zeros(1, 30, 2, dtype=F64)]
+    outputs += [torch.zeros(1, 2, 2, dtype=F64), torch.zeros(1, 2, dtype=F64)]
+    with pytest.raises(ValueError, match=r"segments must lie in \[0, 1\]"):
+        _native.normal_equations(torch.tensor([[0, 1, 2, 0]]), jac, residual, jac_g, *outputs)
+    assert all(not bool(x.any()) for x in outputs)  # checked before anything was added
+    first = torch.zeros(1, 4, dtype=torch.int64)
+    strided = [outputs[0], outputs[1], outputs[2].mT.contiguous().mT, *outputs[3:]]
+    with pytest.raises(ValueError, match="expected border contiguous"):
+        _native.normal_equations(first, jac, residual, jac_g, *strided)
+    assert not _native.normal_equations(first, jac.float(), residual.float(), jac_g.float(), *(x.float() for x in outputs))
