@@ -10,7 +10,7 @@ import torch
 
 from torchspline import _native
 from torchspline.solvers import BlockBandedMatrix, block_banded_cholesky_ex, bordered_solve_ex
-from torchspline.solvers.banded import SegmentBins, across_sequences, block_banded_solve_columns
+from torchspline.solvers.banded import SegmentBins, across_sequences, block_banded_solve_columns, solve_positive_definite
 
 F64 = torch.float64
 pytestmark = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
@@ -77,7 +77,8 @@ def test_bordered_solve_agrees_with_and_without_the_native_solve(monkeypatch):
 
 
 def _binned_sums(segment, jac, residual, jac_g, knots):
-    """The sums as the solvers form them in torch: SegmentBins for the band, einsums for the globals."""
+    """The sums as the solvers form them in torch (SegmentBins for the band, einsums for the globals),
+    or with SegmentBins.accumulate's C path unless TORCHSPLINE_NATIVE=0."""
     batch, rows, d, width = jac.shape
     g = jac_g.shape[-1]
     band = BlockBandedMatrix.zeros((batch,), knots, width // 6, 6, dtype=F64)
@@ -94,7 +95,7 @@ def _binned_sums(segment, jac, residual, jac_g, knots):
 @pytest.mark.parametrize("order", [2, 4])
 @pytest.mark.parametrize("globals_", [0, 5])
 @pytest.mark.parametrize("sorted_rows", [True, False])
-def test_native_normal_equations_equal_the_binned_sums(batch, order, globals_, sorted_rows, threads):
+def test_native_normal_equations_equal_the_binned_sums(batch, order, globals_, sorted_rows, threads, monkeypatch):
     gen = torch.Generator().manual_seed(3)
     knots, rows, d = 17, 200, 6
     segment = torch.randint(0, knots - order + 1, (batch, rows), generator=gen)
@@ -106,7 +107,14 @@ def test_native_normal_equations_equal_the_binned_sums(batch, order, globals_, s
     jac[:, 5:9] = 0.0  # rows masked out, as padding is
     residual = torch.randn(batch, rows, d, generator=gen, dtype=F64)
     jac_g = torch.randn(batch, rows, d, globals_, generator=gen, dtype=F64)
+    monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
     expected = _binned_sums(segment, jac, residual, jac_g, knots)
+    monkeypatch.delenv("TORCHSPLINE_NATIVE")
+    # SegmentBins.accumulate's own C path (the batch's bands as one) gives the same band, gradient, border.
+    for got, want in zip(_binned_sums(segment, jac, residual, jac_g, knots)[:3], expected[:3]):
+        assert got.shape == want.shape
+        if want.numel():
+            assert (got - want).abs().max() <= 1e-12 * want.abs().max()
     # One thread; two threads over batch elements (batch 3) or over one element's rows (batch 1).
     for n in (1, 2):
         threads(n)
@@ -130,3 +138,16 @@ def test_native_normal_equations_check_segments_and_fall_back_for_float32():
     with pytest.raises(ValueError, match="expected border contiguous"):
         _native.normal_equations(first, jac, residual, jac_g, *strided)
     assert not _native.normal_equations(first, jac.float(), residual.float(), jac_g.float(), *(x.float() for x in outputs))
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_solve_positive_definite_solves_or_raises(native, monkeypatch):
+    if not native:
+        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+    matrix = _band((2,), 10, 4, 6)
+    rhs = torch.randn(2, 10, 6, dtype=F64)
+    dense = torch.linalg.solve(matrix.to_dense(), rhs.flatten(-2)).unflatten(-1, (10, 6))
+    assert (solve_positive_definite(matrix, rhs) - dense).abs().max() <= 1e-10 * dense.abs().max()
+    matrix.band[1, 3, 0, 1, 1] = -1e6
+    with pytest.raises(torch.linalg.LinAlgError, match="not positive definite"):
+        solve_positive_definite(matrix, rhs)

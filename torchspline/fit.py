@@ -25,7 +25,14 @@ from ._validation import check_shape
 from .basis import basis_polynomials, blending_rows
 from .errors import ShapeError, TimeRangeError
 from .lie import log_so3, pose_from_parts, right_jacobian_inverse_so3
-from .solvers.banded import BlockBandedMatrix, SegmentBins, across_sequences, block_banded_cholesky, block_banded_solve
+from .solvers.banded import (
+    BlockBandedMatrix,
+    SegmentBins,
+    across_sequences,
+    block_banded_cholesky,
+    block_banded_solve,
+    solve_positive_definite,
+)
 from .spline import RdSpline, RelativeLinearisation, SE3Spline, SplitSpline
 
 __all__ = ["fit_pose_spline", "fit_rd_spline", "PoseFitReport"]
@@ -265,7 +272,7 @@ def fit_pose_spline(
         while True:
             trial = BlockBandedMatrix(normal.band.clone())
             trial.add_diagonal(damping[..., None, None] * diag + floor)
-            step = -block_banded_solve(block_banded_cholesky(trial), gradient)
+            step = -solve_positive_definite(trial, gradient)
             candidate = pose_from_parts(*spline_type.apply_increments(step, reference_full))
             new_cost = cost_of(candidate)
             better = active & torch.isfinite(new_cost) & (new_cost <= costs[-1])

@@ -29,6 +29,7 @@ __all__ = [
     "block_banded_solve_columns",
     "bordered_solve",
     "bordered_solve_ex",
+    "solve_positive_definite",
 ]
 
 
@@ -153,6 +154,7 @@ class SegmentBins:
         self.table[(first_bin[sorted_segment] + rank // capacity) * capacity + rank % capacity] = by_segment
         self.table = self.table.reshape(total, capacity)
         self.segment = torch.repeat_interleave(torch.arange(num_segments, device=segment.device), bins_per_segment)
+        self.row_segment = segment
 
     def gather(self, values: torch.Tensor) -> torch.Tensor:
         """Per-row ``values`` ``(M, ...)`` in bins, ``(bins, capacity, ...)``, zero where padded."""
@@ -179,6 +181,8 @@ class SegmentBins:
             border: ``(S K b, G)``.
             global_jacobian: ``(M, d, G)``, the rows' Jacobians with respect to ``G`` other parameters.
         """
+        if self._accumulated_natively(band, gradient, jacobian, residual, border, global_jacobian):
+            return
         width = jacobian.shape[-1]
         jac_bins = self.gather(jacobian).flatten(1, 2)  # (bins, capacity d, W b)
         band.add_local_flat(self.segment, jac_bins.mT @ jac_bins)
@@ -187,6 +191,39 @@ class SegmentBins:
         if global_jacobian is not None and border is not None:
             g_bins = self.gather(global_jacobian).flatten(1, 2)
             border.index_add_(0, index, (jac_bins.mT @ g_bins).reshape(-1, global_jacobian.shape[-1]))
+
+    def _accumulated_natively(self, band, gradient, jacobian, residual, border, global_jacobian) -> bool:
+        """:meth:`accumulate` by the C loop (:func:`torchspline._native.normal_equations`) where it
+        applies (blocks of 6, float64 on the CPU), the sequences' bands as one band of ``S K`` blocks
+        (each row reaches its own sequence's blocks only); False where it did nothing."""
+        width, block = band.band.shape[-3], band.band.shape[-1]
+        if block != 6 or jacobian.shape[-1] != 6 * width or not band.band.is_contiguous():
+            return False
+        rows, d = residual.shape
+        g = 0 if global_jacobian is None or border is None else global_jacobian.shape[-1]
+        flat = band.band.view(1, -1, width, 6, 6)
+        global_rows = global_jacobian.unsqueeze(0) if g else jacobian.new_zeros(1, rows, d, 0)
+        border_rows = border.view(1, -1, g) if g else jacobian.new_zeros(1, 6 * flat.shape[1], 0)
+        unused = (jacobian.new_zeros(1, g, g), jacobian.new_zeros(1, g))  # J_g^T J_g and J_g^T r, not asked for here
+        rows_of = (self.row_segment.unsqueeze(0), jacobian.unsqueeze(0), residual.unsqueeze(0), global_rows)
+        return _native.normal_equations(*rows_of, flat, gradient.view(1, -1), border_rows, *unused)
+
+
+def solve_positive_definite(matrix: BlockBandedMatrix, rhs: torch.Tensor) -> torch.Tensor:
+    """``H^-1 rhs`` for the block-banded ``H`` of ``matrix`` (batch ``(...)``) and ``rhs`` ``(..., K, b)``:
+    the C solve (:func:`torchspline._native.banded_solve`) where it applies, else
+    :func:`block_banded_cholesky` and :func:`block_banded_solve`.
+
+    Raises:
+        torch.linalg.LinAlgError: when the matrix is not positive definite.
+    """
+    if tuple(rhs.shape[:-2]) == tuple(matrix.band.shape[:-4]):
+        found = _native.banded_solve(matrix.band, rhs.unsqueeze(-1))
+        if found is not None:
+            if not bool(found[1].all()):
+                raise torch.linalg.LinAlgError("solve_positive_definite: the matrix is not positive definite")
+            return found[0].squeeze(-1)
+    return block_banded_solve(block_banded_cholesky(matrix), rhs)
 
 
 @dataclass
