@@ -6,7 +6,7 @@ import pytest
 import torch
 from torch import nn
 
-from torchspline import SE3Spline
+from torchspline import SE3Spline, _native
 from torchspline._term_linearisation import ClosedFormTerm
 from torchspline.errors import TorchsplineError
 from torchspline.imu import ConstantBias, Gravity, ImuIntrinsics, ImuModel, ImuNoise, SplineBias
@@ -77,9 +77,13 @@ def assert_same_systems(objective, spline, closed, forward):
 
 @pytest.mark.parametrize("batch", [(), (3,)], ids=["single", "batch"])
 @pytest.mark.parametrize("free_gravity", [False, True], ids=["direction", "free"])
-def test_closed_form_imu_term_gives_the_forward_mode_system(batch, free_gravity):
+@pytest.mark.parametrize("native", [True, False], ids=["native", "torch"])
+def test_closed_form_imu_term_gives_the_forward_mode_system(batch, free_gravity, native, monkeypatch):
     # Masked rows, the extrinsic's tangent away from zero with a lever arm (the angular acceleration
-    # and the rotation of the extrinsic both enter), the time shift through the query times.
+    # and the rotation of the extrinsic both enter), the time shift through the query times; the
+    # closed form's C loop (torchspline._native.imu_linearised) and its torch code.
+    if not native:
+        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
     objective, spline, imu, data = imu_problem(batch, free_gravity=free_gravity)
     term = imu_term(data)
     assert objective.imu.linearised(spline, data) is not None
@@ -150,3 +154,55 @@ def test_a_closed_form_term_must_lead_with_the_batch_shape():
     term = ClosedFormTerm(imu_term(data).residuals, first_sequence)
     with pytest.raises(TorchsplineError, match="batch shape"):
         _linearise(objective, spline, [term], _global_parameters(objective, spline))
+
+
+@pytest.mark.parametrize("batch", [(), (2,)], ids=["single", "batch"])
+@pytest.mark.parametrize("frozen", [False, True], ids=["estimated", "frozen"])
+def test_native_imu_linearisation_equals_the_torch_code(batch, frozen, monkeypatch):
+    # Every field, with row weights (as the mocap fit passes them) and without.
+    objective, spline, imu, data = imu_problem(batch, free_gravity=frozen)
+    if frozen:
+        for p in (imu.body_imu_tangent, imu.gravity.vector, imu.accelerometer_bias.value):
+            p.requires_grad_(False)
+    calls = []
+    original = _native.imu_linearised
+
+    def counted(*args):
+        found = original(*args)
+        calls.append(found is not None)
+        return found
+
+    monkeypatch.setattr(_native, "imu_linearised", counted)
+    weight = torch.rand(*data.t_s.shape, 6, generator=torch.Generator().manual_seed(5), dtype=F64)
+    for w in (None, weight):
+        with torch.no_grad():
+            native = imu.linearised_residuals(spline, data.t_s, data.gyroscope, data.accelerometer, w)
+            monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+            expected = imu.linearised_residuals(spline, data.t_s, data.gyroscope, data.accelerometer, w)
+            monkeypatch.delenv("TORCHSPLINE_NATIVE")
+        assert native.outputs == expected.outputs
+        pairs = [(native.residual, expected.residual), (native.d_outputs, expected.d_outputs)]
+        assert [p for p, _ in native.parameters] == [p for p, _ in expected.parameters]
+        pairs += [(a, b) for (_, a), (_, b) in zip(native.parameters, expected.parameters)]
+        pairs += [(a, b) for (_, a), (_, b) in zip(native.query_time, expected.query_time)]
+        assert len(native.query_time) == len(expected.query_time) == 1
+        for a, b in pairs:
+            assert a.shape == b.shape
+            assert (a - b).abs().max() <= 1e-12 * b.abs().max().clamp_min(1.0)
+    assert calls == [True, False, True, False]  # the C loop ran, and declined under TORCHSPLINE_NATIVE=0
+
+
+def test_native_imu_residuals_equal_the_torch_code(monkeypatch):
+    objective, spline, imu, data = imu_problem((2,))
+    with torch.no_grad():
+        native = imu.residuals(spline, data.t_s, data.gyroscope, data.accelerometer)
+        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+        expected = imu.residuals(spline, data.t_s, data.gyroscope, data.accelerometer)
+        monkeypatch.delenv("TORCHSPLINE_NATIVE")
+        monkeypatch.setattr(_native, "imu_linearised", lambda *args: pytest.fail("the C loop under grad mode"))
+    for a, b in zip(native, expected):
+        assert a.shape == b.shape and (a - b).abs().max() <= 1e-12 * b.abs().max()
+    with_grad = imu.residuals(spline, data.t_s, data.gyroscope, data.accelerometer)  # grad mode: torch, with a graph
+    assert with_grad[1].requires_grad and torch.allclose(
+        with_grad[1].detach(), expected[1], rtol=0, atol=1e-12 * float(expected[1].abs().max())
+    )

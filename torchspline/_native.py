@@ -32,15 +32,16 @@ import subprocess
 import tempfile
 import warnings
 from pathlib import Path
+from typing import NamedTuple
 
 import torch
 
 from ._kernels import Outputs, _components
 from .basis import Rows
 
-__all__ = ["available", "banded_solve", "normal_equations", "se3_evaluate", "se3_local_jacobians"]
+__all__ = ["available", "banded_solve", "imu_linearised", "normal_equations", "se3_evaluate", "se3_local_jacobians"]
 
-_SOURCES = [Path(__file__).with_name(name) for name in ("_native_kernels.c", "_native_banded.c", "_native_normal.c")]
+_SOURCES = [Path(__file__).with_name(name) for name in ("_native_kernels.c", "_native_banded.c", "_native_normal.c", "_native_imu.c")]
 # -march=native: 8,192 queries with two derivatives in 19 against 27 ms with the baseline instruction
 # set (the same VM, the same hour); the cache key holds the CPU's flags, so that a cache shared by
 # different machines never loads code built for another CPU. Without OpenMP (Apple's clang) the loop
@@ -107,6 +108,9 @@ def _build() -> ctypes.CDLL | None:
     library.torchspline_banded_solve.argtypes += [ctypes.c_void_p] * 4
     library.torchspline_normal_equations.restype = ctypes.c_int
     library.torchspline_normal_equations.argtypes = [ctypes.c_long] * 3 + [ctypes.c_int] * 4 + [ctypes.c_void_p] * 9
+    library.torchspline_imu_linearised.restype = ctypes.c_int
+    imu = [ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 14 + [ctypes.c_double] * 2
+    library.torchspline_imu_linearised.argtypes = imu + [ctypes.c_void_p] * 6
     return library
 
 
@@ -302,3 +306,77 @@ def normal_equations(
     if status != 0:
         raise RuntimeError(f"native normal equations failed with status {status}")
     return True
+
+
+class ImuRows(NamedTuple):
+    """:func:`imu_linearised`'s results per sample, ``(B, R, ...)``: the weighted residual ``(6)``
+    and its Jacobians in the spline outputs ``[e, omega, alpha, a]`` ``(6, 12)``, the extrinsic's
+    tangent ``(6, 6)`` (None when not asked for), gravity's parameter ``(6, G)`` (None likewise) and
+    each bias ``(6, 3)``; the Jacobians all None for residuals only."""
+
+    residual: torch.Tensor
+    d_outputs: torch.Tensor | None
+    d_extrinsic: torch.Tensor | None
+    d_gravity: torch.Tensor | None
+    d_gyroscope_bias: torch.Tensor | None
+    d_accelerometer_bias: torch.Tensor | None
+
+
+def imu_linearised(
+    evaluation: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+    measured: tuple[torch.Tensor, torch.Tensor],
+    weight: torch.Tensor,
+    imu: tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+    left_jacobian: torch.Tensor | None,
+    gravity_jacobian: torch.Tensor | None,
+    sigmas: tuple[float, float],
+    jacobians: bool = True,
+) -> ImuRows | None:
+    """The IMU term's closed-form linearisation (:meth:`torchspline.imu.ImuModel.linearised_residuals`)
+    by the C loop (``_native_imu.c``), or None where it does not apply (as for
+    :func:`se3_local_jacobians`). In torch the formulas are some 60 elementwise operations and small
+    products over all samples; per sample in C they stay in registers.
+
+    Args:
+        evaluation: the spline at the samples' times, ``(B, R, ...)``: ``R_world_body`` ``(3, 3)``,
+            body angular velocity, body angular acceleration and world acceleration ``(3)``.
+        measured: gyroscope and accelerometer readings, ``(B, R, 3)``.
+        weight: the rows' constant weights ``(B, R, 6)`` (as ``TermLinearisation.scaled``).
+        imu: per batch element ``R_body_imu`` ``(B, 3, 3)``, the lever, gravity and the two biases
+            ``(B, 3)``.
+        left_jacobian: ``J_l`` of the extrinsic's tangent ``(B, 6, 6)``, None when not estimated.
+        gravity_jacobian: gravity's derivative in its parameter ``(B, 3, G)``, None when not estimated.
+        sigmas: the gyroscope's and accelerometer's discrete sigmas.
+        jacobians: False for the residuals only (the Jacobians' fields are then None).
+    """
+    inputs = [*evaluation, *measured, weight, *imu] + [x for x in (left_jacobian, gravity_jacobian) if x is not None]
+    if not _applies(inputs, 1):
+        return None
+    batch, rows = weight.shape[:2]
+    gravity_cols = 0 if gravity_jacobian is None else gravity_jacobian.shape[-1]
+    checks = [(x, (batch, rows, 3, 3) if i == 0 else (batch, rows, 3)) for i, x in enumerate([*evaluation, *measured])]
+    checks += [(weight, (batch, rows, 6)), (imu[0], (batch, 3, 3))] + [(x, (batch, 3)) for x in imu[1:]]
+    checks += [(left_jacobian, (batch, 6, 6)), (gravity_jacobian, (batch, 3, gravity_cols))]
+    for x, shape in checks:
+        if x is not None and tuple(x.shape) != shape:
+            raise ValueError(f"expected a tensor of shape {shape}, got {tuple(x.shape)}")
+    contiguous = [None if x is None else x.contiguous() for x in [*evaluation, *measured, weight, *imu, left_jacobian, gravity_jacobian]]
+    if jacobians:
+        out = ImuRows(
+            _empty(batch, rows, 6),
+            _empty(batch, rows, 6, 12),
+            None if left_jacobian is None else _empty(batch, rows, 6, 6),
+            None if gravity_jacobian is None else _empty(batch, rows, 6, gravity_cols),
+            _empty(batch, rows, 6, 3),
+            _empty(batch, rows, 6, 3),
+        )
+    else:
+        out = ImuRows(_empty(batch, rows, 6), None, None, None, None, None)
+    pointers = [None if x is None else x.data_ptr() for x in contiguous]
+    outputs = [None if x is None else x.data_ptr() for x in out]
+    status = _library.torchspline_imu_linearised(
+        batch, rows, gravity_cols, torch.get_num_threads(), *pointers, float(sigmas[0]), float(sigmas[1]), *outputs
+    )
+    if status != 0:
+        raise RuntimeError(f"native IMU linearisation failed with status {status}")
+    return out

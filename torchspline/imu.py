@@ -26,6 +26,7 @@ import torch
 from kornia.geometry.liegroup import So3
 from torch import nn
 
+from . import _native
 from ._term_linearisation import TermLinearisation
 from ._validation import check_shape
 from .errors import TorchsplineError
@@ -45,6 +46,11 @@ __all__ = [
 ]
 
 STANDARD_GRAVITY = 9.80665  # m/s^2
+
+
+# The spline outputs the IMU term reads, as the solvers flatten them (torchspline._term_linearisation):
+# e, angular velocity, angular acceleration, world acceleration.
+_IMU_OUTPUTS = (0, 1, 2, 6, 7, 8, 12, 13, 14, 15, 16, 17)
 
 
 class ImuConfigError(TorchsplineError):
@@ -394,7 +400,10 @@ class ImuModel(nn.Module):
 
     def _kinematics(self, trajectory: SE3Spline | SplitSpline, t_imu: torch.Tensor) -> _Kinematics:
         """:meth:`predict` with the spline evaluation and the quantities its closed-form Jacobians read."""
-        out = trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2)
+        return self._kinematics_of(trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2))
+
+    def _kinematics_of(self, out: SplineEvaluation) -> _Kinematics:
+        """:meth:`_kinematics` from the trajectory's evaluation at the samples' spline times."""
         rotation_wb = out.pose[..., :3, :3]
         omega, alpha = out.angular_velocity_body, out.angular_acceleration_body
         body_imu = self.T_body_imu().to(rotation_wb.dtype)
@@ -422,7 +431,11 @@ class ImuModel(nn.Module):
             ``(r_gyroscope, r_accelerometer)``, each ``(..., M, 3)``, in units of the discrete sigma.
         """
         _check_measurements(t_imu, gyroscope, accelerometer)
-        return self._whitened(self.predict(trajectory, t_imu), t_imu, gyroscope, accelerometer)
+        evaluation = trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2)
+        native = self._native_rows(evaluation, gyroscope, accelerometer, None, jacobians=False)
+        if native is not None:
+            return native.residual[..., :3], native.residual[..., 3:]
+        return self._whitened(self._kinematics_of(evaluation).prediction, t_imu, gyroscope, accelerometer)
 
     def _whitened(
         self, pred: ImuPrediction, t_imu: torch.Tensor, gyroscope: torch.Tensor, accelerometer: torch.Tensor
@@ -437,7 +450,12 @@ class ImuModel(nn.Module):
         return r_gyro / self.noise.gyroscope_sigma, r_accel / self.noise.accelerometer_sigma
 
     def linearised_residuals(
-        self, trajectory: SE3Spline | SplitSpline, t_imu: torch.Tensor, gyroscope: torch.Tensor, accelerometer: torch.Tensor
+        self,
+        trajectory: SE3Spline | SplitSpline,
+        t_imu: torch.Tensor,
+        gyroscope: torch.Tensor,
+        accelerometer: torch.Tensor,
+        weight: torch.Tensor | None = None,
     ) -> TermLinearisation | None:
         r""":meth:`residuals` as one ``(..., M, 6)`` tensor (gyroscope, then accelerometer) with its
         Jacobians in closed form, for the solvers (:class:`~torchspline._term_linearisation.ClosedFormTerm`):
@@ -457,8 +475,14 @@ class ImuModel(nn.Module):
         The extrinsic's tangent enters through SE(3)'s left Jacobian (a tangent step is the left
         perturbation :math:`J_l(\phi)\,\delta` of ``T_body_imu``), gravity's through :meth:`Gravity.jacobian`.
 
+        Under ``torch.no_grad()`` in float64 on the CPU these formulas run per sample in C
+        (:func:`torchspline._native.imu_linearised`; tests/test_closed_form.py holds both to the
+        forward-mode linearisation).
+
         Args:
-            as for :meth:`residuals`.
+            as for :meth:`residuals`, and
+            weight: constant weights of the rows ``(..., M, 6)`` (masks, inflated sigmas), applied
+                as :meth:`~torchspline._term_linearisation.TermLinearisation.scaled` applies them.
 
         Returns:
             A :class:`~torchspline._term_linearisation.TermLinearisation` over the parameters that
@@ -468,7 +492,11 @@ class ImuModel(nn.Module):
         if self.intrinsics is not None or not constant:
             return None
         _check_measurements(t_imu, gyroscope, accelerometer)
-        kinematics = self._kinematics(trajectory, t_imu)
+        evaluation = trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2)
+        native = self._native_rows(evaluation, gyroscope, accelerometer, weight, jacobians=True)
+        if native is not None:
+            return self._native_linearisation(native)
+        kinematics = self._kinematics_of(evaluation)
         residual = torch.cat(self._whitened(kinematics.prediction, t_imu, gyroscope, accelerometer), -1)
         out, lever, y = kinematics.evaluation, kinematics.lever, kinematics.specific_force_body
         rotation_wb, omega, alpha = out.pose[..., :3, :3], out.angular_velocity_body, out.angular_acceleration_body
@@ -510,7 +538,60 @@ class ImuModel(nn.Module):
                 zero = block.new_zeros(block.shape)
                 parameters.append((bias, torch.cat([block, zero] if first else [zero, block], -2)))
         query_time = [(self.timeshift, residual.new_full(rows, -1.0))] if self.timeshift.requires_grad else []
-        return TermLinearisation(residual, d_outputs, (0, 1, 2, 6, 7, 8, 12, 13, 14, 15, 16, 17), parameters, query_time)
+        found = TermLinearisation(residual, d_outputs, _IMU_OUTPUTS, parameters, query_time)
+        return found if weight is None else found.scaled(weight)
+
+    def _native_rows(
+        self, out: SplineEvaluation, gyroscope: torch.Tensor, accelerometer: torch.Tensor, weight: torch.Tensor | None, jacobians: bool
+    ) -> _native.ImuRows | None:
+        """The residuals (and with ``jacobians`` their closed-form Jacobians) by the C loop, reshaped
+        to the samples' batch ``(..., M, ...)``; None where it does not apply (grad mode on, IMU
+        intrinsics, a :class:`SplineBias`, or what :func:`torchspline._native.imu_linearised` declines)."""
+        constant = isinstance(self.gyroscope_bias, ConstantBias) and isinstance(self.accelerometer_bias, ConstantBias)
+        if torch.is_grad_enabled() or self.intrinsics is not None or not constant:
+            return None
+        rotation_wb = out.pose[..., :3, :3]
+        *batch, rows = torch.broadcast_shapes(rotation_wb.shape[:-2], gyroscope.shape[:-1], accelerometer.shape[:-1])
+        flat = math.prod(batch)
+
+        def rows_of(x: torch.Tensor, tail: int) -> torch.Tensor:
+            """``(..., M, *E)`` per sample as ``(flat, M, *E)``, ``E`` the ``tail`` trailing dims."""
+            return x.expand(*batch, rows, *x.shape[x.ndim - tail :]).reshape(flat, rows, *x.shape[x.ndim - tail :])
+
+        def per_sequence(x: torch.Tensor, tail: int) -> torch.Tensor:
+            """``(..., *E)`` per batch element as ``(flat, *E)``."""
+            return x.detach().expand(*batch, *x.shape[x.ndim - tail :]).reshape(flat, *x.shape[x.ndim - tail :])
+
+        rates = (out.angular_velocity_body, out.angular_acceleration_body, out.acceleration_world)
+        evaluation = [rows_of(rotation_wb, 2)] + [rows_of(x, 1) for x in rates]
+        measured = [rows_of(x, 1) for x in (gyroscope, accelerometer)]
+        dtype = rotation_wb.dtype
+        weights = rows_of(torch.ones(6, dtype=dtype, device=rotation_wb.device) if weight is None else weight, 1)
+        body_imu = self.T_body_imu().detach().to(dtype)
+        parts = [per_sequence(body_imu[..., :3, :3], 2), per_sequence(body_imu[..., :3, 3], 1), per_sequence(self.gravity().to(dtype), 1)]
+        parts += [per_sequence(bias.value.to(dtype), 1) for bias in (self.gyroscope_bias, self.accelerometer_bias)]
+        left = None
+        if jacobians and self.body_imu_tangent.requires_grad:
+            left = per_sequence(right_jacobian_se3(-self.body_imu_tangent.detach()).to(dtype), 2)
+        gravity_parameter = self.gravity.vector if self.gravity.free else self.gravity.tangent
+        gravity_jacobian = per_sequence(self.gravity.jacobian().to(dtype), 2) if jacobians and gravity_parameter.requires_grad else None
+        sigmas = (self.noise.gyroscope_sigma, self.noise.accelerometer_sigma)
+        found = _native.imu_linearised(evaluation, measured, weights, parts, left, gravity_jacobian, sigmas, jacobians)
+        if found is None:
+            return None
+        return _native.ImuRows(*(None if x is None else x.reshape(*batch, rows, *x.shape[2:]) for x in found))
+
+    def _native_linearisation(self, rows: _native.ImuRows) -> TermLinearisation:
+        """:meth:`linearised_residuals` from :meth:`_native_rows`."""
+        parameters = [(self.body_imu_tangent, rows.d_extrinsic)] if rows.d_extrinsic is not None else []
+        if rows.d_gravity is not None:
+            parameters.append((self.gravity.vector if self.gravity.free else self.gravity.tangent, rows.d_gravity))
+        for bias, block in ((self.gyroscope_bias.value, rows.d_gyroscope_bias), (self.accelerometer_bias.value, rows.d_accelerometer_bias)):
+            if bias.requires_grad:
+                parameters.append((bias, block))
+        residual = rows.residual
+        query_time = [(self.timeshift, residual.new_full(residual.shape[:-1], -1.0))] if self.timeshift.requires_grad else []
+        return TermLinearisation(residual, rows.d_outputs, _IMU_OUTPUTS, parameters, query_time)
 
     def bias_prior_residuals(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Whitened random-walk residuals of the gyroscope and accelerometer biases, ``(..., Q, 3)``

@@ -272,8 +272,7 @@ def _solve(
         return torch.cat(residuals, -1) * imu_factor(rows)
 
     def imu_linearisation(obj: _MocapObjective, traj, rows: slice) -> TermLinearisation | None:
-        found = obj.imu.linearised_residuals(traj, t_imu[:, rows], gyroscope[:, rows], accelerometer[:, rows])
-        return None if found is None else found.scaled(imu_factor(rows))
+        return obj.imu.linearised_residuals(traj, t_imu[:, rows], gyroscope[:, rows], accelerometer[:, rows], imu_factor(rows))
 
     # Rows in chunks: the solver linearises one term at a time, so its working memory follows the chunk
     # rather than the recordings' lengths.
