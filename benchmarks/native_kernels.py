@@ -3,9 +3,17 @@
 Work: a batch of 8 SE(3) splines of 200 knots (cubic, 0.05 s, a random walk) and queries at random
 times: (a) ``SE3Spline.local_jacobians`` with two derivatives (an IMU term's linearisation) and with
 none (a pose term's), (b) ``SE3Spline.evaluate`` with two derivatives and with none (cost
-evaluations, the clock-offset search). Each is timed with ``TORCHSPLINE_NATIVE`` set to 1 and to 0 in
-alternation, medians of 15 after a warm-up; the relative vectors' linearisation is computed once
-outside the timing, as the solvers share it between terms. The two paths' largest difference is printed.
+evaluations, the clock-offset search). Then the solvers' loops: (c) ``bordered_solve_ex`` of the
+Gauss-Newton system of 8 x 203 and 1 x 2900 knots with 15 global columns (an LM step of the mocap
+fit: 10 s sequences, and EuRoC V1_01_easy's 145 s), (d) the Gauss-Newton sums of 8 x 1024 IMU-like
+rows (d = 6, 24 spline columns, 15 globals: one chunk of a batched mocap linearisation) into the
+band, SegmentBins and einsums against ``_native.normal_equations``, (e) the IMU term's closed-form
+linearisation (``ImuModel.linearised_residuals`` with row weights, extrinsic, time shift, gravity and
+biases estimated) of 8 x 1024 samples, the spline's evaluation included (native or eager with the
+rest). Each is timed with ``TORCHSPLINE_NATIVE`` set to 1 and to 0 in alternation, medians of 15
+after a warm-up; the relative vectors' linearisation is computed once outside the timing, as the
+solvers share it between terms. The two paths' largest difference is printed, relative to the
+largest magnitude of each output.
 
 Run: ``python benchmarks/native_kernels.py``.
 """
@@ -19,7 +27,10 @@ import torch
 from common import cpu_name
 
 from torchspline import SE3Spline, _native
+from torchspline.imu import ConstantBias, Gravity, ImuModel, ImuNoise
 from torchspline.lie import exp_se3
+from torchspline.solvers import BlockBandedMatrix, bordered_solve_ex
+from torchspline.solvers.banded import SegmentBins, across_sequences
 
 
 def _median_ms(fn, repeats: int = 15) -> dict[str, float]:
@@ -43,7 +54,8 @@ def _difference(fn) -> float:
     os.environ["TORCHSPLINE_NATIVE"] = "0"
     eager = fn()
     os.environ.pop("TORCHSPLINE_NATIVE")
-    return max(float((a - b).abs().max()) for a, b in zip(native, eager) if a is not None and a.is_floating_point())
+    pairs = [(a, b) for a, b in zip(native, eager) if a is not None and a.is_floating_point()]
+    return max(float((a - b).abs().max() / b.abs().max().clamp_min(1e-300)) for a, b in pairs)
 
 
 def main() -> None:
@@ -52,7 +64,7 @@ def main() -> None:
     steps = 0.1 * torch.randn(8, 200, 6, generator=gen, dtype=torch.float64).cumsum(-2)
     spline = SE3Spline.from_poses(exp_se3(steps), dt=0.05)
     start, end = spline.time_range
-    print("| call | queries | eager (ms) | native (ms) | speed-up | max difference |")
+    print("| call | queries | eager (ms) | native (ms) | speed-up | max relative difference |")
     print("|---|---:|---:|---:|---:|---:|")
     with torch.no_grad():
         linearisation = spline.relative_linearisation()
@@ -67,6 +79,88 @@ def main() -> None:
             for name, fn in calls.items():
                 ms = _median_ms(fn)
                 print(f"| {name} | 8 x {per_sequence} | {ms['0']:.1f} | {ms['1']:.1f} | {ms['0'] / ms['1']:.1f}x | {_difference(fn):.1e} |")
+    solvers(gen)
+
+
+def _system(gen: torch.Generator, batch: int, knots: int, globals_: int = 15):
+    """A random positive-definite bordered system of spline shape: ``(band, border, corner, g_b, g_g)``."""
+    band = BlockBandedMatrix.zeros((batch,), knots, 4, 6, dtype=torch.float64)
+    rows = torch.randn(batch, 2 * knots, 12, 24, generator=gen, dtype=torch.float64)
+    band.add_local(torch.randint(0, knots - 3, (batch, 2 * knots), generator=gen), rows.mT @ rows)
+    band.add_diagonal(1.0)
+    border = 0.1 * torch.randn(batch, knots, 6, globals_, generator=gen, dtype=torch.float64)
+    corner = (100.0 * knots) * torch.eye(globals_, dtype=torch.float64).expand(batch, globals_, globals_)
+    rhs_band = torch.randn(batch, knots, 6, generator=gen, dtype=torch.float64)
+    return band, border, corner, rhs_band, torch.randn(batch, globals_, generator=gen, dtype=torch.float64)
+
+
+def solvers(gen: torch.Generator) -> None:
+    print("\n| solver call | size | torch (ms) | native (ms) | speed-up | max relative difference |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for batch, knots in ((8, 203), (1, 2900)):
+        system = _system(gen, batch, knots)
+
+        def solve(system=system):
+            return bordered_solve_ex(*system)[:2]
+
+        _row("bordered_solve_ex, 16 columns", f"{batch} x {knots} knots", solve)
+    batch, rows, knots = 8, 1024, 203
+    segment = torch.randint(0, knots - 3, (batch, rows), generator=gen).sort(-1).values
+    jacobian = torch.randn(batch, rows, 6, 24, generator=gen, dtype=torch.float64)
+    residual = torch.randn(batch, rows, 6, generator=gen, dtype=torch.float64)
+    global_jacobian = torch.randn(batch, rows, 6, 15, generator=gen, dtype=torch.float64)
+
+    def sums():
+        band = BlockBandedMatrix.zeros((batch,), knots, 4, 6, dtype=torch.float64)
+        gradient, border = torch.zeros(batch, 6 * knots, dtype=torch.float64), torch.zeros(batch, 6 * knots, 15, dtype=torch.float64)
+        corner, global_gradient = torch.zeros(batch, 15, 15, dtype=torch.float64), torch.zeros(batch, 15, dtype=torch.float64)
+        outputs = (band.band, gradient, border, corner, global_gradient)
+        if os.environ.get("TORCHSPLINE_NATIVE") == "0":  # what _linearise did before: bins and einsums
+            bins = SegmentBins(across_sequences(segment, (batch,), knots), batch * knots)
+            flat = (jacobian.reshape(-1, 6, 24), residual.reshape(-1, 6), border.view(-1, 15), global_jacobian.reshape(-1, 6, 15))
+            bins.accumulate(band, gradient.view(-1), flat[0], flat[1], flat[2], flat[3])
+            corner += torch.einsum("bmdg,bmdh->bgh", global_jacobian, global_jacobian)
+            global_gradient += torch.einsum("bmdg,bmd->bg", global_jacobian, residual)
+        else:
+            _native.normal_equations(segment, jacobian, residual, global_jacobian, *outputs)
+        return outputs
+
+    _row("Gauss-Newton sums, d = 6, 24 + 15 columns", f"{batch} x {rows} rows", sums)
+    imu_term(gen)
+
+
+def imu_term(gen: torch.Generator) -> None:
+    batch, samples = 8, 1024
+    steps = 0.1 * torch.randn(batch, 60, 6, generator=gen, dtype=torch.float64).cumsum(-2)
+    spline = SE3Spline.from_poses(exp_se3(steps), dt=0.05)
+    start, end = spline.time_range
+    extrinsic = exp_se3(torch.tensor([0.05, -0.03, 0.02, 0.3, 0.2, -0.1], dtype=torch.float64)).expand(batch, 4, 4)
+    model = ImuModel(
+        ImuNoise(2.0e-3, 3.0e-3, 1.7e-4, 2.0e-5, 200.0),
+        gravity=Gravity(torch.tensor([0.5, -0.3, -9.78], dtype=torch.float64).expand(batch, 3)),
+        gyroscope_bias=ConstantBias(torch.zeros(batch, 3, dtype=torch.float64)),
+        accelerometer_bias=ConstantBias(torch.zeros(batch, 3, dtype=torch.float64)),
+        T_body_imu=extrinsic,
+        timeshift_spline_imu=torch.full((batch,), 0.004, dtype=torch.float64),
+        estimate_extrinsic=True,
+        estimate_timeshift=True,
+    )
+    t = torch.linspace(start + 0.05, end - 0.05, samples, dtype=torch.float64).expand(batch, samples)
+    gyroscope = torch.randn(batch, samples, 3, generator=gen, dtype=torch.float64)
+    accelerometer = 9.0 * torch.randn(batch, samples, 3, generator=gen, dtype=torch.float64)
+    weight = torch.rand(batch, samples, 6, generator=gen, dtype=torch.float64)
+
+    def linearised():
+        found = model.linearised_residuals(spline, t, gyroscope, accelerometer, weight)
+        return (found.residual, found.d_outputs, *(j for _, j in found.parameters))
+
+    with torch.no_grad():
+        _row("IMU closed form with weights", f"{batch} x {samples} samples", linearised)
+
+
+def _row(name: str, size: str, fn) -> None:
+    ms = _median_ms(fn)
+    print(f"| {name} | {size} | {ms['0']:.1f} | {ms['1']:.1f} | {ms['0'] / ms['1']:.1f}x | {_difference(fn):.1e} |")
 
 
 if __name__ == "__main__":
