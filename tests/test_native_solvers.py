@@ -151,3 +151,42 @@ def test_solve_positive_definite_solves_or_raises(native, monkeypatch):
     matrix.band[1, 3, 0, 1, 1] = -1e6
     with pytest.raises(torch.linalg.LinAlgError, match="not positive definite"):
         solve_positive_definite(matrix, rhs)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_native_normal_equations_multiply_a_chained_jacobian_out_row_by_row(batch, threads):
+    # Rows sharing queries (as a global-shutter frame's corners do), a subset of the outputs.
+    gen = torch.Generator().manual_seed(6)
+    knots, rows, d, queries, n = 12, 90, 2, 40, 18
+    outputs = torch.tensor([0, 1, 2, 6, 7, 8, 15, 16, 17])
+    chain = _native.ChainedJacobian(
+        torch.randn(batch, rows, d, outputs.numel(), generator=gen, dtype=F64),
+        torch.randn(queries, n, 24, generator=gen, dtype=F64),
+        outputs,
+        torch.randint(0, queries, (batch, rows), generator=gen),
+    )
+    manual = torch.einsum("brdk,brkw->brdw", chain.d_outputs, chain.d_local[chain.query][:, :, outputs])
+    assert torch.allclose(chain.product(), manual, rtol=0, atol=1e-12)
+    segment = torch.randint(0, knots - 3, (batch, rows), generator=gen).sort(-1).values
+    residual = torch.randn(batch, rows, d, generator=gen, dtype=F64)
+    jac_g = torch.randn(batch, rows, d, 3, generator=gen, dtype=F64)
+
+    def sums(jacobian):
+        outputs_ = [torch.zeros(batch, knots, 4, 6, 6, dtype=F64), torch.zeros(batch, 6 * knots, dtype=F64)]
+        outputs_ += [torch.zeros(batch, 6 * knots, 3, dtype=F64), torch.zeros(batch, 3, 3, dtype=F64), torch.zeros(batch, 3, dtype=F64)]
+        assert _native.normal_equations(segment, jacobian, residual, jac_g, *outputs_)
+        return outputs_
+
+    for n_threads in (1, 2):
+        threads(n_threads)
+        for got, want in zip(sums(chain), sums(manual)):
+            assert (got - want).abs().max() <= 1e-12 * want.abs().max()
+    bad = chain._replace(query=chain.query.clone().fill_(queries))
+    with pytest.raises(ValueError, match="queries in"):
+        sums(bad)
+    with pytest.raises(ValueError, match="chained outputs in"):
+        sums(chain._replace(outputs=torch.cat([outputs[:-1], torch.tensor([n])])))
+    with pytest.raises(ValueError, match="expected d_outputs of shape"):  # fewer outputs than d_outputs' columns
+        sums(chain._replace(outputs=outputs[:3]))
+    with pytest.raises(ValueError, match="expected global_jacobian of shape"):  # rows that do not match
+        _native.normal_equations(segment, chain, residual[:, :-1], jac_g, *sums(manual))

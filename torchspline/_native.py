@@ -39,7 +39,7 @@ import torch
 from ._kernels import Outputs, _components
 from .basis import Rows
 
-__all__ = ["available", "banded_solve", "imu_linearised", "normal_equations", "se3_evaluate", "se3_local_jacobians"]
+__all__ = ["ChainedJacobian", "available", "banded_solve", "imu_linearised", "normal_equations", "se3_evaluate", "se3_local_jacobians"]
 
 _SOURCES = [Path(__file__).with_name(name) for name in ("_native_kernels.c", "_native_banded.c", "_native_normal.c", "_native_imu.c")]
 # -march=native: 8,192 queries with two derivatives in 19 against 27 ms with the baseline instruction
@@ -107,7 +107,8 @@ def _build() -> ctypes.CDLL | None:
     library.torchspline_banded_solve.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int, ctypes.c_long, ctypes.c_int]
     library.torchspline_banded_solve.argtypes += [ctypes.c_void_p] * 4
     library.torchspline_normal_equations.restype = ctypes.c_int
-    library.torchspline_normal_equations.argtypes = [ctypes.c_long] * 3 + [ctypes.c_int] * 4 + [ctypes.c_void_p] * 9
+    sums = [ctypes.c_long] * 3 + [ctypes.c_int] * 6 + [ctypes.c_long]
+    library.torchspline_normal_equations.argtypes = sums + [ctypes.c_void_p] * 13
     library.torchspline_imu_linearised.restype = ctypes.c_int
     imu = [ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 14 + [ctypes.c_double] * 2
     library.torchspline_imu_linearised.argtypes = imu + [ctypes.c_void_p] * 6
@@ -253,9 +254,31 @@ def banded_solve(band: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, t
     return x, ok.bool()
 
 
+class ChainedJacobian(NamedTuple):
+    """Rows' Jacobians ``J = d_outputs @ d_local[query][outputs]`` through the spline outputs'
+    Jacobians, for :func:`normal_equations` to form row by row instead of storing them.
+
+    Attributes:
+        d_outputs: ``(B, R, d, k)``, each row's derivative in ``k`` of its query's outputs.
+        d_local: ``(Q, n, 6 N)``, each query's ``n`` outputs' derivatives in its control poses.
+        outputs: int64 ``(k,)``, which of the ``n`` outputs.
+        query: int64 ``(B, R)``, each row's query, in ``[0, Q)``.
+    """
+
+    d_outputs: torch.Tensor
+    d_local: torch.Tensor
+    outputs: torch.Tensor
+    query: torch.Tensor
+
+    def product(self) -> torch.Tensor:
+        """The Jacobians themselves, ``(B, R, d, 6 N)`` (the torch path)."""
+        local = self.d_local[:, self.outputs][self.query]  # (B, R, k, 6 N)
+        return self.d_outputs @ local
+
+
 def normal_equations(
     segment: torch.Tensor,
-    jacobian: torch.Tensor,
+    jacobian: torch.Tensor | ChainedJacobian,
     residual: torch.Tensor,
     global_jacobian: torch.Tensor,
     band: torch.Tensor,
@@ -272,11 +295,14 @@ def normal_equations(
     What :class:`~torchspline.solvers.banded.SegmentBins` and two einsums do for the solvers in
     torch, without binning the rows (gathers, padding) or forming the ``(6 N)^2`` products per bin:
     rows of a segment are summed where they come, consecutive rows of one segment into one local
-    matrix.
+    matrix. A :class:`ChainedJacobian` is multiplied out row by row, never stored: the solvers'
+    first pass gives each query's outputs' Jacobians, a closed-form term each row's derivative in
+    those outputs.
 
     Args:
         segment: int64 ``(B, R)``, each row's first control pose, in ``[0, K - N]``.
-        jacobian: ``(B, R, d, 6 N)``, with respect to the ``N`` control poses from the segment on.
+        jacobian: ``(B, R, d, 6 N)``, with respect to the ``N`` control poses from the segment on,
+            or a :class:`ChainedJacobian` of them.
         residual: ``(B, R, d)``.
         global_jacobian: ``(B, R, d, G)``, with respect to ``G`` other parameters (``G`` may be 0).
         band: ``(B, K, N, 6, 6)`` (:class:`~torchspline.solvers.banded.BlockBandedMatrix`), contiguous.
@@ -286,23 +312,53 @@ def normal_equations(
         global_gradient: ``(B, G)``, contiguous.
 
     Raises:
-        ValueError: a segment outside ``[0, K - N]``, or outputs of other shapes or not contiguous.
+        ValueError: a segment outside ``[0, K - N]``, a chained output or query out of range, or
+            outputs of other shapes or not contiguous.
     """
     outputs = [band, gradient, border, corner, global_gradient]
-    if not _applies([jacobian, residual, global_jacobian, *outputs], 1):
+    chained = isinstance(jacobian, ChainedJacobian)
+    floats = [jacobian.d_outputs, jacobian.d_local] if chained else [jacobian]
+    if not _applies([*floats, residual, global_jacobian, *outputs], 1):
         return False
-    batch, rows, d, width = jacobian.shape
+    batch, rows, d = residual.shape
+    width = jacobian.d_local.shape[-1] if chained else jacobian.shape[-1]
     knots, order, g = band.shape[1], width // 6, global_jacobian.shape[-1]
+    # The C loop reads these unchecked: every shape is checked here.
+    inputs = [(residual, (batch, rows, d), "residual"), (global_jacobian, (batch, rows, d, g), "global_jacobian")]
+    if chained:
+        k = jacobian.outputs.shape[-1]
+        inputs += [(jacobian.d_outputs, (batch, rows, d, k), "d_outputs"), (jacobian.outputs, (k,), "outputs")]
+        inputs += [(jacobian.d_local, (jacobian.d_local.shape[0], jacobian.d_local.shape[-2], width), "d_local")]
+        inputs += [(jacobian.query, (batch, rows), "query")]
+        if jacobian.d_local.ndim != 3:
+            raise ValueError(f"expected d_local of shape (Q, n, 6 N), got {tuple(jacobian.d_local.shape)}")
+    else:
+        inputs += [(jacobian, (batch, rows, d, width), "jacobian")]
+    inputs += [(segment, (batch, rows), "segment")]
     expected = [(batch, knots, order, 6, 6), (batch, 6 * knots), (batch, 6 * knots, g), (batch, g, g), (batch, g)]
+    for x, shape, name in inputs:
+        if tuple(x.shape) != shape:
+            raise ValueError(f"expected {name} of shape {shape}, got {tuple(x.shape)}")
+    if width % 6 or any(x.dtype != torch.int64 for x in ([segment, jacobian.outputs, jacobian.query] if chained else [segment])):
+        raise ValueError(f"expected 6 N Jacobian columns and int64 indices, got {width} columns")
     for out, shape, name in zip(outputs, expected, ("band", "gradient", "border", "corner", "global_gradient")):
         if tuple(out.shape) != shape or not out.is_contiguous():
             raise ValueError(f"expected {name} contiguous of shape {shape}, got {tuple(out.shape)} (contiguous: {out.is_contiguous()})")
-    inputs = [x.contiguous() for x in (segment.expand(batch, rows), jacobian, residual, global_jacobian)]
-    status = _library.torchspline_normal_equations(
-        batch, rows, knots, order, d, g, torch.get_num_threads(), *(x.data_ptr() for x in (*inputs, *outputs))
-    )
+    if chained:
+        d_outputs, d_local = jacobian.d_outputs.contiguous(), jacobian.d_local.contiguous()
+        picked, query = jacobian.outputs.contiguous(), jacobian.query.contiguous()
+        sizes = (d_outputs.shape[-1], d_local.shape[-2], d_local.shape[0])
+        rows_of = [None, d_outputs, d_local, picked, query]
+    else:
+        sizes = (0, 0, 0)
+        rows_of = [jacobian.contiguous(), None, None, None, None]
+    inputs = [segment.contiguous(), *rows_of, residual.contiguous(), global_jacobian.contiguous()]
+    pointers = [None if x is None else x.data_ptr() for x in (*inputs, *outputs)]
+    status = _library.torchspline_normal_equations(batch, rows, knots, order, d, g, torch.get_num_threads(), *sizes, *pointers)
     if status == 3:
         raise ValueError(f"segments must lie in [0, {knots - order}], got [{int(segment.min())}, {int(segment.max())}]")
+    if status == 4:
+        raise ValueError(f"expected chained outputs in [0, {sizes[1]}) and queries in [0, {sizes[2]})")
     if status != 0:
         raise RuntimeError(f"native normal equations failed with status {status}")
     return True

@@ -32,8 +32,33 @@ typedef struct {
 } Target;
 
 typedef struct {
-    double *h, *v, *c; /* w x w, w, w x G */
+    double *h, *v, *c, *j; /* w x w, w, w x G, and one row's d x w Jacobian when it is chained */
 } Local;
+
+/* Where a row's Jacobian J (d x w) comes from: jac (B R, d, w), or with jac NULL the chain rule
+ * J = d_out[m] (d x k) d_local[query[m]][outputs] (k x w) through the spline outputs' Jacobians
+ * d_local (Q, n, w), so that the per-row product is never stored. */
+typedef struct {
+    const double *jac, *d_out, *d_local;
+    const long *outputs, *query;
+    int k, n;
+} Rows;
+
+static const double *row_jacobian(const Sizes *z, const Rows *rows, long m, double *j) {
+    const int d = z->d, w = z->w;
+    if (rows->jac != NULL) return rows->jac + m * d * w;
+    const double *dm = rows->d_out + m * d * rows->k, *local = rows->d_local + rows->query[m] * rows->n * w;
+    memset(j, 0, sizeof(double) * d * w);
+    for (int a = 0; a < d; a++)
+        for (int c = 0; c < rows->k; c++) {
+            const double f = dm[a * rows->k + c];
+            if (f == 0.0) continue;
+            const double *src = local + rows->outputs[c] * w;
+            double *dst = j + a * w;
+            for (int e = 0; e < w; e++) dst[e] += f * src[e];
+        }
+    return j;
+}
 
 static void flush(const Sizes *z, Local *loc, long segment, Target *t) {
     const int w = z->w, g = z->g, n = z->order;
@@ -55,7 +80,7 @@ static void flush(const Sizes *z, Local *loc, long segment, Target *t) {
 }
 
 /* Rows first ... last - 1 of one element into t. */
-static void rows_into(const Sizes *z, long first, long last, const long *segment, const double *jac, const double *residual,
+static void rows_into(const Sizes *z, long first, long last, const long *segment, const Rows *jacobians, const double *residual,
                       const double *jac_g, Target *t, Local *loc) {
     const int d = z->d, w = z->w, g = z->g;
     long current = -1;
@@ -65,7 +90,7 @@ static void rows_into(const Sizes *z, long first, long last, const long *segment
             if (current >= 0) flush(z, loc, current, t);
             current = s;
         }
-        const double *jm = jac + m * d * w, *rm = residual + m * d, *gm = g > 0 ? jac_g + m * d * g : NULL;
+        const double *jm = row_jacobian(z, jacobians, m, loc->j), *rm = residual + m * d, *gm = g > 0 ? jac_g + m * d * g : NULL;
         for (int a = 0; a < d; a++) {
             const double *row = jm + a * w, ra = rm[a];
             const double *grow = g > 0 ? gm + a * g : NULL;
@@ -92,21 +117,32 @@ static void rows_into(const Sizes *z, long first, long last, const long *segment
 }
 
 static int local_alloc(const Sizes *z, Local *loc) {
-    loc->h = calloc((size_t)z->w * z->w + z->w + (size_t)z->w * (z->g > 0 ? z->g : 1), sizeof(double));
+    loc->h = calloc((size_t)z->w * z->w + z->w + (size_t)z->w * (z->g > 0 ? z->g : 1) + (size_t)z->d * z->w, sizeof(double));
     if (loc->h == NULL) return 0;
     loc->v = loc->h + z->w * z->w;
     loc->c = loc->v + z->w;
+    loc->j = loc->c + z->w * (z->g > 0 ? z->g : 1);
     return 1;
 }
 
-/* Returns 0, 1 for bad sizes, 2 when scratch memory could not be allocated, 3 for a segment outside
- * [0, K - N]. */
-int torchspline_normal_equations(long batch, long rows, long knots, int order, int d, int g, int threads, const long *segment,
-                                 const double *jac, const double *residual, const double *jac_g, double *band, double *grad,
-                                 double *border, double *corner, double *grad_g) {
+/* jac (B R, d, 6 N), or with jac NULL d_out (B R, d, k), d_local (Q, n, 6 N), outputs (k,) and query
+ * (B R,) (Rows). Returns 0, 1 for bad sizes, 2 when scratch memory could not be allocated, 3 for a
+ * segment outside [0, K - N], 4 for an output outside [0, n) or a query outside [0, Q). */
+int torchspline_normal_equations(long batch, long rows, long knots, int order, int d, int g, int threads, int k, int n, long queries,
+                                 const long *segment, const double *jac, const double *d_out, const double *d_local,
+                                 const long *outputs, const long *query, const double *residual, const double *jac_g, double *band,
+                                 double *grad, double *border, double *corner, double *grad_g) {
     if (batch < 0 || rows < 0 || order < 1 || knots < order || d < 1 || g < 0) return 1;
+    if (jac == NULL && (k < 1 || n < 1 || queries < 0 || d_out == NULL || d_local == NULL || outputs == NULL || query == NULL)) return 1;
     for (long m = 0; m < batch * rows; m++)
         if (segment[m] < 0 || segment[m] > knots - order) return 3;
+    if (jac == NULL) {
+        for (int c = 0; c < k; c++)
+            if (outputs[c] < 0 || outputs[c] >= n) return 4;
+        for (long m = 0; m < batch * rows; m++)
+            if (query[m] < 0 || query[m] >= queries) return 4;
+    }
+    const Rows jacobians = {jac, d_out, d_local, outputs, query, k, n};
     const Sizes z = {knots, order, d, 6 * order, g};
     const long band_size = knots * order * 36, grad_size = knots * 6;
     if (threads < 1) threads = 1;
@@ -123,7 +159,7 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
             for (long b = 0; b < batch; b++) {
                 if (loc.h == NULL) continue;
                 Target t = {band + b * band_size, grad + b * grad_size, border + b * grad_size * g, corner + b * g * g, grad_g + b * g, 0};
-                rows_into(&z, b * rows, (b + 1) * rows, segment, jac, residual, jac_g, &t, &loc);
+                rows_into(&z, b * rows, (b + 1) * rows, segment, &jacobians, residual, jac_g, &t, &loc);
             }
             free(loc.h);
         }
@@ -164,7 +200,7 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
                 const long reach = span[id];
                 Target t = {copy, copy + reach * order * 36, copy + reach * (order * 36 + 6), copy + reach * (order * 36 + 6 + 6 * (long)g),
                             copy + reach * (order * 36 + 6 + 6 * (long)g) + (long)g * g, low};
-                rows_into(&z, first, last, segment, jac, residual, jac_g, &t, &loc);
+                rows_into(&z, first, last, segment, &jacobians, residual, jac_g, &t, &loc);
             }
             copies[id] = copy;
             free(loc.h);

@@ -321,6 +321,8 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
         columns = torch.tensor([offsets_g[i] + c for i in used for c in range(sizes[i])], dtype=torch.int64, device=device)
         if jac_l is not None and _native_sums(band, grad_b, border, corner, grad_g, columns, r, jac_l, jac_g, segment, batch):
             continue
+        if isinstance(jac_l, _native.ChainedJacobian):  # the torch sums: the Jacobians multiplied out
+            jac_l = jac_l.product()
         corner[..., columns[:, None], columns] += torch.einsum("...mdg,...mdh->...gh", jac_g, jac_g)
         grad_g[..., columns] += torch.einsum("...mdg,...md->...g", jac_g, r)
         if jac_l is None:
@@ -334,6 +336,21 @@ def _linearise(objective, spline, terms, globals_, values=None, graph=False):
     return band, border.reshape(*batch, k, 6, g_total), corner, grad_b.reshape(*batch, k, 6), grad_g, sizes
 
 
+def _chained(d_outputs: torch.Tensor, record: _Record, outputs: torch.Tensor, residual: torch.Tensor, batch: tuple[int, ...]):
+    """The rows' control-pose Jacobians ``d_outputs @ d_local[outputs]`` ``(*batch, M, d, 6 N)`` as a
+    :class:`~torchspline._native.ChainedJacobian` over the flattened batch, each row pointing at its
+    query's recorded output Jacobians (:func:`_per_row`), multiplied out only where the C sums do not
+    apply (:meth:`~torchspline._native.ChainedJacobian.product`)."""
+    d_local = record.d_local
+    queries = d_local.shape[:-2]
+    flat_local = d_local.reshape(-1, *d_local.shape[-2:])
+    index = torch.arange(flat_local.shape[0], device=d_local.device).reshape(queries)
+    query = _per_row(index, residual, batch, 0)
+    flat = math.prod(batch)
+    rows, d = d_outputs.shape[-3], d_outputs.shape[-2]
+    return _native.ChainedJacobian(d_outputs.reshape(flat, rows, d, -1), flat_local, outputs, query.reshape(flat, rows))
+
+
 def _native_sums(band, grad_b, border, corner, grad_g, columns, r, jac_l, jac_g, segment, batch) -> bool:
     """A term's Gauss-Newton sums added by the C loop (:func:`torchspline._native.normal_equations`),
     as the binned sums and einsums of :func:`_linearise` add them; False (nothing added) where it does
@@ -341,7 +358,8 @@ def _native_sums(band, grad_b, border, corner, grad_g, columns, r, jac_l, jac_g,
     flat, (rows, d), g = math.prod(batch), r.shape[-2:], columns.numel()
     k = band.band.shape[-4]
     parts = (border.new_zeros(flat, 6 * k, g), corner.new_zeros(flat, g, g), grad_g.new_zeros(flat, g))
-    rows_of = (segment.expand(*batch, rows).reshape(flat, rows), jac_l.reshape(flat, rows, d, -1), r.reshape(flat, rows, d))
+    jacobian = jac_l if isinstance(jac_l, _native.ChainedJacobian) else jac_l.reshape(flat, rows, d, -1)
+    rows_of = (segment.expand(*batch, rows).reshape(flat, rows), jacobian, r.reshape(flat, rows, d))
     rows_of += (jac_g.reshape(flat, rows, d, g),)
     if not _native.normal_equations(*rows_of, band.band.view(flat, *band.band.shape[-4:]), grad_b.view(flat, -1), *parts):
         return False
@@ -383,7 +401,7 @@ def _closed_form_jacobians(term, objective, spline, linearisation, globals_):
     rows = r.shape[-2]
     outputs = torch.tensor(found.outputs, dtype=torch.int64, device=residual.device)
     d_outputs = found.d_outputs.to(dtype).reshape(*batch, rows, d, outputs.numel())
-    jac_l = d_outputs @ _per_row(record.d_local[..., outputs, :], residual, batch, 2)
+    jac_l = _chained(d_outputs, record, outputs, residual, batch)
     d_time = None
     if found.query_time and record.d_time is not None:  # the residuals' derivative in their query time
         d_time = (d_outputs @ _per_row(record.d_time[..., outputs], residual, batch, 1).unsqueeze(-1)).squeeze(-1)
@@ -460,7 +478,7 @@ def _forward_jacobians(term, objective, spline, linearisation, globals_, values,
     if record is None:
         jac_l = jacobians[0].reshape(*batch, rows, d, order * 6)
     else:  # the chain rule through the recorded output Jacobians
-        jac_l = jacobians[0].reshape(*batch, rows, d, -1).to(dtype) @ _per_row(record.d_local[..., outputs, :], residual, batch, 2)
+        jac_l = _chained(jacobians[0].reshape(*batch, rows, d, -1).to(dtype), record, outputs, residual, batch)
     return r, jac_l, jac_g, used, _per_row(segment, residual, batch, 0)
 
 
