@@ -480,7 +480,10 @@ class ImuModel(nn.Module):
         forward-mode linearisation).
 
         Args:
-            as for :meth:`residuals`, and
+            trajectory: as for :meth:`residuals`.
+            t_imu: as for :meth:`residuals`.
+            gyroscope: as for :meth:`residuals`.
+            accelerometer: as for :meth:`residuals`.
             weight: constant weights of the rows ``(..., M, 6)`` (masks, inflated sigmas), applied
                 as :meth:`~torchspline._term_linearisation.TermLinearisation.scaled` applies them.
 

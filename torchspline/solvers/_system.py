@@ -424,8 +424,9 @@ def _closed_form_jacobians(term, objective, spline, linearisation, globals_):
 def _forward_jacobians(term, objective, spline, linearisation, globals_, values, shapes, graph):
     """One term's whitened residuals and Jacobians at the current state, by forward mode through the
     term (module docstring of :mod:`~torchspline.solvers.lm`): ``(r (*B, M, d), jac_l (*B, M, d,
-    order * 6) or None for a term that never evaluates the trajectory, jac_g (*B, M, d, G_used),
-    used (the indices of the globals in jac_g), segment (*B, M))``."""
+    order * 6), as a :class:`~torchspline._native.ChainedJacobian` through a first pass's record
+    (:func:`_chained`), or None for a term that never evaluates the trajectory, jac_g (*B, M, d,
+    G_used), used (the indices of the globals in jac_g), segment (*B, M))``."""
     batch = tuple(spline.batch_shape)
     order = spline.order
     dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
