@@ -400,7 +400,11 @@ class ImuModel(nn.Module):
 
     def _kinematics(self, trajectory: SE3Spline | SplitSpline, t_imu: torch.Tensor) -> _Kinematics:
         """:meth:`predict` with the spline evaluation and the quantities its closed-form Jacobians read."""
-        return self._kinematics_of(trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2))
+        return self._kinematics_of(self._evaluate(trajectory, t_imu))
+
+    def _evaluate(self, trajectory: SE3Spline | SplitSpline, t_imu: torch.Tensor) -> SplineEvaluation:
+        """The trajectory with two derivatives at the samples' spline times ``t_imu - timeshift``."""
+        return trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2)
 
     def _kinematics_of(self, out: SplineEvaluation) -> _Kinematics:
         """:meth:`_kinematics` from the trajectory's evaluation at the samples' spline times."""
@@ -431,7 +435,7 @@ class ImuModel(nn.Module):
             ``(r_gyroscope, r_accelerometer)``, each ``(..., M, 3)``, in units of the discrete sigma.
         """
         _check_measurements(t_imu, gyroscope, accelerometer)
-        evaluation = trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2)
+        evaluation = self._evaluate(trajectory, t_imu)
         native = self._native_rows(evaluation, gyroscope, accelerometer, None, jacobians=False)
         if native is not None:
             return native.residual[..., :3], native.residual[..., 3:]
@@ -495,10 +499,10 @@ class ImuModel(nn.Module):
         if self.intrinsics is not None or not constant:
             return None
         _check_measurements(t_imu, gyroscope, accelerometer)
-        evaluation = trajectory.evaluate(t_imu - self.timeshift.unsqueeze(-1), derivatives=2)
+        evaluation = self._evaluate(trajectory, t_imu)
         native = self._native_rows(evaluation, gyroscope, accelerometer, weight, jacobians=True)
         if native is not None:
-            return self._native_linearisation(native)
+            return self._assembled(native)
         kinematics = self._kinematics_of(evaluation)
         residual = torch.cat(self._whitened(kinematics.prediction, t_imu, gyroscope, accelerometer), -1)
         out, lever, y = kinematics.evaluation, kinematics.lever, kinematics.specific_force_body
@@ -520,7 +524,7 @@ class ImuModel(nn.Module):
             [torch.cat([zeros, gyro_omega, zeros, zeros], -1), torch.cat([accel_e, accel_omega, accel_alpha, d_acceleration], -1)], -2
         )
 
-        parameters: list[tuple[nn.Parameter, torch.Tensor]] = []
+        d_extrinsic = d_gravity = None
         if self.body_imu_tangent.requires_grad:
             # exp(phi + d) = exp(J_l(phi) d) exp(phi): a tangent step's left perturbation of T_body_imu,
             # which turns R_bi by its rotation part and moves the lever by [-[r]x, I] of it.
@@ -529,20 +533,38 @@ class ImuModel(nn.Module):
             d_lever = rotation_ib @ (hat_so3(alpha) + hat_omega @ hat_omega) / sigma_a
             gyro_extrinsic = rotation_ib @ hat_omega @ epsilon / sigma_g
             accel_extrinsic = rotation_ib @ hat_so3(y) @ epsilon / sigma_a + d_lever @ (left[..., :3, :] - hat_lever @ epsilon)
-            parameters.append((self.body_imu_tangent, torch.cat([gyro_extrinsic, accel_extrinsic], -2)))
-        gravity_parameter = self.gravity.vector if self.gravity.free else self.gravity.tangent
-        if gravity_parameter.requires_grad:
+            d_extrinsic = torch.cat([gyro_extrinsic, accel_extrinsic], -2)
+        if self._gravity_parameter().requires_grad:
             accel_gravity = -(d_acceleration @ self.gravity.jacobian().detach().to(dtype).unsqueeze(-3))
-            parameters.append((gravity_parameter, torch.cat([accel_gravity.new_zeros(accel_gravity.shape), accel_gravity], -2)))
+            d_gravity = torch.cat([accel_gravity.new_zeros(accel_gravity.shape), accel_gravity], -2)
         eye = torch.eye(3, dtype=dtype, device=residual.device)
-        for bias, sigma, first in ((self.gyroscope_bias.value, sigma_g, True), (self.accelerometer_bias.value, sigma_a, False)):
+        d_biases: list[torch.Tensor | None] = [None, None]
+        for i, (bias, sigma) in enumerate(((self.gyroscope_bias.value, sigma_g), (self.accelerometer_bias.value, sigma_a))):
             if bias.requires_grad:
                 block = (eye / sigma).expand(*rows, 3, 3)
                 zero = block.new_zeros(block.shape)
-                parameters.append((bias, torch.cat([block, zero] if first else [zero, block], -2)))
-        query_time = [(self.timeshift, residual.new_full(rows, -1.0))] if self.timeshift.requires_grad else []
-        found = TermLinearisation(residual, d_outputs, _IMU_OUTPUTS, parameters, query_time)
+                d_biases[i] = torch.cat([block, zero] if i == 0 else [zero, block], -2)
+        found = self._assembled(_native.ImuRows(residual, d_outputs, d_extrinsic, d_gravity, *d_biases))
         return found if weight is None else found.scaled(weight)
+
+    def _gravity_parameter(self) -> nn.Parameter:
+        """Gravity's parameter: the vector when free, else the direction's tangent."""
+        return self.gravity.vector if self.gravity.free else self.gravity.tangent
+
+    def _assembled(self, rows: _native.ImuRows) -> TermLinearisation:
+        """The :class:`~torchspline._term_linearisation.TermLinearisation` of the residuals and their
+        Jacobians ``(..., M, 6, ...)``, the parameters in one order whichever code formed them (a
+        parameter's block is read only where it requires grad)."""
+        blocks = [
+            (self.body_imu_tangent, rows.d_extrinsic),
+            (self._gravity_parameter(), rows.d_gravity),
+            (self.gyroscope_bias.value, rows.d_gyroscope_bias),
+            (self.accelerometer_bias.value, rows.d_accelerometer_bias),
+        ]
+        parameters = [(p, block) for p, block in blocks if p.requires_grad]
+        residual = rows.residual
+        query_time = [(self.timeshift, residual.new_full(residual.shape[:-1], -1.0))] if self.timeshift.requires_grad else []
+        return TermLinearisation(residual, rows.d_outputs, _IMU_OUTPUTS, parameters, query_time)
 
     def _native_rows(
         self, out: SplineEvaluation, gyroscope: torch.Tensor, accelerometer: torch.Tensor, weight: torch.Tensor | None, jacobians: bool
@@ -576,25 +598,13 @@ class ImuModel(nn.Module):
         left = None
         if jacobians and self.body_imu_tangent.requires_grad:
             left = per_sequence(right_jacobian_se3(-self.body_imu_tangent.detach()).to(dtype), 2)
-        gravity_parameter = self.gravity.vector if self.gravity.free else self.gravity.tangent
-        gravity_jacobian = per_sequence(self.gravity.jacobian().to(dtype), 2) if jacobians and gravity_parameter.requires_grad else None
+        estimated = jacobians and self._gravity_parameter().requires_grad
+        gravity_jacobian = per_sequence(self.gravity.jacobian().to(dtype), 2) if estimated else None
         sigmas = (self.noise.gyroscope_sigma, self.noise.accelerometer_sigma)
         found = _native.imu_linearised(evaluation, measured, weights, parts, left, gravity_jacobian, sigmas, jacobians)
         if found is None:
             return None
         return _native.ImuRows(*(None if x is None else x.reshape(*batch, rows, *x.shape[2:]) for x in found))
-
-    def _native_linearisation(self, rows: _native.ImuRows) -> TermLinearisation:
-        """:meth:`linearised_residuals` from :meth:`_native_rows`."""
-        parameters = [(self.body_imu_tangent, rows.d_extrinsic)] if rows.d_extrinsic is not None else []
-        if rows.d_gravity is not None:
-            parameters.append((self.gravity.vector if self.gravity.free else self.gravity.tangent, rows.d_gravity))
-        for bias, block in ((self.gyroscope_bias.value, rows.d_gyroscope_bias), (self.accelerometer_bias.value, rows.d_accelerometer_bias)):
-            if bias.requires_grad:
-                parameters.append((bias, block))
-        residual = rows.residual
-        query_time = [(self.timeshift, residual.new_full(residual.shape[:-1], -1.0))] if self.timeshift.requires_grad else []
-        return TermLinearisation(residual, rows.d_outputs, _IMU_OUTPUTS, parameters, query_time)
 
     def bias_prior_residuals(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Whitened random-walk residuals of the gyroscope and accelerometer biases, ``(..., Q, 3)``
