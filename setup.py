@@ -8,7 +8,7 @@ setup(
     long_description_content_type="text/markdown",
     python_requires=">=3.11",
     packages=find_packages(include=["torchspline", "torchspline.*"]),
-    package_data={"torchspline": ["py.typed", "_native_kernels.c", "_native_banded.c", "_native_normal.c", "_native_imu.c"]},
+    package_data={"torchspline": ["py.typed", "_native_*.c", "_native_common.h"]},
     install_requires=["torch>=2.5", "kornia>=0.7", "pytorch-kinematics>=0.7", "numpy>=1.24", "pyyaml>=6", "tqdm>=4.60"],
     extras_require={
         "test": ["pytest>=7"],

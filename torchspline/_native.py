@@ -42,6 +42,7 @@ from .basis import Rows
 __all__ = ["ChainedJacobian", "available", "banded_solve", "imu_linearised", "normal_equations", "se3_evaluate", "se3_local_jacobians"]
 
 _SOURCES = [Path(__file__).with_name(name) for name in ("_native_kernels.c", "_native_banded.c", "_native_normal.c", "_native_imu.c")]
+_HEADERS = [Path(__file__).with_name("_native_common.h")]  # included by the sources: part of the cache key
 # -march=native: 8,192 queries with two derivatives in 19 against 27 ms with the baseline instruction
 # set (the same VM, the same hour); the cache key holds the CPU's flags, so that a cache shared by
 # different machines never loads code built for another CPU. Without OpenMP (Apple's clang) the loop
@@ -89,7 +90,7 @@ def _build() -> ctypes.CDLL | None:
     if compiler is None:
         return None
     try:
-        sources = [source.read_bytes() for source in _SOURCES]
+        sources = [source.read_bytes() for source in (*_SOURCES, *_HEADERS)]
         key = hashlib.sha1(b"\n".join([*sources, repr((compiler, _FLAGS, _COMMON, platform.machine(), _cpu_flags())).encode()]))
         target = _cache_dir() / f"kernels-{key.hexdigest()[:16]}.so"
         if not target.exists():

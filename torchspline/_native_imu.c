@@ -15,6 +15,8 @@
 #include <stddef.h>
 #include <string.h>
 
+#include "_native_common.h"
+
 /* c = a b for row-major 3 x 3 matrices. */
 static void mul33(const double *a, const double *b, double *c) {
     for (int i = 0; i < 3; i++)
@@ -25,12 +27,6 @@ static void hat(const double *v, double *m) {
     m[0] = 0.0;   m[1] = -v[2]; m[2] = v[1];
     m[3] = v[2];  m[4] = 0.0;   m[5] = -v[0];
     m[6] = -v[1]; m[7] = v[0];  m[8] = 0.0;
-}
-
-static void cross3(const double *a, const double *b, double *c) {
-    c[0] = a[1] * b[2] - a[2] * b[1];
-    c[1] = a[2] * b[0] - a[0] * b[2];
-    c[2] = a[0] * b[1] - a[1] * b[0];
 }
 
 /* out (3 x cols) = a (3 x 3) x b (3 x cols). */
@@ -60,20 +56,22 @@ int torchspline_imu_linearised(long batch, long rows, int gravity_cols, int thre
             }
         /* c = alpha x r + omega x (omega x r), y = R^T (a + R c - g) (in the torch code's order, so that
          * the residuals agree to the last bits), z = R^T (a - g). */
-        double diff[3] = {acc[0] - g[0], acc[1] - g[1], acc[2] - g[2]}, z[3], wr[3], ar[3], wwr[3], c[3], y[3], moved[3];
-        for (int i = 0; i < 3; i++) z[i] = r_wb_t[i * 3] * diff[0] + r_wb_t[i * 3 + 1] * diff[1] + r_wb_t[i * 3 + 2] * diff[2];
-        cross3(w, r, wr);
-        cross3(al, r, ar);
-        cross3(w, wr, wwr);
+        double diff[3] = {acc[0] - g[0], acc[1] - g[1], acc[2] - g[2]}, z[3], wr[3], ar[3], wwr[3], c[3], y[3], moved[3], rc[3];
+        mat_t_vec3(r_wb, diff, z);
+        cross(w, r, wr);
+        cross(al, r, ar);
+        cross(w, wr, wwr);
         for (int i = 0; i < 3; i++) c[i] = ar[i] + wwr[i];
-        for (int i = 0; i < 3; i++) moved[i] = acc[i] + (r_wb[i * 3] * c[0] + r_wb[i * 3 + 1] * c[1] + r_wb[i * 3 + 2] * c[2]) - g[i];
-        for (int i = 0; i < 3; i++) y[i] = r_wb_t[i * 3] * moved[0] + r_wb_t[i * 3 + 1] * moved[1] + r_wb_t[i * 3 + 2] * moved[2];
+        mat_vec3(r_wb, c, rc);
+        for (int i = 0; i < 3; i++) moved[i] = acc[i] + rc[i] - g[i];
+        mat_t_vec3(r_wb, moved, y);
         double *res = residual + m * 6;
+        double pg[3], pa[3];
+        mat_vec3(r_ib, w, pg);
+        mat_vec3(r_ib, y, pa);
         for (int i = 0; i < 3; i++) {
-            const double pg = r_ib[i * 3] * w[0] + r_ib[i * 3 + 1] * w[1] + r_ib[i * 3 + 2] * w[2];
-            const double pa = r_ib[i * 3] * y[0] + r_ib[i * 3 + 1] * y[1] + r_ib[i * 3 + 2] * y[2];
-            res[i] = (pg + bias_g[b * 3 + i] - gyroscope[m * 3 + i]) / sigma_g * wt[i];
-            res[3 + i] = (pa + bias_a[b * 3 + i] - accelerometer[m * 3 + i]) / sigma_a * wt[3 + i];
+            res[i] = (pg[i] + bias_g[b * 3 + i] - gyroscope[m * 3 + i]) / sigma_g * wt[i];
+            res[3 + i] = (pa[i] + bias_a[b * 3 + i] - accelerometer[m * 3 + i]) / sigma_a * wt[3 + i];
         }
         if (d_outputs == NULL) continue; /* residuals only */
         /* d_outputs: gyroscope rows [0, R_ib / s_g, 0, 0]; accelerometer rows [R_ib [z]x, -R_ib ([w x r]x +

@@ -12,6 +12,8 @@
 #include <math.h>
 #include <string.h>
 
+#include "_native_common.h"
+
 #define MAX_ORDER 8
 #define MAX_W (6 * MAX_ORDER)
 
@@ -40,11 +42,6 @@ static void exp_se3(const double *xi, double *r, double *t) {
     double wu[3] = {w[1] * u[2] - w[2] * u[1], w[2] * u[0] - w[0] * u[2], w[0] * u[1] - w[1] * u[0]};
     double wwu[3] = {w[1] * wu[2] - w[2] * wu[1], w[2] * wu[0] - w[0] * wu[2], w[0] * wu[1] - w[1] * wu[0]};
     for (int i = 0; i < 3; i++) t[i] = u[i] + b * wu[i] + c * wwu[i];
-}
-
-/* out = r v for a row-major 3 x 3 r. */
-static void mat_vec3(const double *r, const double *v, double *out) {
-    for (int i = 0; i < 3; i++) out[i] = r[i * 3] * v[0] + r[i * 3 + 1] * v[1] + r[i * 3 + 2] * v[2];
 }
 
 /* One step of the product formula, T <- T exp(lam d): the step's tangent, rotation and translation
@@ -149,12 +146,6 @@ static void mv6(const double *m, const double *x, double *y) {
         for (int k = 0; k < 6; k++) s += m[i * 6 + k] * x[k];
         y[i] = s;
     }
-}
-
-static void cross(const double *a, const double *b, double *c) {
-    c[0] = a[1] * b[2] - a[2] * b[1];
-    c[1] = a[2] * b[0] - a[0] * b[2];
-    c[2] = a[0] * b[1] - a[1] * b[0];
 }
 
 /* out (3 x W) = r (3 x 3) x in (3 x W), in and out with stride W. */
@@ -352,10 +343,6 @@ int torchspline_se3_local_jacobians(long queries, long per_batch, long knots, in
  * (B, K - 1, 6). Outputs: pose (Q, 4, 4); with derivatives >= 1 angular velocity (body) and velocity
  * (world), with 2 also angular acceleration (body) and acceleration (world), each (Q, 3).
  */
-static void mat_t_vec3(const double *r, const double *v, double *out) {
-    for (int i = 0; i < 3; i++) out[i] = r[i] * v[0] + r[3 + i] * v[1] + r[6 + i] * v[2];
-}
-
 /* Ad(A^-1) [v; w] = [R^T (v - t x w); R^T w] for A = (R, t). */
 static void adjoint_inverse_apply(const double *r, const double *t, double *v, double *w) {
     double c[3], a[3];
