@@ -10,10 +10,14 @@ rows (d = 6, 24 spline columns, 15 globals: one chunk of a batched mocap lineari
 band, SegmentBins and einsums against ``_native.normal_equations``, (e) the IMU term's closed-form
 linearisation (``ImuModel.linearised_residuals`` with row weights, extrinsic, time shift, gravity and
 biases estimated) of 8 x 1024 samples, the spline's evaluation included (native or eager with the
-rest). Each is timed with ``TORCHSPLINE_NATIVE`` set to 1 and to 0 in alternation, medians of 15
-after a warm-up; the relative vectors' linearisation is computed once outside the timing, as the
-solvers share it between terms. The two paths' largest difference is printed, relative to the
-largest magnitude of each output.
+rest), (f) a solver linearisation's C path for an IMU-like term, the spline's closed form with two
+derivatives and the chained sums (d = 6 rows in 12 of the 18 outputs, 15 globals), with the local
+Jacobians stored by the spline loop and read back by the sums against deferred to the sums, which
+compute each row's (both native: this row compares the two, not C against torch). Each is timed
+with ``TORCHSPLINE_NATIVE`` set to 1 and to 0 in alternation, medians of 15 after a warm-up; the
+relative vectors' linearisation is computed once outside the timing, as the solvers share it between
+terms. The two paths' largest difference is printed, relative to the largest magnitude of each
+output.
 
 Run: ``python benchmarks/native_kernels.py``.
 """
@@ -127,6 +131,7 @@ def solvers(gen: torch.Generator) -> None:
 
     _row("Gauss-Newton sums, d = 6, 24 + 15 columns", f"{batch} x {rows} rows", sums)
     imu_term(gen)
+    deferred(gen)
 
 
 def imu_term(gen: torch.Generator) -> None:
@@ -156,6 +161,51 @@ def imu_term(gen: torch.Generator) -> None:
 
     with torch.no_grad():
         _row("IMU closed form with weights", f"{batch} x {samples} samples", linearised)
+
+
+def deferred(gen: torch.Generator) -> None:
+    print("\n| closed form + chained sums | size | local Jacobians stored (ms) | deferred (ms) | speed-up | max relative difference |")
+    print("|---|---:|---:|---:|---:|---:|")
+    outputs = torch.tensor([0, 1, 2, 6, 7, 8, 12, 13, 14, 15, 16, 17])  # e, omega, alpha, a
+    for batch, samples in ((8, 1024), (1, 2000)):
+        steps = 0.1 * torch.randn(batch, 203, 6, generator=gen, dtype=torch.float64).cumsum(-2)
+        spline = SE3Spline.from_poses(exp_se3(steps), dt=0.05)
+        start, end = spline.time_range
+        t = (start + (end - start) * torch.rand(batch, samples, generator=gen, dtype=torch.float64)).sort(-1).values
+        rows = [torch.randn(batch, samples, 6, *shape, generator=gen, dtype=torch.float64) for shape in ((12,), (), (15,))]
+        query = torch.arange(batch * samples).reshape(batch, samples)
+        with torch.no_grad():
+            linearisation = spline.relative_linearisation()
+        _row(
+            "closed form, 2 derivatives, + chained sums",
+            f"{batch} x {samples} queries",
+            _linearise(spline, t, linearisation, rows, outputs, query),
+        )
+
+
+def _linearise(spline, t, linearisation, rows, outputs, query):
+    """One term's C path as the solvers run it; with TORCHSPLINE_NATIVE=0 the local Jacobians are
+    stored (both paths native)."""
+    d_outputs, residual, global_jacobian = rows
+    batch, knots = t.shape[0], spline.num_knots
+
+    def linearise():
+        stored = os.environ.get("TORCHSPLINE_NATIVE") == "0"
+        os.environ["TORCHSPLINE_NATIVE"] = "1"
+        with torch.no_grad():
+            segment, _, _, d_local, _ = spline.local_jacobians(t, 2, linearisation, defer=not stored)
+        local = d_local.reshape(-1, *d_local.shape[-2:]) if stored else d_local
+        sums = [BlockBandedMatrix.zeros((batch,), knots, 4, 6, dtype=torch.float64).band]
+        sums += [
+            torch.zeros(*shape, dtype=torch.float64) for shape in ((batch, 6 * knots), (batch, 6 * knots, 15), (batch, 15, 15), (batch, 15))
+        ]
+        assert _native.normal_equations(
+            segment, _native.ChainedJacobian(d_outputs, local, outputs, query), residual, global_jacobian, *sums
+        )
+        os.environ["TORCHSPLINE_NATIVE"] = "0" if stored else "1"
+        return sums
+
+    return linearise
 
 
 def _row(name: str, size: str, fn) -> None:

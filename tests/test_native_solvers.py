@@ -8,7 +8,8 @@ import shutil
 import pytest
 import torch
 
-from torchspline import _native
+from torchspline import SE3Spline, _native
+from torchspline.lie import exp_se3
 from torchspline.solvers import BlockBandedMatrix, block_banded_cholesky_ex, bordered_solve_ex
 from torchspline.solvers.banded import SegmentBins, across_sequences, block_banded_solve_columns, solve_positive_definite
 
@@ -190,3 +191,52 @@ def test_native_normal_equations_multiply_a_chained_jacobian_out_row_by_row(batc
         sums(chain._replace(outputs=outputs[:3]))
     with pytest.raises(ValueError, match="expected global_jacobian of shape"):  # rows that do not match
         _native.normal_equations(segment, chain, residual[:, :-1], jac_g, *sums(manual))
+
+
+@pytest.mark.parametrize("batch", [(), (3,)])
+@pytest.mark.parametrize("derivatives", [0, 2])
+def test_deferred_local_jacobians_give_the_stored_ones_sums(batch, derivatives, threads):
+    # Rows of one query in a run (a frame's corners), rows that come back to an earlier query, and a
+    # subset of the outputs: the C sums that compute each query's Jacobians give the stored ones' sums.
+    gen = torch.Generator().manual_seed(7)
+    knots, queries, d = 14, 60, 3
+    poses = exp_se3(0.4 * torch.randn(*batch, knots, 6, generator=gen, dtype=F64))
+    spline = SE3Spline(poses, dt=0.1, t0=0.0)
+    t = (torch.rand(*batch, queries, generator=gen, dtype=F64) * (knots - 3) * 0.1).sort(-1).values
+    linearisation = spline.relative_linearisation()
+    with torch.no_grad():
+        stored = spline.local_jacobians(t, derivatives, linearisation)
+        deferred = spline.local_jacobians(t, derivatives, linearisation, defer=True)
+    assert isinstance(deferred[3], _native.DeferredJacobians) and deferred[3].shape == stored[3].shape
+    for i in (0, 1, 2, 4):  # the same segments, rotations, outputs and time derivatives, to the bit
+        assert torch.equal(deferred[i], stored[i])
+    assert torch.equal(deferred[3].materialise(), stored[3])
+    flat = max(1, len(batch) and batch[0])
+    per_query = torch.arange(queries).repeat_interleave(2)  # two rows per query
+    query = torch.cat([per_query, torch.randint(0, queries, (15,), generator=gen)])  # and some out of order
+    query = (query + queries * torch.arange(flat)[:, None]).reshape(flat, -1)
+    rows = query.shape[-1]
+    segment = stored[0].reshape(-1)[query]
+    outputs = torch.tensor([0, 1, 2, 4] if derivatives == 0 else [0, 1, 2, 6, 7, 12, 15, 16, 17])
+    d_outputs = torch.randn(flat, rows, d, outputs.numel(), generator=gen, dtype=F64)
+    residual = torch.randn(flat, rows, d, generator=gen, dtype=F64)
+    jac_g = torch.randn(flat, rows, d, 2, generator=gen, dtype=F64)
+
+    def sums(d_local):
+        out = [torch.zeros(flat, knots, 4, 6, 6, dtype=F64), torch.zeros(flat, 6 * knots, dtype=F64)]
+        out += [torch.zeros(flat, 6 * knots, 2, dtype=F64), torch.zeros(flat, 2, 2, dtype=F64), torch.zeros(flat, 2, dtype=F64)]
+        chain = _native.ChainedJacobian(d_outputs, d_local, outputs, query)
+        assert _native.normal_equations(segment, chain, residual, jac_g, *out)
+        return out, chain
+
+    for n_threads in (1, 2):
+        threads(n_threads)
+        (got, chain), (want, _) = sums(deferred[3]), sums(stored[3].reshape(-1, *stored[3].shape[-2:]))
+        for x, y in zip(got, want):
+            assert torch.equal(x, y)
+    assert torch.equal(chain.product(), _native.ChainedJacobian(d_outputs, stored[3].flatten(0, -3), outputs, query).product())
+    other = SE3Spline(exp_se3(torch.zeros(*batch, knots + 1, 6, dtype=F64)), dt=0.1, t0=0.0)
+    with torch.no_grad():
+        wrong = other.local_jacobians(t, derivatives, defer=True)[3]
+    with pytest.raises(ValueError, match="deferred Jacobians of a spline of 14 knots"):
+        sums(wrong)

@@ -109,7 +109,7 @@ def _build() -> ctypes.CDLL | None:
     library.torchspline_banded_solve.argtypes += [ctypes.c_void_p] * 4
     library.torchspline_normal_equations.restype = ctypes.c_int
     sums = [ctypes.c_long] * 3 + [ctypes.c_int] * 6 + [ctypes.c_long]
-    library.torchspline_normal_equations.argtypes = sums + [ctypes.c_void_p] * 13
+    library.torchspline_normal_equations.argtypes = sums + [ctypes.c_void_p] * 14
     library.torchspline_imu_linearised.restype = ctypes.c_int
     imu = [ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 14 + [ctypes.c_double] * 2
     library.torchspline_imu_linearised.argtypes = imu + [ctypes.c_void_p] * 6
@@ -138,21 +138,32 @@ def _applies(inputs: list[torch.Tensor], order: int) -> bool:
     )
 
 
-def _run(
-    name: str,
+class _Queries(NamedTuple):
+    """The spline loops' inputs for queries ``(*batch, M)``, contiguous: ``segment`` ``(*batch, M)``,
+    ``basis`` ``(D, N - 1, *batch, M)``, the control data broadcast to ``batch``."""
+
+    segment: torch.Tensor
+    basis: torch.Tensor
+    control: list[torch.Tensor]
+    per_batch: int
+    knots: int
+    order: int
+    derivatives: int
+
+
+def _queries(
     segment: torch.Tensor,
     batch: torch.Size,
     basis: list[list[torch.Tensor]],
     control: list[tuple[torch.Tensor, int]],
-    outputs: list[torch.Tensor],
     order: int,
     derivatives: int,
-) -> None:
-    """Call the C function ``name`` for queries ``(*batch, M)`` in segments ``segment`` ``(*Bt, M)``:
+) -> _Queries:
+    """The inputs of the spline loops for queries ``(*batch, M)`` in segments ``segment`` ``(*Bt, M)``:
     ``basis`` lists of ``(*Bt, M)`` tensors, ``control`` the per-knot data ``(*B, K', *E)`` with the
-    number of their trailing dims ``E`` (broadcast to ``batch`` here), ``outputs`` the empty results.
-    The C loops read control data unchecked, so the segments are checked first
-    (:func:`torchspline._kernels.locate` clamps them, so this never fails on its output)."""
+    number of their trailing dims ``E`` (broadcast to ``batch`` here). The C loops read control data
+    unchecked, so the segments are checked here (:func:`torchspline._kernels.locate` clamps them, so
+    this never fails on its output)."""
     queries = (*batch, segment.shape[-1])
     knots = control[0][0].shape[-3]
     segment = segment.expand(queries).contiguous()
@@ -160,10 +171,55 @@ def _run(
         raise ValueError(f"segments must lie in [0, {knots - order}], got [{int(segment.min())}, {int(segment.max())}]")
     stacked = torch.stack([torch.stack([b.expand(queries) for b in values]) for values in basis]).contiguous()
     data = [c.expand(*batch, *c.shape[c.ndim - tail :]).contiguous() for c, tail in control]
-    sizes = (segment.numel(), segment.shape[-1], knots, order - 1, derivatives, torch.get_num_threads())
-    status = getattr(_library, name)(*sizes, *(x.data_ptr() for x in (segment, stacked, *data, *outputs)))
+    return _Queries(segment, stacked, data, segment.shape[-1], knots, order, derivatives)
+
+
+def _run(name: str, inputs: _Queries, outputs: list[torch.Tensor | None]) -> None:
+    """Call the spline loop ``name`` on ``inputs`` with the empty results ``outputs`` (None: not computed)."""
+    sizes = (inputs.segment.numel(), inputs.per_batch, inputs.knots, inputs.order - 1, inputs.derivatives, torch.get_num_threads())
+    pointers = [None if x is None else x.data_ptr() for x in (inputs.segment, inputs.basis, *inputs.control, *outputs)]
+    status = getattr(_library, name)(*sizes, *pointers)
     if status != 0:
-        raise RuntimeError(f"native {name} refused order={order}, derivatives={derivatives}")
+        raise RuntimeError(f"native {name} refused order={inputs.order}, derivatives={inputs.derivatives}")
+
+
+class _SplineQueries(ctypes.Structure):
+    """``SplineQueries`` of ``_native_common.h``."""
+
+    _fields_ = [(name, ctypes.c_long) for name in ("queries", "per_batch", "knots")]
+    _fields_ += [(name, ctypes.c_int) for name in ("steps", "derivatives")]
+    _fields_ += [(name, ctypes.c_void_p) for name in ("segment", "basis", "rotation_k", "position_k", "relative_k", "earlier_k", "later_k")]
+
+
+class DeferredJacobians:
+    """The ``d_local`` of :func:`se3_local_jacobians`, ``(*Q, n, 6 N)``, left uncomputed: the C sums
+    (:func:`normal_equations`, through a :class:`ChainedJacobian`) compute each row's query's in their
+    loop from the spline loop's inputs, so that they are never stored; :meth:`materialise` computes
+    them all.
+
+    In a batch of 8 mocap sequences a linearisation's chunk of 8 x 1024 IMU queries has 28 MB of them,
+    written by one loop and read back by the next: the first write into freshly allocated memory and
+    the reads cost about as much as computing them (docs/benchmarks.md, "Deferred local Jacobians").
+    """
+
+    def __init__(self, inputs: _Queries) -> None:
+        # Detached: data for the C loop, which never follows a graph (made under no_grad, read later).
+        self.inputs = inputs._replace(basis=inputs.basis.detach(), control=[c.detach() for c in inputs.control])
+        self.shape = torch.Size((*inputs.segment.shape, 6 * (1 + inputs.derivatives), 6 * inputs.order))
+        self.device = inputs.segment.device
+
+    def materialise(self) -> torch.Tensor:
+        """The Jacobians themselves, :attr:`shape`."""
+        queries, (n, width) = self.shape[:-2], self.shape[-2:]
+        outputs = [_empty(*queries, 3, 3), _empty(*queries, n), _empty(*queries, n, width), _empty(*queries, n)]
+        _run("torchspline_se3_local_jacobians", self.inputs, outputs)
+        return outputs[2]
+
+    def structure(self) -> _SplineQueries:
+        """The inputs as the C structure (valid while this object lives)."""
+        x = self.inputs
+        pointers = [t.data_ptr() for t in (x.segment, x.basis, *x.control)]
+        return _SplineQueries(x.segment.numel(), x.per_batch, x.knots, x.order - 1, x.derivatives, *pointers)
 
 
 def _empty(*shape: int) -> torch.Tensor:
@@ -186,7 +242,8 @@ def se3_evaluate(
     angular_velocity, angular_acceleration, velocity, acceleration = (_empty(*queries, 3) for _ in range(4))
     control = [(rotation_k, 3), (position_k, 2), (relative_k, 2)]
     outputs = [pose, angular_velocity, angular_acceleration, velocity, acceleration]
-    _run("torchspline_se3_evaluate", segment, batch, [lam, dlam or zeros, ddlam or zeros], control, outputs, order, derivatives)
+    inputs = _queries(segment, batch, [lam, dlam or zeros, ddlam or zeros], control, order, derivatives)
+    _run("torchspline_se3_evaluate", inputs, outputs)
     if derivatives == 0:
         return pose, None, None, None, None
     if derivatives == 1:
@@ -201,7 +258,8 @@ def se3_local_jacobians(
     position_k: torch.Tensor,
     linearisation: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
     derivatives: int,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+    defer: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | DeferredJacobians, torch.Tensor] | None:
     """:func:`torchspline._local_jacobians.se3_local_jacobians` at queries in segments ``segment``
     ``(*Bt, M)`` (int64) of a spline with control rotations ``rotation_k`` ``(*B, K, 3, 3)``, positions
     ``position_k`` ``(*B, K, 3)`` and :meth:`~torchspline.SE3Spline.relative_linearisation`
@@ -210,18 +268,20 @@ def se3_local_jacobians(
     same results as the eager function, ``(*broadcast(B, Bt), M, ...)``, or None where the C loop does
     not apply: not :func:`available`, not float64 on the CPU, an order above 8, inputs that require
     grad while grad mode is on, or inside ``torch.func`` transforms and forward-mode levels (whose
-    tensors carry tangents a C loop would drop)."""
+    tensors carry tangents a C loop would drop). With ``defer``, ``d_local`` is a
+    :class:`DeferredJacobians` for the C sums to compute row by row."""
     relative_k, earlier_k, later_k = linearisation
     order = len(basis[0]) + 1
     if not _applies([rotation_k, position_k, relative_k, earlier_k, later_k, *(b for values in basis for b in values)], order):
         return None
     batch = torch.broadcast_shapes(rotation_k.shape[:-3], segment.shape[:-1])
     queries, n = (*batch, segment.shape[-1]), 6 * (1 + derivatives)
-    outputs = [_empty(*queries, 3, 3), _empty(*queries, n), _empty(*queries, n, 6 * order), _empty(*queries, n)]
+    outputs = [_empty(*queries, 3, 3), _empty(*queries, n), None if defer else _empty(*queries, n, 6 * order), _empty(*queries, n)]
     control = [(rotation_k, 3), (position_k, 2), (relative_k, 2), (earlier_k, 3), (later_k, 3)]
-    _run("torchspline_se3_local_jacobians", segment, batch, basis, control, outputs, order, derivatives)
+    inputs = _queries(segment, batch, basis, control, order, derivatives)
+    _run("torchspline_se3_local_jacobians", inputs, outputs)
     rotation, value, d_local, d_time = outputs
-    return rotation, value, d_local, d_time
+    return rotation, value, DeferredJacobians(inputs) if defer else d_local, d_time
 
 
 def banded_solve(band: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -255,25 +315,35 @@ def banded_solve(band: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, t
     return x, ok.bool()
 
 
+def _tensors(d_local: torch.Tensor | DeferredJacobians) -> list[torch.Tensor]:
+    return [d_local.inputs.basis, *d_local.inputs.control] if isinstance(d_local, DeferredJacobians) else [d_local]
+
+
 class ChainedJacobian(NamedTuple):
     """Rows' Jacobians ``J = d_outputs @ d_local[query][outputs]`` through the spline outputs'
     Jacobians, for :func:`normal_equations` to form row by row instead of storing them.
 
     Attributes:
         d_outputs: ``(B, R, d, k)``, each row's derivative in ``k`` of its query's outputs.
-        d_local: ``(Q, n, 6 N)``, each query's ``n`` outputs' derivatives in its control poses.
+        d_local: ``(Q, n, 6 N)``, each query's ``n`` outputs' derivatives in its control poses, or
+            a :class:`DeferredJacobians` of shape ``(*Q, n, 6 N)`` (its queries flattened).
         outputs: int64 ``(k,)``, which of the ``n`` outputs.
         query: int64 ``(B, R)``, each row's query, in ``[0, Q)``.
     """
 
     d_outputs: torch.Tensor
-    d_local: torch.Tensor
+    d_local: torch.Tensor | DeferredJacobians
     outputs: torch.Tensor
     query: torch.Tensor
 
+    def local(self) -> torch.Tensor:
+        """``d_local`` as a tensor ``(Q, n, 6 N)``."""
+        d_local = self.d_local.materialise() if isinstance(self.d_local, DeferredJacobians) else self.d_local
+        return d_local.reshape(-1, *d_local.shape[-2:])
+
     def product(self) -> torch.Tensor:
         """The Jacobians themselves, ``(B, R, d, 6 N)`` (the torch path)."""
-        local = self.d_local[:, self.outputs][self.query]  # (B, R, k, 6 N)
+        local = self.local()[:, self.outputs][self.query]  # (B, R, k, 6 N)
         return self.d_outputs @ local
 
 
@@ -318,7 +388,7 @@ def normal_equations(
     """
     outputs = [band, gradient, border, corner, global_gradient]
     chained = isinstance(jacobian, ChainedJacobian)
-    floats = [jacobian.d_outputs, jacobian.d_local] if chained else [jacobian]
+    floats = [jacobian.d_outputs, *_tensors(jacobian.d_local)] if chained else [jacobian]
     if not _applies([*floats, residual, global_jacobian, *outputs], 1):
         return False
     batch, rows, d = residual.shape
@@ -326,13 +396,17 @@ def normal_equations(
     knots, order, g = band.shape[1], width // 6, global_jacobian.shape[-1]
     # The C loop reads these unchecked: every shape is checked here.
     inputs = [(residual, (batch, rows, d), "residual"), (global_jacobian, (batch, rows, d, g), "global_jacobian")]
+    deferred = chained and isinstance(jacobian.d_local, DeferredJacobians)
     if chained:
         k = jacobian.outputs.shape[-1]
         inputs += [(jacobian.d_outputs, (batch, rows, d, k), "d_outputs"), (jacobian.outputs, (k,), "outputs")]
-        inputs += [(jacobian.d_local, (jacobian.d_local.shape[0], jacobian.d_local.shape[-2], width), "d_local")]
         inputs += [(jacobian.query, (batch, rows), "query")]
-        if jacobian.d_local.ndim != 3:
-            raise ValueError(f"expected d_local of shape (Q, n, 6 N), got {tuple(jacobian.d_local.shape)}")
+        if not deferred:
+            inputs += [(jacobian.d_local, (jacobian.d_local.shape[0], jacobian.d_local.shape[-2], width), "d_local")]
+            if jacobian.d_local.ndim != 3:
+                raise ValueError(f"expected d_local of shape (Q, n, 6 N), got {tuple(jacobian.d_local.shape)}")
+        elif jacobian.d_local.inputs.knots != knots:
+            raise ValueError(f"expected deferred Jacobians of a spline of {knots} knots, got {jacobian.d_local.inputs.knots}")
     else:
         inputs += [(jacobian, (batch, rows, d, width), "jacobian")]
     inputs += [(segment, (batch, rows), "segment")]
@@ -345,16 +419,22 @@ def normal_equations(
     for out, shape, name in zip(outputs, expected, ("band", "gradient", "border", "corner", "global_gradient")):
         if tuple(out.shape) != shape or not out.is_contiguous():
             raise ValueError(f"expected {name} contiguous of shape {shape}, got {tuple(out.shape)} (contiguous: {out.is_contiguous()})")
+    spline = None
     if chained:
-        d_outputs, d_local = jacobian.d_outputs.contiguous(), jacobian.d_local.contiguous()
-        picked, query = jacobian.outputs.contiguous(), jacobian.query.contiguous()
-        sizes = (d_outputs.shape[-1], d_local.shape[-2], d_local.shape[0])
+        d_outputs, picked, query = jacobian.d_outputs.contiguous(), jacobian.outputs.contiguous(), jacobian.query.contiguous()
+        if deferred:
+            spline, d_local = jacobian.d_local.structure(), None
+            sizes = (d_outputs.shape[-1], jacobian.d_local.shape[-2], spline.queries)
+        else:
+            d_local = jacobian.d_local.contiguous()
+            sizes = (d_outputs.shape[-1], d_local.shape[-2], d_local.shape[0])
         rows_of = [None, d_outputs, d_local, picked, query]
     else:
         sizes = (0, 0, 0)
         rows_of = [jacobian.contiguous(), None, None, None, None]
     inputs = [segment.contiguous(), *rows_of, residual.contiguous(), global_jacobian.contiguous()]
     pointers = [None if x is None else x.data_ptr() for x in (*inputs, *outputs)]
+    pointers.insert(4, None if spline is None else ctypes.addressof(spline))  # after d_local
     status = _library.torchspline_normal_equations(batch, rows, knots, order, d, g, torch.get_num_threads(), *sizes, *pointers)
     if status == 3:
         raise ValueError(f"segments must lie in [0, {knots - order}], got [{int(segment.min())}, {int(segment.max())}]")

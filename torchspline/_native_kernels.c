@@ -176,7 +176,8 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
     double xi[6] = {0}, dxi[6] = {0}, ddxi[6] = {0};
     double inverse[36], jr[36], dd[72], eta[72], m[36], local[72];
     int eps_cols = 6, dxi_cols = 0;
-    {   /* epsilon = Ad(T_s^-1), the columns of increment 0 */
+    const int jacobians = out_local != NULL; /* otherwise the outputs and their time derivatives only */
+    if (jacobians) { /* epsilon = Ad(T_s^-1), the columns of increment 0 */
         adjoint_inverse(rotation, position, m);
         for (int i = 0; i < 6; i++) {
             for (int j = 0; j < 6; j++) eps[i * wmax + j] = m[i * 6 + j];
@@ -188,39 +189,43 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
         const double *d = relative + j * 6;
         const double lam = basis[(0 * steps + j) * queries + q], dlam = basis[(1 * steps + j) * queries + q];
         const double ddlam = basis[(2 * steps + j) * queries + q], dddlam = basis[(3 * steps + j) * queries + q];
-        for (int i = 0; i < 6; i++)
-            for (int k = 0; k < 6; k++) {
-                dd[i * 12 + k] = earlier[j * 36 + i * 6 + k];
-                dd[i * 12 + 6 + k] = later[j * 36 + i * 6 + k];
-            }
         double step[6], step_rotation[9], step_translation[3];
         advance(lam, d, rotation, position, step, step_rotation, step_translation);
         adjoint_inverse(step_rotation, step_translation, inverse);
-        right_jacobian_se3(step, jr);
-        for (int i = 0; i < 6; i++)
-            for (int k = 0; k < 12; k++) {
-                double s = 0.0;
-                for (int l = 0; l < 6; l++) s += jr[i * 6 + l] * dd[l * 12 + k];
-                eta[i * 12 + k] = lam * s;
-            }
-        mul6w(inverse, eps, tmp, eps_cols, wmax);
-        for (int i = 0; i < 6; i++)
-            for (int k = 0; k < 12; k++) tmp[i * wmax + first + k] += eta[i * 12 + k];
-        memcpy(eps, tmp, sizeof(double) * 6 * wmax);
-        eps_cols = width;
+        if (jacobians) {
+            for (int i = 0; i < 6; i++)
+                for (int k = 0; k < 6; k++) {
+                    dd[i * 12 + k] = earlier[j * 36 + i * 6 + k];
+                    dd[i * 12 + 6 + k] = later[j * 36 + i * 6 + k];
+                }
+            right_jacobian_se3(step, jr);
+            for (int i = 0; i < 6; i++)
+                for (int k = 0; k < 12; k++) {
+                    double s = 0.0;
+                    for (int l = 0; l < 6; l++) s += jr[i * 6 + l] * dd[l * 12 + k];
+                    eta[i * 12 + k] = lam * s;
+                }
+            mul6w(inverse, eps, tmp, eps_cols, wmax);
+            for (int i = 0; i < 6; i++)
+                for (int k = 0; k < 12; k++) tmp[i * wmax + first + k] += eta[i * 12 + k];
+            memcpy(eps, tmp, sizeof(double) * 6 * wmax);
+            eps_cols = width;
+        }
         double carried[6], xi_new[6];
         mv6(inverse, xi, carried);
         for (int i = 0; i < 6; i++) xi_new[i] = carried[i] + dlam * d[i];
         if (derivatives >= 1) {
             double d_xi_new[6 * MAX_W], carried_dot[6], adxn[36], dxi_new[6], v[6];
-            mul6w(inverse, d_xi, d_xi_new, dxi_cols, wmax);
-            ad(carried, m);
-            for (int i = 0; i < 6; i++)
-                for (int k = 0; k < 12; k++) {
-                    double s = 0.0;
-                    for (int l = 0; l < 6; l++) s += m[i * 6 + l] * eta[l * 12 + k];
-                    d_xi_new[i * wmax + first + k] += s + dlam * dd[i * 12 + k];
-                }
+            if (jacobians) {
+                mul6w(inverse, d_xi, d_xi_new, dxi_cols, wmax);
+                ad(carried, m);
+                for (int i = 0; i < 6; i++)
+                    for (int k = 0; k < 12; k++) {
+                        double s = 0.0;
+                        for (int l = 0; l < 6; l++) s += m[i * 6 + l] * eta[l * 12 + k];
+                        d_xi_new[i * wmax + first + k] += s + dlam * dd[i * 12 + k];
+                    }
+            }
             mv6(inverse, dxi, carried_dot);
             ad(xi_new, adxn);
             mv6(adxn, d, v);
@@ -228,33 +233,35 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
             if (derivatives >= 2) {
                 double ad_d[36], d_dxi_new[6 * MAX_W], w1[6], w2[6], w3[6];
                 ad(d, ad_d);
-                ad(carried_dot, m);
-                for (int i = 0; i < 6; i++)
-                    for (int k = 0; k < 12; k++) {
-                        double s1 = 0.0, s2 = 0.0;
-                        for (int l = 0; l < 6; l++) {
-                            s1 += m[i * 6 + l] * eta[l * 12 + k];
-                            s2 += adxn[i * 6 + l] * dd[l * 12 + k];
+                if (jacobians) {
+                    ad(carried_dot, m);
+                    for (int i = 0; i < 6; i++)
+                        for (int k = 0; k < 12; k++) {
+                            double s1 = 0.0, s2 = 0.0;
+                            for (int l = 0; l < 6; l++) {
+                                s1 += m[i * 6 + l] * eta[l * 12 + k];
+                                s2 += adxn[i * 6 + l] * dd[l * 12 + k];
+                            }
+                            local[i * 12 + k] = s1 + ddlam * dd[i * 12 + k] + dlam * s2;
                         }
-                        local[i * 12 + k] = s1 + ddlam * dd[i * 12 + k] + dlam * s2;
-                    }
-                mul6w(inverse, d_dxi, d_dxi_new, dxi_cols, wmax);
-                for (int i = 0; i < 6; i++)
-                    for (int k = 0; k < 12; k++) d_dxi_new[i * wmax + first + k] += local[i * 12 + k];
-                for (int i = 0; i < 6; i++)
-                    for (int k = 0; k < width; k++) {
-                        double s = 0.0;
-                        for (int l = 0; l < 6; l++) s += ad_d[i * 6 + l] * d_xi_new[l * wmax + k];
-                        d_dxi_new[i * wmax + k] -= dlam * s;
-                    }
-                memcpy(d_dxi, d_dxi_new, sizeof(double) * 6 * wmax);
+                    mul6w(inverse, d_dxi, d_dxi_new, dxi_cols, wmax);
+                    for (int i = 0; i < 6; i++)
+                        for (int k = 0; k < 12; k++) d_dxi_new[i * wmax + first + k] += local[i * 12 + k];
+                    for (int i = 0; i < 6; i++)
+                        for (int k = 0; k < width; k++) {
+                            double s = 0.0;
+                            for (int l = 0; l < 6; l++) s += ad_d[i * 6 + l] * d_xi_new[l * wmax + k];
+                            d_dxi_new[i * wmax + k] -= dlam * s;
+                        }
+                    memcpy(d_dxi, d_dxi_new, sizeof(double) * 6 * wmax);
+                }
                 mv6(inverse, ddxi, w1);
                 mv6(ad_d, carried_dot, w2);
                 ad(dxi_new, m);
                 mv6(m, d, w3);
                 for (int i = 0; i < 6; i++) ddxi[i] = w1[i] - dlam * w2[i] + dddlam * d[i] + ddlam * v[i] + dlam * w3[i];
             }
-            memcpy(d_xi, d_xi_new, sizeof(double) * 6 * wmax);
+            if (jacobians) memcpy(d_xi, d_xi_new, sizeof(double) * 6 * wmax);
             memcpy(dxi, dxi_new, sizeof dxi);
             dxi_cols = width;
         }
@@ -273,8 +280,10 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
         dt[i] = omega[i];
         dt[3 + i] = rv[i];
     }
-    memcpy(dl, e_local, sizeof(double) * 3 * wmax);
-    rot3w(rotation, p_local, dl + 3 * wmax, wmax, wmax);
+    if (jacobians) {
+        memcpy(dl, e_local, sizeof(double) * 3 * wmax);
+        rot3w(rotation, p_local, dl + 3 * wmax, wmax, wmax);
+    }
     if (derivatives >= 1) {
         const double *dv_body = dxi, *domega = dxi + 3;
         double u[3], ru[3], block[3 * MAX_W];
@@ -287,10 +296,12 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
             dt[6 + i] = domega[i];
             dt[9 + i] = ru[i];
         }
-        memcpy(dl + 6 * wmax, d_xi + 3 * wmax, sizeof(double) * 3 * wmax);
-        memcpy(block, d_xi, sizeof(double) * 3 * wmax);
-        add_cross_cols(v_body, e_local, block, wmax, wmax, -1.0);
-        rot3w(rotation, block, dl + 9 * wmax, wmax, wmax);
+        if (jacobians) {
+            memcpy(dl + 6 * wmax, d_xi + 3 * wmax, sizeof(double) * 3 * wmax);
+            memcpy(block, d_xi, sizeof(double) * 3 * wmax);
+            add_cross_cols(v_body, e_local, block, wmax, wmax, -1.0);
+            rot3w(rotation, block, dl + 9 * wmax, wmax, wmax);
+        }
         if (derivatives >= 2) {
             const double *ddv_body = ddxi, *ddomega = ddxi + 3;
             double u_dot[3], c1[3], c2[3], ou[3], rou[3];
@@ -306,33 +317,38 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
                 dt[12 + i] = ddomega[i];
                 dt[15 + i] = rou[i];
             }
-            memcpy(dl + 12 * wmax, d_dxi + 3 * wmax, sizeof(double) * 3 * wmax);
-            memcpy(block, d_dxi, sizeof(double) * 3 * wmax);
-            add_cross_cols(u, e_local, block, wmax, wmax, -1.0);
-            add_cross_cols(v_body, d_xi + 3 * wmax, block, wmax, wmax, -1.0);
-            add_cross_cols(omega, d_xi, block, wmax, wmax, 1.0);
-            rot3w(rotation, block, dl + 15 * wmax, wmax, wmax);
+            if (jacobians) {
+                memcpy(dl + 12 * wmax, d_dxi + 3 * wmax, sizeof(double) * 3 * wmax);
+                memcpy(block, d_dxi, sizeof(double) * 3 * wmax);
+                add_cross_cols(u, e_local, block, wmax, wmax, -1.0);
+                add_cross_cols(v_body, d_xi + 3 * wmax, block, wmax, wmax, -1.0);
+                add_cross_cols(omega, d_xi, block, wmax, wmax, 1.0);
+                rot3w(rotation, block, dl + 15 * wmax, wmax, wmax);
+            }
         }
     }
 }
 
-/* Queries q = 0 .. Q - 1 belong to batch element q / per_batch and read control poses segment[q] ...
- * segment[q] + S of rotation_k (B, K, 3, 3) and position_k (B, K, 3), and relative vectors and
- * Jacobians segment[q] ... segment[q] + S - 1 of relative_k (B, K - 1, 6), earlier_k and later_k
- * (B, K - 1, 6, 6). */
+void torchspline_spline_query(const SplineQueries *s, long q, double *rotation, double *value, double *local, double *time) {
+    const long b = q / s->per_batch, first = s->segment[q], pose = b * s->knots + first, pair = b * (s->knots - 1) + first;
+    one_query(s->steps, s->derivatives, s->rotation_k + pose * 9, s->position_k + pose * 3, s->relative_k + pair * 6,
+              s->earlier_k + pair * 36, s->later_k + pair * 36, s->basis, q, s->queries, rotation, value, local, time);
+}
+
+/* The queries of SplineQueries (segment (Q,), basis (4, S, Q), the control data); out_local may be
+ * NULL: the rotations, outputs and time derivatives only (torchspline_normal_equations computes the
+ * Jacobians row by row from the same inputs). */
 int torchspline_se3_local_jacobians(long queries, long per_batch, long knots, int steps, int derivatives, int threads,
                                     const long *segment, const double *basis, const double *rotation_k, const double *position_k,
                                     const double *relative_k, const double *earlier_k, const double *later_k,
                                     double *out_rotation, double *out_value, double *out_local, double *out_time) {
     if (steps + 1 > MAX_ORDER || steps < 1 || derivatives < 0 || derivatives > 2 || per_batch < 1) return 1;
     const int n = 6 * (1 + derivatives), wmax = 6 * (steps + 1);
+    const SplineQueries s = {queries, per_batch, knots, steps, derivatives, segment, basis, rotation_k, position_k, relative_k, earlier_k, later_k};
 #pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
-    for (long q = 0; q < queries; q++) {
-        const long b = q / per_batch, s = segment[q], pose = b * knots + s, pair = b * (knots - 1) + s;
-        one_query(steps, derivatives, rotation_k + pose * 9, position_k + pose * 3, relative_k + pair * 6, earlier_k + pair * 36,
-                  later_k + pair * 36, basis, q, queries, out_rotation + q * 9, out_value + q * n, out_local + q * n * wmax,
-                  out_time + q * n);
-    }
+    for (long q = 0; q < queries; q++)
+        torchspline_spline_query(&s, q, out_rotation + q * 9, out_value + q * n, out_local == NULL ? NULL : out_local + q * n * wmax,
+                                 out_time + q * n);
     return 0;
 }
 

@@ -20,6 +20,10 @@
 #include <omp.h>
 #endif
 
+#include "_native_common.h"
+
+#define MAX_OUTPUTS 18 /* n = 6 (1 + derivatives) */
+
 typedef struct {
     long knots;
     int order, d, w, g;
@@ -33,21 +37,36 @@ typedef struct {
 
 typedef struct {
     double *h, *v, *c, *j; /* w x w, w, w x G, and one row's d x w Jacobian when it is chained */
+    double *local;         /* n x w: the Jacobians of query `cached` when they are computed here */
+    long cached;
 } Local;
 
 /* Where a row's Jacobian J (d x w) comes from: jac (B R, d, w), or with jac NULL the chain rule
  * J = d_out[m] (d x k) d_local[query[m]][outputs] (k x w) through the spline outputs' Jacobians
- * d_local (Q, n, w), so that the per-row product is never stored. */
+ * d_local (Q, n, w), so that the per-row product is never stored; with d_local NULL too, each query's
+ * d_local is computed here from the spline's inputs (spline), so that it is never stored either. */
 typedef struct {
     const double *jac, *d_out, *d_local;
     const long *outputs, *query;
+    const SplineQueries *spline;
     int k, n;
 } Rows;
 
-static const double *row_jacobian(const Sizes *z, const Rows *rows, long m, double *j) {
+static const double *row_jacobian(const Sizes *z, const Rows *rows, long m, Local *loc) {
     const int d = z->d, w = z->w;
     if (rows->jac != NULL) return rows->jac + m * d * w;
-    const double *dm = rows->d_out + m * d * rows->k, *local = rows->d_local + rows->query[m] * rows->n * w;
+    const double *dm = rows->d_out + m * d * rows->k, *local;
+    if (rows->d_local != NULL) {
+        local = rows->d_local + rows->query[m] * rows->n * w;
+    } else { /* consecutive rows of one query (a frame's corners) compute it once */
+        if (loc->cached != rows->query[m]) {
+            double rotation[9], value[MAX_OUTPUTS], time[MAX_OUTPUTS];
+            torchspline_spline_query(rows->spline, rows->query[m], rotation, value, loc->local, time);
+            loc->cached = rows->query[m];
+        }
+        local = loc->local;
+    }
+    double *j = loc->j;
     memset(j, 0, sizeof(double) * d * w);
     for (int a = 0; a < d; a++)
         for (int c = 0; c < rows->k; c++) {
@@ -90,7 +109,7 @@ static void rows_into(const Sizes *z, long first, long last, const long *segment
             if (current >= 0) flush(z, loc, current, t);
             current = s;
         }
-        const double *jm = row_jacobian(z, jacobians, m, loc->j), *rm = residual + m * d, *gm = g > 0 ? jac_g + m * d * g : NULL;
+        const double *jm = row_jacobian(z, jacobians, m, loc), *rm = residual + m * d, *gm = g > 0 ? jac_g + m * d * g : NULL;
         for (int a = 0; a < d; a++) {
             const double *row = jm + a * w, ra = rm[a];
             const double *grow = g > 0 ? gm + a * g : NULL;
@@ -117,23 +136,31 @@ static void rows_into(const Sizes *z, long first, long last, const long *segment
 }
 
 static int local_alloc(const Sizes *z, Local *loc) {
-    loc->h = calloc((size_t)z->w * z->w + z->w + (size_t)z->w * (z->g > 0 ? z->g : 1) + (size_t)z->d * z->w, sizeof(double));
+    const size_t size = (size_t)z->w * z->w + z->w + (size_t)z->w * (z->g > 0 ? z->g : 1) + (size_t)z->d * z->w + MAX_OUTPUTS * (size_t)z->w;
+    loc->h = calloc(size, sizeof(double));
     if (loc->h == NULL) return 0;
     loc->v = loc->h + z->w * z->w;
     loc->c = loc->v + z->w;
     loc->j = loc->c + z->w * (z->g > 0 ? z->g : 1);
+    loc->local = loc->j + z->d * z->w;
+    loc->cached = -1;
     return 1;
 }
 
-/* jac (B R, d, 6 N), or with jac NULL d_out (B R, d, k), d_local (Q, n, 6 N), outputs (k,) and query
- * (B R,) (Rows). Returns 0, 1 for bad sizes, 2 when scratch memory could not be allocated, 3 for a
- * segment outside [0, K - N], 4 for an output outside [0, n) or a query outside [0, Q). */
+/* jac (B R, d, 6 N), or with jac NULL d_out (B R, d, k), d_local (Q, n, 6 N) or with d_local NULL the
+ * spline's queries (Q of them, n outputs, 6 N columns), outputs (k,) and query (B R,) (Rows). Returns
+ * 0, 1 for bad sizes, 2 when scratch memory could not be allocated, 3 for a segment outside
+ * [0, K - N], 4 for an output outside [0, n) or a query outside [0, Q). */
 int torchspline_normal_equations(long batch, long rows, long knots, int order, int d, int g, int threads, int k, int n, long queries,
                                  const long *segment, const double *jac, const double *d_out, const double *d_local,
-                                 const long *outputs, const long *query, const double *residual, const double *jac_g, double *band,
-                                 double *grad, double *border, double *corner, double *grad_g) {
+                                 const SplineQueries *spline, const long *outputs, const long *query, const double *residual,
+                                 const double *jac_g, double *band, double *grad, double *border, double *corner, double *grad_g) {
     if (batch < 0 || rows < 0 || order < 1 || knots < order || d < 1 || g < 0) return 1;
-    if (jac == NULL && (k < 1 || n < 1 || queries < 0 || d_out == NULL || d_local == NULL || outputs == NULL || query == NULL)) return 1;
+    if (jac == NULL && (k < 1 || n < 1 || queries < 0 || d_out == NULL || outputs == NULL || query == NULL)) return 1;
+    if (jac == NULL && d_local == NULL &&
+        (spline == NULL || spline->queries != queries || 6 * (1 + spline->derivatives) != n || n > MAX_OUTPUTS || spline->steps + 1 != order ||
+         spline->knots != knots))
+        return 1;
     for (long m = 0; m < batch * rows; m++)
         if (segment[m] < 0 || segment[m] > knots - order) return 3;
     if (jac == NULL) {
@@ -142,7 +169,7 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
         for (long m = 0; m < batch * rows; m++)
             if (query[m] < 0 || query[m] >= queries) return 4;
     }
-    const Rows jacobians = {jac, d_out, d_local, outputs, query, k, n};
+    const Rows jacobians = {jac, d_out, d_local, outputs, query, spline, k, n};
     const Sizes z = {knots, order, d, 6 * order, g};
     const long band_size = knots * order * 36, grad_size = knots * 6;
     if (threads < 1) threads = 1;

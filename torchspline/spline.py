@@ -492,8 +492,8 @@ class SE3Spline(_LieSpline):
         return right_jacobian_inverse_se3(relative) @ adjoint_se3_parts(rotation_t, -mat_t_vec(rotation_b, position_b))
 
     def local_jacobians(
-        self, t: torch.Tensor, derivatives: int = 2, linearisation: RelativeLinearisation | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        self, t: torch.Tensor, derivatives: int = 2, linearisation: RelativeLinearisation | None = None, defer: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | _native.DeferredJacobians, torch.Tensor]:
         """The evaluation at ``t`` with its first derivatives, in closed form, for linearisation.
 
         The derivatives are those of :meth:`evaluate_local` with respect to its per-query increments
@@ -504,6 +504,8 @@ class SE3Spline(_LieSpline):
             t: query times, ``(M,)`` or ``(..., M)``, as for :meth:`evaluate`.
             derivatives: 0, 1 or 2.
             linearisation: :meth:`relative_linearisation`, when several calls share it.
+            defer: where the C loop applies, leave ``d_local`` uncomputed, a
+                :class:`~torchspline._native.DeferredJacobians` for the solvers' C sums.
 
         Returns:
             ``(segment (*Q,), rotation (*Q, 3, 3), value (*Q, n), d_local (*Q, n, 6 order), d_time (*Q, n))``.
@@ -518,7 +520,7 @@ class SE3Spline(_LieSpline):
         rows = blending_rows(self.order, True)
         basis = [[b * (1.0 / self.dt**k) for b in basis_polynomials(u, rows, k)] for k in range(4)]
         # The C loop where it applies (float64 on the CPU, no graph): the same numbers, 5-10x faster.
-        native = _native.se3_local_jacobians(segment, basis, rotation_k, position_k, linearisation, derivatives)
+        native = _native.se3_local_jacobians(segment, basis, rotation_k, position_k, linearisation, derivatives, defer)
         if native is not None:
             return (segment, *native)
         relative_k, jacobian_prev, jacobian_next = linearisation

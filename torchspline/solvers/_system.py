@@ -89,7 +89,7 @@ class _Record:
     derivatives: int
     rotation: torch.Tensor  # (*Q, 3, 3)
     value: torch.Tensor  # (*Q, n): _flatten_evaluation's vector; in a probe, the leaf it read (_read_outputs)
-    d_local: torch.Tensor  # (*Q, n, order * 6): with respect to the query's own local increment
+    d_local: torch.Tensor | _native.DeferredJacobians  # (*Q, n, order * 6): with respect to the query's own local increment
     d_time: torch.Tensor | None  # (*Q, n): with respect to its time (None for int64 times)
     segment: torch.Tensor  # (*Q,)
 
@@ -98,11 +98,13 @@ class _RecordingTrajectory(_TrajectoryView):
     """First pass of a linearisation: evaluates the spline at the term's query times and records the
     outputs with their Jacobians with respect to each query's local increment and time: in closed form
     for an :class:`~torchspline.SE3Spline` (:meth:`~torchspline.SE3Spline.local_jacobians`), by
-    reverse mode otherwise (:func:`~torchspline._rowwise.rowwise_jacobian`)."""
+    reverse mode otherwise (:func:`~torchspline._rowwise.rowwise_jacobian`). With ``defer``, the
+    closed-form Jacobians are left to the C sums where they apply (:class:`~torchspline._native.DeferredJacobians`)."""
 
-    def __init__(self, spline: SE3Spline | SplitSpline, linearisation) -> None:
+    def __init__(self, spline: SE3Spline | SplitSpline, linearisation, defer: bool = False) -> None:
         super().__init__(spline)
         self.linearisation = linearisation
+        self.defer = defer
         self.records: list[_Record] = []
 
     def evaluate(self, t: torch.Tensor, derivatives: int = 2) -> SplineEvaluation:
@@ -112,7 +114,7 @@ class _RecordingTrajectory(_TrajectoryView):
         if isinstance(spline, SE3Spline):
             with torch.no_grad():  # values only, also while the dependency probe records a graph
                 distinct, inverse = _distinct_times(spline, t)
-                outputs = spline.local_jacobians(distinct, derivatives, self.linearisation)
+                outputs = spline.local_jacobians(distinct, derivatives, self.linearisation, defer=self.defer and inverse is None)
                 segment, rotation, flat, d_local, d_time = outputs if inverse is None else (x[inverse] for x in outputs)
         else:
             queries = torch.broadcast_shapes(tuple(spline.batch_shape), tuple(t.shape[:-1])) + (t.shape[-1],)
@@ -343,8 +345,9 @@ def _chained(d_outputs: torch.Tensor, record: _Record, outputs: torch.Tensor, re
     apply (:meth:`~torchspline._native.ChainedJacobian.product`)."""
     d_local = record.d_local
     queries = d_local.shape[:-2]
-    flat_local = d_local.reshape(-1, *d_local.shape[-2:])
-    index = torch.arange(flat_local.shape[0], device=d_local.device).reshape(queries)
+    deferred = isinstance(d_local, _native.DeferredJacobians)
+    flat_local = d_local if deferred else d_local.reshape(-1, *d_local.shape[-2:])
+    index = torch.arange(math.prod(queries), device=d_local.device).reshape(queries)
     query = _per_row(index, residual, batch, 0)
     flat = math.prod(batch)
     rows, d = d_outputs.shape[-3], d_outputs.shape[-2]
@@ -383,7 +386,7 @@ def _closed_form_jacobians(term, objective, spline, linearisation, globals_):
     linearise = getattr(term, "linearise", None)
     if linearise is None or not isinstance(spline, SE3Spline):
         return None
-    recorder = _RecordingTrajectory(spline, linearisation)
+    recorder = _RecordingTrajectory(spline, linearisation, defer=True)
     with torch.no_grad():
         found = linearise(objective, recorder)
     if found is None:
@@ -441,7 +444,7 @@ def _forward_jacobians(term, objective, spline, linearisation, globals_, values,
         # First pass: the spline's outputs and their derivatives per query (_RecordingTrajectory),
         # and which globals the term depends on at all, so that the second pass carries tangent
         # directions for those only (a camera term never reads an IMU bias).
-        recorder = _RecordingTrajectory(spline, linearisation)
+        recorder = _RecordingTrajectory(spline, linearisation, defer=True)
         leaves = tuple(value.detach().requires_grad_(True) for value in values)
         with torch.enable_grad():
             probe = torch.func.functional_call(bound, dict(zip(names, leaves)), (recorder,), strict=False)
