@@ -9,7 +9,8 @@ answers.
 Then sequences of different lengths (three of 10 s, one of 40 s): one padded batch, the default
 batches of similar lengths (``mocap._BATCH_LENGTH_RATIO``) and one sequence after another.
 
-Run: ``python benchmarks/batched_fit.py [B ...]`` (default 1 2 4 8).
+Run: ``python benchmarks/batched_fit.py [B ...] [--duration S]`` (default 1 2 4 8, 10 s; with
+``--duration`` the recordings last S seconds and the mixed-length case is left out).
 """
 
 from __future__ import annotations
@@ -23,9 +24,9 @@ from torchspline import MocapSequence, calibrate_imu_to_mocap, mocap
 from torchspline.sim import mocap_scenario
 
 
-def main(sizes: list[int]) -> None:
-    print(f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
-    scenarios = [mocap_scenario(duration_s=10.0, seed=seed) for seed in range(max(sizes))]
+def main(sizes: list[int], duration_s: float | None = None) -> None:
+    print(f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}, {duration_s or 10.0:g} s sequences")
+    scenarios = [mocap_scenario(duration_s=duration_s or 10.0, seed=seed) for seed in range(max(sizes))]
     noise = scenarios[0].imu.noise
     print("| B | batched (s) | sequential (s) | speed-up | batched sequences/s | max |ΔT_body_imu| |")
     print("|---:|---:|---:|---:|---:|---:|")
@@ -35,7 +36,8 @@ def main(sizes: list[int]) -> None:
         t_sequential, sequential = timed(lambda: calibrate_imu_to_mocap(sequences, noise, batched=False))
         difference = max(float((x.T_body_imu - y.T_body_imu).abs().max()) for x, y in zip(batched, sequential))
         print(f"| {b} | {t_batched:.1f} | {t_sequential:.1f} | {t_sequential / t_batched:.2f}x | {b / t_batched:.2f} | {difference:.1e} |")
-    mixed_lengths(noise)
+    if duration_s is None:
+        mixed_lengths(noise)
 
 
 def mixed_lengths(noise) -> None:
@@ -57,4 +59,10 @@ def mixed_lengths(noise) -> None:
 
 
 if __name__ == "__main__":
-    main([int(a) for a in sys.argv[1:]] or [1, 2, 4, 8])
+    arguments = sys.argv[1:]
+    duration = None
+    if "--duration" in arguments:
+        i = arguments.index("--duration")
+        duration = float(arguments[i + 1])
+        del arguments[i : i + 2]
+    main([int(a) for a in arguments] or [1, 2, 4, 8], duration)

@@ -9,11 +9,12 @@ gathers each query's control data) keep a query's matrices in L1 cache: 5-10x fa
 evaluation (:func:`torchspline._kernels.evaluate_lie`) the same way, 1.6-3x
 (``benchmarks/native_kernels.py``). The solvers' sums over residual rows (:func:`normal_equations`,
 ``_native_normal.c``) and their banded Cholesky solves (:func:`banded_solve`, ``_native_banded.c``)
-replace per-bin and per-group torch calls the same way. The sources are compiled by the system's C
-compiler on first use (about 2 s) and cached. Nothing requires them: without a C compiler, with
-``TORCHSPLINE_NATIVE=0``, for float32, on a GPU, under ``compiled_kernels()`` (the spline loops) or when an input
-carries a graph or a tangent, the torch code runs, and tests/test_native.py and
-tests/test_native_solvers.py hold the two to the same numbers.
+replace per-bin and per-group torch calls the same way; the sums can compute the spline's local
+Jacobians row by row themselves (:class:`DeferredJacobians`), so that the solvers never store them.
+The sources are compiled by the system's C compiler on first use (about 2 s) and cached. Nothing
+requires them: without a C compiler, with ``TORCHSPLINE_NATIVE=0``, for float32, on a GPU, under
+``compiled_kernels()`` (the spline loops) or when an input carries a graph or a tangent, the torch
+code runs, and tests/test_native.py and tests/test_native_solvers.py hold the two to the same numbers.
 
 The loops run on ``torch.get_num_threads()`` OpenMP threads, so they share torch's own behaviour
 after ``fork``: a forked child that keeps the parent's threads hangs in torch's kernels and in
@@ -198,8 +199,9 @@ class DeferredJacobians:
     them all.
 
     In a batch of 8 mocap sequences a linearisation's chunk of 8 x 1024 IMU queries has 28 MB of them,
-    written by one loop and read back by the next: the first write into freshly allocated memory and
-    the reads cost about as much as computing them (docs/benchmarks.md, "Deferred local Jacobians").
+    written by one loop into freshly allocated memory and read back by the next: deferred, the batched
+    fit took 5-16 % less time, 2-5x fewer page faults and 50 MB less peak memory (docs/benchmarks.md,
+    "Deferred local Jacobians"); one sequence's fit the same time.
     """
 
     def __init__(self, inputs: _Queries) -> None:
