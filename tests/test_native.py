@@ -3,6 +3,7 @@ fallbacks, and its build."""
 
 from __future__ import annotations
 
+import math
 import shutil
 
 import pytest
@@ -58,6 +59,40 @@ def test_native_local_jacobians_equal_the_eager_code(order, batch, derivatives, 
             assert (got - expected).abs().max() <= 1e-12 * scale
 
 
+@needs_compiler
+@pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
+@pytest.mark.parametrize("motion", ["random", "still", "small", "half_turns", "turns"])
+def test_native_control_poses_and_relative_vectors_equal_the_eager_code(batch, motion, monkeypatch):
+    # "still": every relative rotation zero; "small": 1e-4 rad (both small-angle branches);
+    # "half_turns": 3 rad between neighbours (log's near-pi branch); "turns": exactly pi about one axis
+    # and then another, where the axis's sign is whatever the rounding gives: the rotations must
+    # agree, not the sign. Random increments on the references for "random" and "small".
+    if motion == "turns":
+        tangent = torch.zeros(*batch, 5, 6, dtype=F64)
+        tangent[..., 1::2, 3] = math.pi
+        tangent[..., 2, 4] = math.pi
+        tangent[..., 3, 5] = 0.5 * math.pi
+        poses = exp_se3(tangent)
+        spline = SE3Spline.from_poses(poses, dt=0.2, t0=0.1)
+    else:
+        spline = _spline(4, batch, "still" if motion == "small" else motion)
+    with torch.no_grad():
+        if motion in ("random", "small"):
+            spline.control_tangent.normal_(generator=torch.Generator().manual_seed(3)).mul_(0.3 if motion == "random" else 1e-4)
+        native = spline._control_parts()
+        native_relative = spline.relative_tangents(*native)
+        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+        eager = spline._control_parts()
+        eager_relative = spline.relative_tangents(*eager)
+        monkeypatch.delenv("TORCHSPLINE_NATIVE")
+    for got, expected in zip(native, eager):
+        assert got.shape == expected.shape and (got - expected).abs().max() <= 1e-14 * expected.abs().max().clamp_min(1.0)
+    assert native_relative.shape == eager_relative.shape == (*batch, spline.num_knots - 1, 6)
+    assert (exp_se3(native_relative) - exp_se3(eager_relative)).abs().max() <= 1e-12
+    assert (native_relative - eager_relative).abs().max() <= 1e-12 or motion == "turns"
+    assert bool((native_relative[..., 3:].norm(dim=-1) <= math.pi + 1e-12).all())
+
+
 class _Counting:
     """The compiled library, counting the calls of each C function."""
 
@@ -79,12 +114,14 @@ def test_native_loops_fall_back_where_they_do_not_apply(monkeypatch):
     with torch.no_grad():
         spline.local_jacobians(t, 2)
         spline.evaluate(t, 2)
-    assert library.calls == ["torchspline_se3_local_jacobians", "torchspline_se3_evaluate"]
+    control = ["torchspline_se3_control", "torchspline_se3_relative"]
+    assert library.calls == [*control, "torchspline_se3_local_jacobians", *control, "torchspline_se3_evaluate"]
     # A graph through the control poses (grad mode on): eager, and the results carry it.
     assert spline.local_jacobians(t, 2)[3].requires_grad and spline.evaluate(t, 2).pose.requires_grad
     # Inside torch.func (wrapped tensors), float32, a SplitSpline, switched off, or an order above the
-    # C loop's 8: eager.
+    # spline loops' 8: eager (the control poses of an order above 8 in C).
     torch.func.jacfwd(lambda c: torch.func.functional_call(spline, {"control_tangent": c}, (t, 2)).pose)(spline.control_tangent)
+    assert len(library.calls) == 6
     with torch.no_grad():
         rotation_k, position_k = spline._control_parts()
         segment, u = torch.zeros(11, dtype=torch.int64), torch.full((11,), 0.5, dtype=F64)
@@ -103,7 +140,7 @@ def test_native_loops_fall_back_where_they_do_not_apply(monkeypatch):
         long_order.evaluate(torch.linspace(*long_order.time_range, 5, dtype=F64), 2)
         monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
         spline.local_jacobians(t, 2), spline.evaluate(t, 2)
-    assert len(library.calls) == 2
+    assert len([name for name in library.calls if name not in control]) == 2
 
 
 @needs_compiler

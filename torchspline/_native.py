@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import math
 import os
 import platform
 import shutil
@@ -40,9 +41,21 @@ import torch
 from ._kernels import Outputs, _components
 from .basis import Rows
 
-__all__ = ["ChainedJacobian", "available", "banded_solve", "imu_linearised", "normal_equations", "se3_evaluate", "se3_local_jacobians"]
+__all__ = [
+    "ChainedJacobian",
+    "DeferredJacobians",
+    "available",
+    "banded_solve",
+    "imu_linearised",
+    "normal_equations",
+    "se3_control",
+    "se3_evaluate",
+    "se3_local_jacobians",
+    "se3_relative",
+]
 
-_SOURCES = [Path(__file__).with_name(name) for name in ("_native_kernels.c", "_native_banded.c", "_native_normal.c", "_native_imu.c")]
+_SOURCE_NAMES = ("_native_kernels.c", "_native_banded.c", "_native_normal.c", "_native_imu.c", "_native_control.c")
+_SOURCES = [Path(__file__).with_name(name) for name in _SOURCE_NAMES]
 _HEADERS = [Path(__file__).with_name("_native_common.h")]  # included by the sources: part of the cache key
 # -march=native: 8,192 queries with two derivatives in 19 against 27 ms with the baseline instruction
 # set (the same VM, the same hour); the cache key holds the CPU's flags, so that a cache shared by
@@ -114,6 +127,10 @@ def _build() -> ctypes.CDLL | None:
     library.torchspline_imu_linearised.restype = ctypes.c_int
     imu = [ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 14 + [ctypes.c_double] * 2
     library.torchspline_imu_linearised.argtypes = imu + [ctypes.c_void_p] * 6
+    library.torchspline_se3_control.restype = ctypes.c_int
+    library.torchspline_se3_control.argtypes = [ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 4
+    library.torchspline_se3_relative.restype = ctypes.c_int
+    library.torchspline_se3_relative.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 3
     return library
 
 
@@ -284,6 +301,43 @@ def se3_local_jacobians(
     _run("torchspline_se3_local_jacobians", inputs, outputs)
     rotation, value, d_local, d_time = outputs
     return rotation, value, DeferredJacobians(inputs) if defer else d_local, d_time
+
+
+def se3_control(tangent: torch.Tensor, reference: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """:meth:`~torchspline.SE3Spline.apply_increments` (``exp(tangent) reference``) of ``tangent``
+    ``(*B, K, 6)`` on ``reference`` ``(*B', K, 4, 4)`` (batch dims broadcast) by the C loop
+    (``_native_control.c``): ``(rotation (*B, K, 3, 3), position (*B, K, 3))``, or None where it does
+    not apply (as for :func:`se3_local_jacobians`)."""
+    if not _applies([tangent, reference], 1):
+        return None
+    batch = torch.broadcast_shapes(tangent.shape[:-1], reference.shape[:-2])
+    tangent, reference = tangent.expand(*batch, 6).contiguous(), reference.expand(*batch, 4, 4).contiguous()
+    rotation, position = _empty(*batch, 3, 3), _empty(*batch, 3)
+    status = _library.torchspline_se3_control(
+        tangent.numel() // 6, torch.get_num_threads(), tangent.data_ptr(), reference.data_ptr(), rotation.data_ptr(), position.data_ptr()
+    )
+    if status != 0:
+        raise RuntimeError(f"native control poses failed with status {status}")
+    return rotation, position
+
+
+def se3_relative(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor | None:
+    """:meth:`~torchspline.SE3Spline.relative_tangents` (``log(T_k^-1 T_k+1)`` of neighbours) of control
+    rotations ``(*B, K, 3, 3)`` and positions ``(*B, K, 3)`` by the C loop: ``(*B, K - 1, 6)``, or
+    None where it does not apply (as for :func:`se3_local_jacobians`)."""
+    if not _applies([rotation, position], 1) or rotation.ndim < 3 or rotation.shape[-3] < 1:
+        return None
+    batch = torch.broadcast_shapes(rotation.shape[:-2], position.shape[:-1])
+    rotation, position = rotation.expand(*batch, 3, 3).contiguous(), position.expand(*batch, 3).contiguous()
+    *leading, knots = batch
+    relative = _empty(*leading, knots - 1, 6)
+    elements = math.prod(leading)
+    status = _library.torchspline_se3_relative(
+        elements, knots, torch.get_num_threads(), rotation.data_ptr(), position.data_ptr(), relative.data_ptr()
+    )
+    if status != 0:
+        raise RuntimeError(f"native relative vectors failed with status {status}")
+    return relative
 
 
 def banded_solve(band: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:

@@ -17,33 +17,6 @@
 #define MAX_ORDER 8
 #define MAX_W (6 * MAX_ORDER)
 
-static void exp_se3(const double *xi, double *r, double *t) {
-    const double *u = xi, *w = xi + 3;
-    double theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
-    double a, b, c;
-    if (theta2 < 1e-5) {
-        double t4 = theta2 * theta2;
-        a = 1.0 - theta2 / 6.0 + t4 / 120.0;
-        b = 0.5 - theta2 / 24.0 + t4 / 720.0;
-        c = 1.0 / 6.0 - theta2 / 120.0 + t4 / 5040.0;
-    } else {
-        double theta = sqrt(theta2), s = sin(theta), half = 0.5 * theta;
-        double half_sinc = sin(half) / half;
-        a = s / theta;
-        b = half_sinc * 0.5 * half_sinc;
-        c = (theta - s) / (theta2 * theta);
-    }
-    double x = w[0], y = w[1], z = w[2], co = 1.0 - b * theta2;
-    double ax = a * x, ay = a * y, az = a * z, bx = b * x, by = b * y;
-    double bxy = bx * y, bxz = bx * z, byz = by * z;
-    r[0] = co + bx * x; r[1] = bxy - az;      r[2] = bxz + ay;
-    r[3] = bxy + az;    r[4] = co + by * y;   r[5] = byz - ax;
-    r[6] = bxz - ay;    r[7] = byz + ax;      r[8] = co + b * z * z;
-    double wu[3] = {w[1] * u[2] - w[2] * u[1], w[2] * u[0] - w[0] * u[2], w[0] * u[1] - w[1] * u[0]};
-    double wwu[3] = {w[1] * wu[2] - w[2] * wu[1], w[2] * wu[0] - w[0] * wu[2], w[0] * wu[1] - w[1] * wu[0]};
-    for (int i = 0; i < 3; i++) t[i] = u[i] + b * wu[i] + c * wwu[i];
-}
-
 /* One step of the product formula, T <- T exp(lam d): the step's tangent, rotation and translation
  * are written out, the pose (rotation, position) is updated in place. */
 static void advance(double lam, const double *d, double *rotation, double *position, double *step, double *step_rotation,

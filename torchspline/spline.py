@@ -415,9 +415,8 @@ class _LieSpline(_UniformSpline):
         them with forward mode) and took 9.2 ms for 200 knots and 20 ms for 8 x 200 on the 2-core CI VM,
         against 2.0-2.6 and 6-8 ms for the closed form (medians of 30, 2026-12-21).
         """
-        rotation_a, position_a = rotation_k[..., :-1, :, :], position_k[..., :-1, :]
         rotation_b, position_b = rotation_k[..., 1:, :, :], position_k[..., 1:, :]
-        relative = self.pair_tangents(rotation_a, position_a, rotation_b, position_b)
+        relative = self.relative_tangents(rotation_k, position_k)
         jacobian_later = self.pair_jacobian_later(relative, rotation_b, position_b)
         return RelativeLinearisation(relative, -jacobian_later, jacobian_later)
 
@@ -471,6 +470,17 @@ class SE3Spline(_LieSpline):
     def apply_increments(tangent: torch.Tensor, reference: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``exp(tangent) reference`` as rotation and position (:func:`~torchspline.lie.left_perturb_parts`)."""
         return left_perturb_parts(tangent, reference)
+
+    def _control_parts(self) -> tuple[torch.Tensor, torch.Tensor]:
+        # The C loop where it applies (float64 on the CPU, no graph): in a batched mocap fit every spline
+        # evaluation starts here, 8 x 203 knots in 1.5 ms eager (docs/benchmarks.md, "Control poses in C").
+        native = _native.se3_control(self.control_tangent, self.reference_poses)
+        return native if native is not None else super()._control_parts()
+
+    @classmethod
+    def relative_tangents(cls, rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor:
+        native = _native.se3_relative(rotation, position)
+        return native if native is not None else super().relative_tangents(rotation, position)
 
     @staticmethod
     def first_order_increment(tangent: torch.Tensor, rotation: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

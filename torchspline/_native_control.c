@@ -1,0 +1,85 @@
+/* A spline's control poses and relative vectors, one knot per loop iteration, float64: what
+ * SE3Spline._control_parts (lie.left_perturb_parts: exp(tangent) T_reference) and relative_tangents
+ * (pair_tangents: log(T_a^-1 T_b) of neighbours, by _soa.log_so3 and _soa.log_se3) compute in torch,
+ * with the same formulas, branches and thresholds; tests/test_native.py compares the two.
+ */
+#include <float.h>
+#include <math.h>
+
+#include "_native_common.h"
+
+/* Rotation vector of a rotation matrix m (3, 3), angle in [0, pi]: _soa.log_so3. */
+static void log_so3(const double *m, double *w) {
+    const double v[3] = {(m[7] - m[5]) * 0.5, (m[2] - m[6]) * 0.5, (m[3] - m[1]) * 0.5};
+    const double co = ((m[0] + m[4] + m[8]) + -1.0) * 0.5;
+    const double s2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2];
+    const double si = sqrt(s2 > DBL_MIN ? s2 : DBL_MIN), theta = atan2(si, co);
+    if (co < -0.5) { /* near pi: a a^T = (sym(R) - cos I) / (1 - cos), the column of the largest diagonal entry */
+        const double inv = 1.0 / (1.0 - co);
+        const double b00 = (m[0] - co) * inv, b11 = (m[4] - co) * inv, b22 = (m[8] - co) * inv;
+        const double b01 = (m[1] + m[3]) * 0.5 * inv, b02 = (m[2] + m[6]) * 0.5 * inv, b12 = (m[5] + m[7]) * 0.5 * inv;
+        const int use0 = b00 >= b11 && b00 >= b22, use1 = !use0 && b11 >= b22;
+        const double c0 = use0 ? b00 : (use1 ? b01 : b02), c1 = use0 ? b01 : (use1 ? b11 : b12), c2 = use0 ? b02 : (use1 ? b12 : b22);
+        const double chosen = use0 ? b00 : (use1 ? b11 : b22), pivot = sqrt(chosen > DBL_MIN ? chosen : DBL_MIN);
+        const double axis[3] = {c0 / pivot, c1 / pivot, c2 / pivot};
+        const double sign = (axis[0] * v[0] + axis[1] * v[1] + axis[2] * v[2]) < 0 ? -theta : theta;
+        for (int i = 0; i < 3; i++) w[i] = sign * axis[i];
+        return;
+    }
+    const int small = s2 < 1e-5 && co > 0;
+    const double ratio = small ? (s2 / 6.0 + 1.0) + (s2 * 0.075) * s2 : theta / si;
+    for (int i = 0; i < 3; i++) w[i] = ratio * v[i];
+}
+
+/* [upsilon, w] (6) of the rigid transform (m, t): _soa.log_se3. */
+static void log_se3(const double *m, const double *t, double *xi) {
+    double *w = xi + 3, wt[3], wwt[3];
+    log_so3(m, w);
+    const double theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
+    double e;
+    if (theta2 < 1e-5) {
+        e = 1.0 / 12.0 + theta2 / 720.0 + theta2 * theta2 / 30240.0;
+    } else {
+        const double half = 0.5 * sqrt(theta2);
+        e = (1.0 - half * cos(half) / sin(half)) / theta2;
+    }
+    cross(w, t, wt);
+    cross(w, wt, wwt);
+    for (int i = 0; i < 3; i++) xi[i] = (-0.5 * wt[i] + t[i]) + e * wwt[i];
+}
+
+/* Control poses: rotation (P, 3, 3) and position (P, 3) of exp(tangent (P, 6)) reference (P, 4, 4). */
+int torchspline_se3_control(long poses, int threads, const double *tangent, const double *reference, double *rotation, double *position) {
+    if (poses < 0) return 1;
+#pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
+    for (long p = 0; p < poses; p++) {
+        const double *ref = reference + p * 16;
+        double r[9], t[3];
+        exp_se3(tangent + p * 6, r, t);
+        double *out_r = rotation + p * 9, *out_p = position + p * 3;
+        for (int i = 0; i < 3; i++) {
+            for (int j = 0; j < 3; j++) out_r[i * 3 + j] = r[i * 3] * ref[j] + r[i * 3 + 1] * ref[4 + j] + r[i * 3 + 2] * ref[8 + j];
+            out_p[i] = (r[i * 3] * ref[3] + r[i * 3 + 1] * ref[7] + r[i * 3 + 2] * ref[11]) + t[i];
+        }
+    }
+    return 0;
+}
+
+/* Relative vectors (B, K - 1, 6) log(T_k^-1 T_k+1) of control poses rotation (B, K, 3, 3) and
+ * position (B, K, 3): R = R_a^T R_b, t = R_a^T (p_b - p_a). */
+int torchspline_se3_relative(long batch, long knots, int threads, const double *rotation, const double *position, double *relative) {
+    if (batch < 0 || knots < 1) return 1;
+    const long pairs = batch * (knots - 1);
+#pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
+    for (long q = 0; q < pairs; q++) {
+        const long a = q / (knots - 1) * knots + q % (knots - 1);
+        const double *ra = rotation + a * 9, *rb = ra + 9, *pa = position + a * 3, *pb = pa + 3;
+        double m[9], d[3], t[3];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) m[i * 3 + j] = ra[i] * rb[j] + ra[3 + i] * rb[3 + j] + ra[6 + i] * rb[6 + j];
+        for (int i = 0; i < 3; i++) d[i] = pb[i] - pa[i];
+        mat_t_vec3(ra, d, t);
+        log_se3(m, t, relative + q * 6);
+    }
+    return 0;
+}
