@@ -3,7 +3,8 @@
 Work: a batch of 8 SE(3) splines of 200 knots (cubic, 0.05 s, a random walk) and queries at random
 times: (a) ``SE3Spline.local_jacobians`` with two derivatives (an IMU term's linearisation) and with
 none (a pose term's), (b) ``SE3Spline.evaluate`` with two derivatives and with none (cost
-evaluations, the clock-offset search). Then the solvers' loops: (c) ``bordered_solve_ex`` of the
+evaluations, the clock-offset search), both from the control poses on, and the control poses and
+their relative vectors alone (``_control_parts``, ``relative_tangents``). Then the solvers' loops: (c) ``bordered_solve_ex`` of the
 Gauss-Newton system of 8 x 203 and 1 x 2900 knots with 15 global columns (an LM step of the mocap
 fit: 10 s sequences, and EuRoC V1_01_easy's 145 s), (d) the Gauss-Newton sums of 8 x 1024 IMU-like
 rows (d = 6, 24 spline columns, 15 globals: one chunk of a batched mocap linearisation) into the
@@ -83,6 +84,12 @@ def main() -> None:
             for name, fn in calls.items():
                 ms = _median_ms(fn)
                 print(f"| {name} | 8 x {per_sequence} | {ms['0']:.1f} | {ms['1']:.1f} | {ms['0'] / ms['1']:.1f}x | {_difference(fn):.1e} |")
+
+        def control():
+            rotation, position = spline._control_parts()
+            return rotation, position, spline.relative_tangents(rotation, position)
+
+        _row("control poses and relative vectors", "8 x 200 knots", control)
     solvers(gen)
 
 
