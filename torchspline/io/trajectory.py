@@ -55,7 +55,8 @@ _INT64 = np.iinfo(np.int64)
 
 
 def _rotation_conversions() -> ModuleType:
-    # Imported on first use: importing pytorch_kinematics takes about 0.4 s (it loads its robot models).
+    # Imported on first use: importing pytorch_kinematics takes about 1 s after torch (its IK, SDF and
+    # robot-model modules, and matplotlib; python -X importtime, 2-core VM, 2026-12-21).
     from pytorch_kinematics.transforms import rotation_conversions
 
     return rotation_conversions
