@@ -91,6 +91,10 @@ def test_native_control_poses_and_relative_vectors_equal_the_eager_code(batch, m
     assert (exp_se3(native_relative) - exp_se3(eager_relative)).abs().max() <= 1e-12
     assert (native_relative - eager_relative).abs().max() <= 1e-12 or motion == "turns"
     assert bool((native_relative[..., 3:].norm(dim=-1) <= math.pi + 1e-12).all())
+    with pytest.raises(ValueError, match="expected tangents"):
+        _native.se3_control(torch.zeros(3, 5, dtype=F64), spline.reference_poses)
+    with pytest.raises(ValueError, match="expected rotations"):
+        _native.se3_relative(native[0][..., :2, :], native[1])
 
 
 class _Counting:

@@ -310,6 +310,8 @@ def se3_control(tangent: torch.Tensor, reference: torch.Tensor) -> tuple[torch.T
     not apply (as for :func:`se3_local_jacobians`)."""
     if not _applies([tangent, reference], 1):
         return None
+    if tangent.shape[-1:] != (6,) or reference.shape[-2:] != (4, 4):  # the C loop reads them unchecked
+        raise ValueError(f"expected tangents (..., 6) and poses (..., 4, 4), got {tuple(tangent.shape)} and {tuple(reference.shape)}")
     batch = torch.broadcast_shapes(tangent.shape[:-1], reference.shape[:-2])
     tangent, reference = tangent.expand(*batch, 6).contiguous(), reference.expand(*batch, 4, 4).contiguous()
     rotation, position = _empty(*batch, 3, 3), _empty(*batch, 3)
@@ -325,8 +327,11 @@ def se3_relative(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor
     """:meth:`~torchspline.SE3Spline.relative_tangents` (``log(T_k^-1 T_k+1)`` of neighbours) of control
     rotations ``(*B, K, 3, 3)`` and positions ``(*B, K, 3)`` by the C loop: ``(*B, K - 1, 6)``, or
     None where it does not apply (as for :func:`se3_local_jacobians`)."""
-    if not _applies([rotation, position], 1) or rotation.ndim < 3 or rotation.shape[-3] < 1:
+    if not _applies([rotation, position], 1):
         return None
+    if rotation.ndim < 3 or rotation.shape[-2:] != (3, 3) or position.shape[-1:] != (3,) or rotation.shape[-3] < 1:
+        shapes = f"{tuple(rotation.shape)} and {tuple(position.shape)}"
+        raise ValueError(f"expected rotations (..., K, 3, 3) and positions (..., K, 3), got {shapes}")
     batch = torch.broadcast_shapes(rotation.shape[:-2], position.shape[:-1])
     rotation, position = rotation.expand(*batch, 3, 3).contiguous(), position.expand(*batch, 3).contiguous()
     *leading, knots = batch
