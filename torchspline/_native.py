@@ -218,7 +218,7 @@ class DeferredJacobians:
     In a batch of 8 mocap sequences a linearisation's chunk of 8 x 1024 IMU queries has 28 MB of them,
     written by one loop into freshly allocated memory and read back by the next: deferred, the batched
     fit took 5-16 % less time, 2-5x fewer page faults and 50 MB less peak memory (docs/benchmarks.md,
-    "Deferred local Jacobians"); one sequence's fit the same time.
+    "Deferred local Jacobians"); one sequence's fit within the noise (-1 to +6 %).
     """
 
     def __init__(self, inputs: _Queries) -> None:
