@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 from types import SimpleNamespace
 
 import pytest
@@ -10,12 +11,12 @@ import torch
 import yaml
 from helpers import masked_garbage
 
-from torchspline import MocapSequence, SE3Spline, calibrate_imu_to_mocap, mocap
+from torchspline import MocapSequence, SE3Spline, _native, calibrate_imu_to_mocap, mocap
 from torchspline.cli import main
 from torchspline.errors import InitialisationError
 from torchspline.fit import fit_pose_spline
 from torchspline.initialisation import initialise_imu_on_trajectory, initialise_imus_on_trajectories
-from torchspline.lie import log_so3
+from torchspline.lie import exp_se3, log_so3
 from torchspline.sim import mocap_scenario, write_mocap_scenario
 
 
@@ -249,3 +250,34 @@ def test_closed_form_terms_give_the_forward_mode_system(monkeypatch):
     # differences show at about 1e-13 of them.
     for a, b in zip(got[3:5], expected[3:5]):
         assert (a - b).abs().max() <= 1e-11 * b.abs().max()
+
+
+@pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
+@pytest.mark.parametrize("error", ["random", "small", "near_pi"])
+def test_native_pose_rows_equal_the_torch_code(error, monkeypatch):
+    # The pose term's weighted residuals and Jacobians by the C loop against the torch code: rotation
+    # errors of about 0.5 rad (J_r^-1's closed form), 1e-6 rad (its series and log's small-angle
+    # branch) and pi - 1e-4 rad (log's near-pi axis), with weights that hold zeros.
+    gen = torch.Generator().manual_seed(11)
+    batch, rows = 2, 40
+    measured = exp_se3(torch.randn(batch, rows, 6, generator=gen, dtype=torch.float64))
+    axis = torch.nn.functional.normalize(torch.randn(batch, rows, 3, generator=gen, dtype=torch.float64), dim=-1)
+    angle = {"random": 0.5, "small": 1e-6, "near_pi": math.pi - 1e-4}[error]
+    delta = torch.cat([0.01 * torch.randn(batch, rows, 3, generator=gen, dtype=torch.float64), angle * axis], -1)
+    pose = measured @ exp_se3(delta)
+    weight = torch.rand(batch, rows, 6, generator=gen, dtype=torch.float64)
+    weight[0, :5] = 0.0
+    sigmas = (5e-4, 2e-3)
+    with torch.no_grad():
+        native = [mocap._pose_rows(pose, measured, weight, sigmas, jacobians) for jacobians in (False, True)]
+        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+        eager = [mocap._pose_rows(pose, measured, weight, sigmas, jacobians) for jacobians in (False, True)]
+        monkeypatch.delenv("TORCHSPLINE_NATIVE")
+    assert native[0][1] is None and eager[0][1] is None
+    for got, want in [(native[0][0], eager[0][0]), *zip(native[1], eager[1])]:
+        assert got.shape == want.shape
+        assert (got - want).abs().max() <= 1e-12 * want.abs().max()
+    rotation = native[1][0][..., 3:] / weight[..., 3:].clamp_min(1e-300) * sigmas[1]
+    assert bool(((rotation.norm(dim=-1) - angle).abs()[weight[..., 3:].amin(-1) > 0] < 1e-9).all())
+    with pytest.raises(ValueError, match="expected a tensor of shape"):
+        _native.pose_residuals(pose[:, :-1], measured, weight, sigmas, True)

@@ -48,6 +48,7 @@ __all__ = [
     "banded_solve",
     "imu_linearised",
     "normal_equations",
+    "pose_residuals",
     "se3_control",
     "se3_evaluate",
     "se3_local_jacobians",
@@ -131,6 +132,9 @@ def _build() -> ctypes.CDLL | None:
     library.torchspline_se3_control.argtypes = [ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 4
     library.torchspline_se3_relative.restype = ctypes.c_int
     library.torchspline_se3_relative.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 3
+    library.torchspline_pose_residuals.restype = ctypes.c_int
+    pose = [ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_double] * 2
+    library.torchspline_pose_residuals.argtypes = pose + [ctypes.c_void_p] * 2
     return library
 
 
@@ -343,6 +347,44 @@ def se3_relative(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor
     if status != 0:
         raise RuntimeError(f"native relative vectors failed with status {status}")
     return relative
+
+
+def pose_residuals(
+    pose: torch.Tensor, measured: torch.Tensor, weight: torch.Tensor, sigmas: tuple[float, float], jacobians: bool
+) -> tuple[torch.Tensor, torch.Tensor | None] | None:
+    """The mocap pose term's weighted residuals ``(B, R, 6)`` (position, rotation) and, with
+    ``jacobians``, their derivatives ``(B, R, 6, 6)`` in the spline outputs ``[e, p]`` (as
+    ``torchspline.mocap._pose_rows``) by the C loop (``_native_control.c``), or None where it does
+    not apply (as for :func:`se3_local_jacobians`).
+
+    Args:
+        pose: the spline's poses at the rows' times, ``(B, R, 4, 4)``.
+        measured: the measured poses, ``(B, R, 4, 4)``.
+        weight: the rows' constant weights, ``(B, R, 6)``.
+        sigmas: the position's (m) and rotation's (rad) sigmas.
+        jacobians: False for the residuals alone.
+    """
+    if not _applies([pose, measured, weight], 1):
+        return None
+    rows = weight.shape[:-1]
+    for x, shape in ((pose, (*rows, 4, 4)), (measured, (*rows, 4, 4)), (weight, (*rows, 6))):
+        if tuple(x.shape) != shape:  # the C loop reads them unchecked
+            raise ValueError(f"expected a tensor of shape {shape}, got {tuple(x.shape)}")
+    rotation, position = pose[..., :3, :3].contiguous(), pose[..., :3, 3].contiguous()
+    measured, weight = measured.contiguous(), weight.contiguous()
+    residual, d_outputs = _empty(*rows, 6), _empty(*rows, 6, 6) if jacobians else None
+    status = _library.torchspline_pose_residuals(
+        math.prod(rows),
+        torch.get_num_threads(),
+        *(x.data_ptr() for x in (rotation, position, measured, weight)),
+        float(sigmas[0]),
+        float(sigmas[1]),
+        residual.data_ptr(),
+        None if d_outputs is None else d_outputs.data_ptr(),
+    )
+    if status != 0:
+        raise RuntimeError(f"native pose residuals failed with status {status}")
+    return residual, d_outputs
 
 
 def banded_solve(band: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:

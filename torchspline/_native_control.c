@@ -1,10 +1,12 @@
 /* A spline's control poses and relative vectors, one knot per loop iteration, float64: what
  * SE3Spline._control_parts (lie.left_perturb_parts: exp(tangent) T_reference) and relative_tangents
  * (pair_tangents: log(T_a^-1 T_b) of neighbours, by _soa.log_so3 and _soa.log_se3) compute in torch,
- * with the same formulas, branches and thresholds; tests/test_native.py compares the two.
+ * with the same formulas, branches and thresholds; tests/test_native.py compares the two. And the
+ * mocap pose term's residuals and Jacobians, which share the rotation logarithm (tests/test_mocap.py).
  */
 #include <float.h>
 #include <math.h>
+#include <stddef.h>
 
 #include "_native_common.h"
 
@@ -80,6 +82,53 @@ int torchspline_se3_relative(long batch, long knots, int threads, const double *
         for (int i = 0; i < 3; i++) d[i] = pb[i] - pa[i];
         mat_t_vec3(ra, d, t);
         log_se3(m, t, relative + q * 6);
+    }
+    return 0;
+}
+
+/* The mocap pose term (mocap._pose_rows): per row m of R, the spline's rotation (3, 3) and position
+ * (3), the measured pose (4, 4) and the row's weights (6); residual (6) = [(p - p_m) / s_p,
+ * log(R_m^T R) / s_r] times the weights, and with d_outputs not NULL its Jacobian (6, 6) in the spline
+ * outputs [e, p] (R = R_0 (I + [e]x)): [[0, I / s_p], [J_r^-1(log(R_m^T R)) / s_r, 0]], rows times the
+ * weights. J_r^-1 as lie.right_jacobian_inverse_so3: its series below theta^2 = 1e-2. */
+int torchspline_pose_residuals(long rows, int threads, const double *rotation, const double *position, const double *measured,
+                               const double *weight, double sigma_p, double sigma_r, double *residual, double *d_outputs) {
+    if (rows < 0 || !(sigma_p > 0.0) || !(sigma_r > 0.0)) return 1;
+#pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
+    for (long m = 0; m < rows; m++) {
+        const double *r = rotation + m * 9, *p = position + m * 3, *t = measured + m * 16, *wt = weight + m * 6;
+        double e[9], w[3];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) e[i * 3 + j] = t[i] * r[j] + t[4 + i] * r[3 + j] + t[8 + i] * r[6 + j];
+        log_so3(e, w);
+        double *res = residual + m * 6;
+        double rot[3];
+        for (int i = 0; i < 3; i++) {
+            rot[i] = w[i] / sigma_r;
+            res[i] = (p[i] - t[i * 4 + 3]) / sigma_p * wt[i];
+            res[3 + i] = rot[i] * wt[3 + i];
+        }
+        if (d_outputs == NULL) continue;
+        const double o[3] = {rot[0] * sigma_r, rot[1] * sigma_r, rot[2] * sigma_r};
+        const double theta2 = o[0] * o[0] + o[1] * o[1] + o[2] * o[2];
+        double c;
+        if (theta2 < 1e-2) {
+            c = 1.0 / 12.0 + theta2 / 720.0 + theta2 * theta2 / 30240.0 + theta2 * theta2 * theta2 / 1209600.0;
+        } else {
+            const double theta = sqrt(theta2), half = 0.5 * theta;
+            c = 1.0 / theta2 - cos(half) / (2.0 * theta * sin(half));
+        }
+        const double hat[9] = {0.0, -o[2], o[1], o[2], 0.0, -o[0], -o[1], o[0], 0.0};
+        double *d = d_outputs + m * 36;
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) {
+                const double hh = hat[i * 3] * hat[j] + hat[i * 3 + 1] * hat[3 + j] + hat[i * 3 + 2] * hat[6 + j];
+                const double jr = ((i == j ? 1.0 : 0.0) + 0.5 * hat[i * 3 + j]) + c * hh;
+                d[i * 6 + j] = 0.0;                                          /* position rows: e */
+                d[i * 6 + 3 + j] = (i == j ? 1.0 / sigma_p : 0.0) * wt[i];  /* position rows: p */
+                d[(3 + i) * 6 + j] = jr / sigma_r * wt[3 + i];               /* rotation rows: e */
+                d[(3 + i) * 6 + 3 + j] = 0.0;                                /* rotation rows: p */
+            }
     }
     return 0;
 }

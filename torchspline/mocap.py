@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from . import _native
 from ._term_linearisation import ClosedFormTerm, TermLinearisation
 from ._validation import check_positive
 from .calibration import data_margin_s
@@ -203,6 +204,29 @@ def _pose_residuals(pose: torch.Tensor, measured: torch.Tensor, position_sigma_m
     return torch.cat([position, rotation], -1)
 
 
+def _pose_rows(
+    pose: torch.Tensor, measured: torch.Tensor, weight: torch.Tensor, sigmas: tuple[float, float], jacobians: bool
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The pose term's residuals times ``weight`` ``(B, R, 6)`` and, with ``jacobians``, their
+    derivatives ``(B, R, 6, 6)`` in the spline outputs ``[e, p]``, from the spline's poses ``(B, R, 4,
+    4)`` and the measured ones: by the C loop where it applies (``_native.pose_residuals``; the torch
+    code's some 70 small operations per call took about a sixth of a single 10 s fit).
+
+    In the rotation error e (R = R_0 (I + [e]x)) and the position: log(R_m^T R_0 exp(e)) moves by
+    J_r^-1(log(R_m^T R_0)) e."""
+    native = _native.pose_residuals(pose, measured, weight, sigmas, jacobians)
+    if native is not None:
+        return native
+    residual = _pose_residuals(pose, measured, *sigmas)
+    if not jacobians:
+        return residual * weight, None
+    rotation = right_jacobian_inverse_so3(residual[..., 3:] * sigmas[1]) / sigmas[1]
+    position = torch.eye(3, dtype=residual.dtype, device=residual.device).expand_as(rotation) / sigmas[0]
+    zeros = torch.zeros_like(rotation)
+    d_outputs = torch.cat([torch.cat([zeros, position], -1), torch.cat([rotation, zeros], -1)], -2)
+    return residual * weight, d_outputs * weight.unsqueeze(-1)
+
+
 def _solve(
     prepared: list[_Prepared],
     noise: ImuNoise,
@@ -252,20 +276,16 @@ def _solve(
         """The IMU rows' mask over their inflated sigmas, ``(B, rows, 6)``."""
         return imu_weight[:, rows] / inflation[:, None, [2, 2, 2, 3, 3, 3]]
 
+    pose_sigmas = (position_sigma_m, rotation_sigma_rad)
+
     def pose_term(obj: _MocapObjective, traj, rows: slice) -> torch.Tensor:
         pose = traj.evaluate(t_poses[:, rows], derivatives=0).pose
-        return _pose_residuals(pose, measured[:, rows], position_sigma_m, rotation_sigma_rad) * pose_factor(rows)
+        return _pose_rows(pose, measured[:, rows], pose_factor(rows), pose_sigmas, jacobians=False)[0]
 
     def pose_linearisation(obj: _MocapObjective, traj, rows: slice) -> TermLinearisation:
-        # In the rotation error e (R = R_0 (I + [e]x)) and the position: log(R_m^T R_0 exp(e)) moves
-        # by J_r^-1(log(R_m^T R_0)) e.
         pose = traj.evaluate(t_poses[:, rows], derivatives=0).pose
-        residual = _pose_residuals(pose, measured[:, rows], position_sigma_m, rotation_sigma_rad)
-        rotation = right_jacobian_inverse_so3(residual[..., 3:] * rotation_sigma_rad) / rotation_sigma_rad
-        position = torch.eye(3, dtype=residual.dtype, device=residual.device).expand_as(rotation) / position_sigma_m
-        zeros = torch.zeros_like(rotation)
-        d_outputs = torch.cat([torch.cat([zeros, position], -1), torch.cat([rotation, zeros], -1)], -2)
-        return TermLinearisation(residual, d_outputs, (0, 1, 2, 3, 4, 5), [], []).scaled(pose_factor(rows))
+        residual, d_outputs = _pose_rows(pose, measured[:, rows], pose_factor(rows), pose_sigmas, jacobians=True)
+        return TermLinearisation(residual, d_outputs, (0, 1, 2, 3, 4, 5), [], [])
 
     def imu_term(obj: _MocapObjective, traj, rows: slice) -> torch.Tensor:
         residuals = obj.imu.residuals(traj, t_imu[:, rows], gyroscope[:, rows], accelerometer[:, rows])
