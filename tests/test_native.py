@@ -81,10 +81,18 @@ def test_native_control_poses_and_relative_vectors_equal_the_eager_code(batch, m
             spline.control_tangent.normal_(generator=torch.Generator().manual_seed(3)).mul_(0.3 if motion == "random" else 1e-4)
         native = spline._control_parts()
         native_relative = spline.relative_tangents(*native)
+        native_linearisation = spline.relative_linearisation()
         monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
         eager = spline._control_parts()
         eager_relative = spline.relative_tangents(*eager)
+        eager_linearisation = spline.relative_linearisation()
         monkeypatch.delenv("TORCHSPLINE_NATIVE")
+    # The linearisation's Jacobians where the vectors agree (at exactly pi their sign is the rounding's).
+    same = (native_relative - eager_relative).abs().amax(-1) <= 1e-12
+    assert bool(same.any()) and torch.equal(native_linearisation[0], native_relative)
+    for got, expected in zip(native_linearisation, eager_linearisation):
+        scale = expected.abs().max().clamp_min(1.0)
+        assert got.shape == expected.shape and (got - expected)[same].abs().max() <= 1e-12 * scale
     for got, expected in zip(native, eager):
         assert got.shape == expected.shape and (got - expected).abs().max() <= 1e-14 * expected.abs().max().clamp_min(1.0)
     assert native_relative.shape == eager_relative.shape == (*batch, spline.num_knots - 1, 6)

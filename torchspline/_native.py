@@ -53,6 +53,7 @@ __all__ = [
     "se3_evaluate",
     "se3_local_jacobians",
     "se3_relative",
+    "se3_relative_linearisation",
 ]
 
 _SOURCE_NAMES = ("_native_kernels.c", "_native_banded.c", "_native_normal.c", "_native_imu.c", "_native_control.c")
@@ -132,6 +133,8 @@ def _build() -> ctypes.CDLL | None:
     library.torchspline_se3_control.argtypes = [ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 4
     library.torchspline_se3_relative.restype = ctypes.c_int
     library.torchspline_se3_relative.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 3
+    library.torchspline_se3_relative_linearisation.restype = ctypes.c_int
+    library.torchspline_se3_relative_linearisation.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 4
     library.torchspline_pose_residuals.restype = ctypes.c_int
     pose = [ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_double] * 2
     library.torchspline_pose_residuals.argtypes = pose + [ctypes.c_void_p] * 2
@@ -331,6 +334,18 @@ def se3_relative(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor
     """:meth:`~torchspline.SE3Spline.relative_tangents` (``log(T_k^-1 T_k+1)`` of neighbours) of control
     rotations ``(*B, K, 3, 3)`` and positions ``(*B, K, 3)`` by the C loop: ``(*B, K - 1, 6)``, or
     None where it does not apply (as for :func:`se3_local_jacobians`)."""
+    found = _relative(rotation, position, False)
+    return None if found is None else found[0]
+
+
+def se3_relative_linearisation(rotation: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The relative vectors (as :func:`se3_relative`) and their Jacobians ``(*B, K - 1, 6, 6)`` with
+    respect to a left increment of the later pose (``SE3Spline._relative_jacobians``; the earlier
+    pose's is their negative) by the C loop, or None where it does not apply."""
+    return _relative(rotation, position, True)
+
+
+def _relative(rotation: torch.Tensor, position: torch.Tensor, jacobians: bool) -> tuple[torch.Tensor, torch.Tensor | None] | None:
     if not _applies([rotation, position], 1):
         return None
     if rotation.ndim < 3 or rotation.shape[-2:] != (3, 3) or position.shape[-1:] != (3,) or rotation.shape[-3] < 1:
@@ -339,14 +354,17 @@ def se3_relative(rotation: torch.Tensor, position: torch.Tensor) -> torch.Tensor
     batch = torch.broadcast_shapes(rotation.shape[:-2], position.shape[:-1])
     rotation, position = rotation.expand(*batch, 3, 3).contiguous(), position.expand(*batch, 3).contiguous()
     *leading, knots = batch
-    relative = _empty(*leading, knots - 1, 6)
-    elements = math.prod(leading)
-    status = _library.torchspline_se3_relative(
-        elements, knots, torch.get_num_threads(), rotation.data_ptr(), position.data_ptr(), relative.data_ptr()
-    )
+    relative, later = _empty(*leading, knots - 1, 6), _empty(*leading, knots - 1, 6, 6) if jacobians else None
+    sizes = (math.prod(leading), knots, torch.get_num_threads())
+    if jacobians:
+        status = _library.torchspline_se3_relative_linearisation(
+            *sizes, rotation.data_ptr(), position.data_ptr(), relative.data_ptr(), later.data_ptr()
+        )
+    else:
+        status = _library.torchspline_se3_relative(*sizes, rotation.data_ptr(), position.data_ptr(), relative.data_ptr())
     if status != 0:
         raise RuntimeError(f"native relative vectors failed with status {status}")
-    return relative
+    return relative, later
 
 
 def pose_residuals(

@@ -50,6 +50,31 @@ static void log_se3(const double *m, const double *t, double *xi) {
     for (int i = 0; i < 3; i++) xi[i] = (-0.5 * wt[i] + t[i]) + e * wwt[i];
 }
 
+/* SO(3)'s inverse right Jacobian (3, 3) of o (3): lie.right_jacobian_inverse_so3, I + [o]x / 2 +
+ * c [o]x^2 with its series for c below theta^2 = 1e-2. */
+static void right_jacobian_inverse_so3(const double *o, double *out) {
+    const double theta2 = o[0] * o[0] + o[1] * o[1] + o[2] * o[2];
+    double c;
+    if (theta2 < 1e-2) {
+        c = 1.0 / 12.0 + theta2 / 720.0 + theta2 * theta2 / 30240.0 + theta2 * theta2 * theta2 / 1209600.0;
+    } else {
+        const double theta = sqrt(theta2), half = 0.5 * theta;
+        c = 1.0 / theta2 - cos(half) / (2.0 * theta * sin(half));
+    }
+    const double hat[9] = {0.0, -o[2], o[1], o[2], 0.0, -o[0], -o[1], o[0], 0.0};
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) {
+            const double hh = hat[i * 3] * hat[j] + hat[i * 3 + 1] * hat[3 + j] + hat[i * 3 + 2] * hat[6 + j];
+            out[i * 3 + j] = ((i == j ? 1.0 : 0.0) + 0.5 * hat[i * 3 + j]) + c * hh;
+        }
+}
+
+/* c (3 x 3) = a b. */
+static void mul33(const double *a, const double *b, double *c) {
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) c[i * 3 + j] = a[i * 3] * b[j] + a[i * 3 + 1] * b[3 + j] + a[i * 3 + 2] * b[6 + j];
+}
+
 /* Control poses: rotation (P, 3, 3) and position (P, 3) of exp(tangent (P, 6)) reference (P, 4, 4). */
 int torchspline_se3_control(long poses, int threads, const double *tangent, const double *reference, double *rotation, double *position) {
     if (poses < 0) return 1;
@@ -86,6 +111,57 @@ int torchspline_se3_relative(long batch, long knots, int threads, const double *
     return 0;
 }
 
+/* The relative linearisation (SE3Spline._relative_jacobians): the relative vectors as
+ * torchspline_se3_relative, and the Jacobian (B, K - 1, 6, 6) of each with respect to a left increment
+ * of its later pose, J_r^-1(relative) Ad(T_b^-1) (pair_jacobian_later; the earlier pose's is its
+ * negative). J_r^-1 of SE(3) as lie.right_jacobian_inverse_se3: [[J^-1, -J^-1 Q J^-1], [0, J^-1]]
+ * with Q the upper-right block of the right Jacobian. */
+int torchspline_se3_relative_linearisation(long batch, long knots, int threads, const double *rotation, const double *position,
+                                           double *relative, double *later) {
+    if (batch < 0 || knots < 1) return 1;
+    const long pairs = batch * (knots - 1);
+#pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
+    for (long q = 0; q < pairs; q++) {
+        const long a = q / (knots - 1) * knots + q % (knots - 1);
+        const double *ra = rotation + a * 9, *rb = ra + 9, *pa = position + a * 3, *pb = pa + 3;
+        double m[9], d[3], t[3];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) m[i * 3 + j] = ra[i] * rb[j] + ra[3 + i] * rb[3 + j] + ra[6 + i] * rb[6 + j];
+        for (int i = 0; i < 3; i++) d[i] = pb[i] - pa[i];
+        mat_t_vec3(ra, d, t);
+        double *xi = relative + q * 6;
+        log_se3(m, t, xi);
+        double inverse[9], jr[36], upper[9], left[9], coupling[9];
+        right_jacobian_inverse_so3(xi + 3, inverse);
+        right_jacobian_se3(xi, jr);
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) upper[i * 3 + j] = jr[i * 6 + 3 + j];
+        for (int i = 0; i < 9; i++) left[i] = -inverse[i];
+        mul33(left, upper, m);
+        mul33(m, inverse, coupling);
+        /* Ad(T_b^-1) = [[R^T, [s]x R^T], [0, R^T]], R = R_b, s = -R_b^T p_b */
+        double rt[9], s[3], srt[9];
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) rt[i * 3 + j] = rb[j * 3 + i];
+        mat_t_vec3(rb, pb, s);
+        for (int i = 0; i < 3; i++) s[i] = -s[i];
+        const double sh[9] = {0.0, -s[2], s[1], s[2], 0.0, -s[0], -s[1], s[0], 0.0};
+        mul33(sh, rt, srt);
+        double j66[36] = {0}, ad66[36] = {0};
+        for (int i = 0; i < 3; i++)
+            for (int j = 0; j < 3; j++) {
+                j66[i * 6 + j] = inverse[i * 3 + j];
+                j66[i * 6 + 3 + j] = coupling[i * 3 + j];
+                j66[(3 + i) * 6 + 3 + j] = inverse[i * 3 + j];
+                ad66[i * 6 + j] = rt[i * 3 + j];
+                ad66[i * 6 + 3 + j] = srt[i * 3 + j];
+                ad66[(3 + i) * 6 + 3 + j] = rt[i * 3 + j];
+            }
+        mul66(j66, ad66, later + q * 36);
+    }
+    return 0;
+}
+
 /* The mocap pose term (mocap._pose_rows): per row m of R, the spline's rotation (3, 3) and position
  * (3), the measured pose (4, 4) and the row's weights (6); residual (6) = [(p - p_m) / s_p,
  * log(R_m^T R) / s_r] times the weights, and with d_outputs not NULL its Jacobian (6, 6) in the spline
@@ -110,23 +186,14 @@ int torchspline_pose_residuals(long rows, int threads, const double *rotation, c
         }
         if (d_outputs == NULL) continue;
         const double o[3] = {rot[0] * sigma_r, rot[1] * sigma_r, rot[2] * sigma_r};
-        const double theta2 = o[0] * o[0] + o[1] * o[1] + o[2] * o[2];
-        double c;
-        if (theta2 < 1e-2) {
-            c = 1.0 / 12.0 + theta2 / 720.0 + theta2 * theta2 / 30240.0 + theta2 * theta2 * theta2 / 1209600.0;
-        } else {
-            const double theta = sqrt(theta2), half = 0.5 * theta;
-            c = 1.0 / theta2 - cos(half) / (2.0 * theta * sin(half));
-        }
-        const double hat[9] = {0.0, -o[2], o[1], o[2], 0.0, -o[0], -o[1], o[0], 0.0};
+        double jr[9];
+        right_jacobian_inverse_so3(o, jr);
         double *d = d_outputs + m * 36;
         for (int i = 0; i < 3; i++)
             for (int j = 0; j < 3; j++) {
-                const double hh = hat[i * 3] * hat[j] + hat[i * 3 + 1] * hat[3 + j] + hat[i * 3 + 2] * hat[6 + j];
-                const double jr = ((i == j ? 1.0 : 0.0) + 0.5 * hat[i * 3 + j]) + c * hh;
                 d[i * 6 + j] = 0.0;                                          /* position rows: e */
                 d[i * 6 + 3 + j] = (i == j ? 1.0 / sigma_p : 0.0) * wt[i];  /* position rows: p */
-                d[(3 + i) * 6 + j] = jr / sigma_r * wt[3 + i];               /* rotation rows: e */
+                d[(3 + i) * 6 + j] = jr[i * 3 + j] / sigma_r * wt[3 + i];    /* rotation rows: e */
                 d[(3 + i) * 6 + 3 + j] = 0.0;                                /* rotation rows: p */
             }
     }

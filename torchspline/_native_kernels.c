@@ -33,56 +33,6 @@ static void advance(double lam, const double *d, double *rotation, double *posit
     memcpy(rotation, r_new, sizeof r_new);
 }
 
-/* ad_xi (6 x 6) in [upsilon, omega] order: [[w^, v^], [0, w^]]. */
-static void ad(const double *xi, double *m) {
-    const double *v = xi, *w = xi + 3;
-    memset(m, 0, 36 * sizeof(double));
-    double wh[9] = {0, -w[2], w[1], w[2], 0, -w[0], -w[1], w[0], 0};
-    double vh[9] = {0, -v[2], v[1], v[2], 0, -v[0], -v[1], v[0], 0};
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < 3; k++) {
-            m[i * 6 + k] = wh[i * 3 + k];
-            m[i * 6 + 3 + k] = vh[i * 3 + k];
-            m[(i + 3) * 6 + 3 + k] = wh[i * 3 + k];
-        }
-}
-
-/* c = a b for 6 x 6 matrices. */
-static void mul66(const double *a, const double *b, double *c) {
-    for (int i = 0; i < 6; i++)
-        for (int j = 0; j < 6; j++) {
-            double s = 0.0;
-            for (int k = 0; k < 6; k++) s += a[i * 6 + k] * b[k * 6 + j];
-            c[i * 6 + j] = s;
-        }
-}
-
-static void right_jacobian_se3(const double *xi, double *jr) {
-    const double *w = xi + 3;
-    double theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
-    double c1, c2, c3, c4;
-    double t4 = theta2 * theta2, t6 = t4 * theta2;
-    if (theta2 < 1e-2) {
-        c1 = 0.5 - t4 / 720.0 + t6 / 20160.0;
-        c2 = 1.0 / 6.0 - t4 / 5040.0 + t6 / 181440.0;
-        c3 = 1.0 / 24.0 - theta2 / 360.0 + t4 / 13440.0 - t6 / 907200.0;
-        c4 = 1.0 / 120.0 - theta2 / 2520.0 + t4 / 120960.0 - t6 / 9979200.0;
-    } else {
-        double theta = sqrt(theta2), s = sin(theta), co = cos(theta);
-        c1 = (4.0 - theta * s - 4.0 * co) / (2.0 * theta2);
-        c2 = (4.0 * theta - 5.0 * s + theta * co) / (2.0 * theta2 * theta);
-        c3 = (2.0 - theta * s - 2.0 * co) / (2.0 * theta2 * theta2);
-        c4 = (2.0 * theta - 3.0 * s + theta * co) / (2.0 * theta2 * theta2 * theta);
-    }
-    double a1[36], a2[36], a3[36], a4[36];
-    ad(xi, a1);
-    mul66(a1, a1, a2);
-    mul66(a2, a1, a3);
-    mul66(a2, a2, a4);
-    for (int i = 0; i < 36; i++) jr[i] = -c1 * a1[i] + c2 * a2[i] - c3 * a3[i] + c4 * a4[i];
-    for (int i = 0; i < 6; i++) jr[i * 7] += 1.0;
-}
-
 /* Ad(A^-1) of A = (r, t): [[r^T, [s]x r^T], [0, r^T]] with s = -r^T t. */
 static void adjoint_inverse(const double *r, const double *t, double *m) {
     double rt[9], s[3];

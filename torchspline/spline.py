@@ -482,6 +482,13 @@ class SE3Spline(_LieSpline):
         native = _native.se3_relative(rotation, position)
         return native if native is not None else super().relative_tangents(rotation, position)
 
+    def _relative_jacobians(self, rotation_k: torch.Tensor, position_k: torch.Tensor) -> RelativeLinearisation:
+        native = _native.se3_relative_linearisation(rotation_k, position_k)
+        if native is None:
+            return super()._relative_jacobians(rotation_k, position_k)
+        relative, later = native
+        return RelativeLinearisation(relative, -later, later)
+
     @staticmethod
     def first_order_increment(tangent: torch.Tensor, rotation: torch.Tensor, position: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         # exp([v, w]) T = (I + [[w^, v], [0, 0]]) T + O(|tangent|^2).
