@@ -126,8 +126,9 @@ def test_native_loops_fall_back_where_they_do_not_apply(monkeypatch):
     with torch.no_grad():
         spline.local_jacobians(t, 2)
         spline.evaluate(t, 2)
-    control = ["torchspline_se3_control", "torchspline_se3_relative"]
-    assert library.calls == [*control, "torchspline_se3_local_jacobians", *control, "torchspline_se3_evaluate"]
+    control = ["torchspline_se3_control", "torchspline_se3_relative_linearisation", "torchspline_se3_relative"]
+    expected = [*control[:2], "torchspline_se3_local_jacobians", control[0], control[2], "torchspline_se3_evaluate"]
+    assert library.calls == expected
     # A graph through the control poses (grad mode on): eager, and the results carry it.
     assert spline.local_jacobians(t, 2)[3].requires_grad and spline.evaluate(t, 2).pose.requires_grad
     # Inside torch.func (wrapped tensors), float32, a SplitSpline, switched off, or an order above the
