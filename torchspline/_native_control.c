@@ -50,6 +50,18 @@ static void log_se3(const double *m, const double *t, double *xi) {
     for (int i = 0; i < 3; i++) xi[i] = (-0.5 * wt[i] + t[i]) + e * wwt[i];
 }
 
+/* log(T_a^-1 T_b) (6) of consecutive control poses a and b = a + 1 (rotations and positions from ra,
+ * pa on): R = R_a^T R_b, t = R_a^T (p_b - p_a) (pair_tangents). */
+static void log_relative(const double *ra, const double *pa, double *xi) {
+    const double *rb = ra + 9, *pb = pa + 3;
+    double m[9], d[3], t[3];
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) m[i * 3 + j] = ra[i] * rb[j] + ra[3 + i] * rb[3 + j] + ra[6 + i] * rb[6 + j];
+    for (int i = 0; i < 3; i++) d[i] = pb[i] - pa[i];
+    mat_t_vec3(ra, d, t);
+    log_se3(m, t, xi);
+}
+
 /* SO(3)'s inverse right Jacobian (3, 3) of o (3): lie.right_jacobian_inverse_so3, I + [o]x / 2 +
  * c [o]x^2 with its series for c below theta^2 = 1e-2. */
 static void right_jacobian_inverse_so3(const double *o, double *out) {
@@ -100,13 +112,7 @@ int torchspline_se3_relative(long batch, long knots, int threads, const double *
 #pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
     for (long q = 0; q < pairs; q++) {
         const long a = q / (knots - 1) * knots + q % (knots - 1);
-        const double *ra = rotation + a * 9, *rb = ra + 9, *pa = position + a * 3, *pb = pa + 3;
-        double m[9], d[3], t[3];
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) m[i * 3 + j] = ra[i] * rb[j] + ra[3 + i] * rb[3 + j] + ra[6 + i] * rb[6 + j];
-        for (int i = 0; i < 3; i++) d[i] = pb[i] - pa[i];
-        mat_t_vec3(ra, d, t);
-        log_se3(m, t, relative + q * 6);
+        log_relative(rotation + a * 9, position + a * 3, relative + q * 6);
     }
     return 0;
 }
@@ -123,14 +129,10 @@ int torchspline_se3_relative_linearisation(long batch, long knots, int threads, 
 #pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
     for (long q = 0; q < pairs; q++) {
         const long a = q / (knots - 1) * knots + q % (knots - 1);
-        const double *ra = rotation + a * 9, *rb = ra + 9, *pa = position + a * 3, *pb = pa + 3;
-        double m[9], d[3], t[3];
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) m[i * 3 + j] = ra[i] * rb[j] + ra[3 + i] * rb[3 + j] + ra[6 + i] * rb[6 + j];
-        for (int i = 0; i < 3; i++) d[i] = pb[i] - pa[i];
-        mat_t_vec3(ra, d, t);
+        const double *rb = rotation + (a + 1) * 9, *pb = position + (a + 1) * 3;
+        double m[9];
         double *xi = relative + q * 6;
-        log_se3(m, t, xi);
+        log_relative(rotation + a * 9, position + a * 3, xi);
         double inverse[9], jr[36], upper[9], left[9], coupling[9];
         right_jacobian_inverse_so3(xi + 3, inverse);
         right_jacobian_se3(xi, jr);
