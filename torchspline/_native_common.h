@@ -22,6 +22,37 @@ static inline void cross(const double *a, const double *b, double *c) {
     c[2] = a[0] * b[1] - a[1] * b[0];
 }
 
+/* c = a b for row-major 3 x 3 matrices. */
+static inline void mul33(const double *a, const double *b, double *c) {
+    for (int i = 0; i < 3; i++)
+        for (int j = 0; j < 3; j++) c[i * 3 + j] = a[i * 3] * b[j] + a[i * 3 + 1] * b[3 + j] + a[i * 3 + 2] * b[6 + j];
+}
+
+/* m = [v]x. */
+static inline void hat(const double *v, double *m) {
+    m[0] = 0.0;   m[1] = -v[2]; m[2] = v[1];
+    m[3] = v[2];  m[4] = 0.0;   m[5] = -v[0];
+    m[6] = -v[1]; m[7] = v[0];  m[8] = 0.0;
+}
+
+/* Ad(A^-1) of A = (r, t): [[r^T, [s]x r^T], [0, r^T]] with s = -r^T t. */
+static inline void adjoint_inverse(const double *r, const double *t, double *m) {
+    double rt[9], s[3];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++) rt[i * 3 + k] = r[k * 3 + i];
+    for (int i = 0; i < 3; i++) s[i] = -(rt[i * 3] * t[0] + rt[i * 3 + 1] * t[1] + rt[i * 3 + 2] * t[2]);
+    double sh[9] = {0, -s[2], s[1], s[2], 0, -s[0], -s[1], s[0], 0};
+    memset(m, 0, 36 * sizeof(double));
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++) {
+            double v = 0.0;
+            for (int l = 0; l < 3; l++) v += sh[i * 3 + l] * rt[l * 3 + k];
+            m[i * 6 + k] = rt[i * 3 + k];
+            m[i * 6 + 3 + k] = v;
+            m[(i + 3) * 6 + 3 + k] = rt[i * 3 + k];
+        }
+}
+
 /* exp([u, w]) as rotation r (3, 3) and translation t (3): _soa.exp_se3's formulas and small-angle
  * threshold (1e-5 in theta^2, float64). */
 static inline void exp_se3(const double *xi, double *r, double *t) {

@@ -73,18 +73,11 @@ static void right_jacobian_inverse_so3(const double *o, double *out) {
         const double theta = sqrt(theta2), half = 0.5 * theta;
         c = 1.0 / theta2 - cos(half) / (2.0 * theta * sin(half));
     }
-    const double hat[9] = {0.0, -o[2], o[1], o[2], 0.0, -o[0], -o[1], o[0], 0.0};
+    double h[9], hh[9];
+    hat(o, h);
+    mul33(h, h, hh);
     for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++) {
-            const double hh = hat[i * 3] * hat[j] + hat[i * 3 + 1] * hat[3 + j] + hat[i * 3 + 2] * hat[6 + j];
-            out[i * 3 + j] = ((i == j ? 1.0 : 0.0) + 0.5 * hat[i * 3 + j]) + c * hh;
-        }
-}
-
-/* c (3 x 3) = a b. */
-static void mul33(const double *a, const double *b, double *c) {
-    for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++) c[i * 3 + j] = a[i * 3] * b[j] + a[i * 3 + 1] * b[3 + j] + a[i * 3 + 2] * b[6 + j];
+        for (int j = 0; j < 3; j++) out[i * 3 + j] = ((i == j ? 1.0 : 0.0) + 0.5 * h[i * 3 + j]) + c * hh[i * 3 + j];
 }
 
 /* Control poses: rotation (P, 3, 3) and position (P, 3) of exp(tangent (P, 6)) reference (P, 4, 4). */
@@ -141,24 +134,14 @@ int torchspline_se3_relative_linearisation(long batch, long knots, int threads, 
         for (int i = 0; i < 9; i++) left[i] = -inverse[i];
         mul33(left, upper, m);
         mul33(m, inverse, coupling);
-        /* Ad(T_b^-1) = [[R^T, [s]x R^T], [0, R^T]], R = R_b, s = -R_b^T p_b */
-        double rt[9], s[3], srt[9];
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) rt[i * 3 + j] = rb[j * 3 + i];
-        mat_t_vec3(rb, pb, s);
-        for (int i = 0; i < 3; i++) s[i] = -s[i];
-        const double sh[9] = {0.0, -s[2], s[1], s[2], 0.0, -s[0], -s[1], s[0], 0.0};
-        mul33(sh, rt, srt);
-        double j66[36] = {0}, ad66[36] = {0};
+        double j66[36] = {0}, ad66[36];
         for (int i = 0; i < 3; i++)
             for (int j = 0; j < 3; j++) {
                 j66[i * 6 + j] = inverse[i * 3 + j];
                 j66[i * 6 + 3 + j] = coupling[i * 3 + j];
                 j66[(3 + i) * 6 + 3 + j] = inverse[i * 3 + j];
-                ad66[i * 6 + j] = rt[i * 3 + j];
-                ad66[i * 6 + 3 + j] = srt[i * 3 + j];
-                ad66[(3 + i) * 6 + 3 + j] = rt[i * 3 + j];
             }
+        adjoint_inverse(rb, pb, ad66); /* Ad(T_b^-1) */
         mul66(j66, ad66, later + q * 36);
     }
     return 0;

@@ -17,18 +17,6 @@
 
 #include "_native_common.h"
 
-/* c = a b for row-major 3 x 3 matrices. */
-static void mul33(const double *a, const double *b, double *c) {
-    for (int i = 0; i < 3; i++)
-        for (int j = 0; j < 3; j++) c[i * 3 + j] = a[i * 3] * b[j] + a[i * 3 + 1] * b[3 + j] + a[i * 3 + 2] * b[6 + j];
-}
-
-static void hat(const double *v, double *m) {
-    m[0] = 0.0;   m[1] = -v[2]; m[2] = v[1];
-    m[3] = v[2];  m[4] = 0.0;   m[5] = -v[0];
-    m[6] = -v[1]; m[7] = v[0];  m[8] = 0.0;
-}
-
 /* out (3 x cols) = a (3 x 3) x b (3 x cols). */
 static void mul3n(const double *a, const double *b, double *out, int cols) {
     for (int i = 0; i < 3; i++)

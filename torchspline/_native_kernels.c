@@ -33,24 +33,6 @@ static void advance(double lam, const double *d, double *rotation, double *posit
     memcpy(rotation, r_new, sizeof r_new);
 }
 
-/* Ad(A^-1) of A = (r, t): [[r^T, [s]x r^T], [0, r^T]] with s = -r^T t. */
-static void adjoint_inverse(const double *r, const double *t, double *m) {
-    double rt[9], s[3];
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < 3; k++) rt[i * 3 + k] = r[k * 3 + i];
-    for (int i = 0; i < 3; i++) s[i] = -(rt[i * 3] * t[0] + rt[i * 3 + 1] * t[1] + rt[i * 3 + 2] * t[2]);
-    double sh[9] = {0, -s[2], s[1], s[2], 0, -s[0], -s[1], s[0], 0};
-    memset(m, 0, 36 * sizeof(double));
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < 3; k++) {
-            double v = 0.0;
-            for (int l = 0; l < 3; l++) v += sh[i * 3 + l] * rt[l * 3 + k];
-            m[i * 6 + k] = rt[i * 3 + k];
-            m[i * 6 + 3 + k] = v;
-            m[(i + 3) * 6 + 3 + k] = rt[i * 3 + k];
-        }
-}
-
 /* out (6 x W, stride W) = m (6 x 6) x (6 x cols of in, stride W); columns from cols to W - 1 zeroed. */
 static void mul6w(const double *m, const double *in, double *out, int cols, int stride) {
     for (int i = 0; i < 6; i++) {
