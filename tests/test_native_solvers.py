@@ -96,9 +96,10 @@ def _binned_sums(segment, jac, residual, jac_g, knots):
 @pytest.mark.parametrize("order", [2, 4])
 @pytest.mark.parametrize("globals_", [0, 5])
 @pytest.mark.parametrize("sorted_rows", [True, False])
-def test_native_normal_equations_equal_the_binned_sums(batch, order, globals_, sorted_rows, threads, monkeypatch):
+@pytest.mark.parametrize("d", [2, 6, 70])  # 70: more residuals per row than the C loop's 64 scratch rows
+def test_native_normal_equations_equal_the_binned_sums(batch, order, globals_, sorted_rows, d, threads, monkeypatch):
     gen = torch.Generator().manual_seed(3)
-    knots, rows, d = 17, 200, 6
+    knots, rows = 17, 200
     segment = torch.randint(0, knots - order + 1, (batch, rows), generator=gen)
     if sorted_rows:
         segment = segment.sort(-1).values

@@ -8,8 +8,9 @@
  * (G may be 0). Added in place: band (B, K, N, 6, 6) (BlockBandedMatrix: band[k, j] the block at
  * block-row k, block-column k + j), grad (B, 6 K), border (B, 6 K, G), corner (B, G, G), grad_g (B, G).
  *
- * Consecutive rows of one segment are summed into a local w x w matrix first and added to the band
- * once per run of the segment (the solvers' rows come in time order, so a run is a segment's rows).
+ * Consecutive rows of one segment are summed into one local Gram matrix of [J | J_g | r] first (all
+ * five sums in one), added to the outputs once per run of the segment (the solvers' rows come in time
+ * order, so a run is a segment's rows).
  * With B at least the thread count, each thread takes whole batch elements; with fewer elements
  * (one sequence), each element's rows are split between the threads, each summing into its own copy
  * of the knots its rows reach, and the copies are added in thread order (so results repeat exactly).
@@ -35,10 +36,20 @@ typedef struct {
     long first_knot;
 } Target;
 
+/* A row's d residuals go into the scratch matrix a as d rows [J | J_g | r] of width W = w + G + 1
+ * (padded with zeros to P, a multiple of 4); gram_update adds a^T a to gram (P x P, upper triangle in
+ * 4 x 8 tiles), which holds J^T J, J^T J_g, J^T r, J_g^T J_g and J_g^T r of the rows since the last
+ * flush. Each tile stays in registers over all the scratch rows. Against adding each residual's
+ * rank-one updates to separate w x w, w, w x G and G x G sums in turn, on the 2-core CI VM: 8 x 1024
+ * rows with d = 6, w = 24, G = 15 (benchmarks/native_kernels.py's "Gauss-Newton sums") in 7.1 against
+ * 18.1 ms on one thread and 4.6 against 15.9 ms on two (medians of 30, alternating). */
+#define SCRATCH_ROWS 64
+
 typedef struct {
-    double *h, *v, *c, *j; /* w x w, w, w x G, and one row's d x w Jacobian when it is chained */
-    double *local;         /* n x w: the Jacobians of query `cached` when they are computed here */
+    double *gram, *a;  /* P x P, and SCRATCH_ROWS (at least d) rows of P */
+    double *local;     /* n x w: the Jacobians of query `cached` when they are computed here */
     long cached;
+    int width, padded, filled, capacity;
 } Local;
 
 /* Where a row's Jacobian J (d x w) comes from: jac (B R, d, w), or with jac NULL the chain rule
@@ -52,9 +63,13 @@ typedef struct {
     int k, n;
 } Rows;
 
-static const double *row_jacobian(const Sizes *z, const Rows *rows, long m, Local *loc) {
+/* Row m's Jacobian into d rows of `out`, `stride` apart (columns 0 ... w - 1). */
+static void row_jacobian(const Sizes *z, const Rows *rows, long m, Local *loc, double *out, int stride) {
     const int d = z->d, w = z->w;
-    if (rows->jac != NULL) return rows->jac + m * d * w;
+    if (rows->jac != NULL) {
+        for (int a = 0; a < d; a++) memcpy(out + a * stride, rows->jac + (m * d + a) * w, sizeof(double) * w);
+        return;
+    }
     const double *dm = rows->d_out + m * d * rows->k, *local;
     if (rows->d_local != NULL) {
         local = rows->d_local + rows->query[m] * rows->n * w;
@@ -66,42 +81,96 @@ static const double *row_jacobian(const Sizes *z, const Rows *rows, long m, Loca
         }
         local = loc->local;
     }
-    double *j = loc->j;
-    memset(j, 0, sizeof(double) * d * w);
-    for (int a = 0; a < d; a++)
+    for (int a = 0; a < d; a++) {
+        double *dst = out + a * stride;
+        memset(dst, 0, sizeof(double) * w);
         for (int c = 0; c < rows->k; c++) {
             const double f = dm[a * rows->k + c];
-            if (f == 0.0) continue;
+            if (f == 0.0) continue; /* never reads an output this row does not depend on */
             const double *src = local + rows->outputs[c] * w;
-            double *dst = j + a * w;
             for (int e = 0; e < w; e++) dst[e] += f * src[e];
         }
-    return j;
+    }
+}
+
+typedef double v4 __attribute__((vector_size(32)));
+
+static inline v4 load4(const double *p) {
+    v4 x;
+    memcpy(&x, p, sizeof x);
+    return x;
+}
+
+static inline void add4(double *p, v4 x) {
+    v4 y;
+    memcpy(&y, p, sizeof y);
+    y += x;
+    memcpy(p, &y, sizeof y);
+}
+
+/* gram += a^T a over the filled scratch rows, for the tiles at or above the diagonal. */
+static void gram_update(Local *loc) {
+    const int p = loc->padded, rows = loc->filled;
+    const double *a = loc->a;
+    for (int i0 = 0; i0 < p; i0 += 4) {
+        for (int j0 = i0; j0 < p; j0 += 8) {
+            if (j0 + 8 <= p) {
+                v4 s00 = {0}, s01 = {0}, s10 = {0}, s11 = {0}, s20 = {0}, s21 = {0}, s30 = {0}, s31 = {0};
+                for (int r = 0; r < rows; r++) {
+                    const double *ar = a + r * p;
+                    const v4 x0 = load4(ar + j0), x1 = load4(ar + j0 + 4);
+                    const double b0 = ar[i0], b1 = ar[i0 + 1], b2 = ar[i0 + 2], b3 = ar[i0 + 3];
+                    s00 += b0 * x0, s01 += b0 * x1, s10 += b1 * x0, s11 += b1 * x1;
+                    s20 += b2 * x0, s21 += b2 * x1, s30 += b3 * x0, s31 += b3 * x1;
+                }
+                double *g = loc->gram + i0 * p + j0;
+                add4(g, s00), add4(g + 4, s01), add4(g + p, s10), add4(g + p + 4, s11);
+                add4(g + 2 * p, s20), add4(g + 2 * p + 4, s21), add4(g + 3 * p, s30), add4(g + 3 * p + 4, s31);
+            } else { /* the last 4 columns */
+                v4 s0 = {0}, s1 = {0}, s2 = {0}, s3 = {0};
+                for (int r = 0; r < rows; r++) {
+                    const double *ar = a + r * p;
+                    const v4 x = load4(ar + j0);
+                    s0 += ar[i0] * x, s1 += ar[i0 + 1] * x, s2 += ar[i0 + 2] * x, s3 += ar[i0 + 3] * x;
+                }
+                double *g = loc->gram + i0 * p + j0;
+                add4(g, s0), add4(g + p, s1), add4(g + 2 * p, s2), add4(g + 3 * p, s3);
+            }
+        }
+    }
+    loc->filled = 0;
+}
+
+/* Entry (i, j) of the symmetric gram, from its upper triangle. */
+static inline double gram_at(const Local *loc, int i, int j) {
+    return i <= j ? loc->gram[i * loc->padded + j] : loc->gram[j * loc->padded + i];
 }
 
 static void flush(const Sizes *z, Local *loc, long segment, Target *t) {
-    const int w = z->w, g = z->g, n = z->order;
+    const int w = z->w, g = z->g, n = z->order, r = w + g;
+    gram_update(loc);
     const long k0 = segment - t->first_knot;
     for (int i = 0; i < n; i++) {
         for (int j = i; j < n; j++) {
             double *block = t->band + ((k0 + i) * n + (j - i)) * 36;
             for (int a = 0; a < 6; a++)
-                for (int e = 0; e < 6; e++) block[a * 6 + e] += loc->h[(6 * i + a) * w + 6 * j + e];
+                for (int e = 0; e < 6; e++) block[a * 6 + e] += gram_at(loc, 6 * i + a, 6 * j + e);
         }
     }
-    for (int i = 0; i < w; i++) t->grad[k0 * 6 + i] += loc->v[i];
-    if (g > 0)
-        for (int i = 0; i < w; i++)
-            for (int c = 0; c < g; c++) t->border[(k0 * 6 + i) * g + c] += loc->c[i * g + c];
-    memset(loc->h, 0, sizeof(double) * w * w);
-    memset(loc->v, 0, sizeof(double) * w);
-    if (g > 0) memset(loc->c, 0, sizeof(double) * w * g);
+    for (int i = 0; i < w; i++) t->grad[k0 * 6 + i] += gram_at(loc, i, r);
+    for (int i = 0; i < w; i++)
+        for (int c = 0; c < g; c++) t->border[(k0 * 6 + i) * g + c] += gram_at(loc, i, w + c);
+    for (int i = 0; i < g; i++) {
+        for (int c = 0; c < g; c++) t->corner[i * g + c] += gram_at(loc, w + i, w + c);
+        t->grad_g[i] += gram_at(loc, w + i, r);
+    }
+    memset(loc->gram, 0, sizeof(double) * loc->padded * loc->padded);
 }
 
 /* Rows first ... last - 1 of one element into t. */
 static void rows_into(const Sizes *z, long first, long last, const long *segment, const Rows *jacobians, const double *residual,
                       const double *jac_g, Target *t, Local *loc) {
-    const int d = z->d, w = z->w, g = z->g;
+    const int d = z->d, w = z->w, g = z->g, p = loc->padded;
     long current = -1;
     for (long m = first; m < last; m++) {
         const long s = segment[m];
@@ -109,41 +178,30 @@ static void rows_into(const Sizes *z, long first, long last, const long *segment
             if (current >= 0) flush(z, loc, current, t);
             current = s;
         }
-        const double *jm = row_jacobian(z, jacobians, m, loc), *rm = residual + m * d, *gm = g > 0 ? jac_g + m * d * g : NULL;
+        if (loc->filled + d > loc->capacity) gram_update(loc);
+        double *out = loc->a + loc->filled * p;
+        row_jacobian(z, jacobians, m, loc, out, p);
         for (int a = 0; a < d; a++) {
-            const double *row = jm + a * w, ra = rm[a];
-            const double *grow = g > 0 ? gm + a * g : NULL;
-            for (int i = 0; i < w; i++) {
-                const double x = row[i];
-                if (x == 0.0) continue;
-                double *h = loc->h + i * w;
-                for (int j = 0; j < w; j++) h[j] += x * row[j];
-                loc->v[i] += x * ra;
-                if (g > 0) {
-                    double *c = loc->c + i * g;
-                    for (int j = 0; j < g; j++) c[j] += x * grow[j];
-                }
-            }
-            for (int i = 0; i < g; i++) {
-                const double x = grow[i];
-                double *corner = t->corner + i * g;
-                for (int j = 0; j < g; j++) corner[j] += x * grow[j];
-                t->grad_g[i] += x * ra;
-            }
+            if (g > 0) memcpy(out + a * p + w, jac_g + (m * d + a) * g, sizeof(double) * g);
+            out[a * p + w + g] = residual[m * d + a];
         }
+        loc->filled += d;
     }
     if (current >= 0) flush(z, loc, current, t);
 }
 
 static int local_alloc(const Sizes *z, Local *loc) {
-    const size_t size = (size_t)z->w * z->w + z->w + (size_t)z->w * (z->g > 0 ? z->g : 1) + (size_t)z->d * z->w + MAX_OUTPUTS * (size_t)z->w;
-    loc->h = calloc(size, sizeof(double));
-    if (loc->h == NULL) return 0;
-    loc->v = loc->h + z->w * z->w;
-    loc->c = loc->v + z->w;
-    loc->j = loc->c + z->w * (z->g > 0 ? z->g : 1);
-    loc->local = loc->j + z->d * z->w;
+    loc->width = z->w + z->g + 1;
+    loc->padded = (loc->width + 3) / 4 * 4;
+    loc->capacity = z->d > SCRATCH_ROWS ? z->d : SCRATCH_ROWS;
+    loc->filled = 0;
     loc->cached = -1;
+    const size_t p = (size_t)loc->padded;
+    /* zeroed: the scratch rows' padding columns are never written */
+    loc->gram = calloc(p * p + (size_t)loc->capacity * p + MAX_OUTPUTS * (size_t)z->w, sizeof(double));
+    if (loc->gram == NULL) return 0;
+    loc->a = loc->gram + p * p;
+    loc->local = loc->a + (size_t)loc->capacity * p;
     return 1;
 }
 
@@ -184,11 +242,11 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
             }
 #pragma omp for schedule(dynamic)
             for (long b = 0; b < batch; b++) {
-                if (loc.h == NULL) continue;
+                if (loc.gram == NULL) continue;
                 Target t = {band + b * band_size, grad + b * grad_size, border + b * grad_size * g, corner + b * g * g, grad_g + b * g, 0};
                 rows_into(&z, b * rows, (b + 1) * rows, segment, &jacobians, residual, jac_g, &t, &loc);
             }
-            free(loc.h);
+            free(loc.gram);
         }
         return failed ? 2 : 0;
     }
@@ -230,7 +288,7 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
                 rows_into(&z, first, last, segment, &jacobians, residual, jac_g, &t, &loc);
             }
             copies[id] = copy;
-            free(loc.h);
+            free(loc.gram);
         }
         if (!failed) {
             for (int id = 0; id < threads; id++) {
