@@ -19,6 +19,11 @@
 (e) ``CameraModel.project`` (constant parameters) of 4096 points inside a ``jacfwd`` of 31 directions,
     as in a camera term's second pass: the per-point 2x3 Jacobians by reverse mode (the library's)
     against forward mode (before 2026-12-12, late).
+(f) One linearisation of a camera-IMU calibration's target term (``calibrate_camera_imu``'s Huber
+    kernel, EuRoC's radtan cam0): 400 frames of 120 corners on a 20 s trajectory, global and rolling
+    shutter, in closed form (``target_term``, ``ReprojectionResidual.linearised``) against forward
+    mode through the same residuals (before 2026-12-21, night); the benchmark checks that they give
+    the same normal equations.
 
 Best of 5 after a warm-up. Run: ``python benchmarks/linearisation.py``.
 """
@@ -34,6 +39,9 @@ from torchspline import CameraModel, MocapSequence, SE3Spline, calibrate_imu_to_
 from torchspline._rowwise import rowwise_jacobian
 from torchspline._term_linearisation import ClosedFormTerm
 from torchspline.lie import exp_se3
+from torchspline.records import TargetObservations
+from torchspline.residuals import Huber, ReprojectionResidual, target_term
+from torchspline.rig import CameraRig
 from torchspline.sim import mocap_scenario
 from torchspline.solvers._system import _flatten_evaluation, _global_parameters, _linearise
 
@@ -202,6 +210,37 @@ def camera_projection() -> None:
         print(f"    {name:12s} {1e3 * times[0]:6.1f} / {1e3 * times[1]:6.1f} ms")
 
 
+def target_linearisation() -> None:
+    print("(f) one linearisation of a target term, 400 frames x 120 corners (closed form / forward mode)")
+    gen = torch.Generator().manual_seed(0)
+    spline = SE3Spline.from_poses(exp_se3(0.3 * torch.randn(201, 6, generator=gen, dtype=F64)), dt=0.1)
+    camera = CameraModel(
+        torch.tensor([458.654, 457.296, 367.215, 248.375], dtype=F64), "radtan", torch.tensor([-0.2834, 0.0740, 1.9e-4, 1.8e-5], dtype=F64)
+    )
+    start, end = spline.time_range
+    t_cam = torch.linspace(start + 0.1, end - 0.2, 400, dtype=F64)
+    for rolling in (False, True):
+        extrinsic = exp_se3(torch.tensor([0.05, -0.03, 0.02, 0.3, 0.2, -0.1], dtype=F64))
+        rig = CameraRig(camera, extrinsic, line_delay=3e-5 if rolling else 0.0, estimate_line_delay=rolling)
+        with torch.no_grad():
+            world_cam = spline.evaluate(t_cam).pose @ torch.linalg.inv(rig.T_cam_imu())
+            points_cam = torch.cat([torch.rand(400, 120, 2, generator=gen, dtype=F64) - 0.5, torch.ones(400, 120, 1, dtype=F64)], -1)
+            points = (world_cam[:, None, :3, :3] @ points_cam.unsqueeze(-1)).squeeze(-1) + world_cam[:, None, :3, 3]
+            pixels = camera.project(points_cam)[0] + 2.0 * torch.randn(400, 120, 2, generator=gen, dtype=F64)
+        data = TargetObservations(t_cam, pixels, points)
+        objective = torch.nn.Module()
+        objective.trajectory, objective.target = spline, ReprojectionResidual(rig, kernel=Huber(3.0))
+        globals_ = _global_parameters(objective, spline)
+        closed, forward = target_term(data), lambda obj, traj: obj.target(traj, data)
+        with torch.no_grad():
+            got, expected = _linearise(objective, spline, [closed], globals_), _linearise(objective, spline, [forward], globals_)
+            for a, b in zip((got[0].band, *got[1:5]), (expected[0].band, *expected[1:5])):
+                assert (a - b).abs().max() <= 1e-12 * b.abs().max()
+            times = [best_of(lambda term=term: _linearise(objective, spline, [term], globals_)) for term in (closed, forward)]
+        shutter = "rolling" if rolling else "global"
+        print(f"    {shutter:8s} shutter {1e3 * times[0]:7.1f} / {1e3 * times[1]:7.1f} ms ({times[1] / times[0]:.1f}x)")
+
+
 if __name__ == "__main__":
     print(f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}")
     per_operation()
@@ -209,3 +248,4 @@ if __name__ == "__main__":
     linearisations()
     chunked()
     camera_projection()
+    target_linearisation()

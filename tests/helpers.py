@@ -13,6 +13,7 @@ from kornia.geometry.liegroup import Se3, So3
 
 from torchspline.lie import exp_se3, log_se3
 from torchspline.records import ImuMeasurements
+from torchspline.solvers._system import _global_parameters, _linearise
 
 
 def random_walk_poses(
@@ -118,3 +119,15 @@ def masked_garbage(imu: ImuMeasurements, every: int = 7) -> tuple[ImuMeasurement
     gyroscope[absent], accelerometer[absent] = 30.0, 300.0
     removed = ImuMeasurements(imu.t_s[~absent], imu.gyroscope[~absent], imu.accelerometer[~absent])
     return ImuMeasurements(imu.t_s, gyroscope, accelerometer, ~absent), removed
+
+
+def assert_same_systems(objective, spline, closed, forward, tolerance: float = 1e-12):
+    """The Gauss-Newton systems of the solver terms ``closed`` (a closed-form linearisation) and
+    ``forward`` (the same residuals by forward mode) agree to ``tolerance`` of each part's largest entry."""
+    globals_ = _global_parameters(objective, spline)
+    with torch.no_grad():
+        got = _linearise(objective, spline, [closed], globals_)
+        expected = _linearise(objective, spline, [forward], globals_)
+    assert got[5] == expected[5]
+    for a, b in zip((got[0].band, *got[1:5]), (expected[0].band, *expected[1:5])):
+        assert (a - b).abs().max() <= tolerance * b.abs().max()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import assert_same_systems
 from torch import nn
 
 from torchspline import SE3Spline, _native
@@ -63,16 +64,6 @@ def imu_problem(batch: tuple[int, ...], free_gravity: bool = False, bias: str = 
     objective.trajectory = spline
     objective.imu = ImuResidual(imu)
     return objective, spline, imu, data
-
-
-def assert_same_systems(objective, spline, closed, forward):
-    globals_ = _global_parameters(objective, spline)
-    with torch.no_grad():
-        got = _linearise(objective, spline, [closed], globals_)
-        expected = _linearise(objective, spline, [forward], globals_)
-    assert got[5] == expected[5]
-    for a, b in zip((got[0].band, *got[1:5]), (expected[0].band, *expected[1:5])):
-        assert (a - b).abs().max() <= 1e-12 * b.abs().max()
 
 
 @pytest.mark.parametrize("batch", [(), (3,)], ids=["single", "batch"])

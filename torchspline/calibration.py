@@ -23,7 +23,7 @@ from .fit import fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
 from .initialisation import InitialCalibration, initialise_camera_imu
 from .records import ImuMeasurements, TargetObservations
-from .residuals import Huber, ImuResidual, ReprojectionResidual, SplineFusionObjective, imu_term
+from .residuals import Huber, ImuResidual, ReprojectionResidual, SplineFusionObjective, imu_term, target_term
 from .rig import CameraRig
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
@@ -159,7 +159,7 @@ def calibrate_camera_imu(
     per_term = max(1, _CHUNK_CORNERS // max(frames.pixels.shape[-2], 1))
     frame_chunks = [frames.select(slice(i, i + per_term)) for i in range(0, frames.t_cam_s.shape[-1], per_term)]
     imu_chunks = [imu_used.select(slice(i, i + _CHUNK_IMU_SAMPLES)) for i in range(0, imu_used.t_s.shape[-1], _CHUNK_IMU_SAMPLES)]
-    terms = [lambda obj, traj, chunk=chunk: obj.target(traj, chunk) for chunk in frame_chunks]
+    terms = [target_term(chunk) for chunk in frame_chunks]
     terms += [imu_term(chunk) for chunk in imu_chunks]
     result = levenberg_marquardt(objective, trajectory, terms, max_iterations=max_iterations, callback=progress)
 

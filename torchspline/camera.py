@@ -376,16 +376,26 @@ class CameraModel(nn.Module):
         wrapped = torch._C._functorch.is_functorch_wrapped_tensor
         return not any(p.requires_grad or wrapped(p) for p in (self.intrinsics, self.distortion_coeffs))
 
-    def _project_linearised(self, points_cam: torch.Tensor, intrinsics: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
-        """:meth:`_project_safe` as its value plus its 2x3 Jacobian times the points' deviation from
-        their (detached) value: exact value and first derivatives, for constant camera parameters.
+    def project_with_jacobian(self, points_cam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """:meth:`project`'s ``(pixels, valid)`` and the pixels' Jacobian in the points, ``(..., N, 2, 3)``,
+        for closed-form linearisations; None where the intrinsics or coefficients are estimated (or
+        carry tangents), whose derivatives this leaves out. Points that are not valid get the
+        Jacobian at depth 1 (their residuals are masked out)."""
+        check_shape(points_cam, "points_cam", ("...", "N", 3))
+        if not self._parameters_fixed():
+            return None
+        intrinsics, coeffs = self._params_for(points_cam, "points_cam", 3)
+        z = points_cam[..., 2]
+        in_front = z > self.min_depth
+        safe_points = torch.cat([points_cam[..., :2], torch.where(in_front, z, torch.ones_like(z)).unsqueeze(-1)], dim=-1)
+        pixels, jacobian = self._projection_jacobian(safe_points, intrinsics, coeffs)
+        return pixels, in_front & torch.isfinite(pixels).all(dim=-1), jacobian
 
-        Derivatives then cost a 2x3 product per point and tangent direction instead of a pass through
-        kornia's distortion model per direction: linearising the reprojection errors of EuRoC imu_april
-        (179,524 corners, 31 tangent directions per Levenberg-Marquardt linearisation) spent 16 s of a
-        58 s calibration in ``distort_points`` before (docs/benchmarks.md has the figures after).
-        Second derivatives with respect to the points are not those of the projection (they are zero).
-        """
+    def _projection_jacobian(
+        self, points_cam: torch.Tensor, intrinsics: torch.Tensor, coeffs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_project_safe`'s pixels ``(..., N, 2)`` and their Jacobian in the (detached) points
+        ``(..., N, 2, 3)``, neither with a graph."""
         base = points_cam.detach()
         # Each pixel depends only on its own point, so one reverse pass per pixel coordinate, with that
         # coordinate's cotangent 1 at every point, gives every point's own 2x3 Jacobian. Reverse mode
@@ -398,8 +408,20 @@ class CameraModel(nn.Module):
         pixels, pullback = torch.func.vjp(lambda p: self._project_safe(p, intrinsics, coeffs), base)
         cotangents = torch.eye(2, dtype=base.dtype, device=base.device).reshape(2, *([1] * (pixels.ndim - 1)), 2)
         (rows,) = torch.func.vmap(pullback)(cotangents.expand(2, *pixels.shape))
-        jacobian = rows.movedim(0, -2)  # (..., N, 2, 3)
-        return pixels.detach() + (jacobian @ (points_cam - base).unsqueeze(-1)).squeeze(-1)
+        return pixels.detach(), rows.movedim(0, -2).detach()
+
+    def _project_linearised(self, points_cam: torch.Tensor, intrinsics: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
+        """:meth:`_project_safe` as its value plus its 2x3 Jacobian times the points' deviation from
+        their (detached) value: exact value and first derivatives, for constant camera parameters.
+
+        Derivatives then cost a 2x3 product per point and tangent direction instead of a pass through
+        kornia's distortion model per direction: linearising the reprojection errors of EuRoC imu_april
+        (179,524 corners, 31 tangent directions per Levenberg-Marquardt linearisation) spent 16 s of a
+        58 s calibration in ``distort_points`` before (docs/benchmarks.md has the figures after).
+        Second derivatives with respect to the points are not those of the projection (they are zero).
+        """
+        pixels, jacobian = self._projection_jacobian(points_cam, intrinsics, coeffs)
+        return pixels + (jacobian @ (points_cam - points_cam.detach()).unsqueeze(-1)).squeeze(-1)
 
     def _project_safe(self, points_cam: torch.Tensor, intrinsics: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
         """Pixels of points with ``z`` already made safe, through kornia's distortion models."""

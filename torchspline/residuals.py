@@ -37,10 +37,14 @@ __all__ = [
     "InverseDepthReprojectionResidual",
     "SplineFusionObjective",
     "imu_term",
+    "target_term",
     "reduce_residuals",
 ]
 
 Reduction = Literal["none", "sum", "mean"]
+
+# The pose part [e, position] of the solvers' flattened spline outputs (torchspline._term_linearisation).
+_POSE_OUTPUTS = (0, 1, 2, 3, 4, 5)
 
 
 class RobustKernel:
@@ -57,6 +61,14 @@ class RobustKernel:
         safe = torch.where(positive, s, torch.ones_like(s))
         factor = torch.where(positive, (self.rho(safe) / safe).clamp_min(0).sqrt(), torch.ones_like(s))
         return residual * factor
+
+    def scale_with_jacobian(self, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`scale` and its Jacobian in the residual, ``(..., d)`` and ``(..., d, d)``, by forward
+        mode through :meth:`scale`: each vector's scaling reads that vector only, so ``d`` tangent
+        directions (one unit vector in every row) give every row's Jacobian."""
+        eye = torch.eye(residual.shape[-1], dtype=residual.dtype, device=residual.device)
+        columns = [torch.func.jvp(self.scale, (residual,), (unit.expand(residual.shape),)) for unit in eye]
+        return columns[0][0], torch.stack([tangent for _, tangent in columns], -1)
 
 
 class Huber(RobustKernel):
@@ -202,6 +214,40 @@ class ReprojectionResidual(nn.Module):
         if data.mask is not None:
             mask = mask & data.mask
         return reduce_residuals(_robust(residual, self.kernel), mask, self.reduction)
+
+    def linearised(self, trajectory: SE3Spline | SplitSpline, data: TargetObservations) -> TermLinearisation | None:
+        """:meth:`forward`'s residuals ``(..., F, N, 2)`` with their Jacobians in closed form
+        (:meth:`~torchspline.rig.CameraRig.linearised_projection`; a robust kernel's scaling by
+        :meth:`RobustKernel.scale_with_jacobian`); None with a reduction, with ``row_time="exact"`` or
+        with estimated intrinsics (the solvers then use forward mode)."""
+        if self.reduction != "none" or self.row_time != "measured":
+            return None
+        found = self.rig.linearised_projection(trajectory, data.t_cam_s, data.points_target, data.pixels[..., 1])
+        if found is None:
+            return None
+        residual = (found.pixels - data.pixels) / self.sigma_px
+        d_pose = found.d_pose / self.sigma_px
+        parameters = [] if found.d_extrinsic is None else [(self.rig.cam_imu_tangent, found.d_extrinsic / self.sigma_px)]
+        if self.kernel is not None:
+            residual, scaling = self.kernel.scale_with_jacobian(residual)
+            d_pose = scaling @ d_pose
+            parameters = [(p, scaling @ j) for p, j in parameters]
+        mask = found.valid if data.mask is None else found.valid & data.mask
+        return TermLinearisation(residual, d_pose, _POSE_OUTPUTS, parameters, found.query_time).masked(mask)
+
+
+def target_term(data: TargetObservations) -> ClosedFormTerm:
+    """The solver term (:mod:`torchspline.solvers.lm`) of the reprojection residuals of ``data``, for an
+    objective whose ``target`` is a :class:`ReprojectionResidual`; linearised in closed form where
+    :meth:`ReprojectionResidual.linearised` has one."""
+
+    def residuals(objective: nn.Module, trajectory) -> torch.Tensor:
+        return objective.target(trajectory, data)
+
+    def linearise(objective: nn.Module, trajectory) -> TermLinearisation | None:
+        return objective.target.linearised(trajectory, data)
+
+    return ClosedFormTerm(residuals, linearise)
 
 
 class InverseDepthReprojectionResidual(nn.Module):

@@ -17,19 +17,40 @@ one final step with the graph gives the implicit-function gradient,
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 from torch import nn
 
 from ._validation import check_shape
 from .camera import CameraModel
-from .lie import cross3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts
+from .lie import cross3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, right_jacobian_se3
 from .spline import SE3Spline, SplitSpline
 
-__all__ = ["CameraRig"]
+__all__ = ["CameraRig", "LinearisedProjection"]
 
 RowTime = Literal["measured", "exact"]
+
+
+class LinearisedProjection(NamedTuple):
+    """:meth:`CameraRig.linearised_projection`'s prediction of ``F`` frames' ``N`` points and its first
+    derivatives.
+
+    Attributes:
+        pixels: ``(..., F, N, 2)``.
+        valid: ``(..., F, N)``, as :meth:`~torchspline.camera.CameraModel.project` marks them.
+        d_pose: ``(..., F, N, 2, 6)``, in the query's ``[e, position]`` (``R = R_0 (I + [e]x)``, the
+            world-frame position), the first six of the solvers' flattened spline outputs.
+        d_extrinsic: ``(..., F, N, 2, 6)`` in ``cam_imu_tangent``, or None where it is frozen.
+        query_time: ``(parameter, (..., F, N))``: the derivative of each point's query time in the
+            time shift and (rolling shutter) the line delay, where they require grad.
+    """
+
+    pixels: torch.Tensor
+    valid: torch.Tensor
+    d_pose: torch.Tensor
+    d_extrinsic: torch.Tensor | None
+    query_time: list[tuple[nn.Parameter, torch.Tensor]]
 
 
 class CameraRig(nn.Module):
@@ -130,6 +151,65 @@ class CameraRig(nn.Module):
         points_cam = matvec(cam_imu[..., None, None, :3, :3], points_imu) + cam_imu[..., None, None, :3, 3]
         pixels, valid = self.camera.project(points_cam.flatten(-3, -2))  # the camera's batch dims lead
         return pixels.unflatten(-2, (frames, points)), valid.unflatten(-1, (frames, points))
+
+    def linearised_projection(
+        self, trajectory: SE3Spline | SplitSpline, t_cam: torch.Tensor, points_world: torch.Tensor, rows: torch.Tensor
+    ) -> LinearisedProjection | None:
+        r"""The prediction of :meth:`project_frames` (global shutter) or of :meth:`project` at the
+        measured rows (rolling shutter) with its Jacobians in closed form, evaluating the trajectory
+        once; None where the camera's intrinsics are estimated.
+
+        With :math:`x_i = R_{wi}^\top (P - p_{wi})`, :math:`x_c = R_{ci} x_i + t_{ci}` and :math:`J_\pi` the
+        projection's Jacobian at :math:`x_c`: :math:`\partial x_i / \partial e = [x_i]_\times`,
+        :math:`\partial x_i / \partial p_{wi} = -R_{wi}^\top`, and a tangent step :math:`\delta` of
+        ``cam_imu_tangent`` :math:`\phi` moves :math:`x_c` by :math:`[I, -[x_c]_\times]\, J_l(\phi)\, \delta`
+        (a left perturbation, as for the IMU's extrinsic). The query time
+        :math:`t_{cam} + \mathrm{timeshift} + \mathrm{line\_delay}\, v` moves by 1 per second of time shift
+        and by :math:`v` per second of line delay; the solvers take the outputs' time derivatives from
+        their record of the trajectory.
+
+        Args:
+            trajectory: ``T_world_imu`` in IMU time.
+            t_cam: frame times on the camera clock, float64 s, ``(..., F)``.
+            points_world: ``(..., F, N, 3)``.
+            rows: the measured image rows (px), ``(..., F, N)`` (read for a rolling shutter only).
+
+        Returns:
+            A :class:`LinearisedProjection`, or None.
+        """
+        frames, points = points_world.shape[-3], points_world.shape[-2]
+        check_shape(points_world, "points_world", ("...", t_cam.shape[-1], points, 3))
+        if self.is_global_shutter:  # one query per frame, as project_frames
+            out = trajectory.evaluate(t_cam + self.timeshift, derivatives=0)
+            rotation_wi, position_wi = out.pose[..., :3, :3].unsqueeze(-3), out.pose[..., :3, 3].unsqueeze(-2)
+        else:  # one query per point, at its measured row, as project(row_time="measured")
+            check_shape(rows, "rows", ("...", frames, points))
+            t_points = t_cam.unsqueeze(-1).expand(*t_cam.shape, points).flatten(-2)
+            out = trajectory.evaluate(self.exposure_time(t_points, rows.flatten(-2)), derivatives=0)
+            pose = out.pose.unflatten(-3, (frames, points))
+            rotation_wi, position_wi = pose[..., :3, :3], pose[..., :3, 3]
+        dtype = rotation_wi.dtype
+        cam_imu = self.T_cam_imu().detach().to(dtype)
+        rotation_ci = cam_imu[..., None, None, :3, :3]
+        points_imu = mat_t_vec(rotation_wi, points_world - position_wi)
+        points_cam = matvec(rotation_ci, points_imu) + cam_imu[..., None, None, :3, 3]
+        found = self.camera.project_with_jacobian(points_cam.flatten(-3, -2))
+        if found is None:
+            return None
+        shape = (frames, points)
+        pixels, valid, d_pixels = found[0].unflatten(-2, shape), found[1].unflatten(-1, shape), found[2].unflatten(-3, shape)
+        d_imu = d_pixels @ rotation_ci  # in the point's IMU-frame coordinates
+        d_pose = torch.cat([d_imu @ hat_so3(points_imu), -(d_imu @ rotation_wi.mT)], -1)
+        d_extrinsic = None
+        if self.cam_imu_tangent.requires_grad:
+            left = right_jacobian_se3(-self.cam_imu_tangent.detach()).to(dtype)[..., None, None, :, :]  # J_l(phi)
+            d_extrinsic = d_pixels @ (left[..., :3, :] - hat_so3(points_cam) @ left[..., 3:, :])
+        query_time = []
+        if self.timeshift.requires_grad:
+            query_time.append((self.timeshift, torch.ones_like(valid, dtype=torch.float64)))
+        if self.line_delay.requires_grad and not self.is_global_shutter:
+            query_time.append((self.line_delay, rows.to(torch.float64).expand(valid.shape)))
+        return LinearisedProjection(pixels, valid, d_pose, d_extrinsic, query_time)
 
     def project(
         self,

@@ -25,7 +25,8 @@ the spline itself, :class:`LocalTrajectory`, is what the unrolled solver differe
 same blocks, tests/test_lm.py, at 2-3 times the cost.) Terms that never evaluate the trajectory
 (priors) contribute to the globals only. A term that knows its Jacobians in the spline outputs and
 the globals (a :class:`~torchspline._term_linearisation.ClosedFormTerm`, such as the IMU's,
-:func:`~torchspline.residuals.imu_term`) returns them in place of the second pass.
+:func:`~torchspline.residuals.imu_term`, and the target reprojection's,
+:func:`~torchspline.residuals.target_term`) returns them in place of the second pass.
 
 Steps that raise the cost, produce non-finite values or leave the spline's time range are rejected
 and the damping raised; the result records why the solver stopped.
