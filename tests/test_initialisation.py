@@ -23,7 +23,7 @@ from torchspline.initialisation import initial_gravity_and_bias, initial_gyrosco
 from torchspline.lie import exp_se3, exp_so3, inverse_se3, log_so3, matvec
 from torchspline.records import TargetObservations
 from torchspline.sim import grid_target, simulate_imu, simulate_target_observations
-from torchspline.target_poses import _reprojection, target_poses_pnp
+from torchspline.target_poses import _linearised_reprojection, _reprojection, target_poses_pnp
 from torchspline.time_alignment import align_rotation, align_rotation_at_offset, estimate_time_offset, refine_offset_and_rotation
 
 F64 = torch.float64
@@ -196,6 +196,28 @@ def test_refinement_stops_each_frame_at_its_optimum(scene):
         return torch.autograd.grad(residual.square().sum(), delta)[0].norm(dim=-1)
 
     assert bool((gradient(poses) < 1e-6 * gradient(linear)).all())
+
+
+def test_refinement_jacobian_in_closed_form_equals_forward_mode(scene):
+    # The PnP refinement's closed-form Jacobian against forward mode through _reprojection, masked
+    # points included; with estimated intrinsics there is none (the refinement then uses forward mode).
+    frames = slice(0, 30)
+    points, pixels, mask = scene.noisy.points_target[frames], scene.noisy.pixels[frames], scene.noisy.mask[frames].clone()
+    mask[:, ::5] = False
+    poses, _, _ = target_poses_pnp(TargetObservations(scene.t_cam[frames], pixels, points, mask), make_camera())
+    poses = poses @ exp_se3(torch.tensor([0.01, -0.02, 0.03, 0.02, 0.01, -0.03], dtype=F64))  # away from the optimum
+    residual, jacobian = _linearised_reprojection(make_camera(), poses, points, pixels, mask)
+
+    def shared(delta):
+        return _reprojection(make_camera(), poses, delta.expand(30, 6), points, pixels, mask)[0]
+
+    expected = torch.func.jacfwd(shared)(torch.zeros(6, dtype=F64))
+    assert torch.equal(residual, shared(torch.zeros(6, dtype=F64)))
+    assert (jacobian - expected).abs().max() <= 1e-12 * expected.abs().max()
+    assert bool((jacobian[~mask] == 0).all())
+    estimated = make_camera()
+    estimated.intrinsics.requires_grad_(True)
+    assert _linearised_reprojection(estimated, poses, points, pixels, mask) is None
 
 
 def test_kornia_dlt_rejects_the_planar_grid():

@@ -16,7 +16,7 @@ from kornia.geometry.homography import find_homography_dlt
 from ._validation import check_positive, check_shape
 from .camera import CameraModel
 from .errors import InitialisationError
-from .lie import cross3, left_perturb_parts, matvec, nearest_rotation, pose_from_parts
+from .lie import cross3, hat_so3, left_perturb_parts, matvec, nearest_rotation, pose_from_parts
 from .records import TargetObservations
 
 __all__ = ["target_poses_pnp"]
@@ -101,6 +101,24 @@ def _reprojection(
     return residual, (valid | ~mask).all(-1)
 
 
+def _linearised_reprojection(
+    camera: CameraModel, cam_target: torch.Tensor, points: torch.Tensor, pixels: torch.Tensor, mask: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """:func:`_reprojection`'s residuals ``(F, N, 2)`` at ``delta = 0`` with their Jacobian in it
+    ``(F, N, 2, 6)``, in closed form: a left increment moves a camera-frame point ``x`` by
+    ``[I, -[x]x] delta``. None where the camera's parameters are estimated."""
+    points_cam = matvec(cam_target[..., None, :3, :3], points) + cam_target[..., None, :3, 3]
+    found = camera.project_with_jacobian(points_cam)
+    if found is None:
+        return None
+    predicted, _, d_pixels = found
+    eye = torch.eye(3, dtype=points_cam.dtype, device=points_cam.device).expand(*points_cam.shape[:-1], 3, 3)
+    jacobian = d_pixels @ torch.cat([eye, -hat_so3(points_cam)], -1)
+    observed = mask.unsqueeze(-1)
+    residual = torch.where(observed, predicted - pixels, torch.zeros_like(pixels))
+    return residual, torch.where(observed.unsqueeze(-1), jacobian, torch.zeros_like(jacobian))
+
+
 def _refine_poses(
     camera: CameraModel, cam_target: torch.Tensor, points: torch.Tensor, pixels: torch.Tensor, mask: torch.Tensor, iterations: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -127,13 +145,17 @@ def _refine_poses(
         poses, zero = cam_target[frames], cam_target.new_zeros(frames.shape[0], 6)
         sub = (points[frames], pixels[frames], mask[frames])
 
-        # Frames are independent, so one increment shared by all of them gives every frame's own
-        # Jacobian ``(F, N, 2, 6)`` in six forward-mode passes.
-        def shared_residual(shared: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            residual = _reprojection(camera, poses, zero + shared, *sub)[0]
-            return residual, residual
+        found = _linearised_reprojection(camera, poses, *sub)
+        if found is not None:
+            residual, jacobian = found
+        else:
+            # Frames are independent, so one increment shared by all of them gives every frame's own
+            # Jacobian ``(F, N, 2, 6)`` in six forward-mode passes.
+            def shared_residual(shared: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                residual = _reprojection(camera, poses, zero + shared, *sub)[0]
+                return residual, residual
 
-        jacobian, residual = torch.func.jacfwd(shared_residual, has_aux=True)(zero.new_zeros(6))
+            jacobian, residual = torch.func.jacfwd(shared_residual, has_aux=True)(zero.new_zeros(6))
         jacobian, residual = jacobian.flatten(-3, -2), residual.flatten(-2)  # (F, 2N, 6), (F, 2N)
         normal = jacobian.mT @ jacobian
         gradient = (jacobian.mT @ residual.unsqueeze(-1)).squeeze(-1)
