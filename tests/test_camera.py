@@ -211,6 +211,29 @@ def test_fixed_camera_projection_has_kornias_derivatives(model):
     assert torch.autograd.gradcheck(lambda p: cam.project(p)[0], (points.clone().requires_grad_(),), check_forward_ad=True)
 
 
+@pytest.mark.parametrize("model", MODELS)
+def test_project_with_jacobian_gives_the_pixels_and_their_jacobian(model):
+    # The closed-form terms' projection: project()'s pixels and validity, and the Jacobian of
+    # kornia's model (one point behind the camera: its Jacobian is taken at depth 1, its pixel invalid).
+    cam = camera(model)
+    points = random_points(9, MAX_RADIUS[model], seed=6)
+    points[0] = torch.tensor([0.0, 0.0, 1.5], dtype=torch.float64)
+    points[1, 2] = -0.5
+    pixels, valid, jacobian = cam.project_with_jacobian(points)
+    expected_pixels, expected_valid = cam.project(points)
+    assert torch.equal(pixels, expected_pixels) and torch.equal(valid, expected_valid) and not bool(valid[1])
+    assert jacobian.shape == (9, 2, 3)
+
+    def kornia_pixels(p):
+        return cam._project_safe(p, cam.intrinsics.unsqueeze(-2), cam.distortion_coeffs.unsqueeze(-2))
+
+    reference = torch.func.vmap(torch.func.jacfwd(lambda p: kornia_pixels(p.unsqueeze(0))[0]))(points[valid])
+    assert torch.allclose(jacobian[valid], reference, rtol=1e-10, atol=1e-10)
+    estimated = camera(model)
+    estimated.intrinsics.requires_grad_(True)
+    assert estimated.project_with_jacobian(points) is None
+
+
 @pytest.mark.grad
 @pytest.mark.parametrize("radius", [0.0, 1e-6])
 @pytest.mark.parametrize("model", MODELS)
