@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -10,7 +11,7 @@ import torch
 from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.imu import ConstantBias, ImuModel
 from torchspline.records import ImuMeasurements
-from torchspline.residuals import ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective
+from torchspline.residuals import Huber, ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective
 from torchspline.sim_tracks import tracks_scenario
 from torchspline.solvers import _system
 from torchspline.solvers._system import _global_parameters
@@ -142,6 +143,50 @@ def test_repeated_query_times_give_the_system_of_one_evaluation_per_row(problem,
     for name in ("h_xx", "g_x", "h_ll", "g_l", "h_lx"):
         expected = getattr(per_row, name)
         torch.testing.assert_close(getattr(once, name), expected, rtol=1e-12, atol=1e-12 * float(expected.abs().max()))
+
+
+@pytest.mark.parametrize("kernel", [None, Huber(1.0)], ids=["plain", "huber"])
+@pytest.mark.parametrize("calibration", [False, True], ids=["held", "estimated"])
+@pytest.mark.parametrize("line_delay", [3e-5, 0.0], ids=["rolling", "global"])
+def test_closed_form_track_linearisation_gives_the_forward_mode_system(problem, kernel, calibration, line_delay):
+    # InverseDepthReprojectionResidual.linearised through LandmarkTerm.linearise against forward mode
+    # through the same residuals: masked rows, a kernel at work, and the camera's extrinsic (its
+    # tangent away from zero), time shift and line delay estimated or held.
+    objective, spline, terms, landmark_terms, residual, tracks, imu = problem
+    objective = copy.deepcopy(objective)
+    spline, residual = objective.trajectory, objective.tracks
+    residual.kernel = kernel
+    rig = residual.rig
+    with torch.no_grad():
+        rig.line_delay.fill_(line_delay)
+        rig.cam_imu_tangent.copy_(torch.tensor([0.01, -0.02, 0.005, 0.02, -0.01, 0.03], dtype=F64))
+    rig.cam_imu_tangent.requires_grad_(calibration)
+    rig.line_delay.requires_grad_(calibration)
+    generator = torch.Generator().manual_seed(3)
+    masked = dataclasses.replace(tracks, mask=torch.rand(tracks.t_cam_s.shape, generator=generator) > 0.1)
+
+    def track_term(o, reference, t, rows, depth):
+        return o.tracks(t, masked.select(rows), reference_trajectory=reference, inverse_depth=depth)
+
+    def linearise(o, reference, t, rows, depth):
+        return o.tracks.linearised(reference, t, masked.select(rows), depth)
+
+    with torch.no_grad():
+        rows = torch.arange(len(masked.landmark))
+        found = linearise(objective, spline, spline, rows, residual.inverse_depth[masked.landmark])
+    assert found is not None and bool((found.residual[~masked.mask] == 0).all())
+    if kernel is not None:
+        plain = InverseDepthReprojectionResidual(rig, residual.inverse_depth, sigma_px=residual.sigma_px)(spline, masked)
+        assert int((plain.norm(dim=-1) > 1.0).sum()) > 20  # the kernel scales these
+    globals_ = [(n, p) for n, p in _global_parameters(objective, spline) if p is not residual.inverse_depth]
+    assert len(globals_) == (5 if calibration else 3)
+    closed = [LandmarkTerm(track_term, masked.landmark, chunk_rows=700, linearise=linearise)]
+    forward = [LandmarkTerm(track_term, masked.landmark, chunk_rows=700)]
+    got = _linearise_landmarks(objective, spline, terms, closed, globals_, residual.inverse_depth)
+    expected = _linearise_landmarks(objective, spline, terms, forward, globals_, residual.inverse_depth)
+    for name in ("h_xx", "g_x", "h_ll", "g_l", "h_lx"):
+        want = getattr(expected, name)
+        assert (getattr(got, name) - want).abs().max() <= 1e-11 * want.abs().max(), name
 
 
 def test_solver_reaches_the_noise_floor_from_a_perturbed_start(problem):

@@ -55,6 +55,30 @@ class TermLinearisation(NamedTuple):
         )
 
 
+class LandmarkLinearisation(NamedTuple):
+    """A landmark term's residuals (:mod:`torchspline.solvers.landmarks`) and their first derivatives:
+    each row reads the trajectory at two queries (its reference's and its own) and one inverse depth.
+
+    Attributes:
+        residual: ``(n, d)``.
+        d_reference: ``(n, d, k)``, in the reference query's flattened outputs ``outputs``.
+        d_observation: ``(n, d, k)``, in the row's own query's.
+        outputs: ``k`` indices into the flattened outputs.
+        d_depth: ``(n, d)``, in the row's inverse depth.
+        parameters: ``(parameter, (n, d, *E))`` per parameter read other than through the query times.
+        query_time: ``(parameter, (n, *E), (n, *E))``: the derivatives of the reference's and the row's
+            query times (s).
+    """
+
+    residual: torch.Tensor
+    d_reference: torch.Tensor
+    d_observation: torch.Tensor
+    outputs: tuple[int, ...]
+    d_depth: torch.Tensor
+    parameters: list[tuple[nn.Parameter, torch.Tensor]]
+    query_time: list[tuple[nn.Parameter, torch.Tensor, torch.Tensor]]
+
+
 class ClosedFormTerm:
     """A solver term (``term(objective, trajectory) -> (*B, M, d)``) with a closed-form linearisation.
 

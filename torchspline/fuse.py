@@ -260,7 +260,10 @@ def fuse_tracks(
         def track_term(o, reference, t, rows, depth):
             return o.tracks(t, gated.select(rows), reference_trajectory=reference, inverse_depth=depth)
 
-        landmark_term = LandmarkTerm(track_term, gated.landmark)
+        def track_linearisation(o, reference, t, rows, depth):
+            return o.tracks.linearised(reference, t, gated.select(rows), depth)
+
+        landmark_term = LandmarkTerm(track_term, gated.landmark, linearise=track_linearisation)
         return landmark_levenberg_marquardt(
             objective, trajectory, imu_terms, [landmark_term], residual.inverse_depth,
             max_iterations=max_iterations, tolerance=tolerance, callback=progress,

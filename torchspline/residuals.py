@@ -18,7 +18,7 @@ from typing import Literal, NamedTuple
 import torch
 from torch import nn
 
-from ._term_linearisation import ClosedFormTerm, TermLinearisation
+from ._term_linearisation import ClosedFormTerm, LandmarkLinearisation, TermLinearisation
 from ._validation import check_positive
 from .errors import TorchsplineError
 from .imu import ImuModel
@@ -340,6 +340,58 @@ class InverseDepthReprojectionResidual(nn.Module):
         residual = (pixels - data.pixels) / self.sigma_px
         mask = valid if data.mask is None else valid & data.mask
         return reduce_residuals(_robust(residual, self.kernel), mask, self.reduction)
+
+    def linearised(
+        self,
+        reference_trajectory: SE3Spline | SplitSpline,
+        trajectory: SE3Spline | SplitSpline,
+        data: FeatureTracks,
+        inverse_depth: torch.Tensor,
+    ) -> LandmarkLinearisation | None:
+        """:meth:`forward`'s residuals ``(O, 2)`` with their Jacobians in closed form
+        (:meth:`~torchspline.rig.CameraRig.linearised_relative_projection`; a robust kernel's scaling by
+        :meth:`RobustKernel.scale_with_jacobian`), for unbatched tracks and each observation's own
+        inverse depth ``(O,)``; None with a reduction or estimated intrinsics."""
+        if self.reduction != "none" or data.t_cam_s.ndim != 1:
+            return None
+        index = data.landmark
+        pixels_ref = data.reference_pixels[index]
+        ray = self.rig.camera.unproject(pixels_ref)
+        found = self.rig.linearised_relative_projection(
+            reference_trajectory,
+            trajectory,
+            data.reference_t_cam_s[index],
+            pixels_ref[..., 1],
+            ray,
+            inverse_depth,
+            data.t_cam_s,
+            data.pixels[..., 1],
+        )
+        if found is None:
+            return None
+        scale = 1.0 / self.sigma_px
+        residual = (found.pixels - data.pixels) * scale
+        d_reference, d_observation, d_depth = found.d_reference * scale, found.d_observation * scale, found.d_depth * scale
+        parameters = [] if found.d_extrinsic is None else [(self.rig.cam_imu_tangent, found.d_extrinsic * scale)]
+        if self.kernel is not None:
+            residual, w = self.kernel.scale_with_jacobian(residual)
+            d_reference, d_observation = w @ d_reference, w @ d_observation
+            d_depth = (w @ d_depth.unsqueeze(-1)).squeeze(-1)
+            parameters = [(p, w @ j) for p, j in parameters]
+        mask = found.valid if data.mask is None else found.valid & data.mask
+
+        def keep(x: torch.Tensor) -> torch.Tensor:
+            return torch.where(mask.reshape(*mask.shape, *([1] * (x.ndim - 1))), x, torch.zeros_like(x))
+
+        return LandmarkLinearisation(
+            keep(residual),
+            keep(d_reference),
+            keep(d_observation),
+            _POSE_OUTPUTS,
+            keep(d_depth),
+            [(p, keep(j)) for p, j in parameters],
+            found.query_time,
+        )
 
 
 class SplineFusionObjective(nn.Module):

@@ -27,7 +27,7 @@ from .camera import CameraModel
 from .lie import cross3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, right_jacobian_se3
 from .spline import SE3Spline, SplitSpline
 
-__all__ = ["CameraRig", "LinearisedProjection"]
+__all__ = ["CameraRig", "LinearisedProjection", "LinearisedRelativeProjection"]
 
 RowTime = Literal["measured", "exact"]
 
@@ -51,6 +51,30 @@ class LinearisedProjection(NamedTuple):
     d_pose: torch.Tensor
     d_extrinsic: torch.Tensor | None
     query_time: list[tuple[nn.Parameter, torch.Tensor]]
+
+
+class LinearisedRelativeProjection(NamedTuple):
+    """:meth:`CameraRig.linearised_relative_projection`'s prediction of ``n`` observations and its first
+    derivatives.
+
+    Attributes:
+        pixels: ``(n, 2)``.
+        valid: ``(n,)``: in front of the observing camera.
+        d_reference: ``(n, 2, 6)`` in the reference query's ``[e, position]``.
+        d_observation: ``(n, 2, 6)`` in the observation query's ``[e, position]``.
+        d_depth: ``(n, 2)`` in the inverse depth.
+        d_extrinsic: ``(n, 2, 6)`` in ``cam_imu_tangent``, or None where it is frozen.
+        query_time: ``(parameter, (n,), (n,))``: the derivatives of the reference's and the
+            observation's query times in the time shift and (rolling shutter) the line delay.
+    """
+
+    pixels: torch.Tensor
+    valid: torch.Tensor
+    d_reference: torch.Tensor
+    d_observation: torch.Tensor
+    d_depth: torch.Tensor
+    d_extrinsic: torch.Tensor | None
+    query_time: list[tuple[nn.Parameter, torch.Tensor, torch.Tensor]]
 
 
 class CameraRig(nn.Module):
@@ -210,6 +234,82 @@ class CameraRig(nn.Module):
         if self.line_delay.requires_grad and not self.is_global_shutter:
             query_time.append((self.line_delay, rows.to(torch.float64).expand(valid.shape)))
         return LinearisedProjection(pixels, valid, d_pose, d_extrinsic, query_time)
+
+    def linearised_relative_projection(
+        self,
+        reference: SE3Spline | SplitSpline,
+        trajectory: SE3Spline | SplitSpline,
+        t_reference: torch.Tensor,
+        rows_reference: torch.Tensor,
+        ray: torch.Tensor,
+        inverse_depth: torch.Tensor,
+        t_cam: torch.Tensor,
+        rows: torch.Tensor,
+    ) -> LinearisedRelativeProjection | None:
+        r"""The image of an inverse-depth landmark (:class:`~torchspline.residuals.InverseDepthReprojectionResidual`)
+        with its Jacobians in closed form, evaluating each trajectory once; None where the camera's
+        intrinsics are estimated.
+
+        Frame ``a`` (the reference, at its measured row's time on ``reference``) holds the ray ``f`` at
+        inverse depth :math:`\rho`; frame ``b`` (the observation, on ``trajectory``) sees
+        :math:`h = R_{ba} f + \rho\, t_{ba}`. With the IMU poses :math:`(R_a, p_a)`, :math:`(R_b, p_b)`,
+        :math:`T_{ic} = T_{ci}^{-1}`, :math:`\ell = R_{ic} f + \rho\, p_{ic}`,
+        :math:`q = R_a \ell + \rho (p_a - R_b p_{ic} - p_b)` and :math:`s = R_b^\top q`, so that
+        :math:`h = R_{ci} s`: :math:`\partial h/\partial e_a = -R_{ci} R_b^\top R_a [\ell]_\times`,
+        :math:`\partial h/\partial p_a = \rho R_{ci} R_b^\top = -\partial h/\partial p_b`,
+        :math:`\partial h/\partial e_b = R_{ci} ([s]_\times + \rho [p_{ic}]_\times)`,
+        :math:`\partial h/\partial \rho = t_{ba}`; a left step :math:`\epsilon = J_l(\phi)\,\delta` of
+        ``T_cam_imu`` turns :math:`T_{ba}` into :math:`\exp(\epsilon) T_{ba} \exp(-\epsilon)`, which moves
+        :math:`h` by :math:`[\rho (I - R_{ba}),\; R_{ba} [f]_\times - [h]_\times]\,\epsilon`. Both query
+        times move by 1 per second of time shift and by their rows per second of line delay.
+
+        Args:
+            reference: ``T_world_imu`` evaluated at the references' row times.
+            trajectory: ``T_world_imu`` evaluated at the observations' row times.
+            t_reference: the reference frames' times on the camera clock, ``(n,)``.
+            rows_reference: the reference pixels' rows, ``(n,)``.
+            ray: the reference pixels unprojected to ``z = 1``, ``(n, 3)``.
+            inverse_depth: ``(n,)``.
+            t_cam: the observations' frame times on the camera clock, ``(n,)``.
+            rows: the observed pixels' rows, ``(n,)``.
+
+        Returns:
+            A :class:`LinearisedRelativeProjection`, or None.
+        """
+        out_a = reference.evaluate(self.exposure_time(t_reference, rows_reference), derivatives=0)
+        out_b = trajectory.evaluate(self.exposure_time(t_cam, rows), derivatives=0)
+        rotation_a, position_a = out_a.pose[..., :3, :3], out_a.pose[..., :3, 3]
+        rotation_b, position_b = out_b.pose[..., :3, :3], out_b.pose[..., :3, 3]
+        dtype = rotation_a.dtype
+        cam_imu = self.T_cam_imu().detach().to(dtype)
+        rotation_ci, translation_ci = cam_imu[..., :3, :3], cam_imu[..., :3, 3]
+        position_ic = -mat_t_vec(rotation_ci, translation_ci)  # T_ic's translation
+        ray, rho = ray.to(dtype), inverse_depth.to(dtype).unsqueeze(-1)
+        lever = mat_t_vec(rotation_ci, ray) + rho * position_ic
+        baseline = matvec(rotation_a, position_ic) + position_a - matvec(rotation_b, position_ic) - position_b  # p_wc,a - p_wc,b
+        s = mat_t_vec(rotation_b, matvec(rotation_a, lever) + rho * (position_a - matvec(rotation_b, position_ic) - position_b))
+        h = matvec(rotation_ci, s)
+        found = self.camera.project_with_jacobian(h.unsqueeze(-2))
+        if found is None:
+            return None
+        pixels, valid, d_pixels = found[0].squeeze(-2), found[1].squeeze(-1), found[2].squeeze(-3)
+        to_cam = rotation_ci @ rotation_b.mT  # R_ci R_b^T
+        d_h_a = torch.cat([-(to_cam @ rotation_a @ hat_so3(lever)), rho.unsqueeze(-1) * to_cam], -1)
+        d_h_b = torch.cat([rotation_ci @ (hat_so3(s) + rho.unsqueeze(-1) * hat_so3(position_ic)), -rho.unsqueeze(-1) * to_cam], -1)
+        d_depth = (d_pixels @ matvec(to_cam, baseline).unsqueeze(-1)).squeeze(-1)
+        d_extrinsic = None
+        if self.cam_imu_tangent.requires_grad:
+            relative = to_cam @ rotation_a @ rotation_ci.mT  # R_ba
+            eye = torch.eye(3, dtype=dtype, device=h.device)
+            step = torch.cat([rho.unsqueeze(-1) * (eye - relative), relative @ hat_so3(ray) - hat_so3(h)], -1)
+            d_extrinsic = d_pixels @ step @ right_jacobian_se3(-self.cam_imu_tangent.detach()).to(dtype)  # J_l(phi)
+        query_time = []
+        if self.timeshift.requires_grad:
+            ones = torch.ones_like(rho.squeeze(-1))
+            query_time.append((self.timeshift, ones, ones))
+        if self.line_delay.requires_grad:
+            query_time.append((self.line_delay, rows_reference.to(dtype), rows.to(dtype)))
+        return LinearisedRelativeProjection(pixels, valid, d_pixels @ d_h_a, d_pixels @ d_h_b, d_depth, d_extrinsic, query_time)
 
     def project(
         self,

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from .._term_linearisation import LandmarkLinearisation
 from ..errors import ShapeError, TorchsplineError
 from ..spline import SE3Spline, SplitSpline
 from ._system import (
@@ -67,11 +68,16 @@ class LandmarkTerm:
             (module docstring).
         landmark: the landmark each observation reads, int64 ``(R,)``, indexing the inverse depths.
         chunk_rows: observations linearised at once (memory grows with it).
+        linearise: optional, the same arguments ``-> LandmarkLinearisation | None``
+            (:class:`~torchspline._term_linearisation.LandmarkLinearisation`): the residuals with their
+            Jacobians in closed form, evaluating each trajectory once; where it gives None (or is
+            absent) the rows are linearised by forward mode through ``residual``.
     """
 
     residual: Callable[..., torch.Tensor]
     landmark: torch.Tensor
     chunk_rows: int = 4096
+    linearise: Callable[..., LandmarkLinearisation | None] | None = None
 
     def __post_init__(self) -> None:
         if self.landmark.ndim != 1 or self.landmark.dtype != torch.int64:
@@ -178,6 +184,10 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
         for start in range(0, total_rows, term.chunk_rows):
             rows = torch.arange(start, min(start + term.chunk_rows, total_rows), device=device)
             landmark = term.landmark[rows]
+            if term.linearise is not None and _add_closed_form(
+                system, objective, spline, linearisation, term, rows, landmark, depth, offsets, sizes, globals_
+            ):
+                continue
 
             # Two passes, as in solvers._system._linearise: both trajectories' outputs with their
             # derivatives per query and which globals the term reads at all, then forward mode through
@@ -238,6 +248,51 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
                 residual.to(dtype),
             )
     return system
+
+
+def _add_closed_form(system, objective, spline, linearisation, term, rows, landmark, depth, offsets, sizes, globals_) -> bool:
+    """A chunk of a landmark term's rows added to ``system`` from its closed form
+    (``LandmarkTerm.linearise``), the chain rule through both trajectories' recorded output
+    Jacobians and time derivatives; False (nothing added) where it has none."""
+    recorders = (_RecordingTrajectory(spline, linearisation), _RecordingTrajectory(spline, linearisation))
+    with torch.no_grad():
+        found = term.linearise(objective, *recorders, rows, depth[landmark])
+    if found is None:
+        return False
+    if any(len(r.records) != 1 for r in recorders):
+        raise TorchsplineError(
+            "a landmark term's closed form must evaluate each trajectory exactly once, "
+            f"got {len(recorders[0].records)} and {len(recorders[1].records)} evaluations"
+        )
+    dtype, device, order = spline.control_tangent.dtype, spline.control_tangent.device, spline.order
+    record_a, record_b = recorders[0].records[0], recorders[1].records[0]
+    residual = found.residual.to(dtype)
+    n, d = residual.shape
+    if record_a.segment.shape != (n,) or record_b.segment.shape != (n,):
+        raise TorchsplineError(
+            f"a landmark term must query each trajectory once per row: {n} rows, queries {tuple(record_a.segment.shape)} and "
+            f"{tuple(record_b.segment.shape)}"
+        )
+    outputs = torch.tensor(found.outputs, dtype=torch.int64, device=device)
+    d_a, d_b = found.d_reference.to(dtype), found.d_observation.to(dtype)
+    pieces = [d_a @ record_a.d_local[:, outputs], d_b @ record_b.d_local[:, outputs]]
+    local = torch.arange(order * 6, device=device)
+    columns = [record_a.segment.unsqueeze(-1) * 6 + local, record_b.segment.unsqueeze(-1) * 6 + local]
+    direct = {id(p): j for p, j in found.parameters}
+    through_time = {id(p): (ja, jb) for p, ja, jb in found.query_time}
+    time_a = (d_a @ record_a.d_time[:, outputs].unsqueeze(-1)).squeeze(-1) if through_time else None
+    time_b = (d_b @ record_b.d_time[:, outputs].unsqueeze(-1)).squeeze(-1) if through_time else None
+    for i, (_, p) in enumerate(globals_):
+        block = direct[id(p)].to(dtype).reshape(n, d, sizes[i]) if id(p) in direct else None
+        if id(p) in through_time:
+            ja, jb = (j.to(dtype).reshape(n, 1, sizes[i]) for j in through_time[id(p)])
+            shifted = time_a.unsqueeze(-1) * ja + time_b.unsqueeze(-1) * jb
+            block = shifted if block is None else block + shifted
+        if block is not None:
+            pieces.append(block)
+            columns.append(torch.arange(offsets[i], offsets[i] + sizes[i], device=device).expand(n, -1))
+    system.add_rows(torch.cat(pieces, -1), torch.cat(columns, -1), found.d_depth.to(dtype), landmark, residual)
+    return True
 
 
 def landmark_levenberg_marquardt(
