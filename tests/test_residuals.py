@@ -163,6 +163,18 @@ def test_robust_kernels():
         Huber(0.0)
 
 
+@pytest.mark.parametrize("kernel", [Huber(1.0), Cauchy(2.0)], ids=["huber", "cauchy"])
+def test_robust_scale_with_jacobian(kernel):
+    # The closed-form terms' kernel Jacobian f I + 2 f' r r^T against forward mode through scale():
+    # zero, quadratic-zone and linear-zone residuals, 2- and 3-vectors.
+    for d in (2, 3):
+        r = torch.cat([torch.zeros(1, d, dtype=F64), 0.1 * torch.ones(1, d, dtype=F64), torch.randn(20, d, dtype=F64) * 3.0])
+        scaled, jacobian = kernel.scale_with_jacobian(r)
+        assert torch.equal(scaled, kernel.scale(r))
+        expected = torch.func.vmap(torch.func.jacfwd(lambda x: kernel.scale(x.unsqueeze(0))[0]))(r)
+        torch.testing.assert_close(jacobian, expected, rtol=1e-12, atol=1e-14)
+
+
 def test_masks_and_reductions():
     r = torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]], dtype=F64)
     mask = torch.tensor([True, False, True])

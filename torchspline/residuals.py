@@ -55,20 +55,23 @@ class RobustKernel:
 
     def scale(self, residual: torch.Tensor) -> torch.Tensor:
         """``residual * sqrt(rho(s) / s)`` for ``(..., d)`` residuals (1 where ``s`` is 0)."""
-        s = residual.square().sum(-1, keepdim=True)
-        tiny = torch.finfo(s.dtype).tiny
-        positive = s > tiny
+        return residual * self._factor(residual.square().sum(-1, keepdim=True))
+
+    def _factor(self, s: torch.Tensor) -> torch.Tensor:
+        """``sqrt(rho(s) / s)`` of squared norms ``s``, 1 where ``s`` is 0."""
+        positive = s > torch.finfo(s.dtype).tiny
         safe = torch.where(positive, s, torch.ones_like(s))
-        factor = torch.where(positive, (self.rho(safe) / safe).clamp_min(0).sqrt(), torch.ones_like(s))
-        return residual * factor
+        return torch.where(positive, (self.rho(safe) / safe).clamp_min(0).sqrt(), torch.ones_like(s))
 
     def scale_with_jacobian(self, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`scale` and its Jacobian in the residual, ``(..., d)`` and ``(..., d, d)``, by forward
-        mode through :meth:`scale`: each vector's scaling reads that vector only, so ``d`` tangent
-        directions (one unit vector in every row) give every row's Jacobian."""
+        """:meth:`scale` and its Jacobian in the residual, ``(..., d)`` and ``(..., d, d)``:
+        ``f I + 2 f'(s) r r^T`` with the factor ``f`` and its derivative in ``s = |r|^2`` by forward
+        mode through :meth:`_factor` (one tangent direction, every row's own)."""
+        s = residual.square().sum(-1, keepdim=True)
+        factor, slope = torch.func.jvp(self._factor, (s,), (torch.ones_like(s),))
         eye = torch.eye(residual.shape[-1], dtype=residual.dtype, device=residual.device)
-        columns = [torch.func.jvp(self.scale, (residual,), (unit.expand(residual.shape),)) for unit in eye]
-        return columns[0][0], torch.stack([tangent for _, tangent in columns], -1)
+        jacobian = factor.unsqueeze(-1) * eye + (2.0 * slope.unsqueeze(-1)) * residual.unsqueeze(-1) * residual.unsqueeze(-2)
+        return residual * factor, jacobian
 
 
 class Huber(RobustKernel):
