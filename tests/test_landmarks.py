@@ -225,6 +225,14 @@ def test_contract(problem):
     doubled = LandmarkTerm(lambda o, a, b, rows, depth: term(o, a, b, rows, depth).repeat(2, 1), tracks.landmark)
     with pytest.raises(TorchsplineError, match="once per row"):
         landmark_levenberg_marquardt(copied, copied.trajectory, terms, [doubled], copied.tracks.inverse_depth, max_iterations=1)
+
+    def linearise_twice(o, a, b, rows, depth):
+        o.tracks.linearised(a, b, tracks.select(rows), depth)
+        return o.tracks.linearised(a, b, tracks.select(rows), depth)
+
+    closed_twice = LandmarkTerm(term, tracks.landmark, linearise=linearise_twice)
+    with pytest.raises(TorchsplineError, match="closed form must evaluate each trajectory exactly once"):
+        landmark_levenberg_marquardt(copied, copied.trajectory, terms, [closed_twice], copied.tracks.inverse_depth, max_iterations=1)
     batched = SE3Spline.from_poses(torch.eye(4, dtype=F64).expand(2, 6, 4, 4), 0.1)
     with pytest.raises(ShapeError, match="unbatched"):
         landmark_levenberg_marquardt(objective, batched, terms, landmark_terms, residual.inverse_depth)

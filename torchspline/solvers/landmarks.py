@@ -24,7 +24,9 @@ linearised as the terms of :mod:`~torchspline.solvers.lm` are: both trajectories
 derivatives per query first, then ``torch.func.jacfwd`` through the term with each trajectory replayed
 as a first-order function of its own output increment, which gives every row's blocks at both
 segments; an increment shared by all rows stands for "this row's inverse depth" (a row reads one
-landmark). Rows are linearised in chunks to bound memory. The other terms are those of :mod:`~torchspline.solvers.lm` (IMU, priors).
+landmark). A term that knows its Jacobians (``LandmarkTerm.linearise``, as :func:`~torchspline.fuse.fuse_tracks`'
+feature tracks do) returns them in both queries' outputs, the inverse depth and the globals in place of
+that second pass. Rows are linearised in chunks to bound memory. The other terms are those of :mod:`~torchspline.solvers.lm` (IMU, priors).
 
 Only unbatched problems are taken. The gauge (a translation and a yaw, for visual-inertial data) is
 left to the damping: no step is forced along it.
@@ -257,7 +259,7 @@ def _add_closed_form(system, objective, spline, linearisation, term, rows, landm
     recorders = (_RecordingTrajectory(spline, linearisation), _RecordingTrajectory(spline, linearisation))
     with torch.no_grad():
         found = term.linearise(objective, *recorders, rows, depth[landmark])
-    if found is None:
+    if found is None or (found.query_time and any(r.records and r.records[0].d_time is None for r in recorders)):
         return False
     if any(len(r.records) != 1 for r in recorders):
         raise TorchsplineError(
