@@ -1,7 +1,7 @@
 """The one prepared device check: CUDA gives the CPU's answers, and how fast it is.
 
 Run it when a GPU is lent (the ``device`` tool: ``python benchmarks/gpu_check.py --out $OUT``, a few
-minutes), and as a dry run anywhere with ``--device cpu --quick``. Three parts, each compared with the
+minutes), and as a dry run anywhere with ``--device cpu --quick``. Four parts, each compared with the
 CPU before it is timed:
 
 1. Spline evaluation: an SE(3) spline through 1000 control poses at 1M random times with two
@@ -12,6 +12,9 @@ CPU before it is timed:
    sequential.
 3. A gradient through the fit (implicit function theorem, ``levenberg_marquardt(differentiable=True)``)
    on a 2 s problem: the CUDA gradient against the CPU's.
+4. One linearisation of a camera-IMU calibration's target term (``benchmarks/linearisation.py`` (f):
+   400 frames x 120 corners, Huber, radtan; global and rolling shutter) in closed form: the normal
+   equations against the CPU's, and ms per linearisation in closed form and by forward mode.
 
 Prints markdown tables and writes ``gpu_check.json`` into ``--out`` (default: the current folder).
 """
@@ -148,6 +151,37 @@ def implicit_gradient(device: torch.device) -> dict:
     return dict(relative_difference=relative)
 
 
+def camera_terms(device: torch.device, frames: int) -> list[dict]:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from linearisation import target_problem
+
+    from torchspline.residuals import target_term
+    from torchspline.solvers._system import _global_parameters, _linearise
+
+    rows = []
+    print("| target term | shutter | max relative difference from the CPU | closed form (ms) | forward mode (ms) |")
+    print("|---|---|---:|---:|---:|")
+    for rolling in (False, True):
+        systems, timed = [], {}
+        for where in (torch.device("cpu"), device):
+            objective, spline, data = target_problem(rolling, where, frames=frames)
+            globals_ = _global_parameters(objective, spline)
+            closed, forward = target_term(data), lambda obj, traj, data=data: obj.target(traj, data)
+            with torch.no_grad():
+                found = _linearise(objective, spline, [closed], globals_)
+                systems.append([x.cpu() for x in (found[0].band, *found[1:5])])
+                if where == device:
+                    for name, term in (("closed", closed), ("forward", forward)):
+                        timed[name] = best_of(lambda term=term: _linearise(objective, spline, [term], globals_), device)
+        difference = max(float((a - b).abs().max() / b.abs().max()) for a, b in zip(systems[1], systems[0]) if b.numel())
+        shutter = "rolling" if rolling else "global"
+        print(f"| {frames} x 120 corners | {shutter} | {difference:.1e} | {1e3 * timed['closed']:.1f} | {1e3 * timed['forward']:.1f} |")
+        rows.append(dict(shutter=shutter, relative_difference=difference, closed_s=timed["closed"], forward_s=timed["forward"]))
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
@@ -160,6 +194,7 @@ def main() -> None:
     report = dict(device=name, torch=torch.__version__)
     report["spline_evaluation"] = spline_evaluation(device, 10_000 if args.quick else 1_000_000)
     report["implicit_gradient"] = implicit_gradient(device)
+    report["camera_terms"] = camera_terms(device, 40 if args.quick else 400)
     report["batched_fits"] = batched_fits(device, [1, 2] if args.quick else [1, 2, 8, 32], 2 if args.quick else 8)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     (Path(args.out) / "gpu_check.json").write_text(json.dumps(report, indent=2))

@@ -210,26 +210,34 @@ def camera_projection() -> None:
         print(f"    {name:12s} {1e3 * times[0]:6.1f} / {1e3 * times[1]:6.1f} ms")
 
 
-def target_linearisation() -> None:
-    print("(f) one linearisation of a target term, 400 frames x 120 corners (closed form / forward mode)")
+def target_problem(rolling: bool, device: torch.device | str = "cpu", frames: int = 400, corners: int = 120):
+    """(f)'s problem: ``(objective, spline, data)``, a camera-IMU calibration's target term (Huber,
+    radtan) on a 20 s trajectory, the same numbers on every device."""
     gen = torch.Generator().manual_seed(0)
     spline = SE3Spline.from_poses(exp_se3(0.3 * torch.randn(201, 6, generator=gen, dtype=F64)), dt=0.1)
     camera = CameraModel(
         torch.tensor([458.654, 457.296, 367.215, 248.375], dtype=F64), "radtan", torch.tensor([-0.2834, 0.0740, 1.9e-4, 1.8e-5], dtype=F64)
     )
     start, end = spline.time_range
-    t_cam = torch.linspace(start + 0.1, end - 0.2, 400, dtype=F64)
+    t_cam = torch.linspace(start + 0.1, end - 0.2, frames, dtype=F64)
+    extrinsic = exp_se3(torch.tensor([0.05, -0.03, 0.02, 0.3, 0.2, -0.1], dtype=F64))
+    rig = CameraRig(camera, extrinsic, line_delay=3e-5 if rolling else 0.0, estimate_line_delay=rolling)
+    with torch.no_grad():
+        world_cam = spline.evaluate(t_cam).pose @ torch.linalg.inv(rig.T_cam_imu())
+        across = torch.rand(frames, corners, 2, generator=gen, dtype=F64) - 0.5
+        points_cam = torch.cat([across, torch.ones(frames, corners, 1, dtype=F64)], -1)
+        points = (world_cam[:, None, :3, :3] @ points_cam.unsqueeze(-1)).squeeze(-1) + world_cam[:, None, :3, 3]
+        pixels = camera.project(points_cam)[0] + 2.0 * torch.randn(frames, corners, 2, generator=gen, dtype=F64)
+    objective = torch.nn.Module()
+    objective.trajectory, objective.target = spline, ReprojectionResidual(rig, kernel=Huber(3.0))
+    data = TargetObservations(t_cam.to(device), pixels.to(device), points.to(device))
+    return objective.to(device), objective.trajectory, data
+
+
+def target_linearisation() -> None:
+    print("(f) one linearisation of a target term, 400 frames x 120 corners (closed form / forward mode)")
     for rolling in (False, True):
-        extrinsic = exp_se3(torch.tensor([0.05, -0.03, 0.02, 0.3, 0.2, -0.1], dtype=F64))
-        rig = CameraRig(camera, extrinsic, line_delay=3e-5 if rolling else 0.0, estimate_line_delay=rolling)
-        with torch.no_grad():
-            world_cam = spline.evaluate(t_cam).pose @ torch.linalg.inv(rig.T_cam_imu())
-            points_cam = torch.cat([torch.rand(400, 120, 2, generator=gen, dtype=F64) - 0.5, torch.ones(400, 120, 1, dtype=F64)], -1)
-            points = (world_cam[:, None, :3, :3] @ points_cam.unsqueeze(-1)).squeeze(-1) + world_cam[:, None, :3, 3]
-            pixels = camera.project(points_cam)[0] + 2.0 * torch.randn(400, 120, 2, generator=gen, dtype=F64)
-        data = TargetObservations(t_cam, pixels, points)
-        objective = torch.nn.Module()
-        objective.trajectory, objective.target = spline, ReprojectionResidual(rig, kernel=Huber(3.0))
+        objective, spline, data = target_problem(rolling)
         globals_ = _global_parameters(objective, spline)
         closed, forward = target_term(data), lambda obj, traj: obj.target(traj, data)
         with torch.no_grad():
