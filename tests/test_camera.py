@@ -211,6 +211,33 @@ def test_fixed_camera_projection_has_kornias_derivatives(model):
     assert torch.autograd.gradcheck(lambda p: cam.project(p)[0], (points.clone().requires_grad_(),), check_forward_ad=True)
 
 
+@pytest.mark.grad
+@pytest.mark.parametrize("model", MODELS)
+def test_projection_without_derivatives_skips_the_jacobian_only(model):
+    # Where nothing can differentiate (no_grad, no transform, no dual level) project() leaves out the
+    # per-point Jacobians: the same pixels to the bit; under no_grad, torch.func.jacfwd (the solvers'
+    # forward mode) and forward-mode dual numbers still get kornia's derivatives.
+    cam = camera(model)
+    points = random_points(7, MAX_RADIUS[model], seed=7)
+    with torch.no_grad():
+        plain = cam.project(points)
+    assert torch.equal(plain[0], cam.project(points)[0].detach()) and torch.equal(plain[1], cam.project(points)[1])
+
+    def kornia_pixels(p):
+        return cam._project_safe(p, cam.intrinsics.unsqueeze(-2), cam.distortion_coeffs.unsqueeze(-2))
+
+    reference = torch.func.jacfwd(kornia_pixels)(points)
+    with torch.no_grad():
+        forward = torch.func.jacfwd(lambda p: cam.project(p)[0])(points)
+        tangent = torch.randn(points.shape, dtype=torch.float64)
+        with torch.autograd.forward_ad.dual_level():
+            dual = cam.project(torch.autograd.forward_ad.make_dual(points, tangent))[0]
+            pushed = torch.autograd.forward_ad.unpack_dual(dual).tangent
+    assert torch.allclose(forward, reference, atol=1e-9)
+    per_point = torch.stack([reference[n, :, n] for n in range(points.shape[0])])  # (N, 2, 3)
+    assert pushed is not None and torch.allclose(pushed, torch.einsum("nij,nj->ni", per_point, tangent), atol=1e-9)
+
+
 @pytest.mark.parametrize("model", MODELS)
 def test_project_with_jacobian_gives_the_pixels_and_their_jacobian(model):
     # The closed-form terms' projection: project()'s pixels and validity, and the Jacobian of

@@ -134,6 +134,14 @@ def _radtan(x: torch.Tensor, y: torch.Tensor, coeffs: torch.Tensor) -> tuple[tor
     return xd, yd, a, b, d
 
 
+def _derivatives_possible() -> bool:
+    """Whether anything may differentiate the current computation: autograd recording, a torch.func
+    transform or an open forward-mode dual level."""
+    return (
+        torch.is_grad_enabled() or torch._C._functorch.peek_interpreter_stack() is not None or torch.autograd.forward_ad._current_level >= 0
+    )
+
+
 class CameraModel(nn.Module):
     """A pinhole camera with no, radial-tangential or equidistant (fisheye) distortion, as in Kalibr.
 
@@ -360,9 +368,9 @@ class CameraModel(nn.Module):
         in_front = z > self.min_depth
         safe_z = torch.where(in_front, z, torch.ones_like(z))
         safe_points = torch.cat([points_cam[..., :2], safe_z.unsqueeze(-1)], dim=-1)
-        if self._parameters_fixed():
+        if self._parameters_fixed() and _derivatives_possible():
             pixels = self._project_linearised(safe_points, intrinsics, coeffs)
-        else:
+        else:  # also where no derivative can be taken (costs): the same pixels without the Jacobians
             pixels = self._project_safe(safe_points, intrinsics, coeffs)
         valid = in_front & torch.isfinite(pixels).all(dim=-1)
         return pixels, valid
