@@ -220,6 +220,21 @@ def test_refinement_jacobian_in_closed_form_equals_forward_mode(scene):
     assert _linearised_reprojection(estimated, poses, points, pixels, mask) is None
 
 
+def test_gravity_and_bias_repeat_to_the_bit():
+    # The same input gives the same answer whatever the process's memory looks like (LAPACK's default
+    # least-squares driver on the CPU did not: repeated calibrations of one recording differed).
+    gen = torch.Generator().manual_seed(4)
+    rotation = exp_so3(0.5 * torch.randn(5000, 3, generator=gen, dtype=F64))
+    acceleration = torch.randn(5000, 3, generator=gen, dtype=F64)
+    accelerometer = torch.randn(5000, 3, generator=gen, dtype=F64)
+    first = initial_gravity_and_bias(rotation, acceleration, accelerometer)
+    churn = []
+    for i in range(30):
+        churn.append(torch.empty(1 + (i * 7919) % 50000, dtype=F64))  # other allocations in between
+        again = initial_gravity_and_bias(rotation.clone(), acceleration.clone(), accelerometer.clone())
+        assert torch.equal(again[0], first[0]) and torch.equal(again[1], first[1]) and again[2] == first[2]
+
+
 def test_kornia_dlt_rejects_the_planar_grid():
     # Why target_poses_pnp starts planar frames from a homography (numbers in _initial_poses).
     points = TARGET.unsqueeze(0)

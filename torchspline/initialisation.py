@@ -127,7 +127,11 @@ def initial_gravity_and_bias(
             "the IMU's attitude must vary about at least two axes to separate gravity from the accelerometer bias: "
             f"expected a singular-value ratio >= {min_excitation}, got {float(singular[-1] / singular[0]):.3g}"
         )
-    solution = torch.linalg.lstsq(design, rhs.unsqueeze(-1)).solution.squeeze(-1)
+    # driver="gelsd" (SVD): the CPU default, gelsy, gave a different last bit for the same input in 88
+    # of 100 calls on this project's VM (torch 2.13.0, MKL), depending on the process's memory, and made
+    # repeated calibrations of one recording differ by up to 3e-11; gelsd and gels repeat to the bit.
+    driver = "gelsd" if design.device.type == "cpu" else None
+    solution = torch.linalg.lstsq(design, rhs.unsqueeze(-1), driver=driver).solution.squeeze(-1)
     residual = (design @ solution - rhs).unflatten(0, (-1, 3))
     return solution[:3], solution[3:], float(residual.square().sum(-1).mean().sqrt())
 
