@@ -19,6 +19,15 @@ import torch
 from torch import nn
 
 
+def _keeper(mask: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``x`` with the rows where ``mask`` is False zeroed (``torch.where``: whatever they held)."""
+
+    def keep(x: torch.Tensor) -> torch.Tensor:
+        return torch.where(mask.reshape(*mask.shape, *([1] * (x.ndim - mask.ndim))), x, torch.zeros_like(x))
+
+    return keep
+
+
 class TermLinearisation(NamedTuple):
     """Residuals and their first derivatives at the current state.
 
@@ -47,9 +56,7 @@ class TermLinearisation(NamedTuple):
         """Rows where ``mask`` ``(*B, M)`` is False zeroed, values and derivatives (``torch.where``:
         whatever they held)."""
 
-        def keep(x: torch.Tensor) -> torch.Tensor:
-            return torch.where(mask.reshape(*mask.shape, *([1] * (x.ndim - mask.ndim))), x, torch.zeros_like(x))
-
+        keep = _keeper(mask)
         return self._replace(
             residual=keep(self.residual), d_outputs=keep(self.d_outputs), parameters=[(p, keep(j)) for p, j in self.parameters]
         )
@@ -77,6 +84,18 @@ class LandmarkLinearisation(NamedTuple):
     d_depth: torch.Tensor
     parameters: list[tuple[nn.Parameter, torch.Tensor]]
     query_time: list[tuple[nn.Parameter, torch.Tensor, torch.Tensor]]
+
+    def masked(self, mask: torch.Tensor) -> LandmarkLinearisation:
+        """Rows where ``mask`` ``(n,)`` is False zeroed, values and derivatives (as
+        :meth:`TermLinearisation.masked`)."""
+        keep = _keeper(mask)
+        return self._replace(
+            residual=keep(self.residual),
+            d_reference=keep(self.d_reference),
+            d_observation=keep(self.d_observation),
+            d_depth=keep(self.d_depth),
+            parameters=[(p, keep(j)) for p, j in self.parameters],
+        )
 
 
 class ClosedFormTerm:

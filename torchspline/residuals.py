@@ -382,19 +382,8 @@ class InverseDepthReprojectionResidual(nn.Module):
             d_depth = (w @ d_depth.unsqueeze(-1)).squeeze(-1)
             parameters = [(p, w @ j) for p, j in parameters]
         mask = found.valid if data.mask is None else found.valid & data.mask
-
-        def keep(x: torch.Tensor) -> torch.Tensor:
-            return torch.where(mask.reshape(*mask.shape, *([1] * (x.ndim - 1))), x, torch.zeros_like(x))
-
-        return LandmarkLinearisation(
-            keep(residual),
-            keep(d_reference),
-            keep(d_observation),
-            _POSE_OUTPUTS,
-            keep(d_depth),
-            [(p, keep(j)) for p, j in parameters],
-            found.query_time,
-        )
+        linearisation = LandmarkLinearisation(residual, d_reference, d_observation, _POSE_OUTPUTS, d_depth, parameters, found.query_time)
+        return linearisation.masked(mask)
 
 
 class SplineFusionObjective(nn.Module):

@@ -285,9 +285,10 @@ class CameraRig(nn.Module):
         rotation_ci, translation_ci = cam_imu[..., :3, :3], cam_imu[..., :3, 3]
         position_ic = -mat_t_vec(rotation_ci, translation_ci)  # T_ic's translation
         ray, rho = ray.to(dtype), inverse_depth.to(dtype).unsqueeze(-1)
-        lever = mat_t_vec(rotation_ci, ray) + rho * position_ic
+        ray_imu = mat_t_vec(rotation_ci, ray)
+        lever = ray_imu + rho * position_ic
         baseline = matvec(rotation_a, position_ic) + position_a - matvec(rotation_b, position_ic) - position_b  # p_wc,a - p_wc,b
-        s = mat_t_vec(rotation_b, matvec(rotation_a, lever) + rho * (position_a - matvec(rotation_b, position_ic) - position_b))
+        s = mat_t_vec(rotation_b, matvec(rotation_a, ray_imu) + rho * baseline)  # q = R_a l + rho (p_a - R_b p_ic - p_b)
         h = matvec(rotation_ci, s)
         found = self.camera.project_with_jacobian(h.unsqueeze(-2))
         if found is None:

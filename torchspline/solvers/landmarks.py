@@ -227,11 +227,7 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
                 )
             segment_a, segment_b = record_a.segment, record_b.segment
             rows_n, d = residual.shape
-            if segment_a.shape != (rows_n,) or segment_b.shape != (rows_n,):
-                raise TorchsplineError(
-                    f"a landmark term must query each trajectory once per row: {rows_n} rows, "
-                    f"queries {tuple(segment_a.shape)} and {tuple(segment_b.shape)}"
-                )
+            _check_one_query_per_row(rows_n, segment_a, segment_b)
             local = torch.arange(order * 6, device=device)
             pieces = [
                 jacobians[0].reshape(rows_n, d, -1).to(dtype) @ record_a.d_local.reshape(rows_n, -1, order * 6),
@@ -252,6 +248,14 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
     return system
 
 
+def _check_one_query_per_row(rows: int, segment_a: torch.Tensor, segment_b: torch.Tensor) -> None:
+    if segment_a.shape != (rows,) or segment_b.shape != (rows,):
+        raise TorchsplineError(
+            f"a landmark term must query each trajectory once per row: {rows} rows, "
+            f"queries {tuple(segment_a.shape)} and {tuple(segment_b.shape)}"
+        )
+
+
 def _add_closed_form(system, objective, spline, linearisation, term, rows, landmark, depth, offsets, sizes, globals_) -> bool:
     """A chunk of a landmark term's rows added to ``system`` from its closed form
     (``LandmarkTerm.linearise``), the chain rule through both trajectories' recorded output
@@ -270,11 +274,7 @@ def _add_closed_form(system, objective, spline, linearisation, term, rows, landm
     record_a, record_b = recorders[0].records[0], recorders[1].records[0]
     residual = found.residual.to(dtype)
     n, d = residual.shape
-    if record_a.segment.shape != (n,) or record_b.segment.shape != (n,):
-        raise TorchsplineError(
-            f"a landmark term must query each trajectory once per row: {n} rows, queries {tuple(record_a.segment.shape)} and "
-            f"{tuple(record_b.segment.shape)}"
-        )
+    _check_one_query_per_row(n, record_a.segment, record_b.segment)
     outputs = torch.tensor(found.outputs, dtype=torch.int64, device=device)
     d_a, d_b = found.d_reference.to(dtype), found.d_observation.to(dtype)
     pieces = [d_a @ record_a.d_local[:, outputs], d_b @ record_b.d_local[:, outputs]]
