@@ -126,15 +126,25 @@ class CameraRig(nn.Module):
             "line_delay": self.line_delay.detach().item(),
         }
 
+    def _imu_and_camera_points(
+        self, rotation_wi: torch.Tensor, position_wi: torch.Tensor, points_world: torch.Tensor, point_dims: int, *, detach: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """World points ``(..., 3)`` in the IMU frame of poses ``(R_wi, p_wi)`` that broadcast with them, and
+        in the camera frame; the extrinsic's batch dims lead, followed by ``point_dims`` point dims.
+        Returns ``(points_imu, points_cam, R_ci)``, with ``R_ci`` shaped to broadcast with the points."""
+        cam_imu = self.T_cam_imu()
+        cam_imu = (cam_imu.detach() if detach else cam_imu).to(rotation_wi.dtype)
+        expand = (...,) + (None,) * point_dims
+        rotation_ci, position_ci = cam_imu[expand + (slice(0, 3), slice(0, 3))], cam_imu[expand + (slice(0, 3), 3)]
+        points_imu = mat_t_vec(rotation_wi, points_world - position_wi)
+        return points_imu, matvec(rotation_ci, points_imu) + position_ci, rotation_ci
+
     def _camera_points(self, trajectory: SE3Spline | SplitSpline, t: torch.Tensor, points_world: torch.Tensor, derivative: bool):
         """World points in the camera frame at IMU times ``t`` ``(..., M)``: ``(..., M, 3)`` and, if asked,
         their time derivative."""
         out = trajectory.evaluate(t, derivatives=1 if derivative else 0)
         rotation_wi, position_wi = out.pose[..., :3, :3], out.pose[..., :3, 3]
-        cam_imu = self.T_cam_imu().to(rotation_wi.dtype)
-        rotation_ci, position_ci = cam_imu[..., None, :3, :3], cam_imu[..., None, :3, 3]
-        points_imu = mat_t_vec(rotation_wi, points_world - position_wi)
-        points_cam = matvec(rotation_ci, points_imu) + position_ci
+        points_imu, points_cam, rotation_ci = self._imu_and_camera_points(rotation_wi, position_wi, points_world, 1)
         if not derivative:
             return points_cam, None
         # d/dt R^T (P - p) = -w x (R^T (P - p)) - R^T v
@@ -170,9 +180,7 @@ class CameraRig(nn.Module):
         check_shape(points_world, "points_world", ("...", t_cam.shape[-1], points, 3))
         out = trajectory.evaluate(t_cam + self.timeshift, derivatives=0)
         rotation_wi, position_wi = out.pose[..., :3, :3].unsqueeze(-3), out.pose[..., :3, 3].unsqueeze(-2)
-        cam_imu = self.T_cam_imu().to(rotation_wi.dtype)
-        points_imu = mat_t_vec(rotation_wi, points_world - position_wi)
-        points_cam = matvec(cam_imu[..., None, None, :3, :3], points_imu) + cam_imu[..., None, None, :3, 3]
+        points_cam = self._imu_and_camera_points(rotation_wi, position_wi, points_world, 2)[1]
         pixels, valid = self.camera.project(points_cam.flatten(-3, -2))  # the camera's batch dims lead
         return pixels.unflatten(-2, (frames, points)), valid.unflatten(-1, (frames, points))
 
@@ -213,10 +221,7 @@ class CameraRig(nn.Module):
             pose = out.pose.unflatten(-3, (frames, points))
             rotation_wi, position_wi = pose[..., :3, :3], pose[..., :3, 3]
         dtype = rotation_wi.dtype
-        cam_imu = self.T_cam_imu().detach().to(dtype)
-        rotation_ci = cam_imu[..., None, None, :3, :3]
-        points_imu = mat_t_vec(rotation_wi, points_world - position_wi)
-        points_cam = matvec(rotation_ci, points_imu) + cam_imu[..., None, None, :3, 3]
+        points_imu, points_cam, rotation_ci = self._imu_and_camera_points(rotation_wi, position_wi, points_world, 2, detach=True)
         found = self.camera.project_with_jacobian(points_cam.flatten(-3, -2))
         if found is None:
             return None

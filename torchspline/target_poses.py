@@ -89,16 +89,24 @@ def _initial_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torch.T
     return poses
 
 
+def _camera_points(rotation: torch.Tensor, translation: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Target points ``(F, N, 3)`` in the camera frames of ``(R (F, 3, 3), t (F, 3))``."""
+    return matvec(rotation.unsqueeze(-3), points) + translation.unsqueeze(-2)
+
+
+def _observed(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``values`` ``(F, N, ...)`` with the unobserved points' entries (``mask`` ``(F, N)`` False) zero."""
+    mask = mask.reshape(*mask.shape, *(1,) * (values.ndim - mask.ndim))
+    return torch.where(mask, values, torch.zeros_like(values))
+
+
 def _reprojection(
     camera: CameraModel, cam_target: torch.Tensor, delta: torch.Tensor, points: torch.Tensor, pixels: torch.Tensor, mask: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Masked reprojection residuals ``(F, N, 2)`` of ``exp(delta) T_cam_target`` and whether every
     observed point lies in front of the camera ``(F,)``."""
-    rotation, translation = left_perturb_parts(delta, cam_target)
-    points_cam = matvec(rotation.unsqueeze(-3), points) + translation.unsqueeze(-2)
-    predicted, valid = camera.project(points_cam)
-    residual = torch.where(mask.unsqueeze(-1), predicted - pixels, torch.zeros_like(pixels))
-    return residual, (valid | ~mask).all(-1)
+    predicted, valid = camera.project(_camera_points(*left_perturb_parts(delta, cam_target), points))
+    return _observed(predicted - pixels, mask), (valid | ~mask).all(-1)
 
 
 def _linearised_reprojection(
@@ -107,16 +115,14 @@ def _linearised_reprojection(
     """:func:`_reprojection`'s residuals ``(F, N, 2)`` at ``delta = 0`` with their Jacobian in it
     ``(F, N, 2, 6)``, in closed form: a left increment moves a camera-frame point ``x`` by
     ``[I, -[x]x] delta``. None where the camera's parameters are estimated."""
-    points_cam = matvec(cam_target[..., None, :3, :3], points) + cam_target[..., None, :3, 3]
+    points_cam = _camera_points(cam_target[..., :3, :3], cam_target[..., :3, 3], points)
     found = camera.project_with_jacobian(points_cam)
     if found is None:
         return None
     predicted, _, d_pixels = found
     eye = torch.eye(3, dtype=points_cam.dtype, device=points_cam.device).expand(*points_cam.shape[:-1], 3, 3)
     jacobian = d_pixels @ torch.cat([eye, -hat_so3(points_cam)], -1)
-    observed = mask.unsqueeze(-1)
-    residual = torch.where(observed, predicted - pixels, torch.zeros_like(pixels))
-    return residual, torch.where(observed.unsqueeze(-1), jacobian, torch.zeros_like(jacobian))
+    return _observed(predicted - pixels, mask), _observed(jacobian, mask)
 
 
 def _refine_poses(
