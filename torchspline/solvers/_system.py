@@ -379,6 +379,26 @@ def _check_batch(residual: torch.Tensor, batch: tuple[int, ...]) -> None:
         raise TorchsplineError(f"a term's residuals must lead with the spline's batch shape {batch}, got shape {tuple(residual.shape)}")
 
 
+def global_blocks(globals_, sizes, lead, dtype, direct, through_time) -> tuple[list[int], list[torch.Tensor]]:
+    """A closed form's Jacobian blocks ``(*lead, size)`` in the globals it depends on, in ``dtype``:
+    each global's direct part (``direct[id(p)]``) plus, for each query time ``(d_time (*lead),
+    derivatives)``, the rows' derivative in that time times the time's derivative in the global
+    (``derivatives[id(p)]``, one value per row). Returns the indices of the globals with a block and
+    their blocks, in ``globals_``' order."""
+    *rows, d = lead
+    used, blocks = [], []
+    for i, ((_, p), size) in enumerate(zip(globals_, sizes)):
+        block = direct[id(p)].to(dtype).reshape(*rows, d, size) if id(p) in direct else None
+        for d_time, derivatives in through_time:
+            if id(p) in derivatives:
+                shifted = d_time.unsqueeze(-1) * derivatives[id(p)].to(dtype).reshape(*rows, 1, size)
+                block = shifted if block is None else block + shifted
+        if block is not None:
+            used.append(i)
+            blocks.append(block)
+    return used, blocks
+
+
 def _closed_form_jacobians(term, objective, spline, linearisation, globals_):
     """A :class:`~torchspline._term_linearisation.ClosedFormTerm`'s Jacobians, as
     :func:`_forward_jacobians` returns them, through the spline outputs' recorded Jacobians; None for
@@ -408,18 +428,10 @@ def _closed_form_jacobians(term, objective, spline, linearisation, globals_):
     d_time = None
     if found.query_time and record.d_time is not None:  # the residuals' derivative in their query time
         d_time = (d_outputs @ _per_row(record.d_time[..., outputs], residual, batch, 1).unsqueeze(-1)).squeeze(-1)
+    sizes = [math.prod(p.shape[nb:]) for _, p in globals_]
     direct = {id(p): j for p, j in found.parameters}
-    through_time = {id(p): j for p, j in found.query_time} if d_time is not None else {}
-    used, blocks = [], []
-    for i, (_, p) in enumerate(globals_):
-        size = math.prod(p.shape[nb:])
-        block = direct[id(p)].to(dtype).reshape(*batch, rows, d, size) if id(p) in direct else None
-        if id(p) in through_time:
-            shifted = d_time.unsqueeze(-1) * through_time[id(p)].to(dtype).reshape(*batch, rows, 1, size)
-            block = shifted if block is None else block + shifted
-        if block is not None:
-            used.append(i)
-            blocks.append(block)
+    through_time = [(d_time, {id(p): j for p, j in found.query_time})] if d_time is not None else []
+    used, blocks = global_blocks(globals_, sizes, (*batch, rows, d), dtype, direct, through_time)
     jac_g = torch.cat(blocks, -1) if blocks else r.new_zeros(*batch, rows, d, 0)
     return r, jac_l, jac_g, used, _per_row(record.segment, residual, batch, 0)
 

@@ -54,6 +54,7 @@ from ._system import (
     _LinearisedTrajectory,
     _reached_leaves,
     _RecordingTrajectory,
+    global_blocks,
     observed_or_one,
 )
 from .banded import SegmentBins
@@ -281,18 +282,14 @@ def _add_closed_form(system, objective, spline, linearisation, term, rows, landm
     local = torch.arange(order * 6, device=device)
     columns = [record_a.segment.unsqueeze(-1) * 6 + local, record_b.segment.unsqueeze(-1) * 6 + local]
     direct = {id(p): j for p, j in found.parameters}
-    through_time = {id(p): (ja, jb) for p, ja, jb in found.query_time}
-    time_a = (d_a @ record_a.d_time[:, outputs].unsqueeze(-1)).squeeze(-1) if through_time else None
-    time_b = (d_b @ record_b.d_time[:, outputs].unsqueeze(-1)).squeeze(-1) if through_time else None
-    for i, (_, p) in enumerate(globals_):
-        block = direct[id(p)].to(dtype).reshape(n, d, sizes[i]) if id(p) in direct else None
-        if id(p) in through_time:
-            ja, jb = (j.to(dtype).reshape(n, 1, sizes[i]) for j in through_time[id(p)])
-            shifted = time_a.unsqueeze(-1) * ja + time_b.unsqueeze(-1) * jb
-            block = shifted if block is None else block + shifted
-        if block is not None:
-            pieces.append(block)
-            columns.append(torch.arange(offsets[i], offsets[i] + sizes[i], device=device).expand(n, -1))
+    through_time = []
+    if found.query_time:  # the reference's query time, then the observation's
+        for side, (d_side, record) in enumerate(((d_a, record_a), (d_b, record_b))):
+            d_time = (d_side @ record.d_time[:, outputs].unsqueeze(-1)).squeeze(-1)
+            through_time.append((d_time, {id(p): times[side] for p, *times in found.query_time}))
+    used, blocks = global_blocks(globals_, sizes, (n, d), dtype, direct, through_time)
+    pieces += blocks
+    columns += [torch.arange(offsets[i], offsets[i] + sizes[i], device=device).expand(n, -1) for i in used]
     system.add_rows(torch.cat(pieces, -1), torch.cat(columns, -1), found.d_depth.to(dtype), landmark, residual)
     return True
 
