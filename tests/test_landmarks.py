@@ -34,7 +34,8 @@ def test_schur_step_is_the_damped_step_of_the_full_system(column_sets):
     jac_l = torch.randn(rows, d, generator=generator, dtype=F64)
     landmark = torch.randint(0, landmarks - 1, (rows,), generator=generator)  # the last landmark unseen
     residual = torch.randn(rows, d, generator=generator, dtype=F64)
-    system.add_rows(jac_x, cols, jac_l, landmark, residual)
+    key = torch.unique(cols, dim=0, return_inverse=True)[1]
+    system.add_rows(jac_x, cols, jac_l, landmark, residual, key)
     # The full Jacobian, dense: columns x then landmarks.
     full = torch.zeros(rows, d, n + landmarks, dtype=F64)
     for i in range(rows):

@@ -70,7 +70,9 @@ class LandmarkTerm:
         residual: ``residual(objective, reference_trajectory, trajectory, rows, inverse_depth) -> (n, d)``
             (module docstring).
         landmark: the landmark each observation reads, int64 ``(R,)``, indexing the inverse depths.
-        chunk_rows: observations linearised at once (memory grows with it).
+        chunk_rows: observations linearised at once (memory grows with it). On EuRoC imu_april's
+            corners as tracks a linearisation took 2.7-2.8 s in chunks of 4096, 2.2-2.4 s in chunks
+            of 8192 to 32768 (each chunk's torch calls cost about the same whatever its size).
         linearise: optional, the same arguments ``-> LandmarkLinearisation | None``
             (:class:`~torchspline._term_linearisation.LandmarkLinearisation`): the residuals with their
             Jacobians in closed form, evaluating each trajectory once; where it gives None (or is
@@ -79,7 +81,7 @@ class LandmarkTerm:
 
     residual: Callable[..., torch.Tensor]
     landmark: torch.Tensor
-    chunk_rows: int = 4096
+    chunk_rows: int = 8192
     linearise: Callable[..., LandmarkLinearisation | None] | None = None
 
     def __post_init__(self) -> None:
@@ -117,18 +119,30 @@ class _System:
         self.h_lx = torch.zeros(landmarks, n, dtype=dtype, device=device)
 
     def add_rows(
-        self, jac_x: torch.Tensor, columns: torch.Tensor, jac_l: torch.Tensor, landmark: torch.Tensor, residual: torch.Tensor
+        self,
+        jac_x: torch.Tensor,
+        columns: torch.Tensor,
+        jac_l: torch.Tensor,
+        landmark: torch.Tensor,
+        residual: torch.Tensor,
+        key: torch.Tensor,
     ) -> None:
         """Rows' contributions: ``jac_x`` ``(n, d, C)`` at ``columns`` ``(n, C)`` (repeats add up),
-        ``jac_l`` ``(n, d)`` at ``landmark`` ``(n,)``, ``residual`` ``(n, d)``.
+        ``jac_l`` ``(n, d)`` at ``landmark`` ``(n,)``, ``residual`` ``(n, d)``; ``key`` ``(n,)`` int64
+        is equal for rows with equal columns (the solver's: the two segments, ``segment_a K + segment_b``).
 
-        Rows with the same columns (the same two segments) are summed in bins before they are
-        scattered (:class:`~torchspline.solvers.banded.SegmentBins`): ``C x C`` per bin instead of per
-        row. A chunk of 4096 observations of the fusion problem has 170-330 distinct column sets;
-        one row at a time, these scatters were 29 % of the linearisation (docs/benchmarks.md).
+        Rows with the same key are summed in bins before they are scattered
+        (:class:`~torchspline.solvers.banded.SegmentBins`): ``C x C`` per bin instead of per row. A
+        chunk of 4096 observations of the fusion problem has 170-330 distinct column sets; one row at
+        a time, these scatters were 29 % of the linearisation (docs/benchmarks.md). The sets come from
+        the keys because ``torch.unique(columns, dim=0)`` took 10 ms per chunk, against 0.2 ms (7 of
+        the 86 s of ``torchspline fuse`` on EuRoC imu_april).
         """
         n_all = self.h_xx.shape[0]
-        sets, which = torch.unique(columns, dim=0, return_inverse=True)
+        keys, which = torch.unique(key, return_inverse=True)
+        first = torch.full(keys.shape, len(key), dtype=torch.int64, device=key.device)
+        first.scatter_reduce_(0, which, torch.arange(len(key), device=key.device), "amin")
+        sets = columns[first]  # (sets, C): one row's columns per key
         bins = SegmentBins(which, sets.shape[0])
         jac_bins = bins.gather(jac_x).flatten(1, 2)  # (bins, capacity d, C)
         bin_columns = sets[bins.segment]  # (bins, C)
@@ -148,10 +162,12 @@ class _System:
         scale_x, scale_l = observed_or_one(diag_x), observed_or_one(diag_l)
         h_ll = diag_l + damping * scale_l
         weighted = self.h_lx / h_ll.unsqueeze(-1)  # H_ll^-1 H_lx
-        reduced = self.h_xx - self.h_lx.mT @ weighted
+        # One (N, N) temporary, and LAPACK reads its lower triangle only: symmetrising it first, as
+        # this did, cost 0.3 of 0.8 s a step at N = 4,500 (docs/benchmarks.md).
+        reduced = torch.addmm(self.h_xx, self.h_lx.mT, weighted, alpha=-1.0)
         reduced.diagonal().add_(damping * scale_x)
         right = -self.g_x + weighted.mT @ self.g_l
-        factor, info = torch.linalg.cholesky_ex(0.5 * (reduced + reduced.mT))
+        factor, info = torch.linalg.cholesky_ex(reduced)
         if int(info) != 0:
             return None
         step_x = torch.cholesky_solve(right.unsqueeze(-1), factor).squeeze(-1)
@@ -245,6 +261,7 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
                 jacobians[2].reshape(rows_n, d).to(dtype),
                 landmark,
                 residual.to(dtype),
+                segment_a * k + segment_b,
             )
     return system
 
@@ -290,7 +307,8 @@ def _add_closed_form(system, objective, spline, linearisation, term, rows, landm
     used, blocks = global_blocks(globals_, sizes, (n, d), dtype, direct, through_time)
     pieces += blocks
     columns += [torch.arange(offsets[i], offsets[i] + sizes[i], device=device).expand(n, -1) for i in used]
-    system.add_rows(torch.cat(pieces, -1), torch.cat(columns, -1), found.d_depth.to(dtype), landmark, residual)
+    key = record_a.segment * spline.num_knots + record_b.segment
+    system.add_rows(torch.cat(pieces, -1), torch.cat(columns, -1), found.d_depth.to(dtype), landmark, residual, key)
     return True
 
 
