@@ -24,7 +24,7 @@ from torchspline import (
 from torchspline.imu import ConstantBias, Gravity
 from torchspline.lie import exp_se3, inverse_se3
 from torchspline.records import FeatureTracks, TargetObservations
-from torchspline.residuals import reduce_residuals
+from torchspline.residuals import _reference_rays, reduce_residuals
 from torchspline.sim import grid_target, simulate_imu, simulate_target_observations
 
 F64 = torch.float64
@@ -223,6 +223,11 @@ def test_inverse_depth_landmarks():
     )
     residual = InverseDepthReprojectionResidual(rig, 1.0 / depth)
     assert residual(spline, tracks).abs().max() < 1e-6
+    # Reference rays per landmark (12 landmarks, 36 observations) or per observation (5 of them): the same.
+    few = torch.tensor([0, 13, 26, 31, 35])
+    torch.testing.assert_close(residual(spline, tracks.select(few)), residual(spline, tracks)[few], rtol=0, atol=1e-12)
+    per_landmark = _reference_rays(rig.camera, tracks)
+    torch.testing.assert_close(per_landmark, rig.camera.unproject(ref_pixels[tracks.landmark]), rtol=0, atol=1e-15)
     with torch.no_grad():
         residual.inverse_depth.zero_()  # points at infinity stay finite
     at_infinity = residual(spline, tracks)

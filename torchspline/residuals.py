@@ -20,6 +20,7 @@ from torch import nn
 
 from ._term_linearisation import ClosedFormTerm, LandmarkLinearisation, TermLinearisation
 from ._validation import check_positive
+from .camera import CameraModel
 from .errors import TorchsplineError
 from .imu import ImuModel
 from .lie import inverse_se3
@@ -321,7 +322,7 @@ class InverseDepthReprojectionResidual(nn.Module):
         pixels_ref = torch.take_along_dim(data.reference_pixels, index.unsqueeze(-1), dim=-2)  # (..., O, 2)
         ref_world_cam = self._camera_pose(reference, t_ref, pixels_ref[..., 1])  # (..., O, 4, 4)
         obs_world_cam = self._camera_pose(trajectory, data.t_cam_s, data.pixels[..., 1])  # (..., O, 4, 4)
-        ray = camera.unproject(pixels_ref).to(ref_world_cam.dtype)  # (..., O, 3) on z = 1
+        ray = _reference_rays(camera, data).to(ref_world_cam.dtype)  # (..., O, 3) on z = 1
         if inverse_depth is None:
             inverse_depth = torch.take_along_dim(self.inverse_depth.expand(*data.reference_t_cam_s.shape), index, dim=-1)
         rho = inverse_depth.to(ref_world_cam.dtype)
@@ -359,7 +360,7 @@ class InverseDepthReprojectionResidual(nn.Module):
             return None
         index = data.landmark
         pixels_ref = data.reference_pixels[index]
-        ray = self.rig.camera.unproject(pixels_ref)
+        ray = _reference_rays(self.rig.camera, data)
         found = self.rig.linearised_relative_projection(
             reference_trajectory,
             trajectory,
@@ -384,6 +385,18 @@ class InverseDepthReprojectionResidual(nn.Module):
         mask = found.valid if data.mask is None else found.valid & data.mask
         linearisation = LandmarkLinearisation(residual, d_reference, d_observation, _POSE_OUTPUTS, d_depth, parameters, found.query_time)
         return linearisation.masked(mask)
+
+
+def _reference_rays(camera: CameraModel, data: FeatureTracks) -> torch.Tensor:
+    """Each observation's reference pixel unprojected to ``z = 1``, ``(..., O, 3)``: once per landmark
+    and gathered where the tracks have no more landmarks than observations (every observation of a
+    track shares its reference: on imu_april's corners as tracks, 144 landmarks against the 4096
+    observations of a chunk, 3.7-4.7 instead of 5.5-6.5 ms, most of it the calls' own cost), else
+    once per observation."""
+    index = data.landmark.unsqueeze(-1)
+    if data.reference_pixels.shape[-2] <= index.shape[-2]:
+        return torch.take_along_dim(camera.unproject(data.reference_pixels), index, dim=-2)
+    return camera.unproject(torch.take_along_dim(data.reference_pixels, index, dim=-2))
 
 
 class SplineFusionObjective(nn.Module):
