@@ -14,7 +14,10 @@ landmark block is diagonal and is eliminated exactly:
    \delta\rho = -H_{ll}^{-1} (g_l + H_{lx}\,\delta x),
 
 with the Marquardt damping added to both diagonals before the elimination (so the step is the damped
-step of the full system). The reduced matrix is factored by a dense Cholesky.
+step of the full system). The reduced matrix is factored by a dense Cholesky, or, where the sparsity
+allows and it is cheaper, the same system is solved by a block band and a dense border: the knots
+coupled far apart and the long tracks' landmarks in the border, the short tracks eliminated
+(:mod:`~torchspline.solvers._band_border`).
 
 A *landmark term* is a function ``term(objective, reference_trajectory, trajectory, rows,
 inverse_depth)`` returning whitened residuals ``(n, d)`` of the observations ``rows`` (int64 ``(n,)``)
@@ -44,6 +47,7 @@ from torch import nn
 from .._term_linearisation import LandmarkLinearisation
 from ..errors import ShapeError, TorchsplineError
 from ..spline import SE3Spline, SplitSpline
+from . import _band_border
 from ._system import (
     SolverResult,
     Term,
@@ -109,14 +113,19 @@ def _total_cost(objective, spline, terms, landmark_terms, inverse_depth) -> floa
 
 class _System:
     """The damped-to-be normal equations: dense ``h_xx`` ``(N, N)``, ``g_x`` ``(N,)``, diagonal ``h_ll``
-    ``(L,)``, ``g_l`` ``(L,)`` and the coupling ``h_lx`` ``(L, N)``, for ``N = 6 K + G``."""
+    ``(L,)``, ``g_l`` ``(L,)`` and the coupling ``h_lx`` ``(L, N)``, for ``N = 6 K + G``. With
+    ``knots`` (``(K, order)``: the first ``6 K`` columns are the control poses') :meth:`step` solves by
+    a band and a border where that is cheaper (:mod:`~torchspline.solvers._band_border`)."""
 
-    def __init__(self, n: int, landmarks: int, dtype: torch.dtype, device: torch.device) -> None:
+    def __init__(self, n: int, landmarks: int, dtype: torch.dtype, device: torch.device, knots: tuple[int, int] | None = None) -> None:
         self.h_xx = torch.zeros(n, n, dtype=dtype, device=device)
         self.g_x = torch.zeros(n, dtype=dtype, device=device)
         self.h_ll = torch.zeros(landmarks, dtype=dtype, device=device)
         self.g_l = torch.zeros(landmarks, dtype=dtype, device=device)
         self.h_lx = torch.zeros(landmarks, n, dtype=dtype, device=device)
+        self.knots = knots
+        self._plan: _band_border.BandBorderPlan | None = None
+        self._planned = False
 
     def add_rows(
         self,
@@ -160,6 +169,10 @@ class _System:
         diag_x, diag_l = self.h_xx.diagonal(), self.h_ll
         # Marquardt scaling; directions nothing observes (unreached knots, unseen landmarks) get 1.
         scale_x, scale_l = observed_or_one(diag_x), observed_or_one(diag_l)
+        if self.knots is not None and not self._planned:  # the sparsity is the same at every damping
+            self._plan, self._planned = _band_border.plan(self.h_xx, self.h_lx, *self.knots), True
+        if self._plan is not None:
+            return _band_border.step(self._plan, self.h_xx, self.g_x, self.h_ll, self.g_l, self.h_lx, damping * scale_x, damping * scale_l)
         h_ll = diag_l + damping * scale_l
         weighted = self.h_lx / h_ll.unsqueeze(-1)  # H_ll^-1 H_lx
         # One (N, N) temporary, and LAPACK reads its lower triangle only: symmetrising it first, as
@@ -181,7 +194,7 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
     band, border, corner, grad_b, grad_g, sizes = _linearise(objective, spline, terms, globals_)
     g_total = sum(sizes)
     n = 6 * k + g_total
-    system = _System(n, inverse_depth.shape[0], dtype, device)
+    system = _System(n, inverse_depth.shape[0], dtype, device, knots=(k, order))
     system.h_xx[: 6 * k, : 6 * k] = band.to_dense()
     system.h_xx[: 6 * k, 6 * k :] = border.reshape(6 * k, g_total)
     system.h_xx[6 * k :, : 6 * k] = border.reshape(6 * k, g_total).mT

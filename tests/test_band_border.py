@@ -1,0 +1,119 @@
+"""The landmark solver's band-and-border step (torchspline.solvers._band_border) against the dense
+Cholesky of the same damped system, on systems with the fusion problem's sparsity."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchspline.solvers import _band_border
+from torchspline.solvers.landmarks import _System
+
+F64 = torch.float64
+ORDER, BLOCK = 4, 6
+
+
+def _structured_system(knots: int, globals_: int, tracks: list[tuple[int, list[int]]], seed: int, knowing: bool) -> _System:
+    """IMU-like rows on every segment (its 4 knots and the globals) and, for each track ``(reference
+    segment, observed segments)``, one row per observation touching both segments, its landmark and the
+    globals: the sparsity of fuse_tracks' system."""
+    generator = torch.Generator().manual_seed(seed)
+    n = BLOCK * knots + globals_
+    system = _System(n, len(tracks), F64, torch.device("cpu"), knots=(knots, ORDER) if knowing else None)
+    local = torch.arange(ORDER * BLOCK)
+    global_columns = torch.arange(BLOCK * knots, n)
+    for segment in range(knots - ORDER + 1):
+        columns = torch.cat([segment * BLOCK + local, global_columns])
+        jacobian = torch.randn(6, columns.numel(), generator=generator, dtype=F64)
+        residual = torch.randn(6, generator=generator, dtype=F64)
+        system.h_xx[columns.unsqueeze(-1), columns] += jacobian.T @ jacobian
+        system.g_x[columns] += jacobian.T @ residual
+    for landmark, (reference, observed) in enumerate(tracks):
+        rows = len(observed)
+        segment_b = torch.tensor(observed)
+        segment_a = torch.full_like(segment_b, reference)
+        columns = torch.cat(
+            [segment_a.unsqueeze(-1) * BLOCK + local, segment_b.unsqueeze(-1) * BLOCK + local, global_columns.expand(rows, -1)], -1
+        )
+        jac_x = torch.randn(rows, 2, columns.shape[-1], generator=generator, dtype=F64)
+        jac_l = torch.randn(rows, 2, generator=generator, dtype=F64)
+        residual = torch.randn(rows, 2, generator=generator, dtype=F64)
+        system.add_rows(jac_x, columns, jac_l, torch.full_like(segment_b, landmark), residual, segment_a * knots + segment_b)
+    return system
+
+
+def _pair(knots: int, globals_: int, tracks, seed: int = 0) -> tuple[_System, _System]:
+    return _structured_system(knots, globals_, tracks, seed, True), _structured_system(knots, globals_, tracks, seed, False)
+
+
+@pytest.fixture
+def always_planned(monkeypatch):
+    """Plans by the flop count alone, taken when it is below the dense one's: at these sizes the
+    dense Cholesky is faster, and the C band's flops are weighted as dearer."""
+    monkeypatch.setattr(_band_border, "_BAND_FLOP_COST", 1.0)
+    monkeypatch.setattr(_band_border, "_ADVANTAGE", 1.0)
+    monkeypatch.setattr(_band_border, "_MIN_COLUMNS", 0)
+
+
+def _long_and_short_tracks(knots: int) -> list[tuple[int, list[int]]]:
+    segments = knots - ORDER + 1
+    long = [(0, list(range(1, segments, 2))) for _ in range(5)]  # all start in the first frame, as imu_april's corners
+    short = [(s, [s + 1, s + 2]) for s in range(3, segments - 2, 2)]
+    return long + short
+
+
+@pytest.mark.parametrize("damping", [1e-4, 1.0])
+def test_long_and_short_tracks_give_the_dense_step(damping, always_planned):
+    structured, dense = _pair(60, 7, _long_and_short_tracks(60))
+    found = structured.step(damping)
+    expected = dense.step(damping)
+    plan = structured._plan
+    assert plan is not None and dense._plan is None
+    # The first segment's knots (the long tracks' references) and the 5 long landmarks go to the border;
+    # the short tracks span 6 knots, so the band is 8 wide (widths double from the order).
+    assert plan.width == 8 and plan.band_knots.tolist() == list(range(4, 60))
+    assert plan.long.tolist() == list(range(5)) and plan.short.numel() == len(_long_and_short_tracks(60)) - 5
+    for got, want in zip(found, expected):
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
+
+
+def test_short_tracks_alone_widen_the_band_instead_of_a_border(always_planned):
+    tracks = [(s, [s + 2, s + 5, s + 6]) for s in range(0, 100, 3)]  # 7 to 10 knots from reference to last
+    structured, dense = _pair(110, 5, tracks, seed=1)
+    found, expected = structured.step(1e-3), dense.step(1e-3)
+    plan = structured._plan
+    assert plan is not None and plan.width > ORDER
+    assert plan.long.numel() == 0 and plan.border_columns.numel() == 5  # the globals alone
+    for got, want in zip(found, expected):
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
+
+
+def test_an_indefinite_system_gives_no_step_either_way(always_planned):
+    structured, dense = _pair(60, 7, _long_and_short_tracks(60))
+    for system in (structured, dense):
+        system.h_xx[100, 100] -= 1e6  # a band knot's entry
+    assert dense.step(1e-4) is None
+    assert structured.step(1e-4) is None and structured._plan is not None
+    structured, dense = _pair(60, 7, _long_and_short_tracks(60))
+    for system in (structured, dense):
+        system.h_xx[-1, -1] -= 1e6  # a global's, in the border
+    assert dense.step(1e-4) is None and structured.step(1e-4) is None
+
+
+def test_the_plan_declines_a_system_coupled_everywhere(always_planned):
+    every = [(0, list(range(1, 17))), (16, list(range(0, 16)))] + [(s, [16 - s]) for s in range(17)]
+    structured, _ = _pair(20, 3, every)
+    assert _band_border.plan(structured.h_xx, structured.h_lx, 20, ORDER) is None
+
+
+def test_the_cost_model_takes_long_tracks_and_leaves_small_systems_dense():
+    # imu_april's shape at a smaller scale: 400 knots, every long track starting in the first frame.
+    long = [(0, list(range(1, 397, 3))) for _ in range(20)]
+    structured, dense = _pair(400, 6, long, seed=2)
+    assert structured.h_xx.shape[0] > _band_border._MIN_COLUMNS
+    plan = _band_border.plan(structured.h_xx, structured.h_lx, 400, ORDER)
+    assert plan is not None and plan.width == ORDER and plan.long.numel() == 20
+    for got, want in zip(structured.step(1e-3), dense.step(1e-3)):
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
+    small, _ = _pair(60, 7, _long_and_short_tracks(60))
+    assert _band_border.plan(small.h_xx, small.h_lx, 60, ORDER) is None

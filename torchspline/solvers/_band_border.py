@@ -1,0 +1,179 @@
+r"""The landmark solver's damped step by a block band and a dense border instead of a dense Cholesky.
+
+:mod:`~torchspline.solvers.landmarks` assembles the trajectory-and-globals matrix :math:`H_{xx}` dense
+and eliminates the landmarks into it. That matrix is dense in storage, not in structure: the IMU and
+short feature tracks couple control poses a few knots apart; what couples them far apart is a track's
+reference pose (every observation of the track reads it) and the landmark of a long track (its Schur
+complement fills every pair of knots that observe it). With those as unknowns of a dense border,
+
+- the knots with a coupling ``W`` or more knots later (each far pair's earlier knot, the reference
+  knots of tracks that start early),
+- the landmarks whose observations span more than ``W`` knots (kept, not eliminated),
+- the globals,
+
+the other knots form a block band of width ``W``; the short landmarks are eliminated into it as before.
+The band is factored by the C band Cholesky in :math:`O(K (6W)^2)` and the border's Schur complement
+is dense but small. :func:`plan` picks ``W`` from the matrices' sparsity by a flop count (the C
+band's flops weighted as dearer than LAPACK's), and declines where the dense Cholesky would not cost
+twice as much.
+
+On EuRoC imu_april's corners as tracks (72 s at 0.1 s knots, ``N = 4,320``) every track starts in
+the first frame: the plan puts 5 knots and the 144 landmarks in the border and leaves a band of 715
+knots 4 wide; a step then took 0.04-0.05 s, and the plan 0.04 s once per linearisation, where the
+dense Cholesky took 1.03-1.13 s; the steps agreed to 2.7e-13 relative (docs/benchmarks.md).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+
+from .. import _native
+from .banded import BlockBandedMatrix, block_banded_cholesky_ex, block_banded_solve_columns
+
+__all__ = ["BandBorderPlan", "plan", "step"]
+
+# The C band solve's flops are this many times dearer than LAPACK's dense ones: on the 2-core CI VM
+# it ran at 0.3-1.2 GF/s (200 knots 8 to 32 wide, 715 knots 4 wide, 2000 knots 8 wide, 8 right-hand
+# sides) where the dense Cholesky of the same sizes ran at 9-39 GF/s.
+_BAND_FLOP_COST = 25.0
+# And the plan is taken where it costs less than this share of the dense factorisation (its own
+# Python and gathers aside): on the 20 s simulated recording of examples/rolling_vs_global.py
+# (1,206 columns, tracks 32 knots long) a plan at a flop ratio of 13 made fuse_tracks' steps
+# slower, 3.7-4.0 s against 2.9-3.7 s.
+_ADVANTAGE = 2.0
+# Below this many columns the dense Cholesky takes under 0.1 s and the plan is not looked for (the
+# sparsity analysis took 12-25 ms at 1,206 columns).
+_MIN_COLUMNS = 2000
+
+
+class BandBorderPlan(NamedTuple):
+    """Which unknowns go to the band and which to the border (:func:`plan`).
+
+    Attributes:
+        num_knots: ``K``.
+        width: the band's width ``W`` in blocks (block ``(k, k + m)`` for ``m < W``).
+        band_knots: int64 ``(K_b,)``, increasing.
+        border_columns: int64 ``(n_x,)``: the border knots' columns, then the globals'.
+        long: int64 ``(L_long,)``: the landmarks kept as border unknowns.
+        short: int64 ``(L_short,)``: the landmarks eliminated first.
+    """
+
+    num_knots: int
+    width: int
+    band_knots: torch.Tensor
+    border_columns: torch.Tensor
+    long: torch.Tensor
+    short: torch.Tensor
+
+
+def plan(h_xx: torch.Tensor, h_lx: torch.Tensor, num_knots: int, min_width: int, block: int = 6) -> BandBorderPlan | None:
+    """The cheapest band-and-border split of the landmark system, or None where the dense Cholesky
+    is cheaper (by ``_ADVANTAGE``).
+
+    Args:
+        h_xx: ``(N, N)``, ``N = block K + G``: the knots' columns first, then the globals'.
+        h_lx: ``(L, N)``.
+        num_knots: ``K``.
+        min_width: the narrowest band tried (the spline's order: the IMU terms' width).
+        block: columns per knot.
+    """
+    n, k, b = h_xx.shape[0], num_knots, block
+    if n < _MIN_COLUMNS:
+        return None
+    g = n - k * b
+    pattern = h_xx[: k * b, : k * b].reshape(k, b, k, b).ne(0).any(-1).any(1)  # (K, K) blocks
+    seen = h_lx[:, : k * b].reshape(-1, k, b).ne(0).any(-1)  # (L, K)
+    knots = torch.arange(k, device=h_xx.device)
+    first = torch.where(seen, knots, k).amin(-1) if seen.numel() else knots.new_zeros(0)
+    last = torch.where(seen, knots, -1).amax(-1) if seen.numel() else knots.new_zeros(0)
+    span = (last - first + 1).clamp(min=0)  # knots from a landmark's first to its last (0: unseen)
+    dense_flops = n**3 / 3.0
+    best, best_flops = None, dense_flops / _ADVANTAGE
+    width = min_width
+    while width <= k:
+        border = torch.triu(pattern, diagonal=width).any(-1)  # a coupling W or more knots later
+        long = span > width
+        kb = k - int(border.sum())
+        nb = b * (k - kb) + g + int(long.sum())
+        band_flops = kb * b * (b * width) ** 2 + 2.0 * kb * b * (b * width) * (nb + 1)  # factor and solves, in C
+        flops = _BAND_FLOP_COST * band_flops + 2.0 * kb * b * nb**2 + nb**3 / 3.0
+        if flops < best_flops:
+            best, best_flops = (width, border, long), flops
+        width *= 2
+    if best is None:
+        return None
+    width, border, long = best
+    local = torch.arange(b, device=h_xx.device)
+    border_knots = border.nonzero().squeeze(-1)
+    border_columns = torch.cat([(border_knots.unsqueeze(-1) * b + local).flatten(), torch.arange(k * b, n, device=h_xx.device)])
+    band_knots = (~border).nonzero().squeeze(-1)
+    return BandBorderPlan(k, width, band_knots, border_columns, long.nonzero().squeeze(-1), (~long).nonzero().squeeze(-1))
+
+
+def step(
+    plan: BandBorderPlan,
+    h_xx: torch.Tensor,
+    g_x: torch.Tensor,
+    h_ll: torch.Tensor,
+    g_l: torch.Tensor,
+    h_lx: torch.Tensor,
+    damping_x: torch.Tensor,
+    damping_l: torch.Tensor,
+    block: int = 6,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The solution ``(δx (N,), δρ (L,))`` of the damped system ``[[H_xx + diag(damping_x), H_lxᵀ],
+    [H_lx, diag(h_ll + damping_l)]] (δx, δρ) = -(g_x, g_l)`` by ``plan``; None where that matrix is
+    not positive definite. The inputs are not modified."""
+    b, k = block, plan.num_knots
+    h_ll_damped = h_ll + damping_l
+    short, long = plan.short, plan.long
+    right = -g_x
+    reduced = h_xx
+    if short.numel():
+        coupling = h_lx[short]
+        weighted = coupling / h_ll_damped[short].unsqueeze(-1)
+        reduced = torch.addmm(h_xx, coupling.mT, weighted, alpha=-1.0)
+        right = right + weighted.mT @ g_l[short]
+    local = torch.arange(b, device=h_xx.device)
+    band_knots, border = plan.band_knots, plan.border_columns
+    band_columns = (band_knots.unsqueeze(-1) * b + local).flatten()
+    kb, width = band_knots.numel(), plan.width
+    view = reduced[: k * b, : k * b].reshape(k, b, k, b)
+    band = h_xx.new_zeros(kb, width, b, b)
+    for m in range(min(width, kb)):
+        band[: kb - m, m] = view[band_knots[: kb - m], :, band_knots[m:], :]
+    band[:, 0].diagonal(dim1=-2, dim2=-1).add_(damping_x[band_columns].reshape(kb, b))
+    coupling_long = h_lx[long]
+    edge = torch.cat([reduced[band_columns.unsqueeze(-1), border], coupling_long[:, band_columns].mT], -1)  # (6 K_b, n_b)
+    corner_x = reduced[border.unsqueeze(-1), border] + torch.diag(damping_x[border])
+    corner = torch.cat(
+        [
+            torch.cat([corner_x, coupling_long[:, border].mT], -1),
+            torch.cat([coupling_long[:, border], torch.diag(h_ll_damped[long])], -1),
+        ],
+        -2,
+    )
+    rhs_border = torch.cat([right[border], -g_l[long]])
+    columns = torch.cat([edge, right[band_columns].unsqueeze(-1)], -1).reshape(kb, b, -1)
+    found = _native.banded_solve(band.unsqueeze(0), columns.unsqueeze(0))
+    if found is None:
+        factor, ok = block_banded_cholesky_ex(BlockBandedMatrix(band))
+        solved = block_banded_solve_columns(factor, columns)
+    else:
+        solved, ok = found[0].squeeze(0), found[1].squeeze(0)
+    if not bool(ok):
+        return None
+    solved = solved.reshape(kb * b, -1)
+    inverse_edge, inverse_right = solved[:, :-1], solved[:, -1]
+    schur = corner - edge.mT @ inverse_edge
+    factor, info = torch.linalg.cholesky_ex(schur)
+    if int(info) != 0:
+        return None
+    y = torch.cholesky_solve((rhs_border - edge.mT @ inverse_right).unsqueeze(-1), factor).squeeze(-1)
+    step_x = torch.empty_like(g_x)
+    step_x[band_columns] = inverse_right - inverse_edge @ y
+    step_x[border] = y[: border.numel()]
+    step_l = -(g_l + h_lx @ step_x) / h_ll_damped
+    return step_x, step_l
