@@ -117,3 +117,20 @@ def test_the_cost_model_takes_long_tracks_and_leaves_small_systems_dense():
         torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
     small, _ = _pair(60, 7, _long_and_short_tracks(60))
     assert _band_border.plan(small.h_xx, small.h_lx, 60, ORDER) is None
+
+
+def test_a_track_seen_far_from_itself_stays_in_the_border(always_planned):
+    # Observed 1 and 10 segments after its reference: its Schur complement would couple knot s + 4 (in
+    # a band 8 wide) with s + 12 and s + 13, further than the band reaches, so it stays an unknown.
+    # Tracks 5 segments long couple knots s and s + 8: exactly the band's reach, so s goes to the border.
+    tracks = [(0, list(range(1, 197, 5))) for _ in range(5)] + [(s, [s + 1, s + 10]) for s in (20, 90, 150)]
+    tracks += [(s, [s + 5]) for s in (40, 120)]
+    structured, dense = _pair(200, 4, tracks, seed=3)
+    plan = _band_border.plan(structured.h_xx, structured.h_lx, 200, ORDER, widths=[8])
+    assert plan is not None and plan.width == 8 and plan.long.tolist() == list(range(10))
+    assert {40, 120} <= set((plan.border_columns[plan.border_columns < 6 * 200] // 6).tolist())
+    h, d = structured, 1e-3
+    scale_x, scale_l = (torch.where(x > 0, x, torch.ones_like(x)) for x in (h.h_xx.diagonal(), h.h_ll))
+    found = _band_border.step(plan, h.h_xx, h.g_x, h.h_ll, h.g_l, h.h_lx, d * scale_x, d * scale_l)
+    for got, want in zip(found, dense.step(d)):
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)

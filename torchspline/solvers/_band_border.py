@@ -68,7 +68,9 @@ class BandBorderPlan(NamedTuple):
     short: torch.Tensor
 
 
-def plan(h_xx: torch.Tensor, h_lx: torch.Tensor, num_knots: int, min_width: int, block: int = 6) -> BandBorderPlan | None:
+def plan(
+    h_xx: torch.Tensor, h_lx: torch.Tensor, num_knots: int, min_width: int, block: int = 6, widths: list[int] | None = None
+) -> BandBorderPlan | None:
     """The cheapest band-and-border split of the landmark system, or None where the dense Cholesky
     is cheaper (by ``_ADVANTAGE``).
 
@@ -78,6 +80,7 @@ def plan(h_xx: torch.Tensor, h_lx: torch.Tensor, num_knots: int, min_width: int,
         num_knots: ``K``.
         min_width: the narrowest band tried (the spline's order: the IMU terms' width).
         block: columns per knot.
+        widths: the band widths tried; default ``min_width`` doubled up to ``K``.
     """
     n, k, b = h_xx.shape[0], num_knots, block
     if n < _MIN_COLUMNS:
@@ -91,8 +94,9 @@ def plan(h_xx: torch.Tensor, h_lx: torch.Tensor, num_knots: int, min_width: int,
     span = (last - first + 1).clamp(min=0)  # knots from a landmark's first to its last (0: unseen)
     dense_flops = n**3 / 3.0
     best, best_flops = None, dense_flops / _ADVANTAGE
-    width = min_width
-    while width <= k:
+    if widths is None:
+        widths = [min_width << i for i in range(max(k // min_width, 1).bit_length())]
+    for width in widths:
         border = torch.triu(pattern, diagonal=width).any(-1)  # a coupling W or more knots later
         long = span > width
         kb = k - int(border.sum())
@@ -101,7 +105,6 @@ def plan(h_xx: torch.Tensor, h_lx: torch.Tensor, num_knots: int, min_width: int,
         flops = _BAND_FLOP_COST * band_flops + 2.0 * kb * b * nb**2 + nb**3 / 3.0
         if flops < best_flops:
             best, best_flops = (width, border, long), flops
-        width *= 2
     if best is None:
         return None
     width, border, long = best
