@@ -335,9 +335,11 @@ def closed_form_initialisation(
         if gyroscope_columns:
             # Central differences, the 2 m shifted biases in one vmapped pass (the window's
             # re-integration is many small operations: six of them one after another took 13-22 ms,
-            # vmapped 8-10 ms, for 400 samples and 2,000-8,000 rays).
+            # vmapped 8-10 ms, for 400 samples and 2,000-8,000 rays; a 2 s window's whole solve
+            # 507-545 ms against 636-662 ms).
             shifts = torch.zeros(len(gyroscope_columns), 6, dtype=f64, device=t.device)
-            shifts[torch.arange(len(gyroscope_columns)), gyroscope_columns] = torch.tensor([steps[w] for w in gyroscope_columns], dtype=f64)
+            for row, which in enumerate(gyroscope_columns):
+                shifts[row, which] = steps[which]
             shifted = biases_of(theta) + torch.cat([shifts, -shifts])
             plus, minus = torch.vmap(lambda biases: residuals(points, theta, weight, biases)[0])(shifted).chunk(2)
             differences = dict(zip(gyroscope_columns, (plus - minus) / (2 * shifts.sum(-1)[:, None, None])))
