@@ -255,28 +255,30 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
                 jacobians, residual = torch.func.jacfwd(f, argnums=tuple(range(3 + len(used))), has_aux=True)(
                     *inputs, zero_depth, *(zero_deltas[i] for i in used)
                 )
-            segment_a, segment_b = record_a.segment, record_b.segment
             rows_n, d = residual.shape
-            _check_one_query_per_row(rows_n, segment_a, segment_b)
-            local = torch.arange(order * 6, device=device)
-            pieces = [
+            _check_one_query_per_row(rows_n, record_a.segment, record_b.segment)
+            poses = [
                 jacobians[0].reshape(rows_n, d, -1).to(dtype) @ record_a.d_local.reshape(rows_n, -1, order * 6),
                 jacobians[1].reshape(rows_n, d, -1).to(dtype) @ record_b.d_local.reshape(rows_n, -1, order * 6),
             ]
-            columns = [segment_a.unsqueeze(-1) * 6 + local, segment_b.unsqueeze(-1) * 6 + local]
-            if used:
-                pieces.append(torch.cat([j.reshape(rows_n, d, -1) for j in jacobians[3:]], -1))
-                global_columns = torch.cat([torch.arange(offsets[i], offsets[i] + sizes[i], device=device) for i in used])
-                columns.append(global_columns.expand(rows_n, -1))
-            system.add_rows(
-                torch.cat(pieces, -1).to(dtype),
-                torch.cat(columns, -1),
-                jacobians[2].reshape(rows_n, d).to(dtype),
-                landmark,
-                residual.to(dtype),
-                segment_a * k + segment_b,
-            )
+            blocks = [j.reshape(rows_n, d, -1).to(dtype) for j in jacobians[3:]]
+            depth_jacobian = jacobians[2].reshape(rows_n, d).to(dtype)
+            _add_chunk(system, spline, records, poses, blocks, used, offsets, sizes, depth_jacobian, landmark, residual.to(dtype))
     return system
+
+
+def _add_chunk(system, spline, records, poses, blocks, used, offsets, sizes, d_depth, landmark, residual) -> None:
+    """A chunk's ``n`` rows into ``system``, for either linearisation: ``poses``, the control-pose
+    Jacobians ``(n, d, 6 order)`` at the two records' segments (the reference's, the row's own);
+    ``blocks``, those in the globals ``used`` (indices, ``(n, d, size)`` each); ``d_depth`` ``(n, d)``;
+    the rows binned by their two segments."""
+    record_a, record_b = records
+    n, device = residual.shape[0], residual.device
+    local = torch.arange(spline.order * 6, device=device)
+    columns = [record_a.segment.unsqueeze(-1) * 6 + local, record_b.segment.unsqueeze(-1) * 6 + local]
+    columns += [torch.arange(offsets[i], offsets[i] + sizes[i], device=device).expand(n, -1) for i in used]
+    key = record_a.segment * spline.num_knots + record_b.segment
+    system.add_rows(torch.cat([*poses, *blocks], -1), torch.cat(columns, -1), d_depth, landmark, residual, key)
 
 
 def _check_one_query_per_row(rows: int, segment_a: torch.Tensor, segment_b: torch.Tensor) -> None:
@@ -301,16 +303,14 @@ def _add_closed_form(system, objective, spline, linearisation, term, rows, landm
             "a landmark term's closed form must evaluate each trajectory exactly once, "
             f"got {len(recorders[0].records)} and {len(recorders[1].records)} evaluations"
         )
-    dtype, device, order = spline.control_tangent.dtype, spline.control_tangent.device, spline.order
+    dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
     record_a, record_b = recorders[0].records[0], recorders[1].records[0]
     residual = found.residual.to(dtype)
     n, d = residual.shape
     _check_one_query_per_row(n, record_a.segment, record_b.segment)
     outputs = torch.tensor(found.outputs, dtype=torch.int64, device=device)
     d_a, d_b = found.d_reference.to(dtype), found.d_observation.to(dtype)
-    pieces = [d_a @ record_a.d_local[:, outputs], d_b @ record_b.d_local[:, outputs]]
-    local = torch.arange(order * 6, device=device)
-    columns = [record_a.segment.unsqueeze(-1) * 6 + local, record_b.segment.unsqueeze(-1) * 6 + local]
+    poses = [d_a @ record_a.d_local[:, outputs], d_b @ record_b.d_local[:, outputs]]
     direct = {id(p): j for p, j in found.parameters}
     through_time = []
     if found.query_time:  # the reference's query time, then the observation's
@@ -318,10 +318,7 @@ def _add_closed_form(system, objective, spline, linearisation, term, rows, landm
             d_time = (d_side @ record.d_time[:, outputs].unsqueeze(-1)).squeeze(-1)
             through_time.append((d_time, {id(p): times[side] for p, *times in found.query_time}))
     used, blocks = global_blocks(globals_, sizes, (n, d), dtype, direct, through_time)
-    pieces += blocks
-    columns += [torch.arange(offsets[i], offsets[i] + sizes[i], device=device).expand(n, -1) for i in used]
-    key = record_a.segment * spline.num_knots + record_b.segment
-    system.add_rows(torch.cat(pieces, -1), torch.cat(columns, -1), found.d_depth.to(dtype), landmark, residual, key)
+    _add_chunk(system, spline, (record_a, record_b), poses, blocks, used, offsets, sizes, found.d_depth.to(dtype), landmark, residual)
     return True
 
 
