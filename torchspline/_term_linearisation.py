@@ -19,13 +19,14 @@ import torch
 from torch import nn
 
 
+def zero_unmasked(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``x`` ``(*M, ...)`` with the rows where ``mask`` ``(*M)`` is False zeroed (``torch.where``:
+    whatever they held)."""
+    return torch.where(mask.reshape(*mask.shape, *([1] * (x.ndim - mask.ndim))), x, torch.zeros_like(x))
+
+
 def _keeper(mask: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
-    """``x`` with the rows where ``mask`` is False zeroed (``torch.where``: whatever they held)."""
-
-    def keep(x: torch.Tensor) -> torch.Tensor:
-        return torch.where(mask.reshape(*mask.shape, *([1] * (x.ndim - mask.ndim))), x, torch.zeros_like(x))
-
-    return keep
+    return lambda x: zero_unmasked(x, mask)
 
 
 class TermLinearisation(NamedTuple):

@@ -13,6 +13,7 @@ import torch
 from kornia.geometry.calibration import solve_pnp_dlt
 from kornia.geometry.homography import find_homography_dlt
 
+from ._term_linearisation import zero_unmasked
 from ._validation import check_positive, check_shape
 from .camera import CameraModel
 from .errors import InitialisationError
@@ -94,19 +95,13 @@ def _camera_points(rotation: torch.Tensor, translation: torch.Tensor, points: to
     return matvec(rotation.unsqueeze(-3), points) + translation.unsqueeze(-2)
 
 
-def _observed(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """``values`` ``(F, N, ...)`` with the unobserved points' entries (``mask`` ``(F, N)`` False) zero."""
-    mask = mask.reshape(*mask.shape, *(1,) * (values.ndim - mask.ndim))
-    return torch.where(mask, values, torch.zeros_like(values))
-
-
 def _reprojection(
     camera: CameraModel, cam_target: torch.Tensor, delta: torch.Tensor, points: torch.Tensor, pixels: torch.Tensor, mask: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Masked reprojection residuals ``(F, N, 2)`` of ``exp(delta) T_cam_target`` and whether every
     observed point lies in front of the camera ``(F,)``."""
     predicted, valid = camera.project(_camera_points(*left_perturb_parts(delta, cam_target), points))
-    return _observed(predicted - pixels, mask), (valid | ~mask).all(-1)
+    return zero_unmasked(predicted - pixels, mask), (valid | ~mask).all(-1)
 
 
 def _linearised_reprojection(
@@ -122,7 +117,7 @@ def _linearised_reprojection(
     predicted, _, d_pixels = found
     eye = torch.eye(3, dtype=points_cam.dtype, device=points_cam.device).expand(*points_cam.shape[:-1], 3, 3)
     jacobian = d_pixels @ torch.cat([eye, -hat_so3(points_cam)], -1)
-    return _observed(predicted - pixels, mask), _observed(jacobian, mask)
+    return zero_unmasked(predicted - pixels, mask), zero_unmasked(jacobian, mask)
 
 
 def _refine_poses(
