@@ -359,13 +359,12 @@ class InverseDepthReprojectionResidual(nn.Module):
         if self.reduction != "none" or data.t_cam_s.ndim != 1:
             return None
         index = data.landmark
-        pixels_ref = data.reference_pixels[index]
         ray = _reference_rays(self.rig.camera, data)
         found = self.rig.linearised_relative_projection(
             reference_trajectory,
             trajectory,
             data.reference_t_cam_s[index],
-            pixels_ref[..., 1],
+            data.reference_pixels[index, 1],
             ray,
             inverse_depth,
             data.t_cam_s,

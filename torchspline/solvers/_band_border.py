@@ -89,8 +89,7 @@ def plan(
     pattern = h_xx[: k * b, : k * b].reshape(k, b, k, b).ne(0).any(-1).any(1)  # (K, K) blocks
     seen = h_lx[:, : k * b].reshape(-1, k, b).ne(0).any(-1)  # (L, K)
     knots = torch.arange(k, device=h_xx.device)
-    first = torch.where(seen, knots, k).amin(-1) if seen.numel() else knots.new_zeros(0)
-    last = torch.where(seen, knots, -1).amax(-1) if seen.numel() else knots.new_zeros(0)
+    first, last = torch.where(seen, knots, k).amin(-1), torch.where(seen, knots, -1).amax(-1)
     span = (last - first + 1).clamp(min=0)  # knots from a landmark's first to its last (0: unseen)
     dense_flops = n**3 / 3.0
     best, best_flops = None, dense_flops / _ADVANTAGE
