@@ -39,6 +39,7 @@ def _structured_system(knots: int, globals_: int, tracks: list[tuple[int, list[i
         jac_l = torch.randn(rows, 2, generator=generator, dtype=F64)
         residual = torch.randn(rows, 2, generator=generator, dtype=F64)
         system.add_rows(jac_x, columns, jac_l, torch.full_like(segment_b, landmark), residual, segment_a * knots + segment_b)
+    system.finish()
     return system
 
 
@@ -103,7 +104,7 @@ def test_an_indefinite_system_gives_no_step_either_way(always_planned):
 def test_the_plan_declines_a_system_coupled_everywhere(always_planned):
     every = [(0, list(range(1, 17))), (16, list(range(0, 16)))] + [(s, [16 - s]) for s in range(17)]
     structured, _ = _pair(20, 3, every)
-    assert _band_border.plan(structured.h_xx, structured.h_lx, 20, ORDER) is None
+    assert _band_border.plan(structured.h_xx, structured.coupling, 20, ORDER) is None
 
 
 def test_the_cost_model_takes_long_tracks_and_leaves_small_systems_dense():
@@ -111,12 +112,12 @@ def test_the_cost_model_takes_long_tracks_and_leaves_small_systems_dense():
     long = [(0, list(range(1, 397, 3))) for _ in range(20)]
     structured, dense = _pair(400, 6, long, seed=2)
     assert structured.h_xx.shape[0] > _band_border._MIN_COLUMNS
-    plan = _band_border.plan(structured.h_xx, structured.h_lx, 400, ORDER)
+    plan = _band_border.plan(structured.h_xx, structured.coupling, 400, ORDER)
     assert plan is not None and plan.width == ORDER and plan.long.numel() == 20
     for got, want in zip(structured.step(1e-3), dense.step(1e-3)):
         torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
     small, _ = _pair(60, 7, _long_and_short_tracks(60))
-    assert _band_border.plan(small.h_xx, small.h_lx, 60, ORDER) is None
+    assert _band_border.plan(small.h_xx, small.coupling, 60, ORDER) is None
 
 
 def test_a_track_seen_far_from_itself_stays_in_the_border(always_planned):
@@ -126,11 +127,11 @@ def test_a_track_seen_far_from_itself_stays_in_the_border(always_planned):
     tracks = [(0, list(range(1, 197, 5))) for _ in range(5)] + [(s, [s + 1, s + 10]) for s in (20, 90, 150)]
     tracks += [(s, [s + 5]) for s in (40, 120)]
     structured, dense = _pair(200, 4, tracks, seed=3)
-    plan = _band_border.plan(structured.h_xx, structured.h_lx, 200, ORDER, widths=[8])
+    plan = _band_border.plan(structured.h_xx, structured.coupling, 200, ORDER, widths=[8])
     assert plan is not None and plan.width == 8 and plan.long.tolist() == list(range(10))
     assert {40, 120} <= set((plan.border_columns[plan.border_columns < 6 * 200] // 6).tolist())
     h, d = structured, 1e-3
     scale_x, scale_l = (torch.where(x > 0, x, torch.ones_like(x)) for x in (h.h_xx.diagonal(), h.h_ll))
-    found = _band_border.step(plan, h.h_xx, h.g_x, h.h_ll, h.g_l, h.h_lx, d * scale_x, d * scale_l)
+    found = _band_border.step(plan, h.h_xx, h.g_x, h.h_ll, h.g_l, h.coupling, d * scale_x, d * scale_l)
     for got, want in zip(found, dense.step(d)):
         torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)

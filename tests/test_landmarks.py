@@ -21,6 +21,11 @@ from torchspline.spline import SE3Spline
 F64 = torch.float64
 
 
+def _matrix(system: _System, name: str) -> torch.Tensor:
+    """One of the system's parts, the coupling ``h_lx`` dense."""
+    return system.coupling.to_dense() if name == "h_lx" else getattr(system, name)
+
+
 @pytest.mark.parametrize("column_sets", [40, 6])
 def test_schur_step_is_the_damped_step_of_the_full_system(column_sets):
     # 40 rows with their own columns, or sharing 6 column sets (which add_rows sums in bins).
@@ -36,6 +41,7 @@ def test_schur_step_is_the_damped_step_of_the_full_system(column_sets):
     residual = torch.randn(rows, d, generator=generator, dtype=F64)
     key = torch.unique(cols, dim=0, return_inverse=True)[1]
     system.add_rows(jac_x, cols, jac_l, landmark, residual, key)
+    system.finish()
     # The full Jacobian, dense: columns x then landmarks.
     full = torch.zeros(rows, d, n + landmarks, dtype=F64)
     for i in range(rows):
@@ -142,8 +148,8 @@ def test_repeated_query_times_give_the_system_of_one_evaluation_per_row(problem,
     if line_delay is not None:
         assert len(fewer) == len(shrunk) - 1 and max(a for a, _ in fewer) <= 30
     for name in ("h_xx", "g_x", "h_ll", "g_l", "h_lx"):
-        expected = getattr(per_row, name)
-        torch.testing.assert_close(getattr(once, name), expected, rtol=1e-12, atol=1e-12 * float(expected.abs().max()))
+        expected = _matrix(per_row, name)
+        torch.testing.assert_close(_matrix(once, name), expected, rtol=1e-12, atol=1e-12 * float(expected.abs().max()))
 
 
 @pytest.mark.parametrize("kernel", [None, Huber(1.0)], ids=["plain", "huber"])
@@ -186,8 +192,8 @@ def test_closed_form_track_linearisation_gives_the_forward_mode_system(problem, 
     got = _linearise_landmarks(objective, spline, terms, closed, globals_, residual.inverse_depth)
     expected = _linearise_landmarks(objective, spline, terms, forward, globals_, residual.inverse_depth)
     for name in ("h_xx", "g_x", "h_ll", "g_l", "h_lx"):
-        want = getattr(expected, name)
-        assert (getattr(got, name) - want).abs().max() <= 1e-11 * want.abs().max(), name
+        want = _matrix(expected, name)
+        assert (_matrix(got, name) - want).abs().max() <= 1e-11 * want.abs().max(), name
 
 
 def test_solver_reaches_the_noise_floor_from_a_perturbed_start(problem):

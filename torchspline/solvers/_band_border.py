@@ -30,6 +30,7 @@ from typing import NamedTuple
 import torch
 
 from .. import _native
+from ._coupling import LandmarkCoupling
 from .banded import BlockBandedMatrix, block_banded_cholesky_ex, block_banded_solve_columns
 
 __all__ = ["BandBorderPlan", "plan", "step"]
@@ -69,14 +70,14 @@ class BandBorderPlan(NamedTuple):
 
 
 def plan(
-    h_xx: torch.Tensor, h_lx: torch.Tensor, num_knots: int, min_width: int, block: int = 6, widths: list[int] | None = None
+    h_xx: torch.Tensor, coupling: LandmarkCoupling, num_knots: int, min_width: int, block: int = 6, widths: list[int] | None = None
 ) -> BandBorderPlan | None:
     """The cheapest band-and-border split of the landmark system, or None where the dense Cholesky
     is cheaper (by ``_ADVANTAGE``).
 
     Args:
         h_xx: ``(N, N)``, ``N = block K + G``: the knots' columns first, then the globals'.
-        h_lx: ``(L, N)``.
+        coupling: ``H_lx`` ``(L, N)`` by rows, laid out.
         num_knots: ``K``.
         min_width: the narrowest band tried (the spline's order: the IMU terms' width).
         block: columns per knot.
@@ -87,9 +88,8 @@ def plan(
         return None
     g = n - k * b
     pattern = h_xx[: k * b, : k * b].reshape(k, b, k, b).ne(0).any(-1).any(1)  # (K, K) blocks
-    seen = h_lx[:, : k * b].reshape(-1, k, b).ne(0).any(-1)  # (L, K)
-    knots = torch.arange(k, device=h_xx.device)
-    first, last = torch.where(seen, knots, k).amin(-1), torch.where(seen, knots, -1).amax(-1)
+    first_column, last_column = coupling.column_range()  # (L,) each; (k b, -1) where unseen
+    first, last = first_column // b, torch.where(last_column >= 0, last_column // b, -1)
     span = (last - first + 1).clamp(min=0)  # knots from a landmark's first to its last (0: unseen)
     dense_flops = n**3 / 3.0
     best, best_flops = None, dense_flops / _ADVANTAGE
@@ -120,7 +120,7 @@ def step(
     g_x: torch.Tensor,
     h_ll: torch.Tensor,
     g_l: torch.Tensor,
-    h_lx: torch.Tensor,
+    coupling: LandmarkCoupling,
     damping_x: torch.Tensor,
     damping_l: torch.Tensor,
     block: int = 6,
@@ -134,10 +134,10 @@ def step(
     right = -g_x
     reduced = h_xx
     if short.numel():
-        coupling = h_lx[short]
-        weighted = coupling / h_ll_damped[short].unsqueeze(-1)
-        reduced = torch.addmm(h_xx, coupling.mT, weighted, alpha=-1.0)
-        right = right + weighted.mT @ g_l[short]
+        inverse = 1.0 / h_ll_damped[short]
+        reduced = h_xx.clone()
+        coupling.subtract_gram(reduced, inverse, short)
+        right = right + coupling.rmatvec(torch.zeros_like(g_l).index_copy_(0, short, g_l[short] * inverse))
     local = torch.arange(b, device=h_xx.device)
     band_knots, border = plan.band_knots, plan.border_columns
     band_columns = (band_knots.unsqueeze(-1) * b + local).flatten()
@@ -147,7 +147,7 @@ def step(
     for m in range(min(width, kb)):
         band[: kb - m, m] = view[band_knots[: kb - m], :, band_knots[m:], :]
     band[:, 0].diagonal(dim1=-2, dim2=-1).add_(damping_x[band_columns].reshape(kb, b))
-    coupling_long = h_lx[long]
+    coupling_long = coupling.rows(long)
     edge = torch.cat([reduced[band_columns.unsqueeze(-1), border], coupling_long[:, band_columns].mT], -1)  # (6 K_b, n_b)
     corner_x = reduced[border.unsqueeze(-1), border] + torch.diag(damping_x[border])
     corner = torch.cat(
@@ -177,5 +177,5 @@ def step(
     step_x = torch.empty_like(g_x)
     step_x[band_columns] = inverse_right - inverse_edge @ y
     step_x[border] = y[: border.numel()]
-    step_l = -(g_l + h_lx @ step_x) / h_ll_damped
+    step_l = -(g_l + coupling.matvec(step_x)) / h_ll_damped
     return step_x, step_l

@@ -14,7 +14,10 @@ landmark block is diagonal and is eliminated exactly:
    \delta\rho = -H_{ll}^{-1} (g_l + H_{lx}\,\delta x),
 
 with the Marquardt damping added to both diagonals before the elimination (so the step is the damped
-step of the full system). The reduced matrix is factored by a dense Cholesky, or, where the sparsity
+step of the full system). The coupling :math:`H_{lx}` is stored by rows, each landmark's from its first
+knot to its last (:mod:`~torchspline.solvers._coupling`): a track touches a few knots, and the dense
+``(L, 6K + G)`` matrix and its product had made a 3-minute recording cost 2.1 GB and 5.7 TFLOP a step.
+The reduced matrix is factored by a dense Cholesky, or, where the sparsity
 allows and it is cheaper, the same system is solved by a block band and a dense border: the knots
 coupled far apart and the long tracks' landmarks in the border, the short tracks eliminated
 (:mod:`~torchspline.solvers._band_border`).
@@ -48,6 +51,7 @@ from .._term_linearisation import LandmarkLinearisation
 from ..errors import ShapeError, TorchsplineError
 from ..spline import SE3Spline, SplitSpline
 from . import _band_border
+from ._coupling import LandmarkCoupling
 from ._system import (
     SolverResult,
     Term,
@@ -113,16 +117,18 @@ def _total_cost(objective, spline, terms, landmark_terms, inverse_depth) -> floa
 
 class _System:
     """The damped-to-be normal equations: dense ``h_xx`` ``(N, N)``, ``g_x`` ``(N,)``, diagonal ``h_ll``
-    ``(L,)``, ``g_l`` ``(L,)`` and the coupling ``h_lx`` ``(L, N)``, for ``N = 6 K + G``. With
-    ``knots`` (``(K, order)``: the first ``6 K`` columns are the control poses') :meth:`step` solves by
-    a band and a border where that is cheaper (:mod:`~torchspline.solvers._band_border`)."""
+    ``(L,)``, ``g_l`` ``(L,)`` and the coupling ``H_lx`` ``(L, N)`` by rows (``coupling``, a
+    :class:`~torchspline.solvers._coupling.LandmarkCoupling`), for ``N = 6 K + G``. With ``knots``
+    (``(K, order)``: the first ``6 K`` columns are the control poses') :meth:`step` solves by a band
+    and a border where that is cheaper (:mod:`~torchspline.solvers._band_border`). Rows are added
+    with :meth:`add_rows`, then :meth:`finish` lays out the coupling before the first step."""
 
     def __init__(self, n: int, landmarks: int, dtype: torch.dtype, device: torch.device, knots: tuple[int, int] | None = None) -> None:
         self.h_xx = torch.zeros(n, n, dtype=dtype, device=device)
         self.g_x = torch.zeros(n, dtype=dtype, device=device)
         self.h_ll = torch.zeros(landmarks, dtype=dtype, device=device)
         self.g_l = torch.zeros(landmarks, dtype=dtype, device=device)
-        self.h_lx = torch.zeros(landmarks, n, dtype=dtype, device=device)
+        self.coupling = LandmarkCoupling(landmarks, n, n if knots is None else 6 * knots[0], dtype, device)
         self.knots = knots
         self._plan: _band_border.BandBorderPlan | None = None
         self._planned = False
@@ -161,8 +167,11 @@ class _System:
         self.g_x.index_add_(0, bin_columns.flatten(), (jac_bins.mT @ residual_bins).flatten())
         self.h_ll.index_add_(0, landmark, jac_l.square().sum(-1))
         self.g_l.index_add_(0, landmark, (jac_l * residual).sum(-1))
-        coupling = (jac_l.unsqueeze(-2) @ jac_x).squeeze(-2)  # (n, C)
-        self.h_lx.view(-1).index_add_(0, (landmark.unsqueeze(-1) * n_all + columns).flatten(), coupling.flatten())
+        self.coupling.add(landmark, columns, (jac_l.unsqueeze(-2) @ jac_x).squeeze(-2), key)
+
+    def finish(self) -> None:
+        """Lay out the coupling of the rows added (:meth:`LandmarkCoupling.finalise`)."""
+        self.coupling.finalise()
 
     def step(self, damping: float) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The damped step ``(δx, δρ)``; None when the reduced matrix is not positive definite."""
@@ -170,21 +179,22 @@ class _System:
         # Marquardt scaling; directions nothing observes (unreached knots, unseen landmarks) get 1.
         scale_x, scale_l = observed_or_one(diag_x), observed_or_one(diag_l)
         if self.knots is not None and not self._planned:  # the sparsity is the same at every damping
-            self._plan, self._planned = _band_border.plan(self.h_xx, self.h_lx, *self.knots), True
+            self._plan, self._planned = _band_border.plan(self.h_xx, self.coupling, *self.knots), True
         if self._plan is not None:
-            return _band_border.step(self._plan, self.h_xx, self.g_x, self.h_ll, self.g_l, self.h_lx, damping * scale_x, damping * scale_l)
+            damped = (damping * scale_x, damping * scale_l)
+            return _band_border.step(self._plan, self.h_xx, self.g_x, self.h_ll, self.g_l, self.coupling, *damped)
         h_ll = diag_l + damping * scale_l
-        weighted = self.h_lx / h_ll.unsqueeze(-1)  # H_ll^-1 H_lx
         # One (N, N) temporary, and LAPACK reads its lower triangle only: symmetrising it first, as
         # this did, cost 0.3 of 0.8 s a step at N = 4,500 (docs/benchmarks.md).
-        reduced = torch.addmm(self.h_xx, self.h_lx.mT, weighted, alpha=-1.0)
+        reduced = self.h_xx.clone()
+        self.coupling.subtract_gram(reduced, 1.0 / h_ll, torch.arange(len(h_ll), device=h_ll.device))
         reduced.diagonal().add_(damping * scale_x)
-        right = -self.g_x + weighted.mT @ self.g_l
+        right = -self.g_x + self.coupling.rmatvec(self.g_l / h_ll)
         factor, info = torch.linalg.cholesky_ex(reduced)
         if int(info) != 0:
             return None
         step_x = torch.cholesky_solve(right.unsqueeze(-1), factor).squeeze(-1)
-        step_l = -(self.g_l + self.h_lx @ step_x) / h_ll
+        step_l = -(self.g_l + self.coupling.matvec(step_x)) / h_ll
         return step_x, step_l
 
 
@@ -264,6 +274,7 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
             blocks = [j.reshape(rows_n, d, -1).to(dtype) for j in jacobians[3:]]
             depth_jacobian = jacobians[2].reshape(rows_n, d).to(dtype)
             _add_chunk(system, spline, records, poses, blocks, used, offsets, sizes, depth_jacobian, landmark, residual.to(dtype))
+    system.finish()
     return system
 
 
