@@ -205,7 +205,7 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
     g_total = sum(sizes)
     n = 6 * k + g_total
     system = _System(n, inverse_depth.shape[0], dtype, device, knots=(k, order))
-    system.h_xx[: 6 * k, : 6 * k] = band.to_dense()
+    band.to_dense(out=system.h_xx[: 6 * k, : 6 * k])
     system.h_xx[: 6 * k, 6 * k :] = border.reshape(6 * k, g_total)
     system.h_xx[6 * k :, : 6 * k] = border.reshape(6 * k, g_total).mT
     system.h_xx[6 * k :, 6 * k :] = corner
