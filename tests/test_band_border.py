@@ -135,3 +135,19 @@ def test_a_track_seen_far_from_itself_stays_in_the_border(always_planned):
     found = _band_border.step(plan, h.h_xx, h.g_x, h.h_ll, h.g_l, h.coupling, d * scale_x, d * scale_l)
     for got, want in zip(found, dense.step(d)):
         torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
+
+
+def test_short_tracks_across_a_border_knot_give_the_dense_step(always_planned):
+    # Knot 40 goes to the border (its track reaches 8 knots on), and short tracks on either side of
+    # it are eliminated into the band: their Schur complements straddle it, so their band blocks sit
+    # fewer band positions apart than knots apart, and their rows reach it in the edge.
+    tracks = [(40, [45])] + [(s, [s + 1, s + 2]) for s in range(33, 46)] + [(s, [s + 2]) for s in range(60, 180, 4)]
+    structured, dense = _pair(200, 4, tracks, seed=5)
+    plan = _band_border.plan(structured.h_xx, structured.coupling, 200, ORDER, widths=[8])
+    assert plan is not None and 40 in (plan.border_columns[plan.border_columns < 6 * 200] // 6).tolist()
+    assert plan.long.tolist() == [0] and plan.short.numel() == len(tracks) - 1
+    h, d = structured, 1e-3
+    scale_x, scale_l = (torch.where(x > 0, x, torch.ones_like(x)) for x in (h.h_xx.diagonal(), h.h_ll))
+    found = _band_border.step(plan, h.h_xx, h.g_x, h.h_ll, h.g_l, h.coupling, d * scale_x, d * scale_l)
+    for got, want in zip(found, dense.step(d)):
+        torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)

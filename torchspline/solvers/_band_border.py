@@ -132,24 +132,26 @@ def step(
     h_ll_damped = h_ll + damping_l
     short, long = plan.short, plan.long
     right = -g_x
-    reduced = h_xx
-    if short.numel():
-        inverse = 1.0 / h_ll_damped[short]
-        reduced = h_xx.clone()
-        coupling.subtract_gram(reduced, inverse, short)
-        right = right + coupling.rmatvec(torch.zeros_like(g_l).index_copy_(0, short, g_l[short] * inverse))
     local = torch.arange(b, device=h_xx.device)
     band_knots, border = plan.band_knots, plan.border_columns
     band_columns = (band_knots.unsqueeze(-1) * b + local).flatten()
     kb, width = band_knots.numel(), plan.width
-    view = reduced[: k * b, : k * b].reshape(k, b, k, b)
+    # The band, the edge and the corner of H_xx, then the short landmarks' Schur complement
+    # subtracted from them (not from a copy of the (N, N) matrix: 0.94 GB at 3 minutes).
+    view = h_xx[: k * b, : k * b].reshape(k, b, k, b)
     band = h_xx.new_zeros(kb, width, b, b)
     for m in range(min(width, kb)):
         band[: kb - m, m] = view[band_knots[: kb - m], :, band_knots[m:], :]
+    edge_x = h_xx[band_columns.unsqueeze(-1), border]
+    corner_x = h_xx[border.unsqueeze(-1), border]
+    if short.numel():
+        inverse = 1.0 / h_ll_damped[short]
+        _subtract_short(plan, coupling, inverse, band, edge_x, corner_x, b)
+        right = right + coupling.rmatvec(torch.zeros_like(g_l).index_copy_(0, short, g_l[short] * inverse))
     band[:, 0].diagonal(dim1=-2, dim2=-1).add_(damping_x[band_columns].reshape(kb, b))
+    corner_x.diagonal().add_(damping_x[border])
     coupling_long = coupling.rows(long)
-    edge = torch.cat([reduced[band_columns.unsqueeze(-1), border], coupling_long[:, band_columns].mT], -1)  # (6 K_b, n_b)
-    corner_x = reduced[border.unsqueeze(-1), border] + torch.diag(damping_x[border])
+    edge = torch.cat([edge_x, coupling_long[:, band_columns].mT], -1)  # (6 K_b, n_b)
     corner = torch.cat(
         [
             torch.cat([corner_x, coupling_long[:, border].mT], -1),
@@ -179,3 +181,42 @@ def step(
     step_x[border] = y[: border.numel()]
     step_l = -(g_l + coupling.matvec(step_x)) / h_ll_damped
     return step_x, step_l
+
+
+def _subtract_short(
+    plan: BandBorderPlan,
+    coupling: LandmarkCoupling,
+    weights: torch.Tensor,
+    band: torch.Tensor,
+    edge: torch.Tensor,
+    corner: torch.Tensor,
+    block: int,
+) -> None:
+    """Subtract the short landmarks' ``Σ_l w_l H_lx[l]ᵀ H_lx[l]`` (``weights`` ``(L_short,)``) from the
+    plan's ``band`` ``(K_b, W, b, b)``, ``edge`` ``(b K_b, n_x)`` and ``corner`` ``(n_x, n_x)`` in
+    place, group by group (:meth:`LandmarkCoupling.grams`). A short landmark spans at most ``W``
+    knots, so its band blocks lie within the band."""
+    b, k, width = block, plan.num_knots, plan.width
+    device = band.device
+    band_slot = torch.full((k,), -1, dtype=torch.int64, device=device)
+    band_slot[plan.band_knots] = torch.arange(plan.band_knots.numel(), device=device)
+    border_slot = torch.full((coupling.n,), -1, dtype=torch.int64, device=device)
+    border_slot[plan.border_columns] = torch.arange(plan.border_columns.numel(), device=device)
+    global_columns = torch.arange(coupling.n_local, coupling.n, device=device)
+    blocks = band.view(-1, b, b)
+    for c0, c1, gram in coupling.grams(weights, plan.short, align=b):
+        knots = torch.arange(c0 // b, c1 // b, device=device)
+        slots = band_slot[knots]
+        inside = (slots >= 0).nonzero().squeeze(-1)  # the window's band knots
+        pairs = torch.triu_indices(len(inside), len(inside), device=device)
+        i, j = inside[pairs[0]], inside[pairs[1]]
+        nb = len(knots)
+        local = gram[: nb * b, : nb * b].reshape(nb, b, nb, b)
+        blocks.index_add_(0, slots[i] * width + slots[j] - slots[i], -local[i, :, j, :])
+        columns = torch.cat([torch.arange(c0, c1, device=device), global_columns])
+        to_border = (border_slot[columns] >= 0).nonzero().squeeze(-1)
+        to_band = (inside.unsqueeze(-1) * b + torch.arange(b, device=device)).flatten()
+        band_rows = (slots[inside].unsqueeze(-1) * b + torch.arange(b, device=device)).flatten()
+        border_position = border_slot[columns[to_border]]
+        edge.index_put_((band_rows.unsqueeze(-1), border_position), -gram[to_band.unsqueeze(-1), to_border], accumulate=True)
+        corner.index_put_((border_position.unsqueeze(-1), border_position), -gram[to_border.unsqueeze(-1), to_border], accumulate=True)

@@ -121,11 +121,25 @@ class LandmarkCoupling:
 
     def subtract_gram(self, h: torch.Tensor, weights: torch.Tensor, which: torch.Tensor) -> None:
         """``h -= Σ_l w_l H_lx[l]ᵀ H_lx[l]`` in place over the rows ``which`` (int64 ``(R,)``) with
-        ``weights`` ``(R,)``; ``h`` ``(N, N)``.
+        ``weights`` ``(R,)``; ``h`` ``(N, N)``, the groups' Gram matrices (:meth:`grams`) added by slices."""
+        n_local = self.n_local
+        for c0, c1, gram in self.grams(weights, which):
+            local = c1 - c0
+            h[c0:c1, c0:c1] -= gram[:local, :local]
+            if self.n > n_local:
+                h[c0:c1, n_local:] -= gram[:local, local:]
+                h[n_local:, c0:c1] -= gram[local:, :local]
+                h[n_local:, n_local:] -= gram[local:, local:]
+
+    def grams(self, weights: torch.Tensor, which: torch.Tensor, align: int = 1):
+        """``(c0, c1, gram)`` for groups of the rows ``which`` (int64 ``(R,)``) with ``weights``
+        ``(R,)``: ``gram`` ``(c1 - c0 + G, c1 - c0 + G)`` is ``Σ_l w_l H_lx[l]ᵀ H_lx[l]`` over the
+        group's rows at the columns ``c0 .. c1 - 1`` and then the globals'; ``c0`` and ``c1`` are
+        multiples of ``align`` (or ``c1`` is ``n_local``).
 
         The rows are grouped by their width (powers of two) and by where they start (within
-        ``_GROUP_COLUMNS`` columns or their width); each group's rows, laid out over its columns and the globals', give its Gram
-        matrix by one product, which is added into ``h`` by slices."""
+        ``_GROUP_COLUMNS`` columns or their width); each group's rows are laid out over its columns and
+        the globals' and give its Gram matrix by one product."""
         if which.numel() == 0:
             return
         first, width = self.first[which], self.width[which]
@@ -137,12 +151,12 @@ class LandmarkCoupling:
         group = (first // bin_size) * classes + size_class
         group, order = torch.sort(group, stable=True)
         members_of = torch.split(order, torch.unique_consecutive(group, return_counts=True)[1].tolist())
-        n_local, g = self.n_local, self.n - self.n_local
+        g = self.n - self.n_local
         for members in members_of:
             rows, w = which[members], weights[members]
             start, span = self.first[rows], self.width[rows]
-            c0 = int(start.min())
-            c1 = max(int((start + span).max()), c0)
+            c0 = int(start.min()) // align * align
+            c1 = min(-(-max(int((start + span).max()), c0) // align) * align, self.n_local)
             layout = torch.zeros(len(rows), c1 - c0 + g, dtype=self.dtype, device=self.device)
             total = int(span.sum())
             if total:
@@ -151,10 +165,4 @@ class LandmarkCoupling:
                 source = self.offset[rows][member] + position
                 layout.view(-1)[member * layout.shape[-1] + start[member] - c0 + position] = self.values[source]
             layout[:, c1 - c0 :] = self.global_part[rows]
-            gram = (layout * w.unsqueeze(-1)).mT @ layout
-            local = c1 - c0
-            h[c0:c1, c0:c1] -= gram[:local, :local]
-            if g:
-                h[c0:c1, n_local:] -= gram[:local, local:]
-                h[n_local:, c0:c1] -= gram[local:, :local]
-                h[n_local:, n_local:] -= gram[local:, local:]
+            yield c0, c1, (layout * w.unsqueeze(-1)).mT @ layout
