@@ -384,6 +384,9 @@ def landmark_levenberg_marquardt(
     damping = float(initial_damping)
     for iteration in range(max_iterations):
         result.iterations = iteration + 1
+        # The last iteration's system goes first: two (N, N) matrices at once were the peak (0.94 GB
+        # each for 3 minutes at 0.1 s knots).
+        system = None
         system = _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inverse_depth)
         saved_b = spline.control_tangent.detach().clone()
         saved_g = [p.detach().clone() for _, p in globals_]
