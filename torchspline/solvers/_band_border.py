@@ -87,7 +87,7 @@ def plan(
     if n < _MIN_COLUMNS:
         return None
     g = n - k * b
-    pattern = h_xx[: k * b, : k * b].reshape(k, b, k, b).ne(0).any(-1).any(1)  # (K, K) blocks
+    pattern = _block_pattern(h_xx[: k * b, : k * b], k, b)  # (K, K)
     first_column, last_column = coupling.column_range()  # (L,) each; (k b, -1) where unseen
     first, last = first_column // b, torch.where(last_column >= 0, last_column // b, -1)
     span = (last - first + 1).clamp(min=0)  # knots from a landmark's first to its last (0: unseen)
@@ -112,6 +112,16 @@ def plan(
     border_columns = torch.cat([(border_knots.unsqueeze(-1) * b + local).flatten(), torch.arange(k * b, n, device=h_xx.device)])
     band_knots = (~border).nonzero().squeeze(-1)
     return BandBorderPlan(k, width, band_knots, border_columns, long.nonzero().squeeze(-1), (~long).nonzero().squeeze(-1))
+
+
+def _block_pattern(h: torch.Tensor, k: int, b: int, rows: int = 256) -> torch.Tensor:
+    """Which ``b x b`` blocks of ``h`` ``(K b, K b)`` hold a nonzero, bool ``(K, K)``; by ``rows`` block
+    rows at a time, as the whole ``(K b)²`` mask at once was 1.3 GB for 10 minutes at 0.1 s knots."""
+    pattern = torch.empty(k, k, dtype=torch.bool, device=h.device)
+    for start in range(0, k, rows):
+        stop = min(start + rows, k)
+        pattern[start:stop] = h[start * b : stop * b].reshape(stop - start, b, k, b).ne(0).any(-1).any(1)
+    return pattern
 
 
 def step(
