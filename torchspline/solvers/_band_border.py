@@ -205,7 +205,8 @@ def _subtract_short(
     """Subtract the short landmarks' ``Σ_l w_l H_lx[l]ᵀ H_lx[l]`` (``weights`` ``(L_short,)``) from the
     plan's ``band`` ``(K_b, W, b, b)``, ``edge`` ``(b K_b, n_x)`` and ``corner`` ``(n_x, n_x)`` in
     place, group by group (:meth:`LandmarkCoupling.grams`). A short landmark spans at most ``W``
-    knots, so its band blocks lie within the band."""
+    knots, so its band blocks lie within the band (its knots are at most ``W - 1`` band positions
+    apart)."""
     b, k, width = block, plan.num_knots, plan.width
     device = band.device
     band_slot = torch.full((k,), -1, dtype=torch.int64, device=device)
@@ -220,6 +221,10 @@ def _subtract_short(
         inside = (slots >= 0).nonzero().squeeze(-1)  # the window's band knots
         pairs = torch.triu_indices(len(inside), len(inside), device=device)
         i, j = inside[pairs[0]], inside[pairs[1]]
+        # A group's window can be wider than the band (its rows start up to _GROUP_COLUMNS apart), but
+        # no row reaches across more than W knots: the pairs further apart hold zeros.
+        near = slots[j] - slots[i] < width
+        i, j = i[near], j[near]
         nb = len(knots)
         local = gram[: nb * b, : nb * b].reshape(nb, b, nb, b)
         blocks.index_add_(0, slots[i] * width + slots[j] - slots[i], -local[i, :, j, :])
