@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from torchspline.solvers import _band_border
+from torchspline.solvers._knot_blocks import KnotBlockMatrix
 from torchspline.solvers.landmarks import _System
 
 F64 = torch.float64
@@ -26,7 +27,7 @@ def _structured_system(knots: int, globals_: int, tracks: list[tuple[int, list[i
         columns = torch.cat([segment * BLOCK + local, global_columns])
         jacobian = torch.randn(6, columns.numel(), generator=generator, dtype=F64)
         residual = torch.randn(6, generator=generator, dtype=F64)
-        system.h_xx[columns.unsqueeze(-1), columns] += jacobian.T @ jacobian
+        _add_gram(system, columns, jacobian.T @ jacobian)
         system.g_x[columns] += jacobian.T @ residual
     for landmark, (reference, observed) in enumerate(tracks):
         rows = len(observed)
@@ -41,6 +42,25 @@ def _structured_system(knots: int, globals_: int, tracks: list[tuple[int, list[i
         system.add_rows(jac_x, columns, jac_l, torch.full_like(segment_b, landmark), residual, segment_a * knots + segment_b)
     system.finish()
     return system
+
+
+def _add_gram(system: _System, columns: torch.Tensor, gram: torch.Tensor) -> None:
+    """``gram`` ``(C, C)`` at ``columns`` ``(C,)`` of the system's ``H_xx``, by knot blocks or dense."""
+    if isinstance(system.h_xx, KnotBlockMatrix):
+        system.h_xx.add_grams(columns.unsqueeze(0), gram.unsqueeze(0))
+    else:
+        system.h_xx[columns.unsqueeze(-1), columns] += gram
+
+
+def _shift_diagonal(system: _System, column: int, value: float) -> None:
+    """Add ``value`` to ``H_xx[column, column]``."""
+    h = system.h_xx
+    if not isinstance(h, KnotBlockMatrix):
+        h[column, column] += value
+    elif column < h.num_knots * BLOCK:
+        h.near[column // BLOCK, 0, column % BLOCK, column % BLOCK] += value
+    else:
+        h.corner[column - h.num_knots * BLOCK, column - h.num_knots * BLOCK] += value
 
 
 def _pair(knots: int, globals_: int, tracks, seed: int = 0) -> tuple[_System, _System]:
@@ -92,12 +112,12 @@ def test_short_tracks_alone_widen_the_band_instead_of_a_border(always_planned):
 def test_an_indefinite_system_gives_no_step_either_way(always_planned):
     structured, dense = _pair(60, 7, _long_and_short_tracks(60))
     for system in (structured, dense):
-        system.h_xx[100, 100] -= 1e6  # a band knot's entry
+        _shift_diagonal(system, 100, -1e6)  # a band knot's entry
     assert dense.step(1e-4) is None
     assert structured.step(1e-4) is None and structured._plan is not None
     structured, dense = _pair(60, 7, _long_and_short_tracks(60))
     for system in (structured, dense):
-        system.h_xx[-1, -1] -= 1e6  # a global's, in the border
+        _shift_diagonal(system, structured.h_xx.shape[0] - 1, -1e6)  # a global's, in the border
     assert dense.step(1e-4) is None and structured.step(1e-4) is None
 
 

@@ -22,8 +22,10 @@ F64 = torch.float64
 
 
 def _matrix(system: _System, name: str) -> torch.Tensor:
-    """One of the system's parts, the coupling ``h_lx`` dense."""
-    return system.coupling.to_dense() if name == "h_lx" else getattr(system, name)
+    """One of the system's parts, the coupling ``h_lx`` and ``h_xx`` dense."""
+    if name == "h_lx":
+        return system.coupling.to_dense()
+    return system.h_xx.to_dense() if name == "h_xx" else getattr(system, name)
 
 
 @pytest.mark.parametrize("column_sets", [40, 6])
@@ -119,7 +121,9 @@ def test_linearisation_gradient_matches_autograd(problem):
     torch.testing.assert_close(system.g_x, 0.5 * expected_x, rtol=1e-6, atol=1e-6 * float(expected_x.abs().max()))
     torch.testing.assert_close(system.g_l, 0.5 * gradients[-1], rtol=1e-6, atol=1e-6 * float(gradients[-1].abs().max()))
     # Gauss-Newton matrix: symmetric, and the landmark diagonal the squared column norms.
-    torch.testing.assert_close(system.h_xx, system.h_xx.T)
+    h_xx = _matrix(system, "h_xx")
+    torch.testing.assert_close(h_xx, h_xx.T)
+    assert bool((h_xx.diagonal() >= 0).all())
     assert bool((system.h_ll >= 0).all())
 
 

@@ -31,6 +31,7 @@ import torch
 
 from .. import _native
 from ._coupling import LandmarkCoupling
+from ._knot_blocks import KnotBlockMatrix
 from .banded import BlockBandedMatrix, block_banded_cholesky_ex, block_banded_solve_columns
 
 __all__ = ["BandBorderPlan", "plan", "step"]
@@ -70,13 +71,13 @@ class BandBorderPlan(NamedTuple):
 
 
 def plan(
-    h_xx: torch.Tensor, coupling: LandmarkCoupling, num_knots: int, min_width: int, block: int = 6, widths: list[int] | None = None
+    h_xx: KnotBlockMatrix, coupling: LandmarkCoupling, num_knots: int, min_width: int, block: int = 6, widths: list[int] | None = None
 ) -> BandBorderPlan | None:
     """The cheapest band-and-border split of the landmark system, or None where the dense Cholesky
     is cheaper (by ``_ADVANTAGE``).
 
     Args:
-        h_xx: ``(N, N)``, ``N = block K + G``: the knots' columns first, then the globals'.
+        h_xx: ``(N, N)`` by knot blocks, ``N = block K + G``: the knots' columns first, then the globals'.
         coupling: ``H_lx`` ``(L, N)`` by rows, laid out.
         num_knots: ``K``.
         min_width: the narrowest band tried (the spline's order: the IMU terms' width).
@@ -87,7 +88,7 @@ def plan(
     if n < _MIN_COLUMNS:
         return None
     g = n - k * b
-    pattern = _block_pattern(h_xx[: k * b, : k * b], k, b)  # (K, K)
+    pattern = h_xx.block_pattern()  # (K, K)
     first_column, last_column = coupling.column_range()  # (L,) each; (k b, -1) where unseen
     first, last = first_column // b, torch.where(last_column >= 0, last_column // b, -1)
     span = (last - first + 1).clamp(min=0)  # knots from a landmark's first to its last (0: unseen)
@@ -114,19 +115,9 @@ def plan(
     return BandBorderPlan(k, width, band_knots, border_columns, long.nonzero().squeeze(-1), (~long).nonzero().squeeze(-1))
 
 
-def _block_pattern(h: torch.Tensor, k: int, b: int, rows: int = 256) -> torch.Tensor:
-    """Which ``b x b`` blocks of ``h`` ``(K b, K b)`` hold a nonzero, bool ``(K, K)``; by ``rows`` block
-    rows at a time, as the whole ``(K b)²`` mask at once was 1.3 GB for 10 minutes at 0.1 s knots."""
-    pattern = torch.empty(k, k, dtype=torch.bool, device=h.device)
-    for start in range(0, k, rows):
-        stop = min(start + rows, k)
-        pattern[start:stop] = h[start * b : stop * b].reshape(stop - start, b, k, b).ne(0).any(-1).any(1)
-    return pattern
-
-
 def step(
     plan: BandBorderPlan,
-    h_xx: torch.Tensor,
+    h_xx: KnotBlockMatrix,
     g_x: torch.Tensor,
     h_ll: torch.Tensor,
     g_l: torch.Tensor,
@@ -148,12 +139,19 @@ def step(
     kb, width = band_knots.numel(), plan.width
     # The band, the edge and the corner of H_xx, then the short landmarks' Schur complement
     # subtracted from them (not from a copy of the (N, N) matrix: 0.94 GB at 3 minutes).
-    view = h_xx[: k * b, : k * b].reshape(k, b, k, b)
-    band = h_xx.new_zeros(kb, width, b, b)
+    band = h_xx.near.new_zeros(kb, width, b, b)
     for m in range(min(width, kb)):
-        band[: kb - m, m] = view[band_knots[: kb - m], :, band_knots[m:], :]
-    edge_x = h_xx[band_columns.unsqueeze(-1), border]
-    corner_x = h_xx[border.unsqueeze(-1), border]
+        band[: kb - m, m] = h_xx.blocks(band_knots[: kb - m], band_knots[m:])
+    border_knots = border[border < k * b][::b] // b
+    global_rows = h_xx.knot_global[border_knots.unsqueeze(-1) * b + local].reshape(-1, h_xx.globals_size)
+    edge_x = torch.cat([h_xx.knot_submatrix(band_knots, border_knots), h_xx.knot_global[band_columns]], -1)
+    corner_x = torch.cat(
+        [
+            torch.cat([h_xx.knot_submatrix(border_knots, border_knots), global_rows], -1),
+            torch.cat([global_rows.mT, h_xx.corner], -1),
+        ],
+        -2,
+    )
     if short.numel():
         inverse = 1.0 / h_ll_damped[short]
         _subtract_short(plan, coupling, inverse, band, edge_x, corner_x, b)

@@ -52,6 +52,7 @@ from ..errors import ShapeError, TorchsplineError
 from ..spline import SE3Spline, SplitSpline
 from . import _band_border
 from ._coupling import LandmarkCoupling
+from ._knot_blocks import KnotBlockMatrix
 from ._system import (
     SolverResult,
     Term,
@@ -68,6 +69,10 @@ from ._system import (
 from .banded import SegmentBins
 
 __all__ = ["LandmarkTerm", "landmark_levenberg_marquardt"]
+
+# The knot blocks of H_xx stored as a band (:class:`KnotBlockMatrix`), the farther ones by keys: the
+# IMU reaches an order, a short feature track its length (the simulated ones up to 32 knots).
+_NEAR_KNOTS = 32
 
 
 @dataclass
@@ -124,7 +129,12 @@ class _System:
     with :meth:`add_rows`, then :meth:`finish` lays out the coupling before the first step."""
 
     def __init__(self, n: int, landmarks: int, dtype: torch.dtype, device: torch.device, knots: tuple[int, int] | None = None) -> None:
-        self.h_xx = torch.zeros(n, n, dtype=dtype, device=device)
+        # By knot blocks where the knots are known (the solver's systems), dense otherwise.
+        self.h_xx: torch.Tensor | KnotBlockMatrix = (
+            torch.zeros(n, n, dtype=dtype, device=device)
+            if knots is None
+            else KnotBlockMatrix(knots[0], 6, n - 6 * knots[0], _NEAR_KNOTS, dtype, device)
+        )
         self.g_x = torch.zeros(n, dtype=dtype, device=device)
         self.h_ll = torch.zeros(landmarks, dtype=dtype, device=device)
         self.g_l = torch.zeros(landmarks, dtype=dtype, device=device)
@@ -161,8 +171,11 @@ class _System:
         bins = SegmentBins(which, sets.shape[0])
         jac_bins = bins.gather(jac_x).flatten(1, 2)  # (bins, capacity d, C)
         bin_columns = sets[bins.segment]  # (bins, C)
-        flat = bin_columns.unsqueeze(-1) * n_all + bin_columns.unsqueeze(-2)
-        self.h_xx.view(-1).index_add_(0, flat.flatten(), (jac_bins.mT @ jac_bins).flatten())
+        if isinstance(self.h_xx, KnotBlockMatrix):
+            self.h_xx.add_grams(bin_columns, jac_bins.mT @ jac_bins)
+        else:
+            flat = bin_columns.unsqueeze(-1) * n_all + bin_columns.unsqueeze(-2)
+            self.h_xx.view(-1).index_add_(0, flat.flatten(), (jac_bins.mT @ jac_bins).flatten())
         residual_bins = bins.gather(residual).flatten(1).unsqueeze(-1)
         self.g_x.index_add_(0, bin_columns.flatten(), (jac_bins.mT @ residual_bins).flatten())
         self.h_ll.index_add_(0, landmark, jac_l.square().sum(-1))
@@ -186,7 +199,7 @@ class _System:
         h_ll = diag_l + damping * scale_l
         # One (N, N) temporary, and LAPACK reads its lower triangle only: symmetrising it first, as
         # this did, cost 0.3 of 0.8 s a step at N = 4,500 (docs/benchmarks.md).
-        reduced = self.h_xx.clone()
+        reduced = self.h_xx.to_dense() if isinstance(self.h_xx, KnotBlockMatrix) else self.h_xx.clone()
         self.coupling.subtract_gram(reduced, 1.0 / h_ll, torch.arange(len(h_ll), device=h_ll.device))
         reduced.diagonal().add_(damping * scale_x)
         right = -self.g_x + self.coupling.rmatvec(self.g_l / h_ll)
@@ -205,10 +218,7 @@ def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inv
     g_total = sum(sizes)
     n = 6 * k + g_total
     system = _System(n, inverse_depth.shape[0], dtype, device, knots=(k, order))
-    band.to_dense(out=system.h_xx[: 6 * k, : 6 * k])
-    system.h_xx[: 6 * k, 6 * k :] = border.reshape(6 * k, g_total)
-    system.h_xx[6 * k :, : 6 * k] = border.reshape(6 * k, g_total).mT
-    system.h_xx[6 * k :, 6 * k :] = corner
+    system.h_xx.add_band(band.band, border.reshape(6 * k, g_total), corner)
     system.g_x[: 6 * k] = grad_b.flatten()
     system.g_x[6 * k :] = grad_g
 
