@@ -205,12 +205,6 @@ def test_block_banded_solver_matches_dense(k, w, group):
     matrix.add_diagonal(1e-3)
     dense = matrix.to_dense()
     assert torch.allclose(dense, dense.mT)
-    # Into the corner of a larger matrix (as the landmark solver's system takes it), the rest kept.
-    larger = torch.full((2, k * b + 2, k * b + 2), 5.0, dtype=F64)
-    matrix.to_dense(out=larger[:, : k * b, : k * b])
-    in_band = dense != 0
-    assert torch.equal(larger[:, : k * b, : k * b][in_band], dense[in_band])
-    assert bool((larger[:, : k * b, : k * b][~in_band] == 5.0).all()) and bool((larger[:, k * b :] == 5.0).all())
     rhs = torch.randn(2, k, b, generator=gen, dtype=F64)
     factor, ok = block_banded_cholesky_ex(matrix, group=group)
     assert bool(ok.all())

@@ -1,7 +1,7 @@
 r"""The landmark solver's damped step by a block band and a dense border instead of a dense Cholesky.
 
-:mod:`~torchspline.solvers.landmarks` assembles the trajectory-and-globals matrix :math:`H_{xx}` dense
-and eliminates the landmarks into it. That matrix is dense in storage, not in structure: the IMU and
+Eliminating every landmark into the trajectory-and-globals matrix :math:`H_{xx}` makes it dense in
+storage, but not in structure: the IMU and
 short feature tracks couple control poses a few knots apart; what couples them far apart is a track's
 reference pose (every observation of the track reads it) and the landmark of a long track (its Schur
 complement fills every pair of knots that observe it). With those as unknowns of a dense border,
@@ -137,8 +137,8 @@ def step(
     band_knots, border = plan.band_knots, plan.border_columns
     band_columns = (band_knots.unsqueeze(-1) * b + local).flatten()
     kb, width = band_knots.numel(), plan.width
-    # The band, the edge and the corner of H_xx, then the short landmarks' Schur complement
-    # subtracted from them (not from a copy of the (N, N) matrix: 0.94 GB at 3 minutes).
+    # The band, the edge and the corner gathered from H_xx's knot blocks, then the short landmarks'
+    # Schur complement subtracted from them: no (N, N) matrix is formed.
     band = h_xx.near.new_zeros(kb, width, b, b)
     for m in range(min(width, kb)):
         band[: kb - m, m] = h_xx.blocks(band_knots[: kb - m], band_knots[m:])

@@ -107,15 +107,10 @@ class BlockBandedMatrix:
                 out[..., m:, :] += (upper.mT @ x[..., : k - m, :].unsqueeze(-1)).squeeze(-1)
         return out
 
-    def to_dense(self, out: torch.Tensor | None = None) -> torch.Tensor:
-        """The full symmetric matrix, ``(..., K b, K b)``; written into ``out`` where given (``(..., K b,
-        K b)`` with a batch that flattens to one dim without a copy, a corner of a larger matrix for
-        instance; its entries outside the band left as they are), so that the landmark solver's
-        ``(N, N)`` system takes it without a second matrix that size (0.94 GB for 3 minutes at 0.1 s
-        knots)."""
+    def to_dense(self) -> torch.Tensor:
+        """The full symmetric matrix, ``(..., K b, K b)``, one block diagonal at a time."""
         *batch, k, w, b, _ = self.band.shape
-        if out is None:
-            out = torch.zeros(*batch, k * b, k * b, dtype=self.band.dtype, device=self.band.device)
+        out = torch.zeros(*batch, k * b, k * b, dtype=self.band.dtype, device=self.band.device)
         blocks = out.view(-1, k, b, k, b)
         band = self.band.reshape(-1, k, w, b, b)
         rows = torch.arange(k, device=out.device)

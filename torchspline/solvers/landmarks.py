@@ -4,9 +4,10 @@ Target-free fusion (Spline Fusion eqs. 6 and 9) adds to the unknowns of :mod:`~t
 one inverse depth :math:`\rho_l` per landmark, along the ray of its reference observation, and residuals
 that read the trajectory at *two* times: the reference observation's row time and the observation's.
 The two segments may be far apart, so :math:`J^\top J` is no longer banded; with ``K`` control poses
-and ``G`` globals its trajectory-and-globals part ``x`` is assembled dense, ``(6K + G)²`` (1.6 · 10⁶
-entries for a 20 s recording at 0.1 s knots). Each observation touches a single landmark, so the
-landmark block is diagonal and is eliminated exactly:
+and ``G`` globals its trajectory-and-globals part ``x`` is held by knot blocks
+(:class:`~torchspline.solvers._knot_blocks.KnotBlockMatrix`: a band, the few farther blocks by keys,
+the globals' rows dense), not dense: ``(6K + G)²`` was 10.4 GB for 10 minutes at 0.1 s knots. Each
+observation touches a single landmark, so the landmark block is diagonal and is eliminated exactly:
 
 .. math::
 
@@ -197,8 +198,9 @@ class _System:
             damped = (damping * scale_x, damping * scale_l)
             return _band_border.step(self._plan, self.h_xx, self.g_x, self.h_ll, self.g_l, self.coupling, *damped)
         h_ll = diag_l + damping * scale_l
-        # One (N, N) temporary, and LAPACK reads its lower triangle only: symmetrising it first, as
-        # this did, cost 0.3 of 0.8 s a step at N = 4,500 (docs/benchmarks.md).
+        # The dense step (small systems, or a sparsity the band cannot use): one (N, N) matrix, whose
+        # lower triangle LAPACK reads (symmetrising it first, as this did, cost 0.3 of 0.8 s a step at
+        # N = 4,500, docs/benchmarks.md).
         reduced = self.h_xx.to_dense() if isinstance(self.h_xx, KnotBlockMatrix) else self.h_xx.clone()
         self.coupling.subtract_gram(reduced, 1.0 / h_ll, torch.arange(len(h_ll), device=h_ll.device))
         reduced.diagonal().add_(damping * scale_x)
@@ -394,8 +396,8 @@ def landmark_levenberg_marquardt(
     damping = float(initial_damping)
     for iteration in range(max_iterations):
         result.iterations = iteration + 1
-        # The last iteration's system goes first: two (N, N) matrices at once were the peak (0.94 GB
-        # each for 3 minutes at 0.1 s knots).
+        # The last iteration's system goes first (two systems at once had been the peak, when H_xx
+        # was dense: 0.94 GB each for 3 minutes at 0.1 s knots).
         system = None
         system = _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inverse_depth)
         saved_b = spline.control_tangent.detach().clone()
