@@ -53,7 +53,7 @@ def test_the_blocks_are_the_dense_matrixs():
     blocks, dense = _both()
     torch.testing.assert_close(blocks.to_dense(), dense, rtol=1e-13, atol=1e-12)
     torch.testing.assert_close(blocks.diagonal(), dense.diagonal(), rtol=1e-13, atol=1e-12)
-    assert blocks.far_keys.numel() > 0  # pairs beyond the band were stored by keys
+    assert blocks.far()[0].numel() > 0  # pairs beyond the band were stored by keys
     k = blocks.num_knots
     i, j = torch.randint(0, k, (200,)), torch.randint(0, k, (200,))
     expected = dense[: B * k, : B * k].reshape(k, B, k, B)[i, :, j, :]

@@ -34,8 +34,9 @@ class KnotBlockMatrix:
         self.near = torch.zeros(num_knots, self.reach, block, block, dtype=dtype, device=device)
         self.knot_global = torch.zeros(num_knots * block, globals_size, dtype=dtype, device=device)
         self.corner = torch.zeros(globals_size, globals_size, dtype=dtype, device=device)
-        self.far_keys = torch.zeros(0, dtype=torch.int64, device=device)
-        self.far_blocks = torch.zeros(0, block, block, dtype=dtype, device=device)
+        self._far_keys = torch.zeros(0, dtype=torch.int64, device=device)
+        self._far_blocks = torch.zeros(0, block, block, dtype=dtype, device=device)
+        self._pending: list[tuple[torch.Tensor, torch.Tensor]] = []
 
     @property
     def device(self) -> torch.device:
@@ -53,7 +54,7 @@ class KnotBlockMatrix:
         self.near[:, : min(width, self.reach)] += band[:, : self.reach]
         for m in range(self.reach, min(width, k)):
             rows = torch.arange(k - m, device=band.device)
-            self._merge_far(rows * k + rows + m, band[: k - m, m])
+            self._pending.append((rows * k + rows + m, band[: k - m, m]))
         self.knot_global += knot_global
         self.corner += corner
 
@@ -77,9 +78,7 @@ class KnotBlockMatrix:
         near = distance < self.reach
         self.near.view(-1, b, b).index_add_(0, ki[near] * self.reach + distance[near], blocks[near])
         if not bool(near.all()):
-            keys, which = torch.unique(ki[~near] * k + kj[~near], return_inverse=True)
-            summed = blocks.new_zeros(len(keys), b, b).index_add_(0, which, blocks[~near])
-            self._merge_far(keys, summed)
+            self._pending.append((ki[~near] * k + kj[~near], blocks[~near]))
         if c > local:
             rows = (knots.unsqueeze(-1) * b + torch.arange(b, device=columns.device)).reshape(n, local)
             global_columns = columns[:, local:] - b * k
@@ -95,10 +94,16 @@ class KnotBlockMatrix:
                 accumulate=True,
             )
 
-    def _merge_far(self, keys: torch.Tensor, blocks: torch.Tensor) -> None:
-        merged, which = torch.unique(torch.cat([self.far_keys, keys]), return_inverse=True)
-        self.far_blocks = blocks.new_zeros(len(merged), *blocks.shape[1:]).index_add_(0, which, torch.cat([self.far_blocks, blocks]))
-        self.far_keys = merged
+    def far(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The blocks beyond the band: sorted distinct keys ``i K + j`` (``i < j``), int64 ``(F,)``, and
+        their blocks ``(F, b, b)``; the blocks added since the last call are summed in here, once."""
+        if self._pending:
+            new_keys, new_blocks = zip(*self._pending)
+            keys, blocks = torch.cat([self._far_keys, *new_keys]), torch.cat([self._far_blocks, *new_blocks])
+            self._pending = []
+            self._far_keys, which = torch.unique(keys, return_inverse=True)
+            self._far_blocks = blocks.new_zeros(len(self._far_keys), *blocks.shape[1:]).index_add_(0, which, blocks)
+        return self._far_keys, self._far_blocks
 
     def diagonal(self) -> torch.Tensor:
         """``(N,)``."""
@@ -111,11 +116,12 @@ class KnotBlockMatrix:
         distance = high - low
         near = distance < self.reach
         out = self.near[low, distance.clamp(max=self.reach - 1)] * near[:, None, None]
-        if self.far_keys.numel():
+        far_keys, far_blocks = self.far()
+        if far_keys.numel():
             key = low * self.num_knots + high
-            slot = torch.searchsorted(self.far_keys, key).clamp(max=len(self.far_keys) - 1)
-            found = ~near & (self.far_keys[slot] == key)
-            out = torch.where(found[:, None, None], self.far_blocks[slot], out)
+            slot = torch.searchsorted(far_keys, key).clamp(max=len(far_keys) - 1)
+            found = ~near & (far_keys[slot] == key)
+            out = torch.where(found[:, None, None], far_blocks[slot], out)
         return torch.where((i > j)[:, None, None], out.mT, out)
 
     def knot_submatrix(self, rows: torch.Tensor, columns: torch.Tensor) -> torch.Tensor:
@@ -131,8 +137,8 @@ class KnotBlockMatrix:
         i, m = self.near.ne(0).flatten(-2).any(-1).nonzero().unbind(-1)
         inside = i + m < k  # a band's blocks past the last knot are not the matrix's
         pattern[i[inside], (i + m)[inside]] = True
-        nonzero = self.far_blocks.ne(0).flatten(-2).any(-1)
-        keys = self.far_keys[nonzero]
+        far_keys, far_blocks = self.far()
+        keys = far_keys[far_blocks.ne(0).flatten(-2).any(-1)]
         pattern[keys // k, keys % k] = True
         return pattern | pattern.mT
 
@@ -146,9 +152,10 @@ class KnotBlockMatrix:
             blocks[knots[: k - m], :, knots[m:], :] = self.near[: k - m, m]
             if m:
                 blocks[knots[m:], :, knots[: k - m], :] = self.near[: k - m, m].mT
-        i, j = self.far_keys // k, self.far_keys % k
-        blocks[i, :, j, :] = self.far_blocks
-        blocks[j, :, i, :] = self.far_blocks.mT
+        far_keys, far_blocks = self.far()
+        i, j = far_keys // k, far_keys % k
+        blocks[i, :, j, :] = far_blocks
+        blocks[j, :, i, :] = far_blocks.mT
         out[: k * b, k * b :] = self.knot_global
         out[k * b :, : k * b] = self.knot_global.mT
         out[k * b :, k * b :] = self.corner
