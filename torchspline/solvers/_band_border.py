@@ -212,6 +212,7 @@ def _subtract_short(
     border_slot = torch.full((coupling.n,), -1, dtype=torch.int64, device=device)
     border_slot[plan.border_columns] = torch.arange(plan.border_columns.numel(), device=device)
     global_columns = torch.arange(coupling.n_local, coupling.n, device=device)
+    local_columns = torch.arange(b, device=device)
     blocks = band.view(-1, b, b)
     for c0, c1, gram in coupling.grams(weights, plan.short, align=b):
         knots = torch.arange(c0 // b, c1 // b, device=device)
@@ -228,8 +229,8 @@ def _subtract_short(
         blocks.index_add_(0, slots[i] * width + slots[j] - slots[i], -local[i, :, j, :])
         columns = torch.cat([torch.arange(c0, c1, device=device), global_columns])
         to_border = (border_slot[columns] >= 0).nonzero().squeeze(-1)
-        to_band = (inside.unsqueeze(-1) * b + torch.arange(b, device=device)).flatten()
-        band_rows = (slots[inside].unsqueeze(-1) * b + torch.arange(b, device=device)).flatten()
+        to_band = (inside.unsqueeze(-1) * b + local_columns).flatten()
+        band_rows = (slots[inside].unsqueeze(-1) * b + local_columns).flatten()
         border_position = border_slot[columns[to_border]]
         edge.index_put_((band_rows.unsqueeze(-1), border_position), -gram[to_band.unsqueeze(-1), to_border], accumulate=True)
         corner.index_put_((border_position.unsqueeze(-1), border_position), -gram[to_border.unsqueeze(-1), to_border], accumulate=True)

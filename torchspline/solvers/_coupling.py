@@ -17,11 +17,19 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["LandmarkCoupling"]
+__all__ = ["LandmarkCoupling", "first_of_each"]
 
 # The Schur update's groups: landmarks that start within this many columns (8 knots of 6), or within
 # their width where that is more, and whose widths are within a factor 2.
 _GROUP_COLUMNS = 48
+
+
+def first_of_each(key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(which, first)`` for int64 keys ``(n,)``: each key's index among the distinct keys (sorted),
+    ``(n,)``, and each distinct key's first position in ``key``, ``(D,)``."""
+    distinct, which = torch.unique(key, return_inverse=True)
+    first = torch.full(distinct.shape, len(key), dtype=torch.int64, device=key.device)
+    return which, first.scatter_reduce_(0, which, torch.arange(len(key), device=key.device), "amin")
 
 
 class LandmarkCoupling:
@@ -49,12 +57,9 @@ class LandmarkCoupling:
         """Rows' couplings ``values`` ``(n, C)`` of ``landmark`` ``(n,)`` at ``columns`` ``(n, C)``;
         ``key`` ``(n,)`` int64 ≥ 0 is equal for rows with equal columns (rows of one landmark and one key
         are summed here, before they are stored)."""
-        pair = landmark * (int(key.max()) + 1 if key.numel() else 1) + key
-        pairs, which = torch.unique(pair, return_inverse=True)
-        representative = torch.full(pairs.shape, len(pair), dtype=torch.int64, device=pair.device)
-        representative.scatter_reduce_(0, which, torch.arange(len(pair), device=pair.device), "amin")
+        which, representative = first_of_each(landmark * (int(key.max()) + 1 if key.numel() else 1) + key)
         landmark, columns = landmark[representative], columns[representative]
-        values = values.new_zeros(len(pairs), values.shape[-1]).index_add_(0, which, values)
+        values = values.new_zeros(len(representative), values.shape[-1]).index_add_(0, which, values)
         is_local = columns < self.n_local
         if not bool(is_local.all()):
             outside = ~is_local

@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import torch
 
+from .banded import BlockBandedMatrix
+
 __all__ = ["KnotBlockMatrix"]
 
 
@@ -145,13 +147,9 @@ class KnotBlockMatrix:
     def to_dense(self) -> torch.Tensor:
         """``(N, N)``."""
         k, b, n = self.num_knots, self.block, self.shape[0]
-        knots = torch.arange(k, device=self.near.device)
         out = torch.zeros(n, n, dtype=self.near.dtype, device=self.near.device)
+        out[: k * b, : k * b] = BlockBandedMatrix(self.near).to_dense()  # the same layout as near
         blocks = out[: k * b, : k * b].view(k, b, k, b)
-        for m in range(self.reach):
-            blocks[knots[: k - m], :, knots[m:], :] = self.near[: k - m, m]
-            if m:
-                blocks[knots[m:], :, knots[: k - m], :] = self.near[: k - m, m].mT
         far_keys, far_blocks = self.far()
         i, j = far_keys // k, far_keys % k
         blocks[i, :, j, :] = far_blocks

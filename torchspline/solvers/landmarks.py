@@ -52,7 +52,7 @@ from .._term_linearisation import LandmarkLinearisation
 from ..errors import ShapeError, TorchsplineError
 from ..spline import SE3Spline, SplitSpline
 from . import _band_border
-from ._coupling import LandmarkCoupling
+from ._coupling import LandmarkCoupling, first_of_each
 from ._knot_blocks import KnotBlockMatrix
 from ._system import (
     SolverResult,
@@ -122,7 +122,9 @@ def _total_cost(objective, spline, terms, landmark_terms, inverse_depth) -> floa
 
 
 class _System:
-    """The damped-to-be normal equations: dense ``h_xx`` ``(N, N)``, ``g_x`` ``(N,)``, diagonal ``h_ll``
+    """The damped-to-be normal equations: ``h_xx`` ``(N, N)`` (by knot blocks, a
+    :class:`~torchspline.solvers._knot_blocks.KnotBlockMatrix`, where ``knots`` is given; dense, for
+    rows at any columns, where not), ``g_x`` ``(N,)``, diagonal ``h_ll``
     ``(L,)``, ``g_l`` ``(L,)`` and the coupling ``H_lx`` ``(L, N)`` by rows (``coupling``, a
     :class:`~torchspline.solvers._coupling.LandmarkCoupling`), for ``N = 6 K + G``. With ``knots``
     (``(K, order)``: the first ``6 K`` columns are the control poses') :meth:`step` solves by a band
@@ -165,9 +167,7 @@ class _System:
         the 86 s of ``torchspline fuse`` on EuRoC imu_april).
         """
         n_all = self.h_xx.shape[0]
-        keys, which = torch.unique(key, return_inverse=True)
-        first = torch.full(keys.shape, len(key), dtype=torch.int64, device=key.device)
-        first.scatter_reduce_(0, which, torch.arange(len(key), device=key.device), "amin")
+        which, first = first_of_each(key)
         sets = columns[first]  # (sets, C): one row's columns per key
         bins = SegmentBins(which, sets.shape[0])
         jac_bins = bins.gather(jac_x).flatten(1, 2)  # (bins, capacity d, C)
