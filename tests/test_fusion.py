@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from torchspline._preintegration import _queries, _samples
 from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fusion import (
     FusionInitialisationError,
@@ -17,7 +18,7 @@ from torchspline.fusion import (
     initialise_recording,
     triangulate_tracks,
 )
-from torchspline.fusion.window import _earliest_rays
+from torchspline.fusion.window import _earliest_rays, _ray_residuals, _WindowGeometry
 from torchspline.imu import ConstantBias, ImuModel, ImuNoise
 from torchspline.lie import exp_so3, log_so3
 from torchspline.records import FeatureTracks, ImuMeasurements
@@ -234,6 +235,32 @@ def test_earliest_rays_are_the_first_in_time_and_then_in_index():
     shuffled = torch.randperm(len(track), generator=torch.Generator().manual_seed(0))
     first = _earliest_rays(track[shuffled], t_ray[shuffled], 4)
     assert t_ray[shuffled][first[[0, 2, 3]]].tolist() == [0.1, 0.2, 0.9]
+
+
+@pytest.mark.parametrize("linear", [False, True], ids=["angular", "linear"])
+def test_ray_residuals_gyroscope_jacobian_equals_central_differences(linear):
+    # The closed form's gyroscope-bias columns: the rays turn and the centres move (a lever arm of
+    # decimetres, so that both show) as the re-integration with a shifted bias moves them.
+    gen = torch.Generator().manual_seed(8)
+    t = torch.cumsum(0.004 + 0.001 * torch.rand(250, generator=gen, dtype=F64), 0)
+    gyroscope, accelerometer = torch.randn(250, 3, generator=gen, dtype=F64), 3 * torch.randn(250, 3, generator=gen, dtype=F64)
+    ray_imu = torch.randn(40, 3, 1, generator=gen, dtype=F64) + torch.tensor([[0.0], [0.0], [2.0]], dtype=F64)
+    geometry = _WindowGeometry(_samples(t), gyroscope, accelerometer, ray_imu, torch.tensor([0.2, -0.1, 0.3], dtype=F64))
+    rays = torch.arange(40)
+    queries = _queries(t, t[0] + (t[-1] - t[0]) * torch.rand(40, generator=gen, dtype=F64))
+    target = torch.randn(40, 3, generator=gen, dtype=F64) + 4.0
+    weight = 0.5 + torch.rand(40, generator=gen, dtype=F64) if linear else None
+    bias = torch.tensor([0.02, -0.01, 0.03, 0.1, 0.0, -0.2], dtype=F64)
+    residual, _, _, jacobian = _ray_residuals(geometry, rays, queries, bias, target, weight, gyroscope_jacobian=True)
+    assert _ray_residuals(geometry, rays, queries, bias, target, weight)[3] is None
+    step = 1e-6
+    for i in range(3):
+        shift = torch.zeros(6, dtype=F64)
+        shift[i] = step
+        plus = _ray_residuals(geometry, rays, queries, bias + shift, target, weight)[0]
+        minus = _ray_residuals(geometry, rays, queries, bias - shift, target, weight)[0]
+        torch.testing.assert_close(jacobian[..., i], (plus - minus) / (2 * step), rtol=1e-6, atol=1e-9)
+    assert float(jacobian.abs().max()) > 0.1
 
 
 def test_closed_form_initialisation_does_not_depend_on_the_thread_count():

@@ -5,7 +5,8 @@ double integrals of the rotated specific force (:func:`_preintegrate`), and thei
 inside the window (:func:`_at_times`, the rays' exposure times). Everything that depends on the sample
 and query times alone (the interpolation weights, the Gauss points, the Hermite basis) is computed
 once, in :class:`_Samples` and :class:`_Queries`: the closed-form initialisation re-integrates the same
-window at every Gauss-Newton step, once per bias direction.
+window at every Gauss-Newton step. :func:`_gyroscope_bias_jacobians` differentiates the scheme in the
+gyroscope bias.
 """
 
 from __future__ import annotations
@@ -14,8 +15,9 @@ import math
 from typing import NamedTuple
 
 import torch
+from kornia.geometry.liegroup import So3
 
-from .lie import exp_so3
+from .lie import exp_so3, hat_so3
 
 
 class _Lookup(NamedTuple):
@@ -161,3 +163,38 @@ def _hermite(queries: _Queries, position: torch.Tensor, velocity: torch.Tensor) 
     interval, h = queries.interval, queries.h
     h00, h10, h01, h11 = queries.hermite
     return h00 * position[interval] + h10 * h * velocity[interval] + h01 * position[interval + 1] + h11 * h * velocity[interval + 1]
+
+
+def _gyroscope_bias_jacobians(
+    samples: _Samples, queries: _Queries, gyroscope: torch.Tensor, accelerometer: torch.Tensor, rotation: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""The derivatives of :func:`_at_times`' ``R_0(t)`` and ``Δp(t)`` in the gyroscope bias :math:`b`
+    (subtracted from the readings), of the discrete scheme as :func:`_preintegrate` computes it:
+    ``(right (Q, 3, 3), position (Q, 3, 3))`` with :math:`R_0(t; b + \delta) \approx R_0(t) \exp(\mathrm{right}\,\delta)`
+    and :math:`\Delta p(t; b + \delta) \approx \Delta p(t) + \mathrm{position}\,\delta`.
+
+    ``gyroscope`` and ``accelerometer`` ``(N, 3)`` are the readings less their biases, ``rotation`` ``(N, 3, 3)``
+    their :func:`_rotations`. The interpolation weights sum to one, so each Magnus step
+    :math:`m_k = \tfrac h2 (\omega_1 + \omega_2) + \tfrac{\sqrt3}{12} h^2\, \omega_1 \times \omega_2` moves by
+    :math:`\partial m_k / \partial b = -h I - \tfrac{\sqrt3}{12} h^2 [\omega_1 - \omega_2]_\times`. With
+    :math:`A_k = J_r(m_k)\, \partial m_k / \partial b`, :math:`R_{0k} = \prod_{j<k} \exp(m_j)` moves by
+    :math:`R_{0k} \exp(J_k \delta)`, :math:`J_k = R_{0k}^\top \sum_{j<k} R_{0,j+1} A_j` (a cumulative sum, not a
+    recursion); the rotated force :math:`R_{0k} a_k` by :math:`-R_{0k} [a_k]_\times J_k`, which the integrals and
+    the Hermite carry linearly; and a query's :math:`R_{0i} \exp(\omega_m s)` by
+    :math:`J = \exp(\omega_m s)^\top J_i - s\, J_r(\omega_m s)`. This replaced central differences of six
+    re-integrations per Gauss-Newton step of the closed-form initialisation (docs/benchmarks.md).
+    """
+    omega = samples.lookup(gyroscope)  # (2, N-1, 3)
+    h = samples.step[:, None, None]
+    magnus = 0.5 * samples.step.unsqueeze(-1) * (omega[0] + omega[1])
+    magnus = magnus + (math.sqrt(3.0) / 12.0) * samples.step.unsqueeze(-1).square() * torch.linalg.cross(omega[0], omega[1])
+    eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device)
+    d_magnus = -h * eye - (math.sqrt(3.0) / 12.0) * h * h * hat_so3(omega[0] - omega[1])
+    steps = So3.right_jacobian(magnus) @ d_magnus  # (N-1, 3, 3)
+    summed = torch.cat([torch.zeros_like(eye).unsqueeze(0), (rotation[1:] @ steps).cumsum(0)])
+    right = rotation.mT @ summed  # (N, 3, 3)
+    d_force = -(rotation @ hat_so3(accelerometer)) @ right
+    d_position, d_velocity = _integrals(samples, d_force.flatten(-2))
+    phi = queries.midpoint(gyroscope) * queries.s  # (Q, 3)
+    right_query = exp_so3(phi).mT @ right[queries.interval] - queries.s.unsqueeze(-1) * So3.right_jacobian(phi)
+    return right_query, _hermite(queries, d_position, d_velocity).unflatten(-1, (3, 3))

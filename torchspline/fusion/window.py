@@ -11,17 +11,19 @@ import torch
 
 from .._preintegration import (
     _at_times,
+    _gyroscope_bias_jacobians,
     _hermite,
     _integrals,
     _preintegrate,
     _Queries,
     _queries,
     _rotations,
+    _Samples,
     _samples,
 )
 from .._validation import check_shape
 from ..errors import ShapeError, TorchsplineError
-from ..lie import inverse_se3
+from ..lie import hat_so3, inverse_se3
 from ..records import FeatureTracks, ImuMeasurements
 from ..rig import CameraRig
 from .gravity import FusionInitialisationError, _window_samples, attitude_from_gravity
@@ -119,6 +121,75 @@ def _earliest_rays(track: torch.Tensor, t_ray: torch.Tensor, count: int) -> torc
     return torch.where(first < len(track), first, torch.full_like(first, -1))
 
 
+class _WindowGeometry(NamedTuple):
+    """A window's samples and rays, which the closed form's steps re-integrate for each estimate of the
+    biases: the :class:`~torchspline._preintegration._Samples` of its ``N`` sample times, the readings
+    ``gyroscope`` and ``accelerometer`` ``(N, 3)``, the rays in the IMU frame ``ray_imu`` ``(R, 3, 1)`` (not
+    normalised) and the camera centre in the IMU frame ``lever`` ``(3,)``, ``t_ic``."""
+
+    samples: _Samples
+    gyroscope: torch.Tensor
+    accelerometer: torch.Tensor
+    ray_imu: torch.Tensor
+    lever: torch.Tensor
+
+    def at(self, bias: torch.Tensor, rays: torch.Tensor, queries: _Queries):
+        """Unit rays ``d`` ``(Q, 3)`` and camera centres ``b = Δp + R_0 t_ic`` ``(Q, 3)`` (the centre less
+        ``M θ``) in the start frame of the rays ``rays`` (int64 ``(Q,)``, their ``queries``), the rays'
+        rotations ``R_0(t)`` ``(Q, 3, 3)``, and the integrals at the samples (:func:`_preintegrate`'s),
+        for the biases ``bias`` = (gyroscope, accelerometer) ``(6,)``."""
+        gyro = self.gyroscope - bias[:3]
+        rotation, delta_p, delta_v = _preintegrate(self.samples, gyro, self.accelerometer - bias[3:])
+        rotation_ray, delta_p_ray = _at_times(queries, gyro, rotation, delta_p, delta_v)
+        direction = torch.nn.functional.normalize((rotation_ray @ self.ray_imu[rays]).squeeze(-1), dim=-1)
+        centre = delta_p_ray + (rotation_ray @ self.lever.unsqueeze(-1)).squeeze(-1)
+        return direction, centre, rotation_ray, (rotation, delta_p, delta_v)
+
+
+def _ray_residuals(
+    geometry: _WindowGeometry,
+    rays: torch.Tensor,
+    queries: _Queries,
+    bias: torch.Tensor,
+    target: torch.Tensor,
+    weight: torch.Tensor | None,
+    gyroscope_jacobian: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Per ray of ``rays`` (int64 ``(Q,)``, their ``queries``), for the biases ``bias`` ``(6,)`` and
+    ``target`` ``(Q, 3)`` = the ray's landmark less ``M θ``: the residual ``(Q, 3)``, its Jacobian in the
+    landmark ``(Q, 3, 3)``, the offset r = x - c ``(Q, 3)`` and, with ``gyroscope_jacobian``, the
+    residual's Jacobian in the gyroscope bias ``(Q, 3, 3)`` (else None).
+
+    With ``weight`` ``(Q,)`` the linear residual w^½ P r; else the angular one P r / |r|, whose Jacobian is
+    P (I - r̂ r̂ᵀ) / |r| and which, unlike the linear one, has no pull towards shorter rays from the
+    pixel noise. A residual P v (v = w^½ r, or r̂) moves with the ray d by -(dᵀv) I - d vᵀ and with the
+    centre c by minus its landmark Jacobian; d and c move with the bias through R_0(t) and Δp(t)
+    (:func:`~torchspline._preintegration._gyroscope_bias_jacobians`).
+    """
+    direction, centre, rotation_ray, integrals = geometry.at(bias, rays, queries)
+    eye = torch.eye(3, dtype=target.dtype, device=target.device)
+    projector = eye - direction.unsqueeze(-1) * direction.unsqueeze(-2)
+    offset = target - centre
+    if weight is not None:
+        jacobian = weight.sqrt()[:, None, None] * projector
+        projected = weight.sqrt().unsqueeze(-1) * offset
+    else:
+        distance = offset.norm(dim=-1, keepdim=True).clamp(min=1e-9)
+        projected = offset / distance
+        jacobian = projector @ (eye - projected.unsqueeze(-1) * projected.unsqueeze(-2)) / distance.unsqueeze(-1)
+    residual = (projector @ projected.unsqueeze(-1)).squeeze(-1)
+    if not gyroscope_jacobian:
+        return residual, jacobian, offset, None
+    gyro, accel = geometry.gyroscope - bias[:3], geometry.accelerometer - bias[3:]
+    right, d_position = _gyroscope_bias_jacobians(geometry.samples, queries, gyro, accel, integrals[0])
+    ray = geometry.ray_imu[rays]  # (Q, 3, 1); |R_0 r| = |r|
+    d_direction = -(projector @ rotation_ray @ hat_so3(ray.squeeze(-1)) @ right) / ray.norm(dim=-2, keepdim=True)
+    d_centre = d_position - rotation_ray @ hat_so3(geometry.lever) @ right
+    along = (direction * projected).sum(-1)[:, None, None]
+    by_direction = -along * eye - direction.unsqueeze(-1) * projected.unsqueeze(-2)
+    return residual, jacobian, offset, by_direction @ d_direction - jacobian @ d_centre
+
+
 @torch.no_grad()
 def closed_form_initialisation(
     imu: ImuMeasurements,
@@ -171,10 +242,11 @@ def closed_form_initialisation(
     The linear solve holds the biases at the given values (zero by default). A few Gauss-Newton steps then
     minimise the angular residuals :math:`(I - d d^\top)\,r / |r|`, :math:`r = x_l - c`, over landmarks,
     :math:`v_0`, :math:`g` and, as Kaiser et al. do for the gyroscope, the biases (their columns of the
-    Jacobian by central differences of a re-integration for the gyroscope, in closed form for the
-    accelerometer, on which the camera centres depend linearly). The angular residual matters: with pixel noise
-    the linear one (even reweighted) pulls the solution towards shorter rays, and over a 2 s window the
-    metric scale is weakly observable (handheld motion accelerates smoothly), so that pull cost 10-40 cm;
+    Jacobian in closed form: the preintegration's derivatives for the gyroscope, which turns the rays and
+    moves the centres, and for the accelerometer, on which the camera centres depend linearly). The
+    angular residual matters: with pixel noise the linear one (even reweighted) pulls the solution
+    towards shorter rays, and over a 2 s window the metric scale is weakly observable (handheld motion
+    accelerates smoothly), so that pull cost 10-40 cm;
     and a bias of 5 mrad/s or 0.1 m/s² left uncorrected costs 5-50 cm of position over 2 s on
     :func:`~torchspline.sim_tracks.tracks_scenario`, which estimating the biases brings to 1-6 cm.
 
@@ -260,19 +332,10 @@ def closed_form_initialisation(
 
     samples, every_ray = _samples(t), _queries(t, t_ray)
 
-    def geometry(bias: torch.Tensor, rays: torch.Tensor, queries: _Queries):
-        """Unit rays ``d`` and camera centres ``b = Δp + R_0 t_ic`` (the centre less ``M θ``) in the start
-        frame of the rays ``rays`` (their ``queries``), and the integrals at the samples, for the biases
-        ``bias`` = (gyroscope, accelerometer)."""
-        gyro = gyroscope - bias[:3]
-        rotation, delta_p, delta_v = _preintegrate(samples, gyro, accelerometer - bias[3:])
-        rotation_ray, delta_p_ray = _at_times(queries, gyro, rotation, delta_p, delta_v)
-        direction = torch.nn.functional.normalize((rotation_ray @ ray_imu[rays]).squeeze(-1), dim=-1)
-        centre = delta_p_ray + (rotation_ray @ imu_cam[:3, 3].unsqueeze(-1)).squeeze(-1)
-        return direction, centre, (rotation, delta_p, delta_v)
+    geometry = _WindowGeometry(samples, gyroscope, accelerometer, ray_imu, imu_cam[:3, 3])
 
     # Usable tracks: enough rays and parallax (rays compared in the start frame), the longest first.
-    direction, _, _ = geometry(bias, torch.arange(len(track), device=t.device), every_ray)
+    direction = geometry.at(bias, torch.arange(len(track), device=t.device), every_ray)[0]
     rays = torch.bincount(track, minlength=count)
     first = _earliest_rays(track, t_ray, count)
     cosine = (direction * direction[first.clamp(min=0)[track]]).sum(-1).clamp(-1.0, 1.0)
@@ -297,7 +360,6 @@ def closed_form_initialisation(
     design = torch.cat([tau.unsqueeze(-1) * eye, 0.5 * (tau * tau).unsqueeze(-1) * eye], -1)  # (R, 3, 6)
     # The biases estimated (indices into (gyroscope, accelerometer)); θ carries them only after the linear solves.
     estimated = [i for i, flag in enumerate([estimate_gyroscope_bias] * 3 + [estimate_accelerometer_bias] * 3) if flag]
-    steps = [1e-4] * 3  # finite-difference steps of the gyroscope bias, rad/s
 
     def biases_of(theta: torch.Tensor) -> torch.Tensor:
         full = bias.clone()
@@ -305,49 +367,27 @@ def closed_form_initialisation(
             full[estimated] = theta[6:]
         return full
 
-    def residuals(points: torch.Tensor, theta: torch.Tensor, weight: torch.Tensor | None, biases: torch.Tensor | None = None):
-        """Per ray: the residual ``(R, 3)``, its Jacobian in the landmark ``(R, 3, 3)`` and the offset r = x - c.
-        With ``weight`` the linear residual w^½ P r; else the angular one P r / |r|, whose Jacobian is
-        P (I - r̂ r̂ᵀ) / |r| and which, unlike the linear one, has no pull towards shorter rays from the
-        pixel noise."""
-        direction, centre, _ = geometry(biases_of(theta) if biases is None else biases, kept, kept_rays)
-        projector = eye - direction.unsqueeze(-1) * direction.unsqueeze(-2)
-        offset = points[index] - centre - (design @ theta[:6].unsqueeze(-1)).squeeze(-1)
-        if weight is not None:
-            jacobian = weight.sqrt()[:, None, None] * projector
-            return (jacobian @ offset.unsqueeze(-1)).squeeze(-1), jacobian, offset
-        distance = offset.norm(dim=-1, keepdim=True).clamp(min=1e-9)
-        unit = offset / distance
-        jacobian = projector @ (eye - unit.unsqueeze(-1) * unit.unsqueeze(-2)) / distance.unsqueeze(-1)
-        return (projector @ unit.unsqueeze(-1)).squeeze(-1), jacobian, offset
+    def residuals(points: torch.Tensor, theta: torch.Tensor, weight: torch.Tensor | None, gyroscope_jacobian: bool = False):
+        """:func:`_ray_residuals` of the kept rays at landmarks ``points`` and unknowns ``theta``."""
+        target = points[index] - (design @ theta[:6].unsqueeze(-1)).squeeze(-1)
+        return _ray_residuals(geometry, kept, kept_rays, biases_of(theta), target, weight, gyroscope_jacobian)
 
     def step(points: torch.Tensor, theta: torch.Tensor, weight: torch.Tensor | None, magnitude: float | None):
         """One Gauss-Newton step (exact for the linear residual), landmarks eliminated by their 3x3 blocks."""
-        residual, jacobian_x, _ = residuals(points, theta, weight)
-        columns = [-jacobian_x @ design]
         size = len(theta)
+        gyroscope_columns = [which for which in (estimated if size > 6 else []) if which < 3]
+        residual, jacobian_x, _, by_gyroscope = residuals(points, theta, weight, gyroscope_jacobian=bool(gyroscope_columns))
+        columns = [-jacobian_x @ design]
         if size > 6 and max(estimated) >= 3:
             # The accelerometer bias moves the camera centres alone, linearly: Δp less (∬ R) b_a, so
             # the offsets x - c by (∬ R) b_a. Its columns in closed form; the gyroscope's turn the rays too.
             rotation_integral, slope = _integrals(samples, _rotations(samples, gyroscope - biases_of(theta)[:3]).flatten(-2))
             offset_by_bias = _hermite(kept_rays, rotation_integral, slope).unflatten(-1, (3, 3))  # (R, 3, 3)
-        gyroscope_columns = [which for which in (estimated if size > 6 else []) if which < 3]
-        if gyroscope_columns:
-            # Central differences, the 2 m shifted biases in one vmapped pass (the window's
-            # re-integration is many small operations: six of them one after another took 13-22 ms,
-            # vmapped 8-10 ms, for 400 samples and 2,000-8,000 rays; a 2 s window's whole solve
-            # 507-545 ms against 636-662 ms).
-            shifts = torch.zeros(len(gyroscope_columns), 6, dtype=f64, device=t.device)
-            for row, which in enumerate(gyroscope_columns):
-                shifts[row, which] = steps[which]
-            shifted = biases_of(theta) + torch.cat([shifts, -shifts])
-            plus, minus = torch.vmap(lambda biases: residuals(points, theta, weight, biases)[0])(shifted).chunk(2)
-            differences = dict(zip(gyroscope_columns, (plus - minus) / (2 * shifts.sum(-1)[:, None, None])))
         for which in estimated if size > 6 else []:
             if which >= 3:
                 columns.append(jacobian_x @ offset_by_bias[..., which - 3 : which - 2])
             else:
-                columns.append(differences[which].unsqueeze(-1))
+                columns.append(by_gyroscope[..., which : which + 1])
         jacobian_theta = torch.cat(columns, -1)  # (R, 3, size)
         jx_t = jacobian_x.transpose(-1, -2)
         block = torch.zeros(landmarks, 3, 3, dtype=f64, device=t.device).index_add_(0, index, jx_t @ jacobian_x)
@@ -391,7 +431,7 @@ def closed_form_initialisation(
     points, theta = torch.zeros(landmarks, 3, dtype=f64, device=t.device), torch.zeros(6, dtype=f64, device=t.device)
     for _ in range(reweighting_steps + 1):
         points, theta = step(points, theta, linear, None)
-        weighted, _, offset = residuals(points, theta, linear)
+        weighted, _, offset, _ = residuals(points, theta, linear)
         distance = offset.norm(dim=-1).clamp(min=0.1)
         weights = distance.pow(-2)
         if cauchy_reweighting:
@@ -437,7 +477,7 @@ def closed_form_initialisation(
         except FusionInitialisationError:  # the weights left too little: keep the plain solve
             pass
 
-    _, _, (rotation, delta_p, delta_v) = geometry(final_bias, kept[:0], kept_rays.select(kept[:0]))
+    rotation, delta_p, delta_v = geometry.at(final_bias, kept[:0], kept_rays.select(kept[:0]))[3]
     world_start = attitude_from_gravity(gravity)
     T_world_imu, velocity_world = _window_motion(t, (rotation, delta_p, delta_v), velocity0, gravity, world_start)
     return WindowInitialisation(
