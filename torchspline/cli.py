@@ -27,7 +27,7 @@ from pathlib import Path
 
 import torch
 
-from . import io
+from . import _allocator, io
 from .errors import TorchsplineError
 
 __all__ = ["main"]
@@ -366,6 +366,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "knot_spacing", 1.0) <= 0:
         print("torchspline: --knot-spacing must be positive", file=sys.stderr)
         return 2
+    _allocator.keep_freed_memory()  # page faults of large temporaries (torchspline/_allocator.py)
     try:
         return args.run(args)
     except (TorchsplineError, ValueError, OSError) as error:
