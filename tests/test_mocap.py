@@ -105,6 +105,28 @@ def test_loose_early_rounds_give_the_tight_answers(scenarios, batched, monkeypat
         assert a.solver.iterations < b.solver.iterations
 
 
+def test_noise_rounds_take_at_most_their_iterations_and_the_last_round_the_rest(scenarios, batched, monkeypatch):
+    # The rounds before the last only set the inflation; capped at 2 iterations here (5 by default),
+    # the last round still converges to the same calibration.
+    limits = []
+    original = mocap.levenberg_marquardt
+
+    def recording(*args, max_iterations, **kwargs):
+        limits.append(max_iterations)
+        return original(*args, max_iterations=max_iterations, **kwargs)
+
+    monkeypatch.setattr(mocap, "levenberg_marquardt", recording)
+    monkeypatch.setattr(mocap, "_ROUND_ITERATIONS", 2)
+    monkeypatch.setattr(mocap, "_BATCH_LENGTH_RATIO", 0.0)
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    capped = calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05, max_iterations=30)
+    assert limits == [2, 2, 30]
+    for a, b in zip(batched, capped):
+        assert b.solver.converged
+        assert torch.allclose(a.T_body_imu, b.T_body_imu, atol=1e-6)
+        assert abs(a.timeshift_poses_imu - b.timeshift_poses_imu) < 1e-6
+
+
 def test_batched_initialisation_equals_one_sequence_at_a_time(scenarios):
     # One pose fit with padding and masks, and the offset search of both sequences in lockstep.
     t_rel = [s.t_poses_s - s.t_poses_s[0] for s in scenarios]

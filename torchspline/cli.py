@@ -163,8 +163,8 @@ def mocap(args: argparse.Namespace) -> int:
         f"read {len(sequences)} sequence(s): " + ", ".join(f"{len(s.imu.t_s)} IMU samples and {len(s.t_poses_s)} poses" for s in sequences),
         file=sys.stderr,
     )
-    # At most 20 iterations in each of 3 rounds, per sequence when they are fitted one after another.
-    progress = _Progress(60 * (len(sequences) if args.sequential else 1), "mocap")
+    # At most 5, 5 and 20 iterations in the 3 rounds, per sequence when they are fitted one after another.
+    progress = _Progress(30 * (len(sequences) if args.sequential else 1), "mocap")
     try:
         results = calibrate_imu_to_mocap(
             sequences, noise, knot_spacing_s=args.knot_spacing, batched=not args.sequential, max_iterations=20, progress=progress

@@ -74,6 +74,13 @@ _BATCH_LENGTH_RATIO = 0.8
 # sequence alone; T_body_imu moves by 1.4e-10, the time shift by 1e-10 s, the inflations not in 4 digits.
 # On the whole EuRoC V1_01_easy flight 35 -> 33 iterations, T_body_imu moves by 2e-7, the time shift by 1e-7 s.
 _ROUND_TOLERANCE = 1e-7
+# And at most this many iterations in those rounds. Starting at the configured sigmas, a real flight's
+# first round is a large-residual problem that Gauss-Newton converges on slowly (the whole V1_01_easy
+# flight: 20 iterations, the cost falling by 1e-6 to 1e-7 each, to max_iterations), while the block RMS it
+# is there for has settled after a few: capped at 5, the inflations are the same to 6 digits, T_body_imu
+# moves by 1.8e-9 rad and 3.7e-9 m and the time shift by 1.3e-5 ms, and the fit takes 2.3 instead of
+# 3.9 s (16 instead of 33 iterations). The simulated 10 s sequences' rounds stop before 5 anyway.
+_ROUND_ITERATIONS = 5
 
 
 @dataclass
@@ -324,8 +331,10 @@ def _solve(
             # Never below the configured noise: a fit that absorbs part of the noise would otherwise
             # shrink the sigmas round after round.
             inflation = block_rms().clamp_min(1.0)
-        tolerance = {} if round_ == noise_rounds else {"tolerance": _ROUND_TOLERANCE}
-        result = levenberg_marquardt(objective, trajectory, terms, max_iterations=max_iterations, callback=progress, **tolerance)
+        last = round_ == noise_rounds
+        tolerance = {} if last else {"tolerance": _ROUND_TOLERANCE}
+        iterations = max_iterations if last else min(max_iterations, _ROUND_ITERATIONS)
+        result = levenberg_marquardt(objective, trajectory, terms, max_iterations=iterations, callback=progress, **tolerance)
         results.append(result.sequences if result.sequences else [result])
     sequences = [_merge([round_[b] for round_ in results]) for b in range(len(prepared))]
 
@@ -388,14 +397,16 @@ def calibrate_imu_to_mocap(
             1 mm / 0.5° (looser than that ground truth, whose residuals are 0.05 mm / 0.03°) let the IMU
             bend the trajectory and moved the time shift to 5.0 ms; 0.1 mm / 1 mrad gave 0.83 ms.
         gravity_magnitude: local gravity, m/s² (the direction is estimated).
-        max_iterations: Levenberg-Marquardt iterations at most, per round.
+        max_iterations: Levenberg-Marquardt iterations at most in the last round (and in the noise
+            rounds, which take 5 at most).
         noise_rounds: solves after the first in which each block's sigmas (position, rotation,
             gyroscope, accelerometer) are raised to the RMS of its residuals where those exceed them (a
             variance-component estimate, never below the configured values). Real flights need it: on
             EuRoC V1_01_easy the accelerometer residuals are ~30x the datasheet noise (vibration the
             spline cannot follow), and at the datasheet weights the accelerometer alone would set
             ``T_body_imu``. 0 keeps the configured sigmas. The rounds before the last stop at a
-            relative cost decrease of 1e-7, the last at the solver's default 1e-10.
+            relative cost decrease of 1e-7 or after 5 iterations, the last at the solver's default
+            1e-10 or ``max_iterations``.
         progress: called with (iteration, total cost) after each iteration that accepted a step.
 
     Returns:
