@@ -97,10 +97,15 @@ def _preintegrate(samples: _Samples, gyroscope: torch.Tensor, accelerometer: tor
 def _rotations(samples: _Samples, gyroscope: torch.Tensor) -> torch.Tensor:
     """:func:`_preintegrate`'s ``R_0k`` ``(N, 3, 3)``."""
     t = samples.t
-    omega = samples.lookup(gyroscope)  # (2, N-1, 3)
-    h = samples.step.unsqueeze(-1)
-    magnus = 0.5 * h * (omega[0] + omega[1]) + (math.sqrt(3.0) / 12.0) * h * h * torch.linalg.cross(omega[0], omega[1])
+    magnus = _magnus_steps(samples, samples.lookup(gyroscope))
     return torch.cat([torch.eye(3, dtype=t.dtype, device=t.device).unsqueeze(0), _prefix_products(exp_so3(magnus))])
+
+
+def _magnus_steps(samples: _Samples, omega: torch.Tensor) -> torch.Tensor:
+    """The 4th-order Magnus steps ``(N - 1, 3)`` of :func:`_rotations` from the rates ``omega``
+    ``(2, N - 1, 3)`` at each interval's two Gauss points."""
+    h = samples.step.unsqueeze(-1)
+    return 0.5 * h * (omega[0] + omega[1]) + (math.sqrt(3.0) / 12.0) * h * h * torch.linalg.cross(omega[0], omega[1])
 
 
 def _integrals(samples: _Samples, force: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -186,11 +191,9 @@ def _gyroscope_bias_jacobians(
     """
     omega = samples.lookup(gyroscope)  # (2, N-1, 3)
     h = samples.step[:, None, None]
-    magnus = 0.5 * samples.step.unsqueeze(-1) * (omega[0] + omega[1])
-    magnus = magnus + (math.sqrt(3.0) / 12.0) * samples.step.unsqueeze(-1).square() * torch.linalg.cross(omega[0], omega[1])
     eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device)
     d_magnus = -h * eye - (math.sqrt(3.0) / 12.0) * h * h * hat_so3(omega[0] - omega[1])
-    steps = So3.right_jacobian(magnus) @ d_magnus  # (N-1, 3, 3)
+    steps = So3.right_jacobian(_magnus_steps(samples, omega)) @ d_magnus  # (N-1, 3, 3)
     summed = torch.cat([torch.zeros_like(eye).unsqueeze(0), (rotation[1:] @ steps).cumsum(0)])
     right = rotation.mT @ summed  # (N, 3, 3)
     d_force = -(rotation @ hat_so3(accelerometer)) @ right
