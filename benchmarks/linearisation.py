@@ -17,7 +17,8 @@
     sequence (the solver's: 8192 rows of the whole batch on CPU, so 8192 at B = 1 and 1024 at B = 8):
     what a term costs whatever its rows, and what grows with them.
 (e) ``CameraModel.project`` (constant parameters) of 4096 points inside a ``jacfwd`` of 31 directions,
-    as in a camera term's second pass: the per-point 2x3 Jacobians by reverse mode (the library's)
+    as in a camera term's second pass: the per-point 2x3 Jacobians the library's way (kornia's
+    ``dx_`` Jacobians and radtan's in closed form since 2026-12-24; reverse mode from 2026-12-13)
     against forward mode (before 2026-12-12, late).
 (f) One linearisation of a camera-IMU calibration's target term (``calibrate_camera_imu``'s Huber
     kernel, EuRoC's radtan cam0): 400 frames of 120 corners on a 20 s trajectory, global and rolling
@@ -167,8 +168,8 @@ def chunked() -> None:
 
 def camera_projection() -> None:
     """CameraModel.project with constant parameters inside a jacfwd of 31 directions, as a camera
-    term's second pass: its per-point 2x3 Jacobians by reverse mode (the library's) against forward mode."""
-    print("(e) 4096 points projected inside a jacfwd of 31 directions (per-point Jacobians: reverse / forward mode)")
+    term's second pass: its per-point 2x3 Jacobians the library's way against forward mode."""
+    print("(e) 4096 points projected inside a jacfwd of 31 directions (per-point Jacobians: the library's / forward mode)")
     euroc, fisheye = [458.654, 457.296, 367.215, 248.375], [190.97, 190.97, 254.93, 256.89]
     models = {
         "none": (euroc, None),
@@ -190,7 +191,7 @@ def camera_projection() -> None:
         jacobian, pixels = torch.func.jacfwd(pixels_at, has_aux=True)(base.new_zeros(3))
         return pixels + (jacobian @ (points_cam - base).unsqueeze(-1)).squeeze(-1)
 
-    reverse_mode = CameraModel._project_linearised
+    library = CameraModel._project_linearised
     for name, (intrinsics, coeffs) in models.items():
         camera = CameraModel(torch.tensor(intrinsics, dtype=F64), name, None if coeffs is None else torch.tensor(coeffs, dtype=F64))
 
@@ -198,14 +199,14 @@ def camera_projection() -> None:
             return torch.func.jacfwd(lambda x: camera.project(points + x @ directions)[0])(torch.zeros(31, dtype=F64))
 
         times, results = [], []
-        for method in (reverse_mode, forward_mode):
+        for method in (library, forward_mode):
             CameraModel._project_linearised = method
             try:
                 with torch.no_grad():
                     results.append(run())
                     times.append(best_of(run))
             finally:
-                CameraModel._project_linearised = reverse_mode
+                CameraModel._project_linearised = library
         assert (results[0] - results[1]).abs().max() <= 1e-9 * results[1].abs().max()
         print(f"    {name:12s} {1e3 * times[0]:6.1f} / {1e3 * times[1]:6.1f} ms")
 

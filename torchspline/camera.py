@@ -54,6 +54,9 @@ from kornia.geometry.calibration import distort_points, undistort_points
 from kornia.geometry.camera import (
     distort_points_affine,
     distort_points_kannala_brandt,
+    dx_distort_points_affine,
+    dx_distort_points_kannala_brandt,
+    dx_project_points_z1,
     project_points_z1,
     undistort_points_affine,
     undistort_points_kannala_brandt,
@@ -403,40 +406,27 @@ class CameraModel(nn.Module):
         self, points_cam: torch.Tensor, intrinsics: torch.Tensor, coeffs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`_project_safe`'s pixels ``(..., N, 2)`` and their Jacobian in the (detached) points
-        ``(..., N, 2, 3)``, neither with a graph."""
+        ``(..., N, 2, 3)``, neither with a graph: the distortion's 2x2 Jacobian (kornia's
+        ``dx_distort_points_affine`` and ``dx_distort_points_kannala_brandt``; :func:`_radtan`'s times
+        the focal lengths for radtan, which kornia does not differentiate) after kornia's
+        ``dx_project_points_z1``. In place of two reverse passes through kornia's model, one per pixel
+        coordinate (float64, 4096 points, one :meth:`project_with_jacobian`, best of 20 on the 2-core
+        VM): radtan 0.55 against 1.10 ms, equidistant 0.55 against 1.13 ms, undistorted 0.23 against
+        0.52 ms (radtan's and the undistorted Jacobians written out whole took 0.41 and 0.18 ms; one
+        chain of kornia's pieces for every model is worth the difference). tests/test_camera.py
+        compares it with kornia's model in forward mode, on the optical axis too."""
         base = points_cam.detach()
-        if self.distortion_model in ("radtan", "none"):
-            return self._project_safe(base, intrinsics, coeffs).detach(), self._pinhole_jacobian(base, intrinsics, coeffs)
-        # Each pixel depends only on its own point, so one reverse pass per pixel coordinate, with that
-        # coordinate's cotangent 1 at every point, gives every point's own 2x3 Jacobian. Reverse mode
-        # rather than forward mode because kornia's models mix the point with constants (the
-        # coefficients, Python numbers): in forward mode each such operation gives the constant a zero
-        # tangent whose shape torch computes through Python meta functions, 100-200 us an operation in
-        # torch 2.13. Measured (benchmarks/linearisation.py (e), 4096 points inside a 31-direction
-        # jacfwd): radtan 12.3 -> 7.4 ms, equidistant 10.0 -> 7.1 ms, no distortion 5.8 -> 6.3 ms;
-        # torchspline demo 4.95-5.0 -> 4.34-4.36 s.
-        pixels, pullback = torch.func.vjp(lambda p: self._project_safe(p, intrinsics, coeffs), base)
-        cotangents = torch.eye(2, dtype=base.dtype, device=base.device).reshape(2, *([1] * (pixels.ndim - 1)), 2)
-        (rows,) = torch.func.vmap(pullback)(cotangents.expand(2, *pixels.shape))
-        return pixels.detach(), rows.movedim(0, -2).detach()
-
-    def _pinhole_jacobian(self, points_cam: torch.Tensor, intrinsics: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
-        """The radtan or undistorted projection's Jacobian in the points ``(..., N, 2, 3)``, in closed form:
-        ``diag(fu, fv) D [I_2, -(x, y)] / z`` with ``D`` the distortion's 2x2 Jacobian (:func:`_radtan`; the
-        identity for "none"). Against the reverse passes through kornia's model, which the equidistant
-        model keeps: 4096 points 0.40 against 1.10 ms with radtan, 0.18 against 0.52 ms undistorted
-        (float64, one :meth:`project_with_jacobian`, best of 20 on the 2-core VM). tests/test_camera.py
-        compares it with kornia's model in forward mode."""
-        z = points_cam[..., 2]
-        x, y = points_cam[..., 0] / z, points_cam[..., 1] / z
+        pixels = self._project_safe(base, intrinsics, coeffs).detach()
+        xy = project_points_z1(base)
         if self.distortion_model == "radtan":
-            _, _, a, b, d = _radtan(x, y, coeffs)
+            _, _, a, b, d = _radtan(xy[..., 0], xy[..., 1], coeffs)
+            focal = intrinsics[..., :2].unsqueeze(-1)  # (..., 1, 2, 1): rows u, v
+            distortion = focal * torch.stack([torch.stack([a, b], -1), torch.stack([b, d], -1)], -2)
+        elif self.distortion_model == "equidistant":
+            distortion = dx_distort_points_kannala_brandt(xy, self._kannala_brandt_params(intrinsics, coeffs))
         else:
-            a, b, d = torch.ones_like(x), torch.zeros_like(x), torch.ones_like(x)
-        scale_u, scale_v = intrinsics[..., 0] / z, intrinsics[..., 1] / z
-        row_u = torch.stack([a, b, -(a * x + b * y)], -1) * scale_u.unsqueeze(-1)
-        row_v = torch.stack([b, d, -(b * x + d * y)], -1) * scale_v.unsqueeze(-1)
-        return torch.stack([row_u, row_v], -2)
+            distortion = dx_distort_points_affine(xy, intrinsics)
+        return pixels, distortion @ dx_project_points_z1(base)
 
     def _project_linearised(self, points_cam: torch.Tensor, intrinsics: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
         """:meth:`_project_safe` as its value plus its 2x3 Jacobian times the points' deviation from
