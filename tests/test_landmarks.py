@@ -179,6 +179,18 @@ def test_closed_form_track_linearisation_gives_the_forward_mode_system(problem, 
     def track_term(o, reference, t, rows, depth):
         return o.tracks(t, masked.select(rows), reference_trajectory=reference, inverse_depth=depth)
 
+    def reweighted_term(o, reference, t, rows, depth):
+        # The kernel as the closed form linearises it (RobustKernel.linearised; Huber: rho'' <= 0):
+        # the unscaled residual weighted by sqrt(rho') at its value, the weight held constant.
+        o.tracks.kernel = None
+        try:
+            plain = track_term(o, reference, t, rows, depth)
+        finally:
+            o.tracks.kernel = kernel
+        if kernel is None:
+            return plain
+        return plain * kernel.derivatives(plain.detach().square().sum(-1, keepdim=True))[0].sqrt()
+
     def linearise(o, reference, t, rows, depth):
         return o.tracks.linearised(reference, t, masked.select(rows), depth)
 
@@ -192,11 +204,18 @@ def test_closed_form_track_linearisation_gives_the_forward_mode_system(problem, 
     globals_ = [(n, p) for n, p in _global_parameters(objective, spline) if p is not residual.inverse_depth]
     assert len(globals_) == (5 if calibration else 3)
     closed = [LandmarkTerm(track_term, masked.landmark, chunk_rows=700, linearise=linearise)]
-    forward = [LandmarkTerm(track_term, masked.landmark, chunk_rows=700)]
+    forward = [LandmarkTerm(reweighted_term, masked.landmark, chunk_rows=700)]
     got = _linearise_landmarks(objective, spline, terms, closed, globals_, residual.inverse_depth)
     expected = _linearise_landmarks(objective, spline, terms, forward, globals_, residual.inverse_depth)
     for name in ("h_xx", "g_x", "h_ll", "g_l", "h_lx"):
         want = _matrix(expected, name)
+        assert (_matrix(got, name) - want).abs().max() <= 1e-11 * want.abs().max(), name
+    # Forward mode through the scaled residuals themselves gives the same gradient: the same minimum.
+    exact = _linearise_landmarks(
+        objective, spline, terms, [LandmarkTerm(track_term, masked.landmark, chunk_rows=700)], globals_, residual.inverse_depth
+    )
+    for name in ("g_x", "g_l"):
+        want = _matrix(exact, name)
         assert (_matrix(got, name) - want).abs().max() <= 1e-11 * want.abs().max(), name
 
 

@@ -14,7 +14,7 @@ from torchspline.lie import exp_se3
 from torchspline.records import TargetObservations
 from torchspline.residuals import Cauchy, Huber, ReprojectionResidual, target_term
 from torchspline.rig import CameraRig
-from torchspline.solvers._system import _global_parameters
+from torchspline.solvers._system import _global_parameters, _linearise
 
 F64 = torch.float64
 COEFFICIENTS = {"radtan": EUROC_CAM0["coeffs"], "equidistant": [0.01, -0.005, 0.001, -0.0002], "none": None}
@@ -64,6 +64,25 @@ def forward_only(data):
     return lambda objective, trajectory: objective.target(trajectory, data)
 
 
+def reweighted(data):
+    """Forward mode through the residuals with the kernel as the closed form linearises it
+    (``RobustKernel.linearised``, Huber and Cauchy: rho'' <= 0): the unscaled residual weighted by
+    sqrt(rho') at its value, the weight held constant."""
+
+    def term(objective, trajectory):
+        target, kernel = objective.target, objective.target.kernel
+        target.kernel = None
+        try:
+            plain = target(trajectory, data)
+        finally:
+            target.kernel = kernel
+        if kernel is None:
+            return plain
+        return plain * kernel.derivatives(plain.detach().square().sum(-1, keepdim=True))[0].sqrt()
+
+    return term
+
+
 @pytest.mark.parametrize("rolling", [False, True], ids=["global", "rolling"])
 @pytest.mark.parametrize("kernel", [None, Huber(3.0), Cauchy(2.0)], ids=["plain", "huber", "cauchy"])
 @pytest.mark.parametrize("distortion", ["radtan", "equidistant", "none"])
@@ -78,7 +97,16 @@ def test_closed_form_reprojection_gives_the_forward_mode_system(rolling, kernel,
         assert int((plain.norm(dim=-1) > 3.0).sum()) > 100
     globals_ = {id(p) for _, p in _global_parameters(objective, spline)}
     assert id(rig.timeshift) in globals_ and (id(rig.line_delay) in globals_) == rolling
-    assert_same_systems(objective, spline, target_term(data), forward_only(data))
+    assert_same_systems(objective, spline, target_term(data), reweighted(data))
+    # and the gradient of forward mode through the scaled residuals themselves: the same minimum.
+    globals_ = _global_parameters(objective, spline)
+    with torch.no_grad():
+        closed = _linearise(objective, spline, [target_term(data)], globals_)
+        exact = _linearise(objective, spline, [forward_only(data)], globals_)
+    for a, b in zip(closed[3:5], exact[3:5]):  # the control poses' and the globals' gradients
+        assert (a - b).abs().max() <= 1e-12 * b.abs().max()
+    if kernel is not None:  # the Gauss-Newton matrices differ where the kernel is not quadratic
+        assert (closed[0].band - exact[0].band).abs().max() > 1e-6 * exact[0].band.abs().max()
 
 
 def test_closed_form_reprojection_with_frozen_parameters():
@@ -86,7 +114,7 @@ def test_closed_form_reprojection_with_frozen_parameters():
     rig.cam_imu_tangent.requires_grad_(False)
     rig.timeshift.requires_grad_(False)
     assert len(_global_parameters(objective, spline)) == 1  # the line delay
-    assert_same_systems(objective, spline, target_term(data), forward_only(data))
+    assert_same_systems(objective, spline, target_term(data), reweighted(data))
 
 
 @pytest.mark.parametrize("case", ["estimated intrinsics", "exact row times", "reduction"])

@@ -24,7 +24,7 @@ from torchspline import (
 from torchspline.imu import ConstantBias, Gravity
 from torchspline.lie import exp_se3, inverse_se3
 from torchspline.records import FeatureTracks, TargetObservations
-from torchspline.residuals import _reference_rays, reduce_residuals
+from torchspline.residuals import RobustKernel, _reference_rays, reduce_residuals
 from torchspline.sim import grid_target, simulate_imu, simulate_target_observations
 
 F64 = torch.float64
@@ -163,16 +163,33 @@ def test_robust_kernels():
         Huber(0.0)
 
 
-@pytest.mark.parametrize("kernel", [Huber(1.0), Cauchy(2.0)], ids=["huber", "cauchy"])
-def test_robust_scale_with_jacobian(kernel):
-    # The closed-form terms' kernel Jacobian f I + 2 f' r r^T against forward mode through scale():
-    # zero, quadratic-zone and linear-zone residuals, 2- and 3-vectors.
+class _Stiffening(RobustKernel):
+    """A kernel with rho'' > 0 (no robust kernel, but the corrector's other branch)."""
+
+    def rho(self, s: torch.Tensor) -> torch.Tensor:
+        return s + 0.1 * s * s
+
+
+@pytest.mark.parametrize("kernel", [Huber(1.0), Cauchy(2.0), _Stiffening()], ids=["huber", "cauchy", "stiffening"])
+def test_robust_linearisation_gives_the_gradient_and_the_positive_curvature(kernel):
+    # The closed-form terms' kernel linearisation (r~, M), rows r~ and M J: the cost rho(|r|^2)'s
+    # gradient 2 rho' J^T r exactly, and its curvature 2 (rho' I + 2 rho'' r r^T) where rho'' > 0,
+    # 2 rho' I (reweighted least squares) where rho'' <= 0; zero, quadratic-zone and linear-zone
+    # residuals, 2- and 3-vectors; rho' and rho'' against forward mode through rho.
     for d in (2, 3):
         r = torch.cat([torch.zeros(1, d, dtype=F64), 0.1 * torch.ones(1, d, dtype=F64), torch.randn(20, d, dtype=F64) * 3.0])
-        scaled, jacobian = kernel.scale_with_jacobian(r)
-        assert torch.equal(scaled, kernel.scale(r))
-        expected = torch.func.vmap(torch.func.jacfwd(lambda x: kernel.scale(x.unsqueeze(0))[0]))(r)
-        torch.testing.assert_close(jacobian, expected, rtol=1e-12, atol=1e-14)
+        s = r.square().sum(-1)
+        first = torch.func.vmap(torch.func.grad(kernel.rho))(s)
+        second = torch.func.vmap(torch.func.grad(torch.func.grad(kernel.rho)))(s)
+        torch.testing.assert_close(torch.stack(kernel.derivatives(s)), torch.stack([first, second]), rtol=1e-12, atol=1e-14)
+        scaled, matrix = kernel.linearised(r)
+        gradient = torch.func.vmap(torch.func.grad(lambda x: kernel.rho(x.square().sum())))(r)  # 2 rho' r
+        torch.testing.assert_close(2 * (matrix.mT @ scaled.unsqueeze(-1)).squeeze(-1), gradient, rtol=1e-12, atol=1e-14)
+        eye = torch.eye(d, dtype=F64)
+        curvature = first[:, None, None] * eye + 2 * second.clamp_min(0)[:, None, None] * r.unsqueeze(-1) * r.unsqueeze(-2)
+        torch.testing.assert_close(matrix.mT @ matrix, curvature, rtol=1e-12, atol=1e-14)
+        assert torch.equal(scaled[:2], r[:2]) or isinstance(kernel, (Cauchy, _Stiffening))  # Huber's quadratic zone
+    assert bool((second > 0).all()) == isinstance(kernel, _Stiffening)  # both branches are taken
 
 
 def test_masks_and_reductions():

@@ -64,21 +64,42 @@ class RobustKernel:
         safe = torch.where(positive, s, torch.ones_like(s))
         return torch.where(positive, (self.rho(safe) / safe).clamp_min(0).sqrt(), torch.ones_like(s))
 
-    def _slope(self, s: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
-        """The derivative of :meth:`_factor` in ``s``, given its value ``factor``: by forward mode
-        through it (one tangent direction, every row's own); kernels may give it in closed form."""
-        return torch.func.jvp(self._factor, (s,), (torch.ones_like(s),))[1]
+    def derivatives(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r""":math:`\rho'(s)` and :math:`\rho''(s)` of squared norms ``s`` ``(...)``, by forward mode through
+        :meth:`rho` (one tangent direction, every entry its own); kernels may give them in closed form."""
 
-    def scale_with_jacobian(self, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`scale` and its Jacobian in the residual, ``(..., d)`` and ``(..., d, d)``:
-        ``f I + 2 f'(s) r r^T`` with the factor ``f`` and its derivative in ``s = |r|^2``
-        (:meth:`_slope`)."""
+        def first(x: torch.Tensor) -> torch.Tensor:
+            return torch.func.jvp(self.rho, (x,), (torch.ones_like(x),))[1]
+
+        return torch.func.jvp(first, (s,), (torch.ones_like(s),))
+
+    def linearised(self, residual: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r"""The Gauss-Newton linearisation of the robust cost :math:`\rho(|r|^2)` at ``residual`` ``(..., d)``:
+        a residual :math:`\tilde r` ``(..., d)`` and a matrix :math:`M` ``(..., d, d)`` such that the rows
+        :math:`\tilde r`, :math:`M J` give the cost's exact gradient, :math:`2 \rho' J^\top r`, and its
+        curvature in :math:`r` where that is positive: Triggs' correction, as Ceres applies it
+        (Triggs et al., "Bundle adjustment - a modern synthesis", 2000, sec. 4.3).
+
+        With :math:`s = |r|^2` and :math:`\alpha` the smaller root of
+        :math:`\alpha^2 / 2 - \alpha = s \rho'' / \rho'`: :math:`\tilde r = \sqrt{\rho'}\, r / (1 - \alpha)` and
+        :math:`M = \sqrt{\rho'}\, (I - \alpha\, r r^\top / s)`, so that
+        :math:`M^\top M = \rho' I + 2 \rho'' r r^\top`. Where :math:`\rho'' \le 0` (Huber and Cauchy
+        everywhere) :math:`\alpha = 0`: the residual and its Jacobian weighted by :math:`\sqrt{\rho'}`,
+        iteratively reweighted least squares. This is not the Jacobian of :meth:`scale`, whose
+        Gauss-Newton matrix has twice the Huber cost's curvature across an outlier's residual: on EuRoC
+        imu_april's corners as tracks, outliers not yet gated, the first solve of ``torchspline fuse``
+        took 15 iterations with that matrix and takes 4 with this one, to the same cost
+        (docs/benchmarks.md). The solvers' forward mode through a term (no closed form) still
+        differentiates :meth:`scale`; both give the same gradient, so the same minimum."""
         s = residual.square().sum(-1, keepdim=True)
-        factor = self._factor(s)
-        slope = self._slope(s, factor)
+        rho1, rho2 = self.derivatives(s)
+        root = rho1.clamp_min(0).sqrt()
+        positive = (rho2 > 0) & (s > 0) & (rho1 > 0)
+        safe1, safe_s = torch.where(positive, rho1, torch.ones_like(s)), torch.where(positive, s, torch.ones_like(s))
+        alpha = torch.where(positive, 1 - (1 + 2 * safe_s * rho2 / safe1).sqrt(), torch.zeros_like(s))
         eye = torch.eye(residual.shape[-1], dtype=residual.dtype, device=residual.device)
-        jacobian = factor.unsqueeze(-1) * eye + (2.0 * slope.unsqueeze(-1)) * residual.unsqueeze(-1) * residual.unsqueeze(-2)
-        return residual * factor, jacobian
+        outer = residual.unsqueeze(-1) * residual.unsqueeze(-2) / safe_s.unsqueeze(-1)
+        return residual * (root / (1 - alpha)), root.unsqueeze(-1) * (eye - alpha.unsqueeze(-1) * outer)
 
 
 class Huber(RobustKernel):
@@ -91,14 +112,13 @@ class Huber(RobustKernel):
         d = self.delta
         return torch.where(s <= d * d, s, 2 * d * s.clamp_min(d * d).sqrt() - d * d)
 
-    def _slope(self, s: torch.Tensor, factor: torch.Tensor) -> torch.Tensor:
-        r"""In closed form, 0 in the quadratic zone and :math:`(\delta^2 / s - \delta / \sqrt s) / (2 f s)`
-        beyond. :meth:`scale_with_jacobian` of 4096 residuals of 2 then takes 0.28 against 0.71 ms
-        by forward mode (best of 50, the 2-core VM), the same to 4e-16."""
+    def derivatives(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r""":math:`(1, 0)` up to :math:`\delta^2`, :math:`(\delta / \sqrt s, -\delta / (2 s^{3/2}))` beyond."""
         d = self.delta
         outer = s > d * d
-        safe = torch.where(outer, s, torch.full_like(s, 2 * d * d))
-        return torch.where(outer, (d * d / safe - d / safe.sqrt()) / (2 * factor * safe), torch.zeros_like(s))
+        safe = torch.where(outer, s, torch.full_like(s, d * d))
+        root = safe.sqrt()
+        return torch.where(outer, d / root, torch.ones_like(s)), torch.where(outer, -0.5 * d / (safe * root), torch.zeros_like(s))
 
 
 class Cauchy(RobustKernel):
@@ -110,6 +130,12 @@ class Cauchy(RobustKernel):
     def rho(self, s: torch.Tensor) -> torch.Tensor:
         c2 = self.c * self.c
         return c2 * torch.log1p(s / c2)
+
+    def derivatives(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r""":math:`(1 / (1 + s / c^2), -1 / (c^2 (1 + s / c^2)^2))`."""
+        c2 = self.c * self.c
+        first = 1.0 / (1.0 + s / c2)
+        return first, -first * first / c2
 
 
 def reduce_residuals(residual: torch.Tensor, mask: torch.Tensor | None, reduction: Reduction) -> torch.Tensor:
@@ -236,9 +262,10 @@ class ReprojectionResidual(nn.Module):
 
     def linearised(self, trajectory: SE3Spline | SplitSpline, data: TargetObservations) -> TermLinearisation | None:
         """:meth:`forward`'s residuals ``(..., F, N, 2)`` with their Jacobians in closed form
-        (:meth:`~torchspline.rig.CameraRig.linearised_projection`; a robust kernel's scaling by
-        :meth:`RobustKernel.scale_with_jacobian`); None with a reduction, with ``row_time="exact"`` or
-        with estimated intrinsics (the solvers then use forward mode)."""
+        (:meth:`~torchspline.rig.CameraRig.linearised_projection`; with a robust kernel, its Gauss-Newton
+        linearisation :meth:`RobustKernel.linearised` in place of the scaled residual's); None with a
+        reduction, with ``row_time="exact"`` or with estimated intrinsics (the solvers then use forward
+        mode)."""
         if self.reduction != "none" or self.row_time != "measured":
             return None
         found = self.rig.linearised_projection(trajectory, data.t_cam_s, data.points_target, data.pixels[..., 1])
@@ -248,7 +275,7 @@ class ReprojectionResidual(nn.Module):
         d_pose = found.d_pose / self.sigma_px
         parameters = [] if found.d_extrinsic is None else [(self.rig.cam_imu_tangent, found.d_extrinsic / self.sigma_px)]
         if self.kernel is not None:
-            residual, scaling = self.kernel.scale_with_jacobian(residual)
+            residual, scaling = self.kernel.linearised(residual)
             d_pose = scaling @ d_pose
             parameters = [(p, scaling @ j) for p, j in parameters]
         mask = found.valid if data.mask is None else found.valid & data.mask
@@ -368,9 +395,9 @@ class InverseDepthReprojectionResidual(nn.Module):
         inverse_depth: torch.Tensor,
     ) -> LandmarkLinearisation | None:
         """:meth:`forward`'s residuals ``(O, 2)`` with their Jacobians in closed form
-        (:meth:`~torchspline.rig.CameraRig.linearised_relative_projection`; a robust kernel's scaling by
-        :meth:`RobustKernel.scale_with_jacobian`), for unbatched tracks and each observation's own
-        inverse depth ``(O,)``; None with a reduction or estimated intrinsics."""
+        (:meth:`~torchspline.rig.CameraRig.linearised_relative_projection`; with a robust kernel, its
+        Gauss-Newton linearisation :meth:`RobustKernel.linearised`), for unbatched tracks and each
+        observation's own inverse depth ``(O,)``; None with a reduction or estimated intrinsics."""
         if self.reduction != "none" or data.t_cam_s.ndim != 1:
             return None
         index = data.landmark
@@ -392,7 +419,7 @@ class InverseDepthReprojectionResidual(nn.Module):
         d_reference, d_observation, d_depth = found.d_reference * scale, found.d_observation * scale, found.d_depth * scale
         parameters = [] if found.d_extrinsic is None else [(self.rig.cam_imu_tangent, found.d_extrinsic * scale)]
         if self.kernel is not None:
-            residual, w = self.kernel.scale_with_jacobian(residual)
+            residual, w = self.kernel.linearised(residual)
             d_reference, d_observation = w @ d_reference, w @ d_observation
             d_depth = (w @ d_depth.unsqueeze(-1)).squeeze(-1)
             parameters = [(p, w @ j) for p, j in parameters]
