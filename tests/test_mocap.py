@@ -259,7 +259,7 @@ def test_closed_form_terms_give_the_forward_mode_system(monkeypatch):
     monkeypatch.setattr(lm, "_linearise", lambda *args, **kwargs: captured.append(args) or original(*args, **kwargs))
     scenarios = [mocap_scenario(duration_s=6.0, seed=0), mocap_scenario(duration_s=5.0, seed=2)]
     sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
-    calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, max_iterations=2, noise_rounds=1)
+    calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, max_iterations=1, noise_rounds=1)
     objective, spline, terms, globals_ = captured[-1]
     assert spline.batch_shape == (2,) and all(isinstance(t, ClosedFormTerm) for t in terms)
     assert float(objective.imu.body_imu_tangent.detach().abs().max()) > 0

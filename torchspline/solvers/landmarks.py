@@ -354,7 +354,7 @@ def landmark_levenberg_marquardt(
     *,
     max_iterations: int = 30,
     tolerance: float = 1e-8,
-    initial_damping: float = 1e-4,
+    initial_damping: float = 1e-8,
     callback: Callable[[int, float], None] | None = None,
 ) -> SolverResult:
     """Minimise ``terms`` and ``landmark_terms`` over the control poses, the globals and the inverse depths.
@@ -371,7 +371,8 @@ def landmark_levenberg_marquardt(
         inverse_depth: the landmarks' inverse depths, ``(L,)``, updated in place.
         max_iterations: linearisations at most.
         tolerance: stop when the relative cost decrease of an accepted step is below this.
-        initial_damping: damping relative to the diagonal.
+        initial_damping: damping relative to the diagonal, to start with (as
+            :func:`~torchspline.solvers.lm.levenberg_marquardt`'s, whose docstring says why 1e-8).
         callback: called with (iteration, cost) after every accepted step.
 
     Returns:

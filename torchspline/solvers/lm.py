@@ -73,7 +73,7 @@ def levenberg_marquardt(
     max_iterations: int = 30,
     tolerance: float = 1e-10,
     step_tolerance: float = 1e-12,
-    initial_damping: float = 1e-4,
+    initial_damping: float = 1e-8,
     callback: Callable[[int, float], None] | None = None,
     differentiable: bool = False,
     hessian: str = "exact",
@@ -96,7 +96,13 @@ def levenberg_marquardt(
             globals' values, in their units): on exact data the cost ends at the level of float
             rounding, where steps that round it down by a few percent would go on to
             ``max_iterations``.
-        initial_damping: Levenberg-Marquardt damping relative to the diagonal.
+        initial_damping: Levenberg-Marquardt damping relative to the diagonal, to start with; lowered
+            0.3x after each accepted step, raised 10x after each rejected one. 1e-8 rather than the
+            customary 1e-4: a larger start held back the directions the data pin down weakly (biases
+            against a trajectory's slow drift) for iterations after the rest had converged. The
+            simulated 10 s mocap sequences take 8-9 iterations in all instead of 12-13, the same
+            ``T_body_imu`` to 1e-8 rad; target-free fusion of a simulated minute 4 + 3 instead of 9 + 6,
+            27 µm from the fully converged trajectory instead of 430 µm (docs/benchmarks.md).
         callback: called with (iteration, total cost) after every iteration that accepted a step (a
             progress bar).
         differentiable: also return the solution as tensors differentiable in what the terms read
