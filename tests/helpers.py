@@ -131,3 +131,18 @@ def assert_same_systems(objective, spline, closed, forward, tolerance: float = 1
     assert got[5] == expected[5]
     for a, b in zip((got[0].band, *got[1:5]), (expected[0].band, *expected[1:5])):
         assert (a - b).abs().max() <= tolerance * b.abs().max()
+
+
+def reweighted_by_kernel(module, kernel, evaluate):
+    """``evaluate()`` (a residual module's residuals ``(..., d)``) with ``module.kernel`` off, weighted
+    by ``sqrt(rho')`` of ``kernel`` at their value, the weight held constant: forward mode through it
+    gives ``RobustKernel.linearised``'s rows for kernels with ``rho'' <= 0`` (Huber, Cauchy); with no
+    kernel, the residuals themselves."""
+    module.kernel = None
+    try:
+        plain = evaluate()
+    finally:
+        module.kernel = kernel
+    if kernel is None:
+        return plain
+    return plain * kernel.derivatives(plain.detach().square().sum(-1, keepdim=True))[0].sqrt()

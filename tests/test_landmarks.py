@@ -7,6 +7,7 @@ import dataclasses
 
 import pytest
 import torch
+from helpers import reweighted_by_kernel
 
 from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.imu import ConstantBias, ImuModel
@@ -182,14 +183,7 @@ def test_closed_form_track_linearisation_gives_the_forward_mode_system(problem, 
     def reweighted_term(o, reference, t, rows, depth):
         # The kernel as the closed form linearises it (RobustKernel.linearised; Huber: rho'' <= 0):
         # the unscaled residual weighted by sqrt(rho') at its value, the weight held constant.
-        o.tracks.kernel = None
-        try:
-            plain = track_term(o, reference, t, rows, depth)
-        finally:
-            o.tracks.kernel = kernel
-        if kernel is None:
-            return plain
-        return plain * kernel.derivatives(plain.detach().square().sum(-1, keepdim=True))[0].sqrt()
+        return reweighted_by_kernel(o.tracks, kernel, lambda: track_term(o, reference, t, rows, depth))
 
     def linearise(o, reference, t, rows, depth):
         return o.tracks.linearised(reference, t, masked.select(rows), depth)

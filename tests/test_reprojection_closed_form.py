@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from helpers import EUROC_CAM0, assert_same_systems
+from helpers import EUROC_CAM0, assert_same_systems, reweighted_by_kernel
 from torch import nn
 
 from torchspline import SE3Spline
@@ -70,15 +70,8 @@ def reweighted(data):
     sqrt(rho') at its value, the weight held constant."""
 
     def term(objective, trajectory):
-        target, kernel = objective.target, objective.target.kernel
-        target.kernel = None
-        try:
-            plain = target(trajectory, data)
-        finally:
-            target.kernel = kernel
-        if kernel is None:
-            return plain
-        return plain * kernel.derivatives(plain.detach().square().sum(-1, keepdim=True))[0].sqrt()
+        target = objective.target
+        return reweighted_by_kernel(target, target.kernel, lambda: target(trajectory, data))
 
     return term
 

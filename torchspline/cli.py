@@ -149,7 +149,7 @@ def _device(name: str) -> torch.device:
 
 
 def mocap(args: argparse.Namespace) -> int:
-    from .mocap import calibrate_imu_to_mocap
+    from .mocap import _ROUND_ITERATIONS, calibrate_imu_to_mocap
 
     start = time.perf_counter()
     if len(args.imu) != len(args.poses):
@@ -163,11 +163,13 @@ def mocap(args: argparse.Namespace) -> int:
         f"read {len(sequences)} sequence(s): " + ", ".join(f"{len(s.imu.t_s)} IMU samples and {len(s.t_poses_s)} poses" for s in sequences),
         file=sys.stderr,
     )
-    # At most 5, 5 and 20 iterations in the 3 rounds, per sequence when they are fitted one after another.
-    progress = _Progress(30 * (len(sequences) if args.sequential else 1), "mocap")
+    # At most _ROUND_ITERATIONS in each of the 2 noise rounds and 20 in the last, per sequence when
+    # they are fitted one after another.
+    iterations = 20
+    progress = _Progress((2 * min(_ROUND_ITERATIONS, iterations) + iterations) * (len(sequences) if args.sequential else 1), "mocap")
     try:
         results = calibrate_imu_to_mocap(
-            sequences, noise, knot_spacing_s=args.knot_spacing, batched=not args.sequential, max_iterations=20, progress=progress
+            sequences, noise, knot_spacing_s=args.knot_spacing, batched=not args.sequential, max_iterations=iterations, progress=progress
         )
     finally:
         progress.close()
