@@ -20,6 +20,7 @@ import torch
 
 from . import _soa
 from ._soa import Mat3, Vec3
+from ._validation import broadcast_shapes
 from .basis import Rows, basis_polynomials
 
 Outputs = tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]
@@ -37,7 +38,7 @@ def gather(data: torch.Tensor, index: torch.Tensor, trailing: int) -> torch.Tens
     """
     batch_data = data.shape[: data.ndim - 1 - trailing]
     batch_index = index.shape[:-1]
-    batch = torch.broadcast_shapes(batch_data, batch_index)
+    batch = broadcast_shapes(batch_data, batch_index)
     src = data.reshape(*([1] * (len(batch) - len(batch_data))), *data.shape)
     idx = index.reshape(*([1] * (len(batch) - len(batch_index))), *index.shape, *([1] * trailing))
     return torch.take_along_dim(src, idx, dim=len(batch))

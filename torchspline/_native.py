@@ -39,6 +39,7 @@ from typing import NamedTuple
 import torch
 
 from ._kernels import Outputs, _components
+from ._validation import broadcast_shapes
 from .basis import Rows
 
 __all__ = [
@@ -260,7 +261,7 @@ def se3_evaluate(
     order = len(rows)
     if not _applies([x, rotation_k, position_k, relative_k], order):
         return None
-    batch = torch.broadcast_shapes(rotation_k.shape[:-3], x.shape[:-1])
+    batch = broadcast_shapes(rotation_k.shape[:-3], x.shape[:-1])
     queries = (*batch, x.shape[-1])
     segment, lam, dlam, ddlam = _components(x, rows, rotation_k.shape[-3] - order + 1, dt, derivatives, torch.float64)
     zeros = [torch.zeros_like(lam[0])] * (order - 1)
@@ -300,7 +301,7 @@ def se3_local_jacobians(
     order = len(basis[0]) + 1
     if not _applies([rotation_k, position_k, relative_k, earlier_k, later_k, *(b for values in basis for b in values)], order):
         return None
-    batch = torch.broadcast_shapes(rotation_k.shape[:-3], segment.shape[:-1])
+    batch = broadcast_shapes(rotation_k.shape[:-3], segment.shape[:-1])
     queries, n = (*batch, segment.shape[-1]), 6 * (1 + derivatives)
     outputs = [_empty(*queries, 3, 3), _empty(*queries, n), None if defer else _empty(*queries, n, 6 * order), _empty(*queries, n)]
     control = [(rotation_k, 3), (position_k, 2), (relative_k, 2), (earlier_k, 3), (later_k, 3)]
@@ -319,7 +320,7 @@ def se3_control(tangent: torch.Tensor, reference: torch.Tensor) -> tuple[torch.T
         return None
     if tangent.shape[-1:] != (6,) or reference.shape[-2:] != (4, 4):  # the C loop reads them unchecked
         raise ValueError(f"expected tangents (..., 6) and poses (..., 4, 4), got {tuple(tangent.shape)} and {tuple(reference.shape)}")
-    batch = torch.broadcast_shapes(tangent.shape[:-1], reference.shape[:-2])
+    batch = broadcast_shapes(tangent.shape[:-1], reference.shape[:-2])
     tangent, reference = tangent.expand(*batch, 6).contiguous(), reference.expand(*batch, 4, 4).contiguous()
     rotation, position = _empty(*batch, 3, 3), _empty(*batch, 3)
     status = _library.torchspline_se3_control(
@@ -351,7 +352,7 @@ def _relative(rotation: torch.Tensor, position: torch.Tensor, jacobians: bool) -
     if rotation.ndim < 3 or rotation.shape[-2:] != (3, 3) or position.shape[-1:] != (3,) or rotation.shape[-3] < 1:
         shapes = f"{tuple(rotation.shape)} and {tuple(position.shape)}"
         raise ValueError(f"expected rotations (..., K, 3, 3) and positions (..., K, 3), got {shapes}")
-    batch = torch.broadcast_shapes(rotation.shape[:-2], position.shape[:-1])
+    batch = broadcast_shapes(rotation.shape[:-2], position.shape[:-1])
     rotation, position = rotation.expand(*batch, 3, 3).contiguous(), position.expand(*batch, 3).contiguous()
     *leading, knots = batch
     relative, later = _empty(*leading, knots - 1, 6), _empty(*leading, knots - 1, 6, 6) if jacobians else None

@@ -10,7 +10,7 @@ import torch
 
 from .errors import ShapeError, TorchsplineError
 
-__all__ = ["check_shape", "shape_str", "as_finite_float", "check_positive", "check_increasing_seconds"]
+__all__ = ["check_shape", "shape_str", "broadcast_shapes", "as_finite_float", "check_positive", "check_increasing_seconds"]
 
 Spec = Sequence[int | str]
 
@@ -19,6 +19,28 @@ def shape_str(spec: Spec) -> str:
     """Write a shape spec the way docstrings do, e.g. ``(..., K, 4, 4)``."""
     inner = ", ".join(str(s) for s in spec)
     return f"({inner},)" if len(spec) == 1 else f"({inner})"
+
+
+def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
+    """The shape that tensors of ``shapes`` broadcast to, by torch's rules (trailing dims aligned, a
+    dim of 1 stretched), e.g. ``(8, 1)`` and ``(2000,)`` to ``(8, 2000)``.
+
+    What ``torch.broadcast_shapes`` returns, in plain Python: its first call in a process imports
+    ``torch.fx.experimental.symbolic_shapes`` and sympy (0.5 s), and each call takes 39 us against
+    about 1 us here (2-core CI VM, torch 2.13, 2026-12-24); the solvers call it hundreds of times a fit.
+
+    Raises:
+        ShapeError: dims that differ and are not 1.
+    """
+    ndim = max((len(shape) for shape in shapes), default=0)
+    out = [1] * ndim
+    for shape in shapes:
+        for i, size in enumerate(shape, ndim - len(shape)):
+            if size != 1:
+                if out[i] != 1 and out[i] != size:
+                    raise ShapeError(f"expected shapes that broadcast together, got {', '.join(shape_str(tuple(s)) for s in shapes)}")
+                out[i] = size
+    return torch.Size(out)
 
 
 def check_shape(

@@ -64,7 +64,7 @@ from kornia.geometry.camera import (
 )
 from torch import nn
 
-from ._validation import check_positive, check_shape, shape_str
+from ._validation import broadcast_shapes, check_positive, check_shape, shape_str
 from .errors import ShapeError, TorchsplineError
 
 __all__ = ["CameraModel", "CameraModelError"]
@@ -218,8 +218,8 @@ class CameraModel(nn.Module):
                 f"{intrinsics.device}), got {distortion_coeffs.dtype} on {distortion_coeffs.device}"
             )
         try:
-            torch.broadcast_shapes(intrinsics.shape[:-1], distortion_coeffs.shape[:-1])
-        except RuntimeError:
+            broadcast_shapes(intrinsics.shape[:-1], distortion_coeffs.shape[:-1])
+        except ShapeError:
             raise ShapeError(
                 f"the leading dims of intrinsics {shape_str(tuple(intrinsics.shape))} and distortion_coeffs "
                 f"{shape_str(tuple(distortion_coeffs.shape))} must broadcast"
@@ -329,8 +329,8 @@ class CameraModel(nn.Module):
         leading dims of ``points`` (``(..., N, size)``) are known to broadcast against them."""
         lead = points.shape[:-2]
         try:
-            torch.broadcast_shapes(lead, self.intrinsics.shape[:-1], self.distortion_coeffs.shape[:-1])
-        except RuntimeError:
+            broadcast_shapes(lead, self.intrinsics.shape[:-1], self.distortion_coeffs.shape[:-1])
+        except ShapeError:
             raise ShapeError(
                 f"{name} must have shape (..., N, {size}) with leading dims broadcastable against the "
                 f"intrinsics' {shape_str(tuple(self.intrinsics.shape[:-1]))}, got {shape_str(tuple(points.shape))}"
@@ -338,7 +338,7 @@ class CameraModel(nn.Module):
         return self.intrinsics.unsqueeze(-2), self.distortion_coeffs.unsqueeze(-2)
 
     def _kannala_brandt_params(self, intrinsics: torch.Tensor, coeffs: torch.Tensor) -> torch.Tensor:
-        shape = torch.broadcast_shapes(intrinsics.shape[:-1], coeffs.shape[:-1])
+        shape = broadcast_shapes(intrinsics.shape[:-1], coeffs.shape[:-1])
         return torch.cat([intrinsics.expand(*shape, 4), coeffs.expand(*shape, 4)], dim=-1)
 
     def project(self, points_cam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

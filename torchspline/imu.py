@@ -28,7 +28,7 @@ from torch import nn
 
 from . import _native
 from ._term_linearisation import TermLinearisation
-from ._validation import check_shape
+from ._validation import broadcast_shapes, check_shape
 from .errors import TorchsplineError
 from .lie import cross3, exp_so3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, right_jacobian_se3
 from .spline import RdSpline, SE3Spline, SplineEvaluation, SplitSpline
@@ -203,7 +203,7 @@ class ConstantBias(nn.Module):
 
     def forward(self, t_imu: torch.Tensor) -> torch.Tensor:
         """The bias at IMU times ``(..., M)``, shape ``(..., M, 3)``."""
-        return self.value.unsqueeze(-2).expand(*torch.broadcast_shapes(self.value.shape[:-1], t_imu.shape[:-1]), t_imu.shape[-1], 3)
+        return self.value.unsqueeze(-2).expand(*broadcast_shapes(self.value.shape[:-1], t_imu.shape[:-1]), t_imu.shape[-1], 3)
 
     def random_walk_residuals(self, random_walk: float) -> torch.Tensor:
         """A constant bias has no random-walk term: an empty ``(..., 0, 3)`` tensor."""
@@ -576,7 +576,7 @@ class ImuModel(nn.Module):
         if torch.is_grad_enabled() or self.intrinsics is not None or not constant:
             return None
         rotation_wb = out.pose[..., :3, :3]
-        *batch, rows = torch.broadcast_shapes(rotation_wb.shape[:-2], gyroscope.shape[:-1], accelerometer.shape[:-1])
+        *batch, rows = broadcast_shapes(rotation_wb.shape[:-2], gyroscope.shape[:-1], accelerometer.shape[:-1])
         flat = math.prod(batch)
 
         def rows_of(x: torch.Tensor, tail: int) -> torch.Tensor:

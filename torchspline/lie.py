@@ -36,7 +36,7 @@ import math
 import torch
 
 from . import _soa
-from ._validation import check_shape
+from ._validation import broadcast_shapes, check_shape
 
 __all__ = [
     "hat_so3",
@@ -89,7 +89,7 @@ def _few(*leading: torch.Size) -> bool:
     linearisation of benchmarks/linearisation.py's mocap problem 101-105 -> 98 ms at B = 1 and 639-672
     -> 632-648 ms at B = 8. Under torch.compile (no transform) the elementwise code stays.
     """
-    products = math.prod(torch.broadcast_shapes(*leading))
+    products = math.prod(broadcast_shapes(*leading))
     if products <= _FEW_PRODUCTS:
         return True
     return torch._C._functorch.peek_interpreter_stack() is not None and all(math.prod(shape) == products for shape in leading)

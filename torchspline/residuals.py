@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from ._term_linearisation import ClosedFormTerm, LandmarkLinearisation, TermLinearisation
-from ._validation import check_positive
+from ._validation import broadcast_shapes, check_positive
 from .camera import CameraModel
 from .errors import TorchsplineError
 from .imu import ImuModel
@@ -510,7 +510,7 @@ class SplineFusionObjective(nn.Module):
             raise ValueError("no residuals: pass measurements for at least one configured component")
         # Target residuals are (..., F, N, 2); the others (..., M, d).
         flat = [p.flatten(-3) if name == "target" else p.flatten(-2) for name, p in parts.items()]
-        batch = torch.broadcast_shapes(*(f.shape[:-1] for f in flat))
+        batch = broadcast_shapes(*(f.shape[:-1] for f in flat))
         return torch.cat([f.expand(*batch, f.shape[-1]) for f in flat], dim=-1)
 
     def forward(

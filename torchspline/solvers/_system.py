@@ -17,6 +17,7 @@ from torch import nn
 
 from .. import _native
 from .._rowwise import rowwise_jacobian
+from .._validation import broadcast_shapes
 from ..errors import ShapeError, TorchsplineError
 from ..lie import hat_so3, pose_from_parts, vee_so3
 from ..spline import SE3Spline, SplineEvaluation, SplitSpline
@@ -117,7 +118,7 @@ class _RecordingTrajectory(_TrajectoryView):
                 outputs = spline.local_jacobians(distinct, derivatives, self.linearisation, defer=self.defer and inverse is None)
                 segment, rotation, flat, d_local, d_time = outputs if inverse is None else (x[inverse] for x in outputs)
         else:
-            queries = torch.broadcast_shapes(tuple(spline.batch_shape), tuple(t.shape[:-1])) + (t.shape[-1],)
+            queries = broadcast_shapes(tuple(spline.batch_shape), tuple(t.shape[:-1])) + (t.shape[-1],)
             dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
             with torch.enable_grad():
                 local = torch.zeros(*queries, spline.order, 6, dtype=dtype, device=device, requires_grad=True)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from .. import _native
-from .._validation import check_shape
+from .._validation import broadcast_shapes, check_shape
 
 __all__ = [
     "BandedCholesky",
@@ -354,7 +354,7 @@ def block_banded_solve(factor: BandedCholesky, rhs: torch.Tensor) -> torch.Tenso
     k_total, b = factor.num_blocks, factor.block
     check_shape(rhs, "rhs", ("...", k_total, b))
     batch = tuple(factor.diagonal.shape[:-3])
-    full = torch.broadcast_shapes(tuple(rhs.shape[:-2]), batch)
+    full = broadcast_shapes(tuple(rhs.shape[:-2]), batch)
     batch = full[len(full) - len(batch) :]
     # The right-hand sides beyond the factor's batch as columns of one solve.
     columns = rhs.expand(*full, k_total, b).reshape(-1, *batch, k_total, b).movedim(0, -1)
@@ -438,7 +438,7 @@ def bordered_solve_ex(
     check_shape(rhs_border, "rhs_border", ("...", g))
     # H_bb^-1 [H_bg, g_b]: the G border columns and the right-hand side as the columns of one solve.
     columns = torch.cat([border, rhs_band.unsqueeze(-1)], dim=-1)
-    batch = torch.broadcast_shapes(tuple(columns.shape[:-3]), tuple(band.band.shape[:-4]))
+    batch = broadcast_shapes(tuple(columns.shape[:-3]), tuple(band.band.shape[:-4]))
     columns = columns.expand(*batch, *columns.shape[-3:])  # (..., K, b, G + 1)
     found = _native.banded_solve(band.band.expand(*batch, *band.band.shape[-4:]), columns)
     if found is None:
