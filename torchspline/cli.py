@@ -81,9 +81,11 @@ def calibrate(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     recording = io.read_calibration_recording(args.imu, args.corners, args.camera, args.imu_config)
     print(
-        f"read {recording.imu_samples} IMU samples and {recording.corners} corners in {len(recording.observations.t_cam_s)} frames",
+        f"read {recording.imu_samples} IMU samples and {recording.corners} corners in {len(recording.observations.t_cam_s)} frames "
+        f"in {time.perf_counter() - start:.1f} s",
         file=sys.stderr,
     )
+    start = time.perf_counter()  # the final line's time: the calibration, without the reading
     entry = recording.camera
     progress = _Progress(20, "calibrate")
     try:
@@ -160,9 +162,11 @@ def mocap(args: argparse.Namespace) -> int:
     noise = io.read_imu_yaml(args.imu_config)
     sequences = [io.read_mocap_recording(imu, poses)[0].to(device) for imu, poses in zip(args.imu, args.poses)]
     print(
-        f"read {len(sequences)} sequence(s): " + ", ".join(f"{len(s.imu.t_s)} IMU samples and {len(s.t_poses_s)} poses" for s in sequences),
+        f"read {len(sequences)} sequence(s) in {time.perf_counter() - start:.1f} s: "
+        + ", ".join(f"{len(s.imu.t_s)} IMU samples and {len(s.t_poses_s)} poses" for s in sequences),
         file=sys.stderr,
     )
+    start = time.perf_counter()  # the final line's time: the fit, without the reading
     # At most _ROUND_ITERATIONS in each of the 2 noise rounds and 20 in the last, per sequence when
     # they are fitted one after another.
     iterations = 20
@@ -220,9 +224,10 @@ def fuse(args: argparse.Namespace) -> int:
     tracks = recording.tracks
     print(
         f"read {len(recording.imu.t_s)} IMU samples and {len(tracks.t_cam_s) + len(tracks.reference_t_cam_s)} observations "
-        f"of {len(tracks.reference_t_cam_s)} tracks in {len(recording.frame_t_cam_s)} frames",
+        f"of {len(tracks.reference_t_cam_s)} tracks in {len(recording.frame_t_cam_s)} frames in {time.perf_counter() - start:.1f} s",
         file=sys.stderr,
     )
+    start = time.perf_counter()  # the final line's time: the fusion, without the reading
     rig = CameraRig(
         entry.camera,
         entry.T_cam_imu,
