@@ -251,6 +251,29 @@ def test_nearest_rotation_is_the_closest_proper_rotation():
 
 
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+def test_exp_and_right_jacobian_so3(dtype):
+    # The exponential equals exp_so3's; the Jacobian equals forward mode of log(exp(w)^T exp(w + d)) at
+    # d = 0 (float64) and kornia's So3.right_jacobian, over angles from 1e-8 rad through both sides of
+    # the series threshold (theta^2 = 1e-5) to near pi; and batch shapes pass through.
+    from kornia.geometry.liegroup import So3
+
+    gen = torch.Generator().manual_seed(6)
+    axes = torch.nn.functional.normalize(torch.randn(9, 3, generator=gen, dtype=torch.float64), dim=-1)
+    angles = torch.tensor([1e-8, 1e-4, 3.1e-3, 3.2e-3, 0.05, 0.54, 1.5, 3.0, 3.1], dtype=torch.float64)
+    omega = angles[:, None] * axes
+    zero = torch.zeros(3, dtype=torch.float64)
+    expected = torch.stack([torch.func.jacfwd(lambda d, w=w: lie.log_so3(lie.exp_so3(w).mT @ lie.exp_so3(w + d)))(zero) for w in omega])
+    rotation, jacobian = lie.exp_and_right_jacobian_so3(omega.to(dtype))
+    atol = 1e-12 if dtype == torch.float64 else 2e-6
+    assert (rotation.double() - lie.exp_so3(omega)).abs().max() <= atol
+    assert (jacobian.double() - expected).abs().max() <= (1e-11 if dtype == torch.float64 else 2e-5)
+    assert (jacobian.double() - So3.right_jacobian(omega)).abs().max() <= atol
+    assert [x.shape for x in lie.exp_and_right_jacobian_so3(torch.zeros(2, 5, 3, dtype=dtype))] == [(2, 5, 3, 3)] * 2
+    with pytest.raises(ShapeError):
+        lie.exp_and_right_jacobian_so3(torch.zeros(4, dtype=dtype))
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
 def test_right_jacobian_inverse_so3(dtype):
     # Against forward mode of log(exp(w) exp(d)) at d = 0 (float64), over angles from 1e-8 rad through
     # both sides of the series threshold to near pi; and the inverse of the right Jacobian (SE(3)'s

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import shutil
+
 import pytest
 import torch
 
+from torchspline import _native
 from torchspline._preintegration import (
     _at_times,
     _gyroscope_bias_jacobians,
@@ -19,11 +22,14 @@ from torchspline._preintegration import (
 from torchspline.lie import exp_so3, log_so3
 
 F64 = torch.float64
+needs_compiler = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
 
 
+@pytest.mark.parametrize("native", ["1", "0"])
 @pytest.mark.parametrize("count", [1, 2, 3, 8, 9, 200])
-def test_prefix_products_equal_the_running_product(count):
-    # The preintegration's rotations by doubling equal M_0 M_1 ... M_k taken one after another.
+def test_prefix_products_equal_the_running_product(count, native, monkeypatch):
+    # The preintegration's rotations (by doubling in torch, one after another in C) equal M_0 M_1 ... M_k.
+    monkeypatch.setenv("TORCHSPLINE_NATIVE", native)
     matrices = exp_so3(0.3 * torch.randn(count, 3, generator=torch.Generator().manual_seed(count), dtype=F64))
     running = [matrices[0]]
     for m in matrices[1:]:
@@ -76,3 +82,66 @@ def test_the_gyroscope_bias_jacobians_equal_central_differences_of_the_scheme(ra
         torch.testing.assert_close(right[..., i], turned, rtol=0, atol=1e-9)
         torch.testing.assert_close(d_position[..., i], (position_p - position_m) / (2 * step), rtol=0, atol=1e-9)
     assert float(right.abs().max()) > 0.5 and float(d_position.abs().max()) > 1e-3  # not vacuous
+
+
+class _Counting:
+    """The compiled library, counting the calls of each C function."""
+
+    def __init__(self, library):
+        self.library, self.calls = library, []
+
+    def __getattr__(self, name):
+        self.calls.append(name)
+        return getattr(self.library, name)
+
+
+def _window(seed: int):
+    gen = torch.Generator().manual_seed(seed)
+    t = torch.cumsum(0.004 + 0.002 * torch.rand(300, generator=gen, dtype=F64), 0)
+    gyroscope, accelerometer = torch.randn(2, 300, 3, generator=gen, dtype=F64)
+    queries = _queries(t, torch.cat([t[0] + (t[-1] - t[0]) * torch.rand(80, generator=gen, dtype=F64), t[[0, 7, -2, -1]]]))
+    return t, gyroscope, accelerometer, queries
+
+
+@needs_compiler
+def test_the_native_lookups_and_products_equal_the_torch_code(monkeypatch):
+    # The window's preintegration, query rotations and positions and gyroscope-bias derivatives by the
+    # C loops (_native_window.c) and by torch, among them queries at the first and last samples (the
+    # Hermite's last interval) and a lookup of 9 columns; and the C loops were the ones that ran.
+    t, gyroscope, accelerometer, queries = _window(8)
+
+    def everything():
+        samples = _samples(t)
+        rotation, position, velocity = _preintegrate(samples, gyroscope, accelerometer)
+        at = _at_times(queries, gyroscope, rotation, position, velocity)
+        return (rotation, position, velocity, *at, *_gyroscope_bias_jacobians(samples, queries, gyroscope, accelerometer, rotation))
+
+    library = _Counting(_native._library)
+    monkeypatch.setattr(_native, "_library", library)
+    with torch.no_grad():
+        native = everything()
+    assert {"torchspline_lagrange4", "torchspline_prefix_products3", "torchspline_hermite"} <= set(library.calls)
+    monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+    calls = len(library.calls)
+    with torch.no_grad():
+        eager = everything()
+    assert len(library.calls) == calls
+    for a, b in zip(native, eager):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-12)
+
+
+@needs_compiler
+def test_the_native_lookups_refuse_indices_out_of_range():
+    values = torch.randn(10, 3, dtype=F64)
+    stencil = torch.tensor([[0, 1, 2, 10]])
+    with pytest.raises(ValueError, match=r"stencil entries in \[0, 10\)"):
+        _native.lagrange4(stencil, torch.full((1, 4), 0.25, dtype=F64), values)
+    with pytest.raises(ValueError, match="int64 stencil"):
+        _native.lagrange4(stencil.int(), torch.full((1, 4), 0.25, dtype=F64), values)
+    basis, h = torch.full((4, 1, 1), 0.5, dtype=F64), torch.ones(1, 1, dtype=F64)
+    with pytest.raises(ValueError, match=r"intervals in \[0, 8\]"):
+        _native.hermite(torch.tensor([9]), basis, h, values, values)
+    assert _native.hermite(torch.tensor([8]), basis, h, values, values).shape == (1, 3)
+    # Where the C loops do not apply (a graph to keep, float32), None: the torch code runs.
+    assert _native.prefix_products3(exp_so3(torch.zeros(4, 3, dtype=F64, requires_grad=True))) is None
+    assert _native.lagrange4(torch.zeros(1, 4, dtype=torch.int64), torch.zeros(1, 4), values.float()) is None

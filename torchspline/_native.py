@@ -1,5 +1,7 @@
-"""C loops for the hot paths: the closed-form spline Jacobians, SE(3) spline evaluation, and the
-solvers' Gauss-Newton sums and block-banded solves.
+"""C loops for the hot paths: the closed-form spline Jacobians, SE(3) spline evaluation, the solvers'
+Gauss-Newton sums and block-banded solves, and the truth-free initialisation's preintegration
+(``_native_window.c``: its lookups, rotation products and Hermite, which each window's Gauss-Newton
+steps repeat).
 
 :func:`torchspline._local_jacobians.se3_local_jacobians` runs eagerly as some 80 batched 6 x 6
 matrix products and 130 concatenations per call over all queries, so its time goes to memory traffic
@@ -47,9 +49,12 @@ __all__ = [
     "DeferredJacobians",
     "available",
     "banded_solve",
+    "hermite",
     "imu_linearised",
+    "lagrange4",
     "normal_equations",
     "pose_residuals",
+    "prefix_products3",
     "se3_control",
     "se3_evaluate",
     "se3_local_jacobians",
@@ -57,7 +62,7 @@ __all__ = [
     "se3_relative_linearisation",
 ]
 
-_SOURCE_NAMES = ("_native_kernels.c", "_native_banded.c", "_native_normal.c", "_native_imu.c", "_native_control.c")
+_SOURCE_NAMES = ("_native_kernels.c", "_native_banded.c", "_native_normal.c", "_native_imu.c", "_native_control.c", "_native_window.c")
 _SOURCES = [Path(__file__).with_name(name) for name in _SOURCE_NAMES]
 _HEADERS = [Path(__file__).with_name("_native_common.h")]  # included by the sources: part of the cache key
 # -march=native: 8,192 queries with two derivatives in 19 against 27 ms with the baseline instruction
@@ -139,6 +144,12 @@ def _build() -> ctypes.CDLL | None:
     library.torchspline_pose_residuals.restype = ctypes.c_int
     pose = [ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_double] * 2
     library.torchspline_pose_residuals.argtypes = pose + [ctypes.c_void_p] * 2
+    library.torchspline_lagrange4.restype = ctypes.c_int
+    library.torchspline_lagrange4.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p] * 4
+    library.torchspline_prefix_products3.restype = ctypes.c_int
+    library.torchspline_prefix_products3.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 2
+    library.torchspline_hermite.restype = ctypes.c_int
+    library.torchspline_hermite.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p] * 6
     return library
 
 
@@ -638,4 +649,59 @@ def imu_linearised(
     )
     if status != 0:
         raise RuntimeError(f"native IMU linearisation failed with status {status}")
+    return out
+
+
+def lagrange4(stencil: torch.Tensor, weights: torch.Tensor, values: torch.Tensor) -> torch.Tensor | None:
+    """``_preintegration._Lookup`` by the C loop (``_native_window.c``): ``values`` ``(N, C)``
+    interpolated with ``weights`` ``(*Q, 4)`` at the samples ``stencil`` (int64 ``(*Q, 4)``), ``(*Q,
+    C)``; None where it does not apply (as for :func:`se3_local_jacobians`)."""
+    if not _applies([weights, values], 1):
+        return None
+    if values.ndim != 2 or weights.shape[-1:] != (4,) or stencil.shape != weights.shape or stencil.dtype != torch.int64:
+        shapes = f"{tuple(values.shape)}, {tuple(stencil.shape)} ({stencil.dtype}) and {tuple(weights.shape)}"
+        raise ValueError(f"expected values (N, C), an int64 stencil and weights (*Q, 4), got {shapes}")
+    stencil, weights, values = stencil.contiguous(), weights.contiguous(), values.contiguous()
+    out = _empty(*weights.shape[:-1], values.shape[-1])
+    pointers = [x.data_ptr() for x in (stencil, weights, values, out)]
+    if _library.torchspline_lagrange4(weights.numel() // 4, values.shape[-1], values.shape[0], *pointers) != 0:
+        raise ValueError(f"expected stencil entries in [0, {values.shape[0]})")
+    return out
+
+
+def prefix_products3(matrices: torch.Tensor) -> torch.Tensor | None:
+    """``_preintegration._prefix_products`` by the C loop: ``M_0 M_1 ... M_k`` of ``matrices``
+    ``(N, 3, 3)``, ``(N, 3, 3)``, one product after another (a few microseconds for a window's 400
+    samples, where the doubling's log2(N) batched products and concatenations took 0.65 ms); None
+    where it does not apply."""
+    if not _applies([matrices], 1):
+        return None
+    if matrices.ndim != 3 or matrices.shape[-2:] != (3, 3):
+        raise ValueError(f"expected matrices (N, 3, 3), got {tuple(matrices.shape)}")
+    matrices = matrices.contiguous()
+    out = _empty(*matrices.shape)
+    _library.torchspline_prefix_products3(matrices.shape[0], matrices.data_ptr(), out.data_ptr())
+    return out
+
+
+def hermite(
+    interval: torch.Tensor, basis: torch.Tensor, h: torch.Tensor, position: torch.Tensor, velocity: torch.Tensor
+) -> torch.Tensor | None:
+    """``_preintegration._hermite`` by the C loop: the cubic Hermite of ``position`` ``(N, C)`` with
+    slopes ``velocity`` ``(N, C)`` at queries in the intervals ``interval`` (int64 ``(Q,)``) with the
+    basis ``(4, Q, 1)`` and interval lengths ``h`` ``(Q, 1)``, ``(Q, C)``; None where it does not apply."""
+    if not _applies([basis, h, position, velocity], 1):
+        return None
+    queries = interval.shape[0]
+    if (
+        interval.ndim != 1 or interval.dtype != torch.int64 or basis.shape != (4, queries, 1) or h.shape != (queries, 1)
+        or position.ndim != 2 or velocity.shape != position.shape
+    ):  # fmt: skip
+        shapes = ", ".join(str(tuple(x.shape)) for x in (interval, basis, h, position, velocity))
+        raise ValueError(f"expected an int64 interval (Q,), basis (4, Q, 1), h (Q, 1) and position and velocity (N, C), got {shapes}")
+    tensors = [x.contiguous() for x in (interval, basis, h, position, velocity)]
+    out = _empty(queries, position.shape[-1])
+    pointers = [x.data_ptr() for x in (*tensors, out)]
+    if _library.torchspline_hermite(queries, position.shape[-1], position.shape[0], *pointers) != 0:
+        raise ValueError(f"expected intervals in [0, {position.shape[0] - 2}]")
     return out

@@ -15,9 +15,9 @@ import math
 from typing import NamedTuple
 
 import torch
-from kornia.geometry.liegroup import So3
 
-from .lie import exp_so3, hat_so3
+from . import _native
+from .lie import exp_and_right_jacobian_so3, exp_so3, hat_so3
 
 
 class _Lookup(NamedTuple):
@@ -31,7 +31,8 @@ class _Lookup(NamedTuple):
 
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
         """``values`` ``(N, C)`` at the samples, interpolated: ``(*Q, C)``."""
-        return (self.weights.unsqueeze(-1) * values[self.stencil]).sum(-2)
+        native = _native.lagrange4(self.stencil, self.weights, values)
+        return (self.weights.unsqueeze(-1) * values[self.stencil]).sum(-2) if native is None else native
 
 
 def _cubic_lookup(t_nodes: torch.Tensor, t_query: torch.Tensor, interval: torch.Tensor) -> _Lookup:
@@ -53,7 +54,11 @@ def _prefix_products(matrices: torch.Tensor) -> torch.Tensor:
     Steele): log2(N) batched products instead of N - 1 one after another. For 200 samples
     :func:`_preintegrate`, which every step of the closed-form initialisation repeats, took 1.67 ms
     with the loop and takes 1.23 ms. After the round with ``shift``, row k holds the product of the up
-    to ``2 shift`` matrices ending at k."""
+    to ``2 shift`` matrices ending at k. Where the C loops apply (:func:`torchspline._native.prefix_products3`),
+    one product after another in C instead."""
+    native = _native.prefix_products3(matrices)
+    if native is not None:
+        return native
     out, shift = matrices, 1
     while shift < len(out):
         out = torch.cat([out[:shift], out[:-shift] @ out[shift:]])
@@ -166,6 +171,9 @@ def _rotations_at(queries: _Queries, gyroscope: torch.Tensor, rotation: torch.Te
 def _hermite(queries: _Queries, position: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
     """:func:`_at_times`'s cubic Hermite of ``position`` ``(N, C)`` with slopes ``velocity`` ``(N, C)``: ``(Q, C)``."""
     interval, h = queries.interval, queries.h
+    native = _native.hermite(interval, queries.hermite, h, position, velocity)
+    if native is not None:
+        return native
     h00, h10, h01, h11 = queries.hermite
     return h00 * position[interval] + h10 * h * velocity[interval] + h01 * position[interval + 1] + h11 * h * velocity[interval + 1]
 
@@ -193,11 +201,12 @@ def _gyroscope_bias_jacobians(
     h = samples.step[:, None, None]
     eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device)
     d_magnus = -h * eye - (math.sqrt(3.0) / 12.0) * h * h * hat_so3(omega[0] - omega[1])
-    steps = So3.right_jacobian(_magnus_steps(samples, omega)) @ d_magnus  # (N-1, 3, 3)
+    steps = exp_and_right_jacobian_so3(_magnus_steps(samples, omega))[1] @ d_magnus  # (N-1, 3, 3)
     summed = torch.cat([torch.zeros_like(eye).unsqueeze(0), (rotation[1:] @ steps).cumsum(0)])
     right = rotation.mT @ summed  # (N, 3, 3)
     d_force = -(rotation @ hat_so3(accelerometer)) @ right
     d_position, d_velocity = _integrals(samples, d_force.flatten(-2))
     phi = queries.midpoint(gyroscope) * queries.s  # (Q, 3)
-    right_query = exp_so3(phi).mT @ right[queries.interval] - queries.s.unsqueeze(-1) * So3.right_jacobian(phi)
+    step, step_jacobian = exp_and_right_jacobian_so3(phi)
+    right_query = step.mT @ right[queries.interval] - queries.s.unsqueeze(-1) * step_jacobian
     return right_query, _hermite(queries, d_position, d_velocity).unflatten(-1, (3, 3))

@@ -395,13 +395,15 @@ def closed_form_initialisation(
         block = block + 1e-9 * block.diagonal(dim1=-2, dim2=-1).sum(-1)[:, None, None] * eye
         coupling = torch.zeros(landmarks, 3, size, dtype=f64, device=t.device).index_add_(0, index, jx_t @ jacobian_theta)
         right_x = -torch.zeros(landmarks, 3, dtype=f64, device=t.device).index_add_(0, index, (jx_t @ residual.unsqueeze(-1)).squeeze(-1))
-        jt_t = jacobian_theta.transpose(-1, -2)
-        normal = (jt_t @ jacobian_theta).sum(0)
-        right_theta = -(jt_t @ residual.unsqueeze(-1)).squeeze(-1).sum(0)
+        # Sums over rays and landmarks as single matrix products of the stacked rows (a batched
+        # product and a sum over the rays took several times as long).
+        rows_theta = jacobian_theta.reshape(-1, size)
+        normal = rows_theta.T @ rows_theta
+        right_theta = -(rows_theta.T @ residual.reshape(-1))
         block_inverse = torch.linalg.inv(block)
-        coupling_t = coupling.transpose(-1, -2)
-        reduced = normal - (coupling_t @ block_inverse @ coupling).sum(0)
-        reduced_right = right_theta - (coupling_t @ block_inverse @ right_x.unsqueeze(-1)).squeeze(-1).sum(0)
+        coupling_rows = coupling.reshape(-1, size)
+        reduced = normal - coupling_rows.T @ (block_inverse @ coupling).reshape(-1, size)
+        reduced_right = right_theta - coupling_rows.T @ (block_inverse @ right_x.unsqueeze(-1)).reshape(-1)
         if velocity_start is not None:  # v0 held: a stiff prior on θ's first three entries
             stiffness = 1e4 * float(reduced.diagonal().max())
             reduced = reduced + torch.diag(torch.tensor([stiffness] * 3 + [0.0] * (size - 3), dtype=f64, device=t.device))
