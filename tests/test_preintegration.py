@@ -19,7 +19,7 @@ from torchspline._preintegration import (
     _rotations,
     _samples,
 )
-from torchspline.lie import exp_so3, log_so3
+from torchspline.lie import exp_and_right_jacobian_so3, exp_so3, log_so3
 
 F64 = torch.float64
 needs_compiler = pytest.mark.skipif(shutil.which("cc") is None, reason="no C compiler")
@@ -120,7 +120,7 @@ def test_the_native_lookups_and_products_equal_the_torch_code(monkeypatch):
     monkeypatch.setattr(_native, "_library", library)
     with torch.no_grad():
         native = everything()
-    assert {"torchspline_lagrange4", "torchspline_prefix_products3", "torchspline_hermite"} <= set(library.calls)
+    assert {"torchspline_lagrange4", "torchspline_prefix_products3", "torchspline_hermite", "torchspline_so3_exp"} <= set(library.calls)
     monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
     calls = len(library.calls)
     with torch.no_grad():
@@ -145,3 +145,17 @@ def test_the_native_lookups_refuse_indices_out_of_range():
     # Where the C loops do not apply (a graph to keep, float32), None: the torch code runs.
     assert _native.prefix_products3(exp_so3(torch.zeros(4, 3, dtype=F64, requires_grad=True))) is None
     assert _native.lagrange4(torch.zeros(1, 4, dtype=torch.int64), torch.zeros(1, 4), values.float()) is None
+
+
+@needs_compiler
+def test_the_native_exponential_and_right_jacobian_equal_lie():
+    # Over angles from 1e-9 rad through both sides of the series threshold (theta^2 = 1e-5) to near pi.
+    axes = torch.nn.functional.normalize(torch.randn(10, 3, generator=torch.Generator().manual_seed(9), dtype=F64), dim=-1)
+    angles = torch.tensor([0.0, 1e-9, 1e-4, 3.16e-3, 3.17e-3, 0.01, 0.5, 1.5, 3.0, 3.14], dtype=F64)
+    omega = (angles[:, None] * axes).reshape(2, 5, 3)
+    rotation, right = _native.so3_exp(omega, jacobian=True)
+    expected = exp_and_right_jacobian_so3(omega)
+    torch.testing.assert_close(rotation, expected[0], rtol=0, atol=1e-15)
+    torch.testing.assert_close(right, expected[1], rtol=0, atol=1e-15)
+    alone, none = _native.so3_exp(omega, jacobian=False)
+    assert none is None and torch.equal(alone, rotation)

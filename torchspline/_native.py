@@ -60,6 +60,7 @@ __all__ = [
     "se3_local_jacobians",
     "se3_relative",
     "se3_relative_linearisation",
+    "so3_exp",
 ]
 
 _SOURCE_NAMES = ("_native_kernels.c", "_native_banded.c", "_native_normal.c", "_native_imu.c", "_native_control.c", "_native_window.c")
@@ -150,6 +151,8 @@ def _build() -> ctypes.CDLL | None:
     library.torchspline_prefix_products3.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 2
     library.torchspline_hermite.restype = ctypes.c_int
     library.torchspline_hermite.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p] * 6
+    library.torchspline_so3_exp.restype = ctypes.c_int
+    library.torchspline_so3_exp.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 3
     return library
 
 
@@ -705,3 +708,19 @@ def hermite(
     if _library.torchspline_hermite(queries, position.shape[-1], position.shape[0], *pointers) != 0:
         raise ValueError(f"expected intervals in [0, {position.shape[0] - 2}]")
     return out
+
+
+def so3_exp(omega: torch.Tensor, jacobian: bool) -> tuple[torch.Tensor, torch.Tensor | None] | None:
+    """:func:`torchspline.lie.exp_and_right_jacobian_so3` (with ``jacobian``; else :func:`~torchspline.lie.exp_so3`
+    and None) of rotation vectors ``omega`` ``(..., 3)`` by the C loop, ``(..., 3, 3)`` each: for a
+    window's 3,000 rays some 20 us, where the two take 1 ms in torch (about 30 operations each, on
+    tensors too small for their cost to be the arithmetic); None where it does not apply."""
+    if not _applies([omega], 1):
+        return None
+    if omega.shape[-1:] != (3,):
+        raise ValueError(f"expected rotation vectors (..., 3), got {tuple(omega.shape)}")
+    omega = omega.contiguous()
+    rotation = _empty(*omega.shape, 3)
+    right = _empty(*omega.shape, 3) if jacobian else None
+    _library.torchspline_so3_exp(omega.numel() // 3, omega.data_ptr(), rotation.data_ptr(), None if right is None else right.data_ptr())
+    return rotation, right

@@ -35,6 +35,18 @@ class _Lookup(NamedTuple):
         return (self.weights.unsqueeze(-1) * values[self.stencil]).sum(-2) if native is None else native
 
 
+def _exp(omega: torch.Tensor) -> torch.Tensor:
+    """:func:`~torchspline.lie.exp_so3` of ``omega`` ``(..., 3)``, by the C loop where it applies."""
+    native = _native.so3_exp(omega, jacobian=False)
+    return exp_so3(omega) if native is None else native[0]
+
+
+def _exp_and_right_jacobian(omega: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`~torchspline.lie.exp_and_right_jacobian_so3` of ``omega`` ``(..., 3)``, by the C loop where it applies."""
+    native = _native.so3_exp(omega, jacobian=True)
+    return exp_and_right_jacobian_so3(omega) if native is None else native  # type: ignore[return-value]
+
+
 def _cubic_lookup(t_nodes: torch.Tensor, t_query: torch.Tensor, interval: torch.Tensor) -> _Lookup:
     """The :class:`_Lookup` from samples at ``t_nodes`` ``(N,)`` to ``t_query`` ``(*Q,)``, which lie in the
     intervals ``[t_i, t_{i+1}]`` of ``interval`` ``(Q,)`` (broadcast against ``t_query``)."""
@@ -103,7 +115,7 @@ def _rotations(samples: _Samples, gyroscope: torch.Tensor) -> torch.Tensor:
     """:func:`_preintegrate`'s ``R_0k`` ``(N, 3, 3)``."""
     t = samples.t
     magnus = _magnus_steps(samples, samples.lookup(gyroscope))
-    return torch.cat([torch.eye(3, dtype=t.dtype, device=t.device).unsqueeze(0), _prefix_products(exp_so3(magnus))])
+    return torch.cat([torch.eye(3, dtype=t.dtype, device=t.device).unsqueeze(0), _prefix_products(_exp(magnus))])
 
 
 def _magnus_steps(samples: _Samples, omega: torch.Tensor) -> torch.Tensor:
@@ -165,7 +177,7 @@ def _at_times(queries: _Queries, gyroscope, rotation, position, velocity):
 def _rotations_at(queries: _Queries, gyroscope: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:
     """:func:`_at_times`'s ``R_0(t)`` ``(Q, 3, 3)`` alone, from the samples' ``gyroscope`` ``(N, 3)`` and
     ``rotation`` ``(N, 3, 3)`` (:func:`_rotations`)."""
-    return rotation[queries.interval] @ exp_so3(queries.midpoint(gyroscope) * queries.s)
+    return rotation[queries.interval] @ _exp(queries.midpoint(gyroscope) * queries.s)
 
 
 def _hermite(queries: _Queries, position: torch.Tensor, velocity: torch.Tensor) -> torch.Tensor:
@@ -201,12 +213,12 @@ def _gyroscope_bias_jacobians(
     h = samples.step[:, None, None]
     eye = torch.eye(3, dtype=rotation.dtype, device=rotation.device)
     d_magnus = -h * eye - (math.sqrt(3.0) / 12.0) * h * h * hat_so3(omega[0] - omega[1])
-    steps = exp_and_right_jacobian_so3(_magnus_steps(samples, omega))[1] @ d_magnus  # (N-1, 3, 3)
+    steps = _exp_and_right_jacobian(_magnus_steps(samples, omega))[1] @ d_magnus  # (N-1, 3, 3)
     summed = torch.cat([torch.zeros_like(eye).unsqueeze(0), (rotation[1:] @ steps).cumsum(0)])
     right = rotation.mT @ summed  # (N, 3, 3)
     d_force = -(rotation @ hat_so3(accelerometer)) @ right
     d_position, d_velocity = _integrals(samples, d_force.flatten(-2))
     phi = queries.midpoint(gyroscope) * queries.s  # (Q, 3)
-    step, step_jacobian = exp_and_right_jacobian_so3(phi)
+    step, step_jacobian = _exp_and_right_jacobian(phi)
     right_query = step.mT @ right[queries.interval] - queries.s.unsqueeze(-1) * step_jacobian
     return right_query, _hermite(queries, d_position, d_velocity).unflatten(-1, (3, 3))
