@@ -146,3 +146,15 @@ def reweighted_by_kernel(module, kernel, evaluate):
     if kernel is None:
         return plain
     return plain * kernel.derivatives(plain.detach().square().sum(-1, keepdim=True))[0].sqrt()
+
+
+class CountingLibrary:
+    """A compiled library (``torchspline._native._library``) that counts the calls of each C function,
+    in ``calls``: for tests that must see which C loops ran."""
+
+    def __init__(self, library):
+        self.library, self.calls = library, []
+
+    def __getattr__(self, name):
+        self.calls.append(name)
+        return getattr(self.library, name)

@@ -8,7 +8,7 @@ import shutil
 
 import pytest
 import torch
-from helpers import random_walk_poses
+from helpers import CountingLibrary, random_walk_poses
 
 from torchspline import SE3Spline, SplitSpline, _native
 from torchspline.lie import exp_se3
@@ -105,23 +105,12 @@ def test_native_control_poses_and_relative_vectors_equal_the_eager_code(batch, m
         _native.se3_relative(native[0][..., :2, :], native[1])
 
 
-class _Counting:
-    """The compiled library, counting the calls of each C function."""
-
-    def __init__(self, library):
-        self.library, self.calls = library, []
-
-    def __getattr__(self, name):
-        self.calls.append(name)
-        return getattr(self.library, name)
-
-
 @needs_compiler
 def test_native_loops_fall_back_where_they_do_not_apply(monkeypatch):
     spline = _spline(4, (), "random")
     t = torch.linspace(*spline.time_range, 11, dtype=F64)
     assert _native.available()
-    library = _Counting(_native._library)
+    library = CountingLibrary(_native._library)
     monkeypatch.setattr(_native, "_library", library)
     with torch.no_grad():
         spline.local_jacobians(t, 2)

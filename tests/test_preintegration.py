@@ -6,6 +6,7 @@ import shutil
 
 import pytest
 import torch
+from helpers import CountingLibrary
 
 from torchspline import _native
 from torchspline._preintegration import (
@@ -84,17 +85,6 @@ def test_the_gyroscope_bias_jacobians_equal_central_differences_of_the_scheme(ra
     assert float(right.abs().max()) > 0.5 and float(d_position.abs().max()) > 1e-3  # not vacuous
 
 
-class _Counting:
-    """The compiled library, counting the calls of each C function."""
-
-    def __init__(self, library):
-        self.library, self.calls = library, []
-
-    def __getattr__(self, name):
-        self.calls.append(name)
-        return getattr(self.library, name)
-
-
 def _window(seed: int):
     gen = torch.Generator().manual_seed(seed)
     t = torch.cumsum(0.004 + 0.002 * torch.rand(300, generator=gen, dtype=F64), 0)
@@ -116,7 +106,7 @@ def test_the_native_lookups_and_products_equal_the_torch_code(monkeypatch):
         at = _at_times(queries, gyroscope, rotation, position, velocity)
         return (rotation, position, velocity, *at, *_gyroscope_bias_jacobians(samples, queries, gyroscope, accelerometer, rotation))
 
-    library = _Counting(_native._library)
+    library = CountingLibrary(_native._library)
     monkeypatch.setattr(_native, "_library", library)
     with torch.no_grad():
         native = everything()
