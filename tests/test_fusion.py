@@ -18,7 +18,7 @@ from torchspline.fusion import (
     initialise_recording,
     triangulate_tracks,
 )
-from torchspline.fusion.window import _earliest_rays, _ray_residuals, _WindowGeometry
+from torchspline.fusion.window import _earliest_rays, _magnitude_constrained, _ray_residuals, _WindowGeometry
 from torchspline.imu import ConstantBias, ImuModel, ImuNoise
 from torchspline.lie import exp_so3, log_so3
 from torchspline.records import FeatureTracks, ImuMeasurements
@@ -502,3 +502,30 @@ def test_rays_of_a_rig_at_rest_agree_once_the_gyroscope_bias_is_taken_out():
     assert _still_rms_rad(imu, tracks, rig, *window, torch.zeros(6, dtype=F64)) > 0.02
     # No track with two rays in the window: nothing to agree.
     assert _still_rms_rad(imu, tracks, rig, 1.96, 1.99, torch.zeros(6, dtype=F64)) == math.inf
+
+
+@pytest.mark.parametrize("case", ["definite", "indefinite", "hard"])
+def test_the_magnitude_constrained_gravity_is_the_minimum_on_the_sphere(case):
+    # min g^T S g - 2 g^T s on |g| = G against 200,000 points of the sphere (and their best's
+    # neighbourhood), for a definite S, an indefinite one, and the hard case (s orthogonal to the
+    # smallest eigenvector, where the secular root misses the sphere).
+    gen = torch.Generator().manual_seed({"definite": 1, "indefinite": 2, "hard": 3}[case])
+    basis = torch.linalg.qr(torch.randn(3, 3, generator=gen, dtype=torch.float64))[0]
+    spectra = {"definite": [0.5, 2.0, 7.0], "indefinite": [-3.0, 1.0, 4.0], "hard": [1.0, 2.0, 5.0]}
+    eigenvalues = torch.tensor(spectra[case], dtype=torch.float64)
+    matrix = basis @ torch.diag(eigenvalues) @ basis.T
+    right = basis @ torch.tensor([0.0, 3.0, -2.0] if case == "hard" else [4.0, -1.0, 2.5], dtype=torch.float64)
+    magnitude = 9.8
+    gravity = _magnitude_constrained(matrix, right, magnitude)
+    assert float(gravity.norm()) == pytest.approx(magnitude, rel=1e-12)
+
+    def cost(g):
+        return ((g @ matrix) * g).sum(-1) - 2 * (g @ right)
+
+    points = torch.nn.functional.normalize(torch.randn(200_000, 3, generator=gen, dtype=torch.float64), dim=-1) * magnitude
+    best = points[cost(points).argmin()]
+    near = torch.nn.functional.normalize(best + 0.01 * torch.randn(200_000, 3, generator=gen, dtype=torch.float64), dim=-1) * magnitude
+    lowest = float(torch.cat([cost(points), cost(near)]).min())
+    found = float(cost(gravity))
+    assert found <= lowest + 1e-9 * abs(lowest)
+    assert found >= lowest - 1e-3 * abs(lowest)  # the sampled sphere comes close to it

@@ -72,22 +72,31 @@ def _magnitude_constrained(matrix: torch.Tensor, right: torch.Tensor, magnitude:
     Its Lagrange condition is :math:`(S - \lambda I) g = s` with :math:`S - \lambda I \succeq 0` at the
     global minimum (the trust-region subproblem; Moré and Sorensen 1983), so :math:`\lambda` is the root
     below the smallest eigenvalue of the increasing secular function :math:`|g(\lambda)| - G`, found by
-    bisection.
+    bisection; in the "hard case", where :math:`|g(\lambda)|` stays below :math:`G` up to the smallest
+    eigenvalue, :math:`\lambda` is that eigenvalue and its eigenvector's component fills the sphere.
     """
     eigenvalues, vectors = torch.linalg.eigh(matrix)
     coefficients = vectors.T @ right
-    smallest = float(eigenvalues[0])
-    low, high = smallest - float(coefficients.norm()) / magnitude - 1.0, smallest
+    # The bisection on Python floats: about 60 halvings of 3 numbers, which as torch operations (and a
+    # synchronising float() each) took 2.7 ms a call.
+    values, parts = eigenvalues.tolist(), coefficients.tolist()
+    smallest = values[0]
+    low, high = smallest - math.hypot(*parts) / magnitude - 1.0, smallest
     for _ in range(200):
         middle = 0.5 * (low + high)
         if middle in (low, high):
             break
-        norm = float((coefficients / (eigenvalues - middle)).norm())
+        norm = math.hypot(*(c / (v - middle) for c, v in zip(parts, values)))
         low, high = (middle, high) if norm < magnitude else (low, middle)
-    gravity = vectors @ (coefficients / (eigenvalues - low))
-    # In the "hard case" (s nearly orthogonal to the smallest eigenvector) the secular root misses the
-    # sphere; the rescale puts it back on it.
-    return gravity * (magnitude / gravity.norm())
+    along = [c / (v - low) for c, v in zip(parts, values)]
+    rest = math.hypot(*along[1:])
+    if math.hypot(*along) < magnitude * (1.0 - 1e-9) and rest < magnitude:  # below it by more than the bisection's last step
+        # The "hard case" (s orthogonal to the smallest eigenvector, to rounding): |g(λ)| stays below G
+        # up to λ = λ_min, and the minimum is g(λ_min) plus the smallest eigenvector's share of the
+        # sphere (rescaling g(λ_min) instead, as this did, missed it: 102.8 against 86.0 in the test).
+        along[0] = math.copysign(math.sqrt(magnitude * magnitude - rest * rest), parts[0])
+    gravity = vectors @ torch.tensor(along, dtype=vectors.dtype, device=vectors.device)
+    return gravity * (magnitude / gravity.norm())  # exactly on the sphere
 
 
 def _window_rays(
