@@ -3,19 +3,30 @@
 from __future__ import annotations
 
 import platform
+import statistics
 import time
 from collections.abc import Callable
 
 
-def best_of(fn: Callable[[], object], repeats: int = 5) -> float:
-    """Seconds of the fastest of ``repeats`` calls, after one warm-up call (which compiles, if any)."""
+def _call_times(fn: Callable[[], object], repeats: int) -> list[float]:
+    """Seconds of each of ``repeats`` calls, after one warm-up call (which compiles, if any)."""
     fn()
     times = []
     for _ in range(repeats):
         start = time.perf_counter()
         fn()
         times.append(time.perf_counter() - start)
-    return min(times)
+    return times
+
+
+def best_of(fn: Callable[[], object], repeats: int = 5) -> float:
+    """Seconds of the fastest of ``repeats`` calls, after one warm-up call (which compiles, if any)."""
+    return min(_call_times(fn, repeats))
+
+
+def median_of(fn: Callable[[], object], repeats: int = 200) -> float:
+    """Seconds of the median of ``repeats`` calls, after one warm-up call."""
+    return statistics.median(_call_times(fn, repeats))
 
 
 def timed(fn: Callable[[], object]) -> tuple[float, object]:

@@ -15,27 +15,16 @@ Run: ``python benchmarks/window_init.py``.
 from __future__ import annotations
 
 import os
-import statistics
 import time
 
 import torch
-from common import cpu_name
+from common import cpu_name, median_of
 
 from torchspline import _preintegration as pre
 from torchspline.fusion.recording import initialise_recording
 from torchspline.sim_tracks import tracks_scenario
 
 F64 = torch.float64
-
-
-def median_us(fn, repeats: int = 200) -> float:
-    fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return 1e6 * statistics.median(times)
 
 
 def switched(native: bool, fn):
@@ -68,7 +57,7 @@ def main() -> None:
     print("\n| piece | torch (us) | C (us) | speed-up |\n|---|---:|---:|---:|")
     with torch.no_grad():
         for name, fn in pieces.items():
-            eager, native = switched(False, lambda: median_us(fn)), switched(True, lambda: median_us(fn))
+            eager, native = (1e6 * switched(flag, lambda: median_of(fn)) for flag in (False, True))
             print(f"| {name} | {eager:.0f} | {native:.0f} | {eager / native:.1f}x |")
 
     scenario = tracks_scenario(duration_s=20.0, seed=0)
