@@ -85,20 +85,15 @@ def test_the_gyroscope_bias_jacobians_equal_central_differences_of_the_scheme(ra
     assert float(right.abs().max()) > 0.5 and float(d_position.abs().max()) > 1e-3  # not vacuous
 
 
-def _window(seed: int):
-    gen = torch.Generator().manual_seed(seed)
-    t = torch.cumsum(0.004 + 0.002 * torch.rand(300, generator=gen, dtype=F64), 0)
-    gyroscope, accelerometer = torch.randn(2, 300, 3, generator=gen, dtype=F64)
-    queries = _queries(t, torch.cat([t[0] + (t[-1] - t[0]) * torch.rand(80, generator=gen, dtype=F64), t[[0, 7, -2, -1]]]))
-    return t, gyroscope, accelerometer, queries
-
-
 @needs_compiler
 def test_the_native_lookups_and_products_equal_the_torch_code(monkeypatch):
     # The window's preintegration, query rotations and positions and gyroscope-bias derivatives by the
     # C loops (_native_window.c) and by torch, among them queries at the first and last samples (the
     # Hermite's last interval) and a lookup of 9 columns; and the C loops were the ones that ran.
-    t, gyroscope, accelerometer, queries = _window(8)
+    gen = torch.Generator().manual_seed(8)
+    t = torch.cumsum(0.004 + 0.002 * torch.rand(300, generator=gen, dtype=F64), 0)
+    gyroscope, accelerometer = torch.randn(2, 300, 3, generator=gen, dtype=F64)
+    queries = _queries(t, torch.cat([t[0] + (t[-1] - t[0]) * torch.rand(80, generator=gen, dtype=F64), t[[0, 7, -2, -1]]]))
 
     def everything():
         samples = _samples(t)

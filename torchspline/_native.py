@@ -1,7 +1,7 @@
 """C loops for the hot paths: the closed-form spline Jacobians, SE(3) spline evaluation, the solvers'
 Gauss-Newton sums and block-banded solves, and the truth-free initialisation's preintegration
-(``_native_window.c``: its lookups, rotation products and Hermite, which each window's Gauss-Newton
-steps repeat).
+(``_native_window.c``: its lookups, rotation products, Hermite and SO(3) exponentials, which each
+window's Gauss-Newton steps repeat).
 
 :func:`torchspline._local_jacobians.se3_local_jacobians` runs eagerly as some 80 batched 6 x 6
 matrix products and 130 concatenations per call over all queries, so its time goes to memory traffic

@@ -53,30 +53,41 @@ static inline void adjoint_inverse(const double *r, const double *t, double *m) 
         }
 }
 
-/* exp([u, w]) as rotation r (3, 3) and translation t (3): _soa.exp_se3's formulas and small-angle
- * threshold (1e-5 in theta^2, float64). */
+/* a = sin(theta) / theta, b = (1 - cos(theta)) / theta^2 and c = (theta - sin(theta)) / theta^3 from
+ * theta^2: _soa.exp_coefficients' formulas and small-angle threshold (1e-5 in theta^2, float64). */
+static inline void so3_coefficients(double theta2, double *a, double *b, double *c) {
+    if (theta2 < 1e-5) {
+        double t4 = theta2 * theta2;
+        *a = 1.0 - theta2 / 6.0 + t4 / 120.0;
+        *b = 0.5 - theta2 / 24.0 + t4 / 720.0;
+        *c = 1.0 / 6.0 - theta2 / 120.0 + t4 / 5040.0;
+    } else {
+        double theta = sqrt(theta2), s = sin(theta), half = 0.5 * theta;
+        double half_sinc = sin(half) / half;
+        *a = s / theta;
+        *b = half_sinc * 0.5 * half_sinc;
+        *c = (theta - s) / (theta2 * theta);
+    }
+}
+
+/* r (3, 3) = (1 - q theta^2) I + p [w]x + q w w^T (_soa.rotation_from_coefficients): exp([w]x) for
+ * (p, q) = (a, b), the right Jacobian of SO(3) for (-b, c). */
+static inline void rodrigues(const double *w, double theta2, double p, double q, double *r) {
+    double x = w[0], y = w[1], z = w[2], co = 1.0 - q * theta2;
+    double px = p * x, py = p * y, pz = p * z, qx = q * x, qy = q * y;
+    double qxy = qx * y, qxz = qx * z, qyz = qy * z;
+    r[0] = co + qx * x; r[1] = qxy - pz;      r[2] = qxz + py;
+    r[3] = qxy + pz;    r[4] = co + qy * y;   r[5] = qyz - px;
+    r[6] = qxz - py;    r[7] = qyz + px;      r[8] = co + q * z * z;
+}
+
+/* exp([u, w]) as rotation r (3, 3) and translation t (3): _soa.exp_se3's formulas. */
 static inline void exp_se3(const double *xi, double *r, double *t) {
     const double *u = xi, *w = xi + 3;
     double theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
     double a, b, c;
-    if (theta2 < 1e-5) {
-        double t4 = theta2 * theta2;
-        a = 1.0 - theta2 / 6.0 + t4 / 120.0;
-        b = 0.5 - theta2 / 24.0 + t4 / 720.0;
-        c = 1.0 / 6.0 - theta2 / 120.0 + t4 / 5040.0;
-    } else {
-        double theta = sqrt(theta2), s = sin(theta), half = 0.5 * theta;
-        double half_sinc = sin(half) / half;
-        a = s / theta;
-        b = half_sinc * 0.5 * half_sinc;
-        c = (theta - s) / (theta2 * theta);
-    }
-    double x = w[0], y = w[1], z = w[2], co = 1.0 - b * theta2;
-    double ax = a * x, ay = a * y, az = a * z, bx = b * x, by = b * y;
-    double bxy = bx * y, bxz = bx * z, byz = by * z;
-    r[0] = co + bx * x; r[1] = bxy - az;      r[2] = bxz + ay;
-    r[3] = bxy + az;    r[4] = co + by * y;   r[5] = byz - ax;
-    r[6] = bxz - ay;    r[7] = byz + ax;      r[8] = co + b * z * z;
+    so3_coefficients(theta2, &a, &b, &c);
+    rodrigues(w, theta2, a, b, r);
     double wu[3] = {w[1] * u[2] - w[2] * u[1], w[2] * u[0] - w[0] * u[2], w[0] * u[1] - w[1] * u[0]};
     double wwu[3] = {w[1] * wu[2] - w[2] * wu[1], w[2] * wu[0] - w[0] * wu[2], w[0] * wu[1] - w[1] * wu[0]};
     for (int i = 0; i < 3; i++) t[i] = u[i] + b * wu[i] + c * wwu[i];

@@ -1,13 +1,14 @@
 /* The truth-free initialisation's preintegration loops (torchspline/_preintegration.py), float64: the
- * four-point Lagrange lookup (_Lookup), the prefix products of the rotation steps (_prefix_products)
- * and the cubic Hermite at query times (_hermite). In torch each is a handful of small operations on a
- * window's few hundred samples and few thousand rays, which the closed form repeats at every
- * Gauss-Newton step; tests/test_native.py compares the two. Each returns 0, or 1 for an index out of
- * range (nothing is read there); and the exponential of SO(3) with its right Jacobian, which the
- * window's steps take for every sample and ray.
+ * four-point Lagrange lookup (_Lookup), the prefix products of the rotation steps (_prefix_products),
+ * the cubic Hermite at query times (_hermite), and the SO(3) exponential with its right Jacobian
+ * (lie.exp_and_right_jacobian_so3). In torch each is a handful of small operations on a window's few
+ * hundred samples and few thousand rays, which the closed form repeats at every Gauss-Newton step;
+ * tests/test_preintegration.py compares the two. The lookup and the Hermite return 1 for an index out
+ * of range (nothing is read there), every function 0 otherwise.
  */
-#include <math.h>
 #include <stddef.h>
+
+#include "_native_common.h"
 
 /* out (Q, C) = sum_j weights[q, j] values[stencil[q, j]] over the four samples j, values (N, C). */
 int torchspline_lagrange4(long queries, long columns, long samples, const long *stencil, const double *weights, const double *values,
@@ -54,35 +55,15 @@ int torchspline_hermite(long queries, long columns, long samples, const long *in
 }
 
 /* exp([w]x) (N, 3, 3) of rotation vectors w (N, 3) and, with jacobian not NULL, the right Jacobian
- * J_r(w) (N, 3, 3): lie.exp_and_right_jacobian_so3, with _soa.exp_coefficients' formulas, operation
- * order and small-angle threshold (1e-5 in theta^2). */
+ * J_r(w) (N, 3, 3), from one set of coefficients. */
 int torchspline_so3_exp(long count, const double *omega, double *rotation, double *jacobian) {
     for (long k = 0; k < count; k++) {
-        const double x = omega[3 * k], y = omega[3 * k + 1], z = omega[3 * k + 2];
-        const double theta2 = (x * x + y * y) + z * z, t4 = theta2 * theta2;
+        const double *w = omega + 3 * k;
+        const double theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
         double a, b, c;
-        if (theta2 < 1e-5) {
-            a = (1.0 - theta2 / 6.0) + t4 / 120.0;
-            b = (0.5 - theta2 / 24.0) + t4 / 720.0;
-            c = (1.0 / 6.0 - theta2 / 120.0) + t4 / 5040.0;
-        } else {
-            const double theta = sqrt(theta2), sine = sin(theta), half = theta * 0.5, half_sinc = sin(half) / half;
-            a = sine / theta;
-            b = (half_sinc * 0.5) * half_sinc;
-            c = (theta - sine) / (theta2 * theta);
-        }
-        /* _soa.rotation_from_coefficients(w, p, q): cos I + p [w]x + q w w^T with cos = 1 - q theta^2;
-         * the exponential is (a, b), the right Jacobian (-b, c). */
-        for (int m = 0; m < 2; m++) {
-            double *out = m == 0 ? rotation + 9 * k : (jacobian == NULL ? NULL : jacobian + 9 * k);
-            if (out == NULL) break;
-            const double p = m == 0 ? a : -b, q = m == 0 ? b : c, co = 1.0 - q * theta2;
-            const double px = p * x, py = p * y, pz = p * z, qx = q * x, qy = q * y;
-            const double qxy = qx * y, qxz = qx * z, qyz = qy * z;
-            out[0] = co + qx * x, out[1] = qxy - pz, out[2] = qxz + py;
-            out[3] = qxy + pz, out[4] = co + qy * y, out[5] = qyz - px;
-            out[6] = qxz - py, out[7] = qyz + px, out[8] = co + q * z * z;
-        }
+        so3_coefficients(theta2, &a, &b, &c);
+        rodrigues(w, theta2, a, b, rotation + 9 * k);
+        if (jacobian != NULL) rodrigues(w, theta2, -b, c, jacobian + 9 * k);
     }
     return 0;
 }
