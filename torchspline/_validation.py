@@ -32,7 +32,9 @@ def broadcast_shapes(*shapes: Sequence[int]) -> torch.Size:
     Raises:
         ShapeError: dims that differ and are not 1.
     """
-    ndim = max((len(shape) for shape in shapes), default=0)
+    ndim = 0
+    for shape in shapes:  # a loop, not max() of a generator, which torch.compile cannot trace
+        ndim = max(ndim, len(shape))
     out = [1] * ndim
     for shape in shapes:
         for i, size in enumerate(shape, ndim - len(shape)):
