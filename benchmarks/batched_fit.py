@@ -9,13 +9,25 @@ answers.
 Then sequences of different lengths (three of 10 s, one of 40 s): one padded batch, the default
 batches of similar lengths (``mocap._BATCH_LENGTH_RATIO``) and one sequence after another.
 
-Run: ``python benchmarks/batched_fit.py [B ...] [--duration S]`` (default 1 2 4 8, 10 s; with
-``--duration`` the recordings last S seconds and the mixed-length case is left out).
+With ``--phases`` instead: where the time of B sequences goes, in one process after a warm-up
+fit. The two phases of ``calibrate_imu_to_mocap`` (``mocap._prepare``: the pose splines and the IMU
+initialisation; ``mocap._solve``: the Levenberg-Marquardt rounds) are timed for the B sequences in one
+batch and for each sequence alone (medians of 3). With T1 the mean time of one sequence alone and TB
+that of the batch, the model TB = F + B V, T1 = F + V splits each phase into the work a batch shares
+(F: Python, dispatch, per-call set-up) and the work of each sequence (V: the rows' arithmetic); the
+speed-up B (F + V) / (F + B V) reaches 4 at B = 8 only where F >= 6 V.
+
+Run: ``python benchmarks/batched_fit.py [B ...] [--duration S] [--phases]`` (default 1 2 4 8, 10 s;
+with ``--duration`` the recordings last S seconds and the mixed-length case is left out; with
+``--phases`` the largest B only).
 """
 
 from __future__ import annotations
 
+import inspect
+import statistics
 import sys
+import time
 
 import torch
 from common import cpu_name, timed
@@ -58,6 +70,46 @@ def mixed_lengths(noise) -> None:
     print(f"| {t_padded:.1f} | {t_grouped:.1f} | {t_sequential:.1f} | {difference:.1e} |")
 
 
+def _median_s(fn, repeats: int = 3) -> float:
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def phases(b: int, duration_s: float) -> None:
+    """The per-phase times of ``b`` sequences batched and one at a time, and their split into F and V."""
+    if b < 2:
+        raise SystemExit("--phases needs B of at least 2")
+    print(f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}, {duration_s:g} s sequences, B = {b}")
+    scenarios = [mocap_scenario(duration_s=duration_s, seed=seed) for seed in range(b)]
+    noise = scenarios[0].imu.noise
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    defaults = {name: p.default for name, p in inspect.signature(calibrate_imu_to_mocap).parameters.items()}
+    knots = defaults["knot_spacing_s"]
+    names = ("position_sigma_m", "rotation_sigma_rad", "gravity_magnitude", "max_iterations", "noise_rounds", "progress")
+    settings = (noise, knots, *(defaults[name] for name in names))
+    calibrate_imu_to_mocap(sequences[:2], noise)  # warm-up: the native loops' build, first calls
+    batch = mocap._prepare(sequences, knots, list(range(b)), batched=True)
+    alone = [mocap._prepare([s], knots, [i], batched=False) for i, s in enumerate(sequences)]
+    times = {
+        "prepare": (
+            _median_s(lambda: mocap._prepare(sequences, knots, list(range(b)), batched=True)),
+            sum(_median_s(lambda i=i, s=s: mocap._prepare([s], knots, [i], batched=False)) for i, s in enumerate(sequences)),
+        ),
+        "solve": (_median_s(lambda: mocap._solve(batch, *settings)), sum(_median_s(lambda p=p: mocap._solve(p, *settings)) for p in alone)),
+    }
+    times["both"] = tuple(sum(t[k] for t in times.values()) for k in (0, 1))
+    print("| phase | batched (s) | one at a time, sum (s) | speed-up | F, shared (s) | V, per sequence (s) |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for name, (batched, sequential) in times.items():
+        per_sequence = (batched - sequential / b) / (b - 1)
+        shared = sequential / b - per_sequence
+        print(f"| {name} | {batched:.2f} | {sequential:.2f} | {sequential / batched:.2f}x | {shared:.3f} | {per_sequence:.3f} |")
+
+
 if __name__ == "__main__":
     arguments = sys.argv[1:]
     duration = None
@@ -65,4 +117,8 @@ if __name__ == "__main__":
         i = arguments.index("--duration")
         duration = float(arguments[i + 1])
         del arguments[i : i + 2]
-    main([int(a) for a in arguments] or [1, 2, 4, 8], duration)
+    if "--phases" in arguments:
+        arguments.remove("--phases")
+        phases(max([int(a) for a in arguments] or [8]), duration or 10.0)
+    else:
+        main([int(a) for a in arguments] or [1, 2, 4, 8], duration)
