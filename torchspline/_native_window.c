@@ -29,12 +29,7 @@ int torchspline_lagrange4(long queries, long columns, long samples, const long *
 int torchspline_prefix_products3(long count, const double *in, double *out) {
     if (count <= 0) return 0;
     for (int i = 0; i < 9; i++) out[i] = in[i];
-    for (long k = 1; k < count; k++) {
-        const double *a = out + 9 * (k - 1), *b = in + 9 * k;
-        double *c = out + 9 * k;
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) c[i * 3 + j] = a[i * 3] * b[j] + a[i * 3 + 1] * b[3 + j] + a[i * 3 + 2] * b[6 + j];
-    }
+    for (long k = 1; k < count; k++) mul33(out + 9 * (k - 1), in + 9 * k, out + 9 * k);
     return 0;
 }
 
