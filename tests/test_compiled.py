@@ -64,7 +64,8 @@ def _kernel_calls(evaluate) -> dict[str, tuple]:
 def test_the_kernels_compile_to_one_graph(cls):
     # A graph break splits the fused kernel and recompiles per shape: a plain-Python helper that
     # torch.compile could not trace (max() of a generator in _validation.broadcast_shapes) broke the
-    # SE(3) kernel into 8 graphs and made test_compiled_equals_eager 3x slower. torch._dynamo.explain
+    # SE(3) kernel into 8 graphs, and the compiled kernel ran at 819 against 256 ns a query (1M float64
+    # queries, two derivatives). test_compiled_equals_eager still passes with breaks; torch._dynamo.explain
     # traces without compiling, in seconds.
     if cls is RdSpline:
         spline = RdSpline(torch.randn(12, 3, dtype=torch.float64), dt=0.1)
