@@ -12,10 +12,10 @@ batches of similar lengths (``mocap._BATCH_LENGTH_RATIO``) and one sequence afte
 With ``--phases`` instead: where the time of B sequences goes, in one process after a warm-up
 fit. The two phases of ``calibrate_imu_to_mocap`` (``mocap._prepare``: the pose splines and the IMU
 initialisation; ``mocap._solve``: the Levenberg-Marquardt rounds) are timed for the B sequences in one
-batch and for each sequence alone (medians of 3). With T1 the mean time of one sequence alone and TB
-that of the batch, the model TB = F + B V, T1 = F + V splits each phase into the work a batch shares
-(F: Python, dispatch, per-call set-up) and the work of each sequence (V: the rows' arithmetic); the
-speed-up B (F + V) / (F + B V) reaches 4 at B = 8 only where F >= 6 V.
+batch and for each sequence alone (medians of 3 after a warm-up call each). With T1 the mean time
+of one sequence alone and TB that of the batch, the model TB = F + B V, T1 = F + V splits each phase
+into the work a batch shares (F: Python, dispatch, per-call set-up) and the work of each sequence (V:
+the rows' arithmetic); the speed-up B (F + V) / (F + B V) reaches 4 at B = 8 only where F >= 6 V.
 
 Run: ``python benchmarks/batched_fit.py [B ...] [--duration S] [--phases]`` (default 1 2 4 8, 10 s;
 with ``--duration`` the recordings last S seconds and the mixed-length case is left out; with
@@ -25,12 +25,10 @@ with ``--duration`` the recordings last S seconds and the mixed-length case is l
 from __future__ import annotations
 
 import inspect
-import statistics
 import sys
-import time
 
 import torch
-from common import cpu_name, timed
+from common import cpu_name, median_of, timed
 
 from torchspline import MocapSequence, calibrate_imu_to_mocap, mocap
 from torchspline.sim import mocap_scenario
@@ -70,15 +68,6 @@ def mixed_lengths(noise) -> None:
     print(f"| {t_padded:.1f} | {t_grouped:.1f} | {t_sequential:.1f} | {difference:.1e} |")
 
 
-def _median_s(fn, repeats: int = 3) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
-
-
 def phases(b: int, duration_s: float) -> None:
     """The per-phase times of ``b`` sequences batched and one at a time, and their split into F and V."""
     if b < 2:
@@ -96,10 +85,13 @@ def phases(b: int, duration_s: float) -> None:
     alone = [mocap._prepare([s], knots, [i], batched=False) for i, s in enumerate(sequences)]
     times = {
         "prepare": (
-            _median_s(lambda: mocap._prepare(sequences, knots, list(range(b)), batched=True)),
-            sum(_median_s(lambda i=i, s=s: mocap._prepare([s], knots, [i], batched=False)) for i, s in enumerate(sequences)),
+            median_of(lambda: mocap._prepare(sequences, knots, list(range(b)), batched=True), 3),
+            sum(median_of(lambda i=i, s=s: mocap._prepare([s], knots, [i], batched=False), 3) for i, s in enumerate(sequences)),
         ),
-        "solve": (_median_s(lambda: mocap._solve(batch, *settings)), sum(_median_s(lambda p=p: mocap._solve(p, *settings)) for p in alone)),
+        "solve": (
+            median_of(lambda: mocap._solve(batch, *settings), 3),
+            sum(median_of(lambda p=p: mocap._solve(p, *settings), 3) for p in alone),
+        ),
     }
     times["both"] = tuple(sum(t[k] for t in times.values()) for k in (0, 1))
     print("| phase | batched (s) | one at a time, sum (s) | speed-up | F, shared (s) | V, per sequence (s) |")
