@@ -93,20 +93,6 @@ static inline void exp_se3(const double *xi, double *r, double *t) {
     for (int i = 0; i < 3; i++) t[i] = u[i] + b * wu[i] + c * wwu[i];
 }
 
-/* ad_xi (6 x 6) in [upsilon, omega] order: [[w^, v^], [0, w^]]. */
-static inline void ad(const double *xi, double *m) {
-    const double *v = xi, *w = xi + 3;
-    memset(m, 0, 36 * sizeof(double));
-    double wh[9] = {0, -w[2], w[1], w[2], 0, -w[0], -w[1], w[0], 0};
-    double vh[9] = {0, -v[2], v[1], v[2], 0, -v[0], -v[1], v[0], 0};
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < 3; k++) {
-            m[i * 6 + k] = wh[i * 3 + k];
-            m[i * 6 + 3 + k] = vh[i * 3 + k];
-            m[(i + 3) * 6 + 3 + k] = wh[i * 3 + k];
-        }
-}
-
 /* c = a b for 6 x 6 matrices. */
 static inline void mul66(const double *a, const double *b, double *c) {
     for (int i = 0; i < 6; i++)
@@ -117,7 +103,12 @@ static inline void mul66(const double *a, const double *b, double *c) {
         }
 }
 
-static inline void right_jacobian_se3(const double *xi, double *jr) {
+/* The right Jacobian of SE(3) at xi = [u, w] ([upsilon, omega] order) as its blocks, J_r = [[a, b], [0, a]]
+ * (3 x 3 each): I - c1 ad + c2 ad^2 - c3 ad^3 + c4 ad^4 of ad = ad_xi, summed block by block, with
+ * ad^k = [[W^k, P_k], [0, W^k]] for W = [w]x, V = [u]x, P_1 = V, P_(k+1) = W P_k + V W^k. The same sums as
+ * the 6 x 6 powers of ad without their zero blocks: 9 products of 3 x 3 matrices instead of 3 of 6 x 6
+ * (243 against 648 multiply-adds). */
+static inline void right_jacobian_se3_blocks(const double *xi, double *a, double *b) {
     const double *w = xi + 3;
     double theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
     double c1, c2, c3, c4;
@@ -134,13 +125,39 @@ static inline void right_jacobian_se3(const double *xi, double *jr) {
         c3 = (2.0 - theta * s - 2.0 * co) / (2.0 * theta2 * theta2);
         c4 = (2.0 * theta - 3.0 * s + theta * co) / (2.0 * theta2 * theta2 * theta);
     }
-    double a1[36], a2[36], a3[36], a4[36];
-    ad(xi, a1);
-    mul66(a1, a1, a2);
-    mul66(a2, a1, a3);
-    mul66(a2, a2, a4);
-    for (int i = 0; i < 36; i++) jr[i] = -c1 * a1[i] + c2 * a2[i] - c3 * a3[i] + c4 * a4[i];
-    for (int i = 0; i < 6; i++) jr[i * 7] += 1.0;
+    double w1[9], w2[9], w3[9], w4[9], p1[9], p2[9], p3[9], p4[9], x[9], y[9];
+    hat(w, w1);
+    hat(xi, p1);
+    mul33(w1, w1, w2);
+    mul33(w2, w1, w3);
+    mul33(w2, w2, w4);
+    mul33(w1, p1, x); /* P_2 = W V + V W */
+    mul33(p1, w1, y);
+    for (int i = 0; i < 9; i++) p2[i] = x[i] + y[i];
+    mul33(w1, p2, x); /* P_3 = W P_2 + V W^2 */
+    mul33(p1, w2, y);
+    for (int i = 0; i < 9; i++) p3[i] = x[i] + y[i];
+    mul33(w1, p3, x); /* P_4 = W P_3 + V W^3 */
+    mul33(p1, w3, y);
+    for (int i = 0; i < 9; i++) p4[i] = x[i] + y[i];
+    for (int i = 0; i < 9; i++) {
+        a[i] = -c1 * w1[i] + c2 * w2[i] - c3 * w3[i] + c4 * w4[i];
+        b[i] = -c1 * p1[i] + c2 * p2[i] - c3 * p3[i] + c4 * p4[i];
+    }
+    for (int i = 0; i < 3; i++) a[i * 4] += 1.0;
+}
+
+/* The right Jacobian of SE(3) at xi as a 6 x 6 matrix (right_jacobian_se3_blocks). */
+static inline void right_jacobian_se3(const double *xi, double *jr) {
+    double a[9], b[9];
+    right_jacobian_se3_blocks(xi, a, b);
+    memset(jr, 0, 36 * sizeof(double));
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++) {
+            jr[i * 6 + k] = a[i * 3 + k];
+            jr[i * 6 + 3 + k] = b[i * 3 + k];
+            jr[(i + 3) * 6 + 3 + k] = a[i * 3 + k];
+        }
 }
 
 /* A spline's queries for the closed-form local Jacobians (_native_kernels.c): query q of Q belongs to

@@ -33,23 +33,75 @@ static void advance(double lam, const double *d, double *rotation, double *posit
     memcpy(rotation, r_new, sizeof r_new);
 }
 
-/* out (6 x W, stride W) = m (6 x 6) x (6 x cols of in, stride W); columns from cols to W - 1 zeroed. */
-static void mul6w(const double *m, const double *in, double *out, int cols, int stride) {
-    for (int i = 0; i < 6; i++) {
+/* The 6 x 6 matrices of the recurrences are block upper triangular, and their products below skip the
+ * zero blocks: Ad(A^-1) = [[rt, sm], [0, rt]] (rt = R^T, sm = [-R^T t]x R^T: adjoint_inverse), ad_x =
+ * [[w^, v^], [0, w^]] for x = [v, w] (applied as cross products) and the right Jacobian [[a, b], [0, a]]
+ * (right_jacobian_se3_blocks). Against the full 6 x 6 products (and copies of the step's matrices where
+ * pointers are now swapped), 8 x 2,000 cubic queries on the 2-core CI VM, both builds alternating in one
+ * process (medians of 21, one thread): 1.24-1.34x faster with two derivatives, 1.24-1.27x with one (with
+ * its constant-size case in one_query), 1.10-1.14x with none; the results within 4e-16 relative. */
+
+/* Ad(A^-1)'s blocks rt and sm from A = (r, t). */
+static void adjoint_inverse_blocks(const double *r, const double *t, double *rt, double *sm) {
+    double s[3], sh[9];
+    for (int i = 0; i < 3; i++)
+        for (int k = 0; k < 3; k++) rt[i * 3 + k] = r[k * 3 + i];
+    for (int i = 0; i < 3; i++) s[i] = -(rt[i * 3] * t[0] + rt[i * 3 + 1] * t[1] + rt[i * 3 + 2] * t[2]);
+    hat(s, sh);
+    mul33(sh, rt, sm);
+}
+
+/* out (6 x stride) = [[p, q], [0, p]] in (6 rows of stride), columns 0 ... cols - 1; columns cols ...
+ * stride - 1 of out zeroed. p, q 3 x 3; in and out distinct. */
+static inline __attribute__((always_inline)) void upper_cols(const double *p, const double *q, const double *in, double *out, int cols,
+                                                              int stride) {
+    const double *i0 = in, *i1 = in + stride, *i2 = in + 2 * stride, *i3 = in + 3 * stride, *i4 = in + 4 * stride, *i5 = in + 5 * stride;
+    for (int i = 0; i < 3; i++) {
+        const double *pr = p + i * 3, *qr = q + i * 3;
+        double *top = out + i * stride, *bottom = out + (i + 3) * stride;
         for (int j = 0; j < cols; j++) {
-            double s = 0.0;
-            for (int k = 0; k < 6; k++) s += m[i * 6 + k] * in[k * stride + j];
-            out[i * stride + j] = s;
+            top[j] = pr[0] * i0[j] + pr[1] * i1[j] + pr[2] * i2[j] + qr[0] * i3[j] + qr[1] * i4[j] + qr[2] * i5[j];
+            bottom[j] = pr[0] * i3[j] + pr[1] * i4[j] + pr[2] * i5[j];
         }
-        for (int j = cols; j < stride; j++) out[i * stride + j] = 0.0;
+        for (int j = cols; j < stride; j++) top[j] = bottom[j] = 0.0;
     }
 }
 
-static void mv6(const double *m, const double *x, double *y) {
-    for (int i = 0; i < 6; i++) {
-        double s = 0.0;
-        for (int k = 0; k < 6; k++) s += m[i * 6 + k] * x[k];
-        y[i] = s;
+/* y (6) = [[p, q], [0, p]] x (6). */
+static inline __attribute__((always_inline)) void upper_vec(const double *p, const double *q, const double *x, double *y) {
+    for (int i = 0; i < 3; i++) {
+        y[i] = p[i * 3] * x[0] + p[i * 3 + 1] * x[1] + p[i * 3 + 2] * x[2] + q[i * 3] * x[3] + q[i * 3 + 1] * x[4] + q[i * 3 + 2] * x[5];
+        y[i + 3] = p[i * 3] * x[3] + p[i * 3 + 1] * x[4] + p[i * 3 + 2] * x[5];
+    }
+}
+
+/* out (6 rows of out_stride) += scale ad_x in (6 rows of in_stride), columns 0 ... cols - 1. */
+static inline __attribute__((always_inline)) void ad_cols_add(const double *x, double scale, const double *in, int in_stride, double *out,
+                                                               int out_stride, int cols) {
+    const double v0 = scale * x[0], v1 = scale * x[1], v2 = scale * x[2], w0 = scale * x[3], w1 = scale * x[4], w2 = scale * x[5];
+    const double *t0 = in, *t1 = in + in_stride, *t2 = in + 2 * in_stride, *b0 = in + 3 * in_stride, *b1 = in + 4 * in_stride,
+                 *b2 = in + 5 * in_stride;
+    double *o0 = out, *o1 = out + out_stride, *o2 = out + 2 * out_stride, *o3 = out + 3 * out_stride, *o4 = out + 4 * out_stride,
+           *o5 = out + 5 * out_stride;
+    for (int j = 0; j < cols; j++) {
+        o0[j] += w1 * t2[j] - w2 * t1[j] + v1 * b2[j] - v2 * b1[j];
+        o1[j] += w2 * t0[j] - w0 * t2[j] + v2 * b0[j] - v0 * b2[j];
+        o2[j] += w0 * t1[j] - w1 * t0[j] + v0 * b1[j] - v1 * b0[j];
+        o3[j] += w1 * b2[j] - w2 * b1[j];
+        o4[j] += w2 * b0[j] - w0 * b2[j];
+        o5[j] += w0 * b1[j] - w1 * b0[j];
+    }
+}
+
+/* y (6) = ad_x z (6): [w x z_v + v x z_w, w x z_w]. */
+static inline __attribute__((always_inline)) void ad_vec(const double *x, const double *z, double *y) {
+    double a[3], b[3], c[3];
+    cross(x + 3, z, a);
+    cross(x, z + 3, b);
+    cross(x + 3, z + 3, c);
+    for (int i = 0; i < 3; i++) {
+        y[i] = a[i] + b[i];
+        y[i + 3] = c[i];
     }
 }
 
@@ -78,9 +130,11 @@ static inline __attribute__((always_inline)) void query_body(const int steps, co
     double rotation[9], position[3];
     memcpy(rotation, rotation0, sizeof rotation);
     memcpy(position, position0, sizeof position);
-    double eps[6 * MAX_W], d_xi[6 * MAX_W], d_dxi[6 * MAX_W], tmp[6 * MAX_W];
+    /* eps, d_xi and d_dxi (6 x W each) and their next values, swapped after each step */
+    double buffers[6][6 * MAX_W];
+    double *eps = buffers[0], *d_xi = buffers[1], *d_dxi = buffers[2], *eps_new = buffers[3], *d_xi_new = buffers[4], *d_dxi_new = buffers[5];
     double xi[6] = {0}, dxi[6] = {0}, ddxi[6] = {0};
-    double inverse[36], jr[36], dd[72], eta[72], m[36], local[72];
+    double rt[9], sm[9], ja[9], jb[9], dd[72], eta[72], m[36];
     int eps_cols = 6, dxi_cols = 0;
     const int jacobians = out_local != NULL; /* otherwise the outputs and their time derivatives only */
     if (jacobians) { /* epsilon = Ad(T_s^-1), the columns of increment 0 */
@@ -97,77 +151,58 @@ static inline __attribute__((always_inline)) void query_body(const int steps, co
         const double ddlam = basis[(2 * steps + j) * queries + q], dddlam = basis[(3 * steps + j) * queries + q];
         double step[6], step_rotation[9], step_translation[3];
         advance(lam, d, rotation, position, step, step_rotation, step_translation);
-        adjoint_inverse(step_rotation, step_translation, inverse);
+        adjoint_inverse_blocks(step_rotation, step_translation, rt, sm); /* Ad(exp(step)^-1) */
         if (jacobians) {
             for (int i = 0; i < 6; i++)
                 for (int k = 0; k < 6; k++) {
                     dd[i * 12 + k] = earlier[j * 36 + i * 6 + k];
                     dd[i * 12 + 6 + k] = later[j * 36 + i * 6 + k];
                 }
-            right_jacobian_se3(step, jr);
+            right_jacobian_se3_blocks(step, ja, jb);
+            upper_cols(ja, jb, dd, eta, 12, 12);
+            for (int i = 0; i < 72; i++) eta[i] *= lam;
+            upper_cols(rt, sm, eps, eps_new, eps_cols, wmax);
             for (int i = 0; i < 6; i++)
-                for (int k = 0; k < 12; k++) {
-                    double s = 0.0;
-                    for (int l = 0; l < 6; l++) s += jr[i * 6 + l] * dd[l * 12 + k];
-                    eta[i * 12 + k] = lam * s;
-                }
-            mul6w(inverse, eps, tmp, eps_cols, wmax);
-            for (int i = 0; i < 6; i++)
-                for (int k = 0; k < 12; k++) tmp[i * wmax + first + k] += eta[i * 12 + k];
-            memcpy(eps, tmp, sizeof(double) * 6 * wmax);
+                for (int k = 0; k < 12; k++) eps_new[i * wmax + first + k] += eta[i * 12 + k];
+            double *swap = eps;
+            eps = eps_new, eps_new = swap;
             eps_cols = width;
         }
         double carried[6], xi_new[6];
-        mv6(inverse, xi, carried);
+        upper_vec(rt, sm, xi, carried);
         for (int i = 0; i < 6; i++) xi_new[i] = carried[i] + dlam * d[i];
         if (derivatives >= 1) {
-            double d_xi_new[6 * MAX_W], carried_dot[6], adxn[36], dxi_new[6], v[6];
+            double carried_dot[6], dxi_new[6], v[6];
             if (jacobians) {
-                mul6w(inverse, d_xi, d_xi_new, dxi_cols, wmax);
-                ad(carried, m);
+                upper_cols(rt, sm, d_xi, d_xi_new, dxi_cols, wmax);
                 for (int i = 0; i < 6; i++)
-                    for (int k = 0; k < 12; k++) {
-                        double s = 0.0;
-                        for (int l = 0; l < 6; l++) s += m[i * 6 + l] * eta[l * 12 + k];
-                        d_xi_new[i * wmax + first + k] += s + dlam * dd[i * 12 + k];
-                    }
+                    for (int k = 0; k < 12; k++) d_xi_new[i * wmax + first + k] += dlam * dd[i * 12 + k];
+                ad_cols_add(carried, 1.0, eta, 12, d_xi_new + first, wmax, 12);
             }
-            mv6(inverse, dxi, carried_dot);
-            ad(xi_new, adxn);
-            mv6(adxn, d, v);
+            upper_vec(rt, sm, dxi, carried_dot);
+            ad_vec(xi_new, d, v);
             for (int i = 0; i < 6; i++) dxi_new[i] = carried_dot[i] + ddlam * d[i] + dlam * v[i];
             if (derivatives >= 2) {
-                double ad_d[36], d_dxi_new[6 * MAX_W], w1[6], w2[6], w3[6];
-                ad(d, ad_d);
+                double w1[6], w2[6], w3[6];
                 if (jacobians) {
-                    ad(carried_dot, m);
+                    upper_cols(rt, sm, d_dxi, d_dxi_new, dxi_cols, wmax);
                     for (int i = 0; i < 6; i++)
-                        for (int k = 0; k < 12; k++) {
-                            double s1 = 0.0, s2 = 0.0;
-                            for (int l = 0; l < 6; l++) {
-                                s1 += m[i * 6 + l] * eta[l * 12 + k];
-                                s2 += adxn[i * 6 + l] * dd[l * 12 + k];
-                            }
-                            local[i * 12 + k] = s1 + ddlam * dd[i * 12 + k] + dlam * s2;
-                        }
-                    mul6w(inverse, d_dxi, d_dxi_new, dxi_cols, wmax);
-                    for (int i = 0; i < 6; i++)
-                        for (int k = 0; k < 12; k++) d_dxi_new[i * wmax + first + k] += local[i * 12 + k];
-                    for (int i = 0; i < 6; i++)
-                        for (int k = 0; k < width; k++) {
-                            double s = 0.0;
-                            for (int l = 0; l < 6; l++) s += ad_d[i * 6 + l] * d_xi_new[l * wmax + k];
-                            d_dxi_new[i * wmax + k] -= dlam * s;
-                        }
-                    memcpy(d_dxi, d_dxi_new, sizeof(double) * 6 * wmax);
+                        for (int k = 0; k < 12; k++) d_dxi_new[i * wmax + first + k] += ddlam * dd[i * 12 + k];
+                    ad_cols_add(carried_dot, 1.0, eta, 12, d_dxi_new + first, wmax, 12);
+                    ad_cols_add(xi_new, dlam, dd, 12, d_dxi_new + first, wmax, 12);
+                    ad_cols_add(d, -dlam, d_xi_new, wmax, d_dxi_new, wmax, width);
+                    double *swap = d_dxi;
+                    d_dxi = d_dxi_new, d_dxi_new = swap;
                 }
-                mv6(inverse, ddxi, w1);
-                mv6(ad_d, carried_dot, w2);
-                ad(dxi_new, m);
-                mv6(m, d, w3);
+                upper_vec(rt, sm, ddxi, w1);
+                ad_vec(d, carried_dot, w2);
+                ad_vec(dxi_new, d, w3);
                 for (int i = 0; i < 6; i++) ddxi[i] = w1[i] - dlam * w2[i] + dddlam * d[i] + ddlam * v[i] + dlam * w3[i];
             }
-            if (jacobians) memcpy(d_xi, d_xi_new, sizeof(double) * 6 * wmax);
+            if (jacobians) {
+                double *swap = d_xi;
+                d_xi = d_xi_new, d_xi_new = swap;
+            }
             memcpy(dxi, dxi_new, sizeof dxi);
             dxi_cols = width;
         }
@@ -237,12 +272,15 @@ static inline __attribute__((always_inline)) void query_body(const int steps, co
 
 /* query_body with the cubic spline's sizes as constants (4 control poses, 24 columns), so that the
  * compiler unrolls and vectorises its loops: 2.1-2.2 against 2.7 us per query with two derivatives
- * on the 2-core CI VM (a standalone harness, alternating), the results the same to the bit. */
+ * on the 2-core CI VM (a standalone harness, alternating), the results the same to the bit. One
+ * derivative likewise (added with the block products, whose comment has its figure). */
 static void one_query(int steps, int derivatives, const double *rotation0, const double *position0, const double *relative,
                       const double *earlier, const double *later, const double *basis, long q, long queries,
                       double *out_rotation, double *out_value, double *out_local, double *out_time) {
     if (steps == 3 && derivatives == 2)
         query_body(3, 2, rotation0, position0, relative, earlier, later, basis, q, queries, out_rotation, out_value, out_local, out_time);
+    else if (steps == 3 && derivatives == 1)
+        query_body(3, 1, rotation0, position0, relative, earlier, later, basis, q, queries, out_rotation, out_value, out_local, out_time);
     else if (steps == 3 && derivatives == 0)
         query_body(3, 0, rotation0, position0, relative, earlier, later, basis, q, queries, out_rotation, out_value, out_local, out_time);
     else
