@@ -61,6 +61,13 @@ START_TOLERANCE = 1e-6
 
 # The half-width of the offsets the IMU initialisation searches around the correlation's (s).
 _SEARCH_S = 0.05
+# The correlation's grid has this many points per step of the spline's samples (_first_offset's `step`,
+# at most the IMU's period): a finer grid adds nothing to linearly interpolated samples but work, and
+# the search above refines the offset to 1e-5 s. For 200 Hz samples (1 ms against the 0.1 ms of
+# estimate_time_offset's default), on the 8 simulated 10 s mocap sequences of benchmarks/batched_fit.py,
+# the correlation's offsets moved by at most 8 us and the searched ones by 3.6 us (the search's
+# tolerance is 10 us), and their batched mocap._prepare took 0.51-0.52 against 0.66-0.73 s.
+_CORRELATION_POINTS_PER_SAMPLE = 5
 
 
 # --------------------------------------------------------------------------------------------------
@@ -331,7 +338,9 @@ def _first_offset(
     # which follows the motion: in simulated 8 s scenes (|b_g| = 0.027 rad/s) this start was 2 to 20 ms
     # off, and refine_offset_and_rotation brought it within 1.2 ms.
     magnitude = gyroscope.to(w_body_grid.dtype).norm(dim=-1)
-    return estimate_time_offset(t_grid, w_body_grid.norm(dim=-1), t_imu_s, magnitude, max_offset_s=max_offset_s)
+    return estimate_time_offset(
+        t_grid, w_body_grid.norm(dim=-1), t_imu_s, magnitude, max_offset_s=max_offset_s, resolution_s=step / _CORRELATION_POINTS_PER_SAMPLE
+    )
 
 
 def _imu_at_offset(
