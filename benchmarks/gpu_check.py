@@ -155,7 +155,7 @@ def camera_terms(device: torch.device, frames: int) -> list[dict]:
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from linearisation import target_problem
+    from linearisation import reweighted_forward_term, target_problem
 
     from torchspline.residuals import target_term
     from torchspline.solvers._system import _global_parameters, _linearise
@@ -168,7 +168,7 @@ def camera_terms(device: torch.device, frames: int) -> list[dict]:
         for where in (torch.device("cpu"), device):
             objective, spline, data = target_problem(rolling, where, frames=frames)
             globals_ = _global_parameters(objective, spline)
-            closed, forward = target_term(data), lambda obj, traj, data=data: obj.target(traj, data)
+            closed, forward = target_term(data), reweighted_forward_term(data)
             with torch.no_grad():
                 found = _linearise(objective, spline, [closed], globals_)
                 systems.append([x.cpu() for x in (found[0].band, *found[1:5])])

@@ -23,8 +23,13 @@
 (f) One linearisation of a camera-IMU calibration's target term (``calibrate_camera_imu``'s Huber
     kernel, EuRoC's radtan cam0): 400 frames of 120 corners on a 20 s trajectory, global and rolling
     shutter, in closed form (``target_term``, ``ReprojectionResidual.linearised``) against forward
-    mode through the same residuals (before 2026-12-21, night); the benchmark checks that they give
-    the same normal equations.
+    mode through the same residuals (before 2026-12-21, night), weighted as the closed form weighs
+    them (``RobustKernel.linearised``: each residual times ``sqrt(rho')`` at its value, held
+    constant; :func:`reweighted_forward_term`); the benchmark checks that they give the same normal
+    equations. (Forward mode through the Huber-scaled residuals themselves, what the solvers do for a
+    term without a closed form, has the same gradient but not the same Gauss-Newton matrix: the
+    check failed against it after 2026-12-24's Triggs correction, by up to 1e-2 relative with a
+    global shutter and 0.7 with a rolling one.)
 
 Best of 5 after a warm-up. Run: ``python benchmarks/linearisation.py``.
 """
@@ -235,12 +240,29 @@ def target_problem(rolling: bool, device: torch.device | str = "cpu", frames: in
     return objective.to(device), objective.trajectory, data
 
 
+def reweighted_forward_term(data: TargetObservations):
+    """The target term's residuals for forward mode, with the robust kernel as the closed form
+    linearises Huber (``RobustKernel.linearised``, rho'' <= 0): the unscaled residuals times
+    ``sqrt(rho')`` at their value, the weight held constant."""
+
+    def term(objective: torch.nn.Module, trajectory: SE3Spline) -> torch.Tensor:
+        target = objective.target
+        kernel, target.kernel = target.kernel, None
+        try:
+            plain = target(trajectory, data)
+        finally:
+            target.kernel = kernel
+        return plain * kernel.derivatives(plain.detach().square().sum(-1, keepdim=True))[0].sqrt()
+
+    return term
+
+
 def target_linearisation() -> None:
     print("(f) one linearisation of a target term, 400 frames x 120 corners (closed form / forward mode)")
     for rolling in (False, True):
         objective, spline, data = target_problem(rolling)
         globals_ = _global_parameters(objective, spline)
-        closed, forward = target_term(data), lambda obj, traj: obj.target(traj, data)
+        closed, forward = target_term(data), reweighted_forward_term(data)
         with torch.no_grad():
             got, expected = _linearise(objective, spline, [closed], globals_), _linearise(objective, spline, [forward], globals_)
             for a, b in zip((got[0].band, *got[1:5]), (expected[0].band, *expected[1:5])):
