@@ -257,16 +257,26 @@ def reweighted_forward_term(data: TargetObservations):
     return term
 
 
+def target_difference(objective: torch.nn.Module, spline: SE3Spline, data: TargetObservations) -> float:
+    """(f)'s check: the largest difference between the closed form's normal equations and forward
+    mode's (:func:`reweighted_forward_term`), relative to each matrix's largest entry
+    (``tests/test_benchmarks.py`` runs it on a small problem)."""
+    globals_ = _global_parameters(objective, spline)
+    with torch.no_grad():
+        got = _linearise(objective, spline, [target_term(data)], globals_)
+        expected = _linearise(objective, spline, [reweighted_forward_term(data)], globals_)
+    pairs = zip((got[0].band, *got[1:5]), (expected[0].band, *expected[1:5]))
+    return max(float((a - b).abs().max() / b.abs().max()) for a, b in pairs if b.numel())
+
+
 def target_linearisation() -> None:
     print("(f) one linearisation of a target term, 400 frames x 120 corners (closed form / forward mode)")
     for rolling in (False, True):
         objective, spline, data = target_problem(rolling)
+        assert target_difference(objective, spline, data) <= 1e-12
         globals_ = _global_parameters(objective, spline)
         closed, forward = target_term(data), reweighted_forward_term(data)
         with torch.no_grad():
-            got, expected = _linearise(objective, spline, [closed], globals_), _linearise(objective, spline, [forward], globals_)
-            for a, b in zip((got[0].band, *got[1:5]), (expected[0].band, *expected[1:5])):
-                assert (a - b).abs().max() <= 1e-12 * b.abs().max()
             times = [best_of(lambda term=term: _linearise(objective, spline, [term], globals_)) for term in (closed, forward)]
         shutter = "rolling" if rolling else "global"
         print(f"    {shutter:8s} shutter {1e3 * times[0]:7.1f} / {1e3 * times[1]:7.1f} ms ({times[1] / times[0]:.1f}x)")
