@@ -160,6 +160,18 @@ def test_batched_initialisation_equals_one_sequence_at_a_time(scenarios):
         )
 
 
+def test_a_narrow_offset_range_is_searched_at_a_finer_grid(scenarios):
+    # The correlation's grid (a fifth of the 5 ms samples) is finer where the searched range is
+    # narrower than two grid steps: the error then names the range, not the grid.
+    s = scenarios[0]
+    t = s.t_poses_s - s.t_poses_s[0]
+    spline, _ = fit_pose_spline(t, s.T_world_body, 0.05, t0=0.0)
+    imu = (s.imu_data.t_s - s.t_poses_s[0], s.imu_data.gyroscope, s.imu_data.accelerometer)
+    assert abs(s.imu.timeshift.item()) > 2e-3  # outside the range searched below
+    with pytest.raises(InitialisationError, match="edge of the searched offsets"):
+        initialise_imu_on_trajectory(spline, *imu, knot_spacing_s=0.05, max_offset_s=1.5e-3)
+
+
 def test_samples_masked_absent_are_left_out(scenarios):
     # Nonsense in every 7th IMU sample of the 6 s sequence, masked absent: the answer without them.
     s = scenarios[1]

@@ -339,7 +339,12 @@ def _first_offset(
     # off, and refine_offset_and_rotation brought it within 1.2 ms.
     magnitude = gyroscope.to(w_body_grid.dtype).norm(dim=-1)
     return estimate_time_offset(
-        t_grid, w_body_grid.norm(dim=-1), t_imu_s, magnitude, max_offset_s=max_offset_s, resolution_s=step / _CORRELATION_POINTS_PER_SAMPLE
+        t_grid,
+        w_body_grid.norm(dim=-1),
+        t_imu_s,
+        magnitude,
+        max_offset_s=max_offset_s,
+        resolution_s=min(step / _CORRELATION_POINTS_PER_SAMPLE, max_offset_s / 2),  # at most half the range, as it requires
     )
 
 
