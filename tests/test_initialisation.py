@@ -12,7 +12,7 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-from helpers import EUROC_CAM0, EUROC_IMU_NOISE
+from helpers import EUROC_CAM0, EUROC_IMU_NOISE, random_walk_poses
 from kornia.geometry.calibration import solve_pnp_dlt
 
 from torchspline import CameraModel, CameraRig, ImuModel, ImuNoise, SE3Spline, target_poses, time_alignment
@@ -566,3 +566,22 @@ def test_initialise_camera_imu_needs_usable_frames(scene):
         initialise_camera_imu(few, make_camera(), scene.imu.t_s, scene.imu.gyroscope, scene.imu.accelerometer, knot_spacing_s=KNOT_SPACING)
     with pytest.raises(InitialisationError, match="knot_spacing_s must be a positive number"):
         initialise_camera_imu(scene.noisy, make_camera(), scene.imu.t_s, scene.imu.gyroscope, scene.imu.accelerometer, knot_spacing_s=-1.0)
+
+
+@pytest.mark.parametrize("batch", [(), (3,)], ids=["unbatched", "batched"])
+def test_the_offset_search_lookup_equals_the_spline(batch):
+    # The offset search reads the angular velocity by cubic Hermite interpolation; linear
+    # interpolation on the same grid is 4e-4 of |w| off here (checked), the tolerance 1e-7.
+    spline = SE3Spline.from_poses(random_walk_poses(60, step=0.2, seed=3, batch=batch), dt=0.05)
+    begin, end = spline.time_range
+    gen = torch.Generator().manual_seed(0)
+    t = (begin + 0.1 + (end - begin - 0.2) * torch.rand(*(batch or (1,)), 500, generator=gen, dtype=torch.float64)).sort(-1).values
+    start = torch.full(t.shape[:-1], 0.01, dtype=torch.float64)
+    lookup = time_alignment._angular_velocity_lookup(spline, t, start, 0.05)
+    offsets = torch.tensor([-0.04, 0.0, 0.0123, 0.06], dtype=torch.float64)[:, None].expand(4, *t.shape[:-1])
+    shifted = t - offsets.unsqueeze(-1)
+    with torch.no_grad():
+        expected = spline.evaluate(shifted if batch else shifted[:, 0], derivatives=1).angular_velocity_body
+    got = lookup(shifted if batch else shifted[:, 0])
+    assert got.shape == expected.shape
+    assert (got - expected).abs().max() <= 1e-7 * expected.abs().max()

@@ -235,6 +235,59 @@ def _alignment_costs(w_cam: torch.Tensor, w_imu: torch.Tensor, valid: torch.Tens
     return (a - b @ rotation.mT).square().sum((-1, -2))
 
 
+# Grid points per knot interval of _angular_velocity_lookup. The offset search reads the angular
+# velocity at every IMU sample for each of its 66 offsets: evaluating the spline there, the search
+# took 0.28 s of the batched preparation of 8 simulated 10 s mocap sequences (cProfile; 0.18 s in
+# the spline's C evaluations). Interpolated from 32
+# points per 0.05 s knot interval instead, the angular velocity was at most 9.6e-10 rad/s off (of
+# 1.7 rad/s), the searched offsets and the fits' answers were the same to the bit, and the
+# preparation took 0.29 against 0.44 s batched and 0.47 against 0.70 s one sequence at a time
+# (medians of 7, alternating in one process).
+_LOOKUP_POINTS_PER_KNOT = 32
+
+
+def _angular_velocity_lookup(spline: SE3Spline | SplitSpline, t_imu_s: torch.Tensor, start: torch.Tensor, search_s: float):
+    """The spline's ``angular_velocity_body`` at spline times, as a function of times ``(..., B, M)``
+    (``(..., M)`` for an unbatched spline) returning ``(..., B, M, 3)``: cubic Hermite interpolation of
+    the angular velocity and its derivative (``angular_acceleration_body``) on a uniform grid of
+    :data:`_LOOKUP_POINTS_PER_KNOT` points per knot interval, over the times :func:`_search_offsets`
+    reads (``t_imu_s - start`` ``(B, M)``, ``start`` ``(B,)``, within ``search_s``), clamped to the
+    grid's ends."""
+    # Grid points t0 + i h on one lattice whatever the times, so that a sequence's lookups are the same
+    # in a batch and alone (where the splines agree).
+    begin, end = spline.time_range
+    h = spline.dt / _LOOKUP_POINTS_PER_KNOT
+    shifted = t_imu_s - start.unsqueeze(-1)
+    last = spline.num_segments * _LOOKUP_POINTS_PER_KNOT
+    first = min(max(0, math.floor((float(shifted.min()) - search_s - begin) / h)), last - 1)
+    stop = max(min(last, math.ceil((float(shifted.max()) + search_s - begin) / h)), first + 1)
+    index = torch.arange(first, stop + 1, dtype=torch.float64, device=t_imu_s.device)
+    grid = (begin + h * index).clamp(begin, end)
+    with torch.no_grad():
+        evaluation = spline.evaluate(grid, derivatives=2)
+    nodes = torch.cat([evaluation.angular_velocity_body, h * evaluation.angular_acceleration_body], -1)  # (B?, count, 6)
+    low, count = begin + h * first, stop - first + 1
+
+    def at(t: torch.Tensor) -> torch.Tensor:
+        x = ((t - low) / h).clamp(0.0, count - 1)
+        k = x.floor().clamp(max=count - 2)
+        u = (x - k).unsqueeze(-1)
+        k = k.long()
+        table = nodes.expand(*t.shape[:-1], count, 6)
+        left = table.gather(-2, k.unsqueeze(-1).expand(*k.shape, 6))
+        right = table.gather(-2, (k + 1).unsqueeze(-1).expand(*k.shape, 6))
+        u2 = u * u
+        u3 = u2 * u
+        return (
+            (2 * u3 - 3 * u2 + 1) * left[..., :3]
+            + (u3 - 2 * u2 + u) * left[..., 3:]
+            + (3 * u2 - 2 * u3) * right[..., :3]
+            + (u3 - u2) * right[..., 3:]
+        )
+
+    return at
+
+
 def _search_offsets(
     spline: SE3Spline | SplitSpline,
     t_imu_s: torch.Tensor,
@@ -260,10 +313,10 @@ def _search_offsets(
         offset is then meaningless).
     """
 
+    w_cam_at = _angular_velocity_lookup(spline, t_imu_s, start, search_s)
+
     def costs(offsets: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
-            w_cam = spline.evaluate(t_imu_s - offsets.unsqueeze(-1), derivatives=1).angular_velocity_body
-        return _alignment_costs(w_cam, gyroscope, valid)
+        return _alignment_costs(w_cam_at(t_imu_s - offsets.unsqueeze(-1)), gyroscope, valid)
 
     steps = 25
     fractions = torch.arange(2 * steps + 1, dtype=torch.float64, device=start.device) / steps - 1.0
