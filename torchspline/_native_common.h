@@ -147,19 +147,6 @@ static inline void right_jacobian_se3_blocks(const double *xi, double *a, double
     for (int i = 0; i < 3; i++) a[i * 4] += 1.0;
 }
 
-/* The right Jacobian of SE(3) at xi as a 6 x 6 matrix (right_jacobian_se3_blocks). */
-static inline void right_jacobian_se3(const double *xi, double *jr) {
-    double a[9], b[9];
-    right_jacobian_se3_blocks(xi, a, b);
-    memset(jr, 0, 36 * sizeof(double));
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < 3; k++) {
-            jr[i * 6 + k] = a[i * 3 + k];
-            jr[i * 6 + 3 + k] = b[i * 3 + k];
-            jr[(i + 3) * 6 + 3 + k] = a[i * 3 + k];
-        }
-}
-
 /* A spline's queries for the closed-form local Jacobians (_native_kernels.c): query q of Q belongs to
  * batch element q / per_batch and reads control poses segment[q] ... segment[q] + steps of rotation_k
  * (B, K, 3, 3) and position_k (B, K, 3), relative vectors and their Jacobians segment[q] ...

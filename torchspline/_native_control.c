@@ -126,11 +126,9 @@ int torchspline_se3_relative_linearisation(long batch, long knots, int threads, 
         double m[9];
         double *xi = relative + q * 6;
         log_relative(rotation + a * 9, position + a * 3, xi);
-        double inverse[9], jr[36], upper[9], left[9], coupling[9];
+        double inverse[9], diagonal[9], upper[9], left[9], coupling[9];
         right_jacobian_inverse_so3(xi + 3, inverse);
-        right_jacobian_se3(xi, jr);
-        for (int i = 0; i < 3; i++)
-            for (int j = 0; j < 3; j++) upper[i * 3 + j] = jr[i * 6 + 3 + j];
+        right_jacobian_se3_blocks(xi, diagonal, upper); /* its upper-right block */
         for (int i = 0; i < 9; i++) left[i] = -inverse[i];
         mul33(left, upper, m);
         mul33(m, inverse, coupling);

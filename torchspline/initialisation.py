@@ -248,7 +248,7 @@ def initialise_imus_on_trajectories(
     labels: list[str] | None = None,
 ) -> list[InitialImu]:
     """:func:`initialise_imu_on_trajectory` for ``B`` sequences, with the offset search of all of them
-    in lockstep (one spline evaluation per search step instead of one per step and sequence).
+    in lockstep (one angular-velocity lookup per search step instead of one per step and sequence).
 
     Args:
         trajectories: each sequence's ``T_world_body`` in its body time.

@@ -23,7 +23,7 @@ from .spline import SE3Spline, SplineEvaluation, SplitSpline
 
 __all__ = ["align_rotation", "align_rotation_at_offset", "refine_offset_and_rotation", "estimate_time_offset"]
 
-# The spline queries per evaluation in the grid of offsets _search_offsets tries.
+# The times per angular-velocity lookup in the grid of offsets _search_offsets tries.
 _SEARCH_QUERIES = 65536
 
 
@@ -172,10 +172,12 @@ def refine_offset_and_rotation(
     .. math:: \min_d \min_{R, c} \sum_i \big|\omega_{cam}(t_i - d) - R\,\omega_{m,i} - c\big|^2,
 
     on a grid of 51 offsets over ``timeshift_cam_imu ± search_s`` and then by golden-section search
-    around the best one. Both must be estimated together: over a recording, a time shift changes
-    :math:`\omega` by :math:`d\,\dot\omega`, and :math:`\sum_i \dot\omega_i \omega_i^\top` is nearly
-    antisymmetric, so a rotation fitted at a wrong offset partly absorbs it and a correlation at that
-    rotation stays biased (by 2 to 7 ms in simulations where this joint fit was within 1.2 ms).
+    around the best one, with :math:`\omega_{cam}` interpolated (cubic Hermite, 32 points per knot
+    interval; under 1e-9 relative in simulation) rather than evaluated at every shifted time. Both
+    must be estimated together: over a recording, a time shift changes :math:`\omega` by
+    :math:`d\,\dot\omega`, and :math:`\sum_i \dot\omega_i \omega_i^\top` is nearly antisymmetric, so a
+    rotation fitted at a wrong offset partly absorbs it and a correlation at that rotation stays biased
+    (by 2 to 7 ms in simulations where this joint fit was within 1.2 ms).
 
     Args:
         camera_spline: ``T_target_cam`` in camera time.
@@ -297,8 +299,8 @@ def _search_offsets(
     search_s: float,
     tolerance_s: float,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """:func:`refine_offset_and_rotation`'s search for ``B`` sequences in lockstep, one spline
-    evaluation per step for all of them.
+    """:func:`refine_offset_and_rotation`'s search for ``B`` sequences in lockstep, one lookup
+    (:func:`_angular_velocity_lookup`) per step for all of them, from one spline evaluation.
 
     Args:
         spline: unbatched, or batch ``(B,)``: sequence ``b`` reads element ``b``.
@@ -321,8 +323,9 @@ def _search_offsets(
     steps = 25
     fractions = torch.arange(2 * steps + 1, dtype=torch.float64, device=start.device) / steps - 1.0
     grid = start + search_s * fractions.unsqueeze(-1)  # (2 steps + 1, B)
-    # Several grid offsets per evaluation, up to _SEARCH_QUERIES times: one sequence's 51 offsets of
-    # 2000 IMU samples took 51 evaluations of 3-4 ms each, where two of 26 offsets take 35 ms each.
+    # Several grid offsets per lookup, up to _SEARCH_QUERIES times (which bounds the temporaries):
+    # fewer, larger calls. With the spline evaluations the lookup replaced, one sequence's 51 offsets
+    # of 2000 IMU samples took 51 calls of 3-4 ms each, where two of 26 offsets took 35 ms each.
     per_call = max(1, _SEARCH_QUERIES // t_imu_s.numel())
     grid_costs = torch.cat([costs(offsets) for offsets in grid.split(per_call)])
     best = grid_costs.argmin(0)  # the first of equal costs
