@@ -7,6 +7,7 @@ import shutil
 
 import pytest
 import torch
+from helpers import random_walk_poses
 
 from torchspline import SE3Spline, _native
 from torchspline.lie import exp_se3
@@ -194,11 +195,67 @@ def test_native_normal_equations_multiply_a_chained_jacobian_out_row_by_row(batc
         _native.normal_equations(segment, chain, residual[:, :-1], jac_g, *sums(manual))
 
 
+def _motion_spline(order: int, motion: str) -> SE3Spline:
+    """Two sequences of 12 knots: random, still, or turning by 3 rad about x from knot to knot (near pi)."""
+    if motion == "random":
+        poses = random_walk_poses(12, step=0.6, seed=order, batch=(2,))
+    elif motion == "still":
+        poses = exp_se3(torch.tensor([0.3, -0.2, 0.1, 0.4, 0.5, -0.6], dtype=F64)).expand(2, 12, 4, 4)
+    else:
+        turns = torch.zeros(2, 12, 6, dtype=F64)
+        turns[..., 3] = 3.0 * torch.arange(12, dtype=F64)
+        turns[..., 0] = 0.2 * torch.arange(12, dtype=F64)
+        poses = exp_se3(turns)
+    return SE3Spline.from_poses(poses, dt=0.2, t0=0.1, order=order)
+
+
+@pytest.mark.parametrize("order", [2, 3, 4, 5, 8])
+@pytest.mark.parametrize("derivatives", [0, 1, 2])
+@pytest.mark.parametrize("motion", ["random", "still", "near_pi"])
+def test_rows_of_their_own_query_give_the_stored_jacobians_sums(order, derivatives, motion, threads):
+    # A row whose query no neighbouring row shares (up to 6 residuals) gets its Jacobian backwards
+    # through the spline's recurrences (torchspline_spline_query_rows), not as d_outputs times the
+    # query's Jacobians: the sums must be the stored Jacobians' to rounding, for every output subset,
+    # including those whose adjoints stay exactly zero (angular velocity alone: a gyroscope's rows),
+    # and 7 residuals (the forward product) alike.
+    spline = _motion_spline(order, motion)
+    gen = torch.Generator().manual_seed(order + 10 * derivatives)
+    knots, queries, n = spline.num_knots, 40, 6 * (1 + derivatives)
+    begin, end = spline.time_range
+    t = begin + (end - begin) * torch.rand(2, queries, generator=gen, dtype=F64).sort(-1).values
+    with torch.no_grad():
+        stored = spline.local_jacobians(t, derivatives)
+        deferred = spline.local_jacobians(t, derivatives, defer=True)
+    query = torch.arange(2 * queries).reshape(2, queries)
+    segment = stored[0].reshape(2, queries)
+    subsets = [torch.arange(n), torch.tensor([0, 1, 2, 4])]
+    if derivatives:
+        subsets += [torch.tensor([6, 7, 8]), torch.tensor([0, 2, 6, 9, 10, 11] + ([13, 15, 17] if derivatives == 2 else []))]
+    for outputs in subsets:
+        for d in (1, 6, 7):
+            d_outputs = torch.randn(2, queries, d, outputs.numel(), generator=gen, dtype=F64)
+            residual = torch.randn(2, queries, d, generator=gen, dtype=F64)
+            jac_g = torch.randn(2, queries, d, 2, generator=gen, dtype=F64)
+
+            def sums(d_local):
+                out = [torch.zeros(2, knots, order, 6, 6, dtype=F64), torch.zeros(2, 6 * knots, dtype=F64)]
+                out += [torch.zeros(2, 6 * knots, 2, dtype=F64), torch.zeros(2, 2, 2, dtype=F64), torch.zeros(2, 2, dtype=F64)]
+                assert _native.normal_equations(segment, _native.ChainedJacobian(d_outputs, d_local, outputs, query), residual, jac_g, *out)
+                return out
+
+            want = sums(stored[3].reshape(-1, n, 6 * order))
+            for n_threads in (1, 2):
+                threads(n_threads)
+                for got, expected in zip(sums(deferred[3]), want):
+                    assert (got - expected).abs().max() <= 1e-12 * expected.abs().max(), (outputs.tolist(), d)
+
+
 @pytest.mark.parametrize("batch", [(), (3,)])
 @pytest.mark.parametrize("derivatives", [0, 2])
 def test_deferred_local_jacobians_give_the_stored_ones_sums(batch, derivatives, threads):
     # Rows of one query in a run (a frame's corners), rows that come back to an earlier query, and a
-    # subset of the outputs: the C sums that compute each query's Jacobians give the stored ones' sums.
+    # subset of the outputs: the C sums that compute each query's Jacobians give the stored ones' sums
+    # (to rounding: the rows of a query of their own are computed backwards, as tested above).
     gen = torch.Generator().manual_seed(7)
     knots, queries, d = 14, 60, 3
     poses = exp_se3(0.4 * torch.randn(*batch, knots, 6, generator=gen, dtype=F64))
@@ -234,7 +291,7 @@ def test_deferred_local_jacobians_give_the_stored_ones_sums(batch, derivatives, 
         threads(n_threads)
         (got, chain), (want, _) = sums(deferred[3]), sums(stored[3].reshape(-1, *stored[3].shape[-2:]))
         for x, y in zip(got, want):
-            assert torch.equal(x, y)
+            assert (x - y).abs().max() <= 1e-12 * y.abs().max()
     assert torch.equal(chain.product(), _native.ChainedJacobian(d_outputs, stored[3].flatten(0, -3), outputs, query).product())
     other = SE3Spline(exp_se3(torch.zeros(*batch, knots + 1, 6, dtype=F64)), dt=0.1, t0=0.0)
     with torch.no_grad():

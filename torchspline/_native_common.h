@@ -163,4 +163,10 @@ typedef struct {
  * computed when local is NULL) and their time derivatives (n), n = 6 (1 + derivatives). */
 void torchspline_spline_query(const SplineQueries *s, long q, double *rotation, double *value, double *local, double *time);
 
+/* Rows out (d rows, stride apart, columns 0 ... 6 (steps + 1) - 1) = y local for y (d x n, d at most
+ * TORCHSPLINE_REVERSE_ROWS), local the Jacobians torchspline_spline_query gives, computed backwards
+ * through the recurrences without them. */
+#define TORCHSPLINE_REVERSE_ROWS 6
+void torchspline_spline_query_rows(const SplineQueries *s, long q, int d, const double *y, double *out, int stride);
+
 #endif

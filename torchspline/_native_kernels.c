@@ -294,6 +294,163 @@ void torchspline_spline_query(const SplineQueries *s, long q, double *rotation, 
               s->earlier_k + pair * 36, s->later_k + pair * 36, s->basis, q, s->queries, rotation, value, local, time);
 }
 
+/* Row-vector products for the reverse accumulation below. out (6) = y (6) [[p, q], [0, p]] = [y_t p,
+ * y_t q + y_b p] (y_t, y_b the first and last three entries). */
+static inline __attribute__((always_inline)) void row_upper(const double *p, const double *q, const double *y, double *out) {
+    for (int k = 0; k < 3; k++) {
+        out[k] = y[0] * p[k] + y[1] * p[3 + k] + y[2] * p[6 + k];
+        out[3 + k] = y[0] * q[k] + y[1] * q[3 + k] + y[2] * q[6 + k] + y[3] * p[k] + y[4] * p[3 + k] + y[5] * p[6 + k];
+    }
+}
+
+/* out (6) += scale y ad_x = scale [y_t x w, y_t x v + y_b x w] for x = [v, w] (y [a]x = y x a). */
+static inline __attribute__((always_inline)) void row_ad_add(const double *x, double scale, const double *y, double *out) {
+    double a[3], b[3], c[3];
+    cross(y, x + 3, a);
+    cross(y, x, b);
+    cross(y + 3, x + 3, c);
+    for (int i = 0; i < 3; i++) {
+        out[i] += scale * a[i];
+        out[3 + i] += scale * (b[i] + c[i]);
+    }
+}
+
+static inline int nonzero6(const double *y) {
+    return y[0] != 0.0 || y[1] != 0.0 || y[2] != 0.0 || y[3] != 0.0 || y[4] != 0.0 || y[5] != 0.0;
+}
+
+/* The rows y local (d x 6 N) of query_body's Jacobians local (n x 6 N) for y (d x n), without forming
+ * local: the same recurrences run backwards for the d rows (reverse accumulation) instead of forwards for
+ * the 6 N columns.
+ *
+ * Forward, with A = Ad(exp(step)^-1), eta = lam J_r(step) dd and E(.) the step's 12 columns, the
+ * Jacobians of the pose (eps), of xi (D1) and of its time derivative (D2) go
+ *   eps' = A eps + E(eta),   D1' = A D1 + E(dlam dd + ad_c eta),
+ *   D2' = A D2 - dlam ad_d D1' + E(ddlam dd + ad_c' eta + dlam ad_xi' dd)
+ * (c = A xi, c' = A dxi, xi' the new xi). Backwards, the rows' adjoints (ye, y1, y2) of (eps', D1', D2')
+ * give with y1' = y1 - dlam y2 ad_d the step's columns (lam (ye + y1' ad_c + y2 ad_c') J_r + dlam y1' +
+ * ddlam y2 + dlam y2 ad_xi') dd, and become (ye A, y1' A, y2 A). A row's adjoint that is exactly zero
+ * (a gyroscope row's ye and y2, a pose row's y1 and y2) is skipped: the same sums without their zero
+ * terms.
+ *
+ * Against the forward product, in the Gauss-Newton sums of 8 x 2,000 rows of their own queries on the
+ * 2-core CI VM (one thread, both builds alternating, medians of 15): IMU rows (d = 6, two derivatives)
+ * 1.17x faster, pose rows (d = 6, none) 1.07x, corners (d = 2) 1.22x, with one derivative 1.42x; the
+ * sums within 1e-15 relative. The rows side by side in vector registers (a 6 x 8 layout per adjoint)
+ * were slower than this, 0.6-0.9x of it with GCC 12. */
+static inline __attribute__((always_inline)) void rows_body(const int steps, const int derivatives, const double *rotation0,
+                                                            const double *position0, const double *relative, const double *earlier,
+                                                            const double *later, const double *basis, long q, long queries, int d,
+                                                            const double *y, double *out, int stride) {
+    const int n = 6 * (1 + derivatives), w = 6 * (steps + 1);
+    double rotation[9], position[3], xi[6] = {0}, dxi[6] = {0};
+    double lam[MAX_ORDER], dlam[MAX_ORDER], ddlam[MAX_ORDER];
+    double rt[MAX_ORDER][9], sm[MAX_ORDER][9], ja[MAX_ORDER][9], jb[MAX_ORDER][9], c[MAX_ORDER][6], cd[MAX_ORDER][6], xn[MAX_ORDER][6];
+    memcpy(rotation, rotation0, sizeof rotation);
+    memcpy(position, position0, sizeof position);
+    for (int j = 0; j < steps; j++) { /* the values, as query_body's */
+        const double *dj = relative + j * 6;
+        lam[j] = basis[(0 * steps + j) * queries + q], dlam[j] = basis[(1 * steps + j) * queries + q];
+        ddlam[j] = basis[(2 * steps + j) * queries + q];
+        double step[6], step_rotation[9], step_translation[3];
+        advance(lam[j], dj, rotation, position, step, step_rotation, step_translation);
+        adjoint_inverse_blocks(step_rotation, step_translation, rt[j], sm[j]);
+        right_jacobian_se3_blocks(step, ja[j], jb[j]);
+        upper_vec(rt[j], sm[j], xi, c[j]);
+        for (int i = 0; i < 6; i++) xn[j][i] = c[j][i] + dlam[j] * dj[i];
+        if (derivatives >= 1) {
+            double v[6];
+            upper_vec(rt[j], sm[j], dxi, cd[j]);
+            ad_vec(xn[j], dj, v);
+            for (int i = 0; i < 6; i++) dxi[i] = cd[j][i] + ddlam[j] * dj[i] + dlam[j] * v[i];
+        }
+        memcpy(xi, xn[j], sizeof xi);
+    }
+    const double *v_body = xi, *omega = xi + 3;
+    double u[3], rt0[9], sm0[9];
+    cross(omega, v_body, u);
+    for (int i = 0; i < 3; i++) u[i] += dxi[i];
+    adjoint_inverse_blocks(rotation0, position0, rt0, sm0);
+    for (int a = 0; a < d; a++) {
+        const double *ya = y + a * n;
+        double *row = out + a * stride;
+        double ye[6], y1[6] = {0}, y2[6] = {0}, z[3];
+        /* the outputs' adjoints: rotation eps_b, position R eps_t, angular velocity D1_b, velocity R (D1_t
+         * - v x eps_b), angular acceleration D2_b, acceleration R (D2_t - u x eps_b - v x D1_b + w x D1_t) */
+        mat_t_vec3(rotation, ya + 3, ye);
+        for (int i = 0; i < 3; i++) ye[3 + i] = ya[i];
+        if (derivatives >= 1) {
+            mat_t_vec3(rotation, ya + 9, z);
+            double vz[3];
+            cross(v_body, z, vz);
+            for (int i = 0; i < 3; i++) y1[i] = z[i], y1[3 + i] = ya[6 + i], ye[3 + i] += vz[i];
+        }
+        if (derivatives >= 2) {
+            mat_t_vec3(rotation, ya + 15, z);
+            double uz[3], vz[3], zw[3];
+            cross(u, z, uz);
+            cross(v_body, z, vz);
+            cross(z, omega, zw);
+            for (int i = 0; i < 3; i++) {
+                y2[i] = z[i], y2[3 + i] = ya[12 + i];
+                ye[3 + i] += uz[i], y1[3 + i] += vz[i], y1[i] += zw[i];
+            }
+        }
+        const int on_e = nonzero6(ye), on_2 = derivatives >= 2 && nonzero6(y2), on_1 = derivatives >= 1 && (on_2 || nonzero6(y1));
+        memset(row, 0, sizeof(double) * w);
+        for (int j = steps - 1; j >= 0; j--) {
+            const double *dj = relative + j * 6;
+            double y1p[6], h[6], g[6], next[6];
+            memcpy(y1p, y1, sizeof y1p);
+            if (on_2) row_ad_add(dj, -dlam[j], y2, y1p);
+            memcpy(h, ye, sizeof h);
+            if (on_1) row_ad_add(c[j], 1.0, y1p, h);
+            if (on_2) row_ad_add(cd[j], 1.0, y2, h);
+            row_upper(ja[j], jb[j], h, g);
+            for (int i = 0; i < 6; i++) g[i] *= lam[j];
+            if (on_1)
+                for (int i = 0; i < 6; i++) g[i] += dlam[j] * y1p[i];
+            if (on_2) {
+                for (int i = 0; i < 6; i++) g[i] += ddlam[j] * y2[i];
+                row_ad_add(xn[j], dlam[j], y2, g);
+            }
+            const double *e = earlier + j * 36, *l = later + j * 36;
+            for (int k = 0; k < 6; k++) {
+                double se = 0.0, sl = 0.0;
+                for (int i = 0; i < 6; i++) se += g[i] * e[i * 6 + k], sl += g[i] * l[i * 6 + k];
+                row[6 * j + k] += se;
+                row[6 * j + 6 + k] += sl;
+            }
+            if (on_e) row_upper(rt[j], sm[j], ye, next), memcpy(ye, next, sizeof next);
+            if (on_1) row_upper(rt[j], sm[j], y1p, y1);
+            if (on_2) row_upper(rt[j], sm[j], y2, next), memcpy(y2, next, sizeof next);
+        }
+        if (on_e) {
+            double first[6];
+            row_upper(rt0, sm0, ye, first);
+            for (int i = 0; i < 6; i++) row[i] += first[i];
+        }
+    }
+}
+
+/* rows_body with the cubic spline's sizes as constants, like one_query. */
+static void rows_query(int steps, int derivatives, const double *rotation0, const double *position0, const double *relative,
+                       const double *earlier, const double *later, const double *basis, long q, long queries, int d, const double *y,
+                       double *out, int stride) {
+    if (steps == 3 && derivatives == 2)
+        rows_body(3, 2, rotation0, position0, relative, earlier, later, basis, q, queries, d, y, out, stride);
+    else if (steps == 3 && derivatives == 0)
+        rows_body(3, 0, rotation0, position0, relative, earlier, later, basis, q, queries, d, y, out, stride);
+    else
+        rows_body(steps, derivatives, rotation0, position0, relative, earlier, later, basis, q, queries, d, y, out, stride);
+}
+
+void torchspline_spline_query_rows(const SplineQueries *s, long q, int d, const double *y, double *out, int stride) {
+    const long b = q / s->per_batch, first = s->segment[q], pose = b * s->knots + first, pair = b * (s->knots - 1) + first;
+    rows_query(s->steps, s->derivatives, s->rotation_k + pose * 9, s->position_k + pose * 3, s->relative_k + pair * 6, s->earlier_k + pair * 36,
+               s->later_k + pair * 36, s->basis, q, s->queries, d, y, out, stride);
+}
+
 /* The queries of SplineQueries (segment (Q,), basis (4, S, Q), the control data); out_local may be
  * NULL: the rotations, outputs and time derivatives only (torchspline_normal_equations computes the
  * Jacobians row by row from the same inputs). */
@@ -385,3 +542,4 @@ int torchspline_se3_evaluate(long queries, long per_batch, long knots, int steps
     }
     return 0;
 }
+

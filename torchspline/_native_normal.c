@@ -61,7 +61,13 @@ typedef struct {
     const long *outputs, *query;
     const SplineQueries *spline;
     int k, n;
+    long total; /* rows, all elements together */
 } Rows;
+
+/* A row whose query no neighbouring row shares (an IMU sample, a pose, a rolling-shutter corner), with
+ * d_local deferred and d at most TORCHSPLINE_REVERSE_ROWS, gets its d rows by
+ * torchspline_spline_query_rows, backwards through the spline's recurrences, instead of the query's
+ * n x 6 N Jacobians times d_out. */
 
 /* Row m's Jacobian into d rows of `out`, `stride` apart (columns 0 ... w - 1). */
 static void row_jacobian(const Sizes *z, const Rows *rows, long m, Local *loc, double *out, int stride) {
@@ -71,6 +77,14 @@ static void row_jacobian(const Sizes *z, const Rows *rows, long m, Local *loc, d
         return;
     }
     const double *dm = rows->d_out + m * d * rows->k, *local;
+    if (rows->d_local == NULL && d <= TORCHSPLINE_REVERSE_ROWS && (m == 0 || rows->query[m - 1] != rows->query[m]) &&
+        (m + 1 == rows->total || rows->query[m + 1] != rows->query[m])) {
+        double y[TORCHSPLINE_REVERSE_ROWS * MAX_OUTPUTS] = {0};
+        for (int a = 0; a < d; a++)
+            for (int c = 0; c < rows->k; c++) y[a * rows->n + rows->outputs[c]] += dm[a * rows->k + c];
+        torchspline_spline_query_rows(rows->spline, rows->query[m], d, y, out, stride);
+        return;
+    }
     if (rows->d_local != NULL) {
         local = rows->d_local + rows->query[m] * rows->n * w;
     } else { /* consecutive rows of one query (a frame's corners) compute it once */
@@ -227,7 +241,7 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
         for (long m = 0; m < batch * rows; m++)
             if (query[m] < 0 || query[m] >= queries) return 4;
     }
-    const Rows jacobians = {jac, d_out, d_local, outputs, query, spline, k, n};
+    const Rows jacobians = {jac, d_out, d_local, outputs, query, spline, k, n, batch * rows};
     const Sizes z = {knots, order, d, 6 * order, g};
     const long band_size = knots * order * 36, grad_size = knots * 6;
     if (threads < 1) threads = 1;
