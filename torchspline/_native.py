@@ -71,7 +71,11 @@ _HEADERS = [Path(__file__).with_name("_native_common.h")]  # included by the sou
 # different machines never loads code built for another CPU. Without OpenMP (Apple's clang) the loop
 # runs on one thread.
 _FLAGS = [["-O3", "-march=native", "-fopenmp"], ["-O3", "-march=native"], ["-O3"]]
-_COMMON = ["-shared", "-fPIC", "-std=c99"]
+# -ffp-contract=fast: ISO C (-std=c99) turns off fusing a * b + c into one instruction, which the loops
+# are mostly made of; fused, the Gauss-Newton sums with the spline's Jacobians of 8 x 2,000 IMU samples
+# took 57.1 against 63.7 ms on one thread (the 2-core CI VM, alternating, medians of 15), the results
+# within 1e-15 relative.
+_COMMON = ["-shared", "-fPIC", "-std=c99", "-ffp-contract=fast"]
 _MAX_ORDER = 8  # MAX_ORDER in the C source
 _library: ctypes.CDLL | None | bool = False  # False: not tried yet; None: unavailable
 
