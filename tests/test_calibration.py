@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from helpers import masked_garbage
 
-from torchspline import calibration
+from torchspline import _native, calibration
 from torchspline.sim import camera_imu_scenario
 
 
@@ -37,6 +37,30 @@ def test_terms_in_chunks_give_the_same_calibration(monkeypatch):
     assert abs(chunked.timeshift_cam_imu - whole.timeshift_cam_imu) < 1e-12
     assert abs(chunked.line_delay - whole.line_delay) < 1e-14
     assert torch.allclose(chunked.accelerometer_bias, whole.accelerometer_bias, atol=1e-10, rtol=0.0)
+
+
+def test_the_torch_code_gives_the_c_loops_answers(monkeypatch):
+    # Without the C loops (TORCHSPLINE_NATIVE=0) the calibration runs the torch code that a CUDA device
+    # runs (the loops apply to CPU tensors only): a rolling shutter's, the same iterations and answers.
+    s = camera_imu_scenario(duration_s=4.0, rolling_shutter=True)
+
+    def calibrate():
+        return calibration.calibrate_camera_imu(s.imu_data, s.observations, s.rig.camera, s.imu.noise, rolling_shutter=True)
+
+    native = calibrate()
+    monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+
+    class Untouchable:
+        def __getattr__(self, name):
+            raise AssertionError(f"the C loop {name} ran")
+
+    monkeypatch.setattr(_native, "_library", Untouchable())
+    eager = calibrate()
+    assert native.solver.iterations == eager.solver.iterations
+    assert (native.T_cam_imu - eager.T_cam_imu).abs().max() < 1e-10
+    assert abs(native.timeshift_cam_imu - eager.timeshift_cam_imu) < 1e-12
+    assert abs(native.line_delay - eager.line_delay) < 1e-14
+    assert torch.allclose(native.accelerometer_bias, eager.accelerometer_bias, atol=1e-10, rtol=0.0)
 
 
 def test_samples_masked_absent_are_left_out():

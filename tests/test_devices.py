@@ -1,7 +1,8 @@
 """Device placement: the pipelines create every tensor on their inputs' device, so that they run on
 CUDA as they run on the CPU.
 
-No GPU is needed to check it: the inputs stay on the CPU while torch's default device is ``meta``.
+No GPU is needed to check it: the inputs stay on the CPU while torch's default device is ``meta``,
+with the C loops and without them (the torch code a CUDA device runs).
 A tensor created without an explicit device then lands on ``meta``, and the first operation that mixes
 it with an input fails ("Tensor on device meta is not on the expected device cpu"); on a CUDA machine
 the same omission would put a CPU tensor beside CUDA inputs.
@@ -36,6 +37,15 @@ def default_device_meta():
         torch.set_default_device(previous)
 
 
+@pytest.fixture(params=["c", "torch"])
+def code(request, monkeypatch):
+    """The C loops (CPU float64 tensors), or the torch code that runs where they do not apply (on a
+    CUDA device): each must create its tensors on the inputs' device."""
+    if request.param == "torch":
+        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+    return request.param
+
+
 def on_cpu(*tensors: torch.Tensor) -> bool:
     return all(t.device.type == "cpu" and bool(torch.isfinite(t).all()) for t in tensors)
 
@@ -49,7 +59,7 @@ def test_the_check_catches_a_tensor_created_without_a_device():
 
 
 @pytest.mark.parametrize("batched", [True, False])
-def test_mocap_calibration(batched):
+def test_mocap_calibration(batched, code):
     scenarios = [mocap_scenario(duration_s=3.0, seed=seed) for seed in range(2)]
     sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
     with default_device_meta():
@@ -57,14 +67,14 @@ def test_mocap_calibration(batched):
     assert all(on_cpu(r.T_body_imu, r.gyroscope_bias, r.gravity_world) for r in results)
 
 
-def test_camera_imu_calibration():
+def test_camera_imu_calibration(code):
     s = camera_imu_scenario(duration_s=4.0, rolling_shutter=True)
     with default_device_meta():
         result = calibrate_camera_imu(s.imu_data, s.observations, s.rig.camera, s.imu.noise, rolling_shutter=True, max_iterations=2)
     assert on_cpu(result.T_cam_imu, result.accelerometer_bias)
 
 
-def test_target_free_fusion():
+def test_target_free_fusion(code):
     s = tracks_scenario(duration_s=4.0, seed=0, outlier_fraction=0.05, landmarks=250)
     with default_device_meta():
         fusion = fuse_tracks(s.imu_data, s.observations, s.rig, s.imu.noise, refine_calibration=True, max_iterations=2)

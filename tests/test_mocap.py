@@ -71,6 +71,27 @@ def test_sequential_gives_the_batched_answers(scenarios, batched):
         assert a.solver.iterations == b.solver.iterations
 
 
+def test_the_torch_code_gives_the_c_loops_answers(scenarios, batched, monkeypatch):
+    # Without the C loops (TORCHSPLINE_NATIVE=0) the batched fit runs the torch code that a CUDA device
+    # runs (the loops apply to CPU tensors only): the same iterations and answers.
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    monkeypatch.setattr(mocap, "_BATCH_LENGTH_RATIO", 0.0)
+    monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+
+    class Untouchable:
+        def __getattr__(self, name):
+            raise AssertionError(f"the C loop {name} ran")
+
+    monkeypatch.setattr(_native, "_library", Untouchable())
+    eager = calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05)
+    for a, b in zip(batched, eager):
+        assert a.solver.iterations == b.solver.iterations
+        assert torch.allclose(a.T_body_imu, b.T_body_imu, atol=1e-9)
+        assert abs(a.timeshift_poses_imu - b.timeshift_poses_imu) < 1e-11
+        for name in ("gyroscope_bias", "accelerometer_bias", "gravity_world"):
+            assert torch.allclose(getattr(a, name), getattr(b, name), atol=1e-9)
+
+
 def test_batches_group_sequences_of_similar_lengths(scenarios, batched, monkeypatch):
     lengths = [100, 85, 79, 200, 170, 50]  # rows: IMU samples + poses
     fake = [SimpleNamespace(imu=SimpleNamespace(t_s=torch.zeros(n - 10), mask=None), t_poses_s=torch.zeros(10)) for n in lengths]
