@@ -8,6 +8,8 @@ import math
 import os
 import pickle
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -15,7 +17,7 @@ import torch
 import yaml
 from helpers import pose_error
 
-from torchspline import CameraModel, CameraModelError, ImuConfigError, ImuMeasurements, ImuNoise, TargetObservations
+from torchspline import CameraModel, CameraModelError, ImuConfigError, ImuMeasurements, ImuNoise, TargetObservations, _pytorch_kinematics
 from torchspline.errors import ShapeError
 from torchspline.io import (
     CamchainEntry,
@@ -559,6 +561,44 @@ def test_quaternion_order_euroc_and_tum(tmp_path):
         assert torch.allclose(
             poses.T_world_body[0, :3, :3] @ torch.tensor([1.0, 0, 0], dtype=F64), torch.tensor([0.0, 1, 0], dtype=F64), atol=1e-15
         )
+
+
+_READ_POSES_ALONE = """
+import sys
+from torchspline.io import read_poses
+poses = read_poses(sys.argv[1])
+print(sorted(name for name in ("pytorch_kinematics", "matplotlib") if name in sys.modules), poses.T_world_body[0, 0, 1].item())
+"""
+
+
+def test_pose_files_are_read_without_importing_the_whole_pytorch_kinematics(tmp_path):
+    # Its rotation conversions come from the module's file: a fresh process reads a TUM file with
+    # neither the pytorch_kinematics package (its IK, URDF and SDF modules) nor matplotlib imported.
+    path = write(tmp_path, "groundtruth.txt", "# t tx ty tz qx qy qz qw\n" + TUM_POSE_ROW)
+    done = subprocess.run([sys.executable, "-c", _READ_POSES_ALONE, str(path)], capture_output=True, text=True, timeout=120, check=True)
+    assert done.stdout.split() == ["[]", str(R_Z90[0, 1].item())], done.stdout + done.stderr
+
+
+def test_the_rotation_conversions_are_pytorch_kinematics_own(monkeypatch):
+    from pytorch_kinematics.transforms import rotation_conversions as package_module
+
+    load = _pytorch_kinematics.rotation_conversions
+    load.cache_clear()
+    monkeypatch.delitem(sys.modules, package_module.__name__)  # as in a process that never imported the package
+    try:
+        loaded = load()
+        assert loaded is not package_module and loaded.__name__.startswith("torchspline.")
+        assert Path(loaded.__file__) == Path(package_module.__file__)
+        quaternion = torch.nn.functional.normalize(torch.randn(50, 4, generator=torch.Generator().manual_seed(3), dtype=F64), dim=-1)
+        assert torch.equal(loaded.quaternion_to_matrix(quaternion), package_module.quaternion_to_matrix(quaternion))
+        matrix = package_module.quaternion_to_matrix(quaternion)
+        assert torch.equal(loaded.matrix_to_quaternion(matrix), package_module.matrix_to_quaternion(matrix))
+        # Where the file is not found, the package's own import.
+        load.cache_clear()
+        monkeypatch.setattr(_pytorch_kinematics.importlib.util, "find_spec", lambda name: None)
+        assert load().__name__ == package_module.__name__
+    finally:
+        load.cache_clear()
 
 
 def test_write_tum_quaternion_order(tmp_path):

@@ -394,8 +394,7 @@ def write_mocap_scenario(scenario: MocapScenario, folder, *, start_ns: int = 1_6
     """
     from pathlib import Path
 
-    from pytorch_kinematics.transforms.rotation_conversions import matrix_to_quaternion
-
+    from ._pytorch_kinematics import rotation_conversions
     from .io import write_text_atomic, write_tum, write_yaml_atomic
 
     if poses_format not in ("tum", "euroc"):
@@ -413,7 +412,7 @@ def write_mocap_scenario(scenario: MocapScenario, folder, *, start_ns: int = 1_6
         write_tum(paths[1], scenario.t_poses_s, scenario.T_world_body, start_ns=start_ns)
     else:
         t_ns = ((scenario.t_poses_s * 1e9).round().to(torch.int64) + start_ns).tolist()
-        quaternion = matrix_to_quaternion(scenario.T_world_body[:, :3, :3]).tolist()  # w, x, y, z
+        quaternion = rotation_conversions().matrix_to_quaternion(scenario.T_world_body[:, :3, :3]).tolist()  # w, x, y, z
         rows = ["#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], q_RS_z []"]
         for t, p, q in zip(t_ns, scenario.T_world_body[:, :3, 3].tolist(), quaternion):
             rows.append(f"{t},{p[0]:.9f},{p[1]:.9f},{p[2]:.9f},{q[0]:.12f},{q[1]:.12f},{q[2]:.12f},{q[3]:.12f}")

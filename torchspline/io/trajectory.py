@@ -14,12 +14,12 @@ to float64 (whose spacing at 1.4e9 s is 0.24 µs).
 from __future__ import annotations
 
 import re
-from types import ModuleType
 from typing import Literal, NamedTuple
 
 import numpy as np
 import torch
 
+from .._pytorch_kinematics import rotation_conversions
 from .._validation import check_shape
 from ..errors import ShapeError
 from ._text import Column, PathLike, Rows, decimal_seconds_to_ns, display_name, parse_table, read_text, split_rows
@@ -52,14 +52,6 @@ TUM_COLUMNS: tuple[Column, ...] = (
 _QUATERNION_NORM_TOLERANCE = 1e-3
 _NS_PER_S = 1_000_000_000
 _INT64 = np.iinfo(np.int64)
-
-
-def _rotation_conversions() -> ModuleType:
-    # Imported on first use: importing pytorch_kinematics takes about 1 s after torch (its IK, SDF and
-    # robot-model modules, and matplotlib; python -X importtime, 2-core VM, 2026-12-21).
-    from pytorch_kinematics.transforms import rotation_conversions
-
-    return rotation_conversions
 
 
 class Poses(NamedTuple):
@@ -160,7 +152,7 @@ def read_poses(path: PathLike) -> Poses:
         )
     quaternion = torch.from_numpy(quaternion_wxyz / norm[:, None])
     T_world_body = torch.eye(4, dtype=torch.float64).repeat(len(table), 1, 1)
-    T_world_body[:, :3, :3] = _rotation_conversions().quaternion_to_matrix(quaternion)
+    T_world_body[:, :3, :3] = rotation_conversions().quaternion_to_matrix(quaternion)
     T_world_body[:, :3, 3] = torch.from_numpy(position)
     return Poses(torch.from_numpy(np.ascontiguousarray(t_ns)), T_world_body, kind)
 
@@ -225,7 +217,7 @@ def write_tum(path: PathLike, t_s: torch.Tensor, T_world_body: torch.Tensor, *, 
     stamps_ns = [int(start_ns) + ns for ns in relative_ns.astype(np.int64).tolist()]
     if stamps_ns and not (_INT64.min <= min(stamps_ns) and max(stamps_ns) <= _INT64.max):
         raise OutputFileError(name, f"start_ns + t_s * 1e9 must fit in int64 nanoseconds, got up to {max(stamps_ns, key=abs)}")
-    quaternion = _rotation_conversions().matrix_to_quaternion(poses[:, :3, :3])
+    quaternion = rotation_conversions().matrix_to_quaternion(poses[:, :3, :3])
     quaternion = torch.where(quaternion[:, :1] < 0, -quaternion, quaternion)
     # TUM order x, y, z, w; and +0.0 for -0.0, which a flipped zero component would otherwise print.
     values = torch.cat([poses[:, :3, 3], quaternion[:, 1:], quaternion[:, :1]], dim=-1) + 0.0
