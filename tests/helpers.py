@@ -28,6 +28,22 @@ def random_walk_poses(
     return torch.stack(poses, dim=-3).to(dtype)
 
 
+def motion_poses(k: int, motion: str, *, batch: tuple[int, ...] = (), seed: int = 0) -> torch.Tensor:
+    """``(*batch, k, 4, 4)`` float64 control poses for the spline tests' three motions: ``"random"``
+    (:func:`random_walk_poses`, step 0.6), ``"still"`` (all the same pose: every relative vector zero,
+    the small-angle branches) and ``"near_pi"`` (3 rad about x and 0.2 along it between neighbours)."""
+    if motion == "random":
+        return random_walk_poses(k, step=0.6, seed=seed, batch=batch)
+    if motion == "still":
+        return exp_se3(torch.tensor([0.3, -0.2, 0.1, 0.4, 0.5, -0.6], dtype=torch.float64)).expand(*batch, k, 4, 4)
+    if motion != "near_pi":
+        raise ValueError(f"expected motion 'random', 'still' or 'near_pi', got {motion!r}")
+    turns = torch.zeros(*batch, k, 6, dtype=torch.float64)
+    turns[..., 3] = 3.0 * torch.arange(k, dtype=torch.float64)
+    turns[..., 0] = 0.2 * torch.arange(k, dtype=torch.float64)
+    return exp_se3(turns)
+
+
 def pose_error(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Largest ``|log(a^-1 b)|`` over all leading dims, in float64."""
     a, b = a.to(torch.float64), b.to(torch.float64)

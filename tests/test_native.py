@@ -8,7 +8,7 @@ import shutil
 
 import pytest
 import torch
-from helpers import CountingLibrary, random_walk_poses
+from helpers import CountingLibrary, motion_poses
 
 from torchspline import SE3Spline, SplitSpline, _native
 from torchspline.lie import exp_se3
@@ -18,16 +18,7 @@ needs_compiler = pytest.mark.skipif(shutil.which("cc") is None, reason="no C com
 
 
 def _spline(order: int, batch: tuple[int, ...], motion: str) -> SE3Spline:
-    if motion == "random":
-        poses = random_walk_poses(order + 6, step=0.6, seed=order, batch=batch)
-    elif motion == "still":
-        poses = exp_se3(torch.tensor([0.3, -0.2, 0.1, 0.4, 0.5, -0.6], dtype=F64)).expand(*batch, order + 6, 4, 4)
-    else:  # 3 rad about x between neighbours: near pi
-        turns = torch.zeros(*batch, order + 6, 6, dtype=F64)
-        turns[..., 3] = 3.0 * torch.arange(order + 6, dtype=F64)
-        turns[..., 0] = 0.2 * torch.arange(order + 6, dtype=F64)
-        poses = exp_se3(turns)
-    return SE3Spline.from_poses(poses, dt=0.2, t0=0.1, order=order)
+    return SE3Spline.from_poses(motion_poses(order + 6, motion, batch=batch, seed=order), dt=0.2, t0=0.1, order=order)
 
 
 @needs_compiler
@@ -40,7 +31,7 @@ def test_the_native_loop_is_built_where_a_compiler_is():
 @pytest.mark.parametrize("order", [2, 3, 4, 5, 8])
 @pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
 @pytest.mark.parametrize("derivatives", [0, 1, 2])
-@pytest.mark.parametrize("motion", ["random", "still", "half_turns"])
+@pytest.mark.parametrize("motion", ["random", "still", "near_pi"])
 def test_native_local_jacobians_equal_the_eager_code(order, batch, derivatives, motion, monkeypatch):
     spline = _spline(order, batch, motion)
     start, end = spline.time_range
@@ -61,10 +52,10 @@ def test_native_local_jacobians_equal_the_eager_code(order, batch, derivatives, 
 
 @needs_compiler
 @pytest.mark.parametrize("batch", [(), (3,), (2, 2)])
-@pytest.mark.parametrize("motion", ["random", "still", "small", "half_turns", "turns"])
+@pytest.mark.parametrize("motion", ["random", "still", "small", "near_pi", "turns"])
 def test_native_control_poses_and_relative_vectors_equal_the_eager_code(batch, motion, monkeypatch):
     # "still": every relative rotation zero; "small": 1e-4 rad (both small-angle branches);
-    # "half_turns": 3 rad between neighbours (log's near-pi branch); "turns": exactly pi about one axis
+    # "near_pi": 3 rad between neighbours (log's near-pi branch); "turns": exactly pi about one axis
     # and then another, where the axis's sign is whatever the rounding gives: the rotations must
     # agree, not the sign. Random increments on the references for "random" and "small".
     if motion == "turns":

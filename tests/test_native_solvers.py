@@ -7,7 +7,7 @@ import shutil
 
 import pytest
 import torch
-from helpers import random_walk_poses
+from helpers import motion_poses
 
 from torchspline import SE3Spline, _native
 from torchspline.lie import exp_se3
@@ -195,20 +195,6 @@ def test_native_normal_equations_multiply_a_chained_jacobian_out_row_by_row(batc
         _native.normal_equations(segment, chain, residual[:, :-1], jac_g, *sums(manual))
 
 
-def _motion_spline(order: int, motion: str) -> SE3Spline:
-    """Two sequences of 12 knots: random, still, or turning by 3 rad about x from knot to knot (near pi)."""
-    if motion == "random":
-        poses = random_walk_poses(12, step=0.6, seed=order, batch=(2,))
-    elif motion == "still":
-        poses = exp_se3(torch.tensor([0.3, -0.2, 0.1, 0.4, 0.5, -0.6], dtype=F64)).expand(2, 12, 4, 4)
-    else:
-        turns = torch.zeros(2, 12, 6, dtype=F64)
-        turns[..., 3] = 3.0 * torch.arange(12, dtype=F64)
-        turns[..., 0] = 0.2 * torch.arange(12, dtype=F64)
-        poses = exp_se3(turns)
-    return SE3Spline.from_poses(poses, dt=0.2, t0=0.1, order=order)
-
-
 @pytest.mark.parametrize("order", [2, 3, 4, 5, 8])
 @pytest.mark.parametrize("derivatives", [0, 1, 2])
 @pytest.mark.parametrize("motion", ["random", "still", "near_pi"])
@@ -218,7 +204,7 @@ def test_rows_of_their_own_query_give_the_stored_jacobians_sums(order, derivativ
     # query's Jacobians: the sums must be the stored Jacobians' to rounding, for every output subset,
     # including those whose adjoints stay exactly zero (angular velocity alone: a gyroscope's rows),
     # and 7 residuals (the forward product) alike.
-    spline = _motion_spline(order, motion)
+    spline = SE3Spline.from_poses(motion_poses(12, motion, batch=(2,), seed=order), dt=0.2, t0=0.1, order=order)
     gen = torch.Generator().manual_seed(order + 10 * derivatives)
     knots, queries, n = spline.num_knots, 40, 6 * (1 + derivatives)
     begin, end = spline.time_range

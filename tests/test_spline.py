@@ -8,7 +8,7 @@ import math
 
 import pytest
 import torch
-from helpers import cox_de_boor, pose_error, random_walk_poses, reference_pose
+from helpers import cox_de_boor, motion_poses, pose_error, random_walk_poses, reference_pose
 
 from conftest import tolerance
 from torchspline import RdSpline, SE3Spline, SplitSpline, TimeRangeError
@@ -197,21 +197,12 @@ def test_relative_linearisation_equals_autodiff(cls, motion):
 @pytest.mark.parametrize("order", [2, 4, 5])
 @pytest.mark.parametrize("batch", [(), (2,)])
 @pytest.mark.parametrize("derivatives", [0, 1, 2])
-@pytest.mark.parametrize("motion", ["random", "still", "half_turns"])
+@pytest.mark.parametrize("motion", ["random", "still", "near_pi"])
 def test_closed_form_local_jacobians_equal_autodiff(order, batch, derivatives, motion):
     # SE3Spline.local_jacobians against forward-mode autodiff of evaluate_local (increments) and of
     # evaluate (time), with the rotation as the body-frame error vee(R_0^T R); also at rest (every
     # relative vector zero: the small-angle branches) and with relative rotations near pi.
-    if motion == "random":
-        poses = random_walk_poses(order + 5, step=0.6, seed=order, batch=batch)
-    elif motion == "still":
-        poses = exp_se3(torch.tensor([0.3, -0.2, 0.1, 0.4, 0.5, -0.6], dtype=F64)).expand(*batch, order + 5, 4, 4)
-    else:
-        turns = torch.zeros(*batch, order + 5, 6, dtype=F64)
-        turns[..., 3] = 3.0 * torch.arange(order + 5, dtype=F64)  # 3 rad about x between neighbours
-        turns[..., 0] = 0.2 * torch.arange(order + 5, dtype=F64)
-        poses = exp_se3(turns)
-    spline = SE3Spline.from_poses(poses, dt=0.2, t0=0.1, order=order)
+    spline = SE3Spline.from_poses(motion_poses(order + 5, motion, batch=batch, seed=order), dt=0.2, t0=0.1, order=order)
     start, end = spline.time_range
     t = torch.linspace(start, end, 23, dtype=torch.float64)
     segment, rotation, value, d_local, d_time = spline.local_jacobians(t, derivatives)
