@@ -55,7 +55,8 @@ typedef struct {
 /* Where a row's Jacobian J (d x w) comes from: jac (B R, d, w), or with jac NULL the chain rule
  * J = d_out[m] (d x k) d_local[query[m]][outputs] (k x w) through the spline outputs' Jacobians
  * d_local (Q, n, w), so that the per-row product is never stored; with d_local NULL too, each query's
- * d_local is computed here from the spline's inputs (spline), so that it is never stored either. */
+ * d_local is computed here from the spline's inputs (spline), so that it is never stored either (or,
+ * for a row of its own query, not at all: row_jacobian). */
 typedef struct {
     const double *jac, *d_out, *d_local;
     const long *outputs, *query;
@@ -64,12 +65,10 @@ typedef struct {
     long total; /* rows, all elements together */
 } Rows;
 
-/* A row whose query no neighbouring row shares (an IMU sample, a pose, a rolling-shutter corner), with
- * d_local deferred and d at most TORCHSPLINE_REVERSE_ROWS, gets its d rows by
- * torchspline_spline_query_rows, backwards through the spline's recurrences, instead of the query's
- * n x 6 N Jacobians times d_out. */
-
-/* Row m's Jacobian into d rows of `out`, `stride` apart (columns 0 ... w - 1). */
+/* Row m's Jacobian into d rows of `out`, `stride` apart (columns 0 ... w - 1). A row whose query no
+ * neighbouring row shares (an IMU sample, a pose, a rolling-shutter corner), with d_local deferred and d
+ * at most TORCHSPLINE_REVERSE_ROWS, gets its d rows by torchspline_spline_query_rows, backwards through
+ * the spline's recurrences, instead of the query's n x 6 N Jacobians times d_out. */
 static void row_jacobian(const Sizes *z, const Rows *rows, long m, Local *loc, double *out, int stride) {
     const int d = z->d, w = z->w;
     if (rows->jac != NULL) {
