@@ -263,6 +263,26 @@ def test_ray_residuals_gyroscope_jacobian_equals_central_differences(linear):
     assert float(jacobian.abs().max()) > 0.1
 
 
+def test_the_window_geometry_integrates_again_only_for_new_biases_or_rays():
+    # at() hands back its last results for the same biases (by value) and the same rays and queries (the
+    # same objects), and integrates again otherwise: the same values as a geometry without a past.
+    gen = torch.Generator().manual_seed(9)
+    t = torch.cumsum(0.004 + 0.001 * torch.rand(120, generator=gen, dtype=F64), 0)
+    parts = (_samples(t), torch.randn(120, 3, generator=gen, dtype=F64), torch.randn(120, 3, generator=gen, dtype=F64))
+    parts += (torch.randn(30, 3, 1, generator=gen, dtype=F64), torch.tensor([0.2, -0.1, 0.3], dtype=F64))
+    geometry = _WindowGeometry(*parts)
+    rays, queries = torch.arange(30), _queries(t, t[0] + (t[-1] - t[0]) * torch.rand(30, generator=gen, dtype=F64))
+    bias = torch.tensor([0.02, -0.01, 0.03, 0.1, 0.0, -0.2], dtype=F64)
+    first = geometry.at(bias, rays, queries)
+    assert geometry.at(bias.clone(), rays, queries) is first
+    for other_bias, other_rays in [(bias + 1e-3, rays), (bias, rays.clone())]:
+        again = geometry.at(other_bias, other_rays, queries)
+        fresh = _WindowGeometry(*parts).at(other_bias, other_rays, queries)
+        assert again is not first
+        for got, expected in zip([*again[:3], *again[3]], [*fresh[:3], *fresh[3]]):
+            assert torch.equal(got, expected)
+
+
 def test_closed_form_initialisation_does_not_depend_on_the_thread_count():
     # Each track's earliest ray was an indexed assignment with repeated indices, whose winning write
     # the threads decided: on one thread and on two another ray, another parallax, other tracks chosen

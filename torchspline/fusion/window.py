@@ -17,7 +17,6 @@ from .._preintegration import (
     _preintegrate,
     _Queries,
     _queries,
-    _rotations,
     _Samples,
     _samples,
 )
@@ -130,7 +129,8 @@ def _earliest_rays(track: torch.Tensor, t_ray: torch.Tensor, count: int) -> torc
     return torch.where(first < len(track), first, torch.full_like(first, -1))
 
 
-class _WindowGeometry(NamedTuple):
+@dataclasses.dataclass
+class _WindowGeometry:
     """A window's samples and rays, which the closed form's steps re-integrate for each estimate of the
     biases: the :class:`~torchspline._preintegration._Samples` of its ``N`` sample times, the readings
     ``gyroscope`` and ``accelerometer`` ``(N, 3)``, the rays in the IMU frame ``ray_imu`` ``(R, 3, 1)`` (not
@@ -141,18 +141,30 @@ class _WindowGeometry(NamedTuple):
     accelerometer: torch.Tensor
     ray_imu: torch.Tensor
     lever: torch.Tensor
+    # The last call of at(): its biases, rays, queries and results. The linear solves and the accelerometer
+    # bias's columns ask again for the same biases and rays: initialising EuRoC imu_april's corners as
+    # tracks integrated 766 times instead of 1242 (and each Gauss-Newton step's rotations once instead of
+    # twice), 10.4 against 11.2 s (medians of 8 processes alternating with the code before, 2-core CI VM),
+    # the same results to the bit.
+    _last: tuple | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def at(self, bias: torch.Tensor, rays: torch.Tensor, queries: _Queries):
         """Unit rays ``d`` ``(Q, 3)`` and camera centres ``b = Δp + R_0 t_ic`` ``(Q, 3)`` (the centre less
         ``M θ``) in the start frame of the rays ``rays`` (int64 ``(Q,)``, their ``queries``), the rays'
         rotations ``R_0(t)`` ``(Q, 3, 3)``, and the integrals at the samples (:func:`_preintegrate`'s),
-        for the biases ``bias`` = (gyroscope, accelerometer) ``(6,)``."""
+        for the biases ``bias`` = (gyroscope, accelerometer) ``(6,)``. The results of the last call come
+        back for the same biases, ``rays`` and ``queries`` objects: not to be modified."""
+        last = self._last
+        if last is not None and last[1] is rays and last[2] is queries and torch.equal(last[0], bias):
+            return last[3]
         gyro = self.gyroscope - bias[:3]
         rotation, delta_p, delta_v = _preintegrate(self.samples, gyro, self.accelerometer - bias[3:])
         rotation_ray, delta_p_ray = _at_times(queries, gyro, rotation, delta_p, delta_v)
         direction = torch.nn.functional.normalize((rotation_ray @ self.ray_imu[rays]).squeeze(-1), dim=-1)
         centre = delta_p_ray + (rotation_ray @ self.lever.unsqueeze(-1)).squeeze(-1)
-        return direction, centre, rotation_ray, (rotation, delta_p, delta_v)
+        found = direction, centre, rotation_ray, (rotation, delta_p, delta_v)
+        self._last = (bias.clone(), rays, queries, found)
+        return found
 
 
 def _ray_residuals(
@@ -390,7 +402,8 @@ def closed_form_initialisation(
         if size > 6 and max(estimated) >= 3:
             # The accelerometer bias moves the camera centres alone, linearly: Δp less (∬ R) b_a, so
             # the offsets x - c by (∬ R) b_a. Its columns in closed form; the gyroscope's turn the rays too.
-            rotation_integral, slope = _integrals(samples, _rotations(samples, gyroscope - biases_of(theta)[:3]).flatten(-2))
+            rotations = geometry.at(biases_of(theta), kept, kept_rays)[3][0]  # the residuals' integration, again
+            rotation_integral, slope = _integrals(samples, rotations.flatten(-2))
             offset_by_bias = _hermite(kept_rays, rotation_integral, slope).unflatten(-1, (3, 3))  # (R, 3, 3)
         for which in estimated if size > 6 else []:
             if which >= 3:
