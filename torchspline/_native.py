@@ -12,7 +12,8 @@ evaluation (:func:`torchspline._kernels.evaluate_lie`) the same way, 1.6-3x
 (``benchmarks/native_kernels.py``). The solvers' sums over residual rows (:func:`normal_equations`,
 ``_native_normal.c``) and their banded Cholesky solves (:func:`banded_solve`, ``_native_banded.c``)
 replace per-bin and per-group torch calls the same way; the sums can compute the spline's local
-Jacobians row by row themselves (:class:`DeferredJacobians`), so that the solvers never store them.
+Jacobians row by row themselves (:class:`DeferredJacobians`), so that the solvers never store them, and
+a row of its own query its Jacobian by reverse accumulation, without them.
 The sources are compiled by the system's C compiler on first use (about 2 s) and cached. Nothing
 requires them: without a C compiler, with ``TORCHSPLINE_NATIVE=0``, for float32, on a GPU, under
 ``compiled_kernels()`` (the spline loops) or when an input carries a graph or a tangent, the torch
@@ -238,8 +239,9 @@ class _SplineQueries(ctypes.Structure):
 class DeferredJacobians:
     """The ``d_local`` of :func:`se3_local_jacobians`, ``(*Q, n, 6 N)``, left uncomputed: the C sums
     (:func:`normal_equations`, through a :class:`ChainedJacobian`) compute each row's query's in their
-    loop from the spline loop's inputs, so that they are never stored; :meth:`materialise` computes
-    them all.
+    loop from the spline loop's inputs, so that they are never stored, and a row whose query is its own
+    (an IMU sample, a pose, a rolling-shutter corner) gets its Jacobian backwards through the spline's
+    recurrences without them (``torchspline_spline_query_rows``); :meth:`materialise` computes them all.
 
     In a batch of 8 mocap sequences a linearisation's chunk of 8 x 1024 IMU queries has 28 MB of them,
     written by one loop into freshly allocated memory and read back by the next: deferred, the batched
