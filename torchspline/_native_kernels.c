@@ -294,9 +294,12 @@ void torchspline_spline_query(const SplineQueries *s, long q, double *rotation, 
               s->earlier_k + pair * 36, s->later_k + pair * 36, s->basis, q, s->queries, rotation, value, local, time);
 }
 
-/* Row-vector products for the reverse accumulation below. out (6) = y (6) [[p, q], [0, p]] = [y_t p,
- * y_t q + y_b p] (y_t, y_b the first and last three entries). */
-static inline __attribute__((always_inline)) void row_upper(const double *p, const double *q, const double *y, double *out) {
+/* Row-vector products for the reverse accumulation below, four rows at a time: component i of the
+ * rows in y[i]. out (6) = y [[p, q], [0, p]] = [y_t p, y_t q + y_b p] (y_t, y_b the first and last
+ * three components); y and out distinct. */
+typedef double v4 __attribute__((vector_size(32)));
+
+static inline __attribute__((always_inline)) void vrow_upper(const double *p, const double *q, const v4 *y, v4 *out) {
     for (int k = 0; k < 3; k++) {
         out[k] = y[0] * p[k] + y[1] * p[3 + k] + y[2] * p[6 + k];
         out[3 + k] = y[0] * q[k] + y[1] * q[3 + k] + y[2] * q[6 + k] + y[3] * p[k] + y[4] * p[3 + k] + y[5] * p[6 + k];
@@ -304,19 +307,21 @@ static inline __attribute__((always_inline)) void row_upper(const double *p, con
 }
 
 /* out (6) += scale y ad_x = scale [y_t x w, y_t x v + y_b x w] for x = [v, w] (y [a]x = y x a). */
-static inline __attribute__((always_inline)) void row_ad_add(const double *x, double scale, const double *y, double *out) {
-    double a[3], b[3], c[3];
-    cross(y, x + 3, a);
-    cross(y, x, b);
-    cross(y + 3, x + 3, c);
-    for (int i = 0; i < 3; i++) {
-        out[i] += scale * a[i];
-        out[3 + i] += scale * (b[i] + c[i]);
-    }
+static inline __attribute__((always_inline)) void vrow_ad_add(const double *x, double scale, const v4 *y, v4 *out) {
+    const double v0 = scale * x[0], v1 = scale * x[1], v2 = scale * x[2], w0 = scale * x[3], w1 = scale * x[4], w2 = scale * x[5];
+    out[0] += y[1] * w2 - y[2] * w1;
+    out[1] += y[2] * w0 - y[0] * w2;
+    out[2] += y[0] * w1 - y[1] * w0;
+    out[3] += y[1] * v2 - y[2] * v1 + y[4] * w2 - y[5] * w1;
+    out[4] += y[2] * v0 - y[0] * v2 + y[5] * w0 - y[3] * w2;
+    out[5] += y[0] * v1 - y[1] * v0 + y[3] * w1 - y[4] * w0;
 }
 
-static inline int nonzero6(const double *y) {
-    return y[0] != 0.0 || y[1] != 0.0 || y[2] != 0.0 || y[3] != 0.0 || y[4] != 0.0 || y[5] != 0.0;
+static inline int vnonzero6(const v4 *y) {
+    for (int i = 0; i < 6; i++)
+        for (int a = 0; a < 4; a++)
+            if (y[i][a] != 0.0) return 1;
+    return 0;
 }
 
 /* The rows y local (d x 6 N) of query_body's Jacobians local (n x 6 N) for y (d x n), without forming
@@ -329,15 +334,16 @@ static inline int nonzero6(const double *y) {
  *   D2' = A D2 - dlam ad_d D1' + E(ddlam dd + ad_c' eta + dlam ad_xi' dd)
  * (c = A xi, c' = A dxi, xi' the new xi). Backwards, the rows' adjoints (ye, y1, y2) of (eps', D1', D2')
  * give with y1' = y1 - dlam y2 ad_d the step's columns (lam (ye + y1' ad_c + y2 ad_c') J_r + dlam y1' +
- * ddlam y2 + dlam y2 ad_xi') dd, and become (ye A, y1' A, y2 A). A row's adjoint that is exactly zero
- * (a gyroscope row's ye and y2, a pose row's y1 and y2) is skipped: the same sums without their zero
- * terms.
+ * ddlam y2 + dlam y2 ad_xi') dd, and become (ye A, y1' A, y2 A). The rows go four at a time, each
+ * adjoint's components as 4-wide vectors; an adjoint exactly zero in all four (the pose rows' y1 and y2)
+ * is skipped: the same sums without their zero terms.
  *
  * Against the forward product, in the Gauss-Newton sums of 8 x 2,000 rows of their own queries on the
- * 2-core CI VM (one thread, both builds alternating, medians of 15): IMU rows (d = 6, two derivatives)
- * 1.17x faster, pose rows (d = 6, none) 1.07x, corners (d = 2) 1.22x, with one derivative 1.42x; the
- * sums within 1e-15 relative. The rows side by side in vector registers (a 6 x 8 layout per adjoint)
- * were slower than this, 0.6-0.9x of it with GCC 12. */
+ * 2-core CI VM (both builds with fused multiply-adds, alternating in one process, medians of 15; one
+ * thread / two): IMU rows (d = 6, two derivatives) 1.41x / 1.62x faster, pose rows (d = 6, none)
+ * 1.29x / 1.20x, corners (d = 2) 1.42x / 1.29x, with one derivative 1.45x / 1.41x; the sums within
+ * 1e-15 relative. One row at a time in scalar code the IMU rows were 1.23-1.27x slower than this (the
+ * same run); rows side by side left to the auto-vectoriser (a 6 x 8 layout) slower still. */
 static inline __attribute__((always_inline)) void rows_body(const int steps, const int derivatives, const double *rotation0,
                                                             const double *position0, const double *relative, const double *earlier,
                                                             const double *later, const double *basis, long q, long queries, int d,
@@ -371,65 +377,72 @@ static inline __attribute__((always_inline)) void rows_body(const int steps, con
     cross(omega, v_body, u);
     for (int i = 0; i < 3; i++) u[i] += dxi[i];
     adjoint_inverse_blocks(rotation0, position0, rt0, sm0);
-    for (int a = 0; a < d; a++) {
-        const double *ya = y + a * n;
-        double *row = out + a * stride;
-        double ye[6], y1[6] = {0}, y2[6] = {0}, z[3];
-        /* the outputs' adjoints: rotation eps_b, position R eps_t, angular velocity D1_b, velocity R (D1_t
-         * - v x eps_b), angular acceleration D2_b, acceleration R (D2_t - u x eps_b - v x D1_b + w x D1_t) */
-        mat_t_vec3(rotation, ya + 3, ye);
-        for (int i = 0; i < 3; i++) ye[3 + i] = ya[i];
-        if (derivatives >= 1) {
-            mat_t_vec3(rotation, ya + 9, z);
-            double vz[3];
-            cross(v_body, z, vz);
-            for (int i = 0; i < 3; i++) y1[i] = z[i], y1[3 + i] = ya[6 + i], ye[3 + i] += vz[i];
-        }
-        if (derivatives >= 2) {
-            mat_t_vec3(rotation, ya + 15, z);
-            double uz[3], vz[3], zw[3];
-            cross(u, z, uz);
-            cross(v_body, z, vz);
-            cross(z, omega, zw);
-            for (int i = 0; i < 3; i++) {
-                y2[i] = z[i], y2[3 + i] = ya[12 + i];
-                ye[3 + i] += uz[i], y1[3 + i] += vz[i], y1[i] += zw[i];
+    for (int a0 = 0; a0 < d; a0 += 4) { /* rows a0 ... a0 + 3 side by side, rows past d zero */
+        v4 ye[6] = {0}, y1[6] = {0}, y2[6] = {0};
+        for (int a = a0; a < d && a < a0 + 4; a++) {
+            const double *ya = y + a * n;
+            double e[6], o[6] = {0}, t[6] = {0}, z[3];
+            /* the outputs' adjoints: rotation eps_b, position R eps_t, angular velocity D1_b, velocity R
+             * (D1_t - v x eps_b), angular acceleration D2_b, acceleration R (D2_t - u x eps_b - v x D1_b
+             * + w x D1_t) */
+            mat_t_vec3(rotation, ya + 3, e);
+            for (int i = 0; i < 3; i++) e[3 + i] = ya[i];
+            if (derivatives >= 1) {
+                double vz[3];
+                mat_t_vec3(rotation, ya + 9, z);
+                cross(v_body, z, vz);
+                for (int i = 0; i < 3; i++) o[i] = z[i], o[3 + i] = ya[6 + i], e[3 + i] += vz[i];
             }
+            if (derivatives >= 2) {
+                double uz[3], vz[3], zw[3];
+                mat_t_vec3(rotation, ya + 15, z);
+                cross(u, z, uz);
+                cross(v_body, z, vz);
+                cross(z, omega, zw);
+                for (int i = 0; i < 3; i++) {
+                    t[i] = z[i], t[3 + i] = ya[12 + i];
+                    e[3 + i] += uz[i], o[3 + i] += vz[i], o[i] += zw[i];
+                }
+            }
+            for (int i = 0; i < 6; i++) ye[i][a - a0] = e[i], y1[i][a - a0] = o[i], y2[i][a - a0] = t[i];
         }
-        const int on_e = nonzero6(ye), on_2 = derivatives >= 2 && nonzero6(y2), on_1 = derivatives >= 1 && (on_2 || nonzero6(y1));
-        memset(row, 0, sizeof(double) * w);
+        const int on_e = vnonzero6(ye), on_2 = derivatives >= 2 && vnonzero6(y2), on_1 = derivatives >= 1 && (on_2 || vnonzero6(y1));
+        v4 columns[MAX_W];
+        for (int k = 0; k < w; k++) columns[k] = (v4){0};
         for (int j = steps - 1; j >= 0; j--) {
             const double *dj = relative + j * 6;
-            double y1p[6], h[6], g[6], next[6];
+            v4 y1p[6], h[6], g[6], next[6];
             memcpy(y1p, y1, sizeof y1p);
-            if (on_2) row_ad_add(dj, -dlam[j], y2, y1p);
+            if (on_2) vrow_ad_add(dj, -dlam[j], y2, y1p);
             memcpy(h, ye, sizeof h);
-            if (on_1) row_ad_add(c[j], 1.0, y1p, h);
-            if (on_2) row_ad_add(cd[j], 1.0, y2, h);
-            row_upper(ja[j], jb[j], h, g);
+            if (on_1) vrow_ad_add(c[j], 1.0, y1p, h);
+            if (on_2) vrow_ad_add(cd[j], 1.0, y2, h);
+            vrow_upper(ja[j], jb[j], h, g);
             for (int i = 0; i < 6; i++) g[i] *= lam[j];
             if (on_1)
                 for (int i = 0; i < 6; i++) g[i] += dlam[j] * y1p[i];
             if (on_2) {
                 for (int i = 0; i < 6; i++) g[i] += ddlam[j] * y2[i];
-                row_ad_add(xn[j], dlam[j], y2, g);
+                vrow_ad_add(xn[j], dlam[j], y2, g);
             }
             const double *e = earlier + j * 36, *l = later + j * 36;
             for (int k = 0; k < 6; k++) {
-                double se = 0.0, sl = 0.0;
-                for (int i = 0; i < 6; i++) se += g[i] * e[i * 6 + k], sl += g[i] * l[i * 6 + k];
-                row[6 * j + k] += se;
-                row[6 * j + 6 + k] += sl;
+                v4 se = g[0] * e[k], sl = g[0] * l[k];
+                for (int i = 1; i < 6; i++) se += g[i] * e[i * 6 + k], sl += g[i] * l[i * 6 + k];
+                columns[6 * j + k] += se;
+                columns[6 * j + 6 + k] += sl;
             }
-            if (on_e) row_upper(rt[j], sm[j], ye, next), memcpy(ye, next, sizeof next);
-            if (on_1) row_upper(rt[j], sm[j], y1p, y1);
-            if (on_2) row_upper(rt[j], sm[j], y2, next), memcpy(y2, next, sizeof next);
+            if (on_e) vrow_upper(rt[j], sm[j], ye, next), memcpy(ye, next, sizeof next);
+            if (on_1) vrow_upper(rt[j], sm[j], y1p, y1);
+            if (on_2) vrow_upper(rt[j], sm[j], y2, next), memcpy(y2, next, sizeof next);
         }
         if (on_e) {
-            double first[6];
-            row_upper(rt0, sm0, ye, first);
-            for (int i = 0; i < 6; i++) row[i] += first[i];
+            v4 first[6];
+            vrow_upper(rt0, sm0, ye, first);
+            for (int i = 0; i < 6; i++) columns[i] += first[i];
         }
+        for (int a = a0; a < d && a < a0 + 4; a++)
+            for (int k = 0; k < w; k++) out[a * stride + k] = columns[k][a - a0];
     }
 }
 
