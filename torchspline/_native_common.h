@@ -5,6 +5,10 @@
 #include <math.h>
 #include <string.h>
 
+/* Four doubles in one vector register (GCC's and clang's vector extension): the Gauss-Newton sums'
+ * tiles (_native_normal.c) and the reverse sweep's rows (_native_kernels.c). */
+typedef double v4 __attribute__((vector_size(32)));
+
 /* out = r v. */
 static inline void mat_vec3(const double *r, const double *v, double *out) {
     for (int i = 0; i < 3; i++) out[i] = r[i * 3] * v[0] + r[i * 3 + 1] * v[1] + r[i * 3 + 2] * v[2];

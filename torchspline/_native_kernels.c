@@ -122,6 +122,20 @@ static void add_cross_cols(const double *a, const double *in, double *out, int c
     }
 }
 
+/* xi's and dxi's values across one step (their Jacobians aside), for query_body and rows_body alike:
+ * with A = Ad(exp(step)^-1) = [[rt, sm], [0, rt]], carried = A xi and xi_new = carried + dlam d; with
+ * derivatives >= 1 also carried_dot = A dxi, v = ad_xi_new d and dxi_new = carried_dot + ddlam d + dlam v. */
+static inline __attribute__((always_inline)) void twist_step(const double *rt, const double *sm, const double *d, double dlam, double ddlam,
+                                                             int derivatives, const double *xi, const double *dxi, double *carried,
+                                                             double *xi_new, double *carried_dot, double *v, double *dxi_new) {
+    upper_vec(rt, sm, xi, carried);
+    for (int i = 0; i < 6; i++) xi_new[i] = carried[i] + dlam * d[i];
+    if (derivatives < 1) return;
+    upper_vec(rt, sm, dxi, carried_dot);
+    ad_vec(xi_new, d, v);
+    for (int i = 0; i < 6; i++) dxi_new[i] = carried_dot[i] + ddlam * d[i] + dlam * v[i];
+}
+
 static inline __attribute__((always_inline)) void query_body(const int steps, const int derivatives, const double *rotation0,
                                                              const double *position0, const double *relative, const double *earlier,
                                                              const double *later, const double *basis, long q, long queries,
@@ -168,20 +182,15 @@ static inline __attribute__((always_inline)) void query_body(const int steps, co
             eps = eps_new, eps_new = swap;
             eps_cols = width;
         }
-        double carried[6], xi_new[6];
-        upper_vec(rt, sm, xi, carried);
-        for (int i = 0; i < 6; i++) xi_new[i] = carried[i] + dlam * d[i];
+        double carried[6], xi_new[6], carried_dot[6], v[6], dxi_new[6];
+        twist_step(rt, sm, d, dlam, ddlam, derivatives, xi, dxi, carried, xi_new, carried_dot, v, dxi_new);
         if (derivatives >= 1) {
-            double carried_dot[6], dxi_new[6], v[6];
             if (jacobians) {
                 upper_cols(rt, sm, d_xi, d_xi_new, dxi_cols, wmax);
                 for (int i = 0; i < 6; i++)
                     for (int k = 0; k < 12; k++) d_xi_new[i * wmax + first + k] += dlam * dd[i * 12 + k];
                 ad_cols_add(carried, 1.0, eta, 12, d_xi_new + first, wmax, 12);
             }
-            upper_vec(rt, sm, dxi, carried_dot);
-            ad_vec(xi_new, d, v);
-            for (int i = 0; i < 6; i++) dxi_new[i] = carried_dot[i] + ddlam * d[i] + dlam * v[i];
             if (derivatives >= 2) {
                 double w1[6], w2[6], w3[6];
                 if (jacobians) {
@@ -295,9 +304,8 @@ void torchspline_spline_query(const SplineQueries *s, long q, double *rotation, 
 }
 
 /* Row-vector products for the reverse accumulation below, four rows at a time: component i of the
- * rows in y[i]. out (6) = y [[p, q], [0, p]] = [y_t p, y_t q + y_b p] (y_t, y_b the first and last
- * three components); y and out distinct. */
-typedef double v4 __attribute__((vector_size(32)));
+ * rows in y[i] (a v4 of _native_common.h). out (6) = y [[p, q], [0, p]] = [y_t p, y_t q + y_b p]
+ * (y_t, y_b the first and last three components); y and out distinct. */
 
 static inline __attribute__((always_inline)) void vrow_upper(const double *p, const double *q, const v4 *y, v4 *out) {
     for (int k = 0; k < 3; k++) {
@@ -354,7 +362,7 @@ static inline __attribute__((always_inline)) void rows_body(const int steps, con
     double rt[MAX_ORDER][9], sm[MAX_ORDER][9], ja[MAX_ORDER][9], jb[MAX_ORDER][9], c[MAX_ORDER][6], cd[MAX_ORDER][6], xn[MAX_ORDER][6];
     memcpy(rotation, rotation0, sizeof rotation);
     memcpy(position, position0, sizeof position);
-    for (int j = 0; j < steps; j++) { /* the values, as query_body's */
+    for (int j = 0; j < steps; j++) { /* the values, as query_body's (twist_step) */
         const double *dj = relative + j * 6;
         lam[j] = basis[(0 * steps + j) * queries + q], dlam[j] = basis[(1 * steps + j) * queries + q];
         ddlam[j] = basis[(2 * steps + j) * queries + q];
@@ -362,14 +370,9 @@ static inline __attribute__((always_inline)) void rows_body(const int steps, con
         advance(lam[j], dj, rotation, position, step, step_rotation, step_translation);
         adjoint_inverse_blocks(step_rotation, step_translation, rt[j], sm[j]);
         right_jacobian_se3_blocks(step, ja[j], jb[j]);
-        upper_vec(rt[j], sm[j], xi, c[j]);
-        for (int i = 0; i < 6; i++) xn[j][i] = c[j][i] + dlam[j] * dj[i];
-        if (derivatives >= 1) {
-            double v[6];
-            upper_vec(rt[j], sm[j], dxi, cd[j]);
-            ad_vec(xn[j], dj, v);
-            for (int i = 0; i < 6; i++) dxi[i] = cd[j][i] + ddlam[j] * dj[i] + dlam[j] * v[i];
-        }
+        double v[6], dxi_new[6];
+        twist_step(rt[j], sm[j], dj, dlam[j], ddlam[j], derivatives, xi, dxi, c[j], xn[j], cd[j], v, dxi_new);
+        if (derivatives >= 1) memcpy(dxi, dxi_new, sizeof dxi);
         memcpy(xi, xn[j], sizeof xi);
     }
     const double *v_body = xi, *omega = xi + 3;

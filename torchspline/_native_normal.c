@@ -106,8 +106,6 @@ static void row_jacobian(const Sizes *z, const Rows *rows, long m, Local *loc, d
     }
 }
 
-typedef double v4 __attribute__((vector_size(32)));
-
 static inline v4 load4(const double *p) {
     v4 x;
     memcpy(&x, p, sizeof x);
