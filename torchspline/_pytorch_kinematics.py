@@ -13,6 +13,7 @@ from __future__ import annotations
 import functools
 import importlib
 import importlib.util
+import sys
 from pathlib import Path
 from types import ModuleType
 
@@ -23,8 +24,6 @@ _MODULE = "pytorch_kinematics.transforms.rotation_conversions"
 def rotation_conversions() -> ModuleType:
     """The module ``pytorch_kinematics.transforms.rotation_conversions`` (the package's own where it was
     imported already)."""
-    import sys
-
     if _MODULE in sys.modules:
         return sys.modules[_MODULE]
     package = importlib.util.find_spec("pytorch_kinematics")  # finds the package without running it
