@@ -164,6 +164,22 @@ def reweighted_by_kernel(module, kernel, evaluate):
     return plain * kernel.derivatives(plain.detach().square().sum(-1, keepdim=True))[0].sqrt()
 
 
+class _NoLibrary:
+    """Stands in for ``torchspline._native._library``: any C function looked up fails the test."""
+
+    def __getattr__(self, name):
+        raise AssertionError(f"the C loop {name} ran")
+
+
+def torch_code_only(monkeypatch) -> None:
+    """Switch the C loops off (``TORCHSPLINE_NATIVE=0``), with a library stub that fails the test if one
+    runs anyway: what follows runs the torch code that a CUDA device runs."""
+    monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+    from torchspline import _native
+
+    monkeypatch.setattr(_native, "_library", _NoLibrary())
+
+
 class CountingLibrary:
     """A compiled library (``torchspline._native._library``) that counts the calls of each C function,
     in ``calls``: for tests that must see which C loops ran."""

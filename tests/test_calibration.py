@@ -4,9 +4,9 @@ EuRoC (tests/test_euroc.py) and on the demo's simulation (tests/test_cli.py)."""
 from __future__ import annotations
 
 import torch
-from helpers import masked_garbage
+from helpers import masked_garbage, torch_code_only
 
-from torchspline import _native, calibration
+from torchspline import calibration
 from torchspline.sim import camera_imu_scenario
 
 
@@ -48,13 +48,7 @@ def test_the_torch_code_gives_the_c_loops_answers(monkeypatch):
         return calibration.calibrate_camera_imu(s.imu_data, s.observations, s.rig.camera, s.imu.noise, rolling_shutter=True)
 
     native = calibrate()
-    monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
-
-    class Untouchable:
-        def __getattr__(self, name):
-            raise AssertionError(f"the C loop {name} ran")
-
-    monkeypatch.setattr(_native, "_library", Untouchable())
+    torch_code_only(monkeypatch)
     eager = calibrate()
     assert native.solver.iterations == eager.solver.iterations
     assert (native.T_cam_imu - eager.T_cam_imu).abs().max() < 1e-10

@@ -9,7 +9,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 import yaml
-from helpers import masked_garbage
+from helpers import masked_garbage, torch_code_only
 
 from torchspline import MocapSequence, SE3Spline, _native, calibrate_imu_to_mocap, mocap
 from torchspline.cli import main
@@ -76,13 +76,7 @@ def test_the_torch_code_gives_the_c_loops_answers(scenarios, batched, monkeypatc
     # runs (the loops apply to CPU tensors only): the same iterations and answers.
     sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
     monkeypatch.setattr(mocap, "_BATCH_LENGTH_RATIO", 0.0)
-    monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
-
-    class Untouchable:
-        def __getattr__(self, name):
-            raise AssertionError(f"the C loop {name} ran")
-
-    monkeypatch.setattr(_native, "_library", Untouchable())
+    torch_code_only(monkeypatch)
     eager = calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05)
     for a, b in zip(batched, eager):
         assert a.solver.iterations == b.solver.iterations
