@@ -14,6 +14,7 @@ import contextlib
 
 import pytest
 import torch
+from helpers import torch_code_only
 
 from torchspline import ConstantBias, Gravity, ImuIntrinsics, ImuMeasurements, ImuModel, MocapSequence, SplineBias, calibrate_imu_to_mocap
 from torchspline.calibration import calibrate_camera_imu
@@ -42,7 +43,7 @@ def code(request, monkeypatch):
     """The C loops (CPU float64 tensors), or the torch code that runs where they do not apply (on a
     CUDA device): each must create its tensors on the inputs' device."""
     if request.param == "torch":
-        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+        torch_code_only(monkeypatch)
     return request.param
 
 
