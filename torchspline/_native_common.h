@@ -39,21 +39,25 @@ static inline void hat(const double *v, double *m) {
     m[6] = -v[1]; m[7] = v[0];  m[8] = 0.0;
 }
 
-/* Ad(A^-1) of A = (r, t): [[r^T, [s]x r^T], [0, r^T]] with s = -r^T t. */
-static inline void adjoint_inverse(const double *r, const double *t, double *m) {
-    double rt[9], s[3];
+/* Ad(A^-1) of A = (r, t) is [[rt, sm], [0, rt]] with rt = r^T and sm = [s]x r^T, s = -r^T t: its blocks. */
+static inline void adjoint_inverse_blocks(const double *r, const double *t, double *rt, double *sm) {
+    double s[3], sh[9];
     for (int i = 0; i < 3; i++)
         for (int k = 0; k < 3; k++) rt[i * 3 + k] = r[k * 3 + i];
     for (int i = 0; i < 3; i++) s[i] = -(rt[i * 3] * t[0] + rt[i * 3 + 1] * t[1] + rt[i * 3 + 2] * t[2]);
-    double sh[9] = {0, -s[2], s[1], s[2], 0, -s[0], -s[1], s[0], 0};
+    hat(s, sh);
+    mul33(sh, rt, sm);
+}
+
+/* Ad(A^-1) of A = (r, t) as a 6 x 6 matrix m. */
+static inline void adjoint_inverse(const double *r, const double *t, double *m) {
+    double rt[9], sm[9];
+    adjoint_inverse_blocks(r, t, rt, sm);
     memset(m, 0, 36 * sizeof(double));
     for (int i = 0; i < 3; i++)
         for (int k = 0; k < 3; k++) {
-            double v = 0.0;
-            for (int l = 0; l < 3; l++) v += sh[i * 3 + l] * rt[l * 3 + k];
-            m[i * 6 + k] = rt[i * 3 + k];
-            m[i * 6 + 3 + k] = v;
-            m[(i + 3) * 6 + 3 + k] = rt[i * 3 + k];
+            m[i * 6 + k] = m[(i + 3) * 6 + 3 + k] = rt[i * 3 + k];
+            m[i * 6 + 3 + k] = sm[i * 3 + k];
         }
 }
 

@@ -34,22 +34,12 @@ static void advance(double lam, const double *d, double *rotation, double *posit
 }
 
 /* The 6 x 6 matrices of the recurrences are block upper triangular, and their products below skip the
- * zero blocks: Ad(A^-1) = [[rt, sm], [0, rt]] (rt = R^T, sm = [-R^T t]x R^T: adjoint_inverse), ad_x =
+ * zero blocks: Ad(A^-1) = [[rt, sm], [0, rt]] (rt = R^T, sm = [-R^T t]x R^T: adjoint_inverse_blocks), ad_x =
  * [[w^, v^], [0, w^]] for x = [v, w] (applied as cross products) and the right Jacobian [[a, b], [0, a]]
  * (right_jacobian_se3_blocks). Against the full 6 x 6 products (and copies of the step's matrices where
  * pointers are now swapped), 8 x 2,000 cubic queries on the 2-core CI VM, both builds alternating in one
  * process (medians of 21, one thread): 1.24-1.34x faster with two derivatives, 1.24-1.27x with one (with
  * its constant-size case in one_query), 1.10-1.14x with none; the results within 4e-16 relative. */
-
-/* Ad(A^-1)'s blocks rt and sm from A = (r, t). */
-static void adjoint_inverse_blocks(const double *r, const double *t, double *rt, double *sm) {
-    double s[3], sh[9];
-    for (int i = 0; i < 3; i++)
-        for (int k = 0; k < 3; k++) rt[i * 3 + k] = r[k * 3 + i];
-    for (int i = 0; i < 3; i++) s[i] = -(rt[i * 3] * t[0] + rt[i * 3 + 1] * t[1] + rt[i * 3 + 2] * t[2]);
-    hat(s, sh);
-    mul33(sh, rt, sm);
-}
 
 /* out (6 x stride) = [[p, q], [0, p]] in (6 rows of stride), columns 0 ... cols - 1; columns cols ...
  * stride - 1 of out zeroed. p, q 3 x 3; in and out distinct. */
