@@ -9,11 +9,11 @@ from torch import nn
 
 from torchspline import SE3Spline, _native
 from torchspline._term_linearisation import ClosedFormTerm
-from torchspline.errors import TorchsplineError
+from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.imu import ConstantBias, Gravity, ImuIntrinsics, ImuModel, ImuNoise, SplineBias
 from torchspline.lie import exp_se3
 from torchspline.records import ImuMeasurements
-from torchspline.residuals import ImuResidual, imu_term
+from torchspline.residuals import ImuResidual, imu_term, pose_term
 from torchspline.solvers._system import _global_parameters, _linearise
 from torchspline.spline import RdSpline
 
@@ -69,13 +69,15 @@ def imu_problem(batch: tuple[int, ...], free_gravity: bool = False, bias: str = 
 @pytest.mark.parametrize("batch", [(), (3,)], ids=["single", "batch"])
 @pytest.mark.parametrize("free_gravity", [False, True], ids=["direction", "free"])
 @pytest.mark.parametrize("native", [True, False], ids=["native", "torch"])
-def test_closed_form_imu_term_gives_the_forward_mode_system(batch, free_gravity, native, monkeypatch):
+@pytest.mark.parametrize("bias", ["constant", "spline"])
+def test_closed_form_imu_term_gives_the_forward_mode_system(batch, free_gravity, native, bias, monkeypatch):
     # Masked rows, the extrinsic's tangent away from zero with a lever arm (the angular acceleration
-    # and the rotation of the extrinsic both enter), the time shift through the query times; the
-    # closed form's C loop (torchspline._native.imu_linearised) and its torch code.
+    # and the rotation of the extrinsic both enter), the time shift through the query times, constant
+    # biases or spline biases (their control points' columns through the basis); the closed form's C
+    # loop (torchspline._native.imu_linearised) and its torch code.
     if not native:
         monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
-    objective, spline, imu, data = imu_problem(batch, free_gravity=free_gravity)
+    objective, spline, imu, data = imu_problem(batch, free_gravity=free_gravity, bias=bias)
     term = imu_term(data)
     assert objective.imu.linearised(spline, data) is not None
 
@@ -96,11 +98,11 @@ def test_closed_form_imu_term_with_frozen_parameters():
     assert_same_systems(objective, spline, term, lambda objective, trajectory: term(objective, trajectory))
 
 
-@pytest.mark.parametrize("case", ["spline bias", "intrinsics", "robust kernel"])
+@pytest.mark.parametrize("case", ["intrinsics", "robust kernel"])
 def test_no_closed_form_falls_back_to_forward_mode(case):
     from torchspline import Huber
 
-    objective, spline, imu, data = imu_problem((), bias="spline" if case == "spline bias" else "constant", intrinsics=case == "intrinsics")
+    objective, spline, imu, data = imu_problem((), intrinsics=case == "intrinsics")
     if case == "robust kernel":
         objective.imu = ImuResidual(imu, kernel=Huber(1.0))
     assert objective.imu.linearised(spline, data) is None
@@ -149,11 +151,12 @@ def test_a_closed_form_term_must_lead_with_the_batch_shape():
 
 @pytest.mark.parametrize("batch", [(), (2,)], ids=["single", "batch"])
 @pytest.mark.parametrize("frozen", [False, True], ids=["estimated", "frozen"])
-def test_native_imu_linearisation_equals_the_torch_code(batch, frozen, monkeypatch):
+@pytest.mark.parametrize("bias", ["constant", "spline"])
+def test_native_imu_linearisation_equals_the_torch_code(batch, frozen, bias, monkeypatch):
     # Every field, with row weights (as the mocap fit passes them) and without.
-    objective, spline, imu, data = imu_problem(batch, free_gravity=frozen)
+    objective, spline, imu, data = imu_problem(batch, free_gravity=frozen, bias=bias)
     if frozen:
-        for p in (imu.body_imu_tangent, imu.gravity.vector, imu.accelerometer_bias.value):
+        for p in (imu.body_imu_tangent, imu.gravity.vector, imu.accelerometer_bias.parameter):
             p.requires_grad_(False)
     calls = []
     original = _native.imu_linearised
@@ -183,8 +186,9 @@ def test_native_imu_linearisation_equals_the_torch_code(batch, frozen, monkeypat
     assert calls == [True, False, True, False]  # the C loop ran, and declined under TORCHSPLINE_NATIVE=0
 
 
-def test_native_imu_residuals_equal_the_torch_code(monkeypatch):
-    objective, spline, imu, data = imu_problem((2,))
+@pytest.mark.parametrize("bias", ["constant", "spline"])
+def test_native_imu_residuals_equal_the_torch_code(bias, monkeypatch):
+    objective, spline, imu, data = imu_problem((2,), bias=bias)
     with torch.no_grad():
         native = imu.residuals(spline, data.t_s, data.gyroscope, data.accelerometer)
         monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
@@ -197,3 +201,37 @@ def test_native_imu_residuals_equal_the_torch_code(monkeypatch):
     assert with_grad[1].requires_grad and torch.allclose(
         with_grad[1].detach(), expected[1], rtol=0, atol=1e-12 * float(expected[1].abs().max())
     )
+
+
+@pytest.mark.parametrize("batch", [(), (3,)], ids=["single", "batch"])
+@pytest.mark.parametrize("weight", ["none", "mask", "per-row"])
+@pytest.mark.parametrize("native", [True, False], ids=["native", "torch"])
+def test_closed_form_pose_term_gives_the_forward_mode_system(batch, weight, native, monkeypatch):
+    # Measured poses rotated up to about a radian from the spline's (J_r^-1 away from the identity),
+    # with no weight, a mask, or per-row factors; the C loop (_native.pose_residuals) and the torch code.
+    if not native:
+        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+    objective, spline, _, _ = imu_problem(batch)
+    gen = torch.Generator().manual_seed(3)
+    start, end = spline.time_range
+    t = torch.linspace(start, end, 50, dtype=F64)
+    with torch.no_grad():
+        measured = spline.evaluate(t, derivatives=0).pose @ exp_se3(0.5 * torch.randn(*batch, 50, 6, generator=gen, dtype=F64))
+    weights = {
+        "none": None,
+        "mask": torch.rand(*batch, 50, generator=gen) > 0.3,
+        "per-row": torch.rand(*batch, 50, 6, generator=gen, dtype=F64),
+    }[weight]
+    term = pose_term(t, measured, position_sigma_m=2e-3, rotation_sigma_rad=1e-2, weight=weights)
+    residual = term(objective, spline)
+    assert residual.shape == (*batch, 50, 6)
+    if weight == "mask":
+        assert (residual[~weights] == 0).all() and (residual[weights] != 0).all()
+    assert_same_systems(objective, spline, term, lambda objective, trajectory: term(objective, trajectory))
+
+
+def test_pose_term_refuses_a_weight_of_another_shape():
+    poses = torch.eye(4, dtype=F64).expand(2, 10, 4, 4)
+    t = torch.linspace(0.0, 1.0, 10, dtype=F64)
+    with pytest.raises(ShapeError, match=r"weight must have shape \(2, 10\) or \(2, 10, 6\)"):
+        pose_term(t, poses, position_sigma_m=1e-3, rotation_sigma_rad=1e-3, weight=torch.ones(10))

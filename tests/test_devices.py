@@ -21,9 +21,10 @@ from torchspline.calibration import calibrate_camera_imu
 from torchspline.fit import fit_pose_spline, fit_rd_spline
 from torchspline.fuse import fuse_tracks
 from torchspline.metrics import associate
+from torchspline.residuals import pose_term
 from torchspline.sim import camera_imu_scenario, mocap_scenario
 from torchspline.sim_tracks import tracks_scenario
-from torchspline.solvers import levenberg_marquardt
+from torchspline.solvers import ClosedFormTerm, levenberg_marquardt
 
 F64 = torch.float64
 
@@ -112,6 +113,40 @@ def test_implicit_gradient_spline_bias_and_imu_intrinsics():
         result = levenberg_marquardt(objective, spline, terms, max_iterations=3, differentiable=True)
         parameters = result.parameters
         (gradient,) = torch.autograd.grad(parameters["imu.accelerometer_bias.value"].sum(), weight)
+    assert on_cpu(gradient)
+
+
+def test_closed_form_terms_with_a_spline_bias(code):
+    """A differentiable solve through the closed-form pose and IMU terms (a spline bias's columns
+    through its basis, :meth:`~torchspline.SplineBias.jacobian`), then a gradient through it."""
+    s = mocap_scenario(duration_s=2.0, seed=3)
+    t_imu = s.imu_data.t_s[(s.imu_data.t_s > 0.1) & (s.imu_data.t_s < 1.9)]
+    keep = torch.isin(s.imu_data.t_s, t_imu)
+    gyroscope, accelerometer = s.imu_data.gyroscope[keep], s.imu_data.accelerometer[keep]
+    zeros = torch.zeros(len(t_imu), 3, dtype=F64)
+    with default_device_meta():
+        spline, _ = fit_pose_spline(s.t_poses_s, s.T_world_body, dt=0.1)
+        imu = ImuModel(
+            s.imu.noise,
+            gravity=Gravity(s.imu.gravity().detach().clone()),
+            gyroscope_bias=ConstantBias(zeros[0]),
+            accelerometer_bias=SplineBias(fit_rd_spline(t_imu, zeros, dt=0.5)),
+        )
+        objective = torch.nn.Module()
+        objective.trajectory, objective.imu = spline, imu
+        weight = torch.ones((), dtype=F64, device="cpu", requires_grad=True)
+
+        def imu_residuals(obj, trajectory):
+            return weight * torch.cat(obj.imu.residuals(trajectory, t_imu, gyroscope, accelerometer), -1)
+
+        def imu_linearisation(obj, trajectory):
+            return obj.imu.linearised_residuals(trajectory, t_imu, gyroscope, accelerometer, weight.detach().expand(len(t_imu), 6))
+
+        poses = pose_term(s.t_poses_s, s.T_world_body, position_sigma_m=1e-3, rotation_sigma_rad=1e-3)
+        prior = lambda obj, trajectory: obj.imu.accelerometer_bias.random_walk_residuals(1e-3)  # noqa: E731
+        terms = [poses, ClosedFormTerm(imu_residuals, imu_linearisation), prior]
+        result = levenberg_marquardt(objective, spline, terms, max_iterations=3, differentiable=True)
+        (gradient,) = torch.autograd.grad(result.parameters["imu.gyroscope_bias.value"].sum(), weight)
     assert on_cpu(gradient)
 
 

@@ -11,7 +11,7 @@ import torch
 import yaml
 from helpers import masked_garbage, torch_code_only
 
-from torchspline import MocapSequence, SE3Spline, _native, calibrate_imu_to_mocap, mocap
+from torchspline import MocapSequence, SE3Spline, _native, calibrate_imu_to_mocap, mocap, residuals
 from torchspline.cli import main
 from torchspline.errors import InitialisationError
 from torchspline.fit import fit_pose_spline
@@ -318,9 +318,9 @@ def test_native_pose_rows_equal_the_torch_code(error, monkeypatch):
     weight[0, :5] = 0.0
     sigmas = (5e-4, 2e-3)
     with torch.no_grad():
-        native = [mocap._pose_rows(pose, measured, weight, sigmas, jacobians) for jacobians in (False, True)]
+        native = [residuals.pose_rows(pose, measured, weight, sigmas, jacobians) for jacobians in (False, True)]
         monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
-        eager = [mocap._pose_rows(pose, measured, weight, sigmas, jacobians) for jacobians in (False, True)]
+        eager = [residuals.pose_rows(pose, measured, weight, sigmas, jacobians) for jacobians in (False, True)]
         monkeypatch.delenv("TORCHSPLINE_NATIVE")
     assert native[0][1] is None and eager[0][1] is None
     for got, want in [(native[0][0], eager[0][0]), *zip(native[1], eager[1])]:

@@ -393,7 +393,7 @@ def pose_residuals(
 ) -> tuple[torch.Tensor, torch.Tensor | None] | None:
     """The mocap pose term's weighted residuals ``(B, R, 6)`` (position, rotation) and, with
     ``jacobians``, their derivatives ``(B, R, 6, 6)`` in the spline outputs ``[e, p]`` (as
-    ``torchspline.mocap._pose_rows``) by the C loop (``_native_control.c``), or None where it does
+    ``torchspline.residuals.pose_rows``) by the C loop (``_native_control.c``), or None where it does
     not apply (as for :func:`se3_local_jacobians`).
 
     Args:

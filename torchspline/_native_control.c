@@ -145,7 +145,7 @@ int torchspline_se3_relative_linearisation(long batch, long knots, int threads, 
     return 0;
 }
 
-/* The mocap pose term (mocap._pose_rows): per row m of R, the spline's rotation (3, 3) and position
+/* The mocap pose term (residuals.pose_rows): per row m of R, the spline's rotation (3, 3) and position
  * (3), the measured pose (4, 4) and the row's weights (6); residual (6) = [(p - p_m) / s_p,
  * log(R_m^T R) / s_r] times the weights, and with d_outputs not NULL its Jacobian (6, 6) in the spline
  * outputs [e, p] (R = R_0 (I + [e]x)): [[0, I / s_p], [J_r^-1(log(R_m^T R)) / s_r, 0]], rows times the

@@ -209,6 +209,16 @@ class ConstantBias(nn.Module):
         """A constant bias has no random-walk term: an empty ``(..., 0, 3)`` tensor."""
         return self.value.new_zeros(*self.value.shape[:-1], 0, 3)
 
+    @property
+    def parameter(self) -> nn.Parameter:
+        """The bias's parameter, ``value`` ``(..., 3)``."""
+        return self.value
+
+    def jacobian(self, t_imu: torch.Tensor) -> torch.Tensor:
+        """The bias at IMU times ``(..., M)`` differentiated in :attr:`parameter`: the identity, ``(..., M, 3, 3)``."""
+        eye = torch.eye(3, dtype=self.value.dtype, device=self.value.device)
+        return eye.expand(*broadcast_shapes(self.value.shape[:-1], t_imu.shape[:-1]), t_imu.shape[-1], 3, 3)
+
 
 class SplineBias(nn.Module):
     r"""A time-varying bias: a Euclidean B-spline in IMU time with a random-walk prior.
@@ -241,6 +251,20 @@ class SplineBias(nn.Module):
         rate = spline.evaluate(t, derivatives=1).first_derivative
         scale = (0.5 * weights * spline.dt).repeat(spline.num_segments).sqrt().to(rate)
         return rate * scale.unsqueeze(-1) / max(random_walk, 1e-300)
+
+    @property
+    def parameter(self) -> nn.Parameter:
+        """The bias's parameter, the spline's ``control_points`` ``(..., K, 3)``."""
+        return self.spline.control_points
+
+    def jacobian(self, t_imu: torch.Tensor) -> torch.Tensor:
+        r"""The bias at IMU times ``(..., M)`` differentiated in :attr:`parameter` flattened over its
+        ``(K, 3)``, ``(..., M, 3, 3 K)``: :math:`b(t) = \sum_k w_k(t)\, c_k` is linear in the control
+        points, so component i of sample t reads column ``3 k + i`` with weight :math:`w_k(t)`, the
+        spline's basis at t (:meth:`~torchspline.RdSpline.basis_weights`)."""
+        weights = self.spline.basis_weights(t_imu)  # (..., M, K)
+        eye = torch.eye(3, dtype=weights.dtype, device=weights.device)
+        return (weights[..., None, :, None] * eye[:, None, :]).flatten(-2)
 
 
 def _gauss_legendre(n: int) -> list[list[float]]:
@@ -436,7 +460,7 @@ class ImuModel(nn.Module):
         """
         _check_measurements(t_imu, gyroscope, accelerometer)
         evaluation = self._evaluate(trajectory, t_imu)
-        native = self._native_rows(evaluation, gyroscope, accelerometer, None, jacobians=False)
+        native = self._native_rows(evaluation, t_imu, gyroscope, accelerometer, None, jacobians=False)
         if native is not None:
             return native.residual[..., :3], native.residual[..., 3:]
         return self._whitened(self._kinematics_of(evaluation).prediction, t_imu, gyroscope, accelerometer)
@@ -493,16 +517,18 @@ class ImuModel(nn.Module):
 
         Returns:
             A :class:`~torchspline._term_linearisation.TermLinearisation` over the parameters that
-            require grad, or None with IMU intrinsics or a :class:`SplineBias` (no closed form here).
+            require grad (a :class:`SplineBias`'s control points through its basis,
+            :meth:`SplineBias.jacobian`), or None with IMU intrinsics (no closed form here).
         """
-        constant = isinstance(self.gyroscope_bias, ConstantBias) and isinstance(self.accelerometer_bias, ConstantBias)
-        if self.intrinsics is not None or not constant:
+        if self.intrinsics is not None:
             return None
         _check_measurements(t_imu, gyroscope, accelerometer)
         evaluation = self._evaluate(trajectory, t_imu)
-        native = self._native_rows(evaluation, gyroscope, accelerometer, weight, jacobians=True)
+        native = self._native_rows(evaluation, t_imu, gyroscope, accelerometer, weight, jacobians=True)
         if native is not None:
-            return self._assembled(native)
+            # The C loop's bias blocks are a constant bias's; a spline bias's come from its basis.
+            spline_blocks = self._bias_blocks(t_imu, native.residual.shape[:-1], weight, splines_only=True)
+            return self._assembled(native._replace(**spline_blocks))
         kinematics = self._kinematics_of(evaluation)
         residual = torch.cat(self._whitened(kinematics.prediction, t_imu, gyroscope, accelerometer), -1)
         out, lever, y = kinematics.evaluation, kinematics.lever, kinematics.specific_force_body
@@ -537,15 +563,31 @@ class ImuModel(nn.Module):
         if self._gravity_parameter().requires_grad:
             accel_gravity = -(d_acceleration @ self.gravity.jacobian().detach().to(dtype).unsqueeze(-3))
             d_gravity = torch.cat([accel_gravity.new_zeros(accel_gravity.shape), accel_gravity], -2)
-        eye = torch.eye(3, dtype=dtype, device=residual.device)
-        d_biases: list[torch.Tensor | None] = [None, None]
-        for i, (bias, sigma) in enumerate(((self.gyroscope_bias.value, sigma_g), (self.accelerometer_bias.value, sigma_a))):
-            if bias.requires_grad:
-                block = (eye / sigma).expand(*rows, 3, 3)
-                zero = block.new_zeros(block.shape)
-                d_biases[i] = torch.cat([block, zero] if i == 0 else [zero, block], -2)
-        found = self._assembled(_native.ImuRows(residual, d_outputs, d_extrinsic, d_gravity, *d_biases))
+        found = _native.ImuRows(residual, d_outputs, d_extrinsic, d_gravity, None, None)._replace(**self._bias_blocks(t_imu, rows, None))
+        found = self._assembled(found)
         return found if weight is None else found.scaled(weight)
+
+    def _bias_blocks(
+        self, t_imu: torch.Tensor, rows: tuple[int, ...], weight: torch.Tensor | None, splines_only: bool = False
+    ) -> dict[str, torch.Tensor | None]:
+        """The whitened residuals' Jacobians ``(*rows, 6, P)`` in each bias's parameter that requires
+        grad (:meth:`ConstantBias.jacobian`, :meth:`SplineBias.jacobian`; zero in the other sensor's
+        three rows), times ``weight`` ``(*rows, 6)`` where given, as :class:`~torchspline._native.ImuRows`
+        fields; with ``splines_only``, the spline biases' alone."""
+        sigmas = (self.noise.gyroscope_sigma, self.noise.accelerometer_sigma)
+        blocks = {}
+        for i, (name, bias) in enumerate((("d_gyroscope_bias", self.gyroscope_bias), ("d_accelerometer_bias", self.accelerometer_bias))):
+            if splines_only and not isinstance(bias, SplineBias):
+                continue
+            if not bias.parameter.requires_grad:
+                blocks[name] = None
+                continue
+            block = bias.jacobian(t_imu).detach()
+            block = block.expand(*rows, *block.shape[-2:]) / sigmas[i]
+            zero = block.new_zeros(block.shape)
+            block = torch.cat([block, zero] if i == 0 else [zero, block], -2)
+            blocks[name] = block if weight is None else block * weight.unsqueeze(-1)
+        return blocks
 
     def _gravity_parameter(self) -> nn.Parameter:
         """Gravity's parameter: the vector when free, else the direction's tangent."""
@@ -558,8 +600,8 @@ class ImuModel(nn.Module):
         blocks = [
             (self.body_imu_tangent, rows.d_extrinsic),
             (self._gravity_parameter(), rows.d_gravity),
-            (self.gyroscope_bias.value, rows.d_gyroscope_bias),
-            (self.accelerometer_bias.value, rows.d_accelerometer_bias),
+            (self.gyroscope_bias.parameter, rows.d_gyroscope_bias),
+            (self.accelerometer_bias.parameter, rows.d_accelerometer_bias),
         ]
         parameters = [(p, block) for p, block in blocks if p.requires_grad]
         residual = rows.residual
@@ -567,13 +609,19 @@ class ImuModel(nn.Module):
         return TermLinearisation(residual, rows.d_outputs, _IMU_OUTPUTS, parameters, query_time)
 
     def _native_rows(
-        self, out: SplineEvaluation, gyroscope: torch.Tensor, accelerometer: torch.Tensor, weight: torch.Tensor | None, jacobians: bool
+        self,
+        out: SplineEvaluation,
+        t_imu: torch.Tensor,
+        gyroscope: torch.Tensor,
+        accelerometer: torch.Tensor,
+        weight: torch.Tensor | None,
+        jacobians: bool,
     ) -> _native.ImuRows | None:
-        """The residuals (and with ``jacobians`` their closed-form Jacobians) by the C loop, reshaped
-        to the samples' batch ``(..., M, ...)``; None where it does not apply (grad mode on, IMU
-        intrinsics, a :class:`SplineBias`, or what :func:`torchspline._native.imu_linearised` declines)."""
-        constant = isinstance(self.gyroscope_bias, ConstantBias) and isinstance(self.accelerometer_bias, ConstantBias)
-        if torch.is_grad_enabled() or self.intrinsics is not None or not constant:
+        """The residuals (and with ``jacobians`` their closed-form Jacobians, a spline bias's blocks
+        those of a constant one) by the C loop, reshaped to the samples' batch ``(..., M, ...)``; None
+        where it does not apply (grad mode on, IMU intrinsics, or what
+        :func:`torchspline._native.imu_linearised` declines)."""
+        if torch.is_grad_enabled() or self.intrinsics is not None:
             return None
         rotation_wb = out.pose[..., :3, :3]
         *batch, rows = broadcast_shapes(rotation_wb.shape[:-2], gyroscope.shape[:-1], accelerometer.shape[:-1])
@@ -589,12 +637,17 @@ class ImuModel(nn.Module):
 
         rates = (out.angular_velocity_body, out.angular_acceleration_body, out.acceleration_world)
         evaluation = [rows_of(rotation_wb, 2)] + [rows_of(x, 1) for x in rates]
-        measured = [rows_of(x, 1) for x in (gyroscope, accelerometer)]
+        # A spline bias enters as the readings less its values (the residuals are linear in the bias),
+        # the loop's constant bias then zero; its Jacobian blocks come from _bias_blocks.
+        biases = (self.gyroscope_bias, self.accelerometer_bias)
+        readings = [x if isinstance(bias, ConstantBias) else x - bias(t_imu) for x, bias in zip((gyroscope, accelerometer), biases)]
+        measured = [rows_of(x, 1) for x in readings]
         dtype = rotation_wb.dtype
         weights = rows_of(torch.ones(6, dtype=dtype, device=rotation_wb.device) if weight is None else weight, 1)
         body_imu = self.T_body_imu().detach().to(dtype)
         parts = [per_sequence(body_imu[..., :3, :3], 2), per_sequence(body_imu[..., :3, 3], 1), per_sequence(self.gravity().to(dtype), 1)]
-        parts += [per_sequence(bias.value.to(dtype), 1) for bias in (self.gyroscope_bias, self.accelerometer_bias)]
+        values = [b.value if isinstance(b, ConstantBias) else b.parameter.new_zeros(b.parameter.shape[:-2] + (3,)) for b in biases]
+        parts += [per_sequence(value.to(dtype), 1) for value in values]
         left = None
         if jacobians and self.body_imu_tangent.requires_grad:
             left = per_sequence(right_jacobian_se3(-self.body_imu_tangent.detach()).to(dtype), 2)

@@ -36,7 +36,6 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from . import _native
 from ._term_linearisation import ClosedFormTerm, TermLinearisation
 from ._validation import check_positive
 from .calibration import data_margin_s
@@ -44,8 +43,9 @@ from .errors import InitialisationError, TorchsplineError
 from .fit import _knot_layout, fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
 from .initialisation import START_TOLERANCE, InitialImu, initialise_imus_on_trajectories
-from .lie import log_so3, pose_from_parts, right_jacobian_inverse_so3
+from .lie import pose_from_parts
 from .records import ImuMeasurements, MocapSequence, stack_padded
+from .residuals import pose_residuals, pose_rows
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
 
@@ -205,35 +205,6 @@ class _MocapObjective(nn.Module):
         self.imu = imu
 
 
-def _pose_residuals(pose: torch.Tensor, measured: torch.Tensor, position_sigma_m: float, rotation_sigma_rad: float) -> torch.Tensor:
-    position = (pose[..., :3, 3] - measured[..., :3, 3]) / position_sigma_m
-    rotation = log_so3(measured[..., :3, :3].mT @ pose[..., :3, :3]) / rotation_sigma_rad
-    return torch.cat([position, rotation], -1)
-
-
-def _pose_rows(
-    pose: torch.Tensor, measured: torch.Tensor, weight: torch.Tensor, sigmas: tuple[float, float], jacobians: bool
-) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """The pose term's residuals times ``weight`` ``(B, R, 6)`` and, with ``jacobians``, their
-    derivatives ``(B, R, 6, 6)`` in the spline outputs ``[e, p]``, from the spline's poses ``(B, R, 4,
-    4)`` and the measured ones: by the C loop where it applies (``_native.pose_residuals``; the torch
-    code's some 70 small operations per call took about a sixth of a single 10 s fit).
-
-    In the rotation error e (R = R_0 (I + [e]x)) and the position: log(R_m^T R_0 exp(e)) moves by
-    J_r^-1(log(R_m^T R_0)) e."""
-    native = _native.pose_residuals(pose, measured, weight, sigmas, jacobians)
-    if native is not None:
-        return native
-    residual = _pose_residuals(pose, measured, *sigmas)
-    if not jacobians:
-        return residual * weight, None
-    rotation = right_jacobian_inverse_so3(residual[..., 3:] * sigmas[1]) / sigmas[1]
-    position = torch.eye(3, dtype=residual.dtype, device=residual.device).expand_as(rotation) / sigmas[0]
-    zeros = torch.zeros_like(rotation)
-    d_outputs = torch.cat([torch.cat([zeros, position], -1), torch.cat([rotation, zeros], -1)], -2)
-    return residual * weight, d_outputs * weight.unsqueeze(-1)
-
-
 def _solve(
     prepared: list[_Prepared],
     noise: ImuNoise,
@@ -287,11 +258,11 @@ def _solve(
 
     def pose_term(obj: _MocapObjective, traj, rows: slice) -> torch.Tensor:
         pose = traj.evaluate(t_poses[:, rows], derivatives=0).pose
-        return _pose_rows(pose, measured[:, rows], pose_factor(rows), pose_sigmas, jacobians=False)[0]
+        return pose_rows(pose, measured[:, rows], pose_factor(rows), pose_sigmas, jacobians=False)[0]
 
     def pose_linearisation(obj: _MocapObjective, traj, rows: slice) -> TermLinearisation:
         pose = traj.evaluate(t_poses[:, rows], derivatives=0).pose
-        residual, d_outputs = _pose_rows(pose, measured[:, rows], pose_factor(rows), pose_sigmas, jacobians=True)
+        residual, d_outputs = pose_rows(pose, measured[:, rows], pose_factor(rows), pose_sigmas, jacobians=True)
         return TermLinearisation(residual, d_outputs, (0, 1, 2, 3, 4, 5), [], [])
 
     def imu_term(obj: _MocapObjective, traj, rows: slice) -> torch.Tensor:
@@ -304,17 +275,17 @@ def _solve(
     # Rows in chunks: the solver linearises one term at a time, so its working memory follows the chunk
     # rather than the recordings' lengths.
     chunk = _CHUNK_ROWS if device.type != "cpu" else max(_MIN_SEQUENCE_ROWS, _CHUNK_ROWS // len(prepared))
-    pose_rows = [slice(i, i + chunk) for i in range(0, t_poses.shape[1], chunk)]
-    terms = [ClosedFormTerm(functools.partial(pose_term, rows=r), functools.partial(pose_linearisation, rows=r)) for r in pose_rows]
-    imu_rows = [slice(i, i + chunk) for i in range(0, t_imu.shape[1], chunk)]
-    terms += [ClosedFormTerm(functools.partial(imu_term, rows=r), functools.partial(imu_linearisation, rows=r)) for r in imu_rows]
+    pose_chunks = [slice(i, i + chunk) for i in range(0, t_poses.shape[1], chunk)]
+    terms = [ClosedFormTerm(functools.partial(pose_term, rows=r), functools.partial(pose_linearisation, rows=r)) for r in pose_chunks]
+    imu_chunks = [slice(i, i + chunk) for i in range(0, t_imu.shape[1], chunk)]
+    terms += [ClosedFormTerm(functools.partial(imu_term, rows=r), functools.partial(imu_linearisation, rows=r)) for r in imu_chunks]
 
     def block_rms() -> torch.Tensor:
         """Per sequence, the RMS per component of the four blocks' residuals in units of their
         configured sigmas, ``(B, 4)``: position, rotation, gyroscope, accelerometer."""
         with torch.no_grad():
             pose = trajectory.evaluate(t_poses, derivatives=0).pose
-            pose_r = _pose_residuals(pose, measured, position_sigma_m, rotation_sigma_rad).square() * pose_weight
+            pose_r = pose_residuals(pose, measured, position_sigma_m, rotation_sigma_rad).square() * pose_weight
             imu_r = torch.cat(model.residuals(trajectory, t_imu, gyroscope, accelerometer), -1).square() * imu_weight
             pose_n, imu_n = 3 * pose_mask.sum(-1, keepdim=True), 3 * imu_mask.sum(-1, keepdim=True)
             blocks = [

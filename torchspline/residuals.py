@@ -18,12 +18,13 @@ from typing import Literal, NamedTuple
 import torch
 from torch import nn
 
+from . import _native
 from ._term_linearisation import ClosedFormTerm, LandmarkLinearisation, TermLinearisation
-from ._validation import broadcast_shapes, check_positive
+from ._validation import broadcast_shapes, check_positive, check_shape
 from .camera import CameraModel
-from .errors import TorchsplineError
+from .errors import ShapeError, TorchsplineError
 from .imu import ImuModel
-from .lie import inverse_se3
+from .lie import inverse_se3, log_so3, right_jacobian_inverse_so3
 from .records import FeatureTracks, ImuMeasurements, TargetObservations
 from .rig import CameraRig, RowTime
 from .spline import SE3Spline, SplitSpline
@@ -39,6 +40,9 @@ __all__ = [
     "SplineFusionObjective",
     "imu_term",
     "target_term",
+    "pose_residuals",
+    "pose_rows",
+    "pose_term",
     "reduce_residuals",
 ]
 
@@ -210,6 +214,93 @@ def imu_term(data: ImuMeasurements) -> ClosedFormTerm:
 
     def linearise(objective: nn.Module, trajectory) -> TermLinearisation | None:
         return objective.imu.linearised(trajectory, data)
+
+    return ClosedFormTerm(residuals, linearise)
+
+
+def pose_residuals(pose: torch.Tensor, measured: torch.Tensor, position_sigma_m: float, rotation_sigma_rad: float) -> torch.Tensor:
+    """Whitened residuals of poses ``T_world_body`` ``(..., M, 4, 4)`` against measured ones (motion
+    capture, ``(..., M, 4, 4)``): ``[(p - p_m) / sigma_p, log(R_m^T R) / sigma_r]``, ``(..., M, 6)``
+    (metres and radians over their sigmas; the rotation error in the body frame)."""
+    position = (pose[..., :3, 3] - measured[..., :3, 3]) / position_sigma_m
+    rotation = log_so3(measured[..., :3, :3].mT @ pose[..., :3, :3]) / rotation_sigma_rad
+    return torch.cat([position, rotation], -1)
+
+
+def pose_rows(
+    pose: torch.Tensor, measured: torch.Tensor, weight: torch.Tensor, sigmas: tuple[float, float], jacobians: bool
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """:func:`pose_residuals` times ``weight`` ``(..., M, 6)`` and, with ``jacobians``, their
+    derivatives ``(..., M, 6, 6)`` in the spline outputs ``[e, p]``, from the spline's poses and the
+    measured ones (``(..., M, 4, 4)`` each, the same shape; ``sigmas`` the position's and the
+    rotation's): by the C loop where it applies (``_native.pose_residuals``; the torch code's some 70
+    small operations per call took about a sixth of a single 10 s mocap fit).
+
+    In the rotation error e (R = R_0 (I + [e]x)) and the position: log(R_m^T R_0 exp(e)) moves by
+    J_r^-1(log(R_m^T R_0)) e."""
+    native = _native.pose_residuals(pose, measured, weight, sigmas, jacobians)
+    if native is not None:
+        return native
+    residual = pose_residuals(pose, measured, *sigmas)
+    if not jacobians:
+        return residual * weight, None
+    rotation = right_jacobian_inverse_so3(residual[..., 3:] * sigmas[1]) / sigmas[1]
+    position = torch.eye(3, dtype=residual.dtype, device=residual.device).expand_as(rotation) / sigmas[0]
+    zeros = torch.zeros_like(rotation)
+    d_outputs = torch.cat([torch.cat([zeros, position], -1), torch.cat([rotation, zeros], -1)], -2)
+    return residual * weight, d_outputs * weight.unsqueeze(-1)
+
+
+def pose_term(
+    t_s: torch.Tensor,
+    T_world_body: torch.Tensor,
+    *,
+    position_sigma_m: float,
+    rotation_sigma_rad: float,
+    weight: torch.Tensor | None = None,
+) -> ClosedFormTerm:
+    """The solver term (:mod:`torchspline.solvers.lm`) of measured poses: :func:`pose_residuals` of
+    the trajectory at spline times ``t_s`` (``(M,)`` or ``(*B, M)``, float64 s) against
+    ``T_world_body`` ``(*B, M, 4, 4)``, times ``weight`` (``(*B, M)`` or ``(*B, M, 6)``: a mask, or
+    per-row factors; default 1), ``(*B, M, 6)``; linearised in closed form (:func:`pose_rows`).
+
+    Example:
+        >>> from torchspline.lie import exp_se3
+        >>> from torchspline.solvers import levenberg_marquardt
+        >>> t = torch.linspace(0.0, 1.0, 21, dtype=torch.float64)
+        >>> measured = exp_se3(torch.stack([t, 0 * t, 0 * t, 0 * t, 0 * t, 0.5 * t], -1))
+        >>> objective = torch.nn.Module()
+        >>> objective.trajectory = SE3Spline.from_poses(torch.eye(4, dtype=torch.float64).repeat(8, 1, 1), dt=0.2)
+        >>> term = pose_term(t, measured, position_sigma_m=1e-3, rotation_sigma_rad=1e-3)
+        >>> result = levenberg_marquardt(objective, objective.trajectory, [term])
+        >>> bool(term(objective, objective.trajectory).abs().max() < 1e-3)
+        True
+    """
+    check_shape(T_world_body, "T_world_body", ("...", "M", 4, 4))
+    sigmas = (
+        check_positive(position_sigma_m, "position_sigma_m", " in metres", TorchsplineError),
+        check_positive(rotation_sigma_rad, "rotation_sigma_rad", " in radians", TorchsplineError),
+    )
+    rows_shape = tuple(T_world_body.shape[:-2])
+    if weight is None:
+        weight = T_world_body.new_ones(*rows_shape, 6)
+    elif tuple(weight.shape) == rows_shape:
+        weight = weight.to(T_world_body.dtype).unsqueeze(-1)
+    elif tuple(weight.shape) == (*rows_shape, 6):
+        weight = weight.to(T_world_body.dtype)
+    else:
+        raise ShapeError(f"weight must have shape {rows_shape} or {(*rows_shape, 6)} (T_world_body's rows), got {tuple(weight.shape)}")
+
+    def rows(trajectory, jacobians: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        pose = trajectory.evaluate(t_s, derivatives=0).pose
+        return pose_rows(pose, T_world_body.expand_as(pose), weight.expand(*pose.shape[:-2], 6), sigmas, jacobians)
+
+    def residuals(objective: nn.Module, trajectory) -> torch.Tensor:
+        return rows(trajectory, False)[0]
+
+    def linearise(objective: nn.Module, trajectory) -> TermLinearisation:
+        residual, d_outputs = rows(trajectory, True)
+        return TermLinearisation(residual, d_outputs, _POSE_OUTPUTS, [], [])
 
     return ClosedFormTerm(residuals, linearise)
 

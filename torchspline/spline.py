@@ -638,6 +638,22 @@ class RdSpline(_UniformSpline):
         rows = blending_rows(self.order, False)
         return RdEvaluation(*_KERNELS["rd"](x, self.control_points, rows, self.dt, derivatives))
 
+    def basis_weights(self, t: torch.Tensor | float | list[float]) -> torch.Tensor:
+        """The weights ``w`` ``(..., M, K)`` with ``value = w @ control_points`` at times ``t`` (as for
+        :meth:`evaluate`): each row holds the ``order`` basis values of its segment, zeros elsewhere.
+        They are the value's derivatives in the control points, which do not depend on them (the
+        kernel run on the identity as control points, so they are its numbers exactly).
+
+        Example:
+            >>> spline = RdSpline(torch.randn(6, 3, dtype=torch.float64), dt=0.5)
+            >>> t = torch.tensor([0.1, 1.2], dtype=torch.float64)
+            >>> bool(torch.allclose(spline.basis_weights(t) @ spline.control_points, spline.evaluate(t).value))
+            True
+        """
+        x = self.normalised_time(t).to(self.control_points.device)
+        eye = torch.eye(self.num_knots, dtype=self.control_points.dtype, device=self.control_points.device)
+        return _KERNELS["rd"](x, eye, blending_rows(self.order, False), self.dt, 0)[0]
+
     def forward(self, t: torch.Tensor, derivatives: int = 0) -> RdEvaluation:
         """Same as :meth:`evaluate`."""
         return self.evaluate(t, derivatives)

@@ -1,5 +1,6 @@
 """Solvers that use the structure of spline problems."""
 
+from .._term_linearisation import ClosedFormTerm, TermLinearisation
 from .banded import (
     BlockBandedMatrix,
     block_banded_cholesky,
@@ -29,4 +30,6 @@ __all__ = [
     "implicit_parameters",
     "unrolled_gauss_newton",
     "call_with_parameters",
+    "ClosedFormTerm",
+    "TermLinearisation",
 ]
