@@ -21,8 +21,9 @@ from torch import nn
 from torchspline import ConstantBias, Gravity, ImuModel, RdSpline, SE3Spline, SplineBias
 from torchspline.fit import fit_pose_spline
 from torchspline.imu import STANDARD_GRAVITY
-from torchspline.lie import log_so3
+from torchspline.residuals import pose_term
 from torchspline.sim import mocap_scenario
+from torchspline.solvers import ClosedFormTerm
 
 F64 = torch.float64
 DURATION_S = 10.0
@@ -165,7 +166,9 @@ def initial_objective(data: Sequences, drifting_bias: bool = True) -> Objective:
 
 
 def terms(data: Sequences, log_sigma_scale: torch.Tensor, gyroscope=None, accelerometer=None):
-    """The solver's residual terms.
+    """The solver's residual terms: the poses and the IMU readings as closed-form terms (the solver
+    linearises them by their closed forms, the implicit gradient differentiates their residuals), the
+    bias random walk as a plain function (forward mode).
 
     Args:
         log_sigma_scale: ``(3,)`` log factors on the configured gyroscope and accelerometer noise and
@@ -174,23 +177,22 @@ def terms(data: Sequences, log_sigma_scale: torch.Tensor, gyroscope=None, accele
     """
     gyroscope = data.gyroscope if gyroscope is None else gyroscope
     accelerometer = data.accelerometer if accelerometer is None else accelerometer
-    pose_weight = data.visible.unsqueeze(-1).to(F64)
     scale = torch.exp(-log_sigma_scale)
+    sigmas = {"position_sigma_m": POSITION_SIGMA_M, "rotation_sigma_rad": ROTATION_SIGMA_RAD}
+    poses = pose_term(data.t_poses, data.poses, weight=data.visible, **sigmas)
 
-    def pose_term(obj, trajectory):
-        pose = trajectory.evaluate(data.t_poses, derivatives=0).pose
-        position = (pose[..., :3, 3] - data.poses[..., :3, 3]) / POSITION_SIGMA_M
-        rotation = log_so3(data.poses[..., :3, :3].mT @ pose[..., :3, :3]) / ROTATION_SIGMA_RAD
-        return torch.cat([position, rotation], -1) * pose_weight
-
-    def imu_term(obj, trajectory):
+    def imu_residuals(obj, trajectory):
         r_gyroscope, r_accelerometer = obj.imu.residuals(trajectory, data.t_imu, gyroscope, accelerometer)
         return torch.cat([r_gyroscope * scale[0], r_accelerometer * scale[1]], -1)
+
+    def imu_linearisation(obj, trajectory):
+        weight = scale[[0, 0, 0, 1, 1, 1]].detach().expand(*gyroscope.shape[:-1], 6)
+        return obj.imu.linearised_residuals(trajectory, data.t_imu, gyroscope, accelerometer, weight)
 
     def bias_term(obj, trajectory):
         return obj.imu.accelerometer_bias.random_walk_residuals(data.noise.accelerometer_random_walk) * scale[2]
 
-    return [pose_term, imu_term, bias_term]
+    return [poses, ClosedFormTerm(imu_residuals, imu_linearisation), bias_term]
 
 
 def gap_positions(objective: Objective, parameters, data: Sequences) -> torch.Tensor:
