@@ -166,9 +166,9 @@ def initial_objective(data: Sequences, drifting_bias: bool = True) -> Objective:
 
 
 def terms(data: Sequences, log_sigma_scale: torch.Tensor, gyroscope=None, accelerometer=None):
-    """The solver's residual terms: the poses and the IMU readings as closed-form terms (the solver
-    linearises them by their closed forms, the implicit gradient differentiates their residuals), the
-    bias random walk as a plain function (forward mode).
+    """The solver's residual terms, the poses, the IMU readings and the bias random walk, as closed-form
+    terms: the solver linearises them by their closed forms, the implicit gradient differentiates their
+    residuals.
 
     Args:
         log_sigma_scale: ``(3,)`` log factors on the configured gyroscope and accelerometer noise and
@@ -189,10 +189,13 @@ def terms(data: Sequences, log_sigma_scale: torch.Tensor, gyroscope=None, accele
         weight = scale[[0, 0, 0, 1, 1, 1]].detach().expand(*gyroscope.shape[:-1], 6)
         return obj.imu.linearised_residuals(trajectory, data.t_imu, gyroscope, accelerometer, weight)
 
-    def bias_term(obj, trajectory):
+    def bias_residuals(obj, trajectory):
         return obj.imu.accelerometer_bias.random_walk_residuals(data.noise.accelerometer_random_walk) * scale[2]
 
-    return [poses, ClosedFormTerm(imu_residuals, imu_linearisation), bias_term]
+    def bias_linearisation(obj, trajectory):
+        return obj.imu.accelerometer_bias.random_walk_linearisation(data.noise.accelerometer_random_walk).scaled(scale[2].detach())
+
+    return [poses, ClosedFormTerm(imu_residuals, imu_linearisation), ClosedFormTerm(bias_residuals, bias_linearisation)]
 
 
 def gap_positions(objective: Objective, parameters, data: Sequences) -> torch.Tensor:

@@ -122,6 +122,33 @@ def test_a_closed_form_term_must_evaluate_the_trajectory_once():
         _linearise(objective, spline, [term], _global_parameters(objective, spline))
 
 
+@pytest.mark.parametrize("batch", [(), (3,)], ids=["single", "batch"])
+@pytest.mark.parametrize("bias", ["constant", "spline"])
+def test_closed_form_random_walk_prior_gives_the_forward_mode_system(batch, bias):
+    # A term that reads no trajectory: the accelerometer bias's random-walk prior, weighted, its spline
+    # control points away from zero (the residual itself enters the gradient); a constant bias's empty
+    # prior adds nothing either way.
+    objective, spline, imu, data = imu_problem(batch, bias=bias)
+    weight = 0.7
+    rw = NOISE.accelerometer_random_walk
+
+    def prior(objective, trajectory):
+        return objective.imu.imu.accelerometer_bias.random_walk_residuals(rw) * weight
+
+    def linearise(objective, trajectory):
+        return objective.imu.imu.accelerometer_bias.random_walk_linearisation(rw).scaled(torch.tensor(weight, dtype=F64))
+
+    found = linearise(objective, spline)
+    assert torch.allclose(found.residual, prior(objective, spline), rtol=1e-13, atol=0)
+    assert found.residual.shape[-2] == (0 if bias == "constant" else 3 * 5)  # order - 1 nodes, 5 segments
+    closed = ClosedFormTerm(prior, linearise)
+    globals_ = _global_parameters(objective, spline)
+    with torch.no_grad():
+        system = _linearise(objective, spline, [closed], globals_)
+    assert (system[4].abs().max() > 0) == (bias == "spline")  # the gradient: a test that sees the term
+    assert_same_systems(objective, spline, closed, prior)
+
+
 def test_scaled_and_masked_linearisations():
     objective, spline, imu, data = imu_problem((2,))
     found = imu.linearised_residuals(spline, data.t_s, data.gyroscope, data.accelerometer)

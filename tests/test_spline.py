@@ -390,6 +390,31 @@ def test_rd_spline_matches_cox_de_boor_and_derivatives():
             assert torch.all(out.second_derivative == 0)
 
 
+@pytest.mark.parametrize("order", ORDERS)
+def test_rd_spline_basis_weights_are_the_jacobians_in_the_control_points(order):
+    # For a batch of splines, the weights of each derivative against autograd's Jacobian of the
+    # evaluation in the control points: one row per time, ``order`` non-zeros in its segment's columns.
+    points = torch.randn(2, order + 4, 3, dtype=F64, generator=torch.Generator().manual_seed(71))
+    spline = RdSpline(points, dt=0.2, t0=-0.1, order=order)
+    t = interior_times(spline, 6)
+    for derivative in range(3):
+        weights = spline.basis_weights(t, derivative=derivative)
+        assert weights.shape == (6, order + 4)
+
+        def evaluated(x):
+            s = RdSpline(x, dt=0.2, t0=-0.1, order=order)
+            del s.control_points  # the constructor copies: evaluate x itself
+            s.control_points = x
+            return s.evaluate(t, derivatives=2)[derivative][..., 0]
+
+        jacobian = torch.autograd.functional.jacobian(evaluated, points[0])[..., 0]  # (M, K)
+        assert torch.allclose(weights, jacobian, atol=1e-12, rtol=0)
+        assert torch.allclose(weights @ points, spline.evaluate(t, derivatives=2)[derivative], atol=1e-12, rtol=0)
+        assert int((weights != 0).sum(-1).max()) <= order
+    with pytest.raises(ShapeError, match="0, 1 or 2"):
+        spline.basis_weights(t, derivative=3)
+
+
 def test_rd_spline_batched_and_gradcheck():
     points = torch.randn(2, 3, 7, 4, dtype=F64)
     spline = RdSpline(points, dt=0.1)

@@ -105,8 +105,9 @@ class ClosedFormTerm:
     Args:
         residuals: the term itself.
         linearise: ``linearise(objective, trajectory) -> TermLinearisation | None``, evaluating the
-            trajectory once; None where it has no closed form for the objective's configuration (the
-            solver then uses forward mode).
+            trajectory once (or, for a prior, not at all: no outputs, ``d_outputs`` ``(*B, M, d, 0)``);
+            None where it has no closed form for the objective's configuration (the solver then uses
+            forward mode).
     """
 
     def __init__(

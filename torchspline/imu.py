@@ -209,6 +209,12 @@ class ConstantBias(nn.Module):
         """A constant bias has no random-walk term: an empty ``(..., 0, 3)`` tensor."""
         return self.value.new_zeros(*self.value.shape[:-1], 0, 3)
 
+    def random_walk_linearisation(self, random_walk: float) -> TermLinearisation:
+        """The empty :meth:`random_walk_residuals` as a
+        :class:`~torchspline._term_linearisation.TermLinearisation` (no rows, no outputs, no parameters)."""
+        residual = self.random_walk_residuals(random_walk).detach()
+        return TermLinearisation(residual, residual.new_zeros(*residual.shape, 0), (), [], [])
+
     @property
     def parameter(self) -> nn.Parameter:
         """The bias's parameter, ``value`` ``(..., 3)``."""
@@ -242,15 +248,34 @@ class SplineBias(nn.Module):
 
     def random_walk_residuals(self, random_walk: float) -> torch.Tensor:
         """Whitened prior residuals, ``(..., Q, 3)`` with ``Q = (order - 1) · segments``."""
+        t, scale = self._quadrature(random_walk)
+        rate = self.spline.evaluate(t, derivatives=1).first_derivative
+        return rate * scale.to(rate).unsqueeze(-1)
+
+    def random_walk_linearisation(self, random_walk: float) -> TermLinearisation:
+        r""":meth:`random_walk_residuals` with their derivatives in :attr:`parameter`, in closed form
+        (the residuals are linear in the control points: row q's component i reads column ``3 k + i``
+        with the first-derivative basis :math:`\dot w_k(t_q)` times the row's quadrature scale); a
+        :class:`~torchspline._term_linearisation.TermLinearisation` that reads no spline output."""
+        t, scale = self._quadrature(random_walk)
+        points = self.spline.control_points
+        rate_weights = self.spline.basis_weights(t, derivative=1) * scale.to(points).unsqueeze(-1)  # (Q, K)
+        eye = torch.eye(3, dtype=points.dtype, device=points.device)
+        jacobian = (rate_weights[:, None, :, None] * eye[:, None, :]).expand(*points.shape[:-2], -1, 3, -1, 3)
+        residual = (rate_weights @ points.detach()).expand(*points.shape[:-2], -1, 3)
+        return TermLinearisation(residual, residual.new_zeros(*residual.shape, 0), (), [(points, jacobian)], [])
+
+    def _quadrature(self, random_walk: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The prior's quadrature times ``(Q,)`` (float64 s) and each row's whitening scale ``(Q,)``
+        (the square root of its node's weight over the random walk's density)."""
         spline = self.spline
         device = spline.control_points.device
         nodes, weights = torch.tensor(_gauss_legendre(spline.order - 1), dtype=torch.float64, device=device).unbind(0)
         segments = torch.arange(spline.num_segments, dtype=torch.float64, device=device)
         u = (0.5 * (nodes + 1)).unsqueeze(0) + segments.unsqueeze(1)  # (S, Q) in knot units
         t = (spline.t0 + u * spline.dt).flatten()
-        rate = spline.evaluate(t, derivatives=1).first_derivative
-        scale = (0.5 * weights * spline.dt).repeat(spline.num_segments).sqrt().to(rate)
-        return rate * scale.unsqueeze(-1) / max(random_walk, 1e-300)
+        scale = (0.5 * weights * spline.dt).repeat(spline.num_segments).sqrt() / max(random_walk, 1e-300)
+        return t, scale
 
     @property
     def parameter(self) -> nn.Parameter:

@@ -638,10 +638,11 @@ class RdSpline(_UniformSpline):
         rows = blending_rows(self.order, False)
         return RdEvaluation(*_KERNELS["rd"](x, self.control_points, rows, self.dt, derivatives))
 
-    def basis_weights(self, t: torch.Tensor | float | list[float]) -> torch.Tensor:
+    def basis_weights(self, t: torch.Tensor | float | list[float], derivative: int = 0) -> torch.Tensor:
         """The weights ``w`` ``(..., M, K)`` with ``value = w @ control_points`` at times ``t`` (as for
-        :meth:`evaluate`): each row holds the ``order`` basis values of its segment, zeros elsewhere.
-        They are the value's derivatives in the control points, which do not depend on them (the
+        :meth:`evaluate`), or with ``derivative`` 1 or 2 its first or second time derivative (per
+        second, per second squared): each row holds the ``order`` basis values of its segment, zeros
+        elsewhere. They are the derivatives in the control points, which do not depend on them (the
         kernel run on the identity as control points, so they are its numbers exactly).
 
         Example:
@@ -649,10 +650,14 @@ class RdSpline(_UniformSpline):
             >>> t = torch.tensor([0.1, 1.2], dtype=torch.float64)
             >>> bool(torch.allclose(spline.basis_weights(t) @ spline.control_points, spline.evaluate(t).value))
             True
+            >>> rate = spline.evaluate(t, derivatives=1).first_derivative
+            >>> bool(torch.allclose(spline.basis_weights(t, derivative=1) @ spline.control_points, rate))
+            True
         """
+        _check_derivatives(derivative)
         x = self.normalised_time(t).to(self.control_points.device)
         eye = torch.eye(self.num_knots, dtype=self.control_points.dtype, device=self.control_points.device)
-        return _KERNELS["rd"](x, eye, blending_rows(self.order, False), self.dt, 0)[0]
+        return _KERNELS["rd"](x, eye, blending_rows(self.order, False), self.dt, derivative)[derivative]
 
     def forward(self, t: torch.Tensor, derivatives: int = 0) -> RdEvaluation:
         """Same as :meth:`evaluate`."""

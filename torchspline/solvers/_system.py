@@ -412,29 +412,31 @@ def _closed_form_jacobians(term, objective, spline, linearisation, globals_):
         found = linearise(objective, recorder)
     if found is None:
         return None
-    if len(recorder.records) != 1:
-        raise TorchsplineError(f"a closed-form term must evaluate the trajectory once, it did {len(recorder.records)} times")
+    if len(recorder.records) > 1:
+        raise TorchsplineError(f"a closed-form term must evaluate the trajectory once at most, it did {len(recorder.records)} times")
     batch = tuple(spline.batch_shape)
     nb = len(batch)
     dtype = spline.control_tangent.dtype
-    record = recorder.records[0]
     residual = found.residual.to(dtype)
     _check_batch(residual, batch)
     d = residual.shape[-1]
     r = residual.reshape(*batch, -1, d)
     rows = r.shape[-2]
-    outputs = torch.tensor(found.outputs, dtype=torch.int64, device=residual.device)
-    d_outputs = found.d_outputs.to(dtype).reshape(*batch, rows, d, outputs.numel())
-    jac_l = _chained(d_outputs, record, outputs, residual, batch)
-    d_time = None
-    if found.query_time and record.d_time is not None:  # the residuals' derivative in their query time
-        d_time = (d_outputs @ _per_row(record.d_time[..., outputs], residual, batch, 1).unsqueeze(-1)).squeeze(-1)
     sizes = [math.prod(p.shape[nb:]) for _, p in globals_]
     direct = {id(p): j for p, j in found.parameters}
+    jac_l, d_time, segment = None, None, residual.new_zeros(0, dtype=torch.int64)  # a prior: no trajectory
+    if recorder.records:
+        record = recorder.records[0]
+        outputs = torch.tensor(found.outputs, dtype=torch.int64, device=residual.device)
+        d_outputs = found.d_outputs.to(dtype).reshape(*batch, rows, d, outputs.numel())
+        jac_l = _chained(d_outputs, record, outputs, residual, batch)
+        if found.query_time and record.d_time is not None:  # the residuals' derivative in their query time
+            d_time = (d_outputs @ _per_row(record.d_time[..., outputs], residual, batch, 1).unsqueeze(-1)).squeeze(-1)
+        segment = _per_row(record.segment, residual, batch, 0)
     through_time = [(d_time, {id(p): j for p, j in found.query_time})] if d_time is not None else []
     used, blocks = global_blocks(globals_, sizes, (*batch, rows, d), dtype, direct, through_time)
     jac_g = torch.cat(blocks, -1) if blocks else r.new_zeros(*batch, rows, d, 0)
-    return r, jac_l, jac_g, used, _per_row(record.segment, residual, batch, 0)
+    return r, jac_l, jac_g, used, segment
 
 
 def _forward_jacobians(term, objective, spline, linearisation, globals_, values, shapes, graph):
