@@ -98,6 +98,40 @@ def test_closed_form_imu_term_with_frozen_parameters():
     assert_same_systems(objective, spline, term, lambda objective, trajectory: term(objective, trajectory))
 
 
+@pytest.mark.parametrize("batched", ["spline bias", "constant bias", "extrinsic", "gravity"])
+def test_the_c_loop_broadcasts_a_batched_sensor_part_as_the_torch_code(batched, monkeypatch):
+    # One trajectory, unbatched readings, and one per-sequence part batched (3,): the rows' batch is
+    # the torch code's broadcast, the C loop's residuals and Jacobians the torch code's.
+    gen = torch.Generator().manual_seed(5)
+    spline = SE3Spline.from_poses(exp_se3(0.4 * torch.randn(14, 6, generator=gen, dtype=F64)), dt=0.1)
+    t = torch.linspace(0.05, 1.0, 50, dtype=F64)
+    gyroscope, accelerometer = torch.randn(50, 3, generator=gen, dtype=F64), torch.randn(50, 3, generator=gen, dtype=F64)
+    parts = {"gravity": Gravity(torch.tensor([0.0, 0.0, -9.81], dtype=F64))}
+    if batched == "spline bias":
+        parts["accelerometer_bias"] = SplineBias(RdSpline(0.05 * torch.randn(3, 8, 3, generator=gen, dtype=F64), dt=0.25, t0=-0.2))
+    elif batched == "constant bias":
+        parts["accelerometer_bias"] = ConstantBias(0.05 * torch.randn(3, 3, generator=gen, dtype=F64))
+    elif batched == "extrinsic":
+        parts["T_body_imu"] = exp_se3(0.1 * torch.randn(3, 6, generator=gen, dtype=F64))
+    else:
+        parts["gravity"] = Gravity(torch.tensor([0.0, 0.0, -9.81], dtype=F64) + 0.1 * torch.randn(3, 3, generator=gen, dtype=F64))
+    imu = ImuModel(NOISE, estimate_extrinsic=True, **parts)
+    with torch.no_grad():
+        native = imu.linearised_residuals(spline, t, gyroscope, accelerometer)
+        residuals = imu.residuals(spline, t, gyroscope, accelerometer)
+        evaluation = spline.evaluate(t, 2)
+        assert imu._native_rows(evaluation, t, gyroscope, accelerometer, None, jacobians=False) is not None  # the C loop ran
+        monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+        expected = imu.linearised_residuals(spline, t, gyroscope, accelerometer)
+    assert native.residual.shape == expected.residual.shape == (3, 50, 6)
+    assert torch.allclose(torch.cat(residuals, -1), expected.residual, rtol=1e-12, atol=1e-9)
+    assert torch.allclose(native.residual, expected.residual, rtol=1e-12, atol=1e-9)
+    assert torch.allclose(native.d_outputs, expected.d_outputs, rtol=1e-12, atol=1e-9)
+    assert [id(p) for p, _ in native.parameters] == [id(p) for p, _ in expected.parameters]
+    for (_, a), (_, b) in zip(native.parameters, expected.parameters):
+        assert torch.allclose(a.expand_as(b), b, rtol=1e-12, atol=1e-9)
+
+
 @pytest.mark.parametrize("case", ["intrinsics", "robust kernel"])
 def test_no_closed_form_falls_back_to_forward_mode(case):
     from torchspline import Huber
@@ -147,6 +181,19 @@ def test_closed_form_random_walk_prior_gives_the_forward_mode_system(batch, bias
         system = _linearise(objective, spline, [closed], globals_)
     assert (system[4].abs().max() > 0) == (bias == "spline")  # the gradient: a test that sees the term
     assert_same_systems(objective, spline, closed, prior)
+
+
+def test_a_closed_form_term_with_outputs_must_evaluate_the_trajectory_it_is_given():
+    # Linearising the objective's own spline instead of the solver's recording trajectory: refused,
+    # not taken for a prior that reads no trajectory.
+    objective, spline, imu, data = imu_problem(())
+
+    def elsewhere(objective, trajectory):
+        return objective.imu.linearised(objective.trajectory, data)
+
+    term = ClosedFormTerm(imu_term(data).residuals, elsewhere)
+    with pytest.raises(TorchsplineError, match="did not evaluate it"):
+        _linearise(objective, spline, [term], _global_parameters(objective, spline))
 
 
 def test_scaled_and_masked_linearisations():
@@ -249,11 +296,14 @@ def test_closed_form_pose_term_gives_the_forward_mode_system(batch, weight, nati
         "mask": torch.rand(*batch, 50, generator=gen) > 0.3,
         "per-row": torch.rand(*batch, 50, 6, generator=gen, dtype=F64),
     }[weight]
+    if weight == "mask":  # lost tracking: the masked rows' poses NaN
+        measured = torch.where(weights[..., None, None], measured, torch.full_like(measured, torch.nan))
     term = pose_term(t, measured, position_sigma_m=2e-3, rotation_sigma_rad=1e-2, weight=weights)
     residual = term(objective, spline)
     assert residual.shape == (*batch, 50, 6)
     if weight == "mask":
         assert (residual[~weights] == 0).all() and (residual[weights] != 0).all()
+        assert torch.isfinite(term.linearise(objective, spline).d_outputs).all()
     assert_same_systems(objective, spline, term, lambda objective, trajectory: term(objective, trajectory))
 
 
@@ -262,3 +312,30 @@ def test_pose_term_refuses_a_weight_of_another_shape():
     t = torch.linspace(0.0, 1.0, 10, dtype=F64)
     with pytest.raises(ShapeError, match=r"weight must have shape \(2, 10\) or \(2, 10, 6\)"):
         pose_term(t, poses, position_sigma_m=1e-3, rotation_sigma_rad=1e-3, weight=torch.ones(10))
+
+
+@pytest.mark.parametrize(
+    "t, match",
+    [
+        (torch.linspace(0.0, 1.0, 9, dtype=F64), "t_s"),  # one time short
+        (torch.linspace(0.0, 1.0, 10, dtype=torch.float32), "float64 seconds or int64 nanoseconds"),
+        (torch.linspace(0.0, 1.0, 10, dtype=F64).expand(3, 10), "broadcast"),  # 3 sequences against 2
+    ],
+    ids=["length", "dtype", "batch"],
+)
+def test_pose_term_refuses_times_that_do_not_fit_the_poses(t, match):
+    poses = torch.eye(4, dtype=F64).expand(2, 10, 4, 4)
+    with pytest.raises(ShapeError, match=match):
+        pose_term(t, poses, position_sigma_m=1e-3, rotation_sigma_rad=1e-3)
+
+
+def test_pose_term_broadcasts_batched_poses_over_one_trajectory():
+    # As the residual modules do: two measured sequences against one trajectory, (2, M, 6).
+    objective, spline, _, _ = imu_problem(())
+    t = torch.linspace(*spline.time_range, 10, dtype=F64)
+    with torch.no_grad():
+        pose = spline.evaluate(t, derivatives=0).pose
+    measured = torch.stack([pose, exp_se3(torch.tensor([0.01, 0, 0, 0, 0, 0], dtype=F64)) @ pose])  # 1 cm along world x
+    residual = pose_term(t, measured, position_sigma_m=1e-3, rotation_sigma_rad=1e-3)(objective, spline)
+    assert residual.shape == (2, 10, 6)
+    assert residual[0].abs().max() < 1e-9 and torch.allclose(residual[1, :, 0], torch.full((10,), -10.0, dtype=F64))

@@ -143,7 +143,10 @@ def test_closed_form_terms_with_a_spline_bias(code):
             return obj.imu.linearised_residuals(trajectory, t_imu, gyroscope, accelerometer, weight.detach().expand(len(t_imu), 6))
 
         poses = pose_term(s.t_poses_s, s.T_world_body, position_sigma_m=1e-3, rotation_sigma_rad=1e-3)
-        prior = lambda obj, trajectory: obj.imu.accelerometer_bias.random_walk_residuals(1e-3)  # noqa: E731
+        prior = ClosedFormTerm(
+            lambda obj, trajectory: obj.imu.accelerometer_bias.random_walk_residuals(1e-3),
+            lambda obj, trajectory: obj.imu.accelerometer_bias.random_walk_linearisation(1e-3),
+        )
         terms = [poses, ClosedFormTerm(imu_residuals, imu_linearisation), prior]
         result = levenberg_marquardt(objective, spline, terms, max_iterations=3, differentiable=True)
         (gradient,) = torch.autograd.grad(result.parameters["imu.gyroscope_bias.value"].sum(), weight)

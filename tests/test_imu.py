@@ -8,7 +8,7 @@ import pytest
 import torch
 from helpers import EUROC_IMU_NOISE, random_walk_poses
 
-from torchspline import SE3Spline, SplitSpline
+from torchspline import RdSpline, SE3Spline, SplitSpline
 from torchspline.imu import (
     STANDARD_GRAVITY,
     ConstantBias,
@@ -227,6 +227,39 @@ def test_spline_bias_random_walk_prior_is_the_integral():
     assert prior.square().sum().item() == pytest.approx(c.square().sum().item() * duration / sigma**2, rel=1e-9)
     assert torch.allclose(bias(t), t.unsqueeze(-1) * c, atol=1e-9)
     assert ConstantBias(c).random_walk_residuals(sigma).shape == (0, 3)
+
+
+@pytest.mark.parametrize("times", ["shared", "per sequence"])
+def test_bias_jacobians_against_autograd(times):
+    # Batched biases (2 sequences): the derivative of b(t) in each bias's parameter, autograd's, in
+    # the documented layout (..., M, 3, P), the batch the control points' and the times' broadcast.
+    gen = torch.Generator().manual_seed(9)
+    spline_bias = SplineBias(RdSpline(torch.randn(2, 7, 3, generator=gen, dtype=F64), dt=0.3, t0=-0.1))
+    constant_bias = ConstantBias(torch.randn(2, 3, generator=gen, dtype=F64))
+    t = torch.linspace(0.0, 1.1, 5, dtype=F64)
+    t = t if times == "shared" else torch.stack([t, t.flip(0)])
+    for bias in (spline_bias, constant_bias):
+        jacobian = bias.jacobian(t)
+        size = bias.parameter[0].numel()
+        assert jacobian.shape == (2, 5, 3, size)
+        for b in range(2):
+            full = torch.autograd.functional.jacobian(lambda p: _bias_with(bias, p)(t)[b], bias.parameter.detach())
+            # (5, 3, 2, *E): sequence b's rows in its own parameter, none in the other's
+            assert torch.allclose(jacobian[b], full.select(2, b).reshape(5, 3, size), rtol=0, atol=1e-14)
+            assert (full.select(2, 1 - b) == 0).all()
+
+
+def _bias_with(bias, parameter):
+    """``bias`` with its parameter replaced by ``parameter`` (a graph to it)."""
+    if isinstance(bias, ConstantBias):
+        copy = ConstantBias(parameter)
+        del copy.value
+        copy.value = parameter
+        return copy
+    spline = RdSpline(parameter, dt=bias.spline.dt, t0=bias.spline.t0, order=bias.spline.order)
+    del spline.control_points
+    spline.control_points = parameter
+    return SplineBias(spline)
 
 
 def test_intrinsics_follow_basalt():

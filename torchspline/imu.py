@@ -253,10 +253,12 @@ class SplineBias(nn.Module):
         return rate * scale.to(rate).unsqueeze(-1)
 
     def random_walk_linearisation(self, random_walk: float) -> TermLinearisation:
-        r""":meth:`random_walk_residuals` with their derivatives in :attr:`parameter`, in closed form
-        (the residuals are linear in the control points: row q's component i reads column ``3 k + i``
-        with the first-derivative basis :math:`\dot w_k(t_q)` times the row's quadrature scale); a
-        :class:`~torchspline._term_linearisation.TermLinearisation` that reads no spline output."""
+        r""":meth:`random_walk_residuals` with their derivatives in :attr:`parameter`, in closed form,
+        as a :class:`~torchspline._term_linearisation.TermLinearisation` that reads no spline output:
+        the residuals are linear in the control points, so the derivative ``(..., Q, 3, K, 3)`` of row
+        q's component i in control point k's component j is :math:`\dot w_k(t_q)\,\delta_{ij}` (the
+        first-derivative basis, :meth:`~torchspline.RdSpline.basis_weights`) times the row's
+        quadrature scale."""
         t, scale = self._quadrature(random_walk)
         points = self.spline.control_points
         rate_weights = self.spline.basis_weights(t, derivative=1) * scale.to(points).unsqueeze(-1)  # (Q, K)
@@ -284,10 +286,12 @@ class SplineBias(nn.Module):
 
     def jacobian(self, t_imu: torch.Tensor) -> torch.Tensor:
         r"""The bias at IMU times ``(..., M)`` differentiated in :attr:`parameter` flattened over its
-        ``(K, 3)``, ``(..., M, 3, 3 K)``: :math:`b(t) = \sum_k w_k(t)\, c_k` is linear in the control
-        points, so component i of sample t reads column ``3 k + i`` with weight :math:`w_k(t)`, the
-        spline's basis at t (:meth:`~torchspline.RdSpline.basis_weights`)."""
+        ``(K, 3)``, ``(..., M, 3, 3 K)`` (``...`` the times' and the control points' batches
+        broadcast): :math:`b(t) = \sum_k w_k(t)\, c_k` is linear in the control points, so component
+        i of sample t reads column ``3 k + i`` with weight :math:`w_k(t)`, the spline's basis at t
+        (:meth:`~torchspline.RdSpline.basis_weights`)."""
         weights = self.spline.basis_weights(t_imu)  # (..., M, K)
+        weights = weights.expand(*broadcast_shapes(self.parameter.shape[:-2], weights.shape[:-2]), *weights.shape[-2:])
         eye = torch.eye(3, dtype=weights.dtype, device=weights.device)
         return (weights[..., None, :, None] * eye[:, None, :]).flatten(-2)
 
@@ -555,7 +559,7 @@ class ImuModel(nn.Module):
             spline_blocks = self._bias_blocks(t_imu, native.residual.shape[:-1], weight, splines_only=True)
             return self._assembled(native._replace(**spline_blocks))
         kinematics = self._kinematics_of(evaluation)
-        residual = torch.cat(self._whitened(kinematics.prediction, t_imu, gyroscope, accelerometer), -1)
+        residual = torch.cat(torch.broadcast_tensors(*self._whitened(kinematics.prediction, t_imu, gyroscope, accelerometer)), -1)
         out, lever, y = kinematics.evaluation, kinematics.lever, kinematics.specific_force_body
         rotation_wb, omega, alpha = out.pose[..., :3, :3], out.angular_velocity_body, out.angular_acceleration_body
         rotation_ib = kinematics.rotation_bi.mT  # R_bi^T, (*B, 1, 3, 3)
@@ -564,13 +568,18 @@ class ImuModel(nn.Module):
         sigma_g, sigma_a = self.noise.gyroscope_sigma, self.noise.accelerometer_sigma
         dtype, rows = residual.dtype, residual.shape[:-1]
 
+        def full(x: torch.Tensor) -> torch.Tensor:
+            """A block ``(..., a, b)`` over every row, ``(*rows, a, b)`` (the trajectory's, the readings'
+            and the sensor parts' batches broadcast, as in the residuals)."""
+            return x.expand(*rows, *x.shape[-2:])
+
         hat_lever, hat_omega = hat_so3(lever), hat_so3(omega)
-        d_acceleration = rotation_ib @ rotation_wb.mT / sigma_a  # also minus the gravity's
+        d_acceleration = full(rotation_ib @ rotation_wb.mT / sigma_a)  # also minus the gravity's
         zeros = residual.new_zeros(*rows, 3, 3)
-        gyro_omega = (rotation_ib / sigma_g).expand(*rows, 3, 3)
-        accel_e = rotation_ib @ hat_so3(z) / sigma_a
-        accel_omega = -(rotation_ib @ (hat_so3(omega_lever) + hat_omega @ hat_lever)) / sigma_a
-        accel_alpha = (-(rotation_ib @ hat_lever) / sigma_a).expand(*rows, 3, 3)
+        gyro_omega = full(rotation_ib / sigma_g)
+        accel_e = full(rotation_ib @ hat_so3(z) / sigma_a)
+        accel_omega = full(-(rotation_ib @ (hat_so3(omega_lever) + hat_omega @ hat_lever)) / sigma_a)
+        accel_alpha = full(-(rotation_ib @ hat_lever) / sigma_a)
         d_outputs = torch.cat(
             [torch.cat([zeros, gyro_omega, zeros, zeros], -1), torch.cat([accel_e, accel_omega, accel_alpha, d_acceleration], -1)], -2
         )
@@ -584,9 +593,9 @@ class ImuModel(nn.Module):
             d_lever = rotation_ib @ (hat_so3(alpha) + hat_omega @ hat_omega) / sigma_a
             gyro_extrinsic = rotation_ib @ hat_omega @ epsilon / sigma_g
             accel_extrinsic = rotation_ib @ hat_so3(y) @ epsilon / sigma_a + d_lever @ (left[..., :3, :] - hat_lever @ epsilon)
-            d_extrinsic = torch.cat([gyro_extrinsic, accel_extrinsic], -2)
+            d_extrinsic = torch.cat([full(gyro_extrinsic), full(accel_extrinsic)], -2)
         if self._gravity_parameter().requires_grad:
-            accel_gravity = -(d_acceleration @ self.gravity.jacobian().detach().to(dtype).unsqueeze(-3))
+            accel_gravity = full(-(d_acceleration @ self.gravity.jacobian().detach().to(dtype).unsqueeze(-3)))
             d_gravity = torch.cat([accel_gravity.new_zeros(accel_gravity.shape), accel_gravity], -2)
         found = _native.ImuRows(residual, d_outputs, d_extrinsic, d_gravity, None, None)._replace(**self._bias_blocks(t_imu, rows, None))
         found = self._assembled(found)
@@ -649,7 +658,18 @@ class ImuModel(nn.Module):
         if torch.is_grad_enabled() or self.intrinsics is not None:
             return None
         rotation_wb = out.pose[..., :3, :3]
-        *batch, rows = broadcast_shapes(rotation_wb.shape[:-2], gyroscope.shape[:-1], accelerometer.shape[:-1])
+        dtype = rotation_wb.dtype
+        # A spline bias enters as the readings less its values (the residuals are linear in the bias),
+        # the loop's constant bias then zero; its Jacobian blocks come from _bias_blocks.
+        biases = (self.gyroscope_bias, self.accelerometer_bias)
+        readings = [x if isinstance(bias, ConstantBias) else x - bias(t_imu) for x, bias in zip((gyroscope, accelerometer), biases)]
+        body_imu = self.T_body_imu().detach().to(dtype)
+        values = [b.value if isinstance(b, ConstantBias) else b.parameter.new_zeros(b.parameter.shape[:-2] + (3,)) for b in biases]
+        sequence_parts = [body_imu[..., :3, :3], self.gravity().to(dtype), *values]
+        # The rows' batch as the torch code's broadcasting gives it: the trajectory's, the readings'
+        # and each per-sequence part's (a batched extrinsic, gravity or bias over one trajectory).
+        sequence_batch = broadcast_shapes(*(x.shape[: x.ndim - (2 if i == 0 else 1)] for i, x in enumerate(sequence_parts)))
+        *batch, rows = broadcast_shapes(rotation_wb.shape[:-2], *(x.shape[:-1] for x in readings), (*sequence_batch, 1))
         flat = math.prod(batch)
 
         def rows_of(x: torch.Tensor, tail: int) -> torch.Tensor:
@@ -662,16 +682,9 @@ class ImuModel(nn.Module):
 
         rates = (out.angular_velocity_body, out.angular_acceleration_body, out.acceleration_world)
         evaluation = [rows_of(rotation_wb, 2)] + [rows_of(x, 1) for x in rates]
-        # A spline bias enters as the readings less its values (the residuals are linear in the bias),
-        # the loop's constant bias then zero; its Jacobian blocks come from _bias_blocks.
-        biases = (self.gyroscope_bias, self.accelerometer_bias)
-        readings = [x if isinstance(bias, ConstantBias) else x - bias(t_imu) for x, bias in zip((gyroscope, accelerometer), biases)]
         measured = [rows_of(x, 1) for x in readings]
-        dtype = rotation_wb.dtype
         weights = rows_of(torch.ones(6, dtype=dtype, device=rotation_wb.device) if weight is None else weight, 1)
-        body_imu = self.T_body_imu().detach().to(dtype)
         parts = [per_sequence(body_imu[..., :3, :3], 2), per_sequence(body_imu[..., :3, 3], 1), per_sequence(self.gravity().to(dtype), 1)]
-        values = [b.value if isinstance(b, ConstantBias) else b.parameter.new_zeros(b.parameter.shape[:-2] + (3,)) for b in biases]
         parts += [per_sequence(value.to(dtype), 1) for value in values]
         left = None
         if jacobians and self.body_imu_tangent.requires_grad:

@@ -262,7 +262,12 @@ def pose_term(
     """The solver term (:mod:`torchspline.solvers.lm`) of measured poses: :func:`pose_residuals` of
     the trajectory at spline times ``t_s`` (``(M,)`` or ``(*B, M)``, float64 s) against
     ``T_world_body`` ``(*B, M, 4, 4)``, times ``weight`` (``(*B, M)`` or ``(*B, M, 6)``: a mask, or
-    per-row factors; default 1), ``(*B, M, 6)``; linearised in closed form (:func:`pose_rows`).
+    per-row factors; default 1), ``(*B, M, 6)``; linearised in closed form (:func:`pose_rows`). Rows
+    weighted zero are zero whatever their measured pose holds (NaN where the tracking was lost).
+
+    Raises:
+        ShapeError: ``t_s`` not float64 or int64, or with ``M`` other than ``T_world_body``'s, or
+            batch dims that do not broadcast; ``weight`` of another shape.
 
     Example:
         >>> from torchspline.lie import exp_se3
@@ -276,7 +281,11 @@ def pose_term(
         >>> bool(term(objective, objective.trajectory).abs().max() < 1e-3)
         True
     """
-    check_shape(T_world_body, "T_world_body", ("...", "M", 4, 4))
+    sizes = check_shape(T_world_body, "T_world_body", ("...", "M", 4, 4))
+    check_shape(t_s, "t_s", ("...", "M"), sizes=sizes, floating=False)
+    if t_s.dtype not in (torch.float64, torch.int64):
+        raise ShapeError(f"t_s must be float64 seconds or int64 nanoseconds, got dtype {t_s.dtype}")
+    broadcast_shapes(t_s.shape, T_world_body.shape[:-2])
     sigmas = (
         check_positive(position_sigma_m, "position_sigma_m", " in metres", TorchsplineError),
         check_positive(rotation_sigma_rad, "rotation_sigma_rad", " in radians", TorchsplineError),
@@ -290,10 +299,15 @@ def pose_term(
         weight = weight.to(T_world_body.dtype)
     else:
         raise ShapeError(f"weight must have shape {rows_shape} or {(*rows_shape, 6)} (T_world_body's rows), got {tuple(weight.shape)}")
+    # Rows weighted zero read the identity, not whatever they held (a NaN pose where mocap lost track).
+    unused = weight.eq(0).all(-1)[..., None, None]
+    T_world_body = torch.where(unused, torch.eye(4, dtype=T_world_body.dtype, device=T_world_body.device), T_world_body)
 
     def rows(trajectory, jacobians: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
         pose = trajectory.evaluate(t_s, derivatives=0).pose
-        return pose_rows(pose, T_world_body.expand_as(pose), weight.expand(*pose.shape[:-2], 6), sigmas, jacobians)
+        shape = broadcast_shapes(pose.shape[:-2], T_world_body.shape[:-2])
+        pose, measured = pose.expand(*shape, 4, 4), T_world_body.expand(*shape, 4, 4)
+        return pose_rows(pose, measured, weight.expand(*shape, 6), sigmas, jacobians)
 
     def residuals(objective: nn.Module, trajectory) -> torch.Tensor:
         return rows(trajectory, False)[0]

@@ -414,6 +414,10 @@ def _closed_form_jacobians(term, objective, spline, linearisation, globals_):
         return None
     if len(recorder.records) > 1:
         raise TorchsplineError(f"a closed-form term must evaluate the trajectory once at most, it did {len(recorder.records)} times")
+    if not recorder.records and (found.outputs or found.query_time or found.d_outputs.shape[-1]):
+        # Derivatives in outputs that no evaluation recorded: e.g. a linearisation that evaluated
+        # another trajectory than the one it was given.
+        raise TorchsplineError("a closed-form term with spline outputs must evaluate the trajectory it is given, it did not evaluate it")
     batch = tuple(spline.batch_shape)
     nb = len(batch)
     dtype = spline.control_tangent.dtype
