@@ -71,6 +71,39 @@ def test_sequential_gives_the_batched_answers(scenarios, batched):
         assert a.solver.iterations == b.solver.iterations
 
 
+@pytest.mark.parametrize("lengths", ["equal", "padded"])
+def test_a_sequence_whose_steps_leave_its_spline_leaves_the_other_as_alone(lengths):
+    # Sequence 0's IMU samples run to 2 ms before its spline's end and its time shift starts 20 ms
+    # off, so its steps keep asking for times past its end (rejected, alone). In a batch that must
+    # reject its steps only, not the other sequence's (before: the batch's cost was inf for all);
+    # and with a shorter sequence 0 padded to the other's length, past its own end, not the padding.
+    import dataclasses
+
+    from torchspline.records import ImuMeasurements
+
+    scenarios = [mocap_scenario(duration_s=4.0, seed=seed) for seed in (1, 2)]
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    n = int((sequences[0].t_poses_s < sequences[0].t_poses_s[0] + 3.5).sum())
+    for i in range(2 if lengths == "equal" else 1):
+        sequences[i] = MocapSequence(sequences[i].imu, sequences[i].t_poses_s[:n], sequences[i].T_world_body[:n])
+    prepared = mocap._prepare(sequences, 0.05, [0, 1], batched=False)
+    first, imu = prepared[0], sequences[0].imu
+    begin, end = first.spline.time_range
+    initial = dataclasses.replace(first.initial, timeshift_body_imu=first.initial.timeshift_body_imu + 0.02)
+    t_imu = imu.t_s - sequences[0].t_poses_s[0]
+    keep = (t_imu - initial.timeshift_body_imu > begin + 0.1) & (t_imu - initial.timeshift_body_imu < end - 0.002)
+    samples = ImuMeasurements(t_imu[keep], imu.gyroscope[keep].double(), imu.accelerometer[keep].double())
+    prepared[0] = mocap._Prepared(first.spline, initial, samples, first.t_poses_s, first.T_world_body)
+    settings = (scenarios[0].imu.noise, 0.05, 1e-4, 1e-3, 9.80665, 20, 2, None)
+    together = mocap._solve(prepared, *settings)
+    alone = [mocap._solve([p], *settings)[0] for p in prepared]
+    assert alone[0].solver.rejected > 10 and alone[1].solver.converged  # the case this test is about
+    for a, b in zip(together, alone):
+        assert (a.solver.rejected, a.solver.iterations, a.solver.converged) == (b.solver.rejected, b.solver.iterations, b.solver.converged)
+        assert torch.allclose(a.T_body_imu, b.T_body_imu, atol=1e-9)
+        assert abs(a.timeshift_poses_imu - b.timeshift_poses_imu) < 1e-9
+
+
 def test_the_torch_code_gives_the_c_loops_answers(scenarios, batched, monkeypatch):
     # Without the C loops (TORCHSPLINE_NATIVE=0) the batched fit runs the torch code that a CUDA device
     # runs (the loops apply to CPU tensors only): the same iterations and answers.

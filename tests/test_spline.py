@@ -415,6 +415,31 @@ def test_rd_spline_basis_weights_are_the_jacobians_in_the_control_points(order):
         spline.basis_weights(t, derivative=3)
 
 
+def test_out_of_range_sequences_flags_the_sequences_that_asked():
+    # Three sequences of 3 segments (0.3 s); sequence 1 padded: its own range ends at 0.2 s.
+    spline = SE3Spline.from_poses(torch.eye(4, dtype=F64).repeat(3, 6, 1, 1), dt=0.1)
+    inside = torch.tensor([0.05, 0.15], dtype=F64)
+    cases = [
+        (inside.expand(3, 2), [False, False, False]),
+        (torch.tensor([[0.05, 0.15], [0.05, 0.35], [-0.01, 0.1]], dtype=F64), [False, True, True]),
+        (torch.tensor([0.05, 0.31], dtype=F64), [True, True, True]),  # one query for all
+        (torch.tensor([[0.05, 0.1], [0.1, 0.1], [0.1, float("nan")]], dtype=F64).expand(4, 3, 2), [False, False, True]),
+    ]
+    for t, expected in cases:
+        with spline.out_of_range_sequences(spline.batch_shape) as outside:
+            out = spline.evaluate(t, derivatives=1)
+        assert outside.tolist() == expected and torch.isfinite(out.pose).all()
+    spline.sequence_segments = torch.tensor([3, 2, 3])
+    with spline.out_of_range_sequences(spline.batch_shape) as outside:
+        spline.evaluate(torch.tensor([0.05, 0.25], dtype=F64))
+    assert outside.tolist() == [False, True, False]
+    with pytest.raises(TimeRangeError, match="own end"):  # outside the block: refused, as alone
+        spline.evaluate(torch.tensor([[0.1], [0.25], [0.1]], dtype=F64))
+    spline.evaluate(torch.tensor([[0.25], [0.15], [0.25]], dtype=F64))  # the others' ranges are whole
+    with pytest.raises(ShapeError, match=r"int64 counts in \[1, 3\]"):
+        spline.sequence_segments = torch.tensor([3, 4, 1])
+
+
 def test_rd_spline_batched_and_gradcheck():
     points = torch.randn(2, 3, 7, 4, dtype=F64)
     spline = RdSpline(points, dt=0.1)

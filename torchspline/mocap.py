@@ -220,6 +220,8 @@ def _solve(
     references = [p.spline.reference_poses for p in prepared]
     references = torch.stack([torch.cat([r, r[-1:].expand(knots - r.shape[0], 4, 4)]) for r in references])
     trajectory = SE3Spline(references, knot_spacing_s, 0.0)
+    # Each sequence's own end: a step that moves its samples onto the padding is rejected, as alone.
+    trajectory.sequence_segments = torch.tensor([p.spline.num_segments for p in prepared], device=references.device)
     t_imu, imu_mask = stack_padded([p.imu.t_s for p in prepared])
     gyroscope, _ = stack_padded([p.imu.gyroscope for p in prepared])
     accelerometer, _ = stack_padded([p.imu.accelerometer for p in prepared])

@@ -27,9 +27,10 @@ turns; ``recenter_()`` folds them into the references between solver steps.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import platform
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import NamedTuple
 
 import torch
@@ -185,6 +186,47 @@ class _UniformSpline(nn.Module):
         self.dt = _as_seconds(dt, "dt", positive=True)
         self.t0 = _as_seconds(t0, "t0", positive=False)
         self.num_knots = num_knots
+        self._sequence_segments: torch.Tensor | None = None
+        self._out_of_range: torch.Tensor | None = None  # set inside out_of_range_sequences()
+
+    @property
+    def sequence_segments(self) -> torch.Tensor | None:
+        """Each sequence's own number of segments, int64 ``batch`` (None: all of them), for a batch of
+        sequences padded to the longest: times past a sequence's own end (``t0 + n dt``) are outside
+        its range, as they would be for the sequence alone, though the padding knots could be read."""
+        return self._sequence_segments
+
+    @sequence_segments.setter
+    def sequence_segments(self, segments: torch.Tensor | None) -> None:
+        if segments is not None:
+            if segments.dtype != torch.int64 or bool(((segments < 1) | (segments > self.num_segments)).any()):
+                raise ShapeError(f"sequence_segments must be int64 counts in [1, {self.num_segments}], got {segments.tolist()}")
+            segments = segments.detach()
+        self._sequence_segments = segments
+
+    @contextlib.contextmanager
+    def out_of_range_sequences(self, batch: tuple[int, ...]) -> Iterator[torch.Tensor]:
+        """Within the block, a time outside the range (or past its sequence's
+        :attr:`sequence_segments`) raises no :class:`~torchspline.errors.TimeRangeError`: the
+        evaluation goes on with the time clamped into the range, and the yielded bool tensor of shape
+        ``batch`` (the spline's batch shape; on the CPU) marks, once the block ends, each sequence
+        that asked for one (all of them for a query shared by the batch). The solvers' costs use it,
+        so that one sequence's step past the end of its spline rejects that sequence's step only.
+
+        Example:
+            >>> spline = SE3Spline.from_poses(torch.eye(4, dtype=torch.float64).repeat(2, 6, 1, 1), dt=0.1)
+            >>> t = torch.tensor([[0.1, 0.2], [0.1, 0.9]], dtype=torch.float64)  # the second past 0.3 s
+            >>> with spline.out_of_range_sequences(spline.batch_shape) as outside:
+            ...     _ = spline.evaluate(t)
+            >>> outside.tolist()
+            [False, True]
+        """
+        flags = torch.zeros(batch, dtype=torch.bool)
+        saved, self._out_of_range = self._out_of_range, flags
+        try:
+            yield flags
+        finally:
+            self._out_of_range = saved
 
     @property
     def num_segments(self) -> int:
@@ -211,7 +253,9 @@ class _UniformSpline(nn.Module):
 
         Raises:
             ShapeError: a scalar or a dtype other than float64 and int64.
-            TimeRangeError: a time outside :attr:`time_range` or a non-finite time.
+            TimeRangeError: a time outside :attr:`time_range` (or past its sequence's
+                :attr:`sequence_segments`) or a non-finite time, unless inside
+                :meth:`out_of_range_sequences`.
         """
         if not isinstance(t, torch.Tensor):
             t = torch.as_tensor(t, dtype=torch.float64)
@@ -228,14 +272,33 @@ class _UniformSpline(nn.Module):
             raise ShapeError(f"t must be float64 seconds or int64 nanoseconds, got dtype {t.dtype}")
         # A billionth of a knot interval of slack absorbs the rounding of t0 + n dt in float64.
         slack = 1e-9
-        outside = ~((x >= -slack) & (x <= self.num_segments + slack))  # NaN counts as outside
+        if self._sequence_segments is None:
+            upper: torch.Tensor | int = self.num_segments
+        else:  # (*B, 1) against t (*Bt, M), the batch dims aligned from the right as in evaluation
+            upper = self._sequence_segments.to(x.device).unsqueeze(-1)
+        outside = ~((x >= -slack) & (x <= upper + slack))  # NaN counts as outside
+        if self._out_of_range is not None:
+            self._flag_sequences(outside)
+            return x.nan_to_num(0.0).clamp(0.0, float(self.num_segments))
         if outside.any():
-            bad = t[outside].flatten()[0].item()
+            bad = t.expand(outside.shape)[outside].flatten()[0].item()
+            own = "" if self._sequence_segments is None else " or past its sequence's own end (sequence_segments)"
             raise TimeRangeError(
-                f"t = {bad} {unit} is outside the spline's time range [{start!r}, {end!r}] s "
+                f"t = {bad} {unit} is outside the spline's time range [{start!r}, {end!r}] s{own} "
                 f"(t0 = {self.t0!r} s, dt = {self.dt!r} s, {self.num_knots} control points of order {self.order})"
             )
         return x.clamp(0.0, float(self.num_segments))
+
+    def _flag_sequences(self, outside: torch.Tensor) -> None:
+        """Marks in ``_out_of_range`` ``(*B)`` the sequences of ``outside`` ``(*Bt, M)`` (batch dims
+        aligned from the right) with a time outside; dims of ``Bt`` beyond ``B`` fold into their
+        sequences, dims of size 1 or missing flag every sequence."""
+        flags = self._out_of_range
+        hit = outside.any(-1)
+        extra = hit.ndim - flags.ndim
+        if extra > 0:
+            hit = hit.flatten(0, extra - 1).any(0)
+        flags |= hit.to(flags.device)
 
 
 def _hat_times(w: torch.Tensor, rotation: torch.Tensor) -> torch.Tensor:

@@ -506,13 +506,17 @@ def _forward_jacobians(term, objective, spline, linearisation, globals_, values,
 
 
 def _cost(objective, spline, terms) -> torch.Tensor:
-    """Per-sequence cost, ``batch``; ``inf`` everywhere when a term leaves the spline's time range."""
-    nb = len(spline.batch_shape)
+    """Per-sequence cost, ``batch``: ``inf`` for each sequence whose terms asked for a time outside its
+    range (a time shift that left the spline, or its own end in a padded batch:
+    :meth:`~torchspline.SE3Spline.out_of_range_sequences`), and everywhere when a term raised."""
+    batch = tuple(spline.batch_shape)
+    dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
     try:
-        with torch.no_grad():
-            return sum(term(objective, spline).square().flatten(nb).sum(-1) for term in terms)  # type: ignore[return-value]
-    except TorchsplineError:  # e.g. a time shift that left the spline's time range
-        return torch.full(spline.batch_shape, math.inf, dtype=spline.control_tangent.dtype, device=spline.control_tangent.device)
+        with torch.no_grad(), spline.out_of_range_sequences(batch) as outside:
+            cost = sum(term(objective, spline).square().flatten(len(batch)).sum(-1) for term in terms)
+    except TorchsplineError:  # a term's own refusal: no sequence's cost is known
+        return torch.full(batch, math.inf, dtype=dtype, device=device)
+    return torch.where(outside.to(device), math.inf, cost)
 
 
 def marquardt_diagonal(band: BlockBandedMatrix, corner: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -25,8 +25,9 @@ the spline itself, :class:`LocalTrajectory`, is what the unrolled solver differe
 same blocks, tests/test_lm.py, at 2-3 times the cost.) Terms that never evaluate the trajectory
 (priors) contribute to the globals only. A term that knows its Jacobians in the spline outputs and
 the globals (a :class:`~torchspline._term_linearisation.ClosedFormTerm`, such as the IMU's,
-:func:`~torchspline.residuals.imu_term`, and the target reprojection's,
-:func:`~torchspline.residuals.target_term`) returns them in place of the second pass.
+:func:`~torchspline.residuals.imu_term`, the measured poses', :func:`~torchspline.residuals.pose_term`,
+and the target reprojection's, :func:`~torchspline.residuals.target_term`) returns them in place of
+the second pass.
 
 Steps that raise the cost, produce non-finite values or leave the spline's time range are rejected
 and the damping raised; the result records why the solver stopped.
@@ -35,6 +36,9 @@ Batches: a spline with batch shape ``B`` (``control_tangent`` ``(*B, K, 6)``) an
 lead with ``B`` are ``prod(B)`` independent problems solved together. Terms then return
 ``(*B, ..., d)`` residuals (rows that pad a shorter sequence set to zero by the term), every sequence has
 its own damping, accepts or rejects its own steps and stops on its own; one linearisation serves all.
+A step that takes one sequence's queries outside its range (or past its own end in a batch padded to
+the longest, :attr:`~torchspline.SE3Spline.sequence_segments`) rejects that sequence's step alone
+(:meth:`~torchspline.SE3Spline.out_of_range_sequences`), as it would be rejected alone.
 Jacobians with respect to a global are taken with respect to one increment shared by the batch: since
 sequence ``b``'s residuals depend only on sequence ``b``'s parameters, that gives every sequence's
 blocks without a ``B × B`` Jacobian.
@@ -134,7 +138,9 @@ def levenberg_marquardt(
             break
         for b in active.flatten().nonzero().flatten().tolist():
             results[b].iterations = iteration + 1
-        band, border, corner, grad_b, grad_g, sizes = _linearise(objective, spline, terms, globals_)
+        # Clamped, not refused: the times of a sequence whose initial cost was not finite (inactive).
+        with spline.out_of_range_sequences(batch):
+            band, border, corner, grad_b, grad_g, sizes = _linearise(objective, spline, terms, globals_)
         gradient_max = torch.cat([grad_b.flatten(len(batch)), grad_g], -1).abs().amax(-1)
         diag_b, diag_g = marquardt_diagonal(band, corner)
         saved_b = spline.control_tangent.detach().clone()
