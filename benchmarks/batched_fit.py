@@ -2,9 +2,10 @@
 
 Work: B simulated mocap recordings (``torchspline.sim.mocap_scenario``, 10 s each, 100 Hz poses,
 200 Hz IMU, different seeds), fitted by ``calibrate_imu_to_mocap`` end to end (spline fit to the poses,
-initialisation, three Levenberg-Marquardt rounds) once in one batched solve and once one sequence after
-another. One timed run each (the fits take seconds); the benchmark checks that both give the same
-answers.
+initialisation, three Levenberg-Marquardt rounds) in one batched solve and one sequence after
+another: after a warm-up fit of one sequence both ways, three rounds of each, the two alternating
+(which goes first alternates too), their medians; the benchmark fails unless both give the same
+answers (``T_body_imu`` to 1e-8, the time shift to 1e-9 s).
 
 Then sequences of different lengths (three of 10 s, one of 40 s): one padded batch, the default
 batches of similar lengths (``mocap._BATCH_LENGTH_RATIO``) and one sequence after another.
@@ -25,6 +26,7 @@ with ``--duration`` the recordings last S seconds and the mixed-length case is l
 from __future__ import annotations
 
 import inspect
+import statistics
 import sys
 
 import torch
@@ -38,16 +40,34 @@ def main(sizes: list[int], duration_s: float | None = None) -> None:
     print(f"{cpu_name()}, {torch.get_num_threads()} threads, torch {torch.__version__}, {duration_s or 10.0:g} s sequences")
     scenarios = [mocap_scenario(duration_s=duration_s or 10.0, seed=seed) for seed in range(max(sizes))]
     noise = scenarios[0].imu.noise
+    all_sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    for batched in (True, False):  # warm-up: the C loops' first calls, the allocator's first buffers
+        calibrate_imu_to_mocap(all_sequences[:1], noise, batched=batched)
     print("| B | batched (s) | sequential (s) | speed-up | batched sequences/s | max |ΔT_body_imu| |")
     print("|---:|---:|---:|---:|---:|---:|")
     for b in sizes:
-        sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios[:b]]
-        t_batched, batched = timed(lambda: calibrate_imu_to_mocap(sequences, noise, batched=True))
-        t_sequential, sequential = timed(lambda: calibrate_imu_to_mocap(sequences, noise, batched=False))
-        difference = max(float((x.T_body_imu - y.T_body_imu).abs().max()) for x, y in zip(batched, sequential))
-        print(f"| {b} | {t_batched:.1f} | {t_sequential:.1f} | {t_sequential / t_batched:.2f}x | {b / t_batched:.2f} | {difference:.1e} |")
+        sequences = all_sequences[:b]
+        times: dict[bool, list[float]] = {True: [], False: []}
+        answers: dict[bool, list] = {}
+        for round_ in range(3):
+            for batched in (True, False) if round_ % 2 == 0 else (False, True):
+                seconds, answers[batched] = timed(lambda: calibrate_imu_to_mocap(sequences, noise, batched=batched))  # noqa: B023
+                times[batched].append(seconds)
+        difference = check_same_answers(answers[True], answers[False])
+        t_batched, t_sequential = statistics.median(times[True]), statistics.median(times[False])
+        print(f"| {b} | {t_batched:.2f} | {t_sequential:.2f} | {t_sequential / t_batched:.2f}x | {b / t_batched:.2f} | {difference:.1e} |")
     if duration_s is None:
         mixed_lengths(noise)
+
+
+def check_same_answers(batched: list, sequential: list) -> float:
+    """The largest ``T_body_imu`` difference of two lists of results; SystemExit where they disagree
+    (``T_body_imu`` beyond 1e-8, the time shift beyond 1e-9 s)."""
+    difference = max(float((x.T_body_imu - y.T_body_imu).abs().max()) for x, y in zip(batched, sequential, strict=True))
+    shift = max(abs(x.timeshift_poses_imu - y.timeshift_poses_imu) for x, y in zip(batched, sequential))
+    if difference > 1e-8 or shift > 1e-9:
+        raise SystemExit(f"batched and sequential answers differ: T_body_imu by {difference:.1e}, the time shift by {shift:.1e} s")
+    return difference
 
 
 def mixed_lengths(noise) -> None:
@@ -61,7 +81,7 @@ def mixed_lengths(noise) -> None:
         mocap._BATCH_LENGTH_RATIO = default_ratio
     t_grouped, grouped = timed(lambda: calibrate_imu_to_mocap(sequences, noise, batched=True))
     t_sequential, sequential = timed(lambda: calibrate_imu_to_mocap(sequences, noise, batched=False))
-    difference = max(float((x.T_body_imu - y.T_body_imu).abs().max()) for r in (padded, grouped) for x, y in zip(r, sequential))
+    difference = max(check_same_answers(r, sequential) for r in (padded, grouped))
     print("\nthree 10 s sequences and one of 40 s")
     print("| one padded batch (s) | batches of similar lengths (s) | sequential (s) | max |ΔT_body_imu| |")
     print("|---:|---:|---:|---:|")

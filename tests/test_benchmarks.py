@@ -26,3 +26,29 @@ def linearisation(monkeypatch):
 def test_the_target_term_check_of_linearisation_holds(linearisation, rolling):
     objective, spline, data = linearisation.target_problem(rolling, frames=20, corners=30)
     assert linearisation.target_difference(objective, spline, data) <= 1e-12
+
+
+@pytest.fixture
+def batched_fit(monkeypatch):
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    import batched_fit
+
+    yield batched_fit
+    sys.modules.pop("batched_fit", None)
+    sys.modules.pop("common", None)
+
+
+def test_the_batched_fit_benchmark_checks_its_answers(batched_fit, capsys):
+    # The table's run on two 2 s sequences (its answer check included), then the check itself on
+    # answers that differ.
+    from types import SimpleNamespace
+
+    import torch
+
+    batched_fit.main([2], duration_s=2.0)
+    assert "| 2 |" in capsys.readouterr().out
+    result = SimpleNamespace(T_body_imu=torch.eye(4, dtype=torch.float64), timeshift_poses_imu=0.001)
+    moved = SimpleNamespace(T_body_imu=result.T_body_imu, timeshift_poses_imu=0.001 + 1e-8)
+    assert batched_fit.check_same_answers([result], [result]) == 0.0
+    with pytest.raises(SystemExit, match="the time shift by 1.0e-08 s"):
+        batched_fit.check_same_answers([result], [moved])

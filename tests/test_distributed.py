@@ -31,7 +31,7 @@ import torch.distributed as dist
 
 from torchspline import MocapSequence
 from torchspline.distributed import all_reduce_mean_, calibrate_imu_to_mocap_distributed, shard
-from torchspline.errors import InitialisationError
+from torchspline.errors import InitialisationError, TorchsplineError
 from torchspline.sim import mocap_scenario
 
 out, duration_s, seeds = sys.argv[1], float(sys.argv[2]), [int(s) for s in sys.argv[3].split(",")]
@@ -49,10 +49,16 @@ try:
     error = None
 except InitialisationError as caught:
     error = str(caught)
+# No sequences on rank 1 (an empty list): every rank raises, none waits for it in the gather.
+try:
+    calibrate_imu_to_mocap_distributed(sequences[:1] if rank == 0 else [], noise)
+    mismatch = None
+except TorchsplineError as caught:
+    mismatch = str(caught)
 gradients = [torch.full((2, 3), float(rank)), (rank + 1.0) * torch.arange(6.0).reshape(3, 2).mT]  # the 2nd not contiguous
 all_reduce_mean_(gradients)
 saved = {"world_size": dist.get_world_size(), "shard": shard(sequences), "everything": everything, "first_only": first_only}
-torch.save({**saved, "error": error, "gradients": gradients}, f"{out}/rank{rank}.pt")
+torch.save({**saved, "error": error, "mismatch": mismatch, "gradients": gradients}, f"{out}/rank{rank}.pt")
 dist.barrier()  # as in the example: no rank tears the group down while another still uses it
 dist.destroy_process_group()
 """
@@ -184,9 +190,11 @@ def test_two_gloo_processes_give_every_rank_the_single_process_answers_in_input_
     for saved in ranks:
         assert_same(saved["everything"], reference)
         assert_same(saved["first_only"], reference[:1])  # with rank 1's shard empty
-        # Rank 1 failed on its shard (input sequence 1, its own sequence 0); both ranks raised its error.
+        # Rank 1 failed on its shard (input sequence 1); both ranks raised its error, which numbers
+        # the sequence as the input list does.
         assert saved["error"] is not None and "on rank 1" in saved["error"] and "input sequences [1]" in saved["error"]
-        assert "strictly increase" in saved["error"]
+        assert "sequence 1: pose timestamps must strictly increase" in saved["error"]
+        assert saved["mismatch"] is not None and "list lengths [1, 0]" in saved["mismatch"]
         # The mean of rank 0's and rank 1's values (0 and 1; 1x and 2x), kept in place.
         assert torch.equal(saved["gradients"][0], torch.full((2, 3), 0.5))
         assert torch.equal(saved["gradients"][1], 1.5 * torch.arange(6.0).reshape(3, 2).mT)

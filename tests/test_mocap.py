@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 from types import SimpleNamespace
@@ -77,8 +78,6 @@ def test_a_sequence_whose_steps_leave_its_spline_leaves_the_other_as_alone(lengt
     # off, so its steps keep asking for times past its end (rejected, alone). In a batch that must
     # reject its steps only, not the other sequence's (before: the batch's cost was inf for all);
     # and with a shorter sequence 0 padded to the other's length, past its own end, not the padding.
-    import dataclasses
-
     from torchspline.records import ImuMeasurements
 
     scenarios = [mocap_scenario(duration_s=4.0, seed=seed) for seed in (1, 2)]
@@ -243,6 +242,27 @@ def test_mocap_rejects_bad_arguments(scenarios):
         calibrate_imu_to_mocap([sequence], scenarios[0].imu.noise, knot_spacing_s=0.0)
 
 
+def test_mocap_names_a_non_finite_sample(scenarios):
+    # A NaN reading or pose is refused up front, naming the sequence and the row (it used to surface
+    # as a RuntimeError from lstsq or a failed Cholesky); a NaN reading masked absent is left out.
+    from torchspline.records import ImuMeasurements
+
+    s = scenarios[1]
+    good = MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body)
+    accelerometer = s.imu_data.accelerometer.clone()
+    accelerometer[17, 1] = float("nan")
+    nan_reading = ImuMeasurements(s.imu_data.t_s, s.imu_data.gyroscope, accelerometer)
+    poses = s.T_world_body.clone()
+    poses[5, 0, 3] = float("nan")
+    with pytest.raises(ValueError, match=r"^sequence 1: IMU sample 17 is not finite .*expected finite samples"):
+        calibrate_imu_to_mocap([good, MocapSequence(nan_reading, s.t_poses_s, s.T_world_body)], s.imu.noise)
+    with pytest.raises(ValueError, match=r"^sequence 0: pose 5 is not finite"):
+        calibrate_imu_to_mocap([MocapSequence(s.imu_data, s.t_poses_s, poses)], s.imu.noise)
+    present = torch.ones_like(s.imu_data.t_s, dtype=torch.bool)
+    present[17] = False
+    mocap._check_finite(0, MocapSequence(dataclasses.replace(nan_reading, mask=present), s.t_poses_s, s.T_world_body))
+
+
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     folder = tmp_path_factory.mktemp("mocap")
@@ -272,6 +292,11 @@ def test_cli_mocap_one_and_several_pairs(files):
     truth = yaml.safe_load(truth_b.read_text())["imu0"]  # the EuRoC-format poses of the second pair
     assert abs(sequences[1]["imu0"]["timeshift_poses_imu"] - truth["timeshift_poses_imu"]) < 1e-3
     assert sequences[1]["imu0"]["gyroscope_bias"] == pytest.approx(truth["gyroscope_bias"], abs=5e-4)
+    sequential = folder / "sequential.yaml"
+    assert main(["mocap", *pairs, "--imu-config", str(config), "--output", str(sequential), "--sequential"]) == 0
+    for a, b in zip(yaml.safe_load(sequential.read_text())["sequences"], sequences, strict=True):  # --sequential: the same answers
+        assert torch.allclose(torch.tensor(a["imu0"]["T_body_imu"]), torch.tensor(b["imu0"]["T_body_imu"]), atol=1e-8)
+        assert a["imu0"]["timeshift_poses_imu"] == pytest.approx(b["imu0"]["timeshift_poses_imu"], abs=1e-9)
 
 
 def test_cli_mocap_bad_input(files, tmp_path, capsys):

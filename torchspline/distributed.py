@@ -124,15 +124,16 @@ def calibrate_imu_to_mocap_distributed(sequences: Sequence[MocapSequence], noise
             the same type on every rank (so none waits for the others), its message naming the rank.
         TorchsplineError: the ranks were given lists of different lengths.
     """
-    if not sequences:
-        raise TorchsplineError("expected at least one mocap sequence, got none")
     kwargs.setdefault("batched", True)
-    indices = shard(sequences)
+    indices = shard(sequences) if sequences else []
     error: Exception | None = None
     local: list[MocapCalibration] = []
     try:
+        if not sequences:  # raised after the gather below, so that no other rank waits in it
+            raise TorchsplineError("expected at least one mocap sequence, got none")
         if indices:
-            local = [_to_cpu(r) for r in calibrate_imu_to_mocap([sequences[i] for i in indices], noise, **kwargs)]
+            calibrations = calibrate_imu_to_mocap([sequences[i] for i in indices], noise, sequence_numbers=indices, **kwargs)
+            local = [_to_cpu(r) for r in calibrations]
     except Exception as caught:  # gathered below and raised on every rank, so no rank blocks in the gather
         if not _initialised():
             raise
@@ -146,7 +147,7 @@ def calibrate_imu_to_mocap_distributed(sequences: Sequence[MocapSequence], noise
         raise TorchsplineError(f"expected the same sequences on every rank, got list lengths {lengths} on ranks 0..{len(lengths) - 1}")
     for rank, (_, owned, _, failure) in enumerate(gathered):
         if failure is not None:
-            raise _on_rank(failure, f"on rank {rank}, whose shard is input sequences {owned} (numbered from 0 within it): {failure}")
+            raise _on_rank(failure, f"on rank {rank}, whose shard is input sequences {owned}: {failure}")
     results: list[MocapCalibration | None] = [None] * len(sequences)
     for _, owned, calibrations, _ in gathered:
         for index, calibration in zip(owned, calibrations, strict=True):

@@ -155,6 +155,23 @@ class _Prepared:
     T_world_body: torch.Tensor
 
 
+def _check_finite(index: int, sequence: MocapSequence) -> None:
+    """A :class:`~torchspline.errors.TorchsplineError` naming the first non-finite pose or present
+    IMU sample of sequence ``index`` (a NaN would otherwise surface as a failed factorisation)."""
+    imu = sequence.imu
+    present = torch.ones_like(imu.t_s, dtype=torch.bool) if imu.mask is None else imu.mask
+    samples = torch.cat([imu.t_s.unsqueeze(-1), imu.gyroscope, imu.accelerometer], -1)
+    checks = (
+        ("pose", sequence.T_world_body.flatten(-2), torch.ones_like(sequence.t_poses_s, dtype=torch.bool), "finite poses"),
+        ("IMU sample", samples, present, "finite samples, or the sample masked absent"),
+    )
+    for name, values, rows, expected in checks:
+        bad = rows & ~torch.isfinite(values).all(-1)
+        if bool(bad.any()):
+            row = int(bad.nonzero()[0, 0])
+            raise TorchsplineError(f"sequence {index}: {name} {row} is not finite ({values[row].tolist()}); expected {expected}")
+
+
 def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, numbers: Sequence[int], batched: bool) -> list[_Prepared]:
     """Per sequence (numbered ``numbers`` in messages), the spline fitted to its poses and the
     IMU's initialisation on it; ``batched``: one batched pose fit and offset search for all of them."""
@@ -162,6 +179,7 @@ def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, numbers:
         t_poses = sequence.t_poses_s
         if not bool((t_poses[1:] > t_poses[:-1]).all()):
             raise InitialisationError(f"sequence {index}: pose timestamps must strictly increase")
+        _check_finite(index, sequence)
     # Every sequence's spline starts at its first pose, so the batch shares t0 = 0 (and the knot times).
     t_rel = [sequence.t_poses_s - sequence.t_poses_s[0] for sequence in sequences]
     poses = [sequence.T_world_body.to(torch.float64) for sequence in sequences]
@@ -353,6 +371,7 @@ def calibrate_imu_to_mocap(
     max_iterations: int = 20,
     noise_rounds: int = 2,
     progress: Callable[[int, float], None] | None = None,
+    sequence_numbers: Sequence[int] | None = None,
 ) -> list[MocapCalibration]:
     """Calibrate IMUs against motion-capture trajectories, one result per sequence in input order.
 
@@ -381,26 +400,33 @@ def calibrate_imu_to_mocap(
             relative cost decrease of 1e-7 or after 5 iterations, the last at the solver's default
             1e-10 or ``max_iterations``.
         progress: called with (iteration, total cost) after each iteration that accepted a step.
+        sequence_numbers: the numbers that error messages give the sequences, one each (default 0, 1,
+            ...; a shard of a longer list passes its own indices).
 
     Returns:
         A list of :class:`MocapCalibration`.
 
     Raises:
-        ValueError: no sequences, or a non-positive knot spacing or sigma.
+        ValueError: no sequences, a non-positive knot spacing or sigma, ``sequence_numbers`` of another
+            length, or a non-finite pose or present IMU sample (naming the sequence and the row).
         InitialisationError: a sequence too short, without IMU samples inside its poses' time span, or
             with motion that does not excite the rotation axes (naming the sequence).
     """
     if not sequences:
         raise ValueError("expected at least one mocap sequence, got none")
+    numbers = list(range(len(sequences))) if sequence_numbers is None else [int(n) for n in sequence_numbers]
+    if len(numbers) != len(sequences):
+        raise TorchsplineError(f"expected one sequence number per sequence ({len(sequences)}), got {len(numbers)}")
     knot_spacing_s = check_positive(knot_spacing_s, "knot_spacing_s", " of seconds", TorchsplineError)
     position_sigma_m = check_positive(position_sigma_m, "position_sigma_m", " of metres", TorchsplineError)
     rotation_sigma_rad = check_positive(rotation_sigma_rad, "rotation_sigma_rad", " of radians", TorchsplineError)
     settings = (noise, knot_spacing_s, position_sigma_m, rotation_sigma_rad, gravity_magnitude, max_iterations, noise_rounds, progress)
     if batched:  # every batch initialised before any is solved, so that bad input fails first
         batches = [
-            (group, _prepare([sequences[i] for i in group], knot_spacing_s, group, batched=True)) for group in _similar_lengths(sequences)
+            (group, _prepare([sequences[i] for i in group], knot_spacing_s, [numbers[i] for i in group], batched=True))
+            for group in _similar_lengths(sequences)
         ]
         results = {i: result for group, prepared in batches for i, result in zip(group, _solve(prepared, *settings))}
         return [results[i] for i in range(len(sequences))]
-    prepared = [p for index, sequence in enumerate(sequences) for p in _prepare([sequence], knot_spacing_s, [index], batched=False)]
+    prepared = [p for number, sequence in zip(numbers, sequences) for p in _prepare([sequence], knot_spacing_s, [number], batched=False)]
     return [result for p in prepared for result in _solve([p], *settings)]
