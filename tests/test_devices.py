@@ -83,6 +83,8 @@ def test_target_free_fusion(code):
     assert on_cpu(fusion.trajectory.reference_poses, fusion.inverse_depth)
 
 
+# Three iterations, far from the optimum: conjugate gradients rightly warns; only the devices matter here.
+@pytest.mark.filterwarnings("ignore::torchspline.solvers.ImplicitGradientWarning")
 def test_implicit_gradient_spline_bias_and_imu_intrinsics():
     """A differentiable solve with a spline bias (its random-walk prior) and IMU intrinsics, then a
     gradient through it: the weight of the gyroscope residuals."""

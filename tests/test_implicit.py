@@ -4,6 +4,7 @@ finite differences of re-solved problems; batched against one sequence at a time
 from __future__ import annotations
 
 import copy
+import warnings
 
 import pytest
 import torch
@@ -128,7 +129,7 @@ def finite_difference(problem):
     return central_difference(problem)
 
 
-@pytest.mark.parametrize("hessian, tolerance", [("exact", 1e-3), ("gauss-newton", 0.2)])
+@pytest.mark.parametrize("hessian, tolerance", [("exact", 1e-3), ("gauss-newton", 0.1)])
 def test_implicit_gradient_matches_central_differences(problem, finite_difference, hessian, tolerance):
     phi = PHI.clone().requires_grad_(True)
     objective, result = solved_loss(problem, phi, differentiable=True, hessian=hessian)
@@ -171,8 +172,20 @@ def test_unrolled_gradient_reaches_initial_values(problem):
         objective, objective.trajectory, terms_for(problem, PHI), iterations=1, initial={"imu.gyroscope_bias.value": start}
     )
     (gradient,) = torch.autograd.grad(result.parameters["imu.gyroscope_bias.value"].sum(), start)
-    # One Gauss-Newton step on a (nearly) linear bias: the start barely matters, but it is connected.
-    assert torch.isfinite(gradient).all() and gradient.abs().max() < 0.5
+    # One Gauss-Newton step on a (nearly) linear bias: the start barely matters, but it is connected,
+    # with the derivative of the step's map from the start (a central difference).
+    h = 1e-4
+    ends = []
+    for sign in (1, -1):
+        moved = make_objective(problem)
+        with torch.no_grad():
+            out = unrolled_gauss_newton(
+                moved, moved.trajectory, terms_for(problem, PHI), iterations=1, initial={"imu.gyroscope_bias.value": start + sign * h}
+            )
+        ends.append(out.parameters["imu.gyroscope_bias.value"].sum())
+    fd = float((ends[0] - ends[1]) / (2 * h))  # along (1, 1, 1)
+    assert 0 < abs(float(gradient.sum())) < 0.5 and abs(float(gradient.sum()) - fd) < 1e-4 * (1 + abs(fd))
+    assert result.cost[0] == pytest.approx(float(_cost_at(problem, {"imu.gyroscope_bias.value": start.detach()})))
     with pytest.raises(ShapeError, match="initial values are for globals"):
         unrolled_gauss_newton(objective, objective.trajectory, terms_for(problem, PHI), initial={"nope": start})
 
@@ -201,3 +214,89 @@ def test_unknown_hessian_is_refused(problem):
     objective = make_objective(problem)
     with pytest.raises(ShapeError, match="hessian must be one of"):
         implicit_parameters(objective, objective.trajectory, terms_for(problem, PHI), hessian="newton")
+
+
+def _cost_at(problem, values):
+    """The terms' cost of a fresh objective with the globals ``values``."""
+    objective = make_objective(problem)
+    with torch.no_grad():
+        for name, value in values.items():
+            objective.get_parameter(name).copy_(value)
+        return sum(term(objective, objective.trajectory).square().sum() for term in terms_for(problem, PHI))
+
+
+def test_the_implicit_gradient_survives_another_solve_of_the_objective(problem, finite_difference):
+    # The solution's graph reads a copy of the reference poses: a second solve (which recentres the
+    # spline in place) neither breaks the backward pass nor changes call_with_parameters' values.
+    phi = PHI.clone().requires_grad_(True)
+    objective, result = solved_loss(problem, phi, differentiable=True)
+    value = loss(objective, result.parameters)
+    levenberg_marquardt(objective, objective.trajectory, terms_for(problem, PHI + 0.3 * DIRECTION), max_iterations=5)
+    assert torch.allclose(loss(objective, result.parameters), value, rtol=1e-13, atol=0)
+    (gradient,) = torch.autograd.grad(value, phi)
+    assert abs(float(gradient @ DIRECTION) - finite_difference) < 2e-4 * abs(finite_difference)
+
+
+def test_a_global_no_term_reads_has_a_zero_gradient(problem):
+    objective = make_objective(problem)
+    objective.unused = nn.Parameter(torch.ones(2, dtype=F64))
+    phi = PHI.clone().requires_grad_(True)
+    result = levenberg_marquardt(objective, objective.trajectory, terms_for(problem, phi), max_iterations=60, differentiable=True)
+    (gradient,) = torch.autograd.grad(result.parameters["unused"].sum() + loss(objective, result.parameters), phi, retain_graph=True)
+    (without,) = torch.autograd.grad(loss(objective, result.parameters), phi)
+    assert torch.allclose(gradient, without, rtol=1e-9, atol=0) and bool(gradient.abs().max() > 0)
+
+
+def test_the_implicit_gradient_is_first_order_only(problem):
+    phi = PHI.clone().requires_grad_(True)
+    objective, result = solved_loss(problem, phi, differentiable=True)
+    # Refused, not a second derivative that leaves out -H^{-1} v's dependence on the inputs.
+    with pytest.raises(RuntimeError, match="first order: differentiate without create_graph"):
+        torch.autograd.grad(loss(objective, result.parameters), phi, create_graph=True)
+
+
+def test_an_unconverged_conjugate_gradient_solve_warns(problem):
+    from torchspline.solvers import ImplicitGradientWarning
+
+    phi = PHI.clone().requires_grad_(True)
+    objective, _ = solved_loss(problem, phi)
+    parameters = implicit_parameters(objective, objective.trajectory, terms_for(problem, phi), max_cg_iterations=1)
+    with pytest.warns(ImplicitGradientWarning, match="after 1 iterations at most"):
+        torch.autograd.grad(loss(objective, parameters), phi)
+    parameters = implicit_parameters(objective, objective.trajectory, terms_for(problem, phi))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ImplicitGradientWarning)
+        torch.autograd.grad(loss(objective, parameters), phi)  # converged: no warning
+
+
+def test_call_with_parameters_refuses_unknown_names(problem):
+    objective = make_objective(problem)
+    with pytest.raises(ShapeError, match=r"unknown names \['imu.ofset'\]"):
+        call_with_parameters(objective, {"imu.ofset": torch.zeros(())}, lambda obj: obj.imu.timeshift)
+
+
+def test_a_sequence_with_a_non_finite_cost_leaves_the_others_gradients(problem):
+    # Sequence 1's weights are NaN: the solver leaves it (initial cost not finite) and its Gauss-Newton
+    # matrix does not factorise; sequence 0's gradient is still its own, with a warning about 1.
+    from torchspline.solvers import ImplicitGradientWarning
+
+    phis = torch.stack([PHI, torch.full_like(PHI, torch.nan)]).requires_grad_(True)
+    objective = make_objective(problem, batch=2)
+    result = levenberg_marquardt(
+        objective, objective.trajectory, terms_for(problem, phis), max_iterations=60, tolerance=1e-15, differentiable=True
+    )
+    assert result.sequences[1].reason == "the initial cost is not finite" and result.sequences[0].converged
+
+    def first(obj):
+        return obj.trajectory.evaluate(torch.tensor([0.7, 1.3], dtype=F64), derivatives=0).pose[0, :, :3, 3].sum()
+
+    with pytest.warns(ImplicitGradientWarning, match=r"sequences \[1\] have no positive definite"):
+        (batched,) = torch.autograd.grad(call_with_parameters(objective, result.parameters, first), phis)
+    phi = PHI.clone().requires_grad_(True)
+    single, single_result = solved_loss(problem, phi, differentiable=True)
+
+    def alone(obj):
+        return obj.trajectory.evaluate(torch.tensor([0.7, 1.3], dtype=F64), derivatives=0).pose[:, :3, 3].sum()
+
+    (expected,) = torch.autograd.grad(call_with_parameters(single, single_result.parameters, alone), phi)
+    assert torch.allclose(batched[0], expected, rtol=1e-5, atol=1e-9)

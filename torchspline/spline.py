@@ -221,7 +221,7 @@ class _UniformSpline(nn.Module):
             >>> outside.tolist()
             [False, True]
         """
-        flags = torch.zeros(batch, dtype=torch.bool)
+        flags = torch.zeros(batch, dtype=torch.bool, device="cpu")
         saved, self._out_of_range = self._out_of_range, flags
         try:
             yield flags

@@ -9,7 +9,7 @@ from .banded import (
     bordered_solve,
     bordered_solve_ex,
 )
-from .implicit import call_with_parameters, implicit_parameters, unrolled_gauss_newton
+from .implicit import ImplicitGradientWarning, call_with_parameters, implicit_parameters, unrolled_gauss_newton
 from .landmarks import LandmarkTerm, landmark_levenberg_marquardt
 from .lbfgs import minimize_lbfgs
 from .lm import LocalTrajectory, SolverResult, levenberg_marquardt
@@ -30,6 +30,7 @@ __all__ = [
     "implicit_parameters",
     "unrolled_gauss_newton",
     "call_with_parameters",
+    "ImplicitGradientWarning",
     "ClosedFormTerm",
     "TermLinearisation",
 ]

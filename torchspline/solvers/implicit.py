@@ -32,6 +32,7 @@ sequences stay independent (conjugate gradients runs per sequence).
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 
 import torch
@@ -43,9 +44,13 @@ from ..spline import SE3Spline, SplitSpline
 from ._system import SolverResult, Term, _Bound, _cost, _global_parameters, _linearise, damped_system, marquardt_diagonal
 from .banded import bordered_solve_ex
 
-__all__ = ["implicit_parameters", "unrolled_gauss_newton", "call_with_parameters"]
+__all__ = ["implicit_parameters", "unrolled_gauss_newton", "call_with_parameters", "ImplicitGradientWarning"]
 
 HESSIANS = ("exact", "gauss-newton")
+
+
+class ImplicitGradientWarning(UserWarning):
+    """An implicit gradient computed from an unconverged linear solve: approximate."""
 
 
 class _Call(nn.Module):
@@ -70,12 +75,19 @@ def call_with_parameters(objective: nn.Module, parameters: Mapping[str, torch.Te
     Returns:
         What ``fn`` returns, differentiable in ``parameters``.
 
+    Raises:
+        ShapeError: a name in ``parameters`` that is none of the objective's parameters and buffers.
+
     Example:
         >>> spline = SE3Spline.from_poses(torch.eye(4, dtype=torch.float64).repeat(4, 1, 1), dt=1.0)
         >>> shifted = {"control_tangent": torch.tensor([1.0, 0, 0, 0, 0, 0], dtype=torch.float64).repeat(4, 1)}
         >>> call_with_parameters(spline, shifted, lambda s, t: s.evaluate(t, 0).pose[0, :3, 3], [0.5])
         tensor([1., 0., 0.], dtype=torch.float64)
     """
+    known = {name for name, _ in objective.named_parameters()} | {name for name, _ in objective.named_buffers()}
+    unknown = sorted(set(parameters) - known)
+    if unknown:
+        raise ShapeError(f"parameters must be named as the objective's parameters and buffers, got unknown names {unknown}")
     prefixed = {"objective." + name: value for name, value in parameters.items()}
     return torch.func.functional_call(_Call(objective, fn), prefixed, args, kwargs, strict=False)
 
@@ -109,6 +121,11 @@ class _GaussNewtonSolve:
         self.band, self.corner = damped_system(band, corner, self.diag_b, self.diag_g, ridge)
         self.border = border
         self.ridge = ridge
+        # The sequences whose matrix factorises (a sequence with a non-finite cost, which the solver
+        # left alone, has none): the others' solutions are zero, their gradients cut, not the batch's.
+        batch = tuple(spline.batch_shape)
+        zero_b = band.band.new_zeros(*batch, spline.num_knots, 6)
+        self.usable = bordered_solve_ex(self.band, border, self.corner, zero_b, zero_b.new_zeros(*batch, sum(sizes)))[2]
 
     def flat_globals(self, vectors: Sequence[torch.Tensor]) -> torch.Tensor:
         batch = vectors[0].shape[: self.nb]
@@ -128,26 +145,34 @@ class _GaussNewtonSolve:
         flat = self.flat_globals(vectors) * self.diag_g * self.ridge
         return [vectors[0] * self.diag_b * self.ridge, *self.split_globals(flat)]
 
+    def cut(self, vectors: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+        """``vectors`` with the sequences that are not :attr:`usable` zeroed."""
+        shape = tuple(self.usable.shape)
+        return [torch.where(self.usable.reshape(shape + (1,) * (v.ndim - self.nb)), v, torch.zeros_like(v)) for v in vectors]
+
     def __call__(self, vectors: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-        x_b, x_g, ok = bordered_solve_ex(self.band, self.border, self.corner, vectors[0], self.flat_globals(vectors))
-        if not bool(ok.all()):
-            raise torch.linalg.LinAlgError("implicit differentiation: the Gauss-Newton matrix is not positive definite")
-        return [x_b, *self.split_globals(x_g)]
+        x_b, x_g, _ = bordered_solve_ex(self.band, self.border, self.corner, vectors[0], self.flat_globals(vectors))
+        return self.cut([x_b, *self.split_globals(x_g)])
 
 
 def _conjugate_gradients(hvp, precondition, rhs, nb: int, max_iterations: int, tolerance: float) -> list[torch.Tensor]:
-    """Solve ``H x = rhs`` per batch element by preconditioned conjugate gradients."""
+    """Solve ``H x = rhs`` per batch element by preconditioned conjugate gradients; a
+    :class:`ImplicitGradientWarning` where a batch element's residual is still above ``tolerance``
+    of its right-hand side after ``max_iterations``, or the curvature along a direction was not
+    positive (not a minimum)."""
     x = [torch.zeros_like(v) for v in rhs]
     r = list(rhs)
     z = precondition(r)
     p = list(z)
     rz = _batch_dot(r, z, nb)
     target = tolerance * _batch_dot(rhs, rhs, nb).sqrt()
+    indefinite = torch.zeros_like(rz, dtype=torch.bool)
     for _ in range(max_iterations):
         if bool((_batch_dot(r, r, nb).sqrt() <= target).all()):
             break
         hp = hvp(p)
         curvature = _batch_dot(p, hp, nb)
+        indefinite |= (curvature <= 0) & (_batch_dot(r, r, nb).sqrt() > target)
         alpha = torch.where(curvature > 0, rz / curvature.where(curvature > 0, torch.ones_like(curvature)), torch.zeros_like(rz))
         x = [a + b for a, b in zip(x, _scaled(p, alpha, nb))]
         r = [a - b for a, b in zip(r, _scaled(hp, alpha, nb))]
@@ -156,6 +181,15 @@ def _conjugate_gradients(hvp, precondition, rhs, nb: int, max_iterations: int, t
         beta = torch.where(rz > 0, rz_next / rz.where(rz > 0, torch.ones_like(rz)), torch.zeros_like(rz))
         p = [a + b for a, b in zip(z, _scaled(p, beta, nb))]
         rz = rz_next
+    relative = _batch_dot(r, r, nb).sqrt() / _batch_dot(rhs, rhs, nb).sqrt().clamp_min(1e-300)
+    if bool((relative > tolerance).any()) or bool(indefinite.any()):
+        warnings.warn(
+            f"implicit gradient: conjugate gradients left relative residuals up to {float(relative.max()):.1e} after "
+            f"{max_iterations} iterations at most (tolerance {tolerance:.0e}; a direction of non-positive curvature in "
+            f"{int(indefinite.sum())} of {indefinite.numel()} sequences): the gradient is approximate; is the fit at a minimum?",
+            ImplicitGradientWarning,
+            stacklevel=4,
+        )
     return x
 
 
@@ -169,6 +203,12 @@ class _ImplicitCorrection(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, *incoming):
+        if torch.is_grad_enabled():  # create_graph: -H^{-1} v's own dependence on the inputs is not built
+            # (once_differentiable would not do: autograd.grad prunes its error node and goes on, wrong)
+            raise RuntimeError(
+                "implicit_parameters' gradients are first order: differentiate without create_graph=True "
+                "(for second order, unroll the steps: solvers.unrolled_gauss_newton)"
+            )
         solution = ctx.solve([torch.zeros_like(v) if v is None else v for v in incoming])
         return (None, *(-w for w in solution))
 
@@ -201,7 +241,13 @@ def implicit_parameters(
 
     Returns:
         ``{name: tensor}`` for the spline's ``control_tangent`` and every global, values equal to the
-        current ones, gradients by the implicit function theorem.
+        current ones, gradients by the implicit function theorem (first order: the backward pass
+        itself is not differentiable); and a copy of the spline's ``reference_poses``, which the
+        tangent is relative to.
+
+    Warns:
+        ImplicitGradientWarning: in a backward pass, where conjugate gradients did not reach
+            ``cg_tolerance`` (a fit short of its minimum, or ``max_cg_iterations`` too few).
 
     Raises:
         ShapeError: an unknown ``hessian``, or an objective without the spline.
@@ -212,28 +258,46 @@ def implicit_parameters(
     globals_ = _global_parameters(objective, spline)
     nb = len(spline.batch_shape)
     leaves = [t.detach().clone().requires_grad_(True) for t in tensors]
+    # The graph reads a copy of the spline's reference poses, which the objective's next solve moves
+    # in place (recenter_), and the copy is returned with the solution: a backward pass, or
+    # call_with_parameters, may come after the objective has moved on.
+    reference_name = names[0].removesuffix("control_tangent") + "reference_poses"
+    reference = spline.reference_poses.detach().clone()
     with torch.enable_grad():
         bound = [_Bound(objective, term) for term in terms]
-        swapped = {"objective." + n: leaf for n, leaf in zip(names, leaves)}
+        swapped = {"objective." + n: leaf for n, leaf in zip(names, leaves)} | {"objective." + reference_name: reference}
         cost = 0.5 * sum(torch.func.functional_call(b, swapped, (spline,), strict=False).square().sum() for b in bound)
-        gradients = torch.autograd.grad(cost, leaves, create_graph=True)
-    # Linearised now, at the solution: a backward pass may come after the objective has moved on.
+        # A global that no term reads has a zero gradient, without a graph (nothing flows to it).
+        gradients = torch.autograd.grad(cost, leaves, create_graph=True, allow_unused=True, materialize_grads=True)
+    # Linearised now, at the solution, for the same reason.
     gauss_newton = _GaussNewtonSolve(objective, spline, terms, globals_, ridge)
+    connected = [i for i, g in enumerate(gradients) if g.requires_grad]
 
     def hvp(vectors: list[torch.Tensor]) -> list[torch.Tensor]:
         with torch.enable_grad():
-            products = torch.autograd.grad(gradients, leaves, vectors, retain_graph=True, allow_unused=True)
-        products = [torch.zeros_like(v) if h is None else h for h, v in zip(products, vectors)]
+            found = torch.autograd.grad(
+                [gradients[i] for i in connected], leaves, [vectors[i] for i in connected], retain_graph=True, allow_unused=True
+            )
+        products = [torch.zeros_like(v) if h is None else h for h, v in zip(found, vectors)]
         return [h + d for h, d in zip(products, gauss_newton.ridge_matvec(vectors))]
 
     def solve(vectors: list[torch.Tensor]) -> list[torch.Tensor]:
-        vectors = [v.detach() for v in vectors]
+        # An unread global's rows are zero: its incoming gradient, which reaches nothing, is dropped
+        # rather than left to the solve (where the ridge alone would scale it by 1 / ridge).
+        vectors = gauss_newton.cut([v.detach() if i in connected else torch.zeros_like(v) for i, v in enumerate(vectors)])
+        if not bool(gauss_newton.usable.all()):
+            failed = (~gauss_newton.usable).flatten().nonzero().flatten().tolist()
+            message = (
+                f"implicit gradient: sequences {failed} have no positive definite Gauss-Newton matrix (a non-finite cost?): "
+                "their gradients are zero"
+            )
+            warnings.warn(message, ImplicitGradientWarning, stacklevel=2)
         if hessian == "gauss-newton":
             return gauss_newton(vectors)
         return _conjugate_gradients(hvp, gauss_newton, vectors, nb, max_cg_iterations, cg_tolerance)
 
     corrections = _ImplicitCorrection.apply(solve, *gradients)
-    return {name: t.detach() + c for name, t, c in zip(names, tensors, corrections)}
+    return {reference_name: reference} | {name: t.detach() + c for name, t, c in zip(names, tensors, corrections)}
 
 
 def unrolled_gauss_newton(
@@ -279,22 +343,29 @@ def unrolled_gauss_newton(
         if value.shape != match[0].shape:
             raise ShapeError(f"initial {name} must have shape {tuple(match[0].shape)}, got {tuple(value.shape)}")
     values = [initial.get(n, p.detach()) for n, p in globals_]
+    with torch.no_grad():  # the start's cost at the starting values (the objective ends at the last iterate anyway)
+        for (_, p), value in zip(globals_, values):
+            p.copy_(value)
     result = SolverResult(cost=[float(_cost(objective, spline, terms).sum())])
-    reference = spline.reference_poses
-    for _ in range(iterations):
-        spline.reference_poses = reference
-        band, border, corner, grad_b, grad_g, sizes = _linearise(objective, spline, terms, globals_, values=values, graph=True)
-        damped, damped_corner = damped_system(band, corner, *marquardt_diagonal(band, corner), damping)
-        step_b, step_g, ok = bordered_solve_ex(damped, border, damped_corner, -grad_b, -grad_g)
-        if not bool(ok.all()):
-            raise torch.linalg.LinAlgError("unrolled_gauss_newton: the damped Gauss-Newton matrix is not positive definite")
-        reference = pose_from_parts(*spline.apply_increments(step_b, reference))
-        offset, stepped = 0, []
-        for value, n in zip(values, sizes):
-            stepped.append(value + step_g[..., offset : offset + n].reshape(value.shape))
-            offset += n
-        values = stepped
-        result.iterations += 1
+    start = reference = spline.reference_poses
+    try:
+        for _ in range(iterations):
+            spline.reference_poses = reference
+            band, border, corner, grad_b, grad_g, sizes = _linearise(objective, spline, terms, globals_, values=values, graph=True)
+            damped, damped_corner = damped_system(band, corner, *marquardt_diagonal(band, corner), damping)
+            step_b, step_g, ok = bordered_solve_ex(damped, border, damped_corner, -grad_b, -grad_g)
+            if not bool(ok.all()):
+                raise torch.linalg.LinAlgError("unrolled_gauss_newton: the damped Gauss-Newton matrix is not positive definite")
+            reference = pose_from_parts(*spline.apply_increments(step_b, reference))
+            offset, stepped = 0, []
+            for value, n in zip(values, sizes):
+                stepped.append(value + step_g[..., offset : offset + n].reshape(value.shape))
+                offset += n
+            values = stepped
+            result.iterations += 1
+    except BaseException:
+        spline.reference_poses = start.detach()  # not a graph-carrying iterate
+        raise
     spline.reference_poses = reference.detach().clone()
     with torch.no_grad():
         for (_, p), value in zip(globals_, values):
