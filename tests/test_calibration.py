@@ -71,3 +71,15 @@ def test_samples_masked_absent_are_left_out():
     assert torch.allclose(got.T_cam_imu, expected.T_cam_imu, rtol=0.0, atol=1e-12)
     assert abs(got.timeshift_cam_imu - expected.timeshift_cam_imu) < 1e-13
     assert abs(got.gyroscope_rms - expected.gyroscope_rms) < 1e-12 and got.gyroscope_rms < 0.1
+
+
+def test_knots_too_coarse_for_the_recording_are_refused():
+    # 8 s at 1.9 s knots: the margins (twice the spacing at either end) and a knot interval need 9.5 s
+    # (at 2 s, the fit reported a NaN reprojection RMS of no corners; at 5 s the C loop refused).
+    import pytest
+
+    from torchspline.errors import InitialisationError
+
+    s = camera_imu_scenario(duration_s=8.0)
+    with pytest.raises(InitialisationError, match=r"more than 9.500 s at knot_spacing_s = 1.9 s.*a smaller knot spacing"):
+        calibration.calibrate_camera_imu(s.imu_data, s.observations, s.rig.camera, s.imu.noise, knot_spacing_s=1.9)

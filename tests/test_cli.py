@@ -126,18 +126,41 @@ def test_no_time_overlap(recording, tmp_path):
     assert result.returncode == 2 and "overlap" in result.stderr and "Traceback" not in result.stderr
 
 
+def test_too_little_data_for_the_knots(recording, tmp_path):
+    # Knots too coarse for the recording, or corners in five frames: one line that says what was
+    # expected (they were RuntimeErrors from torch.arange and the C loop, with a traceback).
+    lines = (recording / "cam0_corners.csv").read_text().splitlines()
+    times = list(dict.fromkeys(line.split(",", 1)[0] for line in lines[1:]))[:5]
+    kept = [line for line in lines[1:] if line.split(",", 1)[0] in times]
+    five_frames = bad_file(tmp_path, "cam0_corners.csv", "\n".join([lines[0], *kept]) + "\n")
+    cases = [
+        (calibrate_args(recording, tmp_path / "out.yaml") + ["--knot-spacing", "2"], "knot_spacing_s = 2.0 s"),
+        (calibrate_args(recording, tmp_path / "out.yaml", corners=five_frames), "expected a trajectory over more than two knot intervals"),
+    ]
+    for args, expected in cases:
+        result = run_cli(args)
+        assert result.returncode == 2 and expected in result.stderr and "Traceback" not in result.stderr, result.stderr
+        assert not (tmp_path / "out.yaml").exists()
+
+
 @pytest.mark.slow
 def test_calibrate_end_to_end_gzip(recording, tmp_path):
     for name in ("imu0.csv", "cam0_corners.csv"):
         with open(recording / name, "rb") as src, gzip.open(tmp_path / (name + ".gz"), "wb") as dst:
             shutil.copyfileobj(src, dst)
     output = tmp_path / "out.yaml"
-    args = calibrate_args(recording, output, imu=tmp_path / "imu0.csv.gz", corners=tmp_path / "cam0_corners.csv.gz")
+    camchain = yaml.safe_load((recording / "camchain.yaml").read_text())
+    camchain["cam0"] |= {"rostopic": "/cam0/image_raw", "cam_overlaps": []}  # Kalibr's keys we do not model
+    (tmp_path / "camchain.yaml").write_text(yaml.safe_dump(camchain))
+    args = calibrate_args(
+        recording, output, imu=tmp_path / "imu0.csv.gz", corners=tmp_path / "cam0_corners.csv.gz", camera=tmp_path / "camchain.yaml"
+    )
     assert main(args) == 0
     result = yaml.safe_load(output.read_text())
     truth = yaml.safe_load((recording / "truth.yaml").read_text())
     assert set(result) >= {"cam0", "imu0", "residuals"}
     assert "line_delay" not in result["cam0"]
+    assert result["cam0"]["rostopic"] == "/cam0/image_raw" and result["cam0"]["cam_overlaps"] == []  # kept, as Kalibr needs them
     import torch
 
     from torchspline.lie import log_so3

@@ -214,6 +214,8 @@ def test_unknown_hessian_is_refused(problem):
     objective = make_objective(problem)
     with pytest.raises(ShapeError, match="hessian must be one of"):
         implicit_parameters(objective, objective.trajectory, terms_for(problem, PHI), hessian="newton")
+    with pytest.raises(ShapeError, match="hessian must be one of"):  # before any iteration
+        levenberg_marquardt(objective, objective.trajectory, terms_for(problem, PHI), hessian="newton", callback=pytest.fail)
 
 
 def _cost_at(problem, values):

@@ -299,7 +299,7 @@ def test_batched_imu_model():
 def test_noise_configuration_errors():
     config = dict(EUROC_IMU_NOISE, rostopic="/imu0")
     assert ImuNoise.from_kalibr(config) == NOISE
-    with pytest.raises(ImuConfigError, match="gyroscope_noise_density must be non-negative, got -0.1"):
+    with pytest.raises(ImuConfigError, match="gyroscope_noise_density must be positive, got -0.1"):
         ImuNoise.from_kalibr({**config, "gyroscope_noise_density": -0.1})
     with pytest.raises(ValueError, match="lacks update_rate"):
         ImuNoise.from_kalibr({k: v for k, v in config.items() if k != "update_rate"})
@@ -309,6 +309,10 @@ def test_noise_configuration_errors():
         ImuNoise.from_kalibr({**config, "accelerometer_random_walk": "fast"})
     with pytest.raises(ValueError, match="finite"):
         ImuNoise.from_kalibr({**config, "accelerometer_random_walk": float("nan")})
+    with pytest.raises(ValueError, match="gyroscope_noise_density must be positive, got 0.0"):  # as Kalibr
+        ImuNoise.from_kalibr({**config, "gyroscope_noise_density": 0.0})
+    with pytest.raises(ValueError, match="update_rate must be a number, got True"):  # YAML 1.1's `yes`
+        ImuNoise.from_kalibr({**config, "update_rate": True})
 
 
 @pytest.mark.parametrize("tangent", [(0.0, 0.0), (1e-9, -2e-9), (0.3, -0.2), (2.0, 1.0)], ids=["zero", "tiny", "moderate", "large"])

@@ -507,9 +507,9 @@ def test_imu_yaml_top_level_and_imu0(tmp_path):
         (
             ("gyroscope_noise_density: 1.6968e-04", "gyroscope_noise_density: -1.6968e-04"),
             4,
-            ["gyroscope_noise_density must be non-negative"],
+            ["gyroscope_noise_density must be positive"],
         ),
-        (("accelerometer_random_walk: 3e-3", "accelerometer_random_walk: -3e-3"), 3, ["accelerometer_random_walk must be non-negative"]),
+        (("accelerometer_random_walk: 3e-3", "accelerometer_random_walk: -3e-3"), 3, ["accelerometer_random_walk must be positive"]),
         (("update_rate: 200.0", "update_rate: 0"), 6, ["update_rate must be positive"]),
         (("update_rate: 200.0", "update_rate: fast"), 6, ["update_rate must be a number", "fast"]),
         (("update_rate: 200.0", "update_rate: .inf"), 6, ["update_rate must be a finite number"]),

@@ -166,7 +166,64 @@ def test_native_loop_builds_into_an_empty_cache(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCHSPLINE_CACHE", str(tmp_path))
     monkeypatch.setattr(_native, "_library", False)
     assert _native.available()
-    assert [p.suffix for p in tmp_path.iterdir()] == [".so"]
+    assert sorted(p.name.rsplit(".", 1)[-1] for p in tmp_path.iterdir()) == ["sha256", "so"]  # the library and its marker
+
+
+@needs_compiler
+@pytest.mark.parametrize("damage", ["truncated", "empty", "no marker"])
+def test_a_damaged_cached_library_is_built_again(tmp_path, damage, monkeypatch):
+    # Loading a truncated library kills the process (SIGBUS): a file whose marker does not match its
+    # hash is never loaded, it is built again.
+    monkeypatch.setenv("TORCHSPLINE_CACHE", str(tmp_path))
+    monkeypatch.setattr(_native, "_library", False)
+    assert _native.available()
+    (library,) = tmp_path.glob("*.so")
+    whole = library.read_bytes()
+    if damage == "no marker":
+        _native._marker(library).unlink()
+    else:  # a new file: writing into the one this process has mapped would fault here
+        library.unlink()
+        library.write_bytes(whole[:4096] if damage == "truncated" else b"")
+    assert not _native._intact(library)
+    monkeypatch.setattr(_native, "_library", False)
+    assert _native.available()
+    assert _native._intact(library) and len(library.read_bytes()) == len(whole)
+
+
+@needs_compiler
+def test_no_home_directory_with_a_cache_set(tmp_path, monkeypatch):
+    # Containers with arbitrary uids have no home: TORCHSPLINE_CACHE alone must do; without it the
+    # eager code, with a warning.
+    from pathlib import Path
+
+    def no_home():
+        raise RuntimeError("Could not determine home directory.")
+
+    monkeypatch.setattr(Path, "home", staticmethod(no_home))
+    monkeypatch.setenv("TORCHSPLINE_CACHE", str(tmp_path))
+    monkeypatch.setattr(_native, "_library", False)
+    assert _native.available()
+    monkeypatch.delenv("TORCHSPLINE_CACHE")
+    monkeypatch.setattr(_native, "_library", False)
+    with pytest.warns(UserWarning, match="home directory"):
+        assert not _native.available()
+    monkeypatch.setattr(_native, "_library", False)
+
+
+@needs_compiler
+def test_the_c_loops_check_the_control_data_and_take_no_queries(monkeypatch):
+    spline, other = _spline(4, (), "random"), _spline(2, (), "random")  # 10 and 8 knots
+    start, end = spline.time_range
+    t = torch.tensor([start, end], dtype=F64)
+    with torch.no_grad():
+        with pytest.raises(ValueError, match="expected control data of 10 knots"):
+            spline.local_jacobians(t, 2, linearisation=other.relative_linearisation())  # it segfaulted
+        for empty in (torch.zeros(0, dtype=F64), torch.zeros(2, 0, dtype=F64)):
+            native = spline.evaluate(empty, 2), spline.local_jacobians(empty, 2)
+            monkeypatch.setenv("TORCHSPLINE_NATIVE", "0")
+            eager = spline.evaluate(empty, 2), spline.local_jacobians(empty, 2)
+            monkeypatch.delenv("TORCHSPLINE_NATIVE")
+            assert native[0].pose.shape == eager[0].pose.shape and [x.shape for x in native[1]] == [x.shape for x in eager[1]]
 
 
 def test_no_compiler_means_the_eager_code(tmp_path, monkeypatch):

@@ -82,7 +82,27 @@ _library: ctypes.CDLL | None | bool = False  # False: not tried yet; None: unava
 
 
 def _cache_dir() -> Path:
-    return Path(os.environ.get("TORCHSPLINE_CACHE", Path.home() / ".cache" / "torchspline"))
+    """``TORCHSPLINE_CACHE``, else ``~/.cache/torchspline`` (a RuntimeError without a home directory)."""
+    configured = os.environ.get("TORCHSPLINE_CACHE")
+    return Path(configured) if configured else Path.home() / ".cache" / "torchspline"
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _marker(target: Path) -> Path:
+    return target.with_name(target.name + ".sha256")
+
+
+def _intact(target: Path) -> bool:
+    """Whether ``target`` is the library a build finished: its marker (written after the rename, with
+    the built file's hash) matches it. Loading a truncated library (a crash after the rename, an
+    interrupted cache copy) kills the process with SIGBUS, which no check after loading can catch."""
+    try:
+        return _marker(target).read_text().strip() == _digest(target)
+    except OSError:
+        return False
 
 
 def _cpu_flags() -> str:
@@ -105,7 +125,13 @@ def _compile(compiler: str, target: Path) -> None:
             command = [compiler, *flags, *_COMMON, *map(str, _SOURCES), "-o", str(built), "-lm"]
             done = subprocess.run(command, capture_output=True, timeout=120)
             if done.returncode == 0:
+                with open(built, "rb") as f:
+                    os.fsync(f.fileno())  # on disk before the rename makes it visible
+                digest = _digest(built)
                 os.replace(built, target)
+                marker = Path(scratch) / "marker"
+                marker.write_text(digest)
+                os.replace(marker, _marker(target))
                 return
             errors.append(done.stderr.decode(errors="replace")[-300:])
     raise OSError(" / ".join(errors))
@@ -121,12 +147,20 @@ def _build() -> ctypes.CDLL | None:
         sources = [source.read_bytes() for source in (*_SOURCES, *_HEADERS)]
         key = hashlib.sha1(b"\n".join([*sources, repr((compiler, _FLAGS, _COMMON, platform.machine(), _cpu_flags())).encode()]))
         target = _cache_dir() / f"kernels-{key.hexdigest()[:16]}.so"
-        if not target.exists():
+        if not _intact(target):
             _compile(compiler, target)
-        library = ctypes.CDLL(str(target))
-    except (OSError, subprocess.SubprocessError) as error:
+        try:
+            return _declared(ctypes.CDLL(str(target)))
+        except (OSError, AttributeError):  # not the library it should be (symbols missing): built once more
+            _compile(compiler, target)
+            return _declared(ctypes.CDLL(str(target)))
+    except (OSError, AttributeError, RuntimeError, subprocess.SubprocessError) as error:
         warnings.warn(f"torchspline: the native spline loops could not be built ({error}); using the eager code", stacklevel=3)
         return None
+
+
+def _declared(library: ctypes.CDLL) -> ctypes.CDLL:
+    """``library`` with its functions' argument and result types set (AttributeError: one missing)."""
     sizes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int, ctypes.c_int]  # queries ... threads
     for name, pointers in (("torchspline_se3_local_jacobians", 11), ("torchspline_se3_evaluate", 10)):
         function = getattr(library, name)
@@ -211,6 +245,14 @@ def _queries(
     this never fails on its output)."""
     queries = (*batch, segment.shape[-1])
     knots = control[0][0].shape[-3]
+    # The C loops read every control array with rotation_k's knot count: sizes checked, not trusted.
+    expected = [(knots, 3, 3), (knots, 3), (knots - 1, 6), (knots - 1, 6, 6), (knots - 1, 6, 6)]
+    for (c, tail), shape in zip(control, expected):
+        if tuple(c.shape[c.ndim - tail :]) != shape:
+            raise ValueError(f"expected control data of {knots} knots, shapes (..., {', '.join(map(str, shape))}), got {tuple(c.shape)}")
+    lists = 4 if len(control) == 5 else 3  # the local Jacobians read the third time derivative too
+    if len(basis) != lists or any(len(values) != order - 1 for values in basis):
+        raise ValueError(f"expected {lists} lists of {order - 1} basis values, got {[len(v) for v in basis]}")
     segment = segment.expand(queries).contiguous()
     if segment.numel() and not (int(segment.min()) >= 0 and int(segment.max()) <= knots - order):
         raise ValueError(f"segments must lie in [0, {knots - order}], got [{int(segment.min())}, {int(segment.max())}]")
@@ -221,6 +263,8 @@ def _queries(
 
 def _run(name: str, inputs: _Queries, outputs: list[torch.Tensor | None]) -> None:
     """Call the spline loop ``name`` on ``inputs`` with the empty results ``outputs`` (None: not computed)."""
+    if inputs.segment.numel() == 0:  # no queries: nothing to fill (the C loops refuse M = 0)
+        return
     sizes = (inputs.segment.numel(), inputs.per_batch, inputs.knots, inputs.order - 1, inputs.derivatives, torch.get_num_threads())
     pointers = [None if x is None else x.data_ptr() for x in (inputs.segment, inputs.basis, *inputs.control, *outputs)]
     status = getattr(_library, name)(*sizes, *pointers)
@@ -534,6 +578,8 @@ def normal_equations(
     if not _applies([*floats, residual, global_jacobian, *outputs], 1):
         return False
     batch, rows, d = residual.shape
+    if batch * rows * d == 0:  # no rows: nothing to add (an empty tensor's NULL pointer would read as absent)
+        return True
     width = jacobian.d_local.shape[-1] if chained else jacobian.shape[-1]
     knots, order, g = band.shape[1], width // 6, global_jacobian.shape[-1]
     # The C loop reads these unchecked: every shape is checked here.

@@ -266,8 +266,13 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
         Target out = {band + b * band_size, grad + b * grad_size, border + b * grad_size * g, corner + b * g * g, grad_g + b * g, 0};
         double **copies = calloc(threads, sizeof(double *));
         long *first_knot = calloc(threads, sizeof(long)), *span = calloc(threads, sizeof(long));
-        if (copies == NULL || first_knot == NULL || span == NULL) failed = 1;
-#pragma omp parallel num_threads(threads) if (!failed)
+        if (copies == NULL || first_knot == NULL || span == NULL) {  /* out of memory: before any write */
+            free(copies);
+            free(first_knot);
+            free(span);
+            return 2;
+        }
+#pragma omp parallel num_threads(threads)
         {
 #ifdef _OPENMP
             const int id = omp_get_thread_num(), count = omp_get_num_threads();

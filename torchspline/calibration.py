@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import torch
 
 from .camera import CameraModel
+from .errors import InitialisationError
 from .fit import fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
 from .initialisation import InitialCalibration, initialise_camera_imu
@@ -127,6 +128,13 @@ def calibrate_camera_imu(
     initial = initialise_camera_imu(observations, camera, imu.t_s, imu.gyroscope, imu.accelerometer, knot_spacing_s=initial_knot_spacing_s)
     shift = float(initial.timeshift_cam_imu)
     cam_start, cam_end = initial.camera_spline.time_range
+    needed = 2 * data_margin_s(knot_spacing_s) + knot_spacing_s  # the margins and one knot interval with data
+    if cam_end - cam_start < needed:
+        raise InitialisationError(
+            f"expected frames over more than {needed:.3f} s at knot_spacing_s = {knot_spacing_s} s (the solve leaves "
+            f"{data_margin_s(knot_spacing_s)} s at either end without data), got {cam_end - cam_start:.3f} s: "
+            "a smaller knot spacing or a longer recording"
+        )
     # The IMU trajectory covers the camera spline's span moved to IMU time.
     t_samples = torch.arange(cam_start + shift, cam_end + shift, knot_spacing_s / 5, dtype=torch.float64, device=imu.t_s.device)
     with torch.no_grad():
@@ -139,6 +147,13 @@ def calibrate_camera_imu(
     frames = observations.select((frame_time > start + margin) & (frame_time < end - margin))
     keep = (imu.t_s > start + margin) & (imu.t_s < end - margin)
     imu_used = imu.select(keep)
+    if frames.t_cam_s.shape[-1] < 3 or imu_used.t_s.shape[-1] < 10:
+        raise InitialisationError(
+            f"expected frames and IMU samples inside the trajectory's margins ({margin} s at either end of "
+            f"{start:.3f}-{end:.3f} s, twice knot_spacing_s = {knot_spacing_s} s), got {frames.t_cam_s.shape[-1]} of "
+            f"{observations.t_cam_s.shape[-1]} frames and {imu_used.t_s.shape[-1]} IMU samples: "
+            "a smaller knot spacing or a longer recording"
+        )
 
     model = ImuModel(
         noise,

@@ -101,7 +101,7 @@ def calibrate(args: argparse.Namespace) -> int:
         )
     finally:
         progress.close()
-    io.write_yaml_atomic(args.output, _calibration_yaml(result, entry.camera.to_kalibr(), args.rolling_shutter))
+    io.write_yaml_atomic(args.output, _calibration_yaml(result, entry.to_kalibr(), args.rolling_shutter))  # rostopic etc. kept
     report_path = Path(args.report) if args.report else Path(args.output).with_name(Path(args.output).stem + "-report.png")
     from .report import write_calibration_report
 

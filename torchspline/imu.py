@@ -94,22 +94,24 @@ class ImuNoise:
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise ImuConfigError(f"{key} must be a finite number, got {value!r}")
-            if value < 0 or (key == "update_rate" and value == 0):
-                kind = "positive" if key == "update_rate" else "non-negative"
-                raise ImuConfigError(f"{key} must be {kind}, got {value!r}")
+            if value <= 0:  # as Kalibr: the densities divide the residuals (a zero one is not a sensor)
+                raise ImuConfigError(f"{key} must be positive, got {value!r}")
 
     @classmethod
     def from_kalibr(cls, config: dict) -> ImuNoise:
         """From a Kalibr ``imu.yaml`` mapping (other keys, e.g. ``rostopic``, are ignored).
 
         Raises:
-            ImuConfigError: a key missing, or a value that is not a finite non-negative number.
+            ImuConfigError: a key missing, or a value that is not a finite positive number (YAML's
+                ``yes`` / ``no`` included: booleans are not numbers).
         """
         missing = [key for key in _NOISE_KEYS if key not in config]
         if missing:
             raise ImuConfigError(f"IMU configuration lacks {', '.join(missing)} (Kalibr imu.yaml keys: {', '.join(_NOISE_KEYS)})")
         values = {}
         for key in _NOISE_KEYS:
+            if isinstance(config[key], bool):  # float(True) would be 1.0 (an `update_rate: yes` as 1 Hz)
+                raise ImuConfigError(f"{key} must be a number, got {config[key]!r}")
             try:
                 values[key] = float(config[key])
             except (TypeError, ValueError):

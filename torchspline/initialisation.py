@@ -327,7 +327,8 @@ def _first_offset(
     # The spline's ends are the least constrained: with its first and last knot intervals, the RMS error
     # of the angular velocity was 0.047 rad/s instead of 0.016 (simulation, 0.2 s knots), and the clock
     # offset 1.8 ms off instead of 0.2 ms. They stay out of every fit below.
-    t_grid = torch.arange(start + knot_spacing_s, end - knot_spacing_s, step, dtype=torch.float64, device=t_imu_s.device)
+    inner = (start + knot_spacing_s, end - knot_spacing_s)
+    t_grid = torch.arange(*inner, step, dtype=torch.float64, device=t_imu_s.device) if inner[1] > inner[0] else t_imu_s[:0]
     if t_grid.shape[0] < 3:
         raise InitialisationError(
             f"expected a trajectory over more than two knot intervals ({2 * knot_spacing_s} s), got one over {end - start} s"
