@@ -13,6 +13,7 @@ from helpers import masked_garbage
 
 from torchspline import io
 from torchspline.cli import main
+from torchspline.errors import ShapeError
 from torchspline.fuse import frame_poses, fuse_tracks
 from torchspline.fusion import closed_form_initialisation, consistent_observations
 from torchspline.metrics import align_positions, associate
@@ -60,6 +61,18 @@ def test_associate_pairs_the_nearest_within_the_limit():
     index_a, index_b = associate(a, b, max_difference_ns=10)
     assert index_a.tolist() == [0, 1, 3] and index_b.tolist() == [0, 1, 3]  # 50: 45 and 55 tie, the earlier wins
     assert [t.numel() for t in associate(a, b[:0])] == [0, 0]
+    with pytest.raises(ShapeError, match="t_b_ns must strictly increase"):
+        associate(a, b.flip(0))  # it paired 1 of 3
+    with pytest.raises(ShapeError, match="int64 nanoseconds"):
+        associate(torch.tensor([0.0, 5.0], dtype=torch.float64), torch.tensor([100.0], dtype=torch.float64))  # seconds
+
+
+def test_align_positions_refuses_non_finite_positions():
+    truth = torch.randn(10, 3, dtype=torch.float64)
+    estimate = truth.clone()
+    estimate[4, 1] = float("nan")
+    with pytest.raises(ShapeError, match="estimate must hold finite positions, got a non-finite one in row 4"):
+        align_positions(estimate, truth)  # a LinAlgError from the SVD before
 
 
 def ate_mm(scenario, fusion) -> float:

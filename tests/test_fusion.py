@@ -384,6 +384,32 @@ def test_initialise_recording_chains_windows_within_centimetres():
         initialise_recording(scenario.imu_data, scenario.observations, scenario.rig, step_s=3.0)
 
 
+def test_a_window_that_fails_the_residual_check_lends_no_biases():
+    # 20 % wrong matches, 3 s: the second window's free-bias solve fails the residual check (14 mrad)
+    # with an accelerometer bias of (-7.6, -10.6, -3.8) m/s^2; the propagated window must hold the
+    # first window's biases, not the "median" of both (which was the failed one's: 8 m off, the
+    # fusion 1.8 m off).
+    from torchspline.fusion import consistent_observations
+
+    scenario = tracks_scenario(duration_s=3.0, seed=0, landmarks=250, outlier_fraction=0.2)
+    keep = consistent_observations(scenario.imu_data, scenario.observations, scenario.rig)
+    found = initialise_recording(scenario.imu_data, dataclasses.replace(scenario.observations, mask=keep), scenario.rig)
+    assert found.status == ["solved", "propagated"]  # the case this test is about
+    assert torch.equal(found.windows[1].accelerometer_bias, found.windows[0].accelerometer_bias)
+    assert (found.accelerometer_bias - scenario.imu.accelerometer_bias.value.detach()).norm() < 0.1
+    assert _chain_ate_m(found, scenario) < 0.05  # measured 22 mm
+
+
+def test_no_solvable_window_says_why():
+    # Tracks 10 s after the IMU: the error gives both time ranges and the first window's own reason.
+    scenario = tracks_scenario(duration_s=3.0, seed=0)
+    observations = scenario.observations
+    later = dataclasses.replace(observations, t_cam_s=observations.t_cam_s + 10.0, reference_t_cam_s=observations.reference_t_cam_s + 10.0)
+    expected = r"IMU 0\.\d+-2\.\d+ s, tracks 10\.\d+-1\d\.\d+ s\); the first window's reason: 0\.300 s: expected at least"
+    with pytest.raises(FusionInitialisationError, match=expected):
+        initialise_recording(scenario.imu_data, later, scenario.rig)
+
+
 def test_initialise_recording_propagates_a_window_it_cannot_solve():
     # The view lost for 2 s (no observation in [1.8, 3.8] s): the window at 1.8 s has no tracks, with its
     # own biases or the others' median, so the IMU is integrated from the chain's state at 1.8 s and the

@@ -249,6 +249,11 @@ def test_inverse_depth_landmarks():
         residual.inverse_depth.zero_()  # points at infinity stay finite
     at_infinity = residual(spline, tracks)
     assert torch.isfinite(at_infinity).all() and at_infinity.abs().max() > 1.0
+    assert bool(residual.predict(spline, tracks)[1].all())  # at infinity: in front of both cameras
+    with torch.no_grad():
+        residual.inverse_depth.copy_(-1.0 / depth)  # behind the reference camera, and so behind the other
+    pixels, valid = residual.predict(spline, tracks)
+    assert not bool(valid.any()) and torch.isfinite(pixels).all()
 
 
 def test_objective_recovers_extrinsic_timeshift_and_biases():

@@ -14,6 +14,7 @@ from typing import NamedTuple
 import torch
 
 from ._validation import check_shape
+from .errors import ShapeError
 
 __all__ = ["Alignment", "align_positions", "associate"]
 
@@ -45,7 +46,7 @@ def align_positions(estimate: torch.Tensor, truth: torch.Tensor) -> Alignment:
         An :class:`Alignment`.
 
     Raises:
-        ShapeError: shapes other than ``(N, 3)`` twice, or fewer than 3 positions.
+        ShapeError: shapes other than ``(N, 3)`` twice, fewer than 3 positions, or a non-finite one.
 
     Example:
         >>> truth = torch.randn(20, 3, dtype=torch.float64)
@@ -55,6 +56,10 @@ def align_positions(estimate: torch.Tensor, truth: torch.Tensor) -> Alignment:
     """
     n = check_shape(estimate, "estimate", ("N", 3), minimum={"N": 3})["N"]
     check_shape(truth, "truth", (n, 3))
+    for name, positions in (("estimate", estimate), ("truth", truth)):
+        if not bool(torch.isfinite(positions).all()):
+            row = int((~torch.isfinite(positions)).any(-1).nonzero()[0])
+            raise ShapeError(f"{name} must hold finite positions, got a non-finite one in row {row}")
     mean_e, mean_t = estimate.mean(0), truth.mean(0)
     u, _, vt = torch.linalg.svd((truth - mean_t).T @ (estimate - mean_e))
     d = torch.ones(3, dtype=estimate.dtype, device=estimate.device)
@@ -62,7 +67,7 @@ def align_positions(estimate: torch.Tensor, truth: torch.Tensor) -> Alignment:
     rotation = u @ torch.diag(d) @ vt
     translation = mean_t - rotation @ mean_e
     errors = (estimate @ rotation.T + translation - truth).norm(dim=-1)
-    return Alignment(rotation, translation, float(errors.square().mean().sqrt()), errors)
+    return Alignment(rotation, translation, float(errors.detach().square().mean().sqrt()), errors)
 
 
 def associate(t_a_ns: torch.Tensor, t_b_ns: torch.Tensor, max_difference_ns: int = 10_000_000) -> tuple[torch.Tensor, torch.Tensor]:
@@ -77,6 +82,9 @@ def associate(t_a_ns: torch.Tensor, t_b_ns: torch.Tensor, max_difference_ns: int
     Returns:
         ``(index_a, index_b)``, int64 ``(P,)`` each.
 
+    Raises:
+        ShapeError: times that are not int64 ``(N,)`` and ``(M,)``, or ``t_b_ns`` not strictly increasing.
+
     Example:
         >>> a = torch.tensor([0, 100, 205, 999], dtype=torch.int64)
         >>> associate(a, torch.tensor([1, 99, 200], dtype=torch.int64), max_difference_ns=10)
@@ -84,6 +92,11 @@ def associate(t_a_ns: torch.Tensor, t_b_ns: torch.Tensor, max_difference_ns: int
     """
     check_shape(t_a_ns, "t_a_ns", ("N",), floating=False)
     check_shape(t_b_ns, "t_b_ns", ("M",), floating=False)
+    for name, t in (("t_a_ns", t_a_ns), ("t_b_ns", t_b_ns)):
+        if t.dtype != torch.int64:  # float seconds would pass every 10 ms "ns" limit
+            raise ShapeError(f"{name} must be int64 nanoseconds, got dtype {t.dtype}")
+    if not bool((t_b_ns[1:] > t_b_ns[:-1]).all()):
+        raise ShapeError("t_b_ns must strictly increase (the search for the nearest stamp assumes it)")
     if t_b_ns.numel() == 0:
         empty = torch.zeros(0, dtype=torch.int64, device=t_a_ns.device)
         return empty, empty

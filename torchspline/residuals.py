@@ -475,7 +475,9 @@ class InverseDepthReprojectionResidual(nn.Module):
         rho = inverse_depth.to(ref_world_cam.dtype)
         relative = inverse_se3(obs_world_cam) @ ref_world_cam  # T_b,a
         homogeneous = (relative[..., :3, :3] @ ray.unsqueeze(-1)).squeeze(-1) + rho.unsqueeze(-1) * relative[..., :3, 3]
-        return camera.project(homogeneous)
+        pixels, valid = camera.project(homogeneous)
+        # h_z > 0 with rho < 0: the point h / rho lies behind both cameras (it projected as valid).
+        return pixels, valid & (rho >= 0)
 
     def forward(
         self,

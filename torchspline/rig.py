@@ -299,6 +299,7 @@ class CameraRig(nn.Module):
         if found is None:
             return None
         pixels, valid, d_pixels = found[0].squeeze(-2), found[1].squeeze(-1), found[2].squeeze(-3)
+        valid = valid & (rho.squeeze(-1) >= 0)  # h in front with rho < 0: the point h / rho is behind both cameras
         to_cam = rotation_ci @ rotation_b.mT  # R_ci R_b^T
         d_h_a = torch.cat([-(to_cam @ rotation_a @ hat_so3(lever)), rho.unsqueeze(-1) * to_cam], -1)
         d_h_b = torch.cat([rotation_ci @ (hat_so3(s) + rho.unsqueeze(-1) * hat_so3(position_ic)), -rho.unsqueeze(-1) * to_cam], -1)

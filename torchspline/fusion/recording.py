@@ -141,6 +141,7 @@ def initialise_recording(
     if last - (starts[-1] + window_s) > 0.1 * step_s:  # one more window, ending at the end, so the tail is covered
         starts.append(last - window_s)
     solves: list[WindowInitialisation | None] = []
+    reasons: list[str] = []
     for window_start in starts:
         try:
             solves.append(
@@ -148,21 +149,34 @@ def initialise_recording(
                     imu, tracks, rig, t_start_s=window_start, t_end_s=window_start + window_s, gravity_magnitude=gravity_magnitude
                 )
             )
-        except FusionInitialisationError:
+        except FusionInitialisationError as error:
             solves.append(None)
+            reasons.append(f"{window_start:.3f} s: {error}")
     solved = [w for w in solves if w is not None]
     if not solved:
-        raise FusionInitialisationError(f"none of the {len(starts)} windows of {window_s} s could be solved")
-    biases = torch.stack([torch.cat([w.gyroscope_bias, w.accelerometer_bias]) for w in solved])  # (W, 6)
-    median = biases.median(0).values
-    spread = 1.4826 * (biases - median).abs().median(0).values
+        t_tracks = tracks.t_cam_s
+        raise FusionInitialisationError(
+            f"none of the {len(starts)} windows of {window_s} s could be solved (IMU {float(imu.t_s[0]):.3f}-{float(imu.t_s[-1]):.3f} s, "
+            f"tracks {float(t_tracks.min()):.3f}-{float(t_tracks.max()):.3f} s); the first window's reason: {reasons[0]}"
+            if t_tracks.numel()
+            else f"none of the {len(starts)} windows of {window_s} s could be solved: the recording has no track observations"
+        )
+    # The biases that fallback windows hold come from the windows that pass the residual check only: a
+    # failed window's were 100x off (20 % wrong matches, 3 s: -7.6 m/s^2 against -0.05), and as the
+    # smaller of two (torch.median's lower middle value) they were taken, the fusion 1.8 m off.
+    # Without a passing window, zero biases.
+    fitting = [w for w in solved if w.residual_rms_rad <= max_residual_rad]
+    reference = solved[0].accelerometer_bias
+    biases = torch.stack([torch.cat([w.gyroscope_bias, w.accelerometer_bias]) for w in fitting]) if fitting else reference.new_zeros(1, 6)
+    median = biases.quantile(0.5, dim=0)  # the mean of the middle two for an even count
+    spread = 1.4826 * (biases - median).abs().quantile(0.5, dim=0)
     floor = torch.tensor([2e-3] * 3 + [0.05] * 3, dtype=median.dtype, device=median.device)
     gate = bias_gate * torch.maximum(spread, floor)
 
     def usable(window: WindowInitialisation | None) -> bool:
         if window is None or not window.residual_rms_rad <= max_residual_rad:
             return False
-        if len(solved) < 5:  # too few windows for their median and spread to say much
+        if len(fitting) < 5:  # too few windows for their median and spread to say much
             return True
         deviation = torch.cat([window.gyroscope_bias, window.accelerometer_bias]) - median
         return bool((deviation.abs() <= gate).all())
@@ -188,7 +202,7 @@ def initialise_recording(
     trajectory, _ = fit_pose_spline(times, poses, knot_spacing_s, t0=float(times[0]))
     dtype = poses.dtype
     estimated = [torch.cat([w.gyroscope_bias, w.accelerometer_bias]) for w, state in zip(windows, status) if state == "solved"]
-    final = torch.stack(estimated).median(0).values if estimated else median
+    final = torch.stack(estimated).quantile(0.5, dim=0) if estimated else median
     return RecordingInitialisation(
         trajectory=trajectory,
         gravity_world=torch.tensor([0.0, 0.0, -gravity_magnitude], dtype=dtype, device=poses.device),
