@@ -95,6 +95,7 @@ def test_fuse_tracks_rolling_against_global_shutter_model_with_wrong_matches():
         rejected_good[rolling] = float((~fusion.inlier & ~wrong).sum() / (~wrong).sum())
         ate[rolling] = ate_mm(outliers, fusion)
         assert all(solve.converged for solve in fusion.solves)
+        assert fusion.warnings == [], fusion.warnings
     # Measured on these 3 s: ATE 2.84 mm with the rolling-shutter model, 15.1 mm with the global one;
     # good observations rejected 0.18 % and 0.75 % (5 s: 9.33 and 50.0 mm; 20 s: docs/benchmarks.md).
     assert ate[True] < 15.0
@@ -113,6 +114,14 @@ def test_fuse_tracks_leaves_out_imu_samples_masked_absent():
     assert torch.allclose(got.inverse_depth, expected.inverse_depth, rtol=1e-10, atol=0.0)
     assert torch.allclose(got.trajectory.reference_poses, expected.trajectory.reference_poses, rtol=0.0, atol=1e-10)
     assert ate_mm(s, got) < 20.0
+    # What a failed fusion says (the CLI prints it): an unconverged solve, a window not solved on its own.
+    from torchspline.solvers import SolverResult
+
+    stopped = SolverResult(converged=False, reason="reached max_iterations = 3")
+    initial = got.initial._replace(status=["solved", "propagated", *got.initial.status[2:]])
+    failed = dataclasses.replace(got, solves=[got.solves[0], stopped], initial=initial)
+    assert failed.warnings[0] == "joint solve 2 did not converge (reached max_iterations = 3)"
+    assert failed.warnings[1].startswith(f"1 of {len(initial.status)} initial windows not solved on their own: propagated at ")
 
 
 @pytest.mark.slow

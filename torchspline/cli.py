@@ -263,6 +263,8 @@ def fuse(args: argparse.Namespace) -> int:
         f"{int((~result.inlier).sum())} of {result.inlier.numel()} observations rejected; wrote {args.output} and {calibration}",
         file=sys.stderr,
     )
+    for warning in result.warnings:
+        print(f"torchspline fuse: warning: {warning}", file=sys.stderr)
     truth = None
     if args.truth:
         from .metrics import align_positions, associate

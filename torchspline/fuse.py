@@ -94,6 +94,17 @@ class TrackFusion:
     initial: RecordingInitialisation
     solves: list[SolverResult] = field(default_factory=list)
 
+    @property
+    def warnings(self) -> list[str]:
+        """Signs that the fusion may have failed, one line each (empty when there are none): a joint
+        solve that did not converge, initialisation windows that were not solved on their own."""
+        found = [f"joint solve {i + 1} did not converge ({solve.reason})" for i, solve in enumerate(self.solves) if not solve.converged]
+        initial = self.initial
+        fallbacks = [f"{state} at {float(w.t_s[0]):.2f} s" for w, state in zip(initial.windows, initial.status) if state != "solved"]
+        if fallbacks:
+            found.append(f"{len(fallbacks)} of {len(initial.status)} initial windows not solved on their own: {', '.join(fallbacks)}")
+        return found
+
 
 def frame_poses(fusion: TrackFusion, t_cam_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The IMU's poses at the camera frames: ``(t_imu_s, T_world_imu)`` for the frames whose IMU time
