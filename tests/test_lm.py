@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from test_residuals import NOISE, T_CAM_IMU, TARGET, camera_facing_target, frame_times, make_camera
+from torch import nn
 
 from torchspline import CameraRig, ImuModel, ImuResidual, ReprojectionResidual, SE3Spline, SplineFusionObjective
 from torchspline.imu import ConstantBias, Gravity
@@ -226,3 +227,24 @@ def test_two_pass_linearisation_carries_only_the_outputs_a_term_moves_with(monke
             assert [r.tolist() for r in read] == [outputs]
             for got, expected in zip((fast[0].band, *fast[1:5]), (reference[0].band, *reference[1:5])):
                 assert (got - expected).abs().max() <= 1e-10 * expected.abs().max().clamp_min(1.0)
+
+
+def test_a_float32_spline_solves_with_plain_terms():
+    # Float64 times against a float32 spline: the linearisation's replay must keep the spline's dtype
+    # (it promoted the outputs to float64, and the rotation product failed on the dtypes).
+    t = torch.linspace(0.0, 0.6, 40, dtype=torch.float64)
+    solutions = {}
+    for dtype in (torch.float32, torch.float64):
+        measured = exp_se3(torch.stack([t, 0.3 * t**2, 0 * t, 0 * t, 0 * t, 0.5 * t], -1)).to(dtype)
+        objective = nn.Module()
+        objective.trajectory = SE3Spline.from_poses(torch.eye(4, dtype=dtype).repeat(10, 1, 1), dt=0.1)
+
+        def term(obj, trajectory, measured=measured):
+            pose = trajectory.evaluate(t, derivatives=1).pose
+            return (pose[..., :3, 3] - measured[..., :3, 3]) / 0.01
+
+        result = levenberg_marquardt(objective, objective.trajectory, [term])
+        assert result.converged and objective.trajectory.reference_poses.dtype == dtype
+        with torch.no_grad():
+            solutions[dtype] = objective.trajectory.evaluate(t, derivatives=0).pose[..., :3, 3].double()
+    assert (solutions[torch.float32] - solutions[torch.float64]).abs().max() < 1e-4

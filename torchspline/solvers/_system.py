@@ -131,7 +131,7 @@ class _RecordingTrajectory(_TrajectoryView):
         flat = flat.detach().requires_grad_(torch.is_grad_enabled())
         self.records.append(_Record(t, derivatives, rotation, flat, d_local, d_time if timed else None, segment))
         if timed and query_time.requires_grad:  # the dependency probe (_reached_leaves) follows the time too
-            flat = flat + d_time * (query_time - t).unsqueeze(-1)
+            flat = flat + d_time * (query_time - t).unsqueeze(-1).to(flat.dtype)  # float64 times, the spline's dtype
         return _unflatten_evaluation(rotation, flat, derivatives)
 
 
@@ -175,7 +175,7 @@ class _LinearisedTrajectory(_TrajectoryView):
             increment = increment @ selector
         flat = record.value + increment
         if record.d_time is not None:
-            flat = flat + record.d_time * (t - record.t).unsqueeze(-1)
+            flat = flat + record.d_time * (t - record.t).unsqueeze(-1).to(flat.dtype)  # float64 times, the spline's dtype
         self.segments.append(record.segment)
         return _unflatten_evaluation(record.rotation, flat, derivatives)
 
