@@ -460,7 +460,7 @@ def test_time_offset_of_a_long_recording_is_the_same_in_chunks(monkeypatch):
 def test_time_offset_rejects_what_it_cannot_resolve():
     t = torch.linspace(0.0, 3.0, 601, dtype=F64)
     bump = lambda s: torch.exp(-(((s - 1.5) / 0.3) ** 2))  # noqa: E731
-    with pytest.raises(InitialisationError, match="edge of the searched offsets"):
+    with pytest.raises(InitialisationError, match=r"peaks at d = \+0\.3000 s .*widen max_offset_s"):  # found beyond, refused
         estimate_time_offset(t, bump(t), t, bump(t - 0.3), max_offset_s=0.1)
     with pytest.raises(InitialisationError, match="non-constant signals"):
         estimate_time_offset(t, torch.ones_like(t), t, bump(t))
@@ -585,3 +585,23 @@ def test_the_offset_search_lookup_equals_the_spline(batch):
     got = lookup(shifted if batch else shifted[:, 0])
     assert got.shape == expected.shape
     assert (got - expected).abs().max() <= 1e-7 * expected.abs().max()
+
+
+def test_an_offset_beyond_the_searched_range_is_refused_not_answered():
+    # The IMU clock 1.5 s after the camera's, beyond the default 0.5 s: the periodic motion's angular
+    # speed also peaks inside the range (0.945 against 0.988 at the true lag), which came back as the
+    # offset (-0.30 s, the rotation 173 deg off). Refused now; found with the range widened.
+    from torchspline.sim import camera_imu_scenario
+
+    s = camera_imu_scenario(duration_s=20.0, seed=0)
+    truth = 0.007 + 1.5  # the simulated rig's timeshift_cam_imu, plus the shift
+    readings = (s.imu_data.t_s + 1.5, s.imu_data.gyroscope, s.imu_data.accelerometer)
+    with pytest.raises(InitialisationError, match=r"peaks at d = \+1\.5\d+ s .*widen max_offset_s"):
+        initialise_camera_imu(s.observations, s.rig.camera, *readings, knot_spacing_s=0.4)
+    found = initialise_camera_imu(s.observations, s.rig.camera, *readings, knot_spacing_s=0.4, max_offset_s=2.0)
+    unshifted = initialise_camera_imu(s.observations, s.rig.camera, s.imu_data.t_s, *readings[1:], knot_spacing_s=0.4)
+    # The start's own error (5.8 ms here, both ways; the joint refinement removes it), moved by 1.5 s.
+    assert found.timeshift_cam_imu - 1.5 == pytest.approx(unshifted.timeshift_cam_imu, abs=1e-3)
+    assert found.timeshift_cam_imu == pytest.approx(truth, abs=1e-2)
+    rotation_error = log_so3(found.T_cam_imu[:3, :3].mT @ s.rig.T_cam_imu().detach()[:3, :3]).norm()
+    assert float(rotation_error) < math.radians(2.0)

@@ -242,6 +242,20 @@ def test_mocap_rejects_bad_arguments(scenarios):
         calibrate_imu_to_mocap([sequence], scenarios[0].imu.noise, knot_spacing_s=0.0)
 
 
+def test_an_offset_beyond_max_offset_s_is_refused_and_found_when_widened(scenarios):
+    # The IMU clock 1.7 s before the poses': refused at the default 0.5 s (it came back as +0.17 s),
+    # found with max_offset_s = 2 s, through calibrate_imu_to_mocap.
+    from torchspline.records import ImuMeasurements
+
+    s = scenarios[1]
+    imu = ImuMeasurements(s.imu_data.t_s - 1.7, s.imu_data.gyroscope, s.imu_data.accelerometer)
+    sequence = MocapSequence(imu, s.t_poses_s, s.T_world_body)
+    with pytest.raises(InitialisationError, match=r"^sequence 0: .*peaks at d = -1\.69"):
+        calibrate_imu_to_mocap([sequence], s.imu.noise, knot_spacing_s=0.05)
+    (found,) = calibrate_imu_to_mocap([sequence], s.imu.noise, knot_spacing_s=0.05, max_offset_s=2.0)
+    assert found.timeshift_poses_imu == pytest.approx(s.imu.timeshift.item() - 1.7, abs=3e-4)
+
+
 def test_mocap_names_a_non_finite_sample(scenarios):
     # A NaN reading or pose is refused up front, naming the sequence and the row (it used to surface
     # as a RuntimeError from lstsq or a failed Cholesky); a NaN reading masked absent is left out.

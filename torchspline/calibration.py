@@ -97,6 +97,7 @@ def calibrate_camera_imu(
     huber_sigmas: float = 3.0,
     max_iterations: int = 20,
     progress: Callable[[int, float], None] | None = None,
+    max_offset_s: float = 0.5,
 ) -> CameraImuCalibration:
     """Calibrate a camera to an IMU from target detections and IMU readings.
 
@@ -116,6 +117,8 @@ def calibrate_camera_imu(
         huber_sigmas: Huber threshold of the reprojection residuals, in sigmas.
         max_iterations: Levenberg-Marquardt iterations at most.
         progress: called with (iteration, cost) after each accepted step.
+        max_offset_s: the largest clock offset between camera and IMU searched, seconds (an
+            InitialisationError where the data say it lies beyond).
 
     Returns:
         A :class:`CameraImuCalibration`.
@@ -125,7 +128,9 @@ def calibrate_camera_imu(
             the rotation.
     """
     imu = imu.present()
-    initial = initialise_camera_imu(observations, camera, imu.t_s, imu.gyroscope, imu.accelerometer, knot_spacing_s=initial_knot_spacing_s)
+    initial = initialise_camera_imu(
+        observations, camera, imu.t_s, imu.gyroscope, imu.accelerometer, knot_spacing_s=initial_knot_spacing_s, max_offset_s=max_offset_s
+    )
     shift = float(initial.timeshift_cam_imu)
     cam_start, cam_end = initial.camera_spline.time_range
     needed = 2 * data_margin_s(knot_spacing_s) + knot_spacing_s  # the margins and one knot interval with data

@@ -4,8 +4,9 @@
 
     torchspline calibrate --imu IMU.csv --corners CORNERS.csv --camera CAMCHAIN.yaml --imu-config IMU.yaml
                           --output OUT.yaml [--rolling-shutter] [--knot-spacing SECONDS] [--report REPORT.png]
+                          [--max-offset SECONDS]
     torchspline mocap --imu IMU.csv --poses POSES [--imu IMU2.csv --poses POSES2 ...] --imu-config IMU.yaml
-                      --output OUT.yaml [--sequential] [--knot-spacing SECONDS]
+                      --output OUT.yaml [--sequential] [--knot-spacing SECONDS] [--max-offset SECONDS]
     torchspline fuse --imu IMU.csv --tracks TRACKS.csv --camera CAMCHAIN.yaml --imu-config IMU.yaml
                      --output TRAJECTORY.txt [--rolling-shutter] [--refine-calibration] [--calibration-output OUT.yaml]
                      [--sigma-px PX] [--knot-spacing SECONDS] [--truth TRUTH.txt] [--plot PLOT.png]
@@ -96,6 +97,7 @@ def calibrate(args: argparse.Namespace) -> int:
             recording.noise,
             rolling_shutter=args.rolling_shutter,
             knot_spacing_s=args.knot_spacing,
+            max_offset_s=args.max_offset,
             max_iterations=20,
             progress=progress,
         )
@@ -173,7 +175,13 @@ def mocap(args: argparse.Namespace) -> int:
     progress = _Progress((2 * min(_ROUND_ITERATIONS, iterations) + iterations) * (len(sequences) if args.sequential else 1), "mocap")
     try:
         results = calibrate_imu_to_mocap(
-            sequences, noise, knot_spacing_s=args.knot_spacing, batched=not args.sequential, max_iterations=iterations, progress=progress
+            sequences,
+            noise,
+            knot_spacing_s=args.knot_spacing,
+            batched=not args.sequential,
+            max_iterations=iterations,
+            progress=progress,
+            max_offset_s=args.max_offset,
         )
     finally:
         progress.close()
@@ -325,6 +333,7 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--output", required=True, help="output yaml (Kalibr camchain-imucam layout)")
     cal.add_argument("--rolling-shutter", action="store_true", help="estimate the line delay")
     cal.add_argument("--knot-spacing", type=float, default=0.1, help="spline knot spacing in seconds (default 0.1)")
+    cal.add_argument("--max-offset", type=float, default=0.5, help="largest camera-IMU clock offset searched, seconds (default 0.5)")
     cal.add_argument("--report", help="PNG report of the fit (default: OUT-report.png beside the output yaml)")
     cal.set_defaults(run=calibrate)
     moc = sub.add_parser("mocap", help="calibrate an IMU against a motion-capture trajectory of its body")
@@ -334,6 +343,7 @@ def _parser() -> argparse.ArgumentParser:
     moc.add_argument("--output", required=True, help="output yaml (imu0:, or sequences: for several pairs)")
     moc.add_argument("--sequential", action="store_true", help="fit the sequences one after another instead of batched")
     moc.add_argument("--knot-spacing", type=float, default=0.05, help="spline knot spacing in seconds (default 0.05)")
+    moc.add_argument("--max-offset", type=float, default=0.5, help="largest IMU-poses clock offset searched, seconds (default 0.5)")
     moc.add_argument("--device", default="cpu", help="torch device of the fit, e.g. cuda or cuda:1 (default cpu)")
     moc.set_defaults(run=mocap)
     fus = sub.add_parser("fuse", help="estimate the trajectory from feature tracks and an IMU, without a calibration target")
@@ -374,6 +384,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if getattr(args, "knot_spacing", 1.0) <= 0:
         print("torchspline: --knot-spacing must be positive", file=sys.stderr)
+        return 2
+    if getattr(args, "max_offset", 1.0) <= 0:
+        print("torchspline: --max-offset must be positive", file=sys.stderr)
         return 2
     _allocator.keep_freed_memory()  # page faults of large temporaries (torchspline/_allocator.py)
     try:

@@ -172,9 +172,12 @@ def _check_finite(index: int, sequence: MocapSequence) -> None:
             raise TorchsplineError(f"sequence {index}: {name} {row} is not finite ({values[row].tolist()}); expected {expected}")
 
 
-def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, numbers: Sequence[int], batched: bool) -> list[_Prepared]:
+def _prepare(
+    sequences: Sequence[MocapSequence], knot_spacing_s: float, numbers: Sequence[int], batched: bool, max_offset_s: float = 0.5
+) -> list[_Prepared]:
     """Per sequence (numbered ``numbers`` in messages), the spline fitted to its poses and the
-    IMU's initialisation on it; ``batched``: one batched pose fit and offset search for all of them."""
+    IMU's initialisation on it (clock offsets up to ``max_offset_s``); ``batched``: one batched pose
+    fit and offset search for all of them."""
     for index, sequence in zip(numbers, sequences):
         t_poses = sequence.t_poses_s
         if not bool((t_poses[1:] > t_poses[:-1]).all()):
@@ -200,6 +203,7 @@ def _prepare(sequences: Sequence[MocapSequence], knot_spacing_s: float, numbers:
         [imu.gyroscope for imu in imus],
         [imu.accelerometer for imu in imus],
         knot_spacing_s=knot_spacing_s,
+        max_offset_s=max_offset_s,
         batched_trajectory=batched_spline,
         labels=[f"sequence {index}: " for index in numbers],
     )
@@ -372,6 +376,7 @@ def calibrate_imu_to_mocap(
     noise_rounds: int = 2,
     progress: Callable[[int, float], None] | None = None,
     sequence_numbers: Sequence[int] | None = None,
+    max_offset_s: float = 0.5,
 ) -> list[MocapCalibration]:
     """Calibrate IMUs against motion-capture trajectories, one result per sequence in input order.
 
@@ -402,6 +407,8 @@ def calibrate_imu_to_mocap(
         progress: called with (iteration, total cost) after each iteration that accepted a step.
         sequence_numbers: the numbers that error messages give the sequences, one each (default 0, 1,
             ...; a shard of a longer list passes its own indices).
+        max_offset_s: the largest clock offset between the IMU and the poses searched, seconds (an
+            InitialisationError where the data say it lies beyond).
 
     Returns:
         A list of :class:`MocapCalibration`.
@@ -423,10 +430,10 @@ def calibrate_imu_to_mocap(
     settings = (noise, knot_spacing_s, position_sigma_m, rotation_sigma_rad, gravity_magnitude, max_iterations, noise_rounds, progress)
     if batched:  # every batch initialised before any is solved, so that bad input fails first
         batches = [
-            (group, _prepare([sequences[i] for i in group], knot_spacing_s, [numbers[i] for i in group], batched=True))
+            (group, _prepare([sequences[i] for i in group], knot_spacing_s, [numbers[i] for i in group], True, max_offset_s))
             for group in _similar_lengths(sequences)
         ]
         results = {i: result for group, prepared in batches for i, result in zip(group, _solve(prepared, *settings))}
         return [results[i] for i in range(len(sequences))]
-    prepared = [p for number, sequence in zip(numbers, sequences) for p in _prepare([sequence], knot_spacing_s, [number], batched=False)]
+    prepared = [p for n, sequence in zip(numbers, sequences) for p in _prepare([sequence], knot_spacing_s, [n], False, max_offset_s)]
     return [result for p in prepared for result in _solve([p], *settings)]

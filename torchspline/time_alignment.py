@@ -461,7 +461,8 @@ def estimate_time_offset(
     lag :math:`k` with :math:`|k| h \le` ``max_offset_s`` the correlation coefficient of :math:`s_a(t)`
     and :math:`s_b(t + k h)` is taken over the times where both exist (Padfield, "Masked object
     registration in the Fourier domain", IEEE TIP 2012: FFT correlations give every lag's masked sums at
-    once). Multi-channel signals ``(M, C)`` pool the channels' covariances and variances. A parabola
+    once), and beyond, up to the longer signal's span, to see whether a much better peak lies
+    outside. Multi-channel signals ``(M, C)`` pool the channels' covariances and variances. A parabola
     through the best lag and its two neighbours gives the sub-sample peak.
 
     Args:
@@ -480,7 +481,9 @@ def estimate_time_offset(
     Raises:
         ShapeError: bad shapes or dtypes.
         InitialisationError: non-increasing times, bad keyword values, no lag with enough overlap, a
-            constant signal, or a correlation peak at ``±max_offset_s`` (the offset may lie beyond it).
+            constant signal, a peak at ``±max_offset_s``, or a much better peak beyond it (lags up
+            to the longer signal's span are correlated, so that an offset beyond the range is refused
+            rather than answered by a lesser peak inside it).
 
     Example:
         >>> t = torch.linspace(0.0, 2.0, 401, dtype=torch.float64)
@@ -505,9 +508,15 @@ def estimate_time_offset(
         raise InitialisationError(f"resolution_s must be at most max_offset_s / 2 = {max_offset_s / 2}, got {resolution_s}")
     if isinstance(min_overlap, bool) or not (isinstance(min_overlap, (int, float)) and 0 < min_overlap <= 1):
         raise InitialisationError(f"min_overlap must be a fraction in (0, 1], got {min_overlap!r}")
-    lags = int(round(max_offset_s / resolution_s))
-    # Only b within max_offset_s of a's span can meet a.
-    start, end = float(t_a[0]) - max_offset_s, float(t_a[-1]) + max_offset_s
+    # The correlation is taken over every lag up to the longer signal's span, not max_offset_s only:
+    # the angular speed of a swaying rig correlates with itself at wrong lags too, so an offset beyond
+    # the window came back as the best wrong lag inside it (a simulated 20 s dance: +1.5 s as -0.30 s,
+    # then a rotation 173 deg off; EuRoC imu_april shifted 2 s: +0.22 s, 136 deg). A much better peak
+    # beyond max_offset_s is now refused.
+    wide = max(max_offset_s, float(t_a[-1] - t_a[0]), float(t_b[-1] - t_b[0]))
+    lags, inner = int(round(wide / resolution_s)), int(round(max_offset_s / resolution_s))
+    # Only b within the widest lag of a's span can meet a.
+    start, end = float(t_a[0]) - wide, float(t_a[-1]) + wide
     length = int(math.ceil((end - start) / resolution_s)) + 1
     values_a = signal_a.reshape(count_a, -1).to(torch.float64)
     values_b = signal_b.reshape(count_b, -1).to(torch.float64)
@@ -533,8 +542,21 @@ def estimate_time_offset(
         )
     scale = (variance_a * variance_b).sqrt().clamp_min(torch.finfo(torch.float64).tiny)
     correlation = torch.where(valid, covariance / scale, torch.full_like(covariance, -math.inf))
-    best = int(correlation.argmax())
-    if best == 0 or best == 2 * lags or not bool(valid[best - 1] & valid[best + 1]):
+    lag = torch.arange(correlation.numel(), device=correlation.device) - lags
+    inside = lag.abs() <= inner
+    best = int(correlation.where(inside, torch.full_like(correlation, -math.inf)).argmax())
+    beyond = correlation.where(~inside, torch.full_like(correlation, -math.inf))
+    far = int(beyond.argmax())
+    # Periodic motion peaks again a period away (0.98-0.994 at 1.8 s in the simulated dances, against
+    # the true lag's 0.988-0.998): a peak beyond the range is taken for the offset only where it is
+    # much the better one, its distance from 1 a third of the best inside's or less.
+    if float(1.0 - beyond[far]) * 3.0 < float(1.0 - correlation[best]):
+        raise InitialisationError(
+            f"the correlation peaks at d = {(far - lags) * resolution_s:+.4f} s ({float(beyond[far]):.3f}, against "
+            f"{float(correlation[best]):.3f} at best within max_offset_s = {max_offset_s} s): expected the offset inside "
+            "the range; widen max_offset_s if the clocks can be that far apart"
+        )
+    if abs(best - lags) == inner or not bool(valid[best - 1] & valid[best + 1]):
         raise InitialisationError(
             f"the correlation peaks at the edge of the searched offsets (d = {(best - lags) * resolution_s:+.4f} s, "
             f"max_offset_s = {max_offset_s} s): expected the offset inside the range; widen max_offset_s"
