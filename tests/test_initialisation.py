@@ -605,3 +605,14 @@ def test_an_offset_beyond_the_searched_range_is_refused_not_answered():
     assert found.timeshift_cam_imu == pytest.approx(truth, abs=1e-2)
     rotation_error = log_so3(found.T_cam_imu[:3, :3].mT @ s.rig.T_cam_imu().detach()[:3, :3]).norm()
     assert float(rotation_error) < math.radians(2.0)
+
+
+def test_readings_in_g_are_refused_by_the_gravity_they_give():
+    # An accelerometer logged in g (a phone's habit): |g| of 1 at the right offset, refused, as a
+    # wrong offset's rotation, whose gravity is off as well, would be.
+    from torchspline.sim import camera_imu_scenario
+
+    s = camera_imu_scenario(duration_s=20.0, seed=0)
+    in_g = s.imu_data.accelerometer / 9.80665
+    with pytest.raises(InitialisationError, match=r"expected gravity of about 9\.80665 m/s\^2 .*got 1\.0\d"):
+        initialise_camera_imu(s.observations, s.rig.camera, s.imu_data.t_s, s.imu_data.gyroscope, in_g, knot_spacing_s=0.4)

@@ -33,6 +33,7 @@ from ._validation import check_increasing_seconds, check_positive, check_shape
 from .camera import CameraModel
 from .errors import IllConditionedError, InitialisationError, ShapeError
 from .fit import PoseFitReport, fit_pose_spline
+from .imu import STANDARD_GRAVITY
 from .lie import inverse_se3, mat_t_vec, matvec, pose_from_parts
 from .records import TargetObservations, stack_padded
 from .spline import SE3Spline, SplitSpline
@@ -365,6 +366,16 @@ def _imu_at_offset(
     gravity, accelerometer_bias, accelerometer_rms = initial_gravity_and_bias(
         rotation_world_imu, evaluation.acceleration_world, accelerometer.to(evaluation.pose.dtype)[inside]
     )
+    # At a wrong offset (a lesser correlation peak) the rotation and then gravity come out wrong: on
+    # EuRoC imu_april with the IMU clock 2 s off, |g| 6.2 m/s^2 and the rotation 136 deg off; at the
+    # right one 10.15. A magnitude 30 % off is no IMU's.
+    magnitude = float(gravity.norm())
+    if not 0.7 * STANDARD_GRAVITY <= magnitude <= 1.3 * STANDARD_GRAVITY:
+        raise InitialisationError(
+            f"expected gravity of about {STANDARD_GRAVITY} m/s^2 from the accelerometer at the clock offset found "
+            f"({timeshift:+.4f} s), got {magnitude:.2f}: the offset may lie beyond max_offset_s, or the readings "
+            "are not in m/s^2"
+        )
     return InitialImu(
         timeshift_body_imu=timeshift,
         R_body_imu=R_body_imu,

@@ -548,9 +548,10 @@ def estimate_time_offset(
     beyond = correlation.where(~inside, torch.full_like(correlation, -math.inf))
     far = int(beyond.argmax())
     # Periodic motion peaks again a period away (0.98-0.994 at 1.8 s in the simulated dances, against
-    # the true lag's 0.988-0.998): a peak beyond the range is taken for the offset only where it is
-    # much the better one, its distance from 1 a third of the best inside's or less.
-    if float(1.0 - beyond[far]) * 3.0 < float(1.0 - correlation[best]):
+    # the true lag's 0.988-0.998; 1 - c 1.4x the true lag's at worst, 4 s): a peak beyond the range is
+    # taken for the offset only where it is clearly the better one, its distance from 1 under half the
+    # best inside's (EuRoC imu_april, its IMU clock 2 s off: 0.771 beyond against 0.480 inside, 2.3x).
+    if float(1.0 - beyond[far]) * 2.0 < float(1.0 - correlation[best]):
         raise InitialisationError(
             f"the correlation peaks at d = {(far - lags) * resolution_s:+.4f} s ({float(beyond[far]):.3f}, against "
             f"{float(correlation[best]):.3f} at best within max_offset_s = {max_offset_s} s): expected the offset inside "
