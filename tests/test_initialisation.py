@@ -275,6 +275,20 @@ def test_pnp_flags_frames_it_cannot_use(scene):
     assert target_poses_pnp(data, make_camera(), max_rms_px=100.0)[1][1]
 
 
+@pytest.mark.parametrize("corners", [list(range(6)), [0, 6, 12, 18, 24, 30], [0, 7, 14, 21, 28, 35]], ids=["row", "column", "diagonal"])
+def test_pnp_leaves_a_frame_of_collinear_corners_unsolved(scene, corners):
+    # One frame of four sees one line of the grid (an occluded board): that frame is not solved, the
+    # others are (the line's homography was all NaN, and the rotation from it raised a LinAlgError).
+    frames = 4
+    mask = scene.noisy.mask[:frames].clone()
+    mask[1] = False
+    mask[1, corners] = True
+    data = TargetObservations(scene.t_cam[:frames], scene.noisy.pixels[:frames], scene.noisy.points_target[:frames], mask)
+    cam_target, ok, rms_px = target_poses_pnp(data, make_camera())
+    assert ok.tolist() == [True, False, True, True]
+    assert bool(torch.isnan(cam_target[1]).all()) and math.isnan(rms_px[1])
+
+
 def test_pnp_rejects_bad_arguments(scene):
     with pytest.raises(InitialisationError, match="min_points must be an int >= 4"):
         target_poses_pnp(scene.noisy, make_camera(), min_points=3)

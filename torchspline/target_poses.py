@@ -25,20 +25,26 @@ __all__ = ["target_poses_pnp"]
 # Frames whose target points have a smallest-to-largest spread ratio below this are treated as planar
 # and initialised from a homography; kornia's DLT needs points well off any plane (see _initial_poses).
 _PLANARITY_RATIO = 1e-2
+# And frames whose points are (nearly) on a line, a middle-to-largest spread ratio below this, are not
+# solved at all: a homography of collinear points is all NaN (a row of an occluded grid), and the
+# rotation from it failed the whole call with a LinAlgError.
+_LINE_RATIO = 5e-2
 
 
-def _plane_frames(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _plane_frames(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Each frame's best-fitting plane through its valid points as ``T_plane_target`` ``(F, 4, 4)``
-    (the plane's normal is its z axis, its origin the points' centroid) and the planarity ratio
-    ``(F,)``: the smallest over the largest standard deviation of the points about their centroid."""
+    (the plane's normal is its z axis, its origin the points' centroid), the planarity ratio
+    ``(F,)``: the smallest over the largest standard deviation of the points about their centroid,
+    and the line ratio ``(F,)``: the middle one over the largest."""
     weight = mask.to(points.dtype).unsqueeze(-1)
     centroid = (weight * points).sum(-2) / weight.sum(-2).clamp_min(1.0)
     centred = (points - centroid.unsqueeze(-2)) * weight
     eigenvalues, eigenvectors = torch.linalg.eigh(centred.mT @ centred)  # ascending
     first, second = eigenvectors[..., 2], eigenvectors[..., 1]
     rotation_plane_target = torch.stack([first, second, cross3(first, second)], dim=-2)  # rows: plane axes
-    ratio = (eigenvalues[..., 0].clamp_min(0) / eigenvalues[..., 2].clamp_min(torch.finfo(points.dtype).tiny)).sqrt()
-    return pose_from_parts(rotation_plane_target, -matvec(rotation_plane_target, centroid)), ratio
+    largest = eigenvalues[..., 2].clamp_min(torch.finfo(points.dtype).tiny)
+    ratio, line = (eigenvalues[..., 0].clamp_min(0) / largest).sqrt(), (eigenvalues[..., 1].clamp_min(0) / largest).sqrt()
+    return pose_from_parts(rotation_plane_target, -matvec(rotation_plane_target, centroid)), ratio, line
 
 
 def _homography_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -50,9 +56,11 @@ def _homography_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torc
     a positive depth of the plane's origin, and :math:`[r_1\; r_2\; r_1 \times r_2]` is orthonormalised by
     SVD.
     """
-    plane_target, _ = _plane_frames(points, mask)
+    plane_target, _, _ = _plane_frames(points, mask)
     points_plane = matvec(plane_target[..., None, :3, :3], points) + plane_target[..., None, :3, 3]
     homography = find_homography_dlt(points_plane[..., :2], normalized, weights=mask.to(points.dtype))
+    finite = torch.isfinite(homography).flatten(-2).all(-1)  # a degenerate frame: NaN pose, not a failed SVD
+    homography = torch.where(finite[..., None, None], homography, torch.eye(3, dtype=homography.dtype, device=homography.device))
     h1, h2, h3 = homography.unbind(-1)
     scale = 2.0 / (h1.norm(dim=-1) + h2.norm(dim=-1))
     # The plane's origin is the points' centroid, so its depth is that of the target, which is positive.
@@ -60,7 +68,7 @@ def _homography_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torc
     r1, r2 = scale * h1, scale * h2
     rotation = nearest_rotation(torch.stack([r1, r2, cross3(r1, r2)], dim=-1))
     cam_plane = pose_from_parts(rotation, scale * h3)
-    return cam_plane @ plane_target
+    return torch.where(finite[..., None, None], cam_plane @ plane_target, torch.full_like(plane_target, math.nan))
 
 
 def _initial_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
@@ -72,7 +80,7 @@ def _initial_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torch.T
     grid spacing) off the plane it is exact again on noise-free pixels (1e-15 m). Hence the homography
     below a planarity ratio of 1e-2.
     """
-    _, ratio = _plane_frames(points, mask)
+    _, ratio, _ = _plane_frames(points, mask)
     planar = ratio < _PLANARITY_RATIO
     poses = torch.empty(*points.shape[:-2], 4, 4, dtype=points.dtype, device=points.device)
     if bool(planar.any()):
@@ -256,8 +264,8 @@ def target_poses_pnp(
 
     frames = pixels.shape[0]
     count = mask.sum(-1)
-    _, ratio = _plane_frames(points, mask)
-    solvable = (count >= min_points) & ((ratio < _PLANARITY_RATIO) | (count >= 6))
+    _, ratio, line = _plane_frames(points, mask)
+    solvable = (count >= min_points) & ((ratio < _PLANARITY_RATIO) | (count >= 6)) & (line >= _LINE_RATIO)
     cam_target = torch.full((frames, 4, 4), math.nan, dtype=torch.float64, device=pixels.device)
     rms_px = torch.full((frames,), math.nan, dtype=torch.float64, device=pixels.device)
     # In chunks of frames, each solved on its own (so the same poses), and the working memory follows the chunk.
