@@ -28,6 +28,7 @@ def test_terms_in_chunks_give_the_same_calibration(monkeypatch):
         )
 
     whole = calibrate()
+    assert any("spans 4.0 s, under 10 s" in w for w in whole.warnings), whole.warnings  # 4 s of data
     monkeypatch.setattr(calibration, "_CHUNK_CORNERS", 500)
     monkeypatch.setattr(calibration, "_CHUNK_IMU_SAMPLES", 150)
     chunked = calibrate()

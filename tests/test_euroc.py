@@ -60,6 +60,7 @@ def test_imu_april_calibration_matches_the_published_one(april_calibration):
     print(f"imu_april: {rotation_deg:.3f} deg, {translation_mm:.2f} mm, timeshift {result.timeshift_cam_imu * 1e3:.3f} ms, {elapsed:.0f} s")
     assert rotation_deg < 0.5
     assert translation_mm < 15.0
+    assert result.warnings == []  # 72 s, converged: nothing to warn of
     assert abs(result.timeshift_cam_imu) < 2e-3
     assert result.reprojection_rms_px < 1.5
 

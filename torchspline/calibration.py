@@ -82,6 +82,24 @@ class CameraImuCalibration:
     corners_used: int
     imu_samples_used: int
 
+    @property
+    def warnings(self) -> list[str]:
+        """Signs that the calibration may be poor, one line each (empty when there are none): a solve
+        that did not converge, or a recording too short to pin the time shift down (a simulated 1.9 s
+        of frames gave it 34 ms off; Kalibr's advice is a minute of motion)."""
+        found = [] if self.solver.converged else [f"the solve did not converge ({self.solver.reason})"]
+        start, end = self.trajectory.time_range
+        if end - start < _SHORT_RECORDING_S:
+            found.append(
+                f"the trajectory spans {end - start:.1f} s, under {_SHORT_RECORDING_S:g} s: the time shift and the extrinsic "
+                "may be poorly determined"
+            )
+        return found
+
+
+# A recording shorter than this gets a warning (CameraImuCalibration.warnings).
+_SHORT_RECORDING_S = 10.0
+
 
 def calibrate_camera_imu(
     imu: ImuMeasurements,

@@ -112,6 +112,8 @@ def calibrate(args: argparse.Namespace) -> int:
     )
     if report is not None:
         print(f"wrote the report {report}", file=sys.stderr)
+    for warning in result.warnings:
+        print(f"torchspline calibrate: warning: {warning}", file=sys.stderr)
     print(
         f"calibrated in {time.perf_counter() - start:.1f} s: reprojection RMS {result.reprojection_rms_px:.3f} px, "
         f"timeshift {result.timeshift_cam_imu * 1e3:.3f} ms; wrote {args.output}",
