@@ -426,11 +426,11 @@ def test_out_of_range_sequences_flags_the_sequences_that_asked():
         (torch.tensor([[0.05, 0.1], [0.1, 0.1], [0.1, float("nan")]], dtype=F64).expand(4, 3, 2), [False, False, True]),
     ]
     for t, expected in cases:
-        with spline.out_of_range_sequences(spline.batch_shape) as outside:
+        with spline.out_of_range_sequences() as outside:
             out = spline.evaluate(t, derivatives=1)
         assert outside.tolist() == expected and torch.isfinite(out.pose).all()
     spline.sequence_segments = torch.tensor([3, 2, 3])
-    with spline.out_of_range_sequences(spline.batch_shape) as outside:
+    with spline.out_of_range_sequences() as outside:
         spline.evaluate(torch.tensor([0.05, 0.25], dtype=F64))
     assert outside.tolist() == [False, True, False]
     with pytest.raises(TimeRangeError, match="own end"):  # outside the block: refused, as alone

@@ -151,11 +151,12 @@ def calibrate_camera_imu(
     )
     shift = float(initial.timeshift_cam_imu)
     cam_start, cam_end = initial.camera_spline.time_range
-    needed = 2 * data_margin_s(knot_spacing_s) + knot_spacing_s  # the margins and one knot interval with data
+    margin = data_margin_s(knot_spacing_s)
+    needed = 2 * margin + knot_spacing_s  # the margins and one knot interval with data
     if cam_end - cam_start < needed:
         raise InitialisationError(
             f"expected frames over more than {needed:.3f} s at knot_spacing_s = {knot_spacing_s} s (the solve leaves "
-            f"{data_margin_s(knot_spacing_s)} s at either end without data), got {cam_end - cam_start:.3f} s: "
+            f"{margin} s at either end without data), got {cam_end - cam_start:.3f} s: "
             "a smaller knot spacing or a longer recording"
         )
     # The IMU trajectory covers the camera spline's span moved to IMU time.
@@ -165,7 +166,6 @@ def calibrate_camera_imu(
         world_imu = world_imu @ initial.T_cam_imu.to(world_imu.dtype)
     trajectory, _ = fit_pose_spline(t_samples, world_imu, dt=knot_spacing_s, spline_type=SE3Spline)
     start, end = trajectory.time_range
-    margin = data_margin_s(knot_spacing_s)
     frame_time = observations.t_cam_s + shift
     frames = observations.select((frame_time > start + margin) & (frame_time < end - margin))
     keep = (imu.t_s > start + margin) & (imu.t_s < end - margin)

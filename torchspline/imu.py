@@ -264,8 +264,7 @@ class SplineBias(nn.Module):
         t, scale = self._quadrature(random_walk)
         points = self.spline.control_points
         rate_weights = self.spline.basis_weights(t, derivative=1) * scale.to(points).unsqueeze(-1)  # (Q, K)
-        eye = torch.eye(3, dtype=points.dtype, device=points.device)
-        jacobian = (rate_weights[:, None, :, None] * eye[:, None, :]).expand(*points.shape[:-2], -1, 3, -1, 3)
+        jacobian = _per_component(rate_weights).expand(*points.shape[:-2], -1, 3, -1, 3)
         residual = (rate_weights @ points.detach()).expand(*points.shape[:-2], -1, 3)
         return TermLinearisation(residual, residual.new_zeros(*residual.shape, 0), (), [(points, jacobian)], [])
 
@@ -294,8 +293,15 @@ class SplineBias(nn.Module):
         (:meth:`~torchspline.RdSpline.basis_weights`)."""
         weights = self.spline.basis_weights(t_imu)  # (..., M, K)
         weights = weights.expand(*broadcast_shapes(self.parameter.shape[:-2], weights.shape[:-2]), *weights.shape[-2:])
-        eye = torch.eye(3, dtype=weights.dtype, device=weights.device)
-        return (weights[..., None, :, None] * eye[:, None, :]).flatten(-2)
+        return _per_component(weights).flatten(-2)
+
+
+def _per_component(weights: torch.Tensor) -> torch.Tensor:
+    """A vector spline's derivatives in its control points from the scalar basis weights ``w``
+    ``(..., M, K)``: ``(..., M, 3, K, 3)``, entry ``[m, i, k, j]`` = ``w[m, k]`` where ``i == j``
+    (component i of a row reads component i of each control point)."""
+    eye = torch.eye(3, dtype=weights.dtype, device=weights.device)
+    return weights[..., None, :, None] * eye[:, None, :]
 
 
 def _gauss_legendre(n: int) -> list[list[float]]:
@@ -665,9 +671,9 @@ class ImuModel(nn.Module):
         # the loop's constant bias then zero; its Jacobian blocks come from _bias_blocks.
         biases = (self.gyroscope_bias, self.accelerometer_bias)
         readings = [x if isinstance(bias, ConstantBias) else x - bias(t_imu) for x, bias in zip((gyroscope, accelerometer), biases)]
-        body_imu = self.T_body_imu().detach().to(dtype)
+        body_imu, gravity = self.T_body_imu().detach().to(dtype), self.gravity().to(dtype)
         values = [b.value if isinstance(b, ConstantBias) else b.parameter.new_zeros(b.parameter.shape[:-2] + (3,)) for b in biases]
-        sequence_parts = [body_imu[..., :3, :3], self.gravity().to(dtype), *values]
+        sequence_parts = [body_imu[..., :3, :3], gravity, *values]
         # The rows' batch as the torch code's broadcasting gives it: the trajectory's, the readings'
         # and each per-sequence part's (a batched extrinsic, gravity or bias over one trajectory).
         sequence_batch = broadcast_shapes(*(x.shape[: x.ndim - (2 if i == 0 else 1)] for i, x in enumerate(sequence_parts)))
@@ -686,7 +692,7 @@ class ImuModel(nn.Module):
         evaluation = [rows_of(rotation_wb, 2)] + [rows_of(x, 1) for x in rates]
         measured = [rows_of(x, 1) for x in readings]
         weights = rows_of(torch.ones(6, dtype=dtype, device=rotation_wb.device) if weight is None else weight, 1)
-        parts = [per_sequence(body_imu[..., :3, :3], 2), per_sequence(body_imu[..., :3, 3], 1), per_sequence(self.gravity().to(dtype), 1)]
+        parts = [per_sequence(body_imu[..., :3, :3], 2), per_sequence(body_imu[..., :3, 3], 1), per_sequence(gravity, 1)]
         parts += [per_sequence(value.to(dtype), 1) for value in values]
         left = None
         if jacobians and self.body_imu_tangent.requires_grad:

@@ -204,30 +204,6 @@ class _UniformSpline(nn.Module):
             segments = segments.detach()
         self._sequence_segments = segments
 
-    @contextlib.contextmanager
-    def out_of_range_sequences(self, batch: tuple[int, ...]) -> Iterator[torch.Tensor]:
-        """Within the block, a time outside the range (or past its sequence's
-        :attr:`sequence_segments`) raises no :class:`~torchspline.errors.TimeRangeError`: the
-        evaluation goes on with the time clamped into the range, and the yielded bool tensor of shape
-        ``batch`` (the spline's batch shape; on the CPU) marks, once the block ends, each sequence
-        that asked for one (all of them for a query shared by the batch). The solvers' costs use it,
-        so that one sequence's step past the end of its spline rejects that sequence's step only.
-
-        Example:
-            >>> spline = SE3Spline.from_poses(torch.eye(4, dtype=torch.float64).repeat(2, 6, 1, 1), dt=0.1)
-            >>> t = torch.tensor([[0.1, 0.2], [0.1, 0.9]], dtype=torch.float64)  # the second past 0.3 s
-            >>> with spline.out_of_range_sequences(spline.batch_shape) as outside:
-            ...     _ = spline.evaluate(t)
-            >>> outside.tolist()
-            [False, True]
-        """
-        flags = torch.zeros(batch, dtype=torch.bool, device="cpu")
-        saved, self._out_of_range = self._out_of_range, flags
-        try:
-            yield flags
-        finally:
-            self._out_of_range = saved
-
     @property
     def num_segments(self) -> int:
         """Number of segments, ``K - order + 1``."""
@@ -342,6 +318,30 @@ class _LieSpline(_UniformSpline):
     def batch_shape(self) -> torch.Size:
         """Leading dims of the control poses."""
         return self.control_tangent.shape[:-2]
+
+    @contextlib.contextmanager
+    def out_of_range_sequences(self) -> Iterator[torch.Tensor]:
+        """Within the block, a time outside the range (or past its sequence's
+        :attr:`sequence_segments`) raises no :class:`~torchspline.errors.TimeRangeError`: the
+        evaluation goes on with the time clamped into the range, and the yielded bool tensor of shape
+        :attr:`batch_shape` (on the CPU) marks, once the block ends, each sequence
+        that asked for one (all of them for a query shared by the batch). The solvers' costs use it,
+        so that one sequence's step past the end of its spline rejects that sequence's step only.
+
+        Example:
+            >>> spline = SE3Spline.from_poses(torch.eye(4, dtype=torch.float64).repeat(2, 6, 1, 1), dt=0.1)
+            >>> t = torch.tensor([[0.1, 0.2], [0.1, 0.9]], dtype=torch.float64)  # the second past 0.3 s
+            >>> with spline.out_of_range_sequences() as outside:
+            ...     _ = spline.evaluate(t)
+            >>> outside.tolist()
+            [False, True]
+        """
+        flags = torch.zeros(self.batch_shape, dtype=torch.bool, device="cpu")
+        saved, self._out_of_range = self._out_of_range, flags
+        try:
+            yield flags
+        finally:
+            self._out_of_range = saved
 
     @staticmethod
     def apply_increments(tangent: torch.Tensor, reference: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -166,8 +166,8 @@ def initialise_recording(
     # smaller of two (torch.median's lower middle value) they were taken, the fusion 1.8 m off.
     # Without a passing window, zero biases.
     fitting = [w for w in solved if w.residual_rms_rad <= max_residual_rad]
-    reference = solved[0].accelerometer_bias
-    biases = torch.stack([torch.cat([w.gyroscope_bias, w.accelerometer_bias]) for w in fitting]) if fitting else reference.new_zeros(1, 6)
+    rows = [torch.cat([w.gyroscope_bias, w.accelerometer_bias]) for w in fitting]
+    biases = torch.stack(rows) if rows else solved[0].accelerometer_bias.new_zeros(1, 6)  # (W, 6)
     median = biases.quantile(0.5, dim=0)  # the mean of the middle two for an even count
     spread = 1.4826 * (biases - median).abs().quantile(0.5, dim=0)
     floor = torch.tensor([2e-3] * 3 + [0.05] * 3, dtype=median.dtype, device=median.device)

@@ -512,7 +512,7 @@ def _cost(objective, spline, terms) -> torch.Tensor:
     batch = tuple(spline.batch_shape)
     dtype, device = spline.control_tangent.dtype, spline.control_tangent.device
     try:
-        with torch.no_grad(), spline.out_of_range_sequences(batch) as outside:
+        with torch.no_grad(), spline.out_of_range_sequences() as outside:
             cost = sum(term(objective, spline).square().flatten(len(batch)).sum(-1) for term in terms)
     except TorchsplineError:  # a term's own refusal: no sequence's cost is known
         return torch.full(batch, math.inf, dtype=dtype, device=device)

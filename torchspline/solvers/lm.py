@@ -143,7 +143,7 @@ def levenberg_marquardt(
         for b in active.flatten().nonzero().flatten().tolist():
             results[b].iterations = iteration + 1
         # Clamped, not refused: the times of a sequence whose initial cost was not finite (inactive).
-        with spline.out_of_range_sequences(batch):
+        with spline.out_of_range_sequences():
             band, border, corner, grad_b, grad_g, sizes = _linearise(objective, spline, terms, globals_)
         gradient_max = torch.cat([grad_b.flatten(len(batch)), grad_g], -1).abs().amax(-1)
         diag_b, diag_g = marquardt_diagonal(band, corner)
