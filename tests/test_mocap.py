@@ -124,13 +124,18 @@ def test_batches_group_sequences_of_similar_lengths(scenarios, batched, monkeypa
     assert mocap._similar_lengths(fake) == [[3, 4], [0, 1], [2], [5]]
     fake[1].imu.mask = torch.arange(75) >= 20  # 65 rows present: with the 79, not the 100
     assert mocap._similar_lengths(fake) == [[3, 4], [0], [1, 2], [5]]
+    # The progress bar's total: each of the 4 solves (or 6, one after another) 2 x 5 + 20 iterations at most.
+    assert mocap.progress_total(fake) == 4 * 30 and mocap.progress_total(fake, batched=False) == 6 * 30
+    assert mocap.progress_total(fake, max_iterations=3, noise_rounds=1) == 4 * 6
     # 8 s and 6 s (0.75 of the rows) in batches of their own, in input order, with the one batch's answers.
     solved = []
     solve = mocap._solve
     monkeypatch.setattr(mocap, "_solve", lambda prepared, *args: solved.append(len(prepared)) or solve(prepared, *args))
     sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
-    grouped = calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05)
+    calls = []
+    grouped = calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise, knot_spacing_s=0.05, progress=lambda i, cost: calls.append(i))
     assert solved == [1, 1]
+    assert len(calls) <= mocap.progress_total(sequences) == 60
     for a, b in zip(batched, grouped):
         assert torch.allclose(a.T_body_imu, b.T_body_imu, atol=1e-8)
         assert abs(a.timeshift_poses_imu - b.timeshift_poses_imu) < 1e-9
@@ -254,6 +259,19 @@ def test_an_offset_beyond_max_offset_s_is_refused_and_found_when_widened(scenari
         calibrate_imu_to_mocap([sequence], s.imu.noise, knot_spacing_s=0.05)
     (found,) = calibrate_imu_to_mocap([sequence], s.imu.noise, knot_spacing_s=0.05, max_offset_s=2.0)
     assert found.timeshift_poses_imu == pytest.approx(s.imu.timeshift.item() - 1.7, abs=3e-4)
+
+
+def test_a_correlation_far_from_the_aligned_offset_says_what_may_help(scenarios, monkeypatch):
+    # The search around the correlation's offset is the initialisation's own (50 ms): its message
+    # names what a caller can change (max_offset_s, the recording), not a search_s it cannot pass.
+    from torchspline import initialisation
+
+    first = initialisation._first_offset
+    monkeypatch.setattr(initialisation, "_first_offset", lambda *args: first(*args) + 0.2)
+    s = scenarios[1]
+    with pytest.raises(InitialisationError, match=r"^sequence 0: .* than 0\.05 s from the [+-]0\.\d{4} s .*max_offset_s") as error:
+        calibrate_imu_to_mocap([MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body)], s.imu.noise, knot_spacing_s=0.05)
+    assert "search_s" not in str(error.value)
 
 
 def test_mocap_names_a_non_finite_sample(scenarios):

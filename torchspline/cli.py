@@ -155,7 +155,7 @@ def _device(name: str) -> torch.device:
 
 
 def mocap(args: argparse.Namespace) -> int:
-    from .mocap import _ROUND_ITERATIONS, calibrate_imu_to_mocap
+    from .mocap import calibrate_imu_to_mocap, progress_total
 
     start = time.perf_counter()
     if len(args.imu) != len(args.poses):
@@ -171,10 +171,8 @@ def mocap(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     start = time.perf_counter()  # the final line's time: the fit, without the reading
-    # At most _ROUND_ITERATIONS in each of the 2 noise rounds and 20 in the last, per sequence when
-    # they are fitted one after another.
     iterations = 20
-    progress = _Progress((2 * min(_ROUND_ITERATIONS, iterations) + iterations) * (len(sequences) if args.sequential else 1), "mocap")
+    progress = _Progress(progress_total(sequences, not args.sequential, iterations), "mocap")
     try:
         results = calibrate_imu_to_mocap(
             sequences,

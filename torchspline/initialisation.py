@@ -38,7 +38,7 @@ from .lie import inverse_se3, mat_t_vec, matvec, pose_from_parts
 from .records import TargetObservations, stack_padded
 from .spline import SE3Spline, SplitSpline
 from .target_poses import target_poses_pnp
-from .time_alignment import _camera_at_imu_times, _edge_message, _inside_span, _search_offsets, align_rotation, estimate_time_offset
+from .time_alignment import _camera_at_imu_times, _inside_span, _search_offsets, align_rotation, estimate_time_offset
 
 __all__ = [
     "InitialCalibration",
@@ -300,7 +300,7 @@ def initialise_imus_on_trajectories(
         found, edge = _search_offsets(spline, times, gyro, valid, start, _SEARCH_S, 1e-5)
         for i, b in enumerate(members):
             if bool(edge[i]):
-                raise labelled(b, InitialisationError(_edge_message(starts[b], _SEARCH_S)))
+                raise labelled(b, InitialisationError(_far_from_correlation_message(starts[b])))
             offsets[b] = float(found[i])
     out = []
     for b, trajectory in enumerate(trajectories):
@@ -309,6 +309,17 @@ def initialise_imus_on_trajectories(
         except InitialisationError as error:
             raise labelled(b, error) from None
     return out
+
+
+def _far_from_correlation_message(start: float) -> str:
+    """The search around the correlation's offset ended on its edge: what a caller can do about it
+    (the search's width is this module's, not the caller's)."""
+    return (
+        f"the offset that best aligns the angular velocities lies more than {_SEARCH_S} s from the {start:+.4f} s that "
+        "the correlation of their magnitudes gave (the edge of the search around it): the magnitudes correlate poorly, "
+        "for example with little rotation or a peak of repeated motion; a max_offset_s that leaves that peak out, "
+        "or a recording with more varied rotation, may help"
+    )
 
 
 def _first_offset(

@@ -49,7 +49,7 @@ from .residuals import pose_residuals, pose_rows
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
 
-__all__ = ["MocapCalibration", "calibrate_imu_to_mocap"]
+__all__ = ["MocapCalibration", "calibrate_imu_to_mocap", "progress_total"]
 
 # Residual rows per solver term: per sequence of a batch on a GPU, and on CPU for the whole batch (but
 # at least _MIN_SEQUENCE_ROWS of each sequence). On the 2-core CPU, with the IMU term linearised in
@@ -144,6 +144,14 @@ def _similar_lengths(sequences: Sequence[MocapSequence]) -> list[list[int]]:
         else:
             groups.append([i])
     return [sorted(group) for group in groups]
+
+
+def progress_total(sequences: Sequence[MocapSequence], batched: bool = True, max_iterations: int = 20, noise_rounds: int = 2) -> int:
+    """The most calls that :func:`calibrate_imu_to_mocap` with these arguments makes of its ``progress``
+    callback (one per accepted iteration): the noise rounds' and the last round's iteration caps, once
+    per batched solve (one per group of similar lengths) or once per sequence (``batched=False``)."""
+    solves = len(_similar_lengths(sequences)) if batched else len(sequences)
+    return solves * (noise_rounds * min(max_iterations, _ROUND_ITERATIONS) + max_iterations)
 
 
 @dataclass
