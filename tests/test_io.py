@@ -3,6 +3,7 @@ poses agree, quaternion orders, atomic writes, and the real EuRoC files (skipped
 
 from __future__ import annotations
 
+import datetime
 import gzip
 import math
 import os
@@ -257,6 +258,17 @@ def test_imu_csv_headers_and_line_ends(tmp_path, header):
     assert_same(reference, read_imu_csv(write(tmp_path, "imu0.csv", header + IMU_ROWS)))
     crlf = (header + IMU_ROWS).replace("\n", "\r\n")
     assert_same(reference, read_imu_csv(write(tmp_path, "crlf.csv", crlf)))
+    cr = (header + IMU_ROWS).replace("\n", "\r")  # classic Mac OS
+    assert_same(reference, read_imu_csv(write(tmp_path, "cr.csv", cr)))
+    trailing = (header + IMU_ROWS).replace("\n", ",\n")  # a spreadsheet's trailing delimiter
+    assert_same(reference, read_imu_csv(write(tmp_path, "trailing.csv", trailing)))
+
+
+def test_utf16_text_is_named_as_such(reader, tmp_path):
+    read, name, text = reader
+    path = write(tmp_path, name, text.encode("utf-16"))  # as Windows PowerShell's ">" writes it
+    with raises_at(InputFileError, path, None, "UTF-16", "save it as UTF-8"):
+        read(path)
 
 
 def test_imu_csv_short_row_message(tmp_path):
@@ -453,6 +465,9 @@ def test_camchain_entry_without_extras(tmp_path):
         (CAMCHAIN + "  T_cam_imu: [[1, 0, 0, .nan], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n", 7, CameraFileError, ["finite"]),
         (CAMCHAIN + "  line_delay: -1.0e-5\n", 7, CameraFileError, ["line_delay must be a finite non-negative number"]),
         (CAMCHAIN + "  timeshift_cam_imu: soon\n", 7, CameraFileError, ["timeshift_cam_imu must be a finite number"]),
+        (CAMCHAIN.replace("458.654", "1" + "0" * 400), 3, CameraFileError, ["intrinsics must be a list of 4 numbers", "finite"]),
+        (CAMCHAIN + "  timeshift_cam_imu: 1" + "0" * 400 + "\n", 7, CameraFileError, ["timeshift_cam_imu must be a finite number"]),
+        ("cam0: " + "[" * 3000 + "]" * 3000 + "\n", None, InputFileError, ["invalid YAML", "nested too deeply"]),
     ],
     ids=[
         "tab",
@@ -477,6 +492,9 @@ def test_camchain_entry_without_extras(tmp_path):
         "T-nan",
         "line-delay",
         "timeshift",
+        "huge-intrinsic",
+        "huge-timeshift",
+        "deep",
     ],
 )
 def test_camchain_bad_input(tmp_path, text, line, error, patterns):
@@ -513,9 +531,10 @@ def test_imu_yaml_top_level_and_imu0(tmp_path):
         (("update_rate: 200.0", "update_rate: 0"), 6, ["update_rate must be positive"]),
         (("update_rate: 200.0", "update_rate: fast"), 6, ["update_rate must be a number", "fast"]),
         (("update_rate: 200.0", "update_rate: .inf"), 6, ["update_rate must be a finite number"]),
+        (("update_rate: 200.0", "update_rate: 1" + "0" * 400), 6, ["update_rate must be a number"]),
         (("gyroscope_random_walk: 1.9393e-05\n", ""), None, ["lacks gyroscope_random_walk"]),
     ],
-    ids=["negative-gyro", "negative-walk", "zero-rate", "word", "inf", "missing"],
+    ids=["negative-gyro", "negative-walk", "zero-rate", "word", "inf", "huge", "missing"],
 )
 def test_imu_yaml_bad_values(tmp_path, change, line, patterns):
     path = write(tmp_path, "imu.yaml", IMU_YAML.replace(*change))
@@ -730,6 +749,10 @@ def test_write_yaml_atomic_plain_values(tmp_path):
     assert loaded["resolution"] == [752, 480] and loaded["rate"] == 200.0 and loaded["count"] == 3
     assert loaded["nested"] == {"flag": True, "name": "cam0", "none": None, "values": [1, 2.5]}
     assert type(loaded["count"]) is int
+    # What an input camchain may hold under keys kept as they came (dates, !!binary, !!set): written back.
+    kept = {"on": datetime.date(2024, 5, 1), "at": datetime.datetime(2024, 5, 1, 12, 30), "blob": b"\x00\x01", "tags": {"a", "b"}}
+    write_yaml_atomic(path, {"cam0": kept})
+    assert yaml.safe_load(path.read_text()) == {"cam0": kept}
 
 
 @pytest.mark.parametrize(

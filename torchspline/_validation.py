@@ -110,12 +110,13 @@ def check_shape(
 
 def as_finite_float(value: object) -> float:
     """``value`` (a number, numpy scalar or one-element tensor) as a Python float; NaN for a bool or
-    anything not convertible, so that one finiteness test refuses both."""
+    anything not convertible (an integer too large for a float included), so that one finiteness test
+    refuses all."""
     if isinstance(value, bool):
         return math.nan
     try:
         return float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError, RuntimeError):
+    except (TypeError, ValueError, RuntimeError, OverflowError):
         return math.nan
 
 

@@ -64,7 +64,7 @@ from kornia.geometry.camera import (
 )
 from torch import nn
 
-from ._validation import broadcast_shapes, check_positive, check_shape, shape_str
+from ._validation import as_finite_float, broadcast_shapes, check_positive, check_shape, shape_str
 from .errors import ShapeError, TorchsplineError
 
 __all__ = ["CameraModel", "CameraModelError"]
@@ -110,7 +110,7 @@ def _check_numbers(value: object, key: str, count: int, names: Sequence[str]) ->
         raise CameraModelError(f"{key} must be {expected}, got {value!r}")
     if len(value) != count:
         raise CameraModelError(f"{key} must be {expected}, got {len(value)} values: {list(value)!r}")
-    if not all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+    if not all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(as_finite_float(v)) for v in value):
         raise CameraModelError(f"{key} must be {expected} (finite), got {list(value)!r}")
     return [float(v) for v in value]
 

@@ -28,7 +28,7 @@ from torch import nn
 
 from . import _native
 from ._term_linearisation import TermLinearisation
-from ._validation import broadcast_shapes, check_shape
+from ._validation import as_finite_float, broadcast_shapes, check_shape
 from .errors import TorchsplineError
 from .lie import cross3, exp_so3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, right_jacobian_se3
 from .spline import RdSpline, SE3Spline, SplineEvaluation, SplitSpline
@@ -92,7 +92,7 @@ class ImuNoise:
     def __post_init__(self) -> None:
         for key in _NOISE_KEYS:
             value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(as_finite_float(value)):
                 raise ImuConfigError(f"{key} must be a finite number, got {value!r}")
             if value <= 0:  # as Kalibr: the densities divide the residuals (a zero one is not a sensor)
                 raise ImuConfigError(f"{key} must be positive, got {value!r}")
@@ -114,7 +114,7 @@ class ImuNoise:
                 raise ImuConfigError(f"{key} must be a number, got {config[key]!r}")
             try:
                 values[key] = float(config[key])
-            except (TypeError, ValueError):
+            except (TypeError, ValueError, OverflowError):
                 raise ImuConfigError(f"{key} must be a number, got {config[key]!r}") from None
         return cls(**values)
 

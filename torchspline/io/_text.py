@@ -73,6 +73,8 @@ def read_text(path: PathLike) -> str:
             raise InputFileError(name, f"is not a valid gzip file: {error}") from None
         if not data:
             raise InputFileError(name, "is empty (an empty gzip stream)")
+    if data.startswith((b"\xff\xfe", b"\xfe\xff")):  # before the NUL test, which UTF-16 text fails too
+        raise InputFileError(name, "is UTF-16 text (it starts with a UTF-16 byte-order mark); expected UTF-8 or ASCII: save it as UTF-8")
     nul = data.find(b"\0")
     if nul >= 0:
         raise InputFileError(name, "is a binary file, not text: it contains a NUL byte", line=data.count(b"\n", 0, nul) + 1)
@@ -112,6 +114,8 @@ def split_rows(text: str, name: str) -> Rows:
     """The data rows of ``text``; an :class:`InputFileError` if there are none."""
     # Lines as editors and read_text's messages count them: str.splitlines would also split at form
     # feeds and Unicode separators.
+    if "\r" in text and "\n" not in text:  # classic Mac OS line ends
+        text = text.replace("\r", "\n")
     lines = text.split("\n")
     if lines[-1] == "":
         lines.pop()
@@ -206,6 +210,8 @@ def _parse_slowly(rows: Rows, columns: Sequence[Column], delimiter: str | None, 
     kinds = {"int": "an integer (int64)", "float": "a number", "decimal": "a decimal number"}
     for row, line in enumerate(rows.text):
         fields = line.split(delimiter)
+        if delimiter is not None and len(fields) > count and not fields[-1].strip():
+            fields.pop()  # one trailing delimiter, as spreadsheets write: no column after it
         if len(fields) < count or (len(fields) > count and not extra_columns):
             raise rows.error(row, f"expected {expected}, got {len(fields)}")
         for index, ((name, kind), field) in enumerate(zip(columns, fields)):

@@ -28,6 +28,7 @@ from typing import Any
 import torch
 import yaml
 
+from .._validation import as_finite_float
 from ..camera import CameraModel, CameraModelError
 from ..imu import ImuConfigError, ImuNoise
 from ._text import PathLike, display_name, read_text
@@ -102,6 +103,8 @@ def _load(path: PathLike) -> _Document:
         raise InputFileError(name, f"invalid YAML: {error.reason} (U+{code:04X})", line=line) from None
     except yaml.YAMLError as error:
         raise InputFileError(name, f"invalid YAML: {error}") from None
+    except RecursionError:
+        raise InputFileError(name, "invalid YAML: nested too deeply to read") from None
     if data is None:
         raise InputFileError(name, "holds no YAML document, only comments or blank lines")
     if not isinstance(data, dict):
@@ -140,7 +143,7 @@ def _leading_key(message: str, keys: Mapping[str, Any]) -> str | None:
 
 
 def _is_number(value: object) -> bool:
-    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(as_finite_float(value))
 
 
 def _transform(document: _Document, keys: tuple[str, ...], error: type[InputFileError]) -> torch.Tensor:

@@ -9,6 +9,7 @@ removed and an existing output is left as it was.
 from __future__ import annotations
 
 import contextlib
+import datetime
 import math
 import numbers
 import os
@@ -27,8 +28,10 @@ __all__ = ["write_yaml_atomic", "write_text_atomic", "to_plain"]
 
 
 def _plain(value: Any, where: str, name: str) -> Any:
-    if value is None or isinstance(value, (bool, str)):
-        return value
+    if value is None or isinstance(value, (bool, str, bytes, datetime.date)):
+        return value  # dates and bytes as an input YAML's timestamps and !!binary gave them: YAML writes them back
+    if isinstance(value, (set, frozenset)):  # an input's !!set, written back as one
+        return {_plain(item, f"{where}[{item!r}]", name) for item in value}
     if isinstance(value, (torch.Tensor, np.ndarray)):
         array = value.detach().cpu() if isinstance(value, torch.Tensor) else value
         return _plain(array.tolist(), where, name)
@@ -55,12 +58,13 @@ def _plain(value: Any, where: str, name: str) -> Any:
     raise OutputFileError(
         name,
         f"{where or 'the value'} is a {type(value).__name__}; YAML output holds numbers, strings, booleans, "
-        "None, lists, tuples, mappings, numpy arrays and tensors",
+        "None, dates, bytes, lists, tuples, sets, mappings, numpy arrays and tensors",
     )
 
 
 def to_plain(value: Any, path: PathLike = "<yaml>") -> Any:
-    """``value`` as plain Python: ints, finite floats, bools, strings, None, lists and dicts.
+    """``value`` as plain Python: ints, finite floats, bools, strings, None, lists and dicts (and the
+    dates, bytes and sets an input YAML may have held).
 
     Tensors and numpy arrays become (nested) lists, so a ``(4, 4)`` matrix becomes four rows of four
     floats; tuples become lists; numpy scalars become ints and floats.
