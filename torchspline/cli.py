@@ -296,8 +296,20 @@ def fuse(args: argparse.Namespace) -> int:
 def simulate(args: argparse.Namespace) -> int:
     from .sim import camera_imu_scenario, mocap_scenario, write_mocap_scenario, write_scenario
 
+    # Options of one kind of recording given for another would change nothing: refused, not ignored.
+    if args.mocap and args.rolling_shutter:
+        raise ValueError("--rolling-shutter simulates a camera: a --mocap recording has none")
+    if not args.tracks and (args.landmarks is not None or args.outlier_fraction is not None):
+        raise ValueError("--landmarks and --outlier-fraction shape feature tracks: they need --tracks")
+    noisy = not args.noise_free
     if args.mocap:
-        paths = write_mocap_scenario(mocap_scenario(duration_s=args.duration, seed=args.seed), Path(args.output))
+        scenario = mocap_scenario(
+            duration_s=args.duration,
+            seed=args.seed,
+            imu_noise=noisy,
+            **({} if noisy else {"position_noise_m": 0.0, "rotation_noise_rad": 0.0}),
+        )
+        paths = write_mocap_scenario(scenario, Path(args.output))
     elif args.tracks:
         from .sim_tracks import tracks_scenario, write_tracks_scenario
 
@@ -305,12 +317,20 @@ def simulate(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             rolling_shutter=args.rolling_shutter,
             seed=args.seed,
-            outlier_fraction=args.outlier_fraction,
-            landmarks=args.landmarks,
+            outlier_fraction=args.outlier_fraction or 0.0,
+            landmarks=500 if args.landmarks is None else args.landmarks,
+            imu_noise=noisy,
+            **({} if noisy else {"pixel_noise_px": 0.0}),
         )
         paths = write_tracks_scenario(scenario, Path(args.output))
     else:
-        scenario = camera_imu_scenario(duration_s=args.duration, rolling_shutter=args.rolling_shutter, seed=args.seed)
+        scenario = camera_imu_scenario(
+            duration_s=args.duration,
+            rolling_shutter=args.rolling_shutter,
+            seed=args.seed,
+            imu_noise=noisy,
+            **({} if noisy else {"pixel_noise": 0.0}),
+        )
         paths = write_scenario(scenario, Path(args.output))
     print(f"wrote {', '.join(str(p) for p in paths)}", file=sys.stderr)
     return 0
@@ -365,10 +385,9 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--rolling-shutter", action="store_true", help="simulate a 30 us/row rolling shutter")
     sim.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
     sim.add_argument("--seed", type=int, default=0)
-    sim.add_argument(
-        "--outlier-fraction", type=float, default=0.0, help="with --tracks: fraction of observations replaced by random pixels"
-    )
-    sim.add_argument("--landmarks", type=int, default=500, help="with --tracks: landmarks in the room (default 500)")
+    sim.add_argument("--noise-free", action="store_true", help="no pixel, IMU or mocap pose noise (the biases stay)")
+    sim.add_argument("--outlier-fraction", type=float, help="with --tracks: fraction of observations replaced by random pixels (default 0)")
+    sim.add_argument("--landmarks", type=int, help="with --tracks: landmarks in the room (default 500)")
     kind = sim.add_mutually_exclusive_group()
     kind.add_argument("--mocap", action="store_true", help="an IMU against motion-capture poses (the inputs of `mocap`) instead")
     kind.add_argument("--tracks", action="store_true", help="feature tracks of landmarks and an IMU (the inputs of `fuse`) instead")

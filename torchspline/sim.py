@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ._validation import check_positive
+from .errors import TorchsplineError
 from .imu import ImuModel
 from .records import ImuMeasurements, TargetObservations
 from .rig import CameraRig
@@ -27,6 +29,38 @@ __all__ = [
     "write_scenario",
     "write_mocap_scenario",
 ]
+
+
+# The shortest recording the scenarios make: below it a 20 Hz camera has too few frames for anything.
+MIN_DURATION_S = 0.5
+
+# The dense noise-free truth trajectory the writers add: its sample rate, Hz (fine enough for finite
+# differences of the poses to give velocities and accelerations).
+DENSE_TRUTH_RATE_HZ = 1000.0
+
+
+def check_duration(duration_s: object) -> float:
+    """``duration_s`` as a float, or a :class:`~torchspline.errors.TorchsplineError` unless it is a finite
+    number of at least :data:`MIN_DURATION_S` seconds."""
+    duration = check_positive(duration_s, "duration_s", " of seconds", TorchsplineError)
+    if duration < MIN_DURATION_S:
+        raise TorchsplineError(
+            f"duration_s must be at least {MIN_DURATION_S} s (a recording with frames and IMU samples), got {duration_s!r}"
+        )
+    return duration
+
+
+def write_dense_truth(path, trajectory: SE3Spline | SplitSpline, duration_s: float, shift_s: float, start_ns: int):
+    """Write ``trajectory``'s noise-free poses as TUM at :data:`DENSE_TRUTH_RATE_HZ` on a file clock that
+    reads spline time plus ``shift_s``: the stamps ``start_ns`` + ``t`` for ``t`` in ``[0, duration_s)`` where
+    the spline exists."""
+    from .io import write_tum
+
+    start, end = trajectory.time_range
+    t = torch.arange(0.0, duration_s, 1.0 / DENSE_TRUTH_RATE_HZ, dtype=torch.float64)
+    t = t[(t - shift_s >= start) & (t - shift_s <= end)]
+    with torch.no_grad():
+        write_tum(path, t, trajectory.evaluate(t - shift_s, derivatives=0).pose, start_ns=start_ns)
 
 
 def grid_target(rows: int = 6, cols: int = 6, spacing_m: float = 0.1, *, dtype: torch.dtype = torch.float64) -> torch.Tensor:
@@ -209,10 +243,14 @@ def camera_imu_scenario(
 
     Returns:
         A :class:`Scenario`.
+
+    Raises:
+        ValueError: a duration under :data:`MIN_DURATION_S` or not finite.
     """
     from .imu import STANDARD_GRAVITY
     from .lie import exp_so3
 
+    duration_s = check_duration(duration_s)
     gen = torch.Generator().manual_seed(seed)
     f64 = torch.float64
     dt = 0.1
@@ -274,10 +312,14 @@ def mocap_scenario(
     Returns:
         A :class:`MocapScenario`; pose and IMU times both start at 0 (IMU samples where the trajectory
         exists).
+
+    Raises:
+        ValueError: a duration under :data:`MIN_DURATION_S` or not finite.
     """
     from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuNoise
     from .lie import exp_se3, exp_so3
 
+    duration_s = check_duration(duration_s)
     gen = torch.Generator().manual_seed(seed)
     f64 = torch.float64
 
@@ -306,7 +348,12 @@ def mocap_scenario(
         timeshift_spline_imu=timeshift,
     )
     t_imu = torch.arange(0.0, duration_s, 1 / noise.update_rate, dtype=f64)
-    imu_data = simulate_imu(trajectory, imu, t_imu[t_imu - timeshift >= 0], noise=imu_noise, generator=gen)
+    # The samples from pose time 0 on, up to the trajectory's end (a negative offset moves the last ones
+    # past it, which int(duration / dt) can leave at the duration itself).
+    pose_time = t_imu - timeshift
+    imu_data = simulate_imu(
+        trajectory, imu, t_imu[(pose_time >= 0) & (pose_time <= trajectory.time_range[1])], noise=imu_noise, generator=gen
+    )
     t_poses = torch.arange(0.0, duration_s, 1 / pose_rate_hz, dtype=f64)
     poses = trajectory.evaluate(t_poses, derivatives=0).pose
     perturbation = torch.cat(
@@ -339,8 +386,10 @@ def write_scenario(scenario: Scenario, folder, *, start_ns: int = 1_600_000_000_
     """Write a scenario in the calibration input formats, plus its truth.
 
     Files: ``imu0.csv`` (EuRoC layout), ``cam0_corners.csv``, ``camchain.yaml`` (intrinsics only),
-    ``imu.yaml`` (Kalibr noise keys) and ``truth.yaml`` (the camchain-imucam layout of
-    ``torchspline calibrate`` with the true values). Times are ``start_ns`` plus the scenario's seconds.
+    ``imu.yaml`` (Kalibr noise keys), ``truth.yaml`` (the camchain-imucam layout of ``torchspline
+    calibrate`` with the true values) and ``truth_dense_trajectory.txt`` (TUM, the noise-free ``T_world_imu``
+    at :data:`DENSE_TRUTH_RATE_HZ` on the IMU clock, from which every corner and IMU sample can be
+    predicted). Times are ``start_ns`` plus the scenario's seconds.
 
     Args:
         scenario: what :func:`camera_imu_scenario` made.
@@ -368,12 +417,15 @@ def write_scenario(scenario: Scenario, folder, *, start_ns: int = 1_600_000_000_
     camera = scenario.rig.camera.to_kalibr()
     noise = scenario.imu.noise
     truth = {"cam0": {**camera, **scenario.rig.kalibr_fields()}, "imu0": scenario.imu.bias_and_gravity_fields()}
-    paths = [folder / "imu0.csv", folder / "cam0_corners.csv", folder / "camchain.yaml", folder / "imu.yaml", folder / "truth.yaml"]
+    names = ("imu0.csv", "cam0_corners.csv", "camchain.yaml", "imu.yaml", "truth.yaml", "truth_dense_trajectory.txt")
+    paths = [folder / name for name in names]
     write_text_atomic(paths[0], "\n".join(lines) + "\n")
     write_text_atomic(paths[1], "\n".join(corners) + "\n")
     write_yaml_atomic(paths[2], {"cam0": camera})
     write_yaml_atomic(paths[3], _noise_mapping(noise))
     write_yaml_atomic(paths[4], truth)
+    duration = float(scenario.imu_data.t_s[-1]) + 1.0 / noise.update_rate
+    write_dense_truth(paths[5], scenario.trajectory, duration, float(scenario.imu.timeshift.detach()), start_ns)
     return paths
 
 
@@ -381,7 +433,9 @@ def write_mocap_scenario(scenario: MocapScenario, folder, *, start_ns: int = 1_6
     """Write a mocap scenario in the ``torchspline mocap`` input formats, plus its truth.
 
     Files: ``imu0.csv`` (EuRoC layout), ``poses.txt`` (TUM, seconds) or ``poses.csv`` (EuRoC ground-truth
-    layout, nanoseconds), ``imu.yaml`` and ``truth.yaml`` (the ``imu0:`` layout of ``torchspline mocap``).
+    layout, nanoseconds), ``imu.yaml``, ``truth.yaml`` (the ``imu0:`` layout of ``torchspline mocap``) and
+    ``truth_dense_trajectory.txt`` (TUM, the noise-free ``T_world_body`` at :data:`DENSE_TRUTH_RATE_HZ` on the
+    pose clock).
 
     Args:
         scenario: what :func:`mocap_scenario` made.
@@ -390,7 +444,7 @@ def write_mocap_scenario(scenario: MocapScenario, folder, *, start_ns: int = 1_6
         poses_format: ``"tum"`` or ``"euroc"``.
 
     Returns:
-        The paths written: IMU, poses, imu.yaml, truth.yaml.
+        The paths written: IMU, poses, imu.yaml, truth.yaml, truth_dense_trajectory.txt.
     """
     from pathlib import Path
 
@@ -406,6 +460,7 @@ def write_mocap_scenario(scenario: MocapScenario, folder, *, start_ns: int = 1_6
         folder / ("poses.txt" if poses_format == "tum" else "poses.csv"),
         folder / "imu.yaml",
         folder / "truth.yaml",
+        folder / "truth_dense_trajectory.txt",
     ]
     write_text_atomic(paths[0], "\n".join(_imu_csv_lines(scenario.imu_data, start_ns)) + "\n")
     if poses_format == "tum":
@@ -427,4 +482,6 @@ def write_mocap_scenario(scenario: MocapScenario, folder, *, start_ns: int = 1_6
         }
     }
     write_yaml_atomic(paths[3], truth)
+    duration = max(float(scenario.t_poses_s[-1]), float(scenario.imu_data.t_s[-1])) + 1e-3
+    write_dense_truth(paths[4], scenario.trajectory, duration, 0.0, start_ns)
     return paths

@@ -192,8 +192,9 @@ def tracks_scenario(
         A :class:`TracksScenario`.
 
     Raises:
-        ValueError: a non-positive duration or frame rate, a negative noise, an outlier fraction outside
-            ``[0, 1)``, fewer than one landmark or ``max_track_frames`` below 2.
+        ValueError: a duration under :data:`~torchspline.sim.MIN_DURATION_S` (or not finite), a
+            non-positive frame rate, a negative noise, an outlier fraction outside ``[0, 1)``, fewer than
+            one landmark or ``max_track_frames`` below 2.
 
     Example:
         >>> scenario = tracks_scenario(duration_s=1.0, landmarks=100, seed=1)
@@ -202,9 +203,9 @@ def tracks_scenario(
         (2, True)
     """
     from .imu import STANDARD_GRAVITY
-    from .sim import euroc_like_imu, euroc_like_rig, simulate_imu, simulate_target_observations
+    from .sim import check_duration, euroc_like_imu, euroc_like_rig, simulate_imu, simulate_target_observations
 
-    duration_s = check_positive(duration_s, "duration_s", " of seconds", TorchsplineError)
+    duration_s = check_duration(duration_s)
     frame_rate_hz = check_positive(frame_rate_hz, "frame_rate_hz", " of hertz", TorchsplineError)
     if not pixel_noise_px >= 0:
         raise TorchsplineError(f"pixel_noise_px must be >= 0, got {pixel_noise_px}")
@@ -294,8 +295,11 @@ def write_tracks_scenario(scenario: TracksScenario, folder, *, start_ns: int = 1
     ``T_cam_imu``, ``timeshift_cam_imu`` and ``line_delay``: the fusion's known calibration), ``imu.yaml``
     (Kalibr noise keys), and the truth: ``truth_trajectory.txt`` (TUM, ``T_world_imu`` at the IMU time of
     each frame's row 0, ``t_cam + timeshift``, stamped on the IMU clock), ``truth.yaml`` (calibration,
-    biases, gravity, pixel noise) and ``truth_landmarks.csv`` (``#track_id,landmark_id,x,y,z``: the world
-    point, metres, each track follows). Times are ``start_ns`` plus the scenario's seconds.
+    biases, gravity, pixel noise), ``truth_landmarks.csv`` (``#track_id,landmark_id,x,y,z``: the world
+    point, metres, each track follows), ``truth_outliers.csv`` (``#timestamp [ns],track_id``: the wrong
+    matches, one row each) and ``truth_dense_trajectory.txt`` (TUM, the noise-free ``T_world_imu`` at
+    :data:`~torchspline.sim.DENSE_TRUTH_RATE_HZ` on the IMU clock). Times are ``start_ns`` plus the
+    scenario's seconds.
 
     Args:
         scenario: what :func:`tracks_scenario` made.
@@ -308,7 +312,7 @@ def write_tracks_scenario(scenario: TracksScenario, folder, *, start_ns: int = 1
     from pathlib import Path
 
     from .io import write_text_atomic, write_tum, write_yaml_atomic
-    from .sim import _imu_csv_lines, _noise_mapping
+    from .sim import _imu_csv_lines, _noise_mapping, write_dense_truth
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
@@ -339,7 +343,20 @@ def write_tracks_scenario(scenario: TracksScenario, folder, *, start_ns: int = 1
         x, y, z = scenario.landmarks_world[landmark].tolist()
         landmarks.append(f"{n},{landmark},{x:.9f},{y:.9f},{z:.9f}")
     t_imu = scenario.t_cam_s + rig.timeshift.detach()
-    names = ("imu0.csv", "tracks.csv", "camchain.yaml", "imu.yaml", "truth_trajectory.txt", "truth.yaml", "truth_landmarks.csv")
+    wrong = ["#timestamp [ns],track_id"]
+    outlier_t_ns = (obs.t_cam_s[scenario.outlier] * 1e9).round().to(torch.int64) + start_ns
+    wrong += [f"{t},{n}" for t, n in zip(outlier_t_ns.tolist(), obs.landmark[scenario.outlier].tolist())]
+    names = (
+        "imu0.csv",
+        "tracks.csv",
+        "camchain.yaml",
+        "imu.yaml",
+        "truth_trajectory.txt",
+        "truth.yaml",
+        "truth_landmarks.csv",
+        "truth_outliers.csv",
+        "truth_dense_trajectory.txt",
+    )
     paths = [folder / name for name in names]
     write_text_atomic(paths[0], "\n".join(_imu_csv_lines(scenario.imu_data, start_ns)) + "\n")
     write_text_atomic(paths[1], "\n".join(rows) + "\n")
@@ -349,4 +366,7 @@ def write_tracks_scenario(scenario: TracksScenario, folder, *, start_ns: int = 1
         write_tum(paths[4], t_imu, scenario.trajectory.evaluate(t_imu, derivatives=0).pose, start_ns=start_ns)
     write_yaml_atomic(paths[5], truth)
     write_text_atomic(paths[6], "\n".join(landmarks) + "\n")
+    write_text_atomic(paths[7], "\n".join(wrong) + "\n")
+    duration = float(scenario.imu_data.t_s[-1]) + 1.0 / scenario.imu.noise.update_rate
+    write_dense_truth(paths[8], scenario.trajectory, duration, float(scenario.imu.timeshift.detach()), start_ns)
     return paths
