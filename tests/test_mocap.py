@@ -304,7 +304,7 @@ def files(tmp_path_factory):
 
 
 def test_cli_mocap_one_and_several_pairs(files):
-    folder, (imu_a, poses_a, config, truth_a), (imu_b, poses_b, _, truth_b) = files
+    folder, (imu_a, poses_a, config, truth_a, _), (imu_b, poses_b, _, truth_b, _) = files
     one = folder / "one.yaml"
     assert main(["mocap", "--imu", str(imu_a), "--poses", str(poses_a), "--imu-config", str(config), "--output", str(one)]) == 0
     document = yaml.safe_load(one.read_text())
@@ -332,7 +332,7 @@ def test_cli_mocap_one_and_several_pairs(files):
 
 
 def test_cli_mocap_bad_input(files, tmp_path, capsys):
-    folder, (imu_a, poses_a, config, _), _ = files
+    folder, (imu_a, poses_a, config, *_), _ = files
     out = tmp_path / "out.yaml"
     out.write_text("keep me\n")
     # Unpaired inputs.
