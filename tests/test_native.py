@@ -226,11 +226,23 @@ def test_the_c_loops_check_the_control_data_and_take_no_queries(monkeypatch):
             assert native[0].pose.shape == eager[0].pose.shape and [x.shape for x in native[1]] == [x.shape for x in eager[1]]
 
 
+@needs_compiler
+def test_a_cc_with_arguments_builds(tmp_path, monkeypatch):
+    # CC="ccache gcc" or "gcc -m64", as CI machines set it, was looked up as one program name: the C
+    # loops were off without a word.
+    monkeypatch.setenv("TORCHSPLINE_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", "cc -DTORCHSPLINE_UNUSED_MACRO=1")
+    monkeypatch.setattr(_native, "_library", False)
+    assert _native._compiler() == [shutil.which("cc"), "-DTORCHSPLINE_UNUSED_MACRO=1"]
+    assert _native.available()
+
+
 def test_no_compiler_means_the_eager_code(tmp_path, monkeypatch):
     monkeypatch.setenv("TORCHSPLINE_CACHE", str(tmp_path))
     monkeypatch.setenv("CC", "no-such-compiler")
     monkeypatch.setattr(_native, "_library", False)
-    assert not _native.available()
+    with pytest.warns(UserWarning, match="CC='no-such-compiler' names no compiler"):
+        assert not _native.available()
     spline = _spline(4, (), "random")
     with torch.no_grad():
         out = spline.local_jacobians(torch.linspace(*spline.time_range, 5, dtype=F64), 2)

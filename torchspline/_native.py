@@ -32,6 +32,7 @@ import hashlib
 import math
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import tempfile
@@ -113,7 +114,24 @@ def _cpu_flags() -> str:
         return platform.processor()
 
 
-def _compile(compiler: str, target: Path) -> None:
+def _compiler() -> list[str] | None:
+    """The C compiler's command words: ``CC`` split as a shell would (``ccache gcc``, ``gcc -m64``), else
+    ``cc``; None where it is not installed (with a warning where ``CC`` named it: without one the eager
+    code runs 5-10x slower on the local Jacobians, and nothing else says why)."""
+    configured = os.environ.get("CC", "").strip()
+    try:
+        words = shlex.split(configured) if configured else ["cc"]
+    except ValueError:  # unbalanced quotes
+        words = []
+    found = shutil.which(words[0]) if words else None
+    if found is None:
+        if configured:
+            warnings.warn(f"torchspline: CC={configured!r} names no compiler found here; the native spline loops are off", stacklevel=4)
+        return None
+    return [found, *words[1:]]
+
+
+def _compile(compiler: list[str], target: Path) -> None:
     """Build the library at ``target`` with the first set of flags that compiles."""
     target.parent.mkdir(parents=True, exist_ok=True)
     errors = []
@@ -122,7 +140,7 @@ def _compile(compiler: str, target: Path) -> None:
     with tempfile.TemporaryDirectory(dir=target.parent) as scratch:
         built = Path(scratch) / target.name
         for flags in _FLAGS:
-            command = [compiler, *flags, *_COMMON, *map(str, _SOURCES), "-o", str(built), "-lm"]
+            command = [*compiler, *flags, *_COMMON, *map(str, _SOURCES), "-o", str(built), "-lm"]
             done = subprocess.run(command, capture_output=True, timeout=120)
             if done.returncode == 0:
                 with open(built, "rb") as f:
@@ -140,7 +158,7 @@ def _compile(compiler: str, target: Path) -> None:
 def _build() -> ctypes.CDLL | None:
     """The compiled library, built into the cache directory when absent; None without a C compiler or
     when the build fails (with a warning)."""
-    compiler = shutil.which(os.environ.get("CC", "cc"))
+    compiler = _compiler()
     if compiler is None:
         return None
     try:
