@@ -6,6 +6,7 @@ import gzip
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -189,3 +190,70 @@ def test_demo_recovers_the_simulated_calibration(tmp_path, capsys):
     truth_ld, estimate_ld = map(float, values["line_delay (us/row)"])
     assert abs(truth_ld - estimate_ld) < 0.5
     assert (tmp_path / "calibration.png").stat().st_size > 10_000
+
+
+# --- Outputs checked before the work ----------------------------------------------------------------
+
+
+def test_outputs_that_would_replace_an_input_or_cannot_be_written_fail_first(recording, tmp_path, capsys):
+    imu_before = (recording / "imu0.csv").read_bytes()
+    cases = [
+        (calibrate_args(recording, recording / "imu0.csv"), "is also an input"),
+        (calibrate_args(recording, tmp_path / "missing" / "out.yaml"), "does not exist"),
+        (calibrate_args(recording, tmp_path), "is a folder"),
+        (calibrate_args(recording, tmp_path / "out.yaml") + ["--report", str(tmp_path / "out.yaml")], "names the same file"),
+        (calibrate_args(recording, tmp_path / "out.yaml") + ["--report", str(tmp_path / "report.tmp")], "expected an image suffix"),
+        (calibrate_args(recording, tmp_path / "out.yaml") + ["--report", str(tmp_path / "none" / "r.png")], "does not exist"),
+    ]
+    for args, expected in cases:
+        start = time.perf_counter()
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert expected in err and "read " not in err, err  # refused before the recording was read
+        assert time.perf_counter() - start < 2.0
+    assert (recording / "imu0.csv").read_bytes() == imu_before
+    assert not (tmp_path / "out.yaml").exists()
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "0", "-1", "soon"])
+@pytest.mark.parametrize("option", ["--knot-spacing", "--max-offset"])
+def test_option_values_that_are_not_positive_numbers_are_refused(recording, tmp_path, capsys, option, value):
+    # NaN passed the old "<= 0" test: a traceback from torch.arange (calibrate), or a message naming no option.
+    with pytest.raises(SystemExit) as caught:
+        main(calibrate_args(recording, tmp_path / "out.yaml") + [option, value])
+    assert caught.value.code == 2
+    assert f"argument {option}: expected a positive finite number, got '{value}'" in capsys.readouterr().err
+
+
+def test_knots_finer_than_a_millisecond_are_refused(recording, tmp_path, capsys):
+    with pytest.raises(SystemExit) as caught:
+        main(calibrate_args(recording, tmp_path / "out.yaml") + ["--knot-spacing", "1e-9"])  # asked for terabytes
+    assert caught.value.code == 2 and "expected a knot spacing of at least 0.001 s, got '1e-9'" in capsys.readouterr().err
+
+
+def test_figures_take_the_format_of_their_suffix_png_without_one(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from torchspline._figures import save_figure
+    from torchspline.io import OutputFileError
+
+    path = save_figure(plt.figure(), tmp_path / "report")  # the temporary name's ".tmp" set the format: an error
+    assert path.read_bytes().startswith(b"\x89PNG")
+    assert save_figure(plt.figure(), tmp_path / "report.pdf").read_bytes().startswith(b"%PDF")
+    with pytest.raises(OutputFileError, match=r"report\.tmp: expected an image suffix"):
+        save_figure(plt.figure(), tmp_path / "report.tmp")
+    (tmp_path / "folder.png").mkdir()
+    with pytest.raises(OutputFileError, match=r"folder\.png: cannot write it"):
+        save_figure(plt.figure(), tmp_path / "folder.png")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["folder.png", "report", "report.pdf"]  # no temporary file left
+
+
+def test_simulate_refuses_a_folder_with_another_kind_of_recording(tmp_path, capsys):
+    assert main(["simulate", "--duration", "1", "--output", str(tmp_path)]) == 0
+    assert main(["simulate", "--duration", "1", "--seed", "1", "--output", str(tmp_path)]) == 0  # the same kind: replaced
+    assert main(["simulate", "--mocap", "--duration", "1", "--output", str(tmp_path)]) == 2
+    assert "holds cam0_corners.csv, camchain.yaml of another kind" in capsys.readouterr().err
+    assert not (tmp_path / "poses.txt").exists()

@@ -13,7 +13,7 @@ from helpers import masked_garbage
 
 from torchspline import io
 from torchspline.cli import main
-from torchspline.errors import ShapeError
+from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fuse import frame_poses, fuse_tracks
 from torchspline.fusion import closed_form_initialisation, consistent_observations
 from torchspline.metrics import align_positions, associate
@@ -274,3 +274,42 @@ def test_fuse_tracks_uses_the_tracks_seen_before_the_trajectory_starts():
     with torch.no_grad():
         truth = scenario.trajectory.evaluate(t_imu, derivatives=0).pose
     assert align_positions(estimate[:, :3, 3], truth[:, :3, 3]).rms_m < 0.02
+
+
+def test_fuse_command_checks_its_outputs_and_truth_before_the_fusion(recording, tmp_path, capsys):
+    output = tmp_path / "trajectory.txt"
+    cases = [
+        (fuse_args(recording, output, "--calibration-output", str(output)), "names the same file"),
+        (fuse_args(recording, recording / "tracks.csv"), "is also an input"),
+        (fuse_args(recording, output, "--plot", str(tmp_path / "plot.tmp")), "expected an image suffix"),
+        (fuse_args(recording, output, "--truth", str(tmp_path / "missing.txt")), "missing.txt: no such file"),
+        (fuse_args(recording, output, "--truth", str(recording / "imu0.csv")), "imu0.csv"),
+    ]
+    for args, expected in cases:
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert expected in err and "fused in" not in err, err
+    assert not output.exists() and not (tmp_path / "trajectory-calibration.yaml").exists()
+    with pytest.raises(SystemExit) as caught:
+        main(fuse_args(recording, output, "--sigma-px", "0"))
+    assert caught.value.code == 2 and "argument --sigma-px: expected a positive finite number" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("sigma_px", [0.0, -1.0, math.nan])
+def test_fuse_tracks_refuses_a_pixel_sigma_that_is_not_positive(sigma_px):
+    # 0 and NaN made the first solve's cost non-finite (skipped, with a warning); -1 gave +1's answer.
+    scenario = tracks_scenario(duration_s=1.0, landmarks=40, seed=2)
+    with pytest.raises(TorchsplineError, match="sigma_px must be a positive number of pixels"):
+        fuse_tracks(scenario.imu_data, scenario.observations, scenario.rig, scenario.imu.noise, sigma_px=sigma_px)
+
+
+@pytest.mark.slow
+def test_a_truth_that_misses_the_estimate_writes_no_output(recording, tmp_path, capsys):
+    truth = io.read_poses(recording / "truth_trajectory.txt")
+    shifted = tmp_path / "shifted.txt"
+    io.write_tum(shifted, (truth.t_ns - truth.t_ns[0]).to(torch.float64) * 1e-9 + 100.0, truth.T_world_body, start_ns=int(truth.t_ns[0]))
+    output = tmp_path / "trajectory.txt"
+    output.write_text("an earlier result\n")
+    assert main(fuse_args(recording, output, "--truth", str(shifted))) == 2
+    assert "expected at least 3 poses within 10 ms" in capsys.readouterr().err
+    assert output.read_text() == "an earlier result\n" and not (tmp_path / "trajectory-calibration.yaml").exists()

@@ -261,6 +261,19 @@ def test_an_offset_beyond_max_offset_s_is_refused_and_found_when_widened(scenari
     assert found.timeshift_poses_imu == pytest.approx(s.imu.timeshift.item() - 1.7, abs=3e-4)
 
 
+def test_offset_ranges_below_a_millisecond_are_refused_and_huge_ones_cost_nothing_more(scenarios):
+    # 1e-5 s took 3.4 GB for 10 s of data (the correlation's grid at half the range), 1e9 s asked for
+    # terabytes (lags far beyond the signals' spans); the latter now equals the recording's span.
+    s = scenarios[1]
+    sequence = MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body)
+    with pytest.raises(InitialisationError, match=r"max_offset_s must be at least 0\.001 s, got 1e-05"):
+        calibrate_imu_to_mocap([sequence], s.imu.noise, knot_spacing_s=0.05, max_offset_s=1e-5)
+    (default,) = calibrate_imu_to_mocap([sequence], s.imu.noise, knot_spacing_s=0.05)
+    (wide,) = calibrate_imu_to_mocap([sequence], s.imu.noise, knot_spacing_s=0.05, max_offset_s=1e9)
+    assert wide.timeshift_poses_imu == pytest.approx(default.timeshift_poses_imu, abs=1e-9)
+    assert torch.allclose(wide.T_body_imu, default.T_body_imu, atol=1e-9)
+
+
 def test_a_correlation_far_from_the_aligned_offset_says_what_may_help(scenarios, monkeypatch):
     # The search around the correlation's offset is the initialisation's own (50 ms): its message
     # names what a caller can change (max_offset_s, the recording), not a search_s it cannot pass.

@@ -173,6 +173,8 @@ def test_written_files_read_back(rolling, tmp_path):
         "truth_trajectory.txt",
         "truth.yaml",
         "truth_landmarks.csv",
+        "truth_outliers.csv",
+        "truth_dense_trajectory.txt",
     ]
     obs = rolling.observations
     rows = read_tracks_csv(tmp_path / "tracks.csv")

@@ -11,16 +11,21 @@
                      --output TRAJECTORY.txt [--rolling-shutter] [--refine-calibration] [--calibration-output OUT.yaml]
                      [--sigma-px PX] [--knot-spacing SECONDS] [--truth TRUTH.txt] [--plot PLOT.png]
     torchspline simulate --output DIR [--rolling-shutter] [--mocap | --tracks] [--duration SECONDS] [--seed N]
-                         [--outlier-fraction F] [--landmarks N]
+                         [--noise-free] [--outlier-fraction F] [--landmarks N]
     torchspline demo [--output DIR]
 
 Bad input ends with exit status 2 and one line on stderr that names the file (and line); outputs are
-written to a temporary file and renamed, so an existing output is never left half-written.
+written to a temporary file and renamed, so an existing output is never left half-written. The outputs
+are checked before any input is read (their folders exist, none is an input or another output, a figure
+has an image suffix or none, which means PNG), and every check that can fail runs before the first output
+is written, so a run that exits 2 has replaced nothing.
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -32,6 +37,55 @@ from . import _allocator, io
 from .errors import TorchsplineError
 
 __all__ = ["main"]
+
+
+def _positive_number(text: str) -> float:
+    """An argparse type: a positive finite number (NaN and inf refused, which ``<= 0`` lets through)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return value
+
+
+def _knot_spacing(text: str) -> float:
+    """An argparse type: a knot spacing of at least 1 ms (finer knots than a 1 kHz IMU's samples only ask
+    for memory: 1e-9 s tried to allocate terabytes)."""
+    value = _positive_number(text)
+    if value < 1e-3:
+        raise argparse.ArgumentTypeError(f"expected a knot spacing of at least 0.001 s, got {text!r}")
+    return value
+
+
+def _check_outputs(
+    inputs: Sequence[str | Path | None], outputs: Sequence[str | Path | None], figures: Sequence[str | Path | None] = ()
+) -> None:
+    """Before any long work: every output (and figure) can be created and is none of the inputs nor
+    another output; figures have a format matplotlib writes. A ValueError naming the path otherwise."""
+    from ._figures import figure_format
+
+    written: dict[Path, str] = {}
+    for path in [p for p in (*outputs, *figures) if p is not None]:
+        resolved = Path(path).resolve()
+        if resolved.is_dir():
+            raise ValueError(f"{path}: is a folder; expected the name of an output file")
+        if not resolved.parent.is_dir():
+            raise ValueError(f"{path}: the folder {Path(path).parent} does not exist")
+        if not os.access(resolved.parent, os.W_OK):
+            raise ValueError(f"{path}: the folder {Path(path).parent} is not writable")
+        for source in [p for p in inputs if p is not None]:
+            if resolved == Path(source).resolve():
+                raise ValueError(f"{path}: is also an input ({source}); expected an output that does not replace an input")
+        if resolved in written:
+            raise ValueError(f"{path}: names the same file as {written[resolved]}; expected a file of its own for each output")
+        written[resolved] = str(path)
+    for path in [p for p in figures if p is not None]:
+        try:
+            figure_format(path)
+        except ImportError:  # no matplotlib: no figure is written
+            pass
 
 
 def _calibration_yaml(result, camera_entry: dict, rolling_shutter: bool) -> dict:
@@ -61,24 +115,32 @@ def _calibration_yaml(result, camera_entry: dict, rolling_shutter: bool) -> dict
 
 
 class _Progress:
-    """A tqdm bar over the solver's accepted iterations on stderr (at most ``total``), the cost as its postfix."""
+    """A tqdm bar over the solver's accepted iterations on stderr (at most ``total``), the cost as its
+    postfix; shown from the first iteration on, so that the initialisation before it (half a fusion's
+    time) does not sit under a bar at 0 with a made-up remaining time."""
 
     def __init__(self, total: int, description: str) -> None:
-        from tqdm import tqdm
-
-        self.bar = tqdm(total=total, desc=description, unit="it", file=sys.stderr, leave=True, dynamic_ncols=True)
+        self.total, self.description, self.bar = total, description, None
+        print(f"{description}: initialising", file=sys.stderr)
 
     def __call__(self, iteration: int, cost: float) -> None:
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=self.total, desc=self.description, unit="it", file=sys.stderr, leave=True, dynamic_ncols=True)
         self.bar.update(1)  # one accepted iteration (solvers that run in rounds restart their counts)
         self.bar.set_postfix_str(f"cost {cost:.6g}")
 
     def close(self) -> None:
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.close()
 
 
 def calibrate(args: argparse.Namespace) -> int:
     from .calibration import calibrate_camera_imu
 
+    report_path = Path(args.report) if args.report else Path(args.output).with_name(Path(args.output).stem + "-report.png")
+    _check_outputs([args.imu, args.corners, args.camera, args.imu_config], [args.output], [report_path])
     start = time.perf_counter()
     recording = io.read_calibration_recording(args.imu, args.corners, args.camera, args.imu_config)
     print(
@@ -104,7 +166,6 @@ def calibrate(args: argparse.Namespace) -> int:
     finally:
         progress.close()
     io.write_yaml_atomic(args.output, _calibration_yaml(result, entry.to_kalibr(), args.rolling_shutter))  # rostopic etc. kept
-    report_path = Path(args.report) if args.report else Path(args.output).with_name(Path(args.output).stem + "-report.png")
     from .report import write_calibration_report
 
     report = write_calibration_report(
@@ -162,6 +223,7 @@ def mocap(args: argparse.Namespace) -> int:
         raise ValueError(
             f"expected as many --poses as --imu (one pair per sequence), got {len(args.imu)} --imu and {len(args.poses)} --poses"
         )
+    _check_outputs([*args.imu, *args.poses, args.imu_config], [args.output])
     device = _device(args.device)
     noise = io.read_imu_yaml(args.imu_config)
     sequences = [io.read_mocap_recording(imu, poses)[0].to(device) for imu, poses in zip(args.imu, args.poses)]
@@ -222,8 +284,15 @@ def fuse(args: argparse.Namespace) -> int:
     from .fuse import frame_poses, fuse_tracks
     from .rig import CameraRig
 
+    calibration = (
+        Path(args.calibration_output)
+        if args.calibration_output
+        else Path(args.output).with_name(Path(args.output).stem + "-calibration.yaml")
+    )
+    _check_outputs([args.imu, args.tracks, args.camera, args.imu_config, args.truth], [args.output, calibration], [args.plot])
     start = time.perf_counter()
     recording = io.read_fusion_recording(args.imu, args.tracks, args.camera, args.imu_config)
+    poses_true = io.read_poses(args.truth) if args.truth else None  # a bad truth file fails before the fusion
     entry = recording.camera
     if entry.T_cam_imu is None:
         raise ValueError(f"{args.camera}: cam0 needs a T_cam_imu to start from (target-free fusion refines it at most)")
@@ -259,12 +328,14 @@ def fuse(args: argparse.Namespace) -> int:
     finally:
         progress.close()
     t_imu, poses = frame_poses(result, recording.frame_t_cam_s)
+    if poses_true is not None:  # associated before anything is written: a truth that misses the estimate fails first
+        from .metrics import associate
+
+        stamps = recording.start_ns + torch.round(t_imu * 1e9).to(torch.int64)
+        mine, theirs = associate(stamps, poses_true.t_ns)
+        if len(mine) < 3:
+            raise ValueError(f"{args.truth}: expected at least 3 poses within 10 ms of the estimate's frames, got {len(mine)}")
     io.write_tum(args.output, t_imu, poses, start_ns=recording.start_ns)
-    calibration = (
-        Path(args.calibration_output)
-        if args.calibration_output
-        else Path(args.output).with_name(Path(args.output).stem + "-calibration.yaml")
-    )
     io.write_yaml_atomic(calibration, _fusion_yaml(result, entry, args.rolling_shutter))
     print(
         f"fused in {time.perf_counter() - start:.1f} s: {len(t_imu)} frames, reprojection RMS {result.reprojection_rms_px:.3f} px, "
@@ -274,14 +345,9 @@ def fuse(args: argparse.Namespace) -> int:
     for warning in result.warnings:
         print(f"torchspline fuse: warning: {warning}", file=sys.stderr)
     truth = None
-    if args.truth:
-        from .metrics import align_positions, associate
+    if poses_true is not None:
+        from .metrics import align_positions
 
-        poses_true = io.read_poses(args.truth)
-        stamps = recording.start_ns + torch.round(t_imu * 1e9).to(torch.int64)
-        mine, theirs = associate(stamps, poses_true.t_ns)
-        if len(mine) < 3:
-            raise ValueError(f"{args.truth}: expected at least 3 poses within 10 ms of the estimate's frames, got {len(mine)}")
         alignment = align_positions(poses[mine, :3, 3], poses_true.T_world_body[theirs, :3, 3].to(poses.dtype))
         print(f"ATE after SE(3) alignment: {alignment.rms_m * 1e3:.2f} mm over {len(mine)} frames (truth {args.truth})", file=sys.stderr)
         t_imu, poses, truth = t_imu[mine], poses[mine], poses_true.T_world_body[theirs, :3, 3].to(poses.dtype)
@@ -293,6 +359,22 @@ def fuse(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_simulation_folder(folder: Path, kind: str) -> None:
+    """A ValueError where ``folder`` holds files of another kind of simulated recording, which a new one
+    would leave beside its own (a fuse of its imu0.csv with an old tracks.csv runs, on nonsense)."""
+    from .sim import MOCAP_SCENARIO_FILES, SCENARIO_FILES
+    from .sim_tracks import TRACKS_SCENARIO_FILES
+
+    kinds = {"camera": SCENARIO_FILES, "mocap": MOCAP_SCENARIO_FILES, "tracks": TRACKS_SCENARIO_FILES}
+    others = sorted({name for files in kinds.values() for name in files} - set(kinds[kind]))
+    stale = [name for name in others if (folder / name).exists()]
+    if stale:
+        raise ValueError(
+            f"{folder}: holds {', '.join(stale)} of another kind of simulated recording, which this one would leave beside "
+            "its own files; expected a new folder (or one with a recording of the same kind, which is replaced)"
+        )
+
+
 def simulate(args: argparse.Namespace) -> int:
     from .sim import camera_imu_scenario, mocap_scenario, write_mocap_scenario, write_scenario
 
@@ -301,6 +383,7 @@ def simulate(args: argparse.Namespace) -> int:
         raise ValueError("--rolling-shutter simulates a camera: a --mocap recording has none")
     if not args.tracks and (args.landmarks is not None or args.outlier_fraction is not None):
         raise ValueError("--landmarks and --outlier-fraction shape feature tracks: they need --tracks")
+    _check_simulation_folder(Path(args.output), "mocap" if args.mocap else "tracks" if args.tracks else "camera")
     noisy = not args.noise_free
     if args.mocap:
         scenario = mocap_scenario(
@@ -352,8 +435,8 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--imu-config", required=True, help="Kalibr imu.yaml with the noise densities")
     cal.add_argument("--output", required=True, help="output yaml (Kalibr camchain-imucam layout)")
     cal.add_argument("--rolling-shutter", action="store_true", help="estimate the line delay")
-    cal.add_argument("--knot-spacing", type=float, default=0.1, help="spline knot spacing in seconds (default 0.1)")
-    cal.add_argument("--max-offset", type=float, default=0.5, help="largest camera-IMU clock offset searched, seconds (default 0.5)")
+    cal.add_argument("--knot-spacing", type=_knot_spacing, default=0.1, help="spline knot spacing in seconds (default 0.1)")
+    cal.add_argument("--max-offset", type=_positive_number, default=0.5, help="largest camera-IMU clock offset searched, s (default 0.5)")
     cal.add_argument("--report", help="PNG report of the fit (default: OUT-report.png beside the output yaml)")
     cal.set_defaults(run=calibrate)
     moc = sub.add_parser("mocap", help="calibrate an IMU against a motion-capture trajectory of its body")
@@ -362,8 +445,8 @@ def _parser() -> argparse.ArgumentParser:
     moc.add_argument("--imu-config", required=True, help="Kalibr imu.yaml with the noise densities")
     moc.add_argument("--output", required=True, help="output yaml (imu0:, or sequences: for several pairs)")
     moc.add_argument("--sequential", action="store_true", help="fit the sequences one after another instead of batched")
-    moc.add_argument("--knot-spacing", type=float, default=0.05, help="spline knot spacing in seconds (default 0.05)")
-    moc.add_argument("--max-offset", type=float, default=0.5, help="largest IMU-poses clock offset searched, seconds (default 0.5)")
+    moc.add_argument("--knot-spacing", type=_knot_spacing, default=0.05, help="spline knot spacing in seconds (default 0.05)")
+    moc.add_argument("--max-offset", type=_positive_number, default=0.5, help="largest IMU-poses clock offset searched, s (default 0.5)")
     moc.add_argument("--device", default="cpu", help="torch device of the fit, e.g. cuda or cuda:1 (default cpu)")
     moc.set_defaults(run=mocap)
     fus = sub.add_parser("fuse", help="estimate the trajectory from feature tracks and an IMU, without a calibration target")
@@ -375,8 +458,10 @@ def _parser() -> argparse.ArgumentParser:
     fus.add_argument("--rolling-shutter", action="store_true", help="model the rows' exposure times with the camchain's line_delay")
     fus.add_argument("--refine-calibration", action="store_true", help="also estimate T_cam_imu, timeshift_cam_imu and the line delay")
     fus.add_argument("--calibration-output", help="output yaml of the calibration and biases (default: TRAJECTORY-calibration.yaml)")
-    fus.add_argument("--sigma-px", type=float, default=1.0, help="pixel noise of the first solve (re-estimated for the second; default 1)")
-    fus.add_argument("--knot-spacing", type=float, default=0.1, help="spline knot spacing in seconds (default 0.1)")
+    fus.add_argument(
+        "--sigma-px", type=_positive_number, default=1.0, help="pixel noise of the first solve, px (re-estimated for the second; default 1)"
+    )
+    fus.add_argument("--knot-spacing", type=_knot_spacing, default=0.1, help="spline knot spacing in seconds (default 0.1)")
     fus.add_argument("--truth", help="true trajectory (TUM or EuRoC ground truth): report the ATE after SE(3) alignment")
     fus.add_argument("--plot", help="PNG of the estimated trajectory (against --truth where given)")
     fus.set_defaults(run=fuse)
@@ -393,20 +478,14 @@ def _parser() -> argparse.ArgumentParser:
     kind.add_argument("--tracks", action="store_true", help="feature tracks of landmarks and an IMU (the inputs of `fuse`) instead")
     sim.set_defaults(run=simulate)
     dem = sub.add_parser("demo", help="simulate a rolling-shutter recording, calibrate it, compare with the truth")
-    dem.add_argument("--output", default="out/demo", help="folder for the recording, the result and the plots")
+    dem.add_argument("--output", default="out/demo", help="folder for the simulated recording and the plots (default out/demo)")
     dem.set_defaults(run=demo)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``torchspline`` console script; returns the exit status."""
-    args = _parser().parse_args(argv)
-    if getattr(args, "knot_spacing", 1.0) <= 0:
-        print("torchspline: --knot-spacing must be positive", file=sys.stderr)
-        return 2
-    if getattr(args, "max_offset", 1.0) <= 0:
-        print("torchspline: --max-offset must be positive", file=sys.stderr)
-        return 2
+    args = _parser().parse_args(argv)  # bad option values exit 2 here (argparse), naming the option
     _allocator.keep_freed_memory()  # page faults of large temporaries (torchspline/_allocator.py)
     try:
         return args.run(args)

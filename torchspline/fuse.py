@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 
 import torch
 
+from ._validation import check_positive
 from .errors import TorchsplineError
 from .fusion import RecordingInitialisation, consistent_observations, initialise_recording, triangulate_tracks
 from .fusion.window import _earliest_rays
@@ -218,9 +219,14 @@ def fuse_tracks(
         A :class:`TrackFusion`.
 
     Raises:
-        TorchsplineError: no observation or IMU sample inside the initialised trajectory's range.
+        TorchsplineError: ``sigma_px`` or ``knot_spacing_s`` not a positive number, no observation or IMU
+            sample inside the initialised trajectory's range.
         FusionInitialisationError: no window of the initialisation can be solved.
     """
+    # A zero or NaN sigma made the first solve's cost non-finite, so that it was skipped with a warning;
+    # a negative one gave the positive one's answer.
+    sigma_px = check_positive(sigma_px, "sigma_px", " of pixels", TorchsplineError)
+    knot_spacing_s = check_positive(knot_spacing_s, "knot_spacing_s", " of seconds", TorchsplineError)
     line_delay = float(rig.line_delay.detach()) if rolling_shutter else 0.0
     rig = CameraRig(
         rig.camera,

@@ -62,6 +62,9 @@ START_TOLERANCE = 1e-6
 
 # The half-width of the offsets the IMU initialisation searches around the correlation's (s).
 _SEARCH_S = 0.05
+
+# The smallest max_offset_s the IMU initialisation takes (s): the correlation's grid at half of it.
+MIN_MAX_OFFSET_S = 1e-3
 # The correlation's grid has this many points per step of the spline's samples (_first_offset's `step`,
 # at most the IMU's period): a finer grid adds nothing to linearly interpolated samples but work, and
 # the search above refines the offset to 1e-5 s. For 200 Hz samples (1 ms against the 0.1 ms of
@@ -270,6 +273,12 @@ def initialise_imus_on_trajectories(
         with its label.
     """
     knot_spacing_s = check_positive(knot_spacing_s, "knot_spacing_s", " of seconds", InitialisationError)
+    max_offset_s = check_positive(max_offset_s, "max_offset_s", " of seconds", InitialisationError)
+    if max_offset_s < MIN_MAX_OFFSET_S:
+        raise InitialisationError(
+            f"max_offset_s must be at least {MIN_MAX_OFFSET_S} s, got {max_offset_s!r}: the correlation's grid is no finer "
+            "(1e-5 s took 3.4 GB for 10 s of data), and the refinement after it finds the offset to 1e-5 s within 50 ms of it"
+        )
     labels = labels if labels is not None else [""] * len(trajectories)
     if not len(trajectories) == len(t_imu_s) == len(gyroscope) == len(accelerometer) == len(labels):
         raise ShapeError(

@@ -39,6 +39,11 @@ MIN_DURATION_S = 0.5
 DENSE_TRUTH_RATE_HZ = 1000.0
 
 
+# The files each writer writes into its folder.
+SCENARIO_FILES = ("imu0.csv", "cam0_corners.csv", "camchain.yaml", "imu.yaml", "truth.yaml", "truth_dense_trajectory.txt")
+MOCAP_SCENARIO_FILES = ("imu0.csv", "poses.txt", "poses.csv", "imu.yaml", "truth.yaml", "truth_dense_trajectory.txt")  # one of the poses
+
+
 def check_duration(duration_s: object) -> float:
     """``duration_s`` as a float, or a :class:`~torchspline.errors.TorchsplineError` unless it is a finite
     number of at least :data:`MIN_DURATION_S` seconds."""
@@ -417,8 +422,7 @@ def write_scenario(scenario: Scenario, folder, *, start_ns: int = 1_600_000_000_
     camera = scenario.rig.camera.to_kalibr()
     noise = scenario.imu.noise
     truth = {"cam0": {**camera, **scenario.rig.kalibr_fields()}, "imu0": scenario.imu.bias_and_gravity_fields()}
-    names = ("imu0.csv", "cam0_corners.csv", "camchain.yaml", "imu.yaml", "truth.yaml", "truth_dense_trajectory.txt")
-    paths = [folder / name for name in names]
+    paths = [folder / name for name in SCENARIO_FILES]
     write_text_atomic(paths[0], "\n".join(lines) + "\n")
     write_text_atomic(paths[1], "\n".join(corners) + "\n")
     write_yaml_atomic(paths[2], {"cam0": camera})

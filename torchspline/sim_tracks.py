@@ -87,6 +87,20 @@ class TracksScenario:
         return 1.0 / depth
 
 
+# The files write_tracks_scenario writes into its folder, in the order it returns them.
+TRACKS_SCENARIO_FILES = (
+    "imu0.csv",
+    "tracks.csv",
+    "camchain.yaml",
+    "imu.yaml",
+    "truth_trajectory.txt",
+    "truth.yaml",
+    "truth_landmarks.csv",
+    "truth_outliers.csv",
+    "truth_dense_trajectory.txt",
+)
+
+
 def room_landmarks(count: int, *, generator: torch.Generator | None = None, dtype: torch.dtype = torch.float64) -> torch.Tensor:
     """Points scattered uniformly over the four walls and the floor of the room, ``(count, 3)`` metres.
 
@@ -346,18 +360,7 @@ def write_tracks_scenario(scenario: TracksScenario, folder, *, start_ns: int = 1
     wrong = ["#timestamp [ns],track_id"]
     outlier_t_ns = (obs.t_cam_s[scenario.outlier] * 1e9).round().to(torch.int64) + start_ns
     wrong += [f"{t},{n}" for t, n in zip(outlier_t_ns.tolist(), obs.landmark[scenario.outlier].tolist())]
-    names = (
-        "imu0.csv",
-        "tracks.csv",
-        "camchain.yaml",
-        "imu.yaml",
-        "truth_trajectory.txt",
-        "truth.yaml",
-        "truth_landmarks.csv",
-        "truth_outliers.csv",
-        "truth_dense_trajectory.txt",
-    )
-    paths = [folder / name for name in names]
+    paths = [folder / name for name in TRACKS_SCENARIO_FILES]
     write_text_atomic(paths[0], "\n".join(_imu_csv_lines(scenario.imu_data, start_ns)) + "\n")
     write_text_atomic(paths[1], "\n".join(rows) + "\n")
     write_yaml_atomic(paths[2], {"cam0": camera})
