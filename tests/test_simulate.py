@@ -170,3 +170,20 @@ def test_tracks_recording_names_its_wrong_matches(tmp_path):
     assert len(tracks.t_cam_s) + len(tracks.reference_t_cam_s) > len(wrong)
     t_ns, _ = dense_truth(tmp_path)
     assert np.all(np.diff(t_ns) == round(1e9 / DENSE_TRUTH_RATE_HZ))
+
+
+def test_a_noise_free_twin_is_the_same_recording_less_its_noise():
+    # The noise switches drew or skipped draws, so that every later draw moved: with the IMU's noise
+    # off, the tracks had other lengths (653 against 639 for 5 s, seed 3) and the corners other noise.
+    from torchspline.sim import camera_imu_scenario
+    from torchspline.sim_tracks import tracks_scenario
+
+    noisy, quiet = (tracks_scenario(duration_s=2.0, landmarks=80, seed=3, imu_noise=flag) for flag in (True, False))
+    assert torch.equal(noisy.observations.pixels, quiet.observations.pixels)
+    assert torch.equal(noisy.track_landmark, quiet.track_landmark)
+    assert not torch.equal(noisy.imu_data.gyroscope, quiet.imu_data.gyroscope)
+    noisy, quiet = (camera_imu_scenario(duration_s=1.0, seed=3, imu_noise=flag) for flag in (True, False))
+    assert torch.equal(noisy.observations.pixels, quiet.observations.pixels)
+    clean = camera_imu_scenario(duration_s=1.0, seed=3, pixel_noise=0.0)
+    assert torch.equal(clean.imu_data.gyroscope, noisy.imu_data.gyroscope)
+    assert 0.25 < float((noisy.observations.pixels - clean.observations.pixels).std()) < 0.35  # the 0.3 px noise alone

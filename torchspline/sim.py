@@ -95,7 +95,8 @@ def simulate_imu(
         imu: the IMU model (biases, gravity, extrinsic, clock).
         t_imu: IMU timestamps, float64 s, ``(M,)``.
         noise: add Gaussian white noise (rad/s and m/s² sigmas of ``imu.noise``).
-        generator: for the noise.
+        generator: for the noise; drawn from with or without ``noise``, so that a noise-free twin of a
+            simulation makes every later draw as the noisy one does (the same recording, less its noise).
 
     Returns:
         The raw readings as :class:`~torchspline.records.ImuMeasurements` (intrinsics, if set, undone).
@@ -106,9 +107,10 @@ def simulate_imu(
     if imu.intrinsics is not None:
         gyro = torch.linalg.solve(imu.intrinsics.gyroscope_matrix().unsqueeze(-3), gyro.unsqueeze(-1)).squeeze(-1)
         accel = torch.linalg.solve(imu.intrinsics.accelerometer_matrix().unsqueeze(-3), accel.unsqueeze(-1)).squeeze(-1)
-    if noise:
-        gyro = gyro + imu.noise.gyroscope_sigma * torch.randn(gyro.shape, generator=generator, dtype=gyro.dtype)
-        accel = accel + imu.noise.accelerometer_sigma * torch.randn(accel.shape, generator=generator, dtype=accel.dtype)
+    if noise or generator is not None:
+        scale = 1.0 if noise else 0.0
+        gyro = gyro + scale * imu.noise.gyroscope_sigma * torch.randn(gyro.shape, generator=generator, dtype=gyro.dtype)
+        accel = accel + scale * imu.noise.accelerometer_sigma * torch.randn(accel.shape, generator=generator, dtype=accel.dtype)
     return ImuMeasurements(t_imu, gyro, accel)
 
 
@@ -132,7 +134,7 @@ def simulate_target_observations(
         t_cam: frame timestamps on the camera clock, float64 s, ``(F,)``.
         pixel_noise: sigma (px) of Gaussian noise added to the pixels (after the row times are solved).
         iterations: fixed-point iterations for the exposure rows.
-        generator: for the noise.
+        generator: for the noise; drawn from at any ``pixel_noise`` (as :func:`simulate_imu`).
 
     Returns:
         :class:`~torchspline.records.TargetObservations` with ``mask`` marking points in front of the
@@ -153,7 +155,7 @@ def simulate_target_observations(
     pixels, valid = _project_at(trajectory, rig, t.clamp(start, end), world)
     inside = (pixels[..., 0] >= 0) & (pixels[..., 0] <= width) & (pixels[..., 1] >= 0) & (pixels[..., 1] <= height)
     mask = valid & inside & inside_time
-    if pixel_noise > 0:
+    if pixel_noise > 0 or generator is not None:
         pixels = pixels + pixel_noise * torch.randn(pixels.shape, generator=generator, dtype=pixels.dtype)
     return TargetObservations(
         t_cam.clone(),
