@@ -106,6 +106,24 @@ def test_lbfgs_on_the_scalar_objective_and_restores_on_failure():
     assert torch.equal(rig.cam_imu_tangent.detach(), before) and bad.rejected == 1
 
 
+def test_lbfgs_that_runs_out_of_evaluations_has_not_converged():
+    # torch's LBFGS stops after max_iterations * 5 // 4 evaluations as quietly as on a tolerance: 23 of 30
+    # iterations on Rosenbrock from (-3, 3), reported as converged with a gradient of 2.4.
+    from torchspline.solvers import minimize_lbfgs
+
+    x = torch.nn.Parameter(torch.tensor([-3.0, 3.0], dtype=F64))
+
+    def rosenbrock() -> torch.Tensor:
+        return (1 - x[0]) ** 2 + 100 * (x[1] - x[0] ** 2) ** 2
+
+    short = minimize_lbfgs(rosenbrock, [x], max_iterations=30)
+    assert short.iterations < 30 and not short.converged and "max_evaluations = 37" in short.reason
+    with torch.no_grad():
+        x.copy_(torch.tensor([-3.0, 3.0], dtype=F64))
+    long = minimize_lbfgs(rosenbrock, [x], max_iterations=200, max_evaluations=1000)
+    assert long.converged and long.cost[-1] < 1e-12 and torch.allclose(x.detach(), torch.ones(2, dtype=F64), atol=1e-6)
+
+
 def test_a_prior_term_that_never_evaluates_the_trajectory():
     # A prior on a global touches the globals only (no trajectory segments). Start the gyroscope bias
     # 0.02 rad/s off with a 1e-6 rad/s prior at the truth: the prior's cost counts and its Jacobian steers.

@@ -352,3 +352,37 @@ def test_spline_bias_prior_enters_the_objective():
     assert parts.bias_prior.shape == (3 * 5, 3) and parts.bias_prior.abs().max() > 0
     objective = SplineFusionObjective(spline, imu=ImuResidual(imu))
     assert objective(imu=data).item() == pytest.approx(parts.bias_prior.square().sum().item(), rel=1e-9)
+
+
+def test_bias_prior_terms_make_the_solver_minimise_the_fusion_objective():
+    # imu_term has the gyroscope and accelerometer rows only: with a spline bias, Levenberg-Marquardt
+    # minimised another objective than SplineFusionObjective's (18818 against 3.9e-25 in the review's
+    # case), the bias spline unregularised. With bias_prior_terms the two agree.
+    from torchspline import RdSpline, SplineBias
+    from torchspline.residuals import bias_prior_terms, imu_term, pose_term
+    from torchspline.solvers import levenberg_marquardt
+
+    spline = camera_facing_target(seed=9)
+    start, end = spline.time_range
+    points = torch.zeros(8, 3, dtype=F64)
+    points[:, 0] = 0.07 * torch.sin(torch.linspace(0, 6, 8, dtype=F64))  # a wandering gyroscope bias
+    truth = ImuModel(NOISE, gyroscope_bias=SplineBias(RdSpline(points, dt=(end - start) / 5, t0=start)))
+    data = simulate_imu(
+        spline, truth, torch.linspace(start + 0.01, end - 0.01, 200, dtype=F64), noise=True, generator=torch.Generator().manual_seed(2)
+    )
+    t_poses = torch.linspace(start, end, 60, dtype=F64)
+    with torch.no_grad():
+        poses = pose_term(t_poses, spline.evaluate(t_poses, derivatives=0).pose, position_sigma_m=1e-4, rotation_sigma_rad=1e-4)
+    for with_prior in (False, True):
+        imu = ImuModel(NOISE, gyroscope_bias=SplineBias(RdSpline(torch.zeros(8, 3, dtype=F64), dt=(end - start) / 5, t0=start)))
+        objective = SplineFusionObjective(spline, imu=ImuResidual(imu))
+        objective.freeze("imu.imu.gravity")
+        terms = [poses, imu_term(data), *(bias_prior_terms() if with_prior else [])]
+        result = levenberg_marquardt(objective, spline, terms, max_iterations=20)
+        assert result.converged, result.reason
+        # The fusion objective's gradient in the bias's control points vanishes only with the prior rows.
+        for p in objective.parameters():
+            p.grad = None
+        objective(imu=data).backward()
+        gradient = imu.gyroscope_bias.spline.control_points.grad.abs().max().item()
+        assert (gradient < 1e-6) if with_prior else (gradient > 1.0), (with_prior, gradient)

@@ -39,6 +39,7 @@ __all__ = [
     "InverseDepthReprojectionResidual",
     "SplineFusionObjective",
     "imu_term",
+    "bias_prior_terms",
     "target_term",
     "pose_residuals",
     "pose_rows",
@@ -207,7 +208,12 @@ class ImuResidual(nn.Module):
 def imu_term(data: ImuMeasurements) -> ClosedFormTerm:
     """The solver term (:mod:`torchspline.solvers.lm`) of the gyroscope and accelerometer residuals of
     ``data``, for an objective whose ``imu`` is an :class:`ImuResidual`; linearised in closed form
-    where :meth:`ImuResidual.linearised` has one."""
+    where :meth:`ImuResidual.linearised` has one.
+
+    The biases' random-walk prior (of a :class:`~torchspline.SplineBias`), which :class:`ImuResidual`
+    returns as ``bias_prior``, is not among its rows: add :func:`bias_prior_terms` for the objective
+    that :class:`SplineFusionObjective` gives LBFGS.
+    """
 
     def residuals(objective: nn.Module, trajectory) -> torch.Tensor:
         return torch.cat(objective.imu(trajectory, data)[:2], -1)
@@ -216,6 +222,27 @@ def imu_term(data: ImuMeasurements) -> ClosedFormTerm:
         return objective.imu.linearised(trajectory, data)
 
     return ClosedFormTerm(residuals, linearise)
+
+
+def bias_prior_terms() -> list[ClosedFormTerm]:
+    """The solver terms of the gyroscope's and the accelerometer's random-walk priors (one each, rows
+    ``(..., Q, 3)``, none for a constant bias), for an objective whose ``imu`` is an :class:`ImuResidual`,
+    whitened by its noise's random-walk densities and linearised in closed form
+    (:meth:`~torchspline.SplineBias.random_walk_linearisation`). With :func:`imu_term` they make the
+    Levenberg-Marquardt cost the one :class:`SplineFusionObjective` gives LBFGS."""
+
+    def prior(name: str, density: str) -> ClosedFormTerm:
+        def residuals(objective: nn.Module, trajectory) -> torch.Tensor:
+            imu = objective.imu.imu
+            return getattr(imu, name).random_walk_residuals(getattr(imu.noise, density))
+
+        def linearise(objective: nn.Module, trajectory) -> TermLinearisation:
+            imu = objective.imu.imu
+            return getattr(imu, name).random_walk_linearisation(getattr(imu.noise, density))
+
+        return ClosedFormTerm(residuals, linearise)
+
+    return [prior("gyroscope_bias", "gyroscope_random_walk"), prior("accelerometer_bias", "accelerometer_random_walk")]
 
 
 def pose_residuals(pose: torch.Tensor, measured: torch.Tensor, position_sigma_m: float, rotation_sigma_rad: float) -> torch.Tensor:

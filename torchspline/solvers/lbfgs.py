@@ -23,6 +23,7 @@ def minimize_lbfgs(
     parameters: Iterable[torch.nn.Parameter],
     *,
     max_iterations: int = 100,
+    max_evaluations: int | None = None,
     history_size: int = 20,
     tolerance_grad: float = 1e-9,
     tolerance_change: float = 1e-12,
@@ -33,12 +34,15 @@ def minimize_lbfgs(
         objective: returns the scalar cost (e.g. ``SplineFusionObjective(...)``'s sum of squares).
         parameters: candidates; those with ``requires_grad`` are optimised.
         max_iterations: LBFGS iterations at most.
+        max_evaluations: objective evaluations at most (the strong-Wolfe line search takes one or more
+            per iteration); default torch's ``max_iterations * 5 // 4``.
         history_size: LBFGS memory.
         tolerance_grad: stop when the largest gradient entry is below this.
         tolerance_change: stop when cost or step change less than this.
 
     Returns:
-        A :class:`~torchspline.solvers.lm.SolverResult` with the first and final cost.
+        A :class:`~torchspline.solvers.lm.SolverResult` with the first and final cost; ``converged``
+        where LBFGS stopped on a tolerance, not on ``max_iterations`` or ``max_evaluations``.
     """
     params = [p for p in parameters if p.requires_grad]
     result = SolverResult()
@@ -49,9 +53,11 @@ def minimize_lbfgs(
         start = float(objective())
     result.cost.append(start)
     saved = [p.detach().clone() for p in params]
+    max_evaluations = max_iterations * 5 // 4 if max_evaluations is None else max_evaluations
     optimizer = torch.optim.LBFGS(
         params,
         max_iter=max_iterations,
+        max_eval=max_evaluations,
         history_size=history_size,
         line_search_fn="strong_wolfe",
         tolerance_grad=tolerance_grad,
@@ -84,6 +90,13 @@ def minimize_lbfgs(
         result.rejected = 1
         return result
     result.cost.append(final)
-    result.converged = result.iterations < max_iterations
-    result.reason = "converged (gradient or change below tolerance)" if result.converged else f"reached max_iterations = {max_iterations}"
+    # torch stops on the evaluation budget as silently as on a tolerance (Rosenbrock from (-3, 3): 23 of
+    # 30 iterations, 37 evaluations, a gradient of 2.4 reported as converged).
+    if result.iterations >= max_iterations:
+        result.reason = f"reached max_iterations = {max_iterations}"
+    elif int(state.get("func_evals", 0)) >= max_evaluations:
+        result.reason = f"reached max_evaluations = {max_evaluations} (objective evaluations of the line search)"
+    else:
+        result.converged = True
+        result.reason = "converged (gradient or change below tolerance)"
     return result
