@@ -547,3 +547,24 @@ def test_keeps_dtype_and_device(dtype, device):
     pixels, valid = cam.project(torch.tensor([[0.1, 0.2, 1.0]], dtype=dtype, device=device))
     assert cam.intrinsics.dtype == dtype and pixels.dtype == dtype and pixels.device.type == device.type
     assert valid.device.type == device.type and cam.unproject(pixels).dtype == dtype
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_second_derivatives_of_a_fixed_camera_inside_the_context(model):
+    # A fixed camera projects as its value plus a detached first-order Jacobian: exact gradients, zero
+    # curvature, which made the implicit gradients' "exact" Hessian of reprojection costs no better than
+    # Gauss-Newton's. Inside second_derivatives() the projection's own second derivatives.
+    from torchspline.camera import second_derivatives
+
+    cam = camera(model)
+    points = torch.tensor([[0.3, -0.2, 1.5], [0.1, 0.4, 2.0], [-0.5, 0.2, 1.1]], dtype=torch.float64, requires_grad=True)
+
+    def pixels(p: torch.Tensor) -> torch.Tensor:
+        return cam.project(p)[0]
+
+    with second_derivatives():
+        assert torch.autograd.gradgradcheck(pixels, (points,))
+    assert not torch.autograd.gradgradcheck(pixels, (points,), raise_exception=False)  # outside: flat
+    with second_derivatives():
+        closed = reference_project(model, points.detach(), cam.intrinsics, cam.distortion_coeffs)
+        assert torch.allclose(pixels(points), closed, atol=1e-9)

@@ -302,3 +302,25 @@ def test_a_sequence_with_a_non_finite_cost_leaves_the_others_gradients(problem):
 
     (expected,) = torch.autograd.grad(call_with_parameters(single, single_result.parameters, alone), phi)
     assert torch.allclose(batched[0], expected, rtol=1e-5, atol=1e-9)
+
+
+def test_the_exact_hessian_is_built_with_the_cameras_second_derivatives(problem, monkeypatch):
+    # A fixed camera's fast projection has zero curvature (camera.second_derivatives): the exact
+    # Hessian's cost is built inside the context, the Gauss-Newton one needs none.
+    import contextlib
+
+    from torchspline.solvers import implicit
+
+    entered = []
+
+    @contextlib.contextmanager
+    def spy():
+        entered.append(True)
+        yield
+
+    monkeypatch.setattr(implicit, "second_derivatives", spy)
+    for hessian, count in (("gauss-newton", 0), ("exact", 1)):
+        entered.clear()
+        objective = make_objective(problem)
+        implicit_parameters(objective, objective.trajectory, terms_for(problem, PHI), hessian=hessian)
+        assert len(entered) == count, hessian

@@ -21,6 +21,7 @@ from torchspline import (
     SE3Spline,
     SplineFusionObjective,
 )
+from torchspline.errors import TorchsplineError
 from torchspline.imu import ConstantBias, Gravity
 from torchspline.lie import exp_se3, inverse_se3
 from torchspline.records import FeatureTracks, TargetObservations
@@ -216,6 +217,36 @@ def test_masked_and_behind_camera_observations_are_zero():
     assert torch.isfinite(residual).all()
 
 
+@pytest.mark.parametrize("row_time", ["measured", "exact"])
+@pytest.mark.parametrize("kernel", [None, Huber(2.0), Cauchy(2.0)], ids=["plain", "huber", "cauchy"])
+def test_a_missing_corner_stored_as_nan_gives_finite_gradients(kernel, row_time):
+    # A masked-out corner whose pixel and point are NaN: with a robust kernel every gradient was NaN (the
+    # mask's zero times the kernel's NaN derivative), and with a rolling shutter its row reached the
+    # exposure time (a TimeRangeError at t = nan).
+    spline = camera_facing_target(seed=5)
+    rig = rig_for()
+    data = simulate_target_observations(spline, rig, TARGET, frame_times(spline, 3, margin=0.1))
+    mask = data.mask.clone()
+    mask[1, 2] = False
+    pixels, points = data.pixels.clone(), data.points_target.clone()
+    pixels[1, 2], points[1, 2] = float("nan"), float("nan")
+    missing = TargetObservations(data.t_cam_s, pixels + 0.5, points, mask)
+    kept = TargetObservations(data.t_cam_s, data.pixels + 0.5, data.points_target, mask)
+    costs = []
+    for observations in (missing, kept):
+        spline.control_tangent.grad, rig.timeshift.grad = None, None
+        rig.timeshift.requires_grad_(True)
+        cost = ReprojectionResidual(rig, kernel=kernel, row_time=row_time, reduction="sum")(spline, observations)
+        cost.backward()
+        costs.append((cost.item(), spline.control_tangent.grad.clone(), rig.timeshift.grad.clone()))
+    assert costs[0][0] == pytest.approx(costs[1][0], rel=1e-12)
+    assert torch.isfinite(costs[0][1]).all() and torch.allclose(costs[0][1], costs[1][1], rtol=1e-9, atol=1e-12)
+    assert torch.allclose(costs[0][2], costs[1][2], rtol=1e-9)
+    linearised = ReprojectionResidual(rig, kernel=kernel).linearised(spline, missing)
+    if linearised is not None:
+        assert torch.isfinite(linearised.residual).all()
+
+
 def test_inverse_depth_landmarks():
     spline = camera_facing_target(seed=6)
     rig = rig_for(line_delay=2e-5)
@@ -254,6 +285,23 @@ def test_inverse_depth_landmarks():
         residual.inverse_depth.copy_(-1.0 / depth)  # behind the reference camera, and so behind the other
     pixels, valid = residual.predict(spline, tracks)
     assert not bool(valid.any()) and torch.isfinite(pixels).all()
+    # A masked-out observation stored as NaN: zero residual and finite gradients, with a robust kernel too.
+    with torch.no_grad():
+        residual.inverse_depth.copy_(1.0 / depth)
+    nan_pixels = tracks.pixels.clone()
+    nan_pixels[3] = float("nan")
+    masked = FeatureTracks(
+        tracks.t_cam_s, nan_pixels, tracks.landmark, tracks.reference_t_cam_s, tracks.reference_pixels, mask=torch.arange(36) != 3
+    )
+    robust = InverseDepthReprojectionResidual(rig, 1.0 / depth, kernel=Huber(1.0), reduction="sum")
+    robust(spline, masked).backward()
+    assert torch.isfinite(spline.control_tangent.grad).all() and torch.isfinite(robust.inverse_depth.grad).all()
+    with pytest.raises(TorchsplineError, match="sigma_px must be a positive number of pixels"):
+        InverseDepthReprojectionResidual(rig, 1.0 / depth, sigma_px=0.0)
+    # A batched rig's extrinsics would broadcast against the observations: no closed form, not wrong rows.
+    batched = CameraRig(make_camera(), T_CAM_IMU.expand(36, 4, 4), timeshift_cam_imu=0.004, line_delay=2e-5)
+    closed = InverseDepthReprojectionResidual(batched, 1.0 / depth).linearised(spline, spline, tracks, 1.0 / depth[tracks.landmark])
+    assert closed is None
 
 
 def test_objective_recovers_extrinsic_timeshift_and_biases():

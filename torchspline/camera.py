@@ -44,9 +44,10 @@ The one local addition is the radtan inverse, see :meth:`CameraModel.unproject`.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from typing import Any
 
 import torch
@@ -67,7 +68,26 @@ from torch import nn
 from ._validation import as_finite_float, broadcast_shapes, check_positive, check_shape, shape_str
 from .errors import ShapeError, TorchsplineError
 
-__all__ = ["CameraModel", "CameraModelError"]
+__all__ = ["CameraModel", "CameraModelError", "second_derivatives"]
+
+# Depth of second_derivatives() contexts open: a fixed camera's projection keeps its curvature inside.
+_second_derivatives = 0
+
+
+@contextlib.contextmanager
+def second_derivatives() -> Iterator[None]:
+    """Inside: a fixed camera's :meth:`CameraModel.project` builds kornia's whole graph, whose second
+    derivatives are the projection's, instead of its value plus a detached first-order Jacobian (faster,
+    and exact for gradients and Gauss-Newton, but flat: every second derivative in the points zero).
+    The implicit gradients' exact Hessian (``hessian="exact"``) builds its cost inside one; without it the
+    Hessian of a reprojection cost was 1e-3 off, 80-120 % of its distance from Gauss-Newton's."""
+    global _second_derivatives
+    _second_derivatives += 1
+    try:
+        yield
+    finally:
+        _second_derivatives -= 1
+
 
 # Kalibr's names of the coefficients of each distortion model, in file order.
 _COEFFICIENT_NAMES: dict[str, tuple[str, ...]] = {
@@ -349,6 +369,10 @@ class CameraModel(nn.Module):
         by 1 before dividing, so a residual masked with ``torch.where(valid, ...)`` (which differentiates
         both branches) back-propagates no NaN. Pixels outside the image are not marked invalid.
 
+        With fixed intrinsics and coefficients the graph is the pixels' first-order expansion in the
+        points (exact first derivatives, zero second ones); inside :func:`second_derivatives` it is
+        kornia's whole projection.
+
         Args:
             points_cam: points in the camera frame (metres, ``z`` forward), shape ``(..., N, 3)``; the
                 leading dims broadcast against those of the intrinsics.
@@ -371,7 +395,7 @@ class CameraModel(nn.Module):
         in_front = z > self.min_depth
         safe_z = torch.where(in_front, z, torch.ones_like(z))
         safe_points = torch.cat([points_cam[..., :2], safe_z.unsqueeze(-1)], dim=-1)
-        if self._parameters_fixed() and _derivatives_possible():
+        if self._parameters_fixed() and _derivatives_possible() and not _second_derivatives:
             pixels = self._project_linearised(safe_points, intrinsics, coeffs)
         else:  # also where no derivative can be taken (costs): the same pixels without the Jacobians
             pixels = self._project_safe(safe_points, intrinsics, coeffs)
@@ -436,7 +460,8 @@ class CameraModel(nn.Module):
         kornia's distortion model per direction: linearising the reprojection errors of EuRoC imu_april
         (179,524 corners, 31 tangent directions per Levenberg-Marquardt linearisation) spent 16 s of a
         58 s calibration in ``distort_points`` before (docs/benchmarks.md has the figures after).
-        Second derivatives with respect to the points are not those of the projection (they are zero).
+        Second derivatives with respect to the points are not those of the projection (they are zero):
+        :func:`second_derivatives` turns this path off.
         """
         pixels, jacobian = self._projection_jacobian(points_cam, intrinsics, coeffs)
         return pixels + (jacobian @ (points_cam - points_cam.detach()).unsqueeze(-1)).squeeze(-1)

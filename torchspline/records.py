@@ -118,6 +118,17 @@ class TargetObservations(_Record):
     points_target: torch.Tensor
     mask: torch.Tensor | None = None
 
+    def finite_where_masked(self) -> TargetObservations:
+        """A copy whose masked-out pixels and points are zeros (a missing corner stored as NaN would
+        otherwise reach the rows' exposure times and a robust kernel's derivative, where NaN times the
+        mask's zero stays NaN)."""
+        if self.mask is None:
+            return self
+        keep = self.mask.unsqueeze(-1)
+        pixels = torch.where(keep, self.pixels, torch.zeros_like(self.pixels))
+        points = torch.where(keep, self.points_target, torch.zeros_like(self.points_target))
+        return dataclasses.replace(self, pixels=pixels, points_target=points)
+
     def select(self, frames: torch.Tensor) -> TargetObservations:
         """The frames ``frames`` (a bool mask or indices over F) of unbatched observations."""
         mask = None if self.mask is None else self.mask[frames]
@@ -151,6 +162,12 @@ class FeatureTracks(_Record):
     reference_t_cam_s: torch.Tensor
     reference_pixels: torch.Tensor
     mask: torch.Tensor | None = None
+
+    def finite_where_masked(self) -> FeatureTracks:
+        """A copy whose masked-out pixels are zeros (see :meth:`TargetObservations.finite_where_masked`)."""
+        if self.mask is None:
+            return self
+        return dataclasses.replace(self, pixels=torch.where(self.mask.unsqueeze(-1), self.pixels, torch.zeros_like(self.pixels)))
 
     def select(self, observations: torch.Tensor) -> FeatureTracks:
         """The observations ``observations`` (a bool mask or indices over O) of unbatched tracks; every

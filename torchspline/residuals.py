@@ -376,8 +376,10 @@ class ReprojectionResidual(nn.Module):
     def forward(self, trajectory: SE3Spline | SplitSpline, data: TargetObservations) -> torch.Tensor:
         """``(..., F, N, 2)`` residuals (predicted minus measured), or a scalar after a reduction.
 
-        Observations that are masked out or behind the camera give zero vectors.
+        Observations that are masked out or behind the camera give zero vectors (and zero gradients,
+        whatever a masked entry holds).
         """
+        data = data.finite_where_masked()
         frames, points = data.pixels.shape[-3], data.pixels.shape[-2]
         if self.rig.is_global_shutter:  # one trajectory evaluation per frame
             pixels, mask = self.rig.project_frames(trajectory, data.t_cam_s, data.points_target)
@@ -400,6 +402,7 @@ class ReprojectionResidual(nn.Module):
         mode)."""
         if self.reduction != "none" or self.row_time != "measured":
             return None
+        data = data.finite_where_masked()
         found = self.rig.linearised_projection(trajectory, data.t_cam_s, data.points_target, data.pixels[..., 1])
         if found is None:
             return None
@@ -458,7 +461,7 @@ class InverseDepthReprojectionResidual(nn.Module):
         super().__init__()
         self.rig = rig
         self.inverse_depth = nn.Parameter(inverse_depth.detach().clone())
-        self.sigma_px = float(sigma_px)
+        self.sigma_px = check_positive(sigma_px, "sigma_px", " of pixels", TorchsplineError)
         self.kernel = kernel
         self.reduction = reduction
 
@@ -515,7 +518,8 @@ class InverseDepthReprojectionResidual(nn.Module):
         inverse_depth: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """``(..., O, 2)`` residuals, or a scalar after a reduction; arguments as :meth:`predict`.
-        Observations masked out or behind a camera give zero vectors."""
+        Observations masked out or behind a camera give zero vectors (and zero gradients)."""
+        data = data.finite_where_masked()
         pixels, valid = self.predict(trajectory, data, reference_trajectory=reference_trajectory, inverse_depth=inverse_depth)
         residual = (pixels - data.pixels) / self.sigma_px
         mask = valid if data.mask is None else valid & data.mask
@@ -531,9 +535,11 @@ class InverseDepthReprojectionResidual(nn.Module):
         """:meth:`forward`'s residuals ``(O, 2)`` with their Jacobians in closed form
         (:meth:`~torchspline.rig.CameraRig.linearised_relative_projection`; with a robust kernel, its
         Gauss-Newton linearisation :meth:`RobustKernel.linearised`), for unbatched tracks and each
-        observation's own inverse depth ``(O,)``; None with a reduction or estimated intrinsics."""
-        if self.reduction != "none" or data.t_cam_s.ndim != 1:
+        observation's own inverse depth ``(O,)``; None with a reduction, estimated intrinsics or a batched
+        rig (whose extrinsics would broadcast against the observations, not a batch of them)."""
+        if self.reduction != "none" or data.t_cam_s.ndim != 1 or self.rig.cam_imu_tangent.ndim != 1:
             return None
+        data = data.finite_where_masked()
         index = data.landmark
         ray = _reference_rays(self.rig.camera, data)
         found = self.rig.linearised_relative_projection(

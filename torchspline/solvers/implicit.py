@@ -32,12 +32,14 @@ sequences stay independent (conjugate gradients runs per sequence).
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 
 import torch
 from torch import nn
 
+from ..camera import second_derivatives
 from ..errors import ShapeError
 from ..lie import pose_from_parts
 from ..spline import SE3Spline, SplitSpline
@@ -263,7 +265,10 @@ def implicit_parameters(
     # call_with_parameters, may come after the objective has moved on.
     reference_name = names[0].removesuffix("control_tangent") + "reference_poses"
     reference = spline.reference_poses.detach().clone()
-    with torch.enable_grad():
+    # The exact Hessian differentiates the gradient again: a fixed camera's projection must keep its
+    # curvature (camera.second_derivatives), which its fast first-order path drops.
+    exact = contextlib.nullcontext() if hessian == "gauss-newton" else second_derivatives()
+    with torch.enable_grad(), exact:
         bound = [_Bound(objective, term) for term in terms]
         swapped = {"objective." + n: leaf for n, leaf in zip(names, leaves)} | {"objective." + reference_name: reference}
         cost = 0.5 * sum(torch.func.functional_call(b, swapped, (spline,), strict=False).square().sum() for b in bound)
