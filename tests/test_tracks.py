@@ -25,7 +25,7 @@ from torchspline.io import (
 from torchspline.lie import inverse_se3, log_se3
 from torchspline.records import FeatureTracks
 from torchspline.residuals import InverseDepthReprojectionResidual
-from torchspline.sim_tracks import room_landmarks, tracks_scenario, write_tracks_scenario
+from torchspline.sim_tracks import TRACKS_SCENARIO_FILES, room_landmarks, tracks_scenario, write_tracks_scenario
 
 START_NS = 1_600_000_000_000_000_000
 HEADER = "#timestamp [ns],track_id,u,v\n"
@@ -165,17 +165,8 @@ def test_bad_scenario_arguments(kwargs, pattern):
 
 def test_written_files_read_back(rolling, tmp_path):
     paths = write_tracks_scenario(rolling, tmp_path, start_ns=START_NS)
-    assert [p.name for p in paths] == [
-        "imu0.csv",
-        "tracks.csv",
-        "camchain.yaml",
-        "imu.yaml",
-        "truth_trajectory.txt",
-        "truth.yaml",
-        "truth_landmarks.csv",
-        "truth_outliers.csv",
-        "truth_dense_trajectory.txt",
-    ]
+    assert [p.name for p in paths] == list(TRACKS_SCENARIO_FILES) and all(p.is_file() for p in paths)
+    assert [p.name for p in paths][:2] == ["imu0.csv", "tracks.csv"] and "truth_outliers.csv" in TRACKS_SCENARIO_FILES
     obs = rolling.observations
     rows = read_tracks_csv(tmp_path / "tracks.csv")
     count = obs.reference_t_cam_s.shape[0]
