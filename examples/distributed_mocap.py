@@ -26,7 +26,7 @@ from torchspline import MocapSequence
 from torchspline.distributed import calibrate_imu_to_mocap_distributed
 from torchspline.lie import log_so3
 from torchspline.records import ImuMeasurements
-from torchspline.sim import mocap_scenario
+from torchspline.sim import MIN_DURATION_S, mocap_scenario
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -36,8 +36,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--backend", choices=["gloo", "nccl"], default="gloo", help="nccl needs CUDA (default gloo)")
     parser.add_argument("--output", help="save rank 0's results to this file with torch.save")
     args = parser.parse_args(argv)
-    if args.sequences < 1 or not args.duration > 0:
-        parser.error(f"expected --sequences >= 1 and --duration > 0, got {args.sequences} and {args.duration}")
+    if args.sequences < 1 or not math.isfinite(args.duration) or args.duration < MIN_DURATION_S:
+        parser.error(f"expected --sequences >= 1 and a finite --duration >= {MIN_DURATION_S} s, got {args.sequences} and {args.duration}")
     return args
 
 

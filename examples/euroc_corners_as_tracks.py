@@ -45,6 +45,11 @@ def write_recording(output: Path, data: Path = APRIL, start_s: float = 0.0) -> d
     names = {"imu": "imu0.csv", "tracks": "tracks.csv", "camchain": "camchain.yaml", "truth": "truth.txt", "grid": "grid.csv"}
     paths = {name: output / file for name, file in names.items()}
     recording = io.read_calibration_recording(data / "imu0.csv.gz", data / "cam0_corners.csv.gz", data / "camchain.yaml", data / "imu.yaml")
+    last_frame_s = float(recording.observations.t_cam_s[-1])
+    if not 0.0 <= start_s < last_frame_s - 1.0:
+        raise SystemExit(
+            f"--start must lie in [0, {last_frame_s - 1.0:.1f}) s (a second of frames before the recording's last), got {start_s}"
+        )
     first_ns = recording.start_ns + round(start_s * 1e9)
     with gzip.open(data / "imu0.csv.gz", "rt") as source, paths["imu"].open("w") as target:
         target.writelines(line for line in source if line.startswith("#") or int(line.split(",", 1)[0]) >= first_ns)

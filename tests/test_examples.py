@@ -44,7 +44,7 @@ def test_tune_hyperparameters_prints_its_check_and_lowers_the_held_out_error():
     check = re.findall(r"^gradient check: relative error (\S+)$", out, flags=re.M)
     held_out = re.findall(r"^held-out error: (\S+) -> (\S+)$", out, flags=re.M)
     assert len(check) == 1 and len(held_out) == 1, out
-    assert float(check[0]) < 1e-3  # measured 1.6e-6
+    assert float(check[0]) < 1e-3  # measured 5.9e-7
     before, after = map(float, held_out[0])
     assert after < 0.9 * before, out  # measured 8.048 -> 6.571 mm after 2 steps (6.03 after 3, 4.89 after 10)
 
