@@ -318,6 +318,33 @@ def test_time_range_end_included_and_outside_rejected(cls):
             spline.evaluate(torch.tensor([start, bad], dtype=F64))
 
 
+@pytest.mark.parametrize("cls", CLASSES + [RdSpline])
+@pytest.mark.parametrize("t0, dt", [(1403636579.763555584, 0.1), (1.7e9 + 0.123, 1 / 30), (20_265.428, 0.001)])
+def test_time_range_at_epoch_start_times(cls, t0, dt):
+    # The slack was a billionth of a knot, but t0 + n dt minus t0 is off by an ulp of t0: at an epoch's
+    # 1.4e9 s the documented end was refused (200 of 200 random epochs at 0.1 s knots), and int64 stamps
+    # lost up to 383 ns to round(t0 * 1e9) (the spline's own first stamp was refused in 144 of 300).
+    spline = _make(cls, 8, dt, t0, 4)
+    start, end = spline.time_range
+    assert spline.evaluate(torch.tensor([start, end], dtype=F64))[0].isfinite().all()
+    with pytest.raises(TimeRangeError, match="outside the spline's time range"):
+        spline.evaluate(torch.tensor([end + 1e-3 * dt], dtype=F64))
+    stamp = round(t0 * 1e9)  # the recording's nanoseconds that t0 = stamp * 1e-9 came from
+    for t_ns in (stamp, stamp + 1):
+        assert spline.evaluate(torch.tensor([t_ns]))[0].isfinite().all()
+    with pytest.raises(TimeRangeError, match="ns is outside"):
+        spline.evaluate(torch.tensor([stamp - round(1e-3 * dt * 1e9)]))
+
+
+def test_a_pose_spline_fitted_to_epoch_nanoseconds_evaluates_at_them():
+    from torchspline.fit import fit_pose_spline
+
+    t_ns = 1403636579763555584 + torch.arange(0, 2_000_000_000, 10_000_000, dtype=torch.int64)
+    poses = exp_se3(0.2 * torch.sin(torch.arange(len(t_ns), dtype=F64) / 20).unsqueeze(-1).expand(-1, 6))
+    spline, _ = fit_pose_spline(t_ns, poses, dt=0.1)
+    assert spline.evaluate(t_ns, derivatives=0).pose.isfinite().all()
+
+
 def _make(cls, k, dt, t0, order):
     if cls is RdSpline:
         return RdSpline(torch.randn(k, 2, dtype=F64), dt=dt, t0=t0, order=order)
@@ -343,6 +370,13 @@ def test_bad_inputs_raise_value_errors():
         SE3Spline.from_poses(poses, dt=0.1, order=6)
     with pytest.raises(ValueError, match="order must be an int >= 2"):
         SplitSpline.from_poses(poses, dt=0.1, order=1)
+    from torchspline.basis import blending_matrix
+
+    for order in (0, -1, True, 2.5):  # empty matrices before
+        with pytest.raises(ShapeError, match="order must be an int >= 2"):
+            blending_matrix(order)
+    with pytest.raises(ShapeError, match="derivatives must be 0, 1 or 2, got True"):  # was taken as 1
+        SE3Spline.from_poses(poses, dt=0.1).evaluate(torch.tensor([0.05], dtype=F64), derivatives=True)
     with pytest.raises(ValueError, match="dt must be a positive number"):
         SE3Spline.from_poses(poses, dt=0.0)
     with pytest.raises(ValueError, match="t0 must be a finite number"):

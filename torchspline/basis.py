@@ -19,6 +19,8 @@ from functools import cache
 
 import torch
 
+from .errors import ShapeError
+
 __all__ = ["blending_matrix", "blending_rows", "basis_polynomials"]
 
 Rows = tuple[tuple[float, ...], ...]
@@ -32,6 +34,8 @@ def blending_rows(order: int, cumulative: bool) -> Rows:
         >>> blending_rows(2, True)
         ((1.0, 0.0), (0.0, 1.0))
     """
+    if isinstance(order, bool) or not isinstance(order, int) or order < 2:
+        raise ShapeError(f"order must be an int >= 2, got {order!r}")
     # Integer arithmetic, divided once at the end, so every entry is the correctly rounded rational.
     n = order
     m = [[0] * n for _ in range(n)]

@@ -31,6 +31,7 @@ import contextlib
 import math
 import platform
 from collections.abc import Callable, Iterator
+from fractions import Fraction
 from typing import NamedTuple
 
 import torch
@@ -107,6 +108,8 @@ class RdEvaluation(NamedTuple):
 
 _KERNELS: dict[str, Callable[..., object]] = {"lie": _kernels.evaluate_lie, "rd": _kernels.evaluate_rd}
 _EAGER = dict(_KERNELS)
+
+_EPSILON = torch.finfo(torch.float64).eps
 _COMPILED: dict[str, Callable[..., object]] = {}
 
 
@@ -155,7 +158,7 @@ class compiled_kernels:
 
 
 def _check_derivatives(derivatives: int) -> None:
-    if derivatives not in (0, 1, 2):
+    if isinstance(derivatives, bool) or derivatives not in (0, 1, 2):
         raise ShapeError(f"derivatives must be 0, 1 or 2, got {derivatives!r}")
 
 
@@ -218,7 +221,7 @@ class _UniformSpline(nn.Module):
         """Time (s) at which segment ``k`` starts, ``t0 + k dt``."""
         return self.t0 + k * self.dt
 
-    def normalised_time(self, t: torch.Tensor | float | list[float]) -> torch.Tensor:
+    def normalised_time(self, t: torch.Tensor | list[float]) -> torch.Tensor:
         """``(t - t0) / dt`` in float64 after checking dtype, shape and range.
 
         Args:
@@ -239,15 +242,20 @@ class _UniformSpline(nn.Module):
             raise ShapeError("t must have shape (M,) or (..., M), got a scalar; use t.reshape(1)")
         start, end = self.time_range
         if t.dtype == torch.int64:
-            x = (t - round(self.t0 * 1e9)).to(torch.float64) / (self.dt * 1e9)
+            # t0's own value in whole nanoseconds, exactly: round(t0 * 1e9) rounded it once more to a
+            # multiple of 256 ns at an epoch's 1.4e9 s.
+            x = (t - round(Fraction(self.t0) * 1_000_000_000)).to(torch.float64) / (self.dt * 1e9)
             unit = "ns"
         elif t.dtype == torch.float64:
             x = (t - self.t0) / self.dt
             unit = "s"
         else:
             raise ShapeError(f"t must be float64 seconds or int64 nanoseconds, got dtype {t.dtype}")
-        # A billionth of a knot interval of slack absorbs the rounding of t0 + n dt in float64.
-        slack = 1e-9
+        # Slack for rounding: a billionth of a knot interval, and a few ulps of the times themselves, in
+        # knots (t0 + n dt minus t0 is off by an ulp of t0, not of n dt: at an epoch's 1.4e9 s, 0.1 s
+        # knots, the documented end came out 4.8e-7 knots past it and was refused; a float t0 misses an
+        # int64 stamp by up to 120 ns).
+        slack = 1e-9 + 4.0 * _EPSILON * max(abs(start), abs(end)) / self.dt
         if self._sequence_segments is None:
             upper: torch.Tensor | int = self.num_segments
         else:  # (*B, 1) against t (*Bt, M), the batch dims aligned from the right as in evaluation
@@ -371,7 +379,7 @@ class _LieSpline(_UniformSpline):
         self.reference_poses.copy_(self.control_poses())
         self.control_tangent.zero_()
 
-    def evaluate(self, t: torch.Tensor | float | list[float], derivatives: int = 2) -> SplineEvaluation:
+    def evaluate(self, t: torch.Tensor | list[float], derivatives: int = 2) -> SplineEvaluation:
         """Pose and, as asked, its time derivatives at times ``t``.
 
         Args:
@@ -683,7 +691,7 @@ class RdSpline(_UniformSpline):
         super().__init__(sizes["K"], dt, t0, order)
         self.control_points = nn.Parameter(control_points.detach().clone())
 
-    def evaluate(self, t: torch.Tensor | float | list[float], derivatives: int = 0) -> RdEvaluation:
+    def evaluate(self, t: torch.Tensor | list[float], derivatives: int = 0) -> RdEvaluation:
         """Value and, as asked, time derivatives at times ``t``.
 
         Args:
@@ -701,7 +709,7 @@ class RdSpline(_UniformSpline):
         rows = blending_rows(self.order, False)
         return RdEvaluation(*_KERNELS["rd"](x, self.control_points, rows, self.dt, derivatives))
 
-    def basis_weights(self, t: torch.Tensor | float | list[float], derivative: int = 0) -> torch.Tensor:
+    def basis_weights(self, t: torch.Tensor | list[float], derivative: int = 0) -> torch.Tensor:
         """The weights ``w`` ``(..., M, K)`` with ``value = w @ control_points`` at times ``t`` (as for
         :meth:`evaluate`), or with ``derivative`` 1 or 2 its first or second time derivative (per
         second, per second squared): each row holds the ``order`` basis values of its segment, zeros
