@@ -179,37 +179,37 @@ def _build() -> ctypes.CDLL | None:
 
 def _declared(library: ctypes.CDLL) -> ctypes.CDLL:
     """``library`` with its functions' argument and result types set (AttributeError: one missing)."""
-    sizes = [ctypes.c_long, ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int, ctypes.c_int]  # queries ... threads
+    sizes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_int, ctypes.c_int, ctypes.c_int]  # queries ... threads
     for name, pointers in (("torchspline_se3_local_jacobians", 11), ("torchspline_se3_evaluate", 10)):
         function = getattr(library, name)
         function.restype = ctypes.c_int
         function.argtypes = sizes + [ctypes.c_void_p] * pointers
     library.torchspline_banded_solve.restype = ctypes.c_int
-    library.torchspline_banded_solve.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int, ctypes.c_long, ctypes.c_int]
+    library.torchspline_banded_solve.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int, ctypes.c_int, ctypes.c_int64, ctypes.c_int]
     library.torchspline_banded_solve.argtypes += [ctypes.c_void_p] * 4
     library.torchspline_normal_equations.restype = ctypes.c_int
-    sums = [ctypes.c_long] * 3 + [ctypes.c_int] * 6 + [ctypes.c_long]
+    sums = [ctypes.c_int64] * 3 + [ctypes.c_int] * 6 + [ctypes.c_int64]
     library.torchspline_normal_equations.argtypes = sums + [ctypes.c_void_p] * 14
     library.torchspline_imu_linearised.restype = ctypes.c_int
-    imu = [ctypes.c_long, ctypes.c_long, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 14 + [ctypes.c_double] * 2
+    imu = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int, ctypes.c_int] + [ctypes.c_void_p] * 14 + [ctypes.c_double] * 2
     library.torchspline_imu_linearised.argtypes = imu + [ctypes.c_void_p] * 6
     library.torchspline_se3_control.restype = ctypes.c_int
-    library.torchspline_se3_control.argtypes = [ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 4
+    library.torchspline_se3_control.argtypes = [ctypes.c_int64, ctypes.c_int] + [ctypes.c_void_p] * 4
     library.torchspline_se3_relative.restype = ctypes.c_int
-    library.torchspline_se3_relative.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 3
+    library.torchspline_se3_relative.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int] + [ctypes.c_void_p] * 3
     library.torchspline_se3_relative_linearisation.restype = ctypes.c_int
-    library.torchspline_se3_relative_linearisation.argtypes = [ctypes.c_long, ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 4
+    library.torchspline_se3_relative_linearisation.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int] + [ctypes.c_void_p] * 4
     library.torchspline_pose_residuals.restype = ctypes.c_int
-    pose = [ctypes.c_long, ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_double] * 2
+    pose = [ctypes.c_int64, ctypes.c_int] + [ctypes.c_void_p] * 4 + [ctypes.c_double] * 2
     library.torchspline_pose_residuals.argtypes = pose + [ctypes.c_void_p] * 2
     library.torchspline_lagrange4.restype = ctypes.c_int
-    library.torchspline_lagrange4.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p] * 4
+    library.torchspline_lagrange4.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_void_p] * 4
     library.torchspline_prefix_products3.restype = ctypes.c_int
-    library.torchspline_prefix_products3.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 2
+    library.torchspline_prefix_products3.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 2
     library.torchspline_hermite.restype = ctypes.c_int
-    library.torchspline_hermite.argtypes = [ctypes.c_long] * 3 + [ctypes.c_void_p] * 6
+    library.torchspline_hermite.argtypes = [ctypes.c_int64] * 3 + [ctypes.c_void_p] * 6
     library.torchspline_so3_exp.restype = ctypes.c_int
-    library.torchspline_so3_exp.argtypes = [ctypes.c_long] + [ctypes.c_void_p] * 3
+    library.torchspline_so3_exp.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 3
     return library
 
 
@@ -293,7 +293,7 @@ def _run(name: str, inputs: _Queries, outputs: list[torch.Tensor | None]) -> Non
 class _SplineQueries(ctypes.Structure):
     """``SplineQueries`` of ``_native_common.h``."""
 
-    _fields_ = [(name, ctypes.c_long) for name in ("queries", "per_batch", "knots")]
+    _fields_ = [(name, ctypes.c_int64) for name in ("queries", "per_batch", "knots")]
     _fields_ += [(name, ctypes.c_int) for name in ("steps", "derivatives")]
     _fields_ += [(name, ctypes.c_void_p) for name in ("segment", "basis", "rotation_k", "position_k", "relative_k", "earlier_k", "later_k")]
 

@@ -9,26 +9,27 @@
  * contiguous). ok (B,): 1 where the matrix is positive definite, else 0 and that element's x is NaN.
  */
 #include <math.h>
+#include <stdint.h>
 #include <stdlib.h>
 
 /* H[i, j] for j >= i, read from the block band. */
-static double band_entry(const double *band, long knots, int width, int block, long i, long j) {
-    const long k = i / block, kc = j / block, m = kc - k;
+static double band_entry(const double *band, int64_t knots, int width, int block, int64_t i, int64_t j) {
+    const int64_t k = i / block, kc = j / block, m = kc - k;
     if (m >= width || kc >= knots) return 0.0;
     return band[((k * width + m) * block + i % block) * block + j % block];
 }
 
 /* U of H, row by row: U[i, j] = (H[i, j] - sum_k U[k, i] U[k, j]) / U[i, i] over k < i within the band.
  * Returns 0 when a pivot is not positive (or not finite). */
-static int factorise(const double *band, long knots, int width, int block, double *u) {
-    const long n = knots * block, p = (long)width * block - 1, stride = p + 1;
-    for (long i = 0; i < n; i++) {
-        const long first = i - p > 0 ? i - p : 0;
-        for (long d = 0; d <= p && i + d < n; d++) {
-            const long j = i + d;
+static int factorise(const double *band, int64_t knots, int width, int block, double *u) {
+    const int64_t n = knots * block, p = (int64_t)width * block - 1, stride = p + 1;
+    for (int64_t i = 0; i < n; i++) {
+        const int64_t first = i - p > 0 ? i - p : 0;
+        for (int64_t d = 0; d <= p && i + d < n; d++) {
+            const int64_t j = i + d;
             double s = band_entry(band, knots, width, block, i, j);
             /* U[k, i] U[k, j] is non-zero only for k >= j - p (and k >= i - p). */
-            for (long k = j - p > first ? j - p : first; k < i; k++) s -= u[k * stride + (i - k)] * u[k * stride + (j - k)];
+            for (int64_t k = j - p > first ? j - p : first; k < i; k++) s -= u[k * stride + (i - k)] * u[k * stride + (j - k)];
             if (d == 0) {
                 if (!(s > 0.0) || !isfinite(s)) return 0;
                 u[i * stride] = sqrt(s);
@@ -41,36 +42,36 @@ static int factorise(const double *band, long knots, int width, int block, doubl
 }
 
 /* x = H^-1 rhs from U: U^T y = rhs forwards, then U x = y backwards, C columns at a time. */
-static void substitute(const double *u, long n, long p, long columns, const double *rhs, double *x) {
-    const long stride = p + 1;
-    for (long i = 0; i < n; i++) {
+static void substitute(const double *u, int64_t n, int64_t p, int64_t columns, const double *rhs, double *x) {
+    const int64_t stride = p + 1;
+    for (int64_t i = 0; i < n; i++) {
         double *xi = x + i * columns;
-        for (long c = 0; c < columns; c++) xi[c] = rhs[i * columns + c];
-        for (long k = i - p > 0 ? i - p : 0; k < i; k++) {
+        for (int64_t c = 0; c < columns; c++) xi[c] = rhs[i * columns + c];
+        for (int64_t k = i - p > 0 ? i - p : 0; k < i; k++) {
             const double f = u[k * stride + (i - k)];
             const double *xk = x + k * columns;
-            for (long c = 0; c < columns; c++) xi[c] -= f * xk[c];
+            for (int64_t c = 0; c < columns; c++) xi[c] -= f * xk[c];
         }
         const double pivot = u[i * stride];
-        for (long c = 0; c < columns; c++) xi[c] /= pivot;
+        for (int64_t c = 0; c < columns; c++) xi[c] /= pivot;
     }
-    for (long i = n - 1; i >= 0; i--) {
+    for (int64_t i = n - 1; i >= 0; i--) {
         double *xi = x + i * columns;
-        for (long d = 1; d <= p && i + d < n; d++) {
+        for (int64_t d = 1; d <= p && i + d < n; d++) {
             const double f = u[i * stride + d];
             const double *xj = x + (i + d) * columns;
-            for (long c = 0; c < columns; c++) xi[c] -= f * xj[c];
+            for (int64_t c = 0; c < columns; c++) xi[c] -= f * xj[c];
         }
         const double pivot = u[i * stride];
-        for (long c = 0; c < columns; c++) xi[c] /= pivot;
+        for (int64_t c = 0; c < columns; c++) xi[c] /= pivot;
     }
 }
 
 /* Returns 0, or 1 for bad sizes, 2 when the workspace could not be allocated. */
-int torchspline_banded_solve(long batch, long knots, int width, int block, long columns, int threads, const double *band,
-                             const double *rhs, double *x, long *ok) {
+int torchspline_banded_solve(int64_t batch, int64_t knots, int width, int block, int64_t columns, int threads, const double *band,
+                             const double *rhs, double *x, int64_t *ok) {
     if (batch < 0 || knots < 1 || width < 1 || block < 1 || columns < 1) return 1;
-    const long n = knots * block, p = (long)width * block - 1;
+    const int64_t n = knots * block, p = (int64_t)width * block - 1;
     int failed = 0;
 #pragma omp parallel num_threads(threads > 0 ? threads : 1)
     {
@@ -80,7 +81,7 @@ int torchspline_banded_solve(long batch, long knots, int width, int block, long 
             failed = 1;
         }
 #pragma omp for schedule(dynamic)
-        for (long e = 0; e < batch; e++) {
+        for (int64_t e = 0; e < batch; e++) {
             if (u == NULL) continue;
             const double *element = band + e * knots * width * block * block;
             double *out = x + e * n * columns;
@@ -88,7 +89,7 @@ int torchspline_banded_solve(long batch, long knots, int width, int block, long 
             if (ok[e]) {
                 substitute(u, n, p, columns, rhs + e * n * columns, out);
             } else {
-                for (long i = 0; i < n * columns; i++) out[i] = NAN;
+                for (int64_t i = 0; i < n * columns; i++) out[i] = NAN;
             }
         }
         free(u);

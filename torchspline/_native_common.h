@@ -3,6 +3,7 @@
 #define TORCHSPLINE_NATIVE_COMMON_H
 
 #include <math.h>
+#include <stdint.h>
 #include <string.h>
 
 /* Four doubles in one vector register (GCC's and clang's vector extension): the Gauss-Newton sums'
@@ -161,20 +162,20 @@ static inline void right_jacobian_se3_blocks(const double *xi, double *a, double
  * segment[q] + steps - 1 of relative_k (B, K - 1, 6), earlier_k and later_k (B, K - 1, 6, 6), and its
  * column q of basis (4, steps, Q). */
 typedef struct {
-    long queries, per_batch, knots;
+    int64_t queries, per_batch, knots;
     int steps, derivatives;
-    const long *segment;
+    const int64_t *segment;
     const double *basis, *rotation_k, *position_k, *relative_k, *earlier_k, *later_k;
 } SplineQueries;
 
 /* Query q's rotation (3, 3), outputs (n), their Jacobians in its control poses (n, 6 (steps + 1); not
  * computed when local is NULL) and their time derivatives (n), n = 6 (1 + derivatives). */
-void torchspline_spline_query(const SplineQueries *s, long q, double *rotation, double *value, double *local, double *time);
+void torchspline_spline_query(const SplineQueries *s, int64_t q, double *rotation, double *value, double *local, double *time);
 
 /* Rows out (d rows, stride apart, columns 0 ... 6 (steps + 1) - 1) = y local for y (d x n, d at most
  * TORCHSPLINE_REVERSE_ROWS), local the Jacobians torchspline_spline_query gives, computed backwards
  * through the recurrences without them. */
 #define TORCHSPLINE_REVERSE_ROWS 6
-void torchspline_spline_query_rows(const SplineQueries *s, long q, int d, const double *y, double *out, int stride);
+void torchspline_spline_query_rows(const SplineQueries *s, int64_t q, int d, const double *y, double *out, int stride);
 
 #endif

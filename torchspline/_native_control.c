@@ -81,10 +81,10 @@ static void right_jacobian_inverse_so3(const double *o, double *out) {
 }
 
 /* Control poses: rotation (P, 3, 3) and position (P, 3) of exp(tangent (P, 6)) reference (P, 4, 4). */
-int torchspline_se3_control(long poses, int threads, const double *tangent, const double *reference, double *rotation, double *position) {
+int torchspline_se3_control(int64_t poses, int threads, const double *tangent, const double *reference, double *rotation, double *position) {
     if (poses < 0) return 1;
 #pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
-    for (long p = 0; p < poses; p++) {
+    for (int64_t p = 0; p < poses; p++) {
         const double *ref = reference + p * 16;
         double r[9], t[3];
         exp_se3(tangent + p * 6, r, t);
@@ -99,12 +99,12 @@ int torchspline_se3_control(long poses, int threads, const double *tangent, cons
 
 /* Relative vectors (B, K - 1, 6) log(T_k^-1 T_k+1) of control poses rotation (B, K, 3, 3) and
  * position (B, K, 3): R = R_a^T R_b, t = R_a^T (p_b - p_a). */
-int torchspline_se3_relative(long batch, long knots, int threads, const double *rotation, const double *position, double *relative) {
+int torchspline_se3_relative(int64_t batch, int64_t knots, int threads, const double *rotation, const double *position, double *relative) {
     if (batch < 0 || knots < 1) return 1;
-    const long pairs = batch * (knots - 1);
+    const int64_t pairs = batch * (knots - 1);
 #pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
-    for (long q = 0; q < pairs; q++) {
-        const long a = q / (knots - 1) * knots + q % (knots - 1);
+    for (int64_t q = 0; q < pairs; q++) {
+        const int64_t a = q / (knots - 1) * knots + q % (knots - 1);
         log_relative(rotation + a * 9, position + a * 3, relative + q * 6);
     }
     return 0;
@@ -115,13 +115,13 @@ int torchspline_se3_relative(long batch, long knots, int threads, const double *
  * of its later pose, J_r^-1(relative) Ad(T_b^-1) (pair_jacobian_later; the earlier pose's is its
  * negative). J_r^-1 of SE(3) as lie.right_jacobian_inverse_se3: [[J^-1, -J^-1 Q J^-1], [0, J^-1]]
  * with Q the upper-right block of the right Jacobian. */
-int torchspline_se3_relative_linearisation(long batch, long knots, int threads, const double *rotation, const double *position,
+int torchspline_se3_relative_linearisation(int64_t batch, int64_t knots, int threads, const double *rotation, const double *position,
                                            double *relative, double *later) {
     if (batch < 0 || knots < 1) return 1;
-    const long pairs = batch * (knots - 1);
+    const int64_t pairs = batch * (knots - 1);
 #pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
-    for (long q = 0; q < pairs; q++) {
-        const long a = q / (knots - 1) * knots + q % (knots - 1);
+    for (int64_t q = 0; q < pairs; q++) {
+        const int64_t a = q / (knots - 1) * knots + q % (knots - 1);
         const double *rb = rotation + (a + 1) * 9, *pb = position + (a + 1) * 3;
         double m[9];
         double *xi = relative + q * 6;
@@ -150,11 +150,11 @@ int torchspline_se3_relative_linearisation(long batch, long knots, int threads, 
  * log(R_m^T R) / s_r] times the weights, and with d_outputs not NULL its Jacobian (6, 6) in the spline
  * outputs [e, p] (R = R_0 (I + [e]x)): [[0, I / s_p], [J_r^-1(log(R_m^T R)) / s_r, 0]], rows times the
  * weights. J_r^-1 as lie.right_jacobian_inverse_so3: its series below theta^2 = 1e-2. */
-int torchspline_pose_residuals(long rows, int threads, const double *rotation, const double *position, const double *measured,
+int torchspline_pose_residuals(int64_t rows, int threads, const double *rotation, const double *position, const double *measured,
                                const double *weight, double sigma_p, double sigma_r, double *residual, double *d_outputs) {
     if (rows < 0 || !(sigma_p > 0.0) || !(sigma_r > 0.0)) return 1;
 #pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
-    for (long m = 0; m < rows; m++) {
+    for (int64_t m = 0; m < rows; m++) {
         const double *r = rotation + m * 9, *p = position + m * 3, *t = measured + m * 16, *wt = weight + m * 6;
         double e[9], w[3];
         for (int i = 0; i < 3; i++)

@@ -23,17 +23,17 @@ static void mul3n(const double *a, const double *b, double *out, int cols) {
         for (int j = 0; j < cols; j++) out[i * cols + j] = a[i * 3] * b[j] + a[i * 3 + 1] * b[cols + j] + a[i * 3 + 2] * b[2 * cols + j];
 }
 
-int torchspline_imu_linearised(long batch, long rows, int gravity_cols, int threads, const double *rotation, const double *omega_body,
+int torchspline_imu_linearised(int64_t batch, int64_t rows, int gravity_cols, int threads, const double *rotation, const double *omega_body,
                                const double *alpha_body, const double *acceleration_world, const double *gyroscope,
                                const double *accelerometer, const double *weight, const double *rotation_bi, const double *lever,
                                const double *gravity, const double *bias_g, const double *bias_a, const double *left,
                                const double *gravity_jacobian, double sigma_g, double sigma_a, double *residual, double *d_outputs,
                                double *d_extrinsic, double *d_gravity, double *d_bias_g, double *d_bias_a) {
     if (batch < 0 || rows < 0 || gravity_cols < 0 || gravity_cols > 3 || !(sigma_g > 0.0) || !(sigma_a > 0.0)) return 1;
-    const long samples = batch * rows;
+    const int64_t samples = batch * rows;
 #pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
-    for (long m = 0; m < samples; m++) {
-        const long b = m / rows;
+    for (int64_t m = 0; m < samples; m++) {
+        const int64_t b = m / rows;
         const double *r_wb = rotation + m * 9, *w = omega_body + m * 3, *al = alpha_body + m * 3, *acc = acceleration_world + m * 3;
         const double *r = lever + b * 3, *g = gravity + b * 3, *rbi = rotation_bi + b * 9, *wt = weight + m * 6;
         double r_ib[9], r_wb_t[9];

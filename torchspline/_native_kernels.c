@@ -128,7 +128,7 @@ static inline __attribute__((always_inline)) void twist_step(const double *rt, c
 
 static inline __attribute__((always_inline)) void query_body(const int steps, const int derivatives, const double *rotation0,
                                                              const double *position0, const double *relative, const double *earlier,
-                                                             const double *later, const double *basis, long q, long queries,
+                                                             const double *later, const double *basis, int64_t q, int64_t queries,
                                                              double *out_rotation, double *out_value, double *out_local, double *out_time) {
     const int n_poses = steps + 1, wmax = 6 * n_poses;
     double rotation[9], position[3];
@@ -274,7 +274,7 @@ static inline __attribute__((always_inline)) void query_body(const int steps, co
  * on the 2-core CI VM (a standalone harness, alternating), the results the same to the bit. One
  * derivative likewise (added with the block products, whose comment has its figure). */
 static void one_query(int steps, int derivatives, const double *rotation0, const double *position0, const double *relative,
-                      const double *earlier, const double *later, const double *basis, long q, long queries,
+                      const double *earlier, const double *later, const double *basis, int64_t q, int64_t queries,
                       double *out_rotation, double *out_value, double *out_local, double *out_time) {
     if (steps == 3 && derivatives == 2)
         query_body(3, 2, rotation0, position0, relative, earlier, later, basis, q, queries, out_rotation, out_value, out_local, out_time);
@@ -287,8 +287,8 @@ static void one_query(int steps, int derivatives, const double *rotation0, const
                    out_time);
 }
 
-void torchspline_spline_query(const SplineQueries *s, long q, double *rotation, double *value, double *local, double *time) {
-    const long b = q / s->per_batch, first = s->segment[q], pose = b * s->knots + first, pair = b * (s->knots - 1) + first;
+void torchspline_spline_query(const SplineQueries *s, int64_t q, double *rotation, double *value, double *local, double *time) {
+    const int64_t b = q / s->per_batch, first = s->segment[q], pose = b * s->knots + first, pair = b * (s->knots - 1) + first;
     one_query(s->steps, s->derivatives, s->rotation_k + pose * 9, s->position_k + pose * 3, s->relative_k + pair * 6,
               s->earlier_k + pair * 36, s->later_k + pair * 36, s->basis, q, s->queries, rotation, value, local, time);
 }
@@ -344,7 +344,7 @@ static inline int vnonzero6(const v4 *y) {
  * same run); rows side by side left to the auto-vectoriser (a 6 x 8 layout) slower still. */
 static inline __attribute__((always_inline)) void rows_body(const int steps, const int derivatives, const double *rotation0,
                                                             const double *position0, const double *relative, const double *earlier,
-                                                            const double *later, const double *basis, long q, long queries, int d,
+                                                            const double *later, const double *basis, int64_t q, int64_t queries, int d,
                                                             const double *y, double *out, int stride) {
     const int n = 6 * (1 + derivatives), w = 6 * (steps + 1);
     double rotation[9], position[3], xi[6] = {0}, dxi[6] = {0};
@@ -441,7 +441,7 @@ static inline __attribute__((always_inline)) void rows_body(const int steps, con
 
 /* rows_body with the cubic spline's sizes as constants, like one_query. */
 static void rows_query(int steps, int derivatives, const double *rotation0, const double *position0, const double *relative,
-                       const double *earlier, const double *later, const double *basis, long q, long queries, int d, const double *y,
+                       const double *earlier, const double *later, const double *basis, int64_t q, int64_t queries, int d, const double *y,
                        double *out, int stride) {
     if (steps == 3 && derivatives == 2)
         rows_body(3, 2, rotation0, position0, relative, earlier, later, basis, q, queries, d, y, out, stride);
@@ -451,8 +451,8 @@ static void rows_query(int steps, int derivatives, const double *rotation0, cons
         rows_body(steps, derivatives, rotation0, position0, relative, earlier, later, basis, q, queries, d, y, out, stride);
 }
 
-void torchspline_spline_query_rows(const SplineQueries *s, long q, int d, const double *y, double *out, int stride) {
-    const long b = q / s->per_batch, first = s->segment[q], pose = b * s->knots + first, pair = b * (s->knots - 1) + first;
+void torchspline_spline_query_rows(const SplineQueries *s, int64_t q, int d, const double *y, double *out, int stride) {
+    const int64_t b = q / s->per_batch, first = s->segment[q], pose = b * s->knots + first, pair = b * (s->knots - 1) + first;
     rows_query(s->steps, s->derivatives, s->rotation_k + pose * 9, s->position_k + pose * 3, s->relative_k + pair * 6, s->earlier_k + pair * 36,
                s->later_k + pair * 36, s->basis, q, s->queries, d, y, out, stride);
 }
@@ -460,15 +460,15 @@ void torchspline_spline_query_rows(const SplineQueries *s, long q, int d, const 
 /* The queries of SplineQueries (segment (Q,), basis (4, S, Q), the control data); out_local may be
  * NULL: the rotations, outputs and time derivatives only (torchspline_normal_equations computes the
  * Jacobians row by row from the same inputs). */
-int torchspline_se3_local_jacobians(long queries, long per_batch, long knots, int steps, int derivatives, int threads,
-                                    const long *segment, const double *basis, const double *rotation_k, const double *position_k,
+int torchspline_se3_local_jacobians(int64_t queries, int64_t per_batch, int64_t knots, int steps, int derivatives, int threads,
+                                    const int64_t *segment, const double *basis, const double *rotation_k, const double *position_k,
                                     const double *relative_k, const double *earlier_k, const double *later_k,
                                     double *out_rotation, double *out_value, double *out_local, double *out_time) {
     if (steps + 1 > MAX_ORDER || steps < 1 || derivatives < 0 || derivatives > 2 || per_batch < 1) return 1;
     const int n = 6 * (1 + derivatives), wmax = 6 * (steps + 1);
     const SplineQueries s = {queries, per_batch, knots, steps, derivatives, segment, basis, rotation_k, position_k, relative_k, earlier_k, later_k};
 #pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
-    for (long q = 0; q < queries; q++)
+    for (int64_t q = 0; q < queries; q++)
         torchspline_spline_query(&s, q, out_rotation + q * 9, out_value + q * n, out_local == NULL ? NULL : out_local + q * n * wmax,
                                  out_time + q * n);
     return 0;
@@ -491,14 +491,14 @@ static void adjoint_inverse_apply(const double *r, const double *t, double *v, d
     mat_t_vec3(r, w_old, w);
 }
 
-int torchspline_se3_evaluate(long queries, long per_batch, long knots, int steps, int derivatives, int threads, const long *segment,
+int torchspline_se3_evaluate(int64_t queries, int64_t per_batch, int64_t knots, int steps, int derivatives, int threads, const int64_t *segment,
                              const double *basis, const double *rotation_k, const double *position_k, const double *relative_k,
                              double *out_pose, double *out_angular_velocity, double *out_angular_acceleration,
                              double *out_velocity, double *out_acceleration) {
     if (steps < 1 || derivatives < 0 || derivatives > 2 || per_batch < 1) return 1;
 #pragma omp parallel for schedule(static) num_threads(threads > 0 ? threads : 1)
-    for (long q = 0; q < queries; q++) {
-        const long b = q / per_batch, s = segment[q];
+    for (int64_t q = 0; q < queries; q++) {
+        const int64_t b = q / per_batch, s = segment[q];
         const double *r0 = rotation_k + (b * knots + s) * 9, *p0 = position_k + (b * knots + s) * 3;
         double rotation[9], position[3], v[3] = {0}, w[3] = {0}, dv[3] = {0}, dw[3] = {0};
         memcpy(rotation, r0, sizeof rotation);

@@ -26,14 +26,14 @@
 #define MAX_OUTPUTS 18 /* n = 6 (1 + derivatives) */
 
 typedef struct {
-    long knots;
+    int64_t knots;
     int order, d, w, g;
 } Sizes;
 
 /* Outputs for knots first_knot ... of one element (pointers already offset to that element). */
 typedef struct {
     double *band, *grad, *border, *corner, *grad_g;
-    long first_knot;
+    int64_t first_knot;
 } Target;
 
 /* A row's d residuals go into the scratch matrix a as d rows [J | J_g | r] of width W = w + G + 1
@@ -48,7 +48,7 @@ typedef struct {
 typedef struct {
     double *gram, *a;  /* P x P, and SCRATCH_ROWS (at least d) rows of P */
     double *local;     /* n x w: the Jacobians of query `cached` when they are computed here */
-    long cached;
+    int64_t cached;
     int width, padded, filled, capacity;
 } Local;
 
@@ -59,17 +59,17 @@ typedef struct {
  * for a row of its own query, not at all: row_jacobian). */
 typedef struct {
     const double *jac, *d_out, *d_local;
-    const long *outputs, *query;
+    const int64_t *outputs, *query;
     const SplineQueries *spline;
     int k, n;
-    long total; /* rows, all elements together */
+    int64_t total; /* rows, all elements together */
 } Rows;
 
 /* Row m's Jacobian into d rows of `out`, `stride` apart (columns 0 ... w - 1). A row whose query no
  * neighbouring row shares (an IMU sample, a pose, a rolling-shutter corner), with d_local deferred and d
  * at most TORCHSPLINE_REVERSE_ROWS, gets its d rows by torchspline_spline_query_rows, backwards through
  * the spline's recurrences, instead of the query's n x 6 N Jacobians times d_out. */
-static void row_jacobian(const Sizes *z, const Rows *rows, long m, Local *loc, double *out, int stride) {
+static void row_jacobian(const Sizes *z, const Rows *rows, int64_t m, Local *loc, double *out, int stride) {
     const int d = z->d, w = z->w;
     if (rows->jac != NULL) {
         for (int a = 0; a < d; a++) memcpy(out + a * stride, rows->jac + (m * d + a) * w, sizeof(double) * w);
@@ -157,10 +157,10 @@ static inline double gram_at(const Local *loc, int i, int j) {
     return i <= j ? loc->gram[i * loc->padded + j] : loc->gram[j * loc->padded + i];
 }
 
-static void flush(const Sizes *z, Local *loc, long segment, Target *t) {
+static void flush(const Sizes *z, Local *loc, int64_t segment, Target *t) {
     const int w = z->w, g = z->g, n = z->order, r = w + g;
     gram_update(loc);
-    const long k0 = segment - t->first_knot;
+    const int64_t k0 = segment - t->first_knot;
     for (int i = 0; i < n; i++) {
         for (int j = i; j < n; j++) {
             double *block = t->band + ((k0 + i) * n + (j - i)) * 36;
@@ -179,12 +179,12 @@ static void flush(const Sizes *z, Local *loc, long segment, Target *t) {
 }
 
 /* Rows first ... last - 1 of one element into t. */
-static void rows_into(const Sizes *z, long first, long last, const long *segment, const Rows *jacobians, const double *residual,
+static void rows_into(const Sizes *z, int64_t first, int64_t last, const int64_t *segment, const Rows *jacobians, const double *residual,
                       const double *jac_g, Target *t, Local *loc) {
     const int d = z->d, w = z->w, g = z->g, p = loc->padded;
-    long current = -1;
-    for (long m = first; m < last; m++) {
-        const long s = segment[m];
+    int64_t current = -1;
+    for (int64_t m = first; m < last; m++) {
+        const int64_t s = segment[m];
         if (s != current) {
             if (current >= 0) flush(z, loc, current, t);
             current = s;
@@ -220,9 +220,9 @@ static int local_alloc(const Sizes *z, Local *loc) {
  * spline's queries (Q of them, n outputs, 6 N columns), outputs (k,) and query (B R,) (Rows). Returns
  * 0, 1 for bad sizes, 2 when scratch memory could not be allocated, 3 for a segment outside
  * [0, K - N], 4 for an output outside [0, n) or a query outside [0, Q). */
-int torchspline_normal_equations(long batch, long rows, long knots, int order, int d, int g, int threads, int k, int n, long queries,
-                                 const long *segment, const double *jac, const double *d_out, const double *d_local,
-                                 const SplineQueries *spline, const long *outputs, const long *query, const double *residual,
+int torchspline_normal_equations(int64_t batch, int64_t rows, int64_t knots, int order, int d, int g, int threads, int k, int n, int64_t queries,
+                                 const int64_t *segment, const double *jac, const double *d_out, const double *d_local,
+                                 const SplineQueries *spline, const int64_t *outputs, const int64_t *query, const double *residual,
                                  const double *jac_g, double *band, double *grad, double *border, double *corner, double *grad_g) {
     if (batch < 0 || rows < 0 || order < 1 || knots < order || d < 1 || g < 0) return 1;
     if (jac == NULL && (k < 1 || n < 1 || queries < 0 || d_out == NULL || outputs == NULL || query == NULL)) return 1;
@@ -230,17 +230,17 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
         (spline == NULL || spline->queries != queries || 6 * (1 + spline->derivatives) != n || n > MAX_OUTPUTS || spline->steps + 1 != order ||
          spline->knots != knots))
         return 1;
-    for (long m = 0; m < batch * rows; m++)
+    for (int64_t m = 0; m < batch * rows; m++)
         if (segment[m] < 0 || segment[m] > knots - order) return 3;
     if (jac == NULL) {
         for (int c = 0; c < k; c++)
             if (outputs[c] < 0 || outputs[c] >= n) return 4;
-        for (long m = 0; m < batch * rows; m++)
+        for (int64_t m = 0; m < batch * rows; m++)
             if (query[m] < 0 || query[m] >= queries) return 4;
     }
     const Rows jacobians = {jac, d_out, d_local, outputs, query, spline, k, n, batch * rows};
     const Sizes z = {knots, order, d, 6 * order, g};
-    const long band_size = knots * order * 36, grad_size = knots * 6;
+    const int64_t band_size = knots * order * 36, grad_size = knots * 6;
     if (threads < 1) threads = 1;
     int failed = 0;
     if (batch >= threads || rows < 2 * threads) {
@@ -252,7 +252,7 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
                 failed = 1;
             }
 #pragma omp for schedule(dynamic)
-            for (long b = 0; b < batch; b++) {
+            for (int64_t b = 0; b < batch; b++) {
                 if (loc.gram == NULL) continue;
                 Target t = {band + b * band_size, grad + b * grad_size, border + b * grad_size * g, corner + b * g * g, grad_g + b * g, 0};
                 rows_into(&z, b * rows, (b + 1) * rows, segment, &jacobians, residual, jac_g, &t, &loc);
@@ -262,10 +262,10 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
         return failed ? 2 : 0;
     }
     /* Fewer elements than threads: each element's rows split between the threads. */
-    for (long b = 0; b < batch; b++) {
+    for (int64_t b = 0; b < batch; b++) {
         Target out = {band + b * band_size, grad + b * grad_size, border + b * grad_size * g, corner + b * g * g, grad_g + b * g, 0};
         double **copies = calloc(threads, sizeof(double *));
-        long *first_knot = calloc(threads, sizeof(long)), *span = calloc(threads, sizeof(long));
+        int64_t *first_knot = calloc(threads, sizeof(int64_t)), *span = calloc(threads, sizeof(int64_t));
         if (copies == NULL || first_knot == NULL || span == NULL) {  /* out of memory: before any write */
             free(copies);
             free(first_knot);
@@ -279,9 +279,9 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
 #else
             const int id = 0, count = 1;
 #endif
-            const long first = b * rows + rows * id / count, last = b * rows + rows * (id + 1) / count;
-            long low = knots, high = -1;
-            for (long m = first; m < last; m++) {
+            const int64_t first = b * rows + rows * id / count, last = b * rows + rows * (id + 1) / count;
+            int64_t low = knots, high = -1;
+            for (int64_t m = first; m < last; m++) {
                 if (segment[m] < low) low = segment[m];
                 if (segment[m] > high) high = segment[m];
             }
@@ -289,8 +289,8 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
             const int have_local = local_alloc(&z, &loc);
             double *copy = NULL;
             if (high >= low) {
-                const long reach = high - low + order; /* knots low ... high + N - 1 */
-                copy = calloc(reach * (order * 36 + 6 + 6 * (long)g) + (long)g * g + g, sizeof(double));
+                const int64_t reach = high - low + order; /* knots low ... high + N - 1 */
+                copy = calloc(reach * (order * 36 + 6 + 6 * (int64_t)g) + (int64_t)g * g + g, sizeof(double));
                 first_knot[id] = low;
                 span[id] = reach;
             }
@@ -298,9 +298,9 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
 #pragma omp atomic write
                 failed = 1;
             } else if (copy != NULL) {
-                const long reach = span[id];
-                Target t = {copy, copy + reach * order * 36, copy + reach * (order * 36 + 6), copy + reach * (order * 36 + 6 + 6 * (long)g),
-                            copy + reach * (order * 36 + 6 + 6 * (long)g) + (long)g * g, low};
+                const int64_t reach = span[id];
+                Target t = {copy, copy + reach * order * 36, copy + reach * (order * 36 + 6), copy + reach * (order * 36 + 6 + 6 * (int64_t)g),
+                            copy + reach * (order * 36 + 6 + 6 * (int64_t)g) + (int64_t)g * g, low};
                 rows_into(&z, first, last, segment, &jacobians, residual, jac_g, &t, &loc);
             }
             copies[id] = copy;
@@ -310,15 +310,15 @@ int torchspline_normal_equations(long batch, long rows, long knots, int order, i
             for (int id = 0; id < threads; id++) {
                 const double *copy = copies[id];
                 if (copy == NULL) continue;
-                const long reach = span[id], k0 = first_knot[id];
+                const int64_t reach = span[id], k0 = first_knot[id];
                 const double *c_band = copy, *c_grad = copy + reach * order * 36, *c_border = c_grad + reach * 6;
-                const double *c_corner = c_border + reach * 6 * (long)g, *c_grad_g = c_corner + (long)g * g;
+                const double *c_corner = c_border + reach * 6 * (int64_t)g, *c_grad_g = c_corner + (int64_t)g * g;
                 /* k0 + reach <= K, since segments lie in [0, K - N]. */
-                for (long i = 0; i < reach * order * 36; i++) out.band[k0 * order * 36 + i] += c_band[i];
-                for (long i = 0; i < reach * 6; i++) out.grad[k0 * 6 + i] += c_grad[i];
-                for (long i = 0; i < reach * 6 * (long)g; i++) out.border[k0 * 6 * g + i] += c_border[i];
-                for (long i = 0; i < (long)g * g; i++) out.corner[i] += c_corner[i];
-                for (long i = 0; i < g; i++) out.grad_g[i] += c_grad_g[i];
+                for (int64_t i = 0; i < reach * order * 36; i++) out.band[k0 * order * 36 + i] += c_band[i];
+                for (int64_t i = 0; i < reach * 6; i++) out.grad[k0 * 6 + i] += c_grad[i];
+                for (int64_t i = 0; i < reach * 6 * (int64_t)g; i++) out.border[k0 * 6 * g + i] += c_border[i];
+                for (int64_t i = 0; i < (int64_t)g * g; i++) out.corner[i] += c_corner[i];
+                for (int64_t i = 0; i < g; i++) out.grad_g[i] += c_grad_g[i];
             }
         }
         if (copies != NULL)

@@ -11,48 +11,48 @@
 #include "_native_common.h"
 
 /* out (Q, C) = sum_j weights[q, j] values[stencil[q, j]] over the four samples j, values (N, C). */
-int torchspline_lagrange4(long queries, long columns, long samples, const long *stencil, const double *weights, const double *values,
+int torchspline_lagrange4(int64_t queries, int64_t columns, int64_t samples, const int64_t *stencil, const double *weights, const double *values,
                           double *out) {
-    for (long i = 0; i < 4 * queries; i++)
+    for (int64_t i = 0; i < 4 * queries; i++)
         if (stencil[i] < 0 || stencil[i] >= samples) return 1;
-    for (long q = 0; q < queries; q++) {
-        const long *s = stencil + 4 * q;
+    for (int64_t q = 0; q < queries; q++) {
+        const int64_t *s = stencil + 4 * q;
         const double *w = weights + 4 * q;
         const double *v0 = values + s[0] * columns, *v1 = values + s[1] * columns, *v2 = values + s[2] * columns, *v3 = values + s[3] * columns;
         double *o = out + q * columns;
-        for (long c = 0; c < columns; c++) o[c] = ((w[0] * v0[c] + w[1] * v1[c]) + w[2] * v2[c]) + w[3] * v3[c];
+        for (int64_t c = 0; c < columns; c++) o[c] = ((w[0] * v0[c] + w[1] * v1[c]) + w[2] * v2[c]) + w[3] * v3[c];
     }
     return 0;
 }
 
 /* out[k] = in[0] in[1] ... in[k] for row-major 3 x 3 matrices in (N, 3, 3). */
-int torchspline_prefix_products3(long count, const double *in, double *out) {
+int torchspline_prefix_products3(int64_t count, const double *in, double *out) {
     if (count <= 0) return 0;
     for (int i = 0; i < 9; i++) out[i] = in[i];
-    for (long k = 1; k < count; k++) mul33(out + 9 * (k - 1), in + 9 * k, out + 9 * k);
+    for (int64_t k = 1; k < count; k++) mul33(out + 9 * (k - 1), in + 9 * k, out + 9 * k);
     return 0;
 }
 
 /* out (Q, C) = h00 p[i] + h10 h v[i] + h01 p[i + 1] + h11 h v[i + 1] with i = interval[q], the basis
  * (4, Q) and the interval lengths h (Q), position and velocity (N, C). */
-int torchspline_hermite(long queries, long columns, long samples, const long *interval, const double *basis, const double *h,
+int torchspline_hermite(int64_t queries, int64_t columns, int64_t samples, const int64_t *interval, const double *basis, const double *h,
                         const double *position, const double *velocity, double *out) {
-    for (long q = 0; q < queries; q++)
+    for (int64_t q = 0; q < queries; q++)
         if (interval[q] < 0 || interval[q] + 1 >= samples) return 1;
-    for (long q = 0; q < queries; q++) {
-        const long i = interval[q];
+    for (int64_t q = 0; q < queries; q++) {
+        const int64_t i = interval[q];
         const double h00 = basis[q], h10 = basis[queries + q] * h[q], h01 = basis[2 * queries + q], h11 = basis[3 * queries + q] * h[q];
         const double *p0 = position + i * columns, *p1 = p0 + columns, *v0 = velocity + i * columns, *v1 = v0 + columns;
         double *o = out + q * columns;
-        for (long c = 0; c < columns; c++) o[c] = ((h00 * p0[c] + h10 * v0[c]) + h01 * p1[c]) + h11 * v1[c];
+        for (int64_t c = 0; c < columns; c++) o[c] = ((h00 * p0[c] + h10 * v0[c]) + h01 * p1[c]) + h11 * v1[c];
     }
     return 0;
 }
 
 /* exp([w]x) (N, 3, 3) of rotation vectors w (N, 3) and, with jacobian not NULL, the right Jacobian
  * J_r(w) (N, 3, 3), from one set of coefficients. */
-int torchspline_so3_exp(long count, const double *omega, double *rotation, double *jacobian) {
-    for (long k = 0; k < count; k++) {
+int torchspline_so3_exp(int64_t count, const double *omega, double *rotation, double *jacobian) {
+    for (int64_t k = 0; k < count; k++) {
         const double *w = omega + 3 * k;
         const double theta2 = w[0] * w[0] + w[1] * w[1] + w[2] * w[2];
         double a, b, c;
