@@ -19,6 +19,9 @@ def test_compiled_equals_eager(cls, backend, monkeypatch):
     # AOTAutograd only, its forward and backward graphs without inductor's code generation (seconds,
     # against 1.4 min more through inductor).
     if backend != "inductor":
+        import torch._functorch.config as functorch_config
+
+        functorch_config.donated_buffer = False  # as spline._compile sets it
         kernel = torch.compile(spline_module._EAGER["lie"], dynamic=True, backend=backend)
         monkeypatch.setitem(spline_module._COMPILED, "lie", kernel)
     spline = cls.from_poses(random_walk_poses(12, seed=1), dt=0.1)
@@ -34,16 +37,23 @@ def test_compiled_equals_eager(cls, backend, monkeypatch):
     eager_out, eager_grad = run()
     with compiled_kernels():
         compiled_out, compiled_grad = run()
+        # A second backward through the same graph (retain_graph, as the implicit gradients' Hessian-
+        # vector products): inductor's donated buffers refused it.
+        spline.zero_grad()
+        loss = torch.cat([o.flatten(-2) if o.ndim == 3 else o for o in spline.evaluate(t, derivatives=2)], -1).sin().sum()
+        loss.backward(retain_graph=True)
+        loss.backward()
+        assert torch.allclose(spline.control_tangent.grad, 2 * eager_grad, atol=2e-9)
     for a, b in zip(eager_out, compiled_out):
         assert torch.allclose(a, b, atol=1e-10)
     assert torch.allclose(eager_grad, compiled_grad, atol=1e-9)
     # Leaving the block restores the eager kernels.
-    assert spline_module._KERNELS == spline_module._EAGER
+    assert spline_module._kernel("lie") is spline_module._EAGER["lie"]
 
 
 def _kernel_calls(evaluate) -> dict[str, tuple]:
-    """The arguments ``evaluate()`` passes to each spline kernel (``spline._KERNELS``), by name."""
-    calls, saved = {}, dict(spline_module._KERNELS)
+    """The arguments ``evaluate()`` passes to each (eager) spline kernel (``spline._EAGER``), by name."""
+    calls, saved = {}, dict(spline_module._EAGER)
 
     def recorder(name):
         def record(*arguments):
@@ -53,10 +63,10 @@ def _kernel_calls(evaluate) -> dict[str, tuple]:
         return record
 
     try:
-        spline_module._KERNELS.update({name: recorder(name) for name in saved})
+        spline_module._EAGER.update({name: recorder(name) for name in saved})
         evaluate()
     finally:
-        spline_module._KERNELS.update(saved)
+        spline_module._EAGER.update(saved)
     return calls
 
 
@@ -84,3 +94,71 @@ def test_the_kernels_compile_to_one_graph(cls):
         torch._dynamo.reset()
         reasons = [reason.reason.splitlines()[0] for reason in explanation.break_reasons]
         assert (explanation.graph_count, explanation.graph_break_count) == (1, 0), (name, reasons)
+
+
+def test_the_switch_holds_for_its_own_blocks_threads_and_order_of_exits():
+    # A global dict, saved and restored per instance, leaked the compiled kernels to the whole process:
+    # blocks that ended out of order, one instance entered twice, another thread's block. No kernel is
+    # called here, so nothing compiles.
+    import contextlib
+    import threading
+
+    def compiled() -> bool:
+        return spline_module._compiled_active()
+
+    with contextlib.ExitStack() as stack:
+        a, b = compiled_kernels(), compiled_kernels()
+        stack.enter_context(a)
+        stack.enter_context(b)
+        a.__exit__(None, None, None)  # a ends first: b's block is still open
+        stack.pop_all()
+        assert compiled()
+        b.__exit__(None, None, None)
+    assert not compiled()
+    fast = compiled_kernels()
+    with fast:
+        with fast:
+            assert compiled()
+        with compiled_kernels(enabled=False):
+            assert not compiled()
+        assert compiled()
+    assert not compiled()
+    seen, inside, release = [], threading.Event(), threading.Event()
+
+    def worker() -> None:
+        with compiled_kernels():
+            inside.set()
+            release.wait(10)
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    inside.wait(10)
+    seen.append(compiled())  # this thread opened no block while the other's is open
+    release.set()
+    thread.join()
+    assert seen == [False] and not compiled()
+    assert spline_module._kernel("lie") is spline_module._EAGER["lie"]
+
+
+def test_the_number_of_control_poses_does_not_recompile(monkeypatch):
+    # torch.take_along_dim in the gather guarded K: every number of control poses compiled a graph of
+    # its own (93 s each through inductor) until dynamo's recompile limit of 8 sent the rest to eager.
+    # Counted through aot_eager, which has inductor's guards without its code generation (seconds).
+    import torch._dynamo.testing
+
+    counter = torch._dynamo.testing.CompileCounterWithBackend("aot_eager")
+    monkeypatch.setitem(spline_module._COMPILED, "lie", torch.compile(spline_module._EAGER["lie"], dynamic=True, backend=counter))
+    graphs = []
+    for knots in (12, 13, 17):
+        spline = SE3Spline.from_poses(random_walk_poses(knots, seed=knots), dt=0.1)
+        start, end = spline.time_range
+        t = torch.linspace(start, end, 200, dtype=torch.float64)
+        with torch.no_grad():
+            eager = spline.evaluate(t, derivatives=2)
+            with compiled_kernels():
+                compiled = spline.evaluate(t, derivatives=2)
+        graphs.append(counter.frame_count)
+        for a, b in zip(eager, compiled):
+            assert torch.allclose(a, b, atol=1e-10)
+    torch._dynamo.reset()
+    assert graphs[1] == graphs[2] == graphs[0] > 0, graphs

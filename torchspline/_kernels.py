@@ -16,6 +16,8 @@ with A_j = exp(lambda_j d_j) and w_0 = dw_0 = 0: O(order) work per query.
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from . import _soa
@@ -37,11 +39,15 @@ def gather(data: torch.Tensor, index: torch.Tensor, trailing: int) -> torch.Tens
         ``(*broadcast(B, Bt), M, *E)``.
     """
     batch_data = data.shape[: data.ndim - 1 - trailing]
-    batch_index = index.shape[:-1]
-    batch = broadcast_shapes(batch_data, batch_index)
-    src = data.reshape(*([1] * (len(batch) - len(batch_data))), *data.shape)
-    idx = index.reshape(*([1] * (len(batch) - len(batch_index))), *index.shape, *([1] * trailing))
-    return torch.take_along_dim(src, idx, dim=len(batch))
+    batch = broadcast_shapes(batch_data, index.shape[:-1])
+    knots, tail = data.shape[len(batch_data)], data.shape[len(batch_data) + 1 :]
+    # One index_select on the flattened batch: torch.take_along_dim guarded K under torch.compile, so
+    # that every number of control poses compiled a graph of its own (93 s each through inductor on the
+    # 2-core VM) until dynamo's recompile limit sent the rest to eager; eager takes the same time.
+    rows = data.expand(*batch, knots, *tail).reshape(-1, *tail)
+    idx = index.expand(*batch, index.shape[-1])
+    offset = (torch.arange(math.prod(batch), device=index.device) * knots).reshape(*batch, 1)
+    return rows.index_select(0, (idx + offset).reshape(-1)).reshape(*batch, index.shape[-1], *tail)
 
 
 def locate(x: torch.Tensor, num_segments: int) -> tuple[torch.Tensor, torch.Tensor]:

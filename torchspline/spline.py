@@ -28,6 +28,7 @@ turns; ``recenter_()`` folds them into the references between solver steps.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import math
 import platform
 from collections.abc import Callable, Iterator
@@ -106,11 +107,44 @@ class RdEvaluation(NamedTuple):
     second_derivative: torch.Tensor | None = None
 
 
-_KERNELS: dict[str, Callable[..., object]] = {"lie": _kernels.evaluate_lie, "rd": _kernels.evaluate_rd}
-_EAGER = dict(_KERNELS)
+_EAGER: dict[str, Callable[..., object]] = {"lie": _kernels.evaluate_lie, "rd": _kernels.evaluate_rd}
 
 _EPSILON = torch.finfo(torch.float64).eps
 _COMPILED: dict[str, Callable[..., object]] = {}
+
+# The compiled_kernels() blocks open in this thread (or task), innermost last: one entry per block, so
+# that blocks which end out of order (an ExitStack, generators), threads and one instance entered twice
+# each get their own kernels back. A global dict saved and restored per instance leaked the compiled
+# kernels to the whole process in each of those cases.
+_BLOCKS: contextvars.ContextVar[tuple[_Block, ...]] = contextvars.ContextVar("torchspline_compiled_kernels", default=())
+
+
+class _Block:
+    def __init__(self, enabled: bool) -> None:
+        self.enabled = enabled
+
+
+def _compiled_active() -> bool:
+    """Whether the innermost compiled_kernels() block open here compiles."""
+    blocks = _BLOCKS.get()
+    return bool(blocks) and blocks[-1].enabled
+
+
+def _kernel(name: str) -> Callable[..., object]:
+    """The kernel ``name`` ("lie", "rd") that the compiled_kernels() blocks open here select."""
+    return _COMPILED[name] if _compiled_active() else _EAGER[name]
+
+
+def _compile(eager: Callable[..., object]) -> Callable[..., object]:
+    """``eager`` through torch.compile, with torch's donated buffers off for the process: by default a
+    compiled backward reuses the forward's saved tensors, and a second backward (retain_graph,
+    create_graph: the implicit gradients' Hessian-vector products) raised where the eager kernel gives
+    it. The setting is read when a graph compiles and again at each backward (a graph compiled without
+    donated buffers still raised while it was on), so it cannot be scoped to the kernels' own calls."""
+    import torch._functorch.config as functorch_config
+
+    functorch_config.donated_buffer = False
+    return torch.compile(eager, dynamic=True, options=_compile_options())
 
 
 def _compile_options() -> dict[str, object]:
@@ -127,8 +161,17 @@ class compiled_kernels:
 
     The eager kernels always work and are the default; compiled ones fuse the per-query arithmetic
     into one loop and are many times faster on large query batches (``docs/benchmarks.md``). The first
-    evaluation per order, dtype and number of derivatives compiles, which takes tens of seconds; later
-    ones reuse the compiled code. Gradients flow through compiled kernels as through eager ones.
+    evaluation per order, dtype, number of derivatives, number of control poses, number of batch dims
+    and grad mode compiles, which takes tens of seconds to minutes (the query count is dynamic; the
+    control poses' count is not, as the gather guards it); later ones reuse the compiled code. After 8
+    graphs of one kernel (torch._dynamo's recompile limit) new shapes run eager, with the same values.
+    Gradients flow through compiled kernels as through eager ones, a second backward included: the
+    first block that compiles turns torch's donated buffers off for the process
+    (``torch._functorch.config.donated_buffer = False``, a memory saving of compiled backward passes
+    that refuses a second backward).
+
+    The setting holds for the thread (or asyncio task) that opened the block, for as long as that block
+    is open; blocks may nest, end out of order, and be opened again by the same instance.
 
     Args:
         enabled: False runs the eager kernels inside the block (e.g. to compare).
@@ -143,18 +186,21 @@ class compiled_kernels:
 
     def __init__(self, enabled: bool = True) -> None:
         self.enabled = enabled
-        self._saved: dict[str, Callable[..., object]] = {}
+        self._blocks: list[_Block] = []  # this instance's open blocks (it may be entered again inside one)
 
     def __enter__(self) -> compiled_kernels:
-        self._saved = dict(_KERNELS)
-        for name, eager in _EAGER.items():
-            if self.enabled and name not in _COMPILED:
-                _COMPILED[name] = torch.compile(eager, dynamic=True, options=_compile_options())
-            _KERNELS[name] = _COMPILED[name] if self.enabled else eager
+        if self.enabled:
+            for name, eager in _EAGER.items():
+                if name not in _COMPILED:
+                    _COMPILED[name] = _compile(eager)
+        block = _Block(self.enabled)
+        self._blocks.append(block)
+        _BLOCKS.set((*_BLOCKS.get(), block))
         return self
 
     def __exit__(self, *exc: object) -> None:
-        _KERNELS.update(self._saved)
+        block = self._blocks.pop()
+        _BLOCKS.set(tuple(b for b in _BLOCKS.get() if b is not block))
 
 
 def _check_derivatives(derivatives: int) -> None:
@@ -400,10 +446,10 @@ class _LieSpline(_UniformSpline):
         relative_k = self.relative_tangents(rotation_k, position_k)
         arguments = (x.to(rotation_k.device), rotation_k, position_k, relative_k, blending_rows(self.order, True), self.dt, derivatives)
         outputs = None
-        if self.kernel_kind == "se3" and _KERNELS["lie"] is _EAGER["lie"]:  # compiled_kernels() keep their loop
+        if self.kernel_kind == "se3" and not _compiled_active():  # compiled_kernels() keep their loop
             outputs = _native.se3_evaluate(*arguments)  # None where the C loop does not apply
         if outputs is None:
-            outputs = _KERNELS["lie"](self.kernel_kind, *arguments)
+            outputs = _kernel("lie")(self.kernel_kind, *arguments)
         return SplineEvaluation(*outputs)
 
     def evaluate_local(
@@ -457,7 +503,7 @@ class _LieSpline(_UniformSpline):
             relative.append(step)
         # The kernel evaluates each query as a one-segment spline: its first control pose and relative vectors.
         order_dims = (*rotation.shape[:-2], self.order)
-        outputs = _KERNELS["lie"](
+        outputs = _kernel("lie")(
             self.kernel_kind,
             u.unsqueeze(-1),
             rotation.unsqueeze(-3).expand(*order_dims, 3, 3),
@@ -707,7 +753,7 @@ class RdSpline(_UniformSpline):
         _check_derivatives(derivatives)
         x = self.normalised_time(t).to(self.control_points.device)
         rows = blending_rows(self.order, False)
-        return RdEvaluation(*_KERNELS["rd"](x, self.control_points, rows, self.dt, derivatives))
+        return RdEvaluation(*_kernel("rd")(x, self.control_points, rows, self.dt, derivatives))
 
     def basis_weights(self, t: torch.Tensor | list[float], derivative: int = 0) -> torch.Tensor:
         """The weights ``w`` ``(..., M, K)`` with ``value = w @ control_points`` at times ``t`` (as for
@@ -728,7 +774,7 @@ class RdSpline(_UniformSpline):
         _check_derivatives(derivative)
         x = self.normalised_time(t).to(self.control_points.device)
         eye = torch.eye(self.num_knots, dtype=self.control_points.dtype, device=self.control_points.device)
-        return _KERNELS["rd"](x, eye, blending_rows(self.order, False), self.dt, derivative)[derivative]
+        return _kernel("rd")(x, eye, blending_rows(self.order, False), self.dt, derivative)[derivative]
 
     def forward(self, t: torch.Tensor, derivatives: int = 0) -> RdEvaluation:
         """Same as :meth:`evaluate`."""
