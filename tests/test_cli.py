@@ -222,7 +222,27 @@ def test_option_values_that_are_not_positive_numbers_are_refused(recording, tmp_
     with pytest.raises(SystemExit) as caught:
         main(calibrate_args(recording, tmp_path / "out.yaml") + [option, value])
     assert caught.value.code == 2
-    assert f"argument {option}: expected a positive finite number, got '{value}'" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"argument {option}: expected a positive finite number, got '{value}'" in err
+    assert len(err.splitlines()) == 1, err  # one line, as for every bad input (argparse added its usage block)
+
+
+def test_outputs_are_checked_as_the_writers_see_them(recording, tmp_path, capsys):
+    # A symbolic link is replaced, not followed: one to a missing folder is a valid output (it was
+    # refused as "the folder . does not exist"); a device is refused, not replaced by a regular file.
+    from torchspline.cli import _check_outputs
+
+    inputs = [recording / "imu0.csv"]
+    dangling = tmp_path / "dangling.yaml"
+    dangling.symlink_to(tmp_path / "missing" / "x.yaml")
+    _check_outputs(inputs, [dangling])
+    for device in ("/dev/stdout", "/dev/null"):
+        with pytest.raises(ValueError, match="is a device or another special file"):
+            _check_outputs(inputs, [device])
+    link_to_input = tmp_path / "link.csv"
+    link_to_input.symlink_to(recording / "imu0.csv")
+    with pytest.raises(ValueError, match="is also an input"):
+        _check_outputs(inputs, [link_to_input])
 
 
 def test_knots_finer_than_a_millisecond_are_refused(recording, tmp_path, capsys):

@@ -137,6 +137,21 @@ def test_the_switch_holds_for_its_own_blocks_threads_and_order_of_exits():
     release.set()
     thread.join()
     assert seen == [False] and not compiled()
+    # One instance open in two threads at once: each thread's exit closes its own block.
+    shared, both_inside, after = compiled_kernels(), threading.Barrier(2), {}
+
+    def user(name: str) -> None:
+        with shared:
+            both_inside.wait(10)
+        both_inside.wait(10)
+        after[name] = compiled()
+
+    threads = [threading.Thread(target=user, args=(name,)) for name in "ab"]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert after == {"a": False, "b": False}
     assert spline_module._kernel("lie") is spline_module._EAGER["lie"]
 
 
@@ -162,3 +177,19 @@ def test_the_number_of_control_poses_does_not_recompile(monkeypatch):
             assert torch.allclose(a, b, atol=1e-10)
     torch._dynamo.reset()
     assert graphs[1] == graphs[2] == graphs[0] > 0, graphs
+
+
+@pytest.mark.parametrize(
+    "data_batch, index_batch", [((), ()), ((), (512, 3)), ((1,), (3,)), ((2, 3), ()), ((2, 1), (1, 3)), ((4,), (2, 4)), ((2,), (2,))]
+)
+def test_the_gather_broadcasts_as_take_along_dim(data_batch, index_batch):
+    # The index_select gather (no recompiles per K under torch.compile) against take_along_dim; the data is
+    # offset, not expanded (expanded, an unbatched spline was copied once per row of a (512, 32) query).
+    from torchspline._kernels import gather
+
+    data = torch.randn(*data_batch, 7, 3, 2, dtype=torch.float64)
+    index = torch.randint(0, 7, (*index_batch, 5))
+    batch = torch.broadcast_shapes(data_batch, index_batch)
+    expected = torch.take_along_dim(data.expand(*batch, 7, 3, 2), index.expand(*batch, 5)[..., None, None], dim=len(batch))
+    assert torch.equal(gather(data, index, 2), expected)
+    assert gather(data, index[..., :0], 2).shape == (*batch, 0, 3, 2)

@@ -630,3 +630,16 @@ def test_readings_in_g_are_refused_by_the_gravity_they_give():
     in_g = s.imu_data.accelerometer / 9.80665
     with pytest.raises(InitialisationError, match=r"expected gravity of about 9\.80665 m/s\^2 .*got 1\.0\d"):
         initialise_camera_imu(s.observations, s.rig.camera, s.imu_data.t_s, s.imu_data.gyroscope, in_g, knot_spacing_s=0.4)
+
+
+@pytest.mark.parametrize("shift", [0.3, 8.0, 12.0, 15.0])
+def test_offsets_longer_than_the_signals_are_found_within_max_offset_s(shift):
+    # The lags were capped at the longer signal's span (10 s) instead of the distance of the far ends:
+    # a 12 s offset came back as 7.0 s without a word, and 15 s as "peaks at the edge".
+    t = torch.arange(0.0, 10.0, 0.005, dtype=F64)
+
+    def signal(s: torch.Tensor) -> torch.Tensor:
+        return torch.sin(1.3 * s) + 0.5 * torch.sin(3.7 * s + 0.4) + torch.exp(-((s - 4.0) ** 2) / 0.05)
+
+    found = estimate_time_offset(t, signal(t), t + shift, signal(t), max_offset_s=20.0)
+    assert found == pytest.approx(shift, abs=1e-3)

@@ -122,6 +122,21 @@ def test_lbfgs_that_runs_out_of_evaluations_has_not_converged():
         x.copy_(torch.tensor([-3.0, 3.0], dtype=F64))
     long = minimize_lbfgs(rosenbrock, [x], max_iterations=200, max_evaluations=1000)
     assert long.converged and long.cost[-1] < 1e-12 and torch.allclose(x.detach(), torch.ones(2, dtype=F64), atol=1e-6)
+    # torch tests the budget before the gradient: a run that stopped on the budget with its gradient
+    # within tolerance has converged (the review's trial 2: 8 iterations, gradient 2.0e-6 <= 1e-5).
+    torch.manual_seed(0)
+    for _trial in range(3):  # the review loop's draws up to its trial 2
+        q = torch.randn(3, 3, dtype=F64)
+        a, b = q @ q.T + 0.1 * torch.eye(3, dtype=F64), torch.randn(3, dtype=F64)
+        torch.randn(3, dtype=F64)
+    y = torch.nn.Parameter(torch.randn(3, dtype=F64, generator=torch.Generator().manual_seed(2)))
+
+    def quartic() -> torch.Tensor:
+        return 0.5 * y @ a @ y - b @ y + 0.25 * (y**4).sum()
+
+    result = minimize_lbfgs(quartic, [y], max_iterations=100, max_evaluations=10, tolerance_grad=1e-5, tolerance_change=0)
+    gradient = torch.autograd.grad(quartic(), y)[0].abs().max().item()
+    assert gradient <= 1e-5 and result.converged and "tolerance_grad" in result.reason, (gradient, result.reason)
 
 
 def test_a_prior_term_that_never_evaluates_the_trajectory():

@@ -41,13 +41,15 @@ def gather(data: torch.Tensor, index: torch.Tensor, trailing: int) -> torch.Tens
     batch_data = data.shape[: data.ndim - 1 - trailing]
     batch = broadcast_shapes(batch_data, index.shape[:-1])
     knots, tail = data.shape[len(batch_data)], data.shape[len(batch_data) + 1 :]
-    # One index_select on the flattened batch: torch.take_along_dim guarded K under torch.compile, so
-    # that every number of control poses compiled a graph of its own (93 s each through inductor on the
-    # 2-core VM) until dynamo's recompile limit sent the rest to eager; eager takes the same time.
-    rows = data.expand(*batch, knots, *tail).reshape(-1, *tail)
-    idx = index.expand(*batch, index.shape[-1])
-    offset = (torch.arange(math.prod(batch), device=index.device) * knots).reshape(*batch, 1)
-    return rows.index_select(0, (idx + offset).reshape(-1)).reshape(*batch, index.shape[-1], *tail)
+    # One index_select on the data's own rows, each index moved to its batch element's block (the
+    # offsets broadcast, the data is never expanded: expanded, an unbatched spline was copied once per
+    # row of a (512, 32) query). torch.take_along_dim guarded K under torch.compile, so that every number
+    # of control poses compiled a graph of its own (93 s each through inductor on the 2-core VM) until
+    # dynamo's recompile limit sent the rest to eager.
+    rows = data.reshape(-1, *tail)
+    offset = (torch.arange(math.prod(batch_data), device=index.device) * knots).reshape(*batch_data, 1)
+    flat = (index + offset).expand(*batch, index.shape[-1]).reshape(-1)
+    return rows.index_select(0, flat).reshape(*batch, index.shape[-1], *tail)
 
 
 def locate(x: torch.Tensor, num_segments: int) -> tuple[torch.Tensor, torch.Tensor]:

@@ -30,6 +30,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NoReturn
 
 import torch
 
@@ -68,15 +69,20 @@ def _check_outputs(
 
     written: dict[Path, str] = {}
     for path in [p for p in (*outputs, *figures) if p is not None]:
-        resolved = Path(path).resolve()
+        # As the writers see it: the name in its folder (a symbolic link is replaced, not followed).
+        resolved = Path(os.path.abspath(path))
         if resolved.is_dir():
             raise ValueError(f"{path}: is a folder; expected the name of an output file")
+        if (resolved.exists() and not resolved.is_file()) or resolved.is_relative_to("/dev"):
+            raise ValueError(f"{path}: is a device or another special file; expected the name of a regular output file")
         if not resolved.parent.is_dir():
             raise ValueError(f"{path}: the folder {Path(path).parent} does not exist")
         if not os.access(resolved.parent, os.W_OK):
             raise ValueError(f"{path}: the folder {Path(path).parent} is not writable")
         for source in [p for p in inputs if p is not None]:
-            if resolved == Path(source).resolve():
+            if resolved == Path(os.path.abspath(source)) or (
+                resolved.exists() and os.path.exists(source) and os.path.samefile(resolved, source)
+            ):
                 raise ValueError(f"{path}: is also an input ({source}); expected an output that does not replace an input")
         if resolved in written:
             raise ValueError(f"{path}: names the same file as {written[resolved]}; expected a file of its own for each output")
@@ -425,9 +431,16 @@ def demo(args: argparse.Namespace) -> int:
     return run_demo(Path(args.output))
 
 
+class _OneLineErrors(argparse.ArgumentParser):
+    """Bad options end as every bad input does: exit status 2 and one line (``--help`` has the usage)."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="torchspline", description="Continuous-time visual-inertial calibration (Spline Fusion).")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _OneLineErrors(prog="torchspline", description="Continuous-time visual-inertial calibration (Spline Fusion).")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_OneLineErrors)
     cal = sub.add_parser("calibrate", help="calibrate a camera to an IMU from target corners and IMU readings")
     cal.add_argument("--imu", required=True, help="IMU csv, EuRoC layout (plain or gzip)")
     cal.add_argument("--corners", required=True, help="target corner csv (plain or gzip)")

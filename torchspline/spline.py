@@ -120,8 +120,8 @@ _BLOCKS: contextvars.ContextVar[tuple[_Block, ...]] = contextvars.ContextVar("to
 
 
 class _Block:
-    def __init__(self, enabled: bool) -> None:
-        self.enabled = enabled
+    def __init__(self, owner: compiled_kernels, enabled: bool) -> None:
+        self.owner, self.enabled = owner, enabled
 
 
 def _compiled_active() -> bool:
@@ -186,21 +186,20 @@ class compiled_kernels:
 
     def __init__(self, enabled: bool = True) -> None:
         self.enabled = enabled
-        self._blocks: list[_Block] = []  # this instance's open blocks (it may be entered again inside one)
 
     def __enter__(self) -> compiled_kernels:
         if self.enabled:
             for name, eager in _EAGER.items():
                 if name not in _COMPILED:
                     _COMPILED[name] = _compile(eager)
-        block = _Block(self.enabled)
-        self._blocks.append(block)
-        _BLOCKS.set((*_BLOCKS.get(), block))
+        _BLOCKS.set((*_BLOCKS.get(), _Block(self, self.enabled)))
         return self
 
     def __exit__(self, *exc: object) -> None:
-        block = self._blocks.pop()
-        _BLOCKS.set(tuple(b for b in _BLOCKS.get() if b is not block))
+        # This instance's innermost block in this thread or task (one instance may be open in several).
+        blocks = _BLOCKS.get()
+        last = max(i for i, b in enumerate(blocks) if b.owner is self)
+        _BLOCKS.set(blocks[:last] + blocks[last + 1 :])
 
 
 def _check_derivatives(derivatives: int) -> None:

@@ -513,9 +513,10 @@ def estimate_time_offset(
     # the window came back as the best wrong lag inside it (a simulated 20 s dance: +1.5 s as -0.30 s,
     # then a rotation 173 deg off; EuRoC imu_april shifted 2 s: +0.22 s, 136 deg). A much better peak
     # beyond max_offset_s is now refused.
-    # Lags beyond the longer span leave no overlap: a larger max_offset_s adds nothing but memory (1e9 s
-    # asked for terabytes).
-    wide = max(float(t_a[-1] - t_a[0]), float(t_b[-1] - t_b[0]))
+    # Lags beyond the distance of the signals' far ends leave no overlap: a larger max_offset_s adds
+    # nothing but memory (1e9 s asked for terabytes).
+    reach = max(abs(float(t_b[-1] - t_a[0])), abs(float(t_a[-1] - t_b[0])))
+    wide = max(min(max_offset_s, reach), float(t_a[-1] - t_a[0]), float(t_b[-1] - t_b[0]))
     lags, inner = int(round(wide / resolution_s)), int(round(min(max_offset_s, wide) / resolution_s))
     # Only b within the widest lag of a's span can meet a.
     start, end = float(t_a[0]) - wide, float(t_a[-1]) + wide

@@ -73,8 +73,11 @@ def minimize_lbfgs(
 
     try:
         optimizer.step(closure)
-        with torch.no_grad():
-            final = float(objective())
+        with torch.enable_grad():
+            loss = objective()
+            gradients = torch.autograd.grad(loss, params, allow_unused=True) if loss.requires_grad else [None] * len(params)
+        final = float(loss.detach())
+        largest = max((float(g.abs().max()) for g in gradients if g is not None and g.numel()), default=0.0)
     except (TorchsplineError, IndexError) as error:
         # IndexError: torch's strong-Wolfe search fails that way when the cost turns non-finite.
         final, why = float("nan"), f"{type(error).__name__}: {error}"
@@ -91,8 +94,12 @@ def minimize_lbfgs(
         return result
     result.cost.append(final)
     # torch stops on the evaluation budget as silently as on a tolerance (Rosenbrock from (-3, 3): 23 of
-    # 30 iterations, 37 evaluations, a gradient of 2.4 reported as converged).
-    if result.iterations >= max_iterations:
+    # 30 iterations, 37 evaluations, a gradient of 2.4 reported as converged), and it tests the budget
+    # first: the final gradient decides where it is within tolerance.
+    if largest <= tolerance_grad:
+        result.converged = True
+        result.reason = f"converged (largest gradient entry {largest:.2g} <= tolerance_grad)"
+    elif result.iterations >= max_iterations:
         result.reason = f"reached max_iterations = {max_iterations}"
     elif int(state.get("func_evals", 0)) >= max_evaluations:
         result.reason = f"reached max_evaluations = {max_evaluations} (objective evaluations of the line search)"
