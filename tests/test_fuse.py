@@ -103,6 +103,24 @@ def test_fuse_tracks_rolling_against_global_shutter_model_with_wrong_matches():
     assert rejected_good[True] < 0.01 and rejected_good[False] < 0.02
 
 
+def test_a_track_whose_reference_is_a_tracking_error_keeps_its_good_observations():
+    # A rejected reference rejected its whole track: 15 corrupted first observations took their tracks'
+    # good observations out of the fusion (before the trajectory) or had them counted as rejected (286
+    # of 3051 against 15 errors). Now such a track is anchored on its earliest consistent observation.
+    scenario = tracks_scenario(duration_s=3.0, seed=0, landmarks=250)
+    tracks = scenario.observations
+    seen = torch.bincount(tracks.landmark, minlength=tracks.reference_t_cam_s.shape[0])
+    late = ((tracks.reference_t_cam_s > 0.6) & (seen >= 8)).nonzero().squeeze(-1)[:15]
+    corrupted = tracks.reference_pixels.clone()
+    corrupted[late] += torch.tensor([40.0, -30.0], dtype=F64)
+    bad = dataclasses.replace(tracks, reference_pixels=corrupted)
+    fusion = fuse_tracks(scenario.imu_data, bad, scenario.rig, scenario.imu.noise)
+    theirs = torch.isin(tracks.landmark[fusion.observation_index], late)
+    assert int(theirs.sum()) >= int(seen[late].sum()) - 2 * len(late)  # all but the new references
+    assert float(fusion.inlier[theirs].float().mean()) > 0.95
+    assert int((~fusion.inlier).sum()) < 30
+
+
 def test_fuse_tracks_leaves_out_imu_samples_masked_absent():
     # Nonsense in every 7th IMU sample, masked absent: the fusion of the samples without them (its gate,
     # initialisation and solves all see the same samples).
@@ -226,20 +244,23 @@ def test_tracks_referenced_before_the_trajectory_are_anchored_inside_it():
     # Landmark 0: referenced at 0.0 s, outside (0.3, 2.0); observed at 0.1 (outside), 0.5 and 0.4 s.
     # Landmark 1: referenced inside, at 0.6 s. Landmark 2: referenced outside, observed outside only.
     # Landmark 3: referenced outside, its earliest inside observation (0.7 s) failed the gate, so 0.9 s.
-    t = torch.tensor([0.1, 0.5, 0.4, 0.8, 2.5, 0.7, 0.9, 1.1], dtype=F64)
-    landmark = torch.tensor([0, 0, 0, 1, 2, 3, 3, 3])
-    pixels = torch.arange(16, dtype=F64).reshape(8, 2) + 100.0
-    reference_t = torch.tensor([0.0, 0.6, 0.2, 0.05], dtype=F64)
-    reference_pixels = torch.full((4, 2), 50.0, dtype=F64)
+    # Landmark 4: referenced inside (0.5 s) but its reference failed the gate: anchored on 1.2 s, its
+    # earliest consistent observation (with the reference, every observation of it was lost).
+    t = torch.tensor([0.1, 0.5, 0.4, 0.8, 2.5, 0.7, 0.9, 1.1, 1.3, 1.2], dtype=F64)
+    landmark = torch.tensor([0, 0, 0, 1, 2, 3, 3, 3, 4, 4])
+    pixels = torch.arange(20, dtype=F64).reshape(10, 2) + 100.0
+    reference_t = torch.tensor([0.0, 0.6, 0.2, 0.05, 0.5], dtype=F64)
+    reference_pixels = torch.full((5, 2), 50.0, dtype=F64)
     tracks = FeatureTracks(t, pixels, landmark, reference_t, reference_pixels)
-    consistent = torch.tensor([True, True, True, True, True, False, True, True])
-    anchored, inside = _anchored_inside(tracks, consistent, rig, 0.3, 2.0)
-    assert anchored.reference_t_cam_s.tolist() == [0.4, 0.6, 0.2, 0.9]
+    consistent = torch.tensor([True, True, True, True, True, False, True, True, True, True])
+    reference_ok = torch.tensor([True, True, True, True, False])
+    anchored, inside = _anchored_inside(tracks, consistent, reference_ok, rig, 0.3, 2.0)
+    assert anchored.reference_t_cam_s.tolist() == [0.4, 0.6, 0.2, 0.9, 1.2]
     assert torch.equal(anchored.reference_pixels[0], pixels[2]) and torch.equal(anchored.reference_pixels[3], pixels[6])
-    assert torch.equal(anchored.reference_pixels[1], reference_pixels[1])
+    assert torch.equal(anchored.reference_pixels[1], reference_pixels[1]) and torch.equal(anchored.reference_pixels[4], pixels[9])
     # The new references are no longer observations; landmark 2 keeps none; the failed one stays (for the gate).
-    assert inside.tolist() == [False, True, False, True, False, True, False, True]
-    assert tracks.reference_t_cam_s.tolist() == [0.0, 0.6, 0.2, 0.05]  # the input is left as it was
+    assert inside.tolist() == [False, True, False, True, False, True, False, True, True, False]
+    assert tracks.reference_t_cam_s.tolist() == [0.0, 0.6, 0.2, 0.05, 0.5]  # the input is left as it was
 
 
 def test_gate_keeps_frames_whose_observations_mostly_miss():

@@ -139,20 +139,20 @@ def _gated(errors: torch.Tensor, gate_px: float, t_cam_s: torch.Tensor, before: 
 
 @torch.no_grad()
 def _anchored_inside(
-    tracks: FeatureTracks, consistent: torch.Tensor, rig: CameraRig, start: float, end: float
+    tracks: FeatureTracks, consistent: torch.Tensor, reference_ok: torch.Tensor, rig: CameraRig, start: float, end: float
 ) -> tuple[FeatureTracks, torch.Tensor]:
-    """The tracks with every reference inside the IMU time range ``(start, end)``, and which of their
-    observations lie inside it too, bool ``(O,)``.
+    """The tracks with every reference inside the IMU time range ``(start, end)`` and kept by
+    ``reference_ok`` (bool ``(L,)``), and which of their observations lie inside it too, bool ``(O,)``.
 
     A track whose reference is exposed outside the range (a real recording's camera starts with its
-    IMU, and the trajectory begins a little later: every track seen in the first frames) is anchored
-    instead at its earliest observation inside it that ``consistent`` (bool ``(O,)``) keeps; that
-    observation then serves as the reference and not as an observation. A track with none loses its
-    observations."""
+    IMU, and the trajectory begins a little later: every track seen in the first frames), or failed the
+    gate, is anchored instead at its earliest observation inside it that ``consistent`` (bool ``(O,)``)
+    keeps; that observation then serves as the reference and not as an observation. A track with none
+    loses its observations."""
     t_obs = rig.exposure_time(tracks.t_cam_s, tracks.pixels[:, 1])
     t_ref = rig.exposure_time(tracks.reference_t_cam_s, tracks.reference_pixels[:, 1])
     observed = (t_obs > start) & (t_obs < end)
-    anchored = (t_ref > start) & (t_ref < end)
+    anchored = (t_ref > start) & (t_ref < end) & reference_ok
     candidate = (observed & consistent & ~anchored[tracks.landmark]).nonzero().squeeze(-1)
     first = _earliest_rays(tracks.landmark[candidate], t_obs[candidate], t_ref.shape[0])  # into candidate, -1: none
     new_reference = torch.cat([candidate, candidate.new_zeros(1)])[first]  # -1 (none) reads the padding, unused
@@ -238,19 +238,23 @@ def fuse_tracks(
         estimate_line_delay=refine_calibration and rolling_shutter,
     )
     imu = imu.present()
-    consistent = consistent_observations(imu, tracks, rig)
+    own, reference_ok = consistent_observations(imu, tracks, rig, references=True)
     if tracks.mask is not None:
-        consistent &= tracks.mask
+        own &= tracks.mask
+    consistent = own & reference_ok[tracks.landmark]  # the initialisation's rays: a track on a bad reference goes
     screened = dataclasses.replace(tracks, mask=consistent)
     initial = initialise_recording(imu, screened, rig, knot_spacing_s=knot_spacing_s, gravity_magnitude=gravity_magnitude)
     trajectory = copy.deepcopy(initial.trajectory)  # the initialisation stays as it was, for comparison
     start, end = trajectory.time_range
     # Room for the time shift and line delay to move while refined: 2 knot spacings at either end.
     margin = 0.02 + (2 * knot_spacing_s if refine_calibration else 0.0)
-    tracks, inside = _anchored_inside(tracks, consistent, rig, start + margin, end - margin)
+    # A track whose reference failed the gate is anchored on its earliest consistent observation, as one
+    # whose reference lies outside the trajectory (with the reference, its good observations went too:
+    # 15 corrupted first observations took 194 good ones out of the fusion, or had them counted as rejected).
+    tracks, inside = _anchored_inside(tracks, own, reference_ok, rig, start + margin, end - margin)
     selected = inside.nonzero().squeeze(-1)
     used = tracks.select(selected)
-    inlier = consistent[selected]
+    inlier = own[selected]
     keep = (imu.t_s > start + margin) & (imu.t_s < end - margin)
     if not bool(inside.any()) or not bool(keep.any()):
         raise TorchsplineError(

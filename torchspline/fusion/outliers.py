@@ -27,7 +27,8 @@ def consistent_observations(
     *,
     gate_factor: float = 8.0,
     min_gate_px: float = 15.0,
-) -> torch.Tensor:
+    references: bool = False,
+) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
     r"""The observations consistent with their track's neighbours under the gyroscope's rotation.
 
     For consecutive rays :math:`a, b` of a track (references included, in time order) the pixel of
@@ -38,7 +39,8 @@ def consistent_observations(
     rejected when both its pairs are inconsistent, or, at either end of its track, when its one pair is
     and its neighbour's other pair is not (then the end, not the neighbour, is the odd one; a track of
     two inconsistent rays loses its observation). A rejected reference rejects its whole track (the
-    others are parametrised on it). Rays whose exposure lies outside the IMU samples are kept.
+    others are parametrised on it), unless ``references``. Rays whose exposure lies outside the IMU
+    samples are kept.
 
     Args:
         imu: unbatched IMU samples (the gyroscope; its bias matters little over a frame interval); those
@@ -47,9 +49,12 @@ def consistent_observations(
         rig: the camera rig (intrinsics, ``T_cam_imu``, time shift, line delay).
         gate_factor: the gate in medians of the pair distances.
         min_gate_px: the smallest gate, px.
+        references: return the references' verdicts apart, and the observations' own.
 
     Returns:
-        bool ``(O,)``: True for the observations kept (``tracks.mask`` is not consulted).
+        bool ``(O,)``: True for the observations kept (``tracks.mask`` is not consulted); with
+        ``references``, ``(observations (O,), references (L,))``, each observation judged on its own
+        pairs only (a caller can anchor a track whose reference failed on another of its rays).
 
     Raises:
         ShapeError: batched tracks.
@@ -103,4 +108,6 @@ def consistent_observations(
     # A two-ray track whose pair is inconsistent: neither end can be blamed, so its observation goes.
     rejected |= bad_prev & ~has_next & prev_other_bad & ~has_prev[predecessor.clamp(min=0)]
     reference_rejected = rejected[:count]
+    if references:
+        return ~rejected[count:], ~reference_rejected
     return ~rejected[count:] & ~reference_rejected[tracks.landmark]
