@@ -575,3 +575,10 @@ def test_the_magnitude_constrained_gravity_is_the_minimum_on_the_sphere(case):
     found = float(cost(gravity))
     assert found <= lowest + 1e-9 * abs(lowest)
     assert found >= lowest - 1e-3 * abs(lowest)  # the sampled sphere comes close to it
+
+
+def test_a_recording_too_short_for_a_window_says_how_long_it_must_be():
+    # The message gave unrounded bounds (2.1000000000000005 s) and no hint of the length needed.
+    scenario = tracks_scenario(duration_s=1.5, landmarks=60, seed=1)
+    with pytest.raises(TorchsplineError, match=r"between 0\.300 s and 1\.445 s \(1\.145 s; .* at least 2\.35 s of IMU samples\)"):
+        initialise_recording(scenario.imu_data, scenario.observations, scenario.rig, knot_spacing_s=0.1)

@@ -136,7 +136,10 @@ def initialise_recording(
     last = float(imu.t_s[-1]) - 0.05 if end_s is None else float(end_s)
     count = math.floor((last - first - window_s) / step_s + 1e-9) + 1
     if count < 1:
-        raise TorchsplineError(f"no {window_s} s window fits between {first} s and {last} s")
+        raise TorchsplineError(
+            f"no {window_s:g} s window fits between {first:.3f} s and {last:.3f} s ({last - first:.3f} s; by default the IMU's "
+            f"first 0.3 s and last 0.05 s are left out, so a recording needs at least {window_s + 0.35:.2f} s of IMU samples)"
+        )
     starts = [first + k * step_s for k in range(count)]
     if last - (starts[-1] + window_s) > 0.1 * step_s:  # one more window, ending at the end, so the tail is covered
         starts.append(last - window_s)
