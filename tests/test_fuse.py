@@ -163,6 +163,8 @@ def test_fuse_tracks_refines_a_wrong_calibration():
     assert abs(float(fusion.rig.timeshift.detach()) - true_shift) < 1.5e-3
     assert abs(float(fusion.rig.line_delay.detach()) - 3e-5) < 1e-6
     assert ate_mm(scenario, fusion) < 30.0
+    # Refined from under 10 s: said so (a translation 2-21 cm off a true start on 3-5 s came without a word).
+    assert any(w.startswith("T_cam_imu refined from 4.") and "weakly constrained" in w for w in fusion.warnings), fusion.warnings
 
 
 @pytest.fixture(scope="module")

@@ -57,6 +57,10 @@ __all__ = ["TrackFusion", "fuse_tracks", "frame_poses"]
 _CHI2_2_MEDIAN = 2.0 * math.log(2.0)
 
 
+# The shortest trajectory whose refined T_cam_imu comes without a warning, s.
+_REFINE_MIN_S = 10.0
+
+
 @dataclass
 class TrackFusion:
     """What :func:`fuse_tracks` returns.
@@ -98,8 +102,18 @@ class TrackFusion:
     @property
     def warnings(self) -> list[str]:
         """Signs that the fusion may have failed, one line each (empty when there are none): a joint
-        solve that did not converge, initialisation windows that were not solved on their own."""
+        solve that did not converge, initialisation windows that were not solved on their own, a
+        calibration refined from under 10 s."""
         found = [f"joint solve {i + 1} did not converge ({solve.reason})" for i, solve in enumerate(self.solves) if not solve.converged]
+        start, end = self.trajectory.time_range
+        if self.rig.cam_imu_tangent.requires_grad and end - start < _REFINE_MIN_S:
+            # Simulated, started at the truth: T_cam_imu's translation moved 49-208 mm on 3 s (five
+            # recordings), 23.5 mm on 5 s; EuRoC imu_april's 20 s came to 8.2 mm of the published one.
+            found.append(
+                f"T_cam_imu refined from {end - start:.1f} s of trajectory, under {_REFINE_MIN_S:g} s: its translation is weakly "
+                "constrained (simulated 3-5 s recordings moved it 2-21 cm from a true start); keep the camchain's unless "
+                "the recording is longer"
+            )
         initial = self.initial
         fallbacks = [f"{state} at {float(w.t_s[0]):.2f} s" for w, state in zip(initial.windows, initial.status) if state != "solved"]
         if fallbacks:
