@@ -21,9 +21,15 @@ import torch
 
 from .errors import ShapeError
 
-__all__ = ["blending_matrix", "blending_rows", "basis_polynomials"]
+__all__ = ["blending_matrix", "blending_rows", "basis_polynomials", "check_order"]
 
 Rows = tuple[tuple[float, ...], ...]
+
+
+def check_order(order: object) -> None:
+    """A :class:`~torchspline.errors.ShapeError` unless ``order`` is an int >= 2 (a bool is not)."""
+    if isinstance(order, bool) or not isinstance(order, int) or order < 2:
+        raise ShapeError(f"order must be an int >= 2, got {order!r}")
 
 
 @cache
@@ -34,8 +40,7 @@ def blending_rows(order: int, cumulative: bool) -> Rows:
         >>> blending_rows(2, True)
         ((1.0, 0.0), (0.0, 1.0))
     """
-    if isinstance(order, bool) or not isinstance(order, int) or order < 2:
-        raise ShapeError(f"order must be an int >= 2, got {order!r}")
+    check_order(order)
     # Integer arithmetic, divided once at the end, so every entry is the correctly rounded rational.
     n = order
     m = [[0] * n for _ in range(n)]

@@ -41,7 +41,7 @@ from torch import nn
 from . import _kernels, _native
 from ._local_jacobians import se3_local_jacobians
 from ._validation import as_finite_float, check_positive, check_shape
-from .basis import basis_polynomials, blending_rows
+from .basis import basis_polynomials, blending_rows, check_order
 from .errors import ShapeError, TimeRangeError
 from .lie import (
     adjoint_se3_parts,
@@ -161,10 +161,10 @@ class compiled_kernels:
 
     The eager kernels always work and are the default; compiled ones fuse the per-query arithmetic
     into one loop and are many times faster on large query batches (``docs/benchmarks.md``). The first
-    evaluation per order, dtype, number of derivatives, number of control poses, number of batch dims
-    and grad mode compiles, which takes tens of seconds to minutes (the query count is dynamic; the
-    control poses' count is not, as the gather guards it); later ones reuse the compiled code. After 8
-    graphs of one kernel (torch._dynamo's recompile limit) new shapes run eager, with the same values.
+    evaluation per order, dtype, number of derivatives, number of batch dims and grad mode compiles,
+    which takes tens of seconds to minutes (the numbers of queries and of control poses are dynamic);
+    later ones reuse the compiled code. After 8 graphs of one kernel (torch._dynamo's recompile limit)
+    new shapes run eager, with the same values.
     Gradients flow through compiled kernels as through eager ones, a second backward included: the
     first block that compiles turns torch's donated buffers off for the process
     (``torch._functorch.config.donated_buffer = False``, a memory saving of compiled backward passes
@@ -217,17 +217,12 @@ def _as_seconds(value: object, name: str, positive: bool) -> float:
     return seconds
 
 
-def _check_order(order: int) -> None:
-    if isinstance(order, bool) or not isinstance(order, int) or order < 2:
-        raise ShapeError(f"order must be an int >= 2, got {order!r}")
-
-
 class _UniformSpline(nn.Module):
     """Time bookkeeping shared by all splines: knot spacing, start, order, segment lookup."""
 
     def __init__(self, num_knots: int, dt: float, t0: float, order: int) -> None:
         super().__init__()
-        _check_order(order)
+        check_order(order)
         if num_knots < order:
             raise ShapeError(f"a spline of order {order} needs at least {order} control points, got {num_knots}")
         self.order = order
