@@ -51,6 +51,12 @@ __all__ = ["implicit_parameters", "unrolled_gauss_newton", "call_with_parameters
 HESSIANS = ("exact", "gauss-newton")
 
 
+def check_hessian(hessian: str) -> None:
+    """A :class:`~torchspline.errors.ShapeError` unless ``hessian`` is one of :data:`HESSIANS`."""
+    if hessian not in HESSIANS:
+        raise ShapeError(f"hessian must be one of {HESSIANS}, got {hessian!r}")
+
+
 class ImplicitGradientWarning(UserWarning):
     """An implicit gradient computed from an unconverged linear solve: approximate."""
 
@@ -254,8 +260,7 @@ def implicit_parameters(
     Raises:
         ShapeError: an unknown ``hessian``, or an objective without the spline.
     """
-    if hessian not in HESSIANS:
-        raise ShapeError(f"hessian must be one of {HESSIANS}, got {hessian!r}")
+    check_hessian(hessian)
     names, tensors = _unknowns(objective, spline)
     globals_ = _global_parameters(objective, spline)
     nb = len(spline.batch_shape)

@@ -42,7 +42,8 @@ def minimize_lbfgs(
 
     Returns:
         A :class:`~torchspline.solvers.lm.SolverResult` with the first and final cost; ``converged``
-        where LBFGS stopped on a tolerance, not on ``max_iterations`` or ``max_evaluations``.
+        where the final gradient is within ``tolerance_grad``, or LBFGS stopped on a tolerance rather
+        than on ``max_iterations`` or ``max_evaluations``.
     """
     params = [p for p in parameters if p.requires_grad]
     result = SolverResult()

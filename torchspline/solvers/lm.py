@@ -52,11 +52,10 @@ from collections.abc import Callable, Sequence
 import torch
 from torch import nn
 
-from ..errors import ShapeError
 from ..spline import SE3Spline, SplitSpline
 from ._system import LocalTrajectory, SolverResult, Term, _cost, _global_parameters, _linearise, damped_system, marquardt_diagonal
 from .banded import bordered_solve_ex
-from .implicit import HESSIANS, implicit_parameters
+from .implicit import check_hessian, implicit_parameters
 
 __all__ = ["LocalTrajectory", "SolverResult", "levenberg_marquardt"]
 
@@ -123,8 +122,7 @@ def levenberg_marquardt(
         ShapeError: a global whose shape does not lead with the spline's batch shape, or an unknown
             ``hessian`` (before any iteration).
     """
-    if hessian not in HESSIANS:
-        raise ShapeError(f"hessian must be one of {HESSIANS}, got {hessian!r}")
+    check_hessian(hessian)  # before any iteration
     globals_ = _global_parameters(objective, spline)
     batch = tuple(spline.batch_shape)
     flat = math.prod(batch)
