@@ -462,8 +462,9 @@ def estimate_time_offset(
     and :math:`s_b(t + k h)` is taken over the times where both exist (Padfield, "Masked object
     registration in the Fourier domain", IEEE TIP 2012: FFT correlations give every lag's masked sums at
     once), and beyond, up to the longer signal's span, to see whether a much better peak lies
-    outside. Multi-channel signals ``(M, C)`` pool the channels' covariances and variances. A parabola
-    through the best lag and its two neighbours gives the sub-sample peak.
+    outside (no lag is taken where the signals cannot overlap, however large ``max_offset_s``).
+    Multi-channel signals ``(M, C)`` pool the channels' covariances and variances. A parabola through
+    the best lag and its two neighbours gives the sub-sample peak.
 
     Args:
         t_a: sample times of ``signal_a``, float64 s, strictly increasing, ``(Ma,)``.
@@ -512,9 +513,8 @@ def estimate_time_offset(
     # the angular speed of a swaying rig correlates with itself at wrong lags too, so an offset beyond
     # the window came back as the best wrong lag inside it (a simulated 20 s dance: +1.5 s as -0.30 s,
     # then a rotation 173 deg off; EuRoC imu_april shifted 2 s: +0.22 s, 136 deg). A much better peak
-    # beyond max_offset_s is now refused.
-    # Lags beyond the distance of the signals' far ends leave no overlap: a larger max_offset_s adds
-    # nothing but memory (1e9 s asked for terabytes).
+    # beyond max_offset_s is now refused. Lags beyond the distance of the signals' far ends leave no
+    # overlap: a larger max_offset_s adds nothing but memory (1e9 s asked for terabytes).
     reach = max(abs(float(t_b[-1] - t_a[0])), abs(float(t_a[-1] - t_b[0])))
     wide = max(min(max_offset_s, reach), float(t_a[-1] - t_a[0]), float(t_b[-1] - t_b[0]))
     lags, inner = int(round(wide / resolution_s)), int(round(min(max_offset_s, wide) / resolution_s))
