@@ -568,3 +568,30 @@ def test_second_derivatives_of_a_fixed_camera_inside_the_context(model):
     with second_derivatives():
         closed = reference_project(model, points.detach(), cam.intrinsics, cam.distortion_coeffs)
         assert torch.allclose(pixels(points), closed, atol=1e-9)
+
+
+def test_second_derivatives_is_per_thread():
+    # The switch is a ContextVar: another thread's open block leaves this thread's projection on its
+    # fast, first-order path (a module-wide counter had turned it off for every thread).
+    import threading
+
+    from torchspline.camera import second_derivatives
+
+    cam = camera("radtan")
+    points = torch.tensor([[0.3, -0.2, 1.5], [0.1, 0.4, 2.0]], dtype=torch.float64, requires_grad=True)
+    opened, release = threading.Event(), threading.Event()
+
+    def hold() -> None:
+        with second_derivatives():
+            opened.set()
+            release.wait(10.0)
+
+    thread = threading.Thread(target=hold)
+    thread.start()
+    try:
+        assert opened.wait(10.0)
+        flat = not torch.autograd.gradgradcheck(lambda p: cam.project(p)[0], (points,), raise_exception=False)
+    finally:
+        release.set()
+        thread.join()
+    assert flat

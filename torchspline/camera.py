@@ -45,6 +45,7 @@ The one local addition is the radtan inverse, see :meth:`CameraModel.unproject`.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import math
 import numbers
 from collections.abc import Iterator, Mapping, Sequence
@@ -70,8 +71,10 @@ from .errors import ShapeError, TorchsplineError
 
 __all__ = ["CameraModel", "CameraModelError", "second_derivatives"]
 
-# Depth of second_derivatives() contexts open: a fixed camera's projection keeps its curvature inside.
-_second_derivatives = 0
+# Depth of second_derivatives() contexts open in this thread or task: a fixed camera's projection keeps
+# its curvature inside. A ContextVar, as compiled_kernels()'s switch, so that one thread's block does not
+# turn another's fast path off.
+_SECOND_DERIVATIVES: contextvars.ContextVar[int] = contextvars.ContextVar("torchspline_second_derivatives", default=0)
 
 
 @contextlib.contextmanager
@@ -81,12 +84,11 @@ def second_derivatives() -> Iterator[None]:
     and exact for gradients and Gauss-Newton, but flat: every second derivative in the points zero).
     The implicit gradients' exact Hessian (``hessian="exact"``) builds its cost inside one; without it the
     Hessian of a reprojection cost was 1e-3 off, 80-120 % of its distance from Gauss-Newton's."""
-    global _second_derivatives
-    _second_derivatives += 1
+    token = _SECOND_DERIVATIVES.set(_SECOND_DERIVATIVES.get() + 1)
     try:
         yield
     finally:
-        _second_derivatives -= 1
+        _SECOND_DERIVATIVES.reset(token)
 
 
 # Kalibr's names of the coefficients of each distortion model, in file order.
@@ -395,7 +397,7 @@ class CameraModel(nn.Module):
         in_front = z > self.min_depth
         safe_z = torch.where(in_front, z, torch.ones_like(z))
         safe_points = torch.cat([points_cam[..., :2], safe_z.unsqueeze(-1)], dim=-1)
-        if self._parameters_fixed() and _derivatives_possible() and not _second_derivatives:
+        if self._parameters_fixed() and _derivatives_possible() and not _SECOND_DERIVATIVES.get():
             pixels = self._project_linearised(safe_points, intrinsics, coeffs)
         else:  # also where no derivative can be taken (costs): the same pixels without the Jacobians
             pixels = self._project_safe(safe_points, intrinsics, coeffs)

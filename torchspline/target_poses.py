@@ -47,16 +47,15 @@ def _plane_frames(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tenso
     return pose_from_parts(rotation_plane_target, -matvec(rotation_plane_target, centroid)), ratio, line
 
 
-def _homography_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def _homography_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torch.Tensor, plane_target: torch.Tensor) -> torch.Tensor:
     r"""``T_cam_target`` ``(F, 4, 4)`` of (nearly) planar targets from a homography (Zhang, "A Flexible
     New Technique for Camera Calibration", TPAMI 2000, section 3.1 and appendix C).
 
     In plane coordinates ``(X, Y, 0)`` a normalized image point is :math:`x \sim H (X, Y, 1)^\top` with
     :math:`H = \lambda^{-1} [r_1\; r_2\; t]`: the scale comes from :math:`|r_1| = |r_2| = 1`, its sign from
     a positive depth of the plane's origin, and :math:`[r_1\; r_2\; r_1 \times r_2]` is orthonormalised by
-    SVD.
+    SVD. ``plane_target`` ``(F, 4, 4)``: the frames' planes (:func:`_plane_frames`).
     """
-    plane_target, _, _ = _plane_frames(points, mask)
     points_plane = matvec(plane_target[..., None, :3, :3], points) + plane_target[..., None, :3, 3]
     homography = find_homography_dlt(points_plane[..., :2], normalized, weights=mask.to(points.dtype))
     finite = torch.isfinite(homography).flatten(-2).all(-1)  # a degenerate frame: NaN pose, not a failed SVD
@@ -71,8 +70,12 @@ def _homography_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torc
     return torch.where(finite[..., None, None], cam_plane @ plane_target, torch.full_like(plane_target, math.nan))
 
 
-def _initial_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Linear ``T_cam_target`` ``(F, 4, 4)``: a homography for planar frames, kornia's DLT for others.
+def _initial_poses(
+    points: torch.Tensor, normalized: torch.Tensor, mask: torch.Tensor, plane_target: torch.Tensor, ratio: torch.Tensor
+) -> torch.Tensor:
+    """Linear ``T_cam_target`` ``(F, 4, 4)``: a homography for planar frames, kornia's DLT for others;
+    ``plane_target`` ``(F, 4, 4)`` and ``ratio`` ``(F,)``: the frames' planes and planarity ratios
+    (:func:`_plane_frames`).
 
     kornia's ``solve_pnp_dlt`` cannot take planar points, and says so: on the 6x6 grid (z = 0) it raises
     AssertionError at its default ``svd_eps = 1e-4``, and with ``svd_eps = 0`` it returns NaN poses
@@ -80,11 +83,10 @@ def _initial_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torch.T
     grid spacing) off the plane it is exact again on noise-free pixels (1e-15 m). Hence the homography
     below a planarity ratio of 1e-2.
     """
-    _, ratio, _ = _plane_frames(points, mask)
     planar = ratio < _PLANARITY_RATIO
     poses = torch.empty(*points.shape[:-2], 4, 4, dtype=points.dtype, device=points.device)
     if bool(planar.any()):
-        poses[planar] = _homography_poses(points[planar], normalized[planar], mask[planar])
+        poses[planar] = _homography_poses(points[planar], normalized[planar], mask[planar], plane_target[planar])
     if bool((~planar).any()):
         other = ~planar
         identity = torch.eye(3, dtype=points.dtype, device=points.device).unsqueeze(0)
@@ -264,13 +266,13 @@ def target_poses_pnp(
 
     frames = pixels.shape[0]
     count = mask.sum(-1)
-    _, ratio, line = _plane_frames(points, mask)
+    plane_target, ratio, line = _plane_frames(points, mask)
     solvable = (count >= min_points) & ((ratio < _PLANARITY_RATIO) | (count >= 6)) & (line >= _LINE_RATIO)
     cam_target = torch.full((frames, 4, 4), math.nan, dtype=torch.float64, device=pixels.device)
     rms_px = torch.full((frames,), math.nan, dtype=torch.float64, device=pixels.device)
     # In chunks of frames, each solved on its own (so the same poses), and the working memory follows the chunk.
     for index in solvable.nonzero().squeeze(-1).split(_PNP_CHUNK_FRAMES):
-        start = _initial_poses(points[index], normalized[index], mask[index])
+        start = _initial_poses(points[index], normalized[index], mask[index], plane_target[index], ratio[index])
         refined, cost = _refine_poses(camera, start, points[index], pixels[index], mask[index], refine_iterations)
         cam_target[index] = refined.to(torch.float64)
         rms_px[index] = (cost / count[index].to(cost.dtype)).sqrt().to(torch.float64)
