@@ -84,3 +84,20 @@ def test_knots_too_coarse_for_the_recording_are_refused():
     s = camera_imu_scenario(duration_s=8.0)
     with pytest.raises(InitialisationError, match=r"more than 9.500 s at knot_spacing_s = 1.9 s.*a smaller knot spacing"):
         calibration.calibrate_camera_imu(s.imu_data, s.observations, s.rig.camera, s.imu.noise, knot_spacing_s=1.9)
+
+
+def test_a_rolling_shutter_calibrated_as_a_global_one_is_warned_of():
+    # The demo's 30 us/row rolling shutter fitted without a line delay leaves residuals that follow the
+    # image row (0.63 px RMS against 0.42 px with the line delay); its global-shutter twin does not.
+    found = {}
+    for rolling in (True, False):
+        s = camera_imu_scenario(duration_s=12.0, rolling_shutter=rolling, seed=0)
+        found[rolling] = calibration.calibrate_camera_imu(s.imu_data, s.observations, s.rig.camera, s.imu.noise, sigma_px=0.3)
+    rolling, global_ = found[True].row_time_check, found[False].row_time_check
+    assert rolling.explained_px > 0.1 and abs(rolling.z) > 30 and rolling.suggests_rolling_shutter()
+    assert global_.explained_px < 0.005 and abs(global_.z) < 3 and not global_.suggests_rolling_shutter()
+    assert any("rolling shutter" in w for w in found[True].warnings)
+    assert found[False].warnings == []
+    s = camera_imu_scenario(duration_s=12.0, rolling_shutter=True, seed=0)
+    fitted = calibration.calibrate_camera_imu(s.imu_data, s.observations, s.rig.camera, s.imu.noise, sigma_px=0.3, rolling_shutter=True)
+    assert fitted.row_time_check is None and fitted.warnings == []

@@ -58,9 +58,11 @@ def test_imu_april_calibration_matches_the_published_one(april_calibration):
     result, elapsed = april_calibration
     rotation_deg, translation_mm = _pose_difference(io.read_transform(APRIL / "reference.yaml"), result.T_cam_imu)
     print(f"imu_april: {rotation_deg:.3f} deg, {translation_mm:.2f} mm, timeshift {result.timeshift_cam_imu * 1e3:.3f} ms, {elapsed:.0f} s")
+    check = result.row_time_check
+    print(f"imu_april, global shutter: a line delay would explain {check.explained_px:.4f} px, z = {check.z:.1f}")
     assert rotation_deg < 0.5
     assert translation_mm < 15.0
-    assert result.warnings == []  # 72 s, converged: nothing to warn of
+    assert result.warnings == []  # 72 s, converged, a global shutter: nothing to warn of
     assert abs(result.timeshift_cam_imu) < 2e-3
     assert result.reprojection_rms_px < 1.5
 

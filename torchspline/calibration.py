@@ -29,7 +29,7 @@ from .rig import CameraRig
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
 
-__all__ = ["CameraImuCalibration", "calibrate_camera_imu", "data_margin_s"]
+__all__ = ["CameraImuCalibration", "RowTimeCheck", "calibrate_camera_imu", "data_margin_s"]
 
 # Target corners (of whole frames) and IMU samples per solver term.
 _CHUNK_CORNERS = 32768
@@ -40,6 +40,38 @@ def data_margin_s(knot_spacing_s: float) -> float:
     """Seconds at either end of a trajectory that the joint solves leave without data: room for the
     clock offset to move during the solve without a sample leaving the spline."""
     return max(0.05, 2 * knot_spacing_s)
+
+
+@dataclass(frozen=True)
+class RowTimeCheck:
+    """How much of a global-shutter calibration's reprojection error a rolling shutter would explain.
+
+    With the fitted trajectory and extrinsic held, the pixel residuals ``r`` (px, the used corners) are
+    regressed on their derivatives in the line delay ``g_l`` (each row exposed ``line_delay * v`` after
+    row 0) and in the time shift ``g_t`` (every row alike): ``r ≈ g_l l + g_t t``, by linear least
+    squares. A rolling shutter fitted as a global one leaves residuals that follow the image row; the
+    time shift takes their mean row's part, so only ``l``'s own share is counted.
+
+    Attributes:
+        explained_px: the RMS per corner (px) of the residual that ``l`` removes beyond ``t`` alone.
+        z: ``l`` over its standard error (the residuals' RMS as their noise).
+    """
+
+    explained_px: float
+    z: float
+
+    def suggests_rolling_shutter(self) -> bool:
+        """True where a line delay explains at least :data:`ROW_TIME_EXPLAINED_PX` px RMS, at least
+        :data:`ROW_TIME_Z` standard errors from zero."""
+        return self.explained_px >= ROW_TIME_EXPLAINED_PX and abs(self.z) >= ROW_TIME_Z
+
+
+# The thresholds of RowTimeCheck.suggests_rolling_shutter. Measured: simulated 12 s recordings of the
+# demo's 30 us/row rolling shutter (0.3 px corner noise) calibrated as global shutter explain 0.21 and
+# 0.09 px at z = 48 and 24 (seeds 0, 1); the same recordings' global-shutter twins 0.0002-0.0008 px at
+# z below 0.3, and EuRoC imu_april (a global shutter, 72 s, real data) 0.010 px at z = 7.
+ROW_TIME_EXPLAINED_PX = 0.03
+ROW_TIME_Z = 10.0
 
 
 @dataclass
@@ -63,6 +95,8 @@ class CameraImuCalibration:
         initial: the initialisation.
         corners_used: corner observations in the refinement.
         imu_samples_used: IMU samples in the refinement.
+        row_time_check: for a global-shutter calibration, how much a rolling shutter would explain
+            (:class:`RowTimeCheck`); None for a rolling-shutter one.
     """
 
     T_cam_imu: torch.Tensor
@@ -81,18 +115,27 @@ class CameraImuCalibration:
     initial: InitialCalibration
     corners_used: int
     imu_samples_used: int
+    row_time_check: RowTimeCheck | None = None
 
     @property
     def warnings(self) -> list[str]:
         """Signs that the calibration may be poor, one line each (empty when there are none): a solve
-        that did not converge, or a recording too short to pin the time shift down (a simulated 1.9 s
-        of frames gave it 34 ms off; Kalibr's advice is a minute of motion)."""
+        that did not converge, a recording too short to pin the time shift down (a simulated 1.9 s
+        of frames gave it 34 ms off; Kalibr's advice is a minute of motion), or a global-shutter
+        calibration whose residuals follow the image row (:class:`RowTimeCheck`)."""
         found = [] if self.solver.converged else [f"the solve did not converge ({self.solver.reason})"]
         start, end = self.trajectory.time_range
         if end - start < _SHORT_RECORDING_S:
             found.append(
                 f"the trajectory spans {end - start:.1f} s, under {_SHORT_RECORDING_S:g} s: the time shift and the extrinsic "
                 "may be poorly determined"
+            )
+        check = self.row_time_check
+        if check is not None and check.suggests_rolling_shutter():
+            found.append(
+                f"the reprojection errors follow the image row (a line delay would explain {check.explained_px:.2f} px RMS, "
+                f"z = {abs(check.z):.0f}): the camera may have a rolling shutter; calibrate with rolling_shutter=True "
+                "(--rolling-shutter)"
             )
         return found
 
@@ -208,6 +251,7 @@ def calibrate_camera_imu(
         r_gyro, r_accel = model.residuals(trajectory, imu_used.t_s, imu_used.gyroscope, imu_used.accelerometer)
         gyro_rms = float((r_gyro * noise.gyroscope_sigma).square().mean().sqrt())
         accel_rms = float((r_accel * noise.accelerometer_sigma).square().mean().sqrt())
+        row_time_check = None if rolling_shutter else _row_time_check(rig, trajectory, frames, plain, used)
     return CameraImuCalibration(
         T_cam_imu=rig.T_cam_imu().detach(),
         timeshift_cam_imu=rig.timeshift.detach().item(),
@@ -225,4 +269,38 @@ def calibrate_camera_imu(
         initial=initial,
         corners_used=int(used.sum()),
         imu_samples_used=int(keep.sum()),
+        row_time_check=row_time_check,
     )
+
+
+def _row_time_check(
+    rig: CameraRig, trajectory: SE3Spline, frames: TargetObservations, residual: torch.Tensor, used: torch.Tensor
+) -> RowTimeCheck:
+    """:class:`RowTimeCheck` of a global-shutter ``rig``'s pixel ``residual`` ``(F, N, 2)`` over the
+    corners ``used`` ``(F, N)``; the derivatives by forward differences of the residuals of rigs whose
+    line delay or time shift is moved a little (1e-7 s per row: 48 us over 480 rows; 1e-5 s)."""
+    steps = {"line_delay": 1e-7, "timeshift": 1e-5}
+    columns = []
+    for name, step in steps.items():
+        moved = CameraRig(
+            rig.camera,
+            rig.T_cam_imu().detach(),
+            timeshift_cam_imu=rig.timeshift.item() + (step if name == "timeshift" else 0.0),
+            line_delay=rig.line_delay.item() + (step if name == "line_delay" else 0.0),
+        )
+        columns.append(((ReprojectionResidual(moved, sigma_px=1.0)(trajectory, frames) - residual) / step)[used].reshape(-1))
+    used_residual = residual[used].reshape(-1)
+    finite = torch.isfinite(used_residual) & torch.isfinite(columns[0]) & torch.isfinite(columns[1])
+    design, y = torch.stack(columns, dim=-1)[finite], used_residual[finite]
+    corners = max(int(used.sum()), 1)
+    normal, projection = design.mT @ design, design.mT @ y
+    if y.numel() < 3 or not bool(normal.diagonal().gt(0).all()):
+        return RowTimeCheck(explained_px=0.0, z=0.0)
+    # The residual sum of squares that the time shift alone removes, and the two together.
+    alone = float(projection[1].square() / normal[1, 1])
+    solution = torch.linalg.solve(normal, projection)
+    both = float(projection @ solution)
+    noise = max(float(y @ y) - both, 0.0) / (y.numel() - 2)
+    error = (noise * torch.linalg.inv(normal)[0, 0]).clamp_min(0).sqrt()
+    z = float(solution[0] / error) if float(error) > 0 else 0.0
+    return RowTimeCheck(explained_px=max(both - alone, 0.0) ** 0.5 / corners**0.5, z=z)
