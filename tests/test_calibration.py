@@ -101,3 +101,34 @@ def test_a_rolling_shutter_calibrated_as_a_global_one_is_warned_of():
     s = camera_imu_scenario(duration_s=12.0, rolling_shutter=True, seed=0)
     fitted = calibration.calibrate_camera_imu(s.imu_data, s.observations, s.rig.camera, s.imu.noise, sigma_px=0.3, rolling_shutter=True)
     assert fitted.row_time_check is None and fitted.warnings == []
+
+
+def test_the_formal_standard_deviations_match_the_errors_over_simulated_recordings():
+    # Over 8 simulated recordings (the noise the sigmas say), the errors of T_cam_imu's rotation and
+    # translation and of the time shift divided by their formal standard deviations have an RMS of 1:
+    # measured 1.00 over the 56 values (seeds 0-7). A covariance off by a factor of 2 (sigmas off by
+    # 1.41) would give 0.71 or 1.41; one that forgot to marginalise the trajectory, far below 1.
+    from torchspline.lie import log_so3
+
+    ratios = []
+    for seed in range(8):
+        s = camera_imu_scenario(duration_s=12.0, rolling_shutter=False, seed=seed)
+        result = calibration.calibrate_camera_imu(s.imu_data, s.observations, s.rig.camera, s.imu.noise, sigma_px=0.3)
+        sigma = result.standard_deviations
+        truth = s.rig.T_cam_imu().detach()
+        rotation = log_so3(truth[:3, :3] @ result.T_cam_imu[:3, :3].mT)  # about the camera's axes
+        translation = result.T_cam_imu[:3, 3] - truth[:3, 3]
+        timeshift = torch.tensor([result.timeshift_cam_imu - s.rig.timeshift.item()], dtype=torch.float64)
+        ratios += [rotation / sigma["T_cam_imu_rotation_rad"], translation / sigma["T_cam_imu_translation_m"]]
+        ratios.append(timeshift / sigma["timeshift_cam_imu_s"])
+        assert set(sigma) == {
+            "T_cam_imu_rotation_rad",
+            "T_cam_imu_translation_m",
+            "timeshift_cam_imu_s",
+            "gyroscope_bias_rad_s",
+            "accelerometer_bias_m_s2",
+        }
+        assert sigma["gyroscope_bias_rad_s"].shape == (3,) and sigma["timeshift_cam_imu_s"].shape == ()
+    rms = float(torch.cat(ratios).square().mean().sqrt())
+    print(f"errors over formal standard deviations, RMS of {len(ratios) // 3 * 7} values: {rms:.3f}")
+    assert 0.8 < rms < 1.25, rms

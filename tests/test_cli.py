@@ -171,6 +171,18 @@ def test_calibrate_end_to_end_gzip(recording, tmp_path):
     assert log_so3(error[:3, :3]).norm() * 180 / torch.pi < 0.5
     assert abs(result["cam0"]["timeshift_cam_imu"] - truth["cam0"]["timeshift_cam_imu"]) < 1e-3
     assert result["residuals"]["reprojection_rms_px"] < 1.0
+    sigma = result["solver"]["standard_deviations"]  # the formal ones, SI units; no line delay without --rolling-shutter
+    assert set(sigma) == {
+        "T_cam_imu_rotation_rad",
+        "T_cam_imu_translation_m",
+        "timeshift_cam_imu_s",
+        "gyroscope_bias_rad_s",
+        "accelerometer_bias_m_s2",
+    }
+    assert (
+        all(0 < v < 0.01 for v in sigma["T_cam_imu_rotation_rad"] + sigma["T_cam_imu_translation_m"])
+        and 0 < sigma["timeshift_cam_imu_s"] < 1e-3
+    )
     assert (tmp_path / "out-report.png").stat().st_size > 10_000  # the default report beside the output
 
 

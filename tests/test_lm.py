@@ -281,3 +281,58 @@ def test_a_float32_spline_solves_with_plain_terms():
         with torch.no_grad():
             solutions[dtype] = objective.trajectory.evaluate(t, derivatives=0).pose[..., :3, 3].double()
     assert (solutions[torch.float32] - solutions[torch.float64]).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("rolling", [True, False], ids=["rolling", "global"])
+def test_global_covariance_is_the_globals_block_of_the_inverse_gauss_newton_matrix(rolling):
+    # Against the dense inverse of J^T J over every unknown (control poses and globals), the Jacobian
+    # by forward mode through the whole objective: the marginal covariance of the globals.
+    from torch.func import functional_call, jacfwd
+
+    from torchspline.solvers import global_covariance
+
+    objective, spline, rig, imu, terms, _ = calibration_problem(perturb=True, rolling=rolling)
+    levenberg_marquardt(objective, spline, terms, max_iterations=4)  # a state off the truth, near it
+    covariance = global_covariance(objective, spline, terms)
+    names = ["trajectory.control_tangent", *covariance.names]
+    values = dict(objective.named_parameters())
+    flat = torch.cat([values[n].detach().reshape(-1) for n in names])
+    sizes = [values[n].numel() for n in names]
+
+    def residuals(x: torch.Tensor) -> torch.Tensor:
+        parts = dict(zip(names, (p.reshape(values[n].shape) for p, n in zip(x.split(sizes), names))))
+        return torch.cat([functional_call(objective, parts, (term,), {}).reshape(-1) for term in terms])
+
+    def call(term, objective=objective):
+        return term(objective, objective.trajectory)
+
+    objective.forward = call  # functional_call runs forward: one term with the parameters swapped in
+    jacobian = jacfwd(residuals)(flat)
+    dense = torch.linalg.inv(jacobian.mT @ jacobian)[sizes[0] :, sizes[0] :]
+    assert bool(covariance.ok)
+    assert covariance.matrix.shape == dense.shape
+    # Entries relative to their variances' scale (a correlation's units): the dense inverse of this
+    # ill-conditioned matrix (variances from 3e-12 to 1.8) carries a few 1e-6 of rounding.
+    scale = (dense.diagonal()[:, None] * dense.diagonal()).sqrt()
+    assert ((covariance.matrix - dense).abs() / scale).max() < 1e-5
+    # Not the corner's own inverse: the control poses are marginalised.
+    assert ((torch.linalg.inv(jacobian[:, sizes[0] :].mT @ jacobian[:, sizes[0] :]) - dense).abs() / scale).max() > 0.1
+    sigma = covariance.standard_deviation(covariance.names[0])
+    assert sigma.shape == values[covariance.names[0]].shape
+    assert torch.allclose(sigma.reshape(-1), dense.diagonal()[: sigma.numel()].sqrt(), rtol=1e-6)
+
+
+def test_global_covariance_of_a_global_no_residual_reads_is_infinite():
+    from torchspline.solvers import global_covariance
+
+    objective, spline, rig, imu, terms, _ = calibration_problem(perturb=False, rolling=False)
+    objective.unread = nn.Parameter(torch.zeros(2, dtype=F64))
+    covariance = global_covariance(objective, spline, terms)
+    assert bool(covariance.ok)
+    assert torch.isinf(covariance.standard_deviation("unread")).all()
+    block = covariance.block("unread")
+    others = [n for n in covariance.names if n != "unread"]
+    assert torch.isfinite(covariance.block(others[0])).all() and torch.isinf(block.diagonal()).all()
+    assert (covariance.block("unread").triu(1) == 0).all()
+    with pytest.raises(KeyError):
+        covariance.block("nothing")

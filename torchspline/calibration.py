@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -23,9 +24,11 @@ from .errors import InitialisationError
 from .fit import fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
 from .initialisation import InitialCalibration, initialise_camera_imu
+from .lie import hat_so3
 from .records import ImuMeasurements, TargetObservations
 from .residuals import Huber, ImuResidual, ReprojectionResidual, SplineFusionObjective, imu_term, target_term
 from .rig import CameraRig
+from .solvers.covariance import GlobalCovariance, global_covariance
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
 
@@ -97,6 +100,15 @@ class CameraImuCalibration:
         imu_samples_used: IMU samples in the refinement.
         row_time_check: for a global-shutter calibration, how much a rolling shutter would explain
             (:class:`RowTimeCheck`); None for a rolling-shutter one.
+        covariance: the estimated globals' formal covariance, the trajectory marginalised
+            (:func:`~torchspline.solvers.global_covariance`; as good as ``sigma_px`` and the IMU's noise
+            densities, and optimistic for real data's correlated errors).
+        standard_deviations: the formal standard deviations from it, by name:
+            ``T_cam_imu_rotation_rad`` ``(3,)`` (about the camera's axes), ``T_cam_imu_translation_m``
+            ``(3,)`` (of ``T_cam_imu``'s translation, the IMU's origin in the camera frame),
+            ``timeshift_cam_imu_s`` ``()``, ``line_delay_s_per_row`` ``()`` (rolling shutter only),
+            ``gyroscope_bias_rad_s`` ``(3,)``, ``accelerometer_bias_m_s2`` ``(3,)``. On 8 simulated 12 s
+            recordings the errors of ``T_cam_imu`` and the time shift were 1.00 of them (RMS).
     """
 
     T_cam_imu: torch.Tensor
@@ -116,6 +128,23 @@ class CameraImuCalibration:
     corners_used: int
     imu_samples_used: int
     row_time_check: RowTimeCheck | None = None
+    covariance: GlobalCovariance | None = None
+    standard_deviations: dict[str, torch.Tensor] | None = None
+
+    def standard_deviations_summary(self) -> str:
+        """The formal standard deviations in one line: ``T_cam_imu``'s rotation (deg) and translation
+        (mm) as the norms of their three axes', the time shift (ms), the line delay (us/row)."""
+        sigma = self.standard_deviations
+        if sigma is None:
+            return "not computed"
+        line = (
+            f"rotation {float(sigma['T_cam_imu_rotation_rad'].norm()) * 180 / math.pi:.3f} deg, "
+            f"translation {float(sigma['T_cam_imu_translation_m'].norm()) * 1e3:.2f} mm, "
+            f"timeshift {float(sigma['timeshift_cam_imu_s']) * 1e3:.3f} ms"
+        )
+        if "line_delay_s_per_row" in sigma:
+            line += f", line delay {float(sigma['line_delay_s_per_row']) * 1e6:.3f} us/row"
+        return line
 
     @property
     def warnings(self) -> list[str]:
@@ -243,6 +272,7 @@ def calibrate_camera_imu(
     terms = [target_term(chunk) for chunk in frame_chunks]
     terms += [imu_term(chunk) for chunk in imu_chunks]
     result = levenberg_marquardt(objective, trajectory, terms, max_iterations=max_iterations, callback=progress)
+    covariance = global_covariance(objective, trajectory, terms)
 
     with torch.no_grad():
         plain = ReprojectionResidual(rig, sigma_px=1.0)(trajectory, frames)
@@ -270,7 +300,30 @@ def calibrate_camera_imu(
         corners_used=int(used.sum()),
         imu_samples_used=int(keep.sum()),
         row_time_check=row_time_check,
+        covariance=covariance,
+        standard_deviations=_standard_deviations(covariance, objective, rig, model),
     )
+
+
+def _standard_deviations(
+    covariance: GlobalCovariance, objective: torch.nn.Module, rig: CameraRig, model: ImuModel
+) -> dict[str, torch.Tensor]:
+    """:attr:`CameraImuCalibration.standard_deviations` from the globals' covariance."""
+    name = {id(p): n for n, p in objective.named_parameters()}
+    extrinsic = covariance.block(name[id(rig.cam_imu_tangent)])  # (6, 6) of [upsilon, omega], T = exp(xi) T_ref
+    # T_cam_imu's translation p moves by d_upsilon - [p]x d_omega under the left perturbation.
+    translation = rig.T_cam_imu().detach()[:3, 3]
+    moves = torch.cat([torch.eye(3, dtype=extrinsic.dtype, device=extrinsic.device), -hat_so3(translation.to(extrinsic.dtype))], dim=-1)
+    found = {
+        "T_cam_imu_rotation_rad": extrinsic[3:, 3:].diagonal().clamp_min(0).sqrt(),
+        "T_cam_imu_translation_m": (moves @ extrinsic @ moves.mT).diagonal().clamp_min(0).sqrt(),
+        "timeshift_cam_imu_s": covariance.standard_deviation(name[id(rig.timeshift)]),
+    }
+    if rig.line_delay.requires_grad:
+        found["line_delay_s_per_row"] = covariance.standard_deviation(name[id(rig.line_delay)])
+    found["gyroscope_bias_rad_s"] = covariance.standard_deviation(name[id(model.gyroscope_bias.value)])
+    found["accelerometer_bias_m_s2"] = covariance.standard_deviation(name[id(model.accelerometer_bias.value)])
+    return found
 
 
 def _row_time_check(

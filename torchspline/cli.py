@@ -116,7 +116,13 @@ def _calibration_yaml(result, camera_entry: dict, rolling_shutter: bool) -> dict
             "corners": result.corners_used,
             "imu_samples": result.imu_samples_used,
         },
-        "solver": {"iterations": result.solver.iterations, "converged": result.solver.converged, "reason": result.solver.reason},
+        "solver": {
+            "iterations": result.solver.iterations,
+            "converged": result.solver.converged,
+            "reason": result.solver.reason,
+            # The formal standard deviations (CameraImuCalibration.standard_deviations), SI units.
+            "standard_deviations": {name: value.tolist() for name, value in result.standard_deviations.items()},
+        },
     }
 
 
@@ -181,6 +187,7 @@ def calibrate(args: argparse.Namespace) -> int:
         print(f"wrote the report {report}", file=sys.stderr)
     for warning in result.warnings:
         print(f"torchspline calibrate: warning: {warning}", file=sys.stderr)
+    print(f"formal standard deviations: {result.standard_deviations_summary()}", file=sys.stderr)
     print(
         f"calibrated in {time.perf_counter() - start:.1f} s: reprojection RMS {result.reprojection_rms_px:.3f} px, "
         f"timeshift {result.timeshift_cam_imu * 1e3:.3f} ms; wrote {args.output}",

@@ -58,6 +58,7 @@ def run_demo(folder: Path) -> int:
     print(f"\n{'quantity':<28}{'truth':>26}  {'estimate':>26}")
     for name, true, est in rows:
         print(f"{name:<28}{true:>26}  {est:>26}")
+    print(f"\nformal standard deviations: {result.standard_deviations_summary()}")
     print(f"\nT_cam_imu estimated:\n{result.T_cam_imu.numpy().round(5)}")
     print(
         f"residuals: reprojection {result.reprojection_rms_px:.3f} px RMS, gyroscope {result.gyroscope_rms:.4f} rad/s, "

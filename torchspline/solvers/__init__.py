@@ -8,7 +8,9 @@ from .banded import (
     block_banded_solve,
     bordered_solve,
     bordered_solve_ex,
+    schur_complement_ex,
 )
+from .covariance import GlobalCovariance, global_covariance
 from .implicit import ImplicitGradientWarning, call_with_parameters, implicit_parameters, unrolled_gauss_newton
 from .landmarks import LandmarkTerm, landmark_levenberg_marquardt
 from .lbfgs import minimize_lbfgs
@@ -20,6 +22,9 @@ __all__ = [
     "block_banded_solve",
     "bordered_solve",
     "bordered_solve_ex",
+    "schur_complement_ex",
+    "GlobalCovariance",
+    "global_covariance",
     "block_banded_cholesky_ex",
     "LocalTrajectory",
     "SolverResult",

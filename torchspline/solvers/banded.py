@@ -437,15 +437,7 @@ def bordered_solve_ex(
     check_shape(rhs_band, "rhs_band", ("...", k, b))
     check_shape(rhs_border, "rhs_border", ("...", g))
     # H_bb^-1 [H_bg, g_b]: the G border columns and the right-hand side as the columns of one solve.
-    columns = torch.cat([border, rhs_band.unsqueeze(-1)], dim=-1)
-    batch = broadcast_shapes(tuple(columns.shape[:-3]), tuple(band.band.shape[:-4]))
-    columns = columns.expand(*batch, *columns.shape[-3:])  # (..., K, b, G + 1)
-    found = _native.banded_solve(band.band.expand(*batch, *band.band.shape[-4:]), columns)
-    if found is None:
-        factor, ok = block_banded_cholesky_ex(band)
-        solved = block_banded_solve_columns(factor.expanded(batch), columns)
-    else:
-        solved, ok = found
+    solved, ok = _banded_columns(band, torch.cat([border, rhs_band.unsqueeze(-1)], dim=-1))
     inv_border, inv_rhs = solved[..., :g], solved[..., g]
     schur = corner - torch.einsum("...kbg,...kbh->...gh", border, inv_border)
     reduced = rhs_border - torch.einsum("...kbg,...kb->...g", border, inv_rhs)
@@ -454,3 +446,35 @@ def bordered_solve_ex(
     x_band = inv_rhs - torch.einsum("...kbg,...g->...kb", inv_border, x_border)
     ok = ok & (info == 0) & torch.isfinite(x_band).flatten(-2).all(-1) & torch.isfinite(x_border).all(-1)
     return x_band, x_border, ok
+
+
+def schur_complement_ex(band: BlockBandedMatrix, border: torch.Tensor, corner: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    r"""The Schur complement :math:`S = H_{gg} - H_{bg}^\top H_{bb}^{-1} H_{bg}` of :func:`bordered_solve`'s
+    system: the Gauss-Newton matrix of the globals with the band eliminated, whose inverse is the
+    globals' block of the whole matrix's inverse (their marginal covariance, for whitened residuals).
+
+    Args:
+        band: :math:`H_{bb}`, ``(..., K, W, b, b)``.
+        border: :math:`H_{bg}`, ``(..., K, b, G)``.
+        corner: :math:`H_{gg}`, ``(..., G, G)``.
+
+    Returns:
+        ``(S (..., G, G), ok (...))``; where ``ok`` is False (the band not positive definite) ``S`` is meaningless.
+    """
+    *_, k, _, b, _ = band.band.shape
+    check_shape(border, "border", ("...", k, b, corner.shape[-1]))
+    solved, ok = _banded_columns(band, border)
+    schur = corner - torch.einsum("...kbg,...kbh->...gh", border, solved)
+    return schur, ok & torch.isfinite(schur).flatten(-2).all(-1)
+
+
+def _banded_columns(band: BlockBandedMatrix, columns: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``H_bb^-1 columns`` for ``columns`` ``(..., K, b, C)`` (batch dims broadcast with the band's) by the
+    C loop where it applies, else by :func:`block_banded_cholesky_ex`; and ``ok`` per batch element."""
+    batch = broadcast_shapes(tuple(columns.shape[:-3]), tuple(band.band.shape[:-4]))
+    columns = columns.expand(*batch, *columns.shape[-3:])
+    found = _native.banded_solve(band.band.expand(*batch, *band.band.shape[-4:]), columns)
+    if found is not None:
+        return found
+    factor, ok = block_banded_cholesky_ex(band)
+    return block_banded_solve_columns(factor.expanded(batch), columns), ok

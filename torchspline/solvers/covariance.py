@@ -1,0 +1,94 @@
+r"""The globals' marginal covariance at a least-squares solution, from the Gauss-Newton matrix.
+
+For whitened residuals ``r`` (each divided by its noise sigma) the Gauss-Newton matrix
+:math:`H = J^\top J` of every unknown is the inverse covariance of the estimate, to first order; the
+globals' block of :math:`H^{-1}` is the inverse of their Schur complement
+(:func:`~torchspline.solvers.banded.schur_complement_ex`), which the band of control poses leaves
+``G x G``. This is the formal uncertainty: it is as good as the sigmas and the noise model (white,
+independent residuals), and a real recording's correlated errors (vibration, unmodelled distortion)
+make it optimistic.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from ..spline import SE3Spline, SplitSpline
+from ._system import Term, _global_parameters, _linearise
+from .banded import BlockBandedMatrix, schur_complement_ex
+
+__all__ = ["GlobalCovariance", "global_covariance"]
+
+
+@dataclass
+class GlobalCovariance:
+    """The marginal covariance of the globals, in the solver's parameterisation.
+
+    Attributes:
+        matrix: ``(*B, G, G)``, the globals flattened in :attr:`names` order; a global that no
+            residual reads has infinite variance and no covariance with the others.
+        names: the globals' parameter names in ``objective`` (``named_parameters`` order).
+        shapes: each global's shape without the batch dims.
+        ok: ``(*B,)``, False where the Gauss-Newton matrix was not positive definite (the matrix is
+            then NaN).
+    """
+
+    matrix: torch.Tensor
+    names: list[str]
+    shapes: list[torch.Size]
+    ok: torch.Tensor
+
+    def block(self, name: str) -> torch.Tensor:
+        """The covariance of one global with itself, ``(*B, n, n)`` with ``n`` its number of entries.
+
+        Raises:
+            KeyError: ``name`` is not a global of the solve.
+        """
+        if name not in self.names:
+            raise KeyError(f"expected one of the globals {self.names}, got {name!r}")
+        i = self.names.index(name)
+        start = sum(shape.numel() for shape in self.shapes[:i])
+        stop = start + self.shapes[i].numel()
+        return self.matrix[..., start:stop, start:stop]
+
+    def standard_deviation(self, name: str) -> torch.Tensor:
+        """One global's marginal standard deviations, ``(*B, *shape)``, in its own units."""
+        block = self.block(name)
+        return block.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt().reshape((*block.shape[:-2], *self.shapes[self.names.index(name)]))
+
+
+def global_covariance(objective: nn.Module, spline: SE3Spline | SplitSpline, terms: Sequence[Term]) -> GlobalCovariance:
+    """The globals' marginal covariance at the current state (a solution of
+    :func:`~torchspline.solvers.levenberg_marquardt` with the same ``objective``, ``spline`` and
+    ``terms``), the control poses marginalised.
+
+    Control poses no residual reaches (a padded sequence's, a spline's unobserved ends) are held
+    (unit diagonal, no coupling), as the solver's damping holds them.
+
+    Args:
+        objective: a module holding the spline and every global parameter (those that require grad).
+        spline: the trajectory, batch shape ``B`` (may be empty).
+        terms: the solver's residual functions, whitened.
+
+    Returns:
+        A :class:`GlobalCovariance`.
+    """
+    globals_ = _global_parameters(objective, spline)
+    nb = len(spline.batch_shape)
+    band, border, corner, _, _, _ = _linearise(objective, spline, terms, globals_)
+    held = BlockBandedMatrix(band.band.clone())
+    held.add_diagonal((band.diagonal() <= 0).to(band.band.dtype))
+    unread = corner.diagonal(dim1=-2, dim2=-1) <= 0  # (*B, G)
+    corner = corner + torch.diag_embed(unread.to(corner.dtype))
+    schur, ok = schur_complement_ex(held, border, corner)
+    matrix, info = torch.linalg.inv_ex(schur)
+    ok = ok & (info == 0) & torch.isfinite(matrix).flatten(-2).all(-1)
+    matrix = torch.where(ok[..., None, None], matrix, torch.full_like(matrix, float("nan")))
+    pair = unread.unsqueeze(-1) | unread.unsqueeze(-2)
+    matrix = torch.where(pair, torch.zeros_like(matrix), matrix)
+    matrix = matrix + torch.diag_embed(torch.where(unread, torch.inf, 0.0).to(matrix.dtype))
+    return GlobalCovariance(matrix=matrix, names=[name for name, _ in globals_], shapes=[p.shape[nb:] for _, p in globals_], ok=ok)
