@@ -315,3 +315,32 @@ def test_right_jacobian_inverse_se3(dtype):
     assert lie.right_jacobian_inverse_se3(torch.zeros(2, 5, 6, dtype=dtype)).shape == (2, 5, 6, 6)
     with pytest.raises(ShapeError):
         lie.right_jacobian_inverse_se3(torch.zeros(3, dtype=dtype))
+
+
+@pytest.mark.parametrize("case", ["rotation", "identity", "scaled identity", "reflection", "random batch"])
+def test_nearest_rotation_gradients_where_singular_values_repeat(case):
+    # The SVD's backward divides by s_i^2 - s_j^2: NaN for an exact rotation, whose singular values are
+    # all 1, and 2e-3 off with 1e-12 of noise. The polar factor's own derivative divides by s_i + s_j.
+    from torchspline.lie import nearest_rotation
+
+    rotation = lie.exp_so3(torch.tensor([0.1, -0.2, 0.3], dtype=torch.float64))
+    generator = torch.Generator().manual_seed(0)
+    matrix = {
+        "rotation": rotation,
+        "identity": torch.eye(3, dtype=torch.float64),
+        "scaled identity": 2 * torch.eye(3, dtype=torch.float64),
+        "reflection": torch.diag(torch.tensor([3.0, 2.0, -1.0], dtype=torch.float64)) @ rotation,  # the Kabsch sign
+        "random batch": torch.randn(5, 3, 3, generator=generator, dtype=torch.float64),
+    }[case].requires_grad_()
+    assert torch.autograd.gradcheck(nearest_rotation, (matrix,))
+    assert torch.autograd.gradcheck(nearest_rotation, (matrix,), check_forward_ad=True, check_backward_ad=False, check_undefined_grad=False)
+    nearly = (rotation + 1e-12 * torch.randn(3, 3, generator=generator, dtype=torch.float64)).requires_grad_()
+    direction = torch.randn(3, 3, generator=generator, dtype=torch.float64)
+    (gradient,) = torch.autograd.grad((nearest_rotation(nearly) * direction).sum(), nearly)
+    step = 1e-6 * torch.randn(3, 3, generator=generator, dtype=torch.float64)
+    with torch.no_grad():
+        central = ((nearest_rotation(nearly + step) - nearest_rotation(nearly - step)) * direction).sum() / 2
+    assert abs(float((gradient * step).sum() - central)) < 1e-9 * float(step.norm())
+    batch = torch.randn(4, 3, 3, generator=generator, dtype=torch.float64)
+    forward = torch.func.vmap(torch.func.jacfwd(nearest_rotation))(batch)
+    assert torch.allclose(forward, torch.func.vmap(torch.func.jacrev(nearest_rotation))(batch), atol=1e-12)

@@ -395,9 +395,56 @@ def nearest_rotation(matrix: torch.Tensor) -> torch.Tensor:
         True
     """
     check_shape(matrix, "matrix", ("...", 3, 3))
-    u, _, vh = torch.linalg.svd(matrix)
-    sign = torch.linalg.det(u @ vh)
-    return u @ torch.diag_embed(torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], -1)) @ vh
+    return _NearestRotation.apply(matrix)[0]
+
+
+class _NearestRotation(torch.autograd.Function):
+    r""":func:`nearest_rotation` with the polar factor's own derivative instead of the SVD's.
+
+    With :math:`M = U' S' V^\top`, :math:`U' = U D` and :math:`S' = D S` (the Kabsch sign folded in) and
+    :math:`R = U' V^\top`: :math:`dR = U' W V^\top`, :math:`W_{ij} = (A_{ij} - A_{ji}) / (s'_i + s'_j)`,
+    :math:`A = U'^\top dM\, V`. The SVD's backward divides by :math:`s_i^2 - s_j^2` instead, which is
+    zero for a rotation (all singular values 1): torch's gradient of an exact rotation's nearest
+    rotation was NaN, and 2e-3 off with 1e-12 of noise. Only once differentiable in reverse mode.
+    """
+
+    generate_vmap_rule = True
+
+    @staticmethod
+    def forward(matrix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        u, singular, vh = torch.linalg.svd(matrix)
+        sign = torch.linalg.det(u @ vh)
+        signs = torch.stack([torch.ones_like(sign), torch.ones_like(sign), sign], -1)
+        u_signed = u * signs.unsqueeze(-2)
+        return u_signed @ vh, u_signed, singular * signs, vh
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        _, u_signed, singular_signed, vh = output
+        ctx.mark_non_differentiable(u_signed, singular_signed, vh)
+        ctx.save_for_backward(u_signed, singular_signed, vh)
+        ctx.save_for_forward(u_signed, singular_signed, vh)
+
+    @staticmethod
+    def _rotation_change(u_signed: torch.Tensor, singular_signed: torch.Tensor, vh: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """``U' ((a - a^T) / (s'_i + s'_j)) V^T``, 0 on the diagonal."""
+        total = singular_signed.unsqueeze(-1) + singular_signed.unsqueeze(-2)
+        off = ~torch.eye(3, dtype=torch.bool, device=a.device)
+        w = torch.where(off, (a - a.mT) / torch.where(off, total, torch.ones_like(total)), torch.zeros_like(a))
+        return u_signed @ w @ vh
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor, *_: torch.Tensor) -> torch.Tensor:
+        u_signed, singular_signed, vh = ctx.saved_tensors
+        if grad is None:
+            return None
+        return _NearestRotation._rotation_change(u_signed, singular_signed, vh, u_signed.mT @ grad @ vh.mT)
+
+    @staticmethod
+    def jvp(ctx, tangent: torch.Tensor) -> tuple[torch.Tensor, None, None, None]:
+        u_signed, singular_signed, vh = ctx.saved_tensors
+        return _NearestRotation._rotation_change(u_signed, singular_signed, vh, u_signed.mT @ tangent @ vh.mT), None, None, None
 
 
 def adjoint_se3(pose: torch.Tensor) -> torch.Tensor:
