@@ -344,3 +344,32 @@ def test_nearest_rotation_gradients_where_singular_values_repeat(case):
     batch = torch.randn(4, 3, 3, generator=generator, dtype=torch.float64)
     forward = torch.func.vmap(torch.func.jacfwd(nearest_rotation))(batch)
     assert torch.allclose(forward, torch.func.vmap(torch.func.jacrev(nearest_rotation))(batch), atol=1e-12)
+
+
+def test_products_promote_mixed_dtypes_whatever_their_number():
+    # torch's own products (a few matrices) refused a float32 times float64 product that the
+    # elementwise code (many) promoted: the same call failed or not with the amount of data.
+    for n in (1, 10, 100):
+        a32 = torch.eye(4).repeat(n, 1, 1)
+        b64 = torch.eye(4, dtype=torch.float64).repeat(n, 1, 1)
+        assert lie.compose_se3(a32, b64).dtype == torch.float64
+        rotation, _ = lie.left_perturb_parts(torch.zeros(n, 6, dtype=torch.float64), torch.eye(4).expand(n, 4, 4))
+        assert rotation.dtype == torch.float64
+        assert lie.cross3(torch.ones(n, 3), torch.ones(n, 3, dtype=torch.float64)).dtype == torch.float64
+
+
+def test_parts_broadcast_and_bad_shapes_are_shape_errors():
+    eye = torch.eye(3, dtype=torch.float64)
+    translations = torch.arange(15, dtype=torch.float64).reshape(5, 3)
+    assert lie.pose_from_parts(eye, translations).shape == (5, 4, 4)
+    assert torch.equal(lie.pose_from_parts(eye, translations)[:, :3, 3], translations)
+    assert lie.log_se3_parts(eye, translations).shape == (5, 6)
+    assert torch.allclose(lie.log_se3_parts(eye, translations)[:, :3], translations)
+    assert lie.adjoint_se3_parts(eye, translations).shape == (5, 6, 6)
+    for call in (
+        lambda: lie.pose_from_parts(eye, torch.zeros(4, dtype=torch.float64)),
+        lambda: lie.log_se3_parts(eye.expand(2, 3, 3), translations),
+        lambda: lie.adjoint_se3_parts(eye, torch.zeros(5, 2, dtype=torch.float64)),
+    ):
+        with pytest.raises(ShapeError):
+            call()

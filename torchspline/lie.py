@@ -96,6 +96,15 @@ def _few(*leading: torch.Size) -> bool:
     return torch._C._functorch.peek_interpreter_stack() is not None and all(math.prod(shape) == products for shape in leading)
 
 
+def _promoted(a: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``a`` and ``b`` in their promoted dtype, for torch's own products, which refuse mixed dtypes
+    where the elementwise code promotes: the same dtype for a few products as for many."""
+    if a.dtype == b.dtype:
+        return a, b
+    dtype = torch.promote_types(a.dtype, b.dtype)
+    return a.to(dtype), b.to(dtype)
+
+
 def matvec(mat: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
     """``mat @ vec`` for ``(..., 3, 3)`` and ``(..., 3)``, leading dims broadcast.
 
@@ -104,6 +113,7 @@ def matvec(mat: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
     ``torch.matmul`` for a few products (``_FEW_PRODUCTS``) and inside torch.func transforms (:func:`_few`).
     """
     if _few(mat.shape[:-2], vec.shape[:-1]):
+        mat, vec = _promoted(mat, vec)
         return (mat @ vec.unsqueeze(-1)).squeeze(-1)
     return _soa.stack_vec(_soa.matvec(_soa.unbind_mat(mat), _soa.unbind_vec(vec)))
 
@@ -111,6 +121,7 @@ def matvec(mat: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
 def mat_t_vec(mat: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
     """``mat.mT @ vec`` for ``(..., 3, 3)`` and ``(..., 3)``, leading dims broadcast (see :func:`matvec`)."""
     if _few(mat.shape[:-2], vec.shape[:-1]):
+        mat, vec = _promoted(mat, vec)
         return (mat.mT @ vec.unsqueeze(-1)).squeeze(-1)
     return _soa.stack_vec(_soa.mat_t_vec(_soa.unbind_mat(mat), _soa.unbind_vec(vec)))
 
@@ -118,6 +129,7 @@ def mat_t_vec(mat: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
 def matmul3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``a @ b`` for ``(..., 3, 3)`` matrices, leading dims broadcast (see :func:`matvec`)."""
     if _few(a.shape[:-2], b.shape[:-2]):
+        a, b = _promoted(a, b)
         return a @ b
     return _soa.stack_mat(_soa.matmul(_soa.unbind_mat(a), _soa.unbind_mat(b)))
 
@@ -125,7 +137,7 @@ def matmul3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def cross3(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Cross product of ``(..., 3)`` vectors, leading dims broadcast (``torch.linalg.cross`` where :func:`_few` says so)."""
     if _few(a.shape[:-1], b.shape[:-1]):
-        return torch.linalg.cross(*torch.broadcast_tensors(a, b))
+        return torch.linalg.cross(*torch.broadcast_tensors(*_promoted(a, b)))
     return _soa.stack_vec(_soa.cross(_soa.unbind_vec(a), _soa.unbind_vec(b)))
 
 
@@ -277,19 +289,32 @@ def log_se3_parts(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Te
 
     Args:
         rotation: shape ``(..., 3, 3)``.
-        translation: shape ``(..., 3)``.
+        translation: shape ``(..., 3)``; leading dims broadcast with ``rotation``'s.
 
     Returns:
         Tangent vectors ``[upsilon, omega]``, shape ``(..., 6)``, with ``|omega| <= pi``.
     """
-    check_shape(rotation, "rotation", ("...", 3, 3))
-    check_shape(translation, "translation", ("...", 3))
+    rotation, translation = _broadcast_parts(rotation, translation)
     upsilon, omega = _soa.log_se3(_soa.unbind_mat(rotation), _soa.unbind_vec(translation))
     return torch.cat([_soa.stack_vec(upsilon), _soa.stack_vec(omega)], dim=-1)
 
 
+def _broadcast_parts(rotation: torch.Tensor, translation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotations ``(..., 3, 3)`` and translations ``(..., 3)`` checked and expanded to their broadcast leading dims.
+
+    Raises:
+        ShapeError: other trailing dims, or leading dims that do not broadcast.
+    """
+    check_shape(rotation, "rotation", ("...", 3, 3))
+    check_shape(translation, "translation", ("...", 3))
+    batch = broadcast_shapes(rotation.shape[:-2], translation.shape[:-1])
+    return rotation.expand(*batch, 3, 3), translation.expand(*batch, 3)
+
+
 def pose_from_parts(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
-    """``(..., 4, 4)`` homogeneous matrices from rotations ``(..., 3, 3)`` and translations ``(..., 3)``."""
+    """``(..., 4, 4)`` homogeneous matrices from rotations ``(..., 3, 3)`` and translations ``(..., 3)``,
+    leading dims broadcast."""
+    rotation, translation = _broadcast_parts(rotation, translation)
     top = torch.cat([rotation, translation.unsqueeze(-1)], dim=-1)
     bottom = torch.zeros_like(top[..., :1, :])
     bottom[..., 0, 3] = 1.0
@@ -464,9 +489,9 @@ def adjoint_se3(pose: torch.Tensor) -> torch.Tensor:
 
 
 def adjoint_se3_parts(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
-    """:func:`adjoint_se3` of the pose with ``rotation`` ``(..., 3, 3)`` and ``translation`` ``(..., 3)``."""
-    check_shape(rotation, "rotation", ("...", 3, 3))
-    check_shape(translation, "translation", ("...", 3))
+    """:func:`adjoint_se3` of the pose with ``rotation`` ``(..., 3, 3)`` and ``translation`` ``(..., 3)``,
+    leading dims broadcast."""
+    rotation, translation = _broadcast_parts(rotation, translation)
     upper = torch.cat([rotation, hat_so3(translation) @ rotation], dim=-1)
     lower = torch.cat([torch.zeros_like(rotation), rotation], dim=-1)
     return torch.cat([upper, lower], dim=-2)
