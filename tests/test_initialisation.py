@@ -330,6 +330,28 @@ def test_align_rotation_returns_a_proper_rotation_for_mirrored_data():
     assert torch.allclose(estimate.mT @ estimate, torch.eye(3, dtype=F64), atol=1e-12)
 
 
+def test_align_rotation_on_two_axis_motion_whose_best_orthogonal_fit_is_a_reflection():
+    # Rotation about two axes (the third 1 % excited) with noisy camera rates: det(U V^T) = -1 for these
+    # seeds, and the Kabsch sign belongs on the cross-covariance's weakest direction. Applied to U V^T
+    # (all singular values 1) it flipped an arbitrary one: 89.2 and 89.0 deg off; 1.05 and 0.71 now.
+    from torchspline.time_alignment import _alignment_costs
+
+    rotation = exp_so3(torch.tensor([0.3, -0.2, 1.5], dtype=F64))
+    axes = exp_so3(torch.tensor([0.7, 0.4, -0.9], dtype=F64))
+    for seed in (27, 34):
+        gen = torch.Generator().manual_seed(seed)
+        w_imu = (torch.randn(50, 3, generator=gen, dtype=F64) * torch.tensor([1.0, 0.5, 0.01], dtype=F64)) @ axes.mT
+        w_cam = w_imu @ rotation.mT + 0.05 * torch.randn(50, 3, generator=gen, dtype=F64)
+        centred_cam, centred_imu = w_cam - w_cam.mean(0), w_imu - w_imu.mean(0)
+        u, _, vh = torch.linalg.svd(centred_cam.mT @ centred_imu)
+        assert torch.linalg.det(u @ vh) < 0  # the case at hand
+        estimate = align_rotation(w_cam, w_imu)
+        assert angle_deg(estimate, rotation) < 1.5 and torch.linalg.det(estimate) > 0
+        # The offset search's cost is that of the same fit.
+        cost = _alignment_costs(w_cam[None], w_imu[None], torch.ones(1, 50, dtype=torch.bool))
+        assert torch.allclose(cost, (centred_cam - centred_imu @ estimate.mT).square().sum().unsqueeze(0))
+
+
 def test_align_rotation_refuses_single_axis_motion():
     t = torch.linspace(0, 5, 1000, dtype=F64)
     gen = torch.Generator().manual_seed(3)

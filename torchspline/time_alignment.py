@@ -90,7 +90,9 @@ def align_rotation(
             f"values of the cross-covariance with s2 >= {min_excitation} * s1, got {singular.tolist()} "
             "(rotate the rig about all of its axes)"
         )
-    return nearest_rotation(u @ vh)
+    # The Kabsch fix on the cross-covariance's own SVD (nearest_rotation of u @ vh, an orthogonal matrix
+    # whose singular values are all 1, flipped an arbitrary direction: 89 deg off on two-axis motion).
+    return nearest_rotation(covariance)
 
 
 def _inside_span(spline: SE3Spline | SplitSpline, t_imu_s: torch.Tensor, timeshift: float, margin_s: float) -> torch.Tensor:
@@ -232,8 +234,7 @@ def _alignment_costs(w_cam: torch.Tensor, w_imu: torch.Tensor, valid: torch.Tens
     w_imu = w_imu.to(w_cam.dtype)
     a = (w_cam - (w_cam * weight).sum(-2, keepdim=True) / count) * weight
     b = (w_imu - (w_imu * weight).sum(-2, keepdim=True) / count) * weight
-    u, _, vh = torch.linalg.svd(a.mT @ b)
-    rotation = nearest_rotation(u @ vh)
+    rotation = nearest_rotation(a.mT @ b)  # Kabsch, as align_rotation
     return (a - b @ rotation.mT).square().sum((-1, -2))
 
 
