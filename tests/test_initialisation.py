@@ -665,3 +665,35 @@ def test_offsets_longer_than_the_signals_are_found_within_max_offset_s(shift):
 
     found = estimate_time_offset(t, signal(t), t + shift, signal(t), max_offset_s=20.0)
     assert found == pytest.approx(shift, abs=1e-3)
+
+
+def test_slow_rotation_is_not_refused_for_a_chance_peak_over_half_the_overlap():
+    # A 12 s recording turning slowly about all three axes (|w| 0.19-0.35 rad/s): its |w| correlated
+    # 0.994 at -5.7 s, over half of the overlap, against 0.980 at the true 7 ms, and the "clearly better
+    # peak beyond max_offset_s" rule refused it at any max_offset_s. Lags beyond the range now count
+    # only with 80 % of the best inside lag's overlap. (The review's scenario; seed 0.)
+    from torchspline.calibration import calibrate_camera_imu
+    from torchspline.sim import euroc_like_imu, euroc_like_rig, grid_target
+
+    gen = torch.Generator().manual_seed(0)
+    dt, duration = 0.1, 12.0
+    k = int(duration / dt) + 8
+    t = torch.arange(k, dtype=F64) * dt
+    freq = 0.4 + 0.6 * torch.rand(6, generator=gen, dtype=F64)
+    phase = 2 * torch.pi * torch.rand(6, generator=gen, dtype=F64)
+    wave = torch.sin(0.3 * freq * t.unsqueeze(-1) * 2.0 + phase)  # 0.3 of the simulator's speed
+    world_cam = torch.eye(4, dtype=F64).repeat(k, 1, 1)
+    world_cam[:, :3, 3] = torch.tensor([0.18, 0.21, -1.0], dtype=F64) + wave[:, :3] * torch.tensor([0.25, 0.2, 0.3], dtype=F64)
+    world_cam[:, :3, :3] = exp_so3(wave[:, 3:] * torch.tensor([0.35, 0.35, 0.6], dtype=F64))
+    rig = euroc_like_rig(rolling_shutter=False)
+    T_cam_imu = rig.T_cam_imu().detach()
+    trajectory = SE3Spline.from_poses(world_cam @ T_cam_imu, dt=dt, t0=-4 * dt)
+    gravity = exp_so3(torch.tensor([0.15, -0.1, 0.0], dtype=F64)) @ torch.tensor([0.0, 0.0, -9.80665], dtype=F64)
+    imu = euroc_like_imu(gravity)
+    imu_data = simulate_imu(trajectory, imu, torch.arange(0.0, duration, 0.005, dtype=F64), noise=True, generator=gen)
+    frames = torch.arange(0.05, duration - 0.05, 0.05, dtype=F64) - 0.007
+    observations = simulate_target_observations(trajectory, rig, grid_target(6, 7, 0.06), frames, pixel_noise=0.3, generator=gen)
+    assert float(imu_data.gyroscope.norm(dim=-1).max()) < 0.4  # slow indeed
+    result = calibrate_camera_imu(imu_data, observations, rig.camera, imu.noise)
+    assert abs(result.timeshift_cam_imu - 0.007) < 0.5e-3
+    assert angle_deg(result.T_cam_imu[:3, :3], T_cam_imu[:3, :3]) < 0.3

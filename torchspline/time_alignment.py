@@ -225,6 +225,12 @@ def _edge_message(start: float, search_s: float) -> str:
     )
 
 
+# The overlap, relative to that of the best lag inside max_offset_s, that a lag beyond it needs for its
+# correlation to count (estimate_time_offset): EuRoC imu_april's 2 s clock offset leaves 97 % of its
+# 72 s, a lag of half a recording 50 %.
+_BEYOND_OVERLAP = 0.8
+
+
 def _alignment_costs(w_cam: torch.Tensor, w_imu: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Per sequence, the residual sum of squares of the centred Kabsch fit of :func:`align_rotation`
     (without its excitation check), ``(..., B)`` from angular velocities ``(..., B, M, 3)`` whose rows
@@ -549,7 +555,12 @@ def estimate_time_offset(
     lag = torch.arange(correlation.numel(), device=correlation.device) - lags
     inside = lag.abs() <= inner
     best = int(correlation.where(inside, torch.full_like(correlation, -math.inf)).argmax())
-    beyond = correlation.where(~inside, torch.full_like(correlation, -math.inf))
+    # Lags beyond the range count only where the signals overlap nearly as much as at the best lag
+    # inside: over half the samples, slow smooth motion correlates by chance (a simulated 12 s recording
+    # turning at 0.2-0.35 rad/s peaked at 0.994 at -5.7 s, over 52 % of the overlap of its true 7 ms,
+    # 0.980, and was refused at any max_offset_s).
+    comparable = overlap >= _BEYOND_OVERLAP * overlap[best]
+    beyond = correlation.where(~inside & comparable, torch.full_like(correlation, -math.inf))
     far = int(beyond.argmax())
     # Periodic motion peaks again a period away (0.98-0.994 at 1.8 s in the simulated dances, against
     # the true lag's 0.988-0.998; 1 - c 1.4x the true lag's at worst, 4 s): a peak beyond the range is
@@ -559,7 +570,8 @@ def estimate_time_offset(
         raise InitialisationError(
             f"the correlation peaks at d = {(far - lags) * resolution_s:+.4f} s ({float(beyond[far]):.3f}, against "
             f"{float(correlation[best]):.3f} at best within max_offset_s = {max_offset_s} s): expected the offset inside "
-            "the range; widen max_offset_s if the clocks can be that far apart"
+            "the range; widen max_offset_s if the clocks can be that far apart (or, where the motion repeats, the peak "
+            "lies a period away: move less regularly)"
         )
     if abs(best - lags) == inner or not bool(valid[best - 1] & valid[best + 1]):
         raise InitialisationError(
