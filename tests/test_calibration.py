@@ -132,3 +132,25 @@ def test_the_formal_standard_deviations_match_the_errors_over_simulated_recordin
     rms = float(torch.cat(ratios).square().mean().sqrt())
     print(f"errors over formal standard deviations, RMS of {len(ratios) // 3 * 7} values: {rms:.3f}")
     assert 0.8 < rms < 1.25, rms
+
+
+def test_a_non_finite_corner_marked_present_is_refused_with_its_frame():
+    # The PnP poses skipped it as missing, the joint solve's cost was NaN ("the initial cost is not
+    # finite" after 0 iterations), and the row-time check then raised a TimeRangeError at t = nan.
+    import math
+
+    import pytest
+
+    from torchspline.errors import InitialisationError
+    from torchspline.records import TargetObservations
+
+    s = camera_imu_scenario(duration_s=4.0, rolling_shutter=False)
+    pixels = s.observations.pixels.clone()
+    pixels[50, 3] = math.nan
+    broken = TargetObservations(s.observations.t_cam_s, pixels, s.observations.points_target, s.observations.mask)
+    with pytest.raises(InitialisationError, match="frame 50, corner 3"):
+        calibration.calibrate_camera_imu(s.imu_data, broken, s.rig.camera, s.imu.noise)
+    mask = torch.ones(pixels.shape[:-1], dtype=torch.bool) if s.observations.mask is None else s.observations.mask.clone()
+    mask[50, 3] = False  # marked absent: calibrated
+    absent = TargetObservations(s.observations.t_cam_s, pixels, s.observations.points_target, mask)
+    assert calibration.calibrate_camera_imu(s.imu_data, absent, s.rig.camera, s.imu.noise).solver.iterations > 0

@@ -214,9 +214,10 @@ def calibrate_camera_imu(
         A :class:`CameraImuCalibration`.
 
     Raises:
-        InitialisationError: too few usable frames, no time overlap, or motion that does not excite
-            the rotation.
+        InitialisationError: too few usable frames, no time overlap, motion that does not excite
+            the rotation, or a corner marked present whose pixel or target point is not finite.
     """
+    _check_finite_corners(observations)
     imu = imu.present()
     initial = initialise_camera_imu(
         observations, camera, imu.t_s, imu.gyroscope, imu.accelerometer, knot_spacing_s=initial_knot_spacing_s, max_offset_s=max_offset_s
@@ -324,6 +325,20 @@ def _standard_deviations(
     found["gyroscope_bias_rad_s"] = covariance.standard_deviation(name[id(model.gyroscope_bias.value)])
     found["accelerometer_bias_m_s2"] = covariance.standard_deviation(name[id(model.accelerometer_bias.value)])
     return found
+
+
+def _check_finite_corners(observations: TargetObservations) -> None:
+    """An InitialisationError for a corner that the mask marks present (or no mask: every corner) whose
+    pixel or target point is not finite: the PnP poses skipped it, and the joint solve's cost was NaN."""
+    present = observations.mask if observations.mask is not None else torch.ones(observations.pixels.shape[:-1], dtype=torch.bool)
+    finite = torch.isfinite(observations.pixels).all(-1) & torch.isfinite(observations.points_target).all(-1)
+    bad = (present.to(finite.device) & ~finite).nonzero()
+    if bad.numel():
+        frame, corner = bad[0].tolist()
+        raise InitialisationError(
+            f"expected finite pixels and target points wherever observations.mask marks a corner present, got {bad.shape[0]} "
+            f"that are not (the first: frame {frame}, corner {corner}): mark missing corners absent in the mask"
+        )
 
 
 def _row_time_check(
