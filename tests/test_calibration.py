@@ -154,3 +154,13 @@ def test_a_non_finite_corner_marked_present_is_refused_with_its_frame():
     mask[50, 3] = False  # marked absent: calibrated
     absent = TargetObservations(s.observations.t_cam_s, pixels, s.observations.points_target, mask)
     assert calibration.calibrate_camera_imu(s.imu_data, absent, s.rig.camera, s.imu.noise).solver.iterations > 0
+
+
+def test_the_reports_per_frame_rms_leaves_frames_without_corners_out():
+    from torchspline.report import per_frame_rms
+
+    residual = torch.tensor([[[3.0, 4.0], [0.0, 0.0]], [[1.0, 1.0], [float("nan"), 0.0]], [[5.0, 5.0], [5.0, 5.0]]], dtype=torch.float64)
+    mask = torch.tensor([[True, True], [True, False], [False, False]])
+    rms = per_frame_rms(residual, mask)
+    assert torch.allclose(rms[:2], torch.tensor([12.5**0.5, 2**0.5], dtype=torch.float64))
+    assert torch.isnan(rms[2])  # no corners: not a 0 px frame

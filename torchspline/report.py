@@ -14,7 +14,7 @@ from .calibration import CameraImuCalibration, data_margin_s
 from .records import ImuMeasurements, TargetObservations
 from .residuals import ReprojectionResidual
 
-__all__ = ["write_calibration_report"]
+__all__ = ["per_frame_rms", "write_calibration_report"]
 
 
 def write_calibration_report(
@@ -54,7 +54,7 @@ def write_calibration_report(
         frames = observations.select((frame_t > start) & (frame_t + line < end))
         residual = ReprojectionResidual(rig)(trajectory, frames)
         mask = frames.mask if frames.mask is not None else torch.ones(residual.shape[:-1], dtype=torch.bool)
-        per_frame = ((residual.square().sum(-1) * mask).sum(-1) / mask.sum(-1).clamp_min(1)).sqrt()
+        per_frame = per_frame_rms(residual, mask)
     fig, axes = plt.subplots(2, 2, figsize=(13, 8))
     (gyro_ax, accel_ax), (frame_ax, bias_ax) = axes
     for i, axis in enumerate("xyz"):
@@ -82,3 +82,12 @@ def write_calibration_report(
     fig.suptitle(title or "torchspline calibrate: IMU fit, reprojection residuals and biases")
     fig.tight_layout()
     return save_figure(fig, path)
+
+
+def per_frame_rms(residual: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Each frame's RMS reprojection error over its corners present, ``(F,)`` px, from residuals
+    ``(F, N, 2)`` px and ``mask`` ``(F, N)``; NaN for a frame with none (not plotted, where 0 had
+    plotted it as a perfect frame)."""
+    count = mask.sum(-1)
+    squares = torch.where(mask, residual.square().sum(-1), torch.zeros_like(residual[..., 0])).sum(-1)
+    return torch.where(count > 0, (squares / count.clamp_min(1)).sqrt(), torch.full_like(squares, float("nan")))
