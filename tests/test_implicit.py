@@ -14,7 +14,13 @@ from torchspline import ConstantBias, Gravity, ImuModel, ShapeError
 from torchspline.fit import fit_pose_spline
 from torchspline.lie import log_so3
 from torchspline.sim import mocap_scenario
-from torchspline.solvers import call_with_parameters, implicit_parameters, levenberg_marquardt, unrolled_gauss_newton
+from torchspline.solvers import (
+    ImplicitGradientWarning,
+    call_with_parameters,
+    implicit_parameters,
+    levenberg_marquardt,
+    unrolled_gauss_newton,
+)
 
 pytestmark = pytest.mark.grad
 F64 = torch.float64
@@ -324,3 +330,41 @@ def test_the_exact_hessian_is_built_with_the_cameras_second_derivatives(problem,
         objective = make_objective(problem)
         implicit_parameters(objective, objective.trajectory, terms_for(problem, PHI), hessian=hessian)
         assert len(entered) == count, hessian
+
+
+def _positions_only_fit(dtype, phi, differentiable=True, ridge=None):
+    # A spline fitted to positions only (GPS-like): its control-pose rotations are nearly free.
+    from torchspline import SE3Spline
+    from torchspline.lie import exp_se3
+
+    t = torch.linspace(0.0, 0.6, 40, dtype=torch.float64)
+    measured = exp_se3(torch.stack([t, 0.3 * t**2, 0 * t, 0 * t, 0 * t, 0.5 * t], -1)).to(dtype)
+    objective = nn.Module()
+    objective.trajectory = SE3Spline.from_poses(torch.eye(4, dtype=dtype).repeat(10, 1, 1), dt=0.1)
+
+    def term(o, trajectory):
+        return (trajectory.evaluate(t, 0).pose[..., :3, 3] - measured[..., :3, 3] - phi * torch.sin(7 * t).to(dtype)[:, None]) / 0.01
+
+    result = levenberg_marquardt(objective, objective.trajectory, [term], differentiable=differentiable, ridge=ridge)
+    queries = torch.tensor([0.25, 0.45], dtype=torch.float64)
+    return call_with_parameters(objective, result.parameters, lambda o: o.trajectory.evaluate(queries, 0).pose[..., :3, 3].sum())
+
+
+def test_float32_implicit_gradients_of_a_weakly_constrained_fit_are_not_zero():
+    # In float32 a ridge of 1e-9 of the diagonal is below the precision: the matrix did not factorise and
+    # the gradient came out 0.0 (with a warning that blamed a non-finite cost). The default ridge
+    # follows the dtype; levenberg_marquardt passes one on.
+    from torchspline.solvers.implicit import default_ridge
+
+    assert default_ridge(torch.float64) == 1e-9 and default_ridge(torch.float32) == pytest.approx(1.19e-6, rel=1e-2)
+    phi64 = torch.tensor(0.0, dtype=torch.float64, requires_grad=True)
+    (exact,) = torch.autograd.grad(_positions_only_fit(torch.float64, phi64), phi64)
+    phi32 = torch.tensor(0.0, dtype=torch.float32, requires_grad=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", ImplicitGradientWarning)
+        (single,) = torch.autograd.grad(_positions_only_fit(torch.float32, phi32), phi32)
+    assert abs(float(single) - float(exact)) < 1e-3 * abs(float(exact)) and abs(float(exact)) > 1.0
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        (cut,) = torch.autograd.grad(_positions_only_fit(torch.float32, phi32, ridge=1e-9), phi32)
+    assert float(cut) == 0.0 and any("a larger ridge" in str(w.message) for w in caught)

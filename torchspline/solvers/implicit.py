@@ -221,13 +221,21 @@ class _ImplicitCorrection(torch.autograd.Function):
         return (None, *(-w for w in solution))
 
 
+def default_ridge(dtype: torch.dtype) -> float:
+    """:func:`implicit_parameters`' ridge unless one is given: 1e-9 of the diagonal, or 10 machine
+    epsilons where that is below the dtype's precision. In float32, 1e-9 left a spline fitted to
+    positions only (its rotations nearly free) without a positive definite matrix, and its gradient
+    zero; 1.2e-6 gives 2.92609 against 2.92649 in float64 and 2.92638 by central differences."""
+    return max(1e-9, 10.0 * torch.finfo(dtype).eps)
+
+
 def implicit_parameters(
     objective: nn.Module,
     spline: SE3Spline | SplitSpline,
     terms: Sequence[Term],
     *,
     hessian: str = "exact",
-    ridge: float = 1e-9,
+    ridge: float | None = None,
     max_cg_iterations: int = 100,
     cg_tolerance: float = 1e-10,
 ) -> dict[str, torch.Tensor]:
@@ -243,7 +251,7 @@ def implicit_parameters(
         hessian: "exact" (conjugate gradients on Hessian-vector products, Gauss-Newton preconditioned)
             or "gauss-newton" (the Gauss-Newton matrix only).
         ridge: added to the Hessian relative to its diagonal, so that directions no residual constrains
-            (padding, gauge) have finite gradients.
+            (padding, gauge) have finite gradients; None: :func:`default_ridge` of the spline's dtype.
         max_cg_iterations: conjugate-gradient iterations at most per backward pass.
         cg_tolerance: stop when the residual norm is below this fraction of the incoming gradient's.
 
@@ -261,6 +269,7 @@ def implicit_parameters(
         ShapeError: an unknown ``hessian``, or an objective without the spline.
     """
     check_hessian(hessian)
+    ridge = default_ridge(spline.control_tangent.dtype) if ridge is None else ridge
     names, tensors = _unknowns(objective, spline)
     globals_ = _global_parameters(objective, spline)
     nb = len(spline.batch_shape)
@@ -298,8 +307,8 @@ def implicit_parameters(
         if not bool(gauss_newton.usable.all()):
             failed = (~gauss_newton.usable).flatten().nonzero().flatten().tolist()
             message = (
-                f"implicit gradient: sequences {failed} have no positive definite Gauss-Newton matrix (a non-finite cost?): "
-                "their gradients are zero"
+                f"implicit gradient: sequences {failed} have no positive definite Gauss-Newton matrix (a non-finite cost, "
+                f"or directions too weakly constrained for ridge = {ridge:g}: a larger ridge): their gradients are zero"
             )
             warnings.warn(message, ImplicitGradientWarning, stacklevel=2)
         if hessian == "gauss-newton":

@@ -81,6 +81,7 @@ def levenberg_marquardt(
     callback: Callable[[int, float], None] | None = None,
     differentiable: bool = False,
     hessian: str = "exact",
+    ridge: float | None = None,
 ) -> SolverResult:
     """Minimise the sum of squares of ``terms`` over the spline's control poses and the globals.
 
@@ -113,6 +114,8 @@ def levenberg_marquardt(
             (measurements, weights, a network's outputs) by the implicit function theorem, in
             ``result.parameters`` (:func:`~torchspline.solvers.implicit.implicit_parameters`).
         hessian: for ``differentiable``: "exact" or "gauss-newton".
+        ridge: for ``differentiable``: :func:`~torchspline.solvers.implicit.implicit_parameters`' ridge
+            (None: its default for the spline's dtype).
 
     Returns:
         A :class:`SolverResult` (with ``sequences`` for a batch); parameters are updated in place, never
@@ -209,7 +212,7 @@ def levenberg_marquardt(
                 callback(iteration, totals[-1])
     for b in active.flatten().nonzero().flatten().tolist():
         results[b].reason = f"reached max_iterations = {max_iterations}"
-    parameters = implicit_parameters(objective, spline, terms, hessian=hessian) if differentiable else {}
+    parameters = implicit_parameters(objective, spline, terms, hessian=hessian, ridge=ridge) if differentiable else {}
     if not batch:
         results[0].parameters = parameters
         return results[0]
