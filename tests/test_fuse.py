@@ -326,6 +326,18 @@ def test_fuse_tracks_refuses_a_pixel_sigma_that_is_not_positive(sigma_px):
         fuse_tracks(scenario.imu_data, scenario.observations, scenario.rig, scenario.imu.noise, sigma_px=sigma_px)
 
 
+def test_fuse_tracks_and_calibrate_refuse_a_gravity_magnitude_that_is_not_positive():
+    from torchspline.calibration import calibrate_camera_imu
+    from torchspline.sim import camera_imu_scenario
+
+    scenario = tracks_scenario(duration_s=1.0, landmarks=40, seed=2)
+    with pytest.raises(TorchsplineError, match="gravity_magnitude must be a positive number"):
+        fuse_tracks(scenario.imu_data, scenario.observations, scenario.rig, scenario.imu.noise, gravity_magnitude=-9.81)
+    s = camera_imu_scenario(duration_s=4.0, rolling_shutter=False)
+    with pytest.raises(TorchsplineError, match="gravity_magnitude must be a positive number"):
+        calibrate_camera_imu(s.imu_data, s.observations, s.rig.camera, s.imu.noise, gravity_magnitude=-9.81)
+
+
 @pytest.mark.slow
 def test_a_truth_that_misses_the_estimate_writes_no_output(recording, tmp_path, capsys):
     truth = io.read_poses(recording / "truth_trajectory.txt")

@@ -245,6 +245,18 @@ def test_mocap_rejects_bad_arguments(scenarios):
         calibrate_imu_to_mocap([], scenarios[0].imu.noise)
     with pytest.raises(ValueError, match="knot_spacing_s must be a positive"):
         calibrate_imu_to_mocap([sequence], scenarios[0].imu.noise, knot_spacing_s=0.0)
+    # A negative gravity magnitude was fitted and called converged (a time shift of -19.7 ms for 7.9,
+    # T_body_imu 2.3 deg off); noise_rounds = -1 raised an IndexError after the initialisation.
+    bad = [
+        ({"gravity_magnitude": -9.80665}, "gravity_magnitude must be a positive"),
+        ({"noise_rounds": -1}, "noise_rounds must be an int >= 0"),
+    ]
+    bad += [({"max_iterations": 0}, "max_iterations must be an int >= 1"), ({"noise_rounds": 1.5}, "noise_rounds must be an int")]
+    for options, message in bad:
+        with pytest.raises(ValueError, match=message):
+            calibrate_imu_to_mocap([sequence], scenarios[0].imu.noise, **options)
+    with pytest.raises(ValueError, match="noise_rounds must be an int >= 0"):
+        mocap.progress_total([sequence], noise_rounds=-1)
 
 
 def test_an_offset_beyond_max_offset_s_is_refused_and_found_when_widened(scenarios):

@@ -129,6 +129,13 @@ def check_positive(value: object, name: str, unit: str, error: type[TorchsplineE
     return number
 
 
+def check_count(value: object, name: str, minimum: int, error: type[TorchsplineError]) -> int:
+    """``value`` as an int of at least ``minimum``, else ``error`` naming ``name``; a bool is refused."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise error(f"{name} must be an int >= {minimum}, got {value!r}")
+    return value
+
+
 def check_increasing_seconds(t: torch.Tensor, name: str, minimum: int, error: type[TorchsplineError]) -> int:
     """The count of times ``t`` ``(M,)``, float64 seconds, at least ``minimum`` of them: a
     :class:`~torchspline.errors.ShapeError` for the shape or dtype, ``error`` unless finite and strictly

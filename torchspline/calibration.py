@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ._validation import check_positive
 from .camera import CameraModel
 from .errors import InitialisationError
 from .fit import fit_pose_spline
@@ -218,6 +219,7 @@ def calibrate_camera_imu(
             the rotation, or a corner marked present whose pixel or target point is not finite.
     """
     _check_finite_corners(observations)
+    gravity_magnitude = check_positive(gravity_magnitude, "gravity_magnitude", " of m/s^2", InitialisationError)
     imu = imu.present()
     initial = initialise_camera_imu(
         observations, camera, imu.t_s, imu.gyroscope, imu.accelerometer, knot_spacing_s=initial_knot_spacing_s, max_offset_s=max_offset_s

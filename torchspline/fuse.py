@@ -241,6 +241,7 @@ def fuse_tracks(
     # a negative one gave the positive one's answer.
     sigma_px = check_positive(sigma_px, "sigma_px", " of pixels", TorchsplineError)
     knot_spacing_s = check_positive(knot_spacing_s, "knot_spacing_s", " of seconds", TorchsplineError)
+    gravity_magnitude = check_positive(gravity_magnitude, "gravity_magnitude", " of m/s^2", TorchsplineError)
     line_delay = float(rig.line_delay.detach()) if rolling_shutter else 0.0
     rig = CameraRig(
         rig.camera,

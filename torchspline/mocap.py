@@ -37,7 +37,7 @@ import torch
 from torch import nn
 
 from ._term_linearisation import ClosedFormTerm, TermLinearisation
-from ._validation import check_positive
+from ._validation import check_count, check_positive
 from .calibration import data_margin_s
 from .errors import InitialisationError, TorchsplineError
 from .fit import _knot_layout, fit_pose_spline
@@ -150,8 +150,15 @@ def progress_total(sequences: Sequence[MocapSequence], batched: bool = True, max
     """The most calls that :func:`calibrate_imu_to_mocap` with these arguments makes of its ``progress``
     callback (one per accepted iteration): the noise rounds' and the last round's iteration caps, once
     per batched solve (one per group of similar lengths) or once per sequence (``batched=False``)."""
+    _check_rounds(max_iterations, noise_rounds)
     solves = len(_similar_lengths(sequences)) if batched else len(sequences)
     return solves * (noise_rounds * min(max_iterations, _ROUND_ITERATIONS) + max_iterations)
+
+
+def _check_rounds(max_iterations: object, noise_rounds: object) -> None:
+    """A TorchsplineError unless ``max_iterations`` is an int >= 1 and ``noise_rounds`` one >= 0."""
+    check_count(max_iterations, "max_iterations", 1, TorchsplineError)
+    check_count(noise_rounds, "noise_rounds", 0, TorchsplineError)
 
 
 @dataclass
@@ -435,6 +442,8 @@ def calibrate_imu_to_mocap(
     knot_spacing_s = check_positive(knot_spacing_s, "knot_spacing_s", " of seconds", TorchsplineError)
     position_sigma_m = check_positive(position_sigma_m, "position_sigma_m", " of metres", TorchsplineError)
     rotation_sigma_rad = check_positive(rotation_sigma_rad, "rotation_sigma_rad", " of radians", TorchsplineError)
+    gravity_magnitude = check_positive(gravity_magnitude, "gravity_magnitude", " of m/s^2", TorchsplineError)
+    _check_rounds(max_iterations, noise_rounds)
     settings = (noise, knot_spacing_s, position_sigma_m, rotation_sigma_rad, gravity_magnitude, max_iterations, noise_rounds, progress)
     if batched:  # every batch initialised before any is solved, so that bad input fails first
         batches = [
