@@ -219,3 +219,21 @@ def test_example_runs_as_one_plain_process(tmp_path, reference):
     assert re.search(r"^sequence 0: rotation error [0-9.]+ deg", out, re.M), out
     assert re.search(r"^wall time [0-9.]+ s, 1 sequences, 1 processes, backend gloo$", out, re.M), out
     assert_same(torch.load(output, weights_only=False), reference[:1])
+
+
+def test_distributed_calibration_passes_sequence_numbers_on_for_its_shard(scenarios, sequences):
+    # sequence_numbers, documented as passed on, collided with the shard's own numbers (a TypeError).
+    import math
+
+    from torchspline import ImuMeasurements
+
+    imu = sequences[0].imu
+    gyroscope = imu.gyroscope.clone()
+    gyroscope[5, 0] = math.nan
+    broken = MocapSequence(
+        ImuMeasurements(imu.t_s, gyroscope, imu.accelerometer, imu.mask), sequences[0].t_poses_s, sequences[0].T_world_body
+    )
+    with pytest.raises(ValueError, match="sequence 7: IMU sample 5 is not finite"):
+        calibrate_imu_to_mocap_distributed([broken], scenarios[0].imu.noise, sequence_numbers=[7])
+    with pytest.raises(ValueError, match=r"one sequence number per sequence \(1\), got 2"):
+        calibrate_imu_to_mocap_distributed([broken], scenarios[0].imu.noise, sequence_numbers=[7, 8])

@@ -114,7 +114,8 @@ def calibrate_imu_to_mocap_distributed(sequences: Sequence[MocapSequence], noise
     Args:
         sequences: all recordings, the same list on every rank.
         noise: the IMUs' noise densities, shared by all sequences.
-        **kwargs: passed on to :func:`~torchspline.calibrate_imu_to_mocap` (``batched`` defaults to True).
+        **kwargs: passed on to :func:`~torchspline.calibrate_imu_to_mocap` (``batched`` defaults to True;
+            ``sequence_numbers``, as there, numbers the whole list, and each rank passes its shard's).
 
     Returns:
         One :class:`~torchspline.MocapCalibration` per sequence, in input order, tensors on the CPU.
@@ -125,14 +126,19 @@ def calibrate_imu_to_mocap_distributed(sequences: Sequence[MocapSequence], noise
         TorchsplineError: the ranks were given lists of different lengths.
     """
     kwargs.setdefault("batched", True)
+    numbers = kwargs.pop("sequence_numbers", None)  # the whole list's, as one process's; each shard gets its own
     indices = shard(sequences) if sequences else []
     error: Exception | None = None
     local: list[MocapCalibration] = []
     try:
         if not sequences:  # raised after the gather below, so that no other rank waits in it
             raise TorchsplineError("expected at least one mocap sequence, got none")
+        numbers = list(range(len(sequences))) if numbers is None else list(numbers)
+        if len(numbers) != len(sequences):
+            raise TorchsplineError(f"expected one sequence number per sequence ({len(sequences)}), got {len(numbers)}")
         if indices:
-            calibrations = calibrate_imu_to_mocap([sequences[i] for i in indices], noise, sequence_numbers=indices, **kwargs)
+            shard_numbers = [numbers[i] for i in indices]
+            calibrations = calibrate_imu_to_mocap([sequences[i] for i in indices], noise, sequence_numbers=shard_numbers, **kwargs)
             local = [_to_cpu(r) for r in calibrations]
     except Exception as caught:  # gathered below and raised on every rank, so no rank blocks in the gather
         if not _initialised():
