@@ -368,3 +368,15 @@ def test_float32_implicit_gradients_of_a_weakly_constrained_fit_are_not_zero():
         warnings.simplefilter("always")
         (cut,) = torch.autograd.grad(_positions_only_fit(torch.float32, phi32, ridge=1e-9), phi32)
     assert float(cut) == 0.0 and any("a larger ridge" in str(w.message) for w in caught)
+
+
+def test_unrolled_steps_refuse_a_batch_with_a_non_finite_sequence_naming_it(problem):
+    # It raised torch.linalg.LinAlgError (a RuntimeError) for the whole batch, naming no sequence.
+    from torchspline.errors import TorchsplineError
+
+    phis = torch.stack([PHI, torch.full_like(PHI, torch.nan)])
+    objective = make_objective(problem, batch=2)
+    before = objective.trajectory.reference_poses.clone()
+    with pytest.raises(TorchsplineError, match=r"at step 1, sequences \[1\] .* no positive definite"):
+        unrolled_gauss_newton(objective, objective.trajectory, terms_for(problem, phis), iterations=2)
+    assert torch.equal(objective.trajectory.reference_poses, before)

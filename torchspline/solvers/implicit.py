@@ -27,7 +27,8 @@ with respect to the starting values given as ``initial``. Memory grows with the 
 Both return a :class:`~torchspline.solvers.SolverResult` whose ``parameters`` hold the solution as
 tensors keyed by the objective's names; evaluate anything with them through
 :func:`call_with_parameters` (``torch.func.functional_call``). Batched problems work as in the solver:
-sequences stay independent (conjugate gradients runs per sequence).
+sequences stay independent (conjugate gradients runs per sequence). The unrolled steps take every
+sequence alike: one whose residuals are not finite is refused, naming it.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ import torch
 from torch import nn
 
 from ..camera import second_derivatives
-from ..errors import ShapeError
+from ..errors import ShapeError, TorchsplineError
 from ..lie import pose_from_parts
 from ..spline import SE3Spline, SplitSpline
 from ._system import SolverResult, Term, _Bound, _cost, _global_parameters, _linearise, damped_system, marquardt_diagonal
@@ -350,6 +351,8 @@ def unrolled_gauss_newton(
 
     Raises:
         ShapeError: ``initial`` names something that is not a global, or has the wrong shape.
+        TorchsplineError: a step's damped Gauss-Newton matrix is not positive definite for some
+            sequence (non-finite residuals), naming them; the objective is left at the start.
     """
     spline.recenter_()
     globals_ = _global_parameters(objective, spline)
@@ -374,7 +377,12 @@ def unrolled_gauss_newton(
             damped, damped_corner = damped_system(band, corner, *marquardt_diagonal(band, corner), damping)
             step_b, step_g, ok = bordered_solve_ex(damped, border, damped_corner, -grad_b, -grad_g)
             if not bool(ok.all()):
-                raise torch.linalg.LinAlgError("unrolled_gauss_newton: the damped Gauss-Newton matrix is not positive definite")
+                failed = (~ok).flatten().nonzero().flatten().tolist()
+                raise TorchsplineError(
+                    f"unrolled_gauss_newton: at step {result.iterations + 1}, sequences {failed} (of the flattened batch) have no "
+                    "positive definite damped Gauss-Newton matrix (a non-finite cost, or too little damping): expected "
+                    "finite residuals for every sequence; solve the others without them"
+                )
             reference = pose_from_parts(*spline.apply_increments(step_b, reference))
             offset, stepped = 0, []
             for value, n in zip(values, sizes):
