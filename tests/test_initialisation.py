@@ -275,7 +275,13 @@ def test_pnp_flags_frames_it_cannot_use(scene):
     assert target_poses_pnp(data, make_camera(), max_rms_px=100.0)[1][1]
 
 
-@pytest.mark.parametrize("corners", [list(range(6)), [0, 6, 12, 18, 24, 30], [0, 7, 14, 21, 28, 35]], ids=["row", "column", "diagonal"])
+COLLINEAR = {"row": list(range(6)), "column": [0, 6, 12, 18, 24, 30], "diagonal": [0, 7, 14, 21, 28, 35]}
+# A column and one corner more: no four in general position, so no homography; PnP had stopped in
+# local minima 37 deg off at 0.04-1.86 px (the review's scenario).
+COLLINEAR["column and one"] = [3, 9, 15, 21, 27, 33, 5]
+
+
+@pytest.mark.parametrize("corners", list(COLLINEAR.values()), ids=list(COLLINEAR))
 def test_pnp_leaves_a_frame_of_collinear_corners_unsolved(scene, corners):
     # One frame of four sees one line of the grid (an occluded board): that frame is not solved, the
     # others are (the line's homography was all NaN, and the rotation from it raised a LinAlgError).
@@ -287,6 +293,15 @@ def test_pnp_leaves_a_frame_of_collinear_corners_unsolved(scene, corners):
     cam_target, ok, rms_px = target_poses_pnp(data, make_camera())
     assert ok.tolist() == [True, False, True, True]
     assert bool(torch.isnan(cam_target[1]).all()) and math.isnan(rms_px[1])
+
+
+def test_pnp_solves_a_line_of_corners_and_two_more(scene):
+    frames = 4
+    mask = scene.noisy.mask[:frames].clone()
+    mask[1] = False
+    mask[1, [3, 9, 15, 21, 27, 33, 5, 34]] = True  # a column and two corners off it
+    data = TargetObservations(scene.t_cam[:frames], scene.noisy.pixels[:frames], scene.noisy.points_target[:frames], mask)
+    assert target_poses_pnp(data, make_camera())[1].tolist() == [True, True, True, True]
 
 
 def test_pnp_rejects_bad_arguments(scene):

@@ -31,11 +31,12 @@ _PLANARITY_RATIO = 1e-2
 _LINE_RATIO = 5e-2
 
 
-def _plane_frames(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+def _plane_frames(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Each frame's best-fitting plane through its valid points as ``T_plane_target`` ``(F, 4, 4)``
     (the plane's normal is its z axis, its origin the points' centroid), the planarity ratio
     ``(F,)``: the smallest over the largest standard deviation of the points about their centroid,
-    and the line ratio ``(F,)``: the middle one over the largest."""
+    the line ratio ``(F,)``: the middle one over the largest, and the line ratio left when one point
+    is taken out, the smallest over the points ``(F,)`` (a line and one more point)."""
     weight = mask.to(points.dtype).unsqueeze(-1)
     centroid = (weight * points).sum(-2) / weight.sum(-2).clamp_min(1.0)
     centred = (points - centroid.unsqueeze(-2)) * weight
@@ -44,7 +45,14 @@ def _plane_frames(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tenso
     rotation_plane_target = torch.stack([first, second, cross3(first, second)], dim=-2)  # rows: plane axes
     largest = eigenvalues[..., 2].clamp_min(torch.finfo(points.dtype).tiny)
     ratio, line = (eigenvalues[..., 0].clamp_min(0) / largest).sqrt(), (eigenvalues[..., 1].clamp_min(0) / largest).sqrt()
-    return pose_from_parts(rotation_plane_target, -matvec(rotation_plane_target, centroid)), ratio, line
+    # Without point k the scatter is S - n / (n - 1) d_k d_k^T, d_k = p_k - centroid (for n > 1 points).
+    count = weight.sum((-2, -1)).clamp_min(2.0)[..., None, None, None]
+    scatter = centred.mT @ centred
+    without = scatter.unsqueeze(-3) - count / (count - 1) * (centred.unsqueeze(-1) @ centred.unsqueeze(-2))
+    spread = torch.linalg.eigvalsh(without)  # (F, N, 3), ascending
+    left = (spread[..., 1].clamp_min(0) / spread[..., 2].clamp_min(torch.finfo(points.dtype).tiny)).sqrt()
+    line_without_one = torch.where(mask, left, torch.full_like(left, math.inf)).amin(-1)
+    return pose_from_parts(rotation_plane_target, -matvec(rotation_plane_target, centroid)), ratio, line, line_without_one
 
 
 def _homography_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torch.Tensor, plane_target: torch.Tensor) -> torch.Tensor:
@@ -266,8 +274,12 @@ def target_poses_pnp(
 
     frames = pixels.shape[0]
     count = mask.sum(-1)
-    plane_target, ratio, line = _plane_frames(points, mask)
-    solvable = (count >= min_points) & ((ratio < _PLANARITY_RATIO) | (count >= 6)) & (line >= _LINE_RATIO)
+    plane_target, ratio, line, line_without_one = _plane_frames(points, mask)
+    # A line of points and one more fix no homography (no 4 of them in general position), and left
+    # PnP local minima 37 deg off at 0.04-1.86 px (a grid column and one corner): refused as a line is.
+    solvable = (
+        (count >= min_points) & ((ratio < _PLANARITY_RATIO) | (count >= 6)) & (line >= _LINE_RATIO) & (line_without_one >= _LINE_RATIO)
+    )
     cam_target = torch.full((frames, 4, 4), math.nan, dtype=torch.float64, device=pixels.device)
     rms_px = torch.full((frames,), math.nan, dtype=torch.float64, device=pixels.device)
     # In chunks of frames, each solved on its own (so the same poses), and the working memory follows the chunk.
