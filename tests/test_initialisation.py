@@ -258,6 +258,31 @@ def test_pnp_of_a_non_planar_target_uses_the_dlt():
         assert (inverse_se3(cam_target) @ estimate - torch.eye(4, dtype=F64)).abs().max() < 1e-9
 
 
+def test_pnp_of_a_nearly_planar_target_also_starts_from_its_plane():
+    # A 6x6 grid of 5 cm with one corner 1 cm off its plane (planarity ratio 0.018, so kornia's DLT):
+    # 3 of 5 noise-free frames stopped at 79 px. From the plane's homography too, every frame is exact.
+    from torchspline.camera import CameraModel
+    from torchspline.target_poses import _plane_frames
+
+    points = grid_target(6, 6, 0.05).clone()
+    points[0, 2] = 0.01
+    generator = torch.Generator().manual_seed(0)
+    frames = 5
+    translation = torch.tensor([[-0.12, -0.12, 0.8]], dtype=F64).expand(frames, 3) + 0.02 * torch.randn(
+        frames, 3, generator=generator, dtype=F64
+    )
+    cam_target = exp_se3(torch.cat([translation, 0.2 * torch.randn(frames, 3, generator=generator, dtype=F64)], -1))
+    camera = CameraModel(torch.tensor([500.0, 500.0, 320.0, 240.0], dtype=F64), resolution=(640, 480))
+    pixels, valid = camera.project(matvec(cam_target[:, None, :3, :3], points) + cam_target[:, None, :3, 3])
+    assert bool(valid.all())
+    data = TargetObservations(torch.arange(frames, dtype=F64), pixels, points.expand(frames, -1, -1).clone())
+    ratio = _plane_frames(data.points_target, torch.ones(frames, 36, dtype=torch.bool))[1]
+    assert bool((ratio > 0.01).all() & (ratio < 0.1).all())
+    estimate, ok, rms_px = target_poses_pnp(data, camera)
+    assert bool(ok.all()) and rms_px.max() < 1e-6
+    assert (inverse_se3(cam_target) @ estimate - torch.eye(4, dtype=F64)).abs().max() < 1e-9
+
+
 def test_pnp_flags_frames_it_cannot_use(scene):
     frames = 4
     pixels = scene.noisy.pixels[:frames].clone()

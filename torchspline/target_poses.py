@@ -25,6 +25,10 @@ __all__ = ["target_poses_pnp"]
 # Frames whose target points have a smallest-to-largest spread ratio below this are treated as planar
 # and initialised from a homography; kornia's DLT needs points well off any plane (see _initial_poses).
 _PLANARITY_RATIO = 1e-2
+# Frames below this planarity ratio but above _PLANARITY_RATIO also start from their plane's homography:
+# kornia's DLT on a 6x6 grid with one corner 1 cm (ratio 0.018) off its plane left 3 of 5 noise-free frames
+# at 79 px, from which the refinement did not recover; from the homography, exact.
+_NEAR_PLANAR_RATIO = 0.1
 # And frames whose points are (nearly) on a line, a middle-to-largest spread ratio below this, are not
 # solved at all: a homography of collinear points is all NaN (a row of an occluded grid), and the
 # rotation from it failed the whole call with a LinAlgError.
@@ -286,6 +290,14 @@ def target_poses_pnp(
     for index in solvable.nonzero().squeeze(-1).split(_PNP_CHUNK_FRAMES):
         start = _initial_poses(points[index], normalized[index], mask[index], plane_target[index], ratio[index])
         refined, cost = _refine_poses(camera, start, points[index], pixels[index], mask[index], refine_iterations)
+        # Nearly planar frames sent to the DLT also start from their plane's homography; the better kept.
+        near = index[(ratio[index] >= _PLANARITY_RATIO) & (ratio[index] < _NEAR_PLANAR_RATIO)]
+        if near.numel():
+            flat = _homography_poses(points[near], normalized[near], mask[near], plane_target[near])
+            other, other_cost = _refine_poses(camera, flat, points[near], pixels[near], mask[near], refine_iterations)
+            at = torch.searchsorted(index, near)
+            better = other_cost < cost[at]
+            refined[at[better]], cost[at[better]] = other[better], other_cost[better]
         cam_target[index] = refined.to(torch.float64)
         rms_px[index] = (cost / count[index].to(cost.dtype)).sqrt().to(torch.float64)
     ok = solvable & torch.isfinite(rms_px) & (rms_px <= max_rms_px) & torch.isfinite(cam_target).flatten(-2).all(-1)
