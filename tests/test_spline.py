@@ -472,6 +472,12 @@ def test_out_of_range_sequences_flags_the_sequences_that_asked():
     spline.evaluate(torch.tensor([[0.25], [0.15], [0.25]], dtype=F64))  # the others' ranges are whole
     with pytest.raises(ShapeError, match=r"int64 counts in \[1, 3\]"):
         spline.sequence_segments = torch.tensor([3, 4, 1])
+    # One count per sequence: two for three were taken (and checked against the wrong limits), a list
+    # raised an AttributeError.
+    with pytest.raises(ShapeError, match=r"of the batch shape \(3,\), got \(2,\)"):
+        spline.sequence_segments = torch.tensor([1, 2])
+    with pytest.raises(ShapeError, match=r"of the batch shape \(3,\), got list"):
+        spline.sequence_segments = [3, 2, 3]
 
 
 def test_rd_spline_batched_and_gradcheck():

@@ -242,6 +242,9 @@ class _UniformSpline(nn.Module):
     @sequence_segments.setter
     def sequence_segments(self, segments: torch.Tensor | None) -> None:
         if segments is not None:
+            if not isinstance(segments, torch.Tensor) or tuple(segments.shape) != tuple(self.batch_shape):
+                shape = tuple(segments.shape) if isinstance(segments, torch.Tensor) else type(segments).__name__
+                raise ShapeError(f"sequence_segments must be an int64 tensor of the batch shape {tuple(self.batch_shape)}, got {shape}")
             if segments.dtype != torch.int64 or bool(((segments < 1) | (segments > self.num_segments)).any()):
                 raise ShapeError(f"sequence_segments must be int64 counts in [1, {self.num_segments}], got {segments.tolist()}")
             segments = segments.detach()
@@ -636,7 +639,9 @@ class SE3Spline(_LieSpline):
                 :class:`~torchspline._native.DeferredJacobians` for the solvers' C sums.
 
         Returns:
-            ``(segment (*Q,), rotation (*Q, 3, 3), value (*Q, n), d_local (*Q, n, 6 order), d_time (*Q, n))``.
+            ``(segment, rotation (*Q, 3, 3), value (*Q, n), d_local (*Q, n, 6 order), d_time (*Q, n))``, ``Q``
+            the spline's batch dims and ``t``'s broadcast; ``segment`` (each query's first control pose)
+            has ``t``'s shape, shared by the batch where ``t`` is unbatched.
         """
         _check_derivatives(derivatives)
         x = self.normalised_time(t)
