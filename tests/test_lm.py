@@ -336,3 +336,40 @@ def test_global_covariance_of_a_global_no_residual_reads_is_infinite():
     assert (covariance.block("unread").triu(1) == 0).all()
     with pytest.raises(KeyError):
         covariance.block("nothing")
+
+
+def test_pose_standard_deviations_propagate_the_tangent_covariance_to_the_pose():
+    # Against the Jacobian of (translation, log(R R0^T)) in the tangent by central differences, at a
+    # tangent that is not zero (J_l(tangent) matters) and a translation that is not zero ([p]x matters).
+    from torchspline.lie import left_perturb_parts, log_so3
+    from torchspline.solvers import pose_standard_deviations
+
+    generator = torch.Generator().manual_seed(4)
+    reference = exp_se3(torch.tensor([0.3, -0.2, 0.5, 0.4, -0.3, 0.8], dtype=F64))
+    tangent = torch.tensor([0.05, 0.02, -0.04, 0.3, -0.2, 0.25], dtype=F64)
+    root = torch.randn(6, 6, generator=generator, dtype=F64) * 1e-3
+    block = root @ root.mT
+
+    def pose_of(xi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return left_perturb_parts(xi, reference)
+
+    rotation0, translation0 = pose_of(tangent)
+    columns = []
+    for i in range(6):
+        step = torch.zeros(6, dtype=F64)
+        step[i] = 1e-6
+        (r_plus, p_plus), (r_minus, p_minus) = pose_of(tangent + step), pose_of(tangent - step)
+        columns.append(torch.cat([(p_plus - p_minus), log_so3(r_plus @ rotation0.mT) - log_so3(r_minus @ rotation0.mT)]) / 2e-6)
+    jacobian = torch.stack(columns, -1)  # rows: translation, rotation
+    expected = (jacobian @ block @ jacobian.mT).diagonal().sqrt()
+    rotation, translation = pose_standard_deviations(block, tangent, lie_pose(rotation0, translation0))
+    assert torch.allclose(translation, expected[:3], rtol=1e-6) and torch.allclose(rotation, expected[3:], rtol=1e-6)
+    # Without the left Jacobian (the tangent taken as the perturbation) it would be visibly off.
+    naive = pose_standard_deviations(block, torch.zeros(6, dtype=F64), lie_pose(rotation0, translation0))
+    assert not torch.allclose(torch.cat(naive), expected.roll(3), rtol=1e-2)
+
+
+def lie_pose(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
+    from torchspline.lie import pose_from_parts
+
+    return pose_from_parts(rotation, translation)

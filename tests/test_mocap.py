@@ -70,6 +70,33 @@ def test_sequential_gives_the_batched_answers(scenarios, batched):
         assert abs(a.timeshift_poses_imu - b.timeshift_poses_imu) < 1e-9
         assert torch.allclose(a.accelerometer_bias, b.accelerometer_bias, atol=1e-8)
         assert a.solver.iterations == b.solver.iterations
+        # The padded batch's standard deviations are each sequence's own (padding knots held).
+        for name, value in a.standard_deviations.items():
+            assert torch.allclose(value, b.standard_deviations[name], rtol=1e-8), name
+
+
+def test_the_formal_standard_deviations_match_the_errors_over_simulated_sequences():
+    # 8 simulated 10 s sequences batched: the errors of T_body_imu and the time shift over their formal
+    # standard deviations, RMS 0.86 over the 56 values (the 95 % range of a chi-square's for 56 is
+    # 0.81-1.18); sigmas off by 1.41 would give 0.61 or 1.21.
+    from torchspline.lie import log_so3
+
+    scenarios = [mocap_scenario(duration_s=10.0, seed=seed) for seed in range(8)]
+    sequences = [MocapSequence(s.imu_data, s.t_poses_s, s.T_world_body) for s in scenarios]
+    ratios = []
+    for scenario, result in zip(scenarios, calibrate_imu_to_mocap(sequences, scenarios[0].imu.noise)):
+        truth, sigma = scenario.imu.T_body_imu().detach(), result.standard_deviations
+        rotation = log_so3(truth[:3, :3] @ result.T_body_imu[:3, :3].mT)
+        ratios += [
+            rotation / sigma["T_body_imu_rotation_rad"],
+            (result.T_body_imu[:3, 3] - truth[:3, 3]) / sigma["T_body_imu_translation_m"],
+        ]
+        shift = torch.tensor([result.timeshift_poses_imu - scenario.imu.timeshift.item()], dtype=torch.float64)
+        ratios.append(shift / sigma["timeshift_poses_imu_s"])
+        assert sigma["gyroscope_bias_rad_s"].shape == (3,) and sigma["accelerometer_bias_m_s2"].shape == (3,)
+    rms = float(torch.cat(ratios).square().mean().sqrt())
+    print(f"mocap: errors over formal standard deviations, RMS of 56 values: {rms:.3f}")
+    assert 0.7 < rms < 1.15, rms
 
 
 @pytest.mark.parametrize("lengths", ["equal", "padded"])
@@ -339,6 +366,15 @@ def test_cli_mocap_one_and_several_pairs(files):
     error = torch.linalg.inv(torch.tensor(truth["T_body_imu"])) @ torch.tensor(document["imu0"]["T_body_imu"])
     assert error[:3, 3].norm() < 5e-3 and log_so3(error[:3, :3]).norm() < math.radians(0.1)
     assert abs(document["imu0"]["timeshift_poses_imu"] - truth["timeshift_poses_imu"]) < 1e-3  # 6 s of data
+    sigma = document["solver"]["standard_deviations"]
+    names = {
+        "T_body_imu_rotation_rad",
+        "T_body_imu_translation_m",
+        "timeshift_poses_imu_s",
+        "gyroscope_bias_rad_s",
+        "accelerometer_bias_m_s2",
+    }
+    assert set(sigma) == names and len(sigma["T_body_imu_translation_m"]) == 3 and 0 < sigma["timeshift_poses_imu_s"] < 1e-3
 
     several = folder / "several.yaml"
     pairs = ["--imu", str(imu_a), "--poses", str(poses_a), "--imu", str(imu_b), "--poses", str(poses_b)]

@@ -25,11 +25,10 @@ from .errors import InitialisationError
 from .fit import fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
 from .initialisation import InitialCalibration, initialise_camera_imu
-from .lie import hat_so3
 from .records import ImuMeasurements, TargetObservations
 from .residuals import Huber, ImuResidual, ReprojectionResidual, SplineFusionObjective, imu_term, target_term
 from .rig import CameraRig
-from .solvers.covariance import GlobalCovariance, global_covariance
+from .solvers.covariance import GlobalCovariance, global_covariance, pose_standard_deviations
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
 
@@ -313,13 +312,11 @@ def _standard_deviations(
 ) -> dict[str, torch.Tensor]:
     """:attr:`CameraImuCalibration.standard_deviations` from the globals' covariance."""
     name = {id(p): n for n, p in objective.named_parameters()}
-    extrinsic = covariance.block(name[id(rig.cam_imu_tangent)])  # (6, 6) of [upsilon, omega], T = exp(xi) T_ref
-    # T_cam_imu's translation p moves by d_upsilon - [p]x d_omega under the left perturbation.
-    translation = rig.T_cam_imu().detach()[:3, 3]
-    moves = torch.cat([torch.eye(3, dtype=extrinsic.dtype, device=extrinsic.device), -hat_so3(translation.to(extrinsic.dtype))], dim=-1)
+    extrinsic = covariance.block(name[id(rig.cam_imu_tangent)])
+    rotation, translation = pose_standard_deviations(extrinsic, rig.cam_imu_tangent.detach(), rig.T_cam_imu().detach())
     found = {
-        "T_cam_imu_rotation_rad": extrinsic[3:, 3:].diagonal().clamp_min(0).sqrt(),
-        "T_cam_imu_translation_m": (moves @ extrinsic @ moves.mT).diagonal().clamp_min(0).sqrt(),
+        "T_cam_imu_rotation_rad": rotation,
+        "T_cam_imu_translation_m": translation,
         "timeshift_cam_imu_s": covariance.standard_deviation(name[id(rig.timeshift)]),
     }
     if rig.line_delay.requires_grad:

@@ -214,7 +214,13 @@ def _mocap_yaml(result) -> dict:
             "poses": result.poses_used,
             "noise_inflation": result.noise_inflation,
         },
-        "solver": {"iterations": result.solver.iterations, "converged": result.solver.converged, "reason": result.solver.reason},
+        "solver": {
+            "iterations": result.solver.iterations,
+            "converged": result.solver.converged,
+            "reason": result.solver.reason,
+            # The formal standard deviations (MocapCalibration.standard_deviations), SI units.
+            "standard_deviations": {name: value.tolist() for name, value in result.standard_deviations.items()},
+        },
     }
 
 
@@ -265,7 +271,8 @@ def mocap(args: argparse.Namespace) -> int:
     for index, result in enumerate(results):
         print(
             f"sequence {index}: gyroscope RMS {result.gyroscope_rms:.4g} rad/s, accelerometer RMS {result.accelerometer_rms:.4g} m/s^2, "
-            f"timeshift {result.timeshift_poses_imu * 1e3:.3f} ms",
+            f"timeshift {result.timeshift_poses_imu * 1e3:.3f} ms (formal standard deviation "
+            f"{float(result.standard_deviations['timeshift_poses_imu_s']) * 1e3:.3f} ms)",
             file=sys.stderr,
         )
     print(f"fitted in {time.perf_counter() - start:.1f} s; wrote {args.output}", file=sys.stderr)

@@ -46,6 +46,7 @@ from .initialisation import START_TOLERANCE, InitialImu, initialise_imus_on_traj
 from .lie import pose_from_parts
 from .records import ImuMeasurements, MocapSequence, stack_padded
 from .residuals import pose_residuals, pose_rows
+from .solvers.covariance import GlobalCovariance, global_covariance, pose_standard_deviations
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
 
@@ -103,6 +104,11 @@ class MocapCalibration:
         initial: the initialisation.
         noise_inflation: the factors the configured sigmas were multiplied by in the last round
             (position, rotation, gyroscope, accelerometer; 1 where the residuals are at or below them).
+        standard_deviations: formal standard deviations, the trajectory marginalised
+            (:func:`~torchspline.solvers.global_covariance`, with the last round's sigmas):
+            ``T_body_imu_rotation_rad`` ``(3,)`` (about the body frame's axes), ``T_body_imu_translation_m``
+            ``(3,)``, ``timeshift_poses_imu_s`` ``()``, ``gyroscope_bias_rad_s`` ``(3,)``,
+            ``accelerometer_bias_m_s2`` ``(3,)``. Optimistic for real data's correlated errors.
     """
 
     T_body_imu: torch.Tensor
@@ -119,6 +125,7 @@ class MocapCalibration:
     solver: SolverResult
     initial: InitialImu
     noise_inflation: dict[str, float]
+    standard_deviations: dict[str, torch.Tensor] | None = None
 
 
 def _merge(rounds: list[SolverResult]) -> SolverResult:
@@ -347,6 +354,7 @@ def _solve(
         result = levenberg_marquardt(objective, trajectory, terms, max_iterations=iterations, callback=progress, **tolerance)
         results.append(result.sequences if result.sequences else [result])
     sequences = [_merge([round_[b] for round_ in results]) for b in range(len(prepared))]
+    sigma = _standard_deviations(global_covariance(objective, trajectory, terms), objective, model)
 
     # Physical RMS: per component for the IMU, of the 3-vector norm for the poses (hence sqrt(3)).
     sigmas = [position_sigma_m * math.sqrt(3), rotation_sigma_rad * math.sqrt(3), noise.gyroscope_sigma, noise.accelerometer_sigma]
@@ -373,9 +381,24 @@ def _solve(
                 solver=sequences[b],
                 initial=p.initial,
                 noise_inflation=dict(zip(("position", "rotation", "gyroscope", "accelerometer"), inflation[b].tolist())),
+                standard_deviations={name: value[b].clone() for name, value in sigma.items()},
             )
         )
     return out
+
+
+def _standard_deviations(covariance: GlobalCovariance, objective: nn.Module, model: ImuModel) -> dict[str, torch.Tensor]:
+    """:attr:`MocapCalibration.standard_deviations` of every sequence, ``(B, ...)`` each."""
+    name = {id(p): n for n, p in objective.named_parameters()}
+    extrinsic = covariance.block(name[id(model.body_imu_tangent)])
+    rotation, translation = pose_standard_deviations(extrinsic, model.body_imu_tangent.detach(), model.T_body_imu().detach())
+    return {
+        "T_body_imu_rotation_rad": rotation,
+        "T_body_imu_translation_m": translation,
+        "timeshift_poses_imu_s": covariance.standard_deviation(name[id(model.timeshift)]),
+        "gyroscope_bias_rad_s": covariance.standard_deviation(name[id(model.gyroscope_bias.value)]),
+        "accelerometer_bias_m_s2": covariance.standard_deviation(name[id(model.accelerometer_bias.value)]),
+    }
 
 
 def calibrate_imu_to_mocap(

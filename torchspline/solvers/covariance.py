@@ -17,11 +17,12 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ..lie import hat_so3, right_jacobian_se3
 from ..spline import SE3Spline, SplitSpline
 from ._system import Term, _global_parameters, _linearise
 from .banded import BlockBandedMatrix, schur_complement_ex
 
-__all__ = ["GlobalCovariance", "global_covariance"]
+__all__ = ["GlobalCovariance", "global_covariance", "pose_standard_deviations"]
 
 
 @dataclass
@@ -92,3 +93,29 @@ def global_covariance(objective: nn.Module, spline: SE3Spline | SplitSpline, ter
     matrix = torch.where(pair, torch.zeros_like(matrix), matrix)
     matrix = matrix + torch.diag_embed(torch.where(unread, torch.inf, 0.0).to(matrix.dtype))
     return GlobalCovariance(matrix=matrix, names=[name for name, _ in globals_], shapes=[p.shape[nb:] for _, p in globals_], ok=ok)
+
+
+def pose_standard_deviations(block: torch.Tensor, tangent: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The standard deviations of a pose held as ``pose = exp(tangent) @ reference`` (torchspline's left
+    perturbation, :func:`~torchspline.lie.left_perturb_parts`) from its tangent's covariance.
+
+    A change ``d`` of the tangent moves the pose by ``exp(J_l(tangent) d)`` on the left; a left
+    perturbation ``[upsilon, omega]`` turns it about the axes of its frame by ``omega`` and moves its
+    translation ``p`` by ``upsilon - [p]x omega``.
+
+    Args:
+        block: the tangent's covariance, ``(..., 6, 6)`` (:meth:`GlobalCovariance.block`).
+        tangent: its current value, ``(..., 6)``.
+        pose: the pose, ``(..., 4, 4)``.
+
+    Returns:
+        ``(rotation (..., 3), translation (..., 3))``: radians about each axis, and of each coordinate of
+        the translation, in the pose's units.
+    """
+    left = right_jacobian_se3(-tangent.to(block.dtype))  # J_l(tangent)
+    moved = left @ block @ left.mT
+    eye = torch.eye(3, dtype=block.dtype, device=block.device).expand(*pose.shape[:-2], 3, 3)
+    moves = torch.cat([eye, -hat_so3(pose[..., :3, 3].to(block.dtype))], dim=-1)  # (..., 3, 6)
+    rotation = moved[..., 3:, 3:].diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
+    translation = (moves @ moved @ moves.mT).diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt()
+    return rotation, translation
