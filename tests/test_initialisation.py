@@ -737,3 +737,24 @@ def test_slow_rotation_is_not_refused_for_a_chance_peak_over_half_the_overlap():
     result = calibrate_camera_imu(imu_data, observations, rig.camera, imu.noise)
     assert abs(result.timeshift_cam_imu - 0.007) < 0.5e-3
     assert angle_deg(result.T_cam_imu[:3, :3], T_cam_imu[:3, :3]) < 0.3
+
+
+@pytest.mark.parametrize("offset_s", [2.0, 3.0, 4.0])
+def test_an_offset_of_a_third_of_the_recording_is_refused_naming_it(offset_s):
+    # 12 s signals 2-4 s apart with max_offset_s = 0.5: the peak beyond is refused and named. The rule
+    # that leaves low-overlap lags out (for slow motion's chance peaks) applies only where the best lag
+    # inside already correlates well; without that, 4 s came back as 0.469 s without a word.
+    generator = torch.Generator().manual_seed(0)
+    freqs = torch.rand(20, generator=generator, dtype=F64) * 2 + 0.2
+    phases = torch.rand(20, generator=generator, dtype=F64) * 6.28
+    amplitudes = torch.rand(20, generator=generator, dtype=F64)
+
+    def signal(t: torch.Tensor) -> torch.Tensor:
+        return (amplitudes * torch.sin(freqs * t[:, None] * 6.28 + phases)).sum(-1)
+
+    t = torch.arange(0, 12.0, 0.01, dtype=F64)
+    with pytest.raises(InitialisationError, match=rf"peaks at d = \+{offset_s:.4f} s .*widen max_offset_s"):
+        estimate_time_offset(t, signal(t), t, signal(t - offset_s), max_offset_s=0.5, resolution_s=1e-3)
+    assert estimate_time_offset(t, signal(t), t, signal(t - offset_s), max_offset_s=5.0, resolution_s=1e-3) == pytest.approx(
+        offset_s, abs=1e-3
+    )

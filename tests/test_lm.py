@@ -373,3 +373,41 @@ def lie_pose(rotation: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
     from torchspline.lie import pose_from_parts
 
     return pose_from_parts(rotation, translation)
+
+
+def _spline_against_poses(offset: bool):
+    from torchspline.lie import exp_se3
+
+    t = torch.linspace(0.0, 0.6, 40, dtype=F64)
+    measured = exp_se3(torch.stack([t, 0.3 * t**2, 0 * t, 0.2 * t, 0 * t, 0.5 * t], -1))
+    objective = nn.Module()
+    objective.trajectory = SE3Spline.from_poses(torch.eye(4, dtype=F64).repeat(10, 1, 1), dt=0.1)
+    if offset:  # a constant position offset, which the spline's translation absorbs: undeterminable
+        objective.offset = nn.Parameter(torch.zeros(3, dtype=F64))
+
+    def term(obj, trajectory):
+        pose = trajectory.evaluate(t, derivatives=0).pose
+        position = pose[..., :3, 3] + (obj.offset if offset else 0.0)
+        return torch.cat([(position - measured[..., :3, 3]) / 0.01, (pose[..., :3, :3] - measured[..., :3, :3]).flatten(-2) / 0.01], -1)
+
+    levenberg_marquardt(objective, objective.trajectory, [term])
+    return objective, [term]
+
+
+def test_global_covariance_of_an_undeterminable_global_is_not_ok():
+    # The plain inverse of this singular Schur complement had "succeeded" by rounding: ok True, negative
+    # variances, and a standard deviation of 0 for the least determined offset.
+    from torchspline.solvers import global_covariance
+
+    objective, terms = _spline_against_poses(offset=True)
+    covariance = global_covariance(objective, objective.trajectory, terms)
+    assert not bool(covariance.ok) and torch.isnan(covariance.standard_deviation("offset")).all()
+
+
+def test_global_covariance_without_globals_is_empty():
+    # It raised a RuntimeError from the C banded solve, which takes no empty columns.
+    from torchspline.solvers import global_covariance
+
+    objective, terms = _spline_against_poses(offset=False)
+    covariance = global_covariance(objective, objective.trajectory, terms)
+    assert bool(covariance.ok) and covariance.matrix.shape == (0, 0) and covariance.names == []

@@ -284,6 +284,9 @@ def test_mocap_rejects_bad_arguments(scenarios):
             calibrate_imu_to_mocap([sequence], scenarios[0].imu.noise, **options)
     with pytest.raises(ValueError, match="noise_rounds must be an int >= 0"):
         mocap.progress_total([sequence], noise_rounds=-1)
+    import numpy
+
+    assert mocap.progress_total([sequence], max_iterations=numpy.int64(20), noise_rounds=numpy.int32(2)) == 30  # numpy's ints are ints
 
 
 def test_an_offset_beyond_max_offset_s_is_refused_and_found_when_widened(scenarios):

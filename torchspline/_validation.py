@@ -4,6 +4,7 @@ notation), and the checks of positive numbers and increasing times built on it."
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Sequence
 
 import torch
@@ -130,10 +131,11 @@ def check_positive(value: object, name: str, unit: str, error: type[TorchsplineE
 
 
 def check_count(value: object, name: str, minimum: int, error: type[TorchsplineError]) -> int:
-    """``value`` as an int of at least ``minimum``, else ``error`` naming ``name``; a bool is refused."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+    """``value`` (an int, or an integer such as numpy's) as an int of at least ``minimum``, else ``error``
+    naming ``name``; a bool is refused."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
         raise error(f"{name} must be an int >= {minimum}, got {value!r}")
-    return value
+    return int(value)
 
 
 def check_increasing_seconds(t: torch.Tensor, name: str, minimum: int, error: type[TorchsplineError]) -> int:

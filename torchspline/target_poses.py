@@ -49,14 +49,20 @@ def _plane_frames(points: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tenso
     rotation_plane_target = torch.stack([first, second, cross3(first, second)], dim=-2)  # rows: plane axes
     largest = eigenvalues[..., 2].clamp_min(torch.finfo(points.dtype).tiny)
     ratio, line = (eigenvalues[..., 0].clamp_min(0) / largest).sqrt(), (eigenvalues[..., 1].clamp_min(0) / largest).sqrt()
-    # Without point k the scatter is S - n / (n - 1) d_k d_k^T, d_k = p_k - centroid (for n > 1 points).
-    count = weight.sum((-2, -1)).clamp_min(2.0)[..., None, None, None]
-    scatter = centred.mT @ centred
-    without = scatter.unsqueeze(-3) - count / (count - 1) * (centred.unsqueeze(-1) @ centred.unsqueeze(-2))
-    spread = torch.linalg.eigvalsh(without)  # (F, N, 3), ascending
-    left = (spread[..., 1].clamp_min(0) / spread[..., 2].clamp_min(torch.finfo(points.dtype).tiny)).sqrt()
-    line_without_one = torch.where(mask, left, torch.full_like(left, math.inf)).amin(-1)
+    line_without_one = torch.cat([_line_without_one(c, m) for c, m in zip(centred.split(_PNP_CHUNK_FRAMES), mask.split(_PNP_CHUNK_FRAMES))])
     return pose_from_parts(rotation_plane_target, -matvec(rotation_plane_target, centroid)), ratio, line, line_without_one
+
+
+def _line_without_one(centred: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The smallest over the valid points of the line ratio left when that point is taken out, ``(F,)``,
+    from the points about their centroid ``(F, N, 3)`` (zero where invalid); in chunks of frames by the
+    caller, since it holds a 3 x 3 scatter per point (10,000 frames of 144 corners: 284 MB at once)."""
+    # Without point k the scatter is S - n / (n - 1) d_k d_k^T, d_k = p_k - centroid (for n > 1 points).
+    count = mask.sum(-1).to(centred.dtype).clamp_min(2.0)[..., None, None, None]
+    without = (centred.mT @ centred).unsqueeze(-3) - count / (count - 1) * (centred.unsqueeze(-1) @ centred.unsqueeze(-2))
+    spread = torch.linalg.eigvalsh(without)  # (F, N, 3), ascending
+    left = (spread[..., 1].clamp_min(0) / spread[..., 2].clamp_min(torch.finfo(centred.dtype).tiny)).sqrt()
+    return torch.where(mask, left, torch.full_like(left, math.inf)).amin(-1)
 
 
 def _homography_poses(points: torch.Tensor, normalized: torch.Tensor, mask: torch.Tensor, plane_target: torch.Tensor) -> torch.Tensor:

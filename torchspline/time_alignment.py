@@ -226,9 +226,11 @@ def _edge_message(start: float, search_s: float) -> str:
 
 
 # The overlap, relative to that of the best lag inside max_offset_s, that a lag beyond it needs for its
-# correlation to count (estimate_time_offset): EuRoC imu_april's 2 s clock offset leaves 97 % of its
-# 72 s, a lag of half a recording 50 %.
+# correlation to count where the best inside correlates at _GOOD_INSIDE or more (estimate_time_offset):
+# EuRoC imu_april's 2 s clock offset leaves 97 % of its 72 s (and correlates 0.48 inside), a lag of half
+# a recording 50 %.
 _BEYOND_OVERLAP = 0.8
+_GOOD_INSIDE = 0.9
 
 
 def _alignment_costs(w_cam: torch.Tensor, w_imu: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -555,11 +557,13 @@ def estimate_time_offset(
     lag = torch.arange(correlation.numel(), device=correlation.device) - lags
     inside = lag.abs() <= inner
     best = int(correlation.where(inside, torch.full_like(correlation, -math.inf)).argmax())
-    # Lags beyond the range count only where the signals overlap nearly as much as at the best lag
-    # inside: over half the samples, slow smooth motion correlates by chance (a simulated 12 s recording
-    # turning at 0.2-0.35 rad/s peaked at 0.994 at -5.7 s, over 52 % of the overlap of its true 7 ms,
-    # 0.980, and was refused at any max_offset_s).
-    comparable = overlap >= _BEYOND_OVERLAP * overlap[best]
+    # Where the best lag inside already correlates well, lags beyond the range count only where the
+    # signals overlap nearly as much: over half the samples, slow smooth motion correlates by chance (a
+    # simulated 12 s recording turning at 0.2-0.35 rad/s peaked at 0.994 at -5.7 s, over 52 % of the
+    # overlap of its true 7 ms, 0.980, and was refused at any max_offset_s). Where it does not, every
+    # lag counts: 12 s signals 4 s apart correlate 0.47 at best inside 0.5 s, and are refused.
+    good_inside = float(correlation[best]) >= _GOOD_INSIDE
+    comparable = (overlap >= _BEYOND_OVERLAP * overlap[best]) | (not good_inside)
     beyond = correlation.where(~inside & comparable, torch.full_like(correlation, -math.inf))
     far = int(beyond.argmax())
     # Periodic motion peaks again a period away (0.98-0.994 at 1.8 s in the simulated dances, against

@@ -463,6 +463,9 @@ def schur_complement_ex(band: BlockBandedMatrix, border: torch.Tensor, corner: t
     """
     *_, k, _, b, _ = band.band.shape
     check_shape(border, "border", ("...", k, b, corner.shape[-1]))
+    if corner.shape[-1] == 0:  # no globals: nothing to eliminate into (the C loop takes no empty columns)
+        ok = block_banded_cholesky_ex(band)[1]
+        return corner.expand(*broadcast_shapes(tuple(corner.shape[:-2]), tuple(ok.shape)), 0, 0), ok
     solved, ok = _banded_columns(band, border)
     schur = corner - torch.einsum("...kbg,...kbh->...gh", border, solved)
     return schur, ok & torch.isfinite(schur).flatten(-2).all(-1)

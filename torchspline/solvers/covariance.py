@@ -34,8 +34,9 @@ class GlobalCovariance:
             residual reads has infinite variance and no covariance with the others.
         names: the globals' parameter names in ``objective`` (``named_parameters`` order).
         shapes: each global's shape without the batch dims.
-        ok: ``(*B,)``, False where the Gauss-Newton matrix was not positive definite (the matrix is
-            then NaN).
+        ok: ``(*B,)``, False where the Gauss-Newton matrix was not positive definite, to the factorisation's
+            precision (a global the data cannot tell from the trajectory or another global): the matrix is
+            then NaN.
     """
 
     matrix: torch.Tensor
@@ -86,7 +87,13 @@ def global_covariance(objective: nn.Module, spline: SE3Spline | SplitSpline, ter
     unread = corner.diagonal(dim1=-2, dim2=-1) <= 0  # (*B, G)
     corner = corner + torch.diag_embed(unread.to(corner.dtype))
     schur, ok = schur_complement_ex(held, border, corner)
-    matrix, info = torch.linalg.inv_ex(schur)
+    # By its Cholesky factor, which fails where the Schur complement is not positive definite: a global
+    # the data cannot determine (an offset a spline translation absorbs) had come back from a plain
+    # inverse with negative variances, clamped to a standard deviation of 0.
+    factor, info = torch.linalg.cholesky_ex(schur)
+    matrix = torch.cholesky_inverse(
+        torch.where((info == 0)[..., None, None], factor, torch.eye(schur.shape[-1], dtype=schur.dtype, device=schur.device))
+    )
     ok = ok & (info == 0) & torch.isfinite(matrix).flatten(-2).all(-1)
     matrix = torch.where(ok[..., None, None], matrix, torch.full_like(matrix, float("nan")))
     pair = unread.unsqueeze(-1) | unread.unsqueeze(-2)
