@@ -84,8 +84,10 @@ def _long_and_short_tracks(knots: int) -> list[tuple[int, list[int]]]:
 
 
 @pytest.mark.parametrize("damping", [1e-4, 1.0])
-def test_long_and_short_tracks_give_the_dense_step(damping, always_planned):
-    structured, dense = _pair(60, 7, _long_and_short_tracks(60))
+@pytest.mark.parametrize("globals_", [7, 0], ids=["globals", "no globals"])
+def test_long_and_short_tracks_give_the_dense_step(damping, globals_, always_planned):
+    # No globals (every one frozen): the border's global rows were reshaped to (-1, 0), which raises.
+    structured, dense = _pair(60, globals_, _long_and_short_tracks(60))
     found = structured.step(damping)
     expected = dense.step(damping)
     plan = structured._plan

@@ -309,3 +309,28 @@ def test_bordered_solve_matches_dense(batch):
     dense = torch.cat([torch.cat([band.to_dense(), border], -1), torch.cat([border.mT, corner], -1)], -2)
     expected = torch.linalg.solve(dense, torch.cat([rhs_b.flatten(-2), rhs_g], -1))
     assert torch.allclose(torch.cat([x_b.flatten(-2), x_g], -1), expected, atol=1e-8)
+
+
+def test_bordered_solve_refuses_an_indefinite_corner_per_element():
+    # A positive definite band and an indefinite corner: the whole matrix is indefinite. The Schur
+    # complement's LU solve had called it ok; its Cholesky does not. Element 0 is definite.
+    from torchspline.solvers import bordered_solve_ex
+
+    k, w, b = 4, 2, 2
+    band = BlockBandedMatrix.zeros((2,), k, w, b, dtype=F64)
+    band.add_diagonal(2.0)
+    border = torch.zeros(2, k, b, 2, dtype=F64)
+    corner = torch.stack([torch.eye(2, dtype=F64), torch.diag(torch.tensor([1.0, -1.0], dtype=F64))])
+    _, x_g, ok = bordered_solve_ex(band, border, corner, torch.ones(2, k, b, dtype=F64), torch.ones(2, 2, dtype=F64))
+    assert ok.tolist() == [True, False] and torch.allclose(x_g[0], torch.ones(2, dtype=F64))
+    with pytest.raises(torch.linalg.LinAlgError):
+        bordered_solve(band, border, corner, torch.ones(2, k, b, dtype=F64), torch.ones(2, 2, dtype=F64))
+
+
+@pytest.mark.parametrize(("k", "w"), [(2, 4), (2, 6), (1, 4), (3, 4)])
+def test_block_banded_matvec_ignores_blocks_past_the_last_row(k, w):
+    # Bands wider than the matrix (W >= K + 2) made matvec's slices negative: a RuntimeError.
+    gen = torch.Generator().manual_seed(1)
+    matrix = BlockBandedMatrix(torch.randn(k, w, 2, 2, generator=gen, dtype=F64))
+    x = torch.randn(k, 2, generator=gen, dtype=F64)
+    assert torch.allclose(matrix.matvec(x).flatten(), matrix.to_dense() @ x.flatten(), atol=1e-12)

@@ -143,7 +143,7 @@ def step(
     for m in range(min(width, kb)):
         band[: kb - m, m] = h_xx.blocks(band_knots[: kb - m], band_knots[m:])
     border_knots = border[border < k * b][::b] // b
-    global_rows = h_xx.knot_global[border_knots.unsqueeze(-1) * b + local].reshape(-1, h_xx.globals_size)
+    global_rows = h_xx.knot_global[border_knots.unsqueeze(-1) * b + local].reshape(border_knots.numel() * b, h_xx.globals_size)
     edge_x = torch.cat([h_xx.knot_submatrix(band_knots, border_knots), h_xx.knot_global[band_columns]], -1)
     corner_x = torch.cat(
         [

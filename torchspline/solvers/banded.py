@@ -100,7 +100,7 @@ class BlockBandedMatrix:
         """``H x`` for ``x`` of shape ``(..., K, b)``."""
         *_, k, w, b, _ = self.band.shape
         out = torch.zeros_like(x)
-        for m in range(w):
+        for m in range(min(w, k)):  # blocks past the last row (m >= K) are ignored, as to_dense ignores them
             upper = self.band[..., : k - m, m, :, :]  # blocks (i, i + m)
             out[..., : k - m, :] += (upper @ x[..., m:, :].unsqueeze(-1)).squeeze(-1)
             if m:
@@ -441,8 +441,11 @@ def bordered_solve_ex(
     inv_border, inv_rhs = solved[..., :g], solved[..., g]
     schur = corner - torch.einsum("...kbg,...kbh->...gh", border, inv_border)
     reduced = rhs_border - torch.einsum("...kbg,...kb->...g", border, inv_rhs)
-    x_border, info = torch.linalg.solve_ex(schur, reduced.unsqueeze(-1))
-    x_border = x_border.squeeze(-1)
+    # By Cholesky, which fails where the Schur complement (so the whole matrix) is not positive definite;
+    # an LU solve had called an indefinite corner ok.
+    factor, info = torch.linalg.cholesky_ex(schur)
+    safe = torch.where((info == 0)[..., None, None], factor, torch.eye(g, dtype=schur.dtype, device=schur.device))
+    x_border = torch.cholesky_solve(reduced.unsqueeze(-1), safe).squeeze(-1)
     x_band = inv_rhs - torch.einsum("...kbg,...g->...kb", inv_border, x_border)
     ok = ok & (info == 0) & torch.isfinite(x_band).flatten(-2).all(-1) & torch.isfinite(x_border).all(-1)
     return x_band, x_border, ok
