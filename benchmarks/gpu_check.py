@@ -1,22 +1,33 @@
 """The one prepared device check: CUDA gives the CPU's answers, and how fast it is.
 
-Run it when a GPU is lent (the ``device`` tool: ``python benchmarks/gpu_check.py --out $OUT``, a few
-minutes), and as a dry run anywhere with ``--device cpu --quick``. Four parts, each compared with the
-CPU before it is timed:
+Run it when a GPU is lent: first, here, ``bash benchmarks/gpu_wheels.sh`` (kornia, kornia_rs and
+pytorch-kinematics as wheels into ``.whl``, which the device image lacks), then the ``device`` tool's
+``run`` with ``carry: [".whl"]``, ``timeout_s: 540`` and the command ``bash benchmarks/gpu_run.sh``
+(it installs the wheels, puts the checkout on ``PYTHONPATH`` and runs this script with ``--out $OUT``;
+a few minutes). A dry run anywhere: ``python benchmarks/gpu_check.py --device cpu --quick --out DIR``.
 
-1. Spline evaluation: an SE(3) spline through 1000 control poses at 1M random times with two
-   derivatives, float32 and float64, eager and compiled; the largest difference from the CPU's values
-   and ns per query (CUDA synchronised around each timed call, best of 5 after a warm-up).
-2. Batched IMU-to-mocap fits (``calibrate_imu_to_mocap``, 10 s simulated sequences): the answers for
-   B = 2 against the CPU's, then sequences per second against B, batched and (for the smaller B)
-   sequential.
-3. A gradient through the fit (implicit function theorem, ``levenberg_marquardt(differentiable=True)``)
-   on a 2 s problem: the CUDA gradient against the CPU's.
-4. One linearisation of a camera-IMU calibration's target term (``benchmarks/linearisation.py`` (f):
-   400 frames x 120 corners, Huber, radtan; global and rolling shutter) in closed form: the normal
+Five parts, each compared with the CPU before it is timed, each with a verdict against a tolerance
+(``TOLERANCES``), each run on its own (a failure is recorded with its traceback and the next part
+runs) and written to ``gpu_check.json`` as soon as it ends; ``--parts`` picks some, and a part that
+would start after ``--budget-s`` seconds is skipped:
+
+1. ``spline``: an SE(3) spline through 1000 control poses at 1M random times with two derivatives,
+   float32 and float64, eager; the largest difference from the CPU's values relative to their
+   largest magnitude, and ns per query (CUDA synchronised around each timed call, best of 5 after a
+   warm-up).
+2. ``gradient``: a gradient through the fit (implicit function theorem,
+   ``levenberg_marquardt(differentiable=True)``) on a 2 s problem, CUDA against CPU.
+3. ``camera``: one linearisation of a camera-IMU calibration's target term (``benchmarks/linearisation.py``
+   (f): 400 frames x 120 corners, Huber, radtan; global and rolling shutter) in closed form: the normal
    equations against the CPU's, and ms per linearisation in closed form and by forward mode.
+4. ``fits``: batched IMU-to-mocap fits (``calibrate_imu_to_mocap``, 10 s simulated sequences): the
+   answers for B = 2 against the CPU's (and converged), then sequences per second against B, batched
+   and (for the smaller B) sequential, one run each, the initialisation included.
+5. ``compiled``: the spline of 1. through ``compiled_kernels()`` (inductor; compiling takes tens of
+   seconds to minutes per dtype, hence last).
 
-Prints markdown tables and writes ``gpu_check.json`` into ``--out`` (default: the current folder).
+Prints markdown tables and a verdict line, writes ``gpu_check.json`` into ``--out`` (default: the current
+folder); exits 1 where a part failed or missed its tolerance.
 """
 
 from __future__ import annotations
@@ -25,7 +36,9 @@ import argparse
 import copy
 import json
 import math
+import sys
 import time
+import traceback
 from pathlib import Path
 
 import torch
@@ -35,6 +48,17 @@ import torchspline as ts
 from torchspline import MocapSequence, calibrate_imu_to_mocap
 from torchspline.lie import exp_se3
 from torchspline.sim import mocap_scenario
+
+# Largest admitted differences from the CPU: relative to the largest magnitude for values and normal
+# equations, absolute for the fits' answers (whose iterations may round differently on the way).
+TOLERANCES = {
+    "spline_float32": 1e-4,
+    "spline_float64": 1e-9,
+    "gradient": 1e-6,
+    "camera": 1e-9,
+    "T_body_imu": 1e-6,
+    "timeshift_s": 1e-7,
+}
 
 
 def synchronise(device: torch.device) -> None:
@@ -63,7 +87,8 @@ def random_poses(k: int, seed: int = 0) -> torch.Tensor:
     return torch.stack(poses)
 
 
-def spline_evaluation(device: torch.device, queries: int) -> list[dict]:
+def spline_evaluation(device: torch.device, queries: int, compiled: bool) -> dict:
+    """Part 1 (eager) or 5 (``compiled``)."""
     rows = []
     poses = random_poses(1000)
     gen = torch.Generator().manual_seed(1)
@@ -75,25 +100,26 @@ def spline_evaluation(device: torch.device, queries: int) -> list[dict]:
             reference = cpu.evaluate(t, derivatives=2)
             spline = copy.deepcopy(cpu).to(device)
             t_device = t.to(device)
-            for compiled in (False, True):
-                with ts.compiled_kernels(enabled=compiled):
-                    out = spline.evaluate(t_device, derivatives=2)
-                    difference = max(float((a.cpu() - b).abs().max()) for a, b in zip(out, reference))
-                    seconds = best_of(lambda: spline.evaluate(t_device, derivatives=2), device)
-                rows.append(
-                    dict(
-                        dtype=str(dtype).removeprefix("torch."),
-                        compiled=compiled,
-                        max_difference_from_cpu=difference,
-                        ns_per_query=seconds / queries * 1e9,
-                    )
-                )
-    print("| dtype | kernels | max difference from CPU | ns per query |")
+            with ts.compiled_kernels(enabled=compiled):
+                out = spline.evaluate(t_device, derivatives=2)
+                difference = max(float((a.cpu() - b).abs().max() / b.abs().max().clamp_min(1e-30)) for a, b in zip(out, reference))
+                seconds = best_of(lambda: spline.evaluate(t_device, derivatives=2), device)
+        name = str(dtype).removeprefix("torch.")
+        rows.append(
+            dict(
+                dtype=name,
+                compiled=compiled,
+                relative_difference_from_cpu=difference,
+                ok=difference <= TOLERANCES[f"spline_{name}"],
+                ns_per_query=seconds / queries * 1e9,
+            )
+        )
+    print("| dtype | kernels | max relative difference from CPU | ns per query |")
     print("|---|---|---:|---:|")
     for r in rows:
         kernels = "compiled" if r["compiled"] else "eager"
-        print(f"| {r['dtype']} | {kernels} | {r['max_difference_from_cpu']:.1e} | {r['ns_per_query']:.1f} |")
-    return rows
+        print(f"| {r['dtype']} | {kernels} | {r['relative_difference_from_cpu']:.1e} | {r['ns_per_query']:.1f} |", flush=True)
+    return dict(rows=rows, ok=all(r["ok"] for r in rows))
 
 
 def batched_fits(device: torch.device, sizes: list[int], sequential_up_to: int) -> dict:
@@ -106,8 +132,15 @@ def batched_fits(device: torch.device, sizes: list[int], sequential_up_to: int) 
     agreement = dict(
         T_body_imu=max(float((a.T_body_imu - b.T_body_imu.cpu()).abs().max()) for a, b in zip(cpu, dev)),
         timeshift_s=max(abs(a.timeshift_poses_imu - b.timeshift_poses_imu) for a, b in zip(cpu, dev)),
+        converged=all(b.solver.converged for b in dev),
+        reasons=[b.solver.reason for b in dev],
     )
-    print(f"B = 2, device against CPU: max |ΔT_body_imu| {agreement['T_body_imu']:.1e}, max |Δtimeshift| {agreement['timeshift_s']:.1e} s")
+    ok = agreement["converged"] and all(agreement[name] <= TOLERANCES[name] for name in ("T_body_imu", "timeshift_s"))
+    print(
+        f"B = 2, device against CPU: max |ΔT_body_imu| {agreement['T_body_imu']:.1e}, max |Δtimeshift| "
+        f"{agreement['timeshift_s']:.1e} s, converged {agreement['converged']} ({agreement['reasons']})",
+        flush=True,
+    )
     rows = []
     for b in sizes:
         synchronise(device)
@@ -126,13 +159,11 @@ def batched_fits(device: torch.device, sizes: list[int], sequential_up_to: int) 
     print("|---:|---:|---:|---:|---:|")
     for r in rows:
         speed_up = r["sequential_s"] / r["batched_s"]
-        print(f"| {r['B']} | {r['batched_s']:.1f} | {r['sequential_s']:.1f} | {speed_up:.2f}x | {r['sequences_per_s']:.2f} |")
-    return dict(agreement=agreement, rows=rows)
+        print(f"| {r['B']} | {r['batched_s']:.1f} | {r['sequential_s']:.1f} | {speed_up:.2f}x | {r['sequences_per_s']:.2f} |", flush=True)
+    return dict(agreement=agreement, rows=rows, ok=ok)
 
 
 def implicit_gradient(device: torch.device) -> dict:
-    import sys
-
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from implicit_gradient import loss, problem
 
@@ -147,13 +178,11 @@ def implicit_gradient(device: torch.device) -> dict:
         (gradient,) = torch.autograd.grad(loss(objective, result.parameters), phi)
         gradients.append(gradient.cpu())
     relative = float((gradients[0] - gradients[1]).norm() / gradients[0].norm())
-    print(f"implicit gradient, device against CPU: relative difference {relative:.1e}")
-    return dict(relative_difference=relative)
+    print(f"implicit gradient, device against CPU: relative difference {relative:.1e}", flush=True)
+    return dict(relative_difference=relative, ok=relative <= TOLERANCES["gradient"])
 
 
 def camera_terms(device: torch.device, frames: int) -> list[dict]:
-    import sys
-
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from linearisation import reweighted_forward_term, target_problem
 
@@ -177,28 +206,61 @@ def camera_terms(device: torch.device, frames: int) -> list[dict]:
                         timed[name] = best_of(lambda term=term: _linearise(objective, spline, [term], globals_), device)
         difference = max(float((a - b).abs().max() / b.abs().max()) for a, b in zip(systems[1], systems[0]) if b.numel())
         shutter = "rolling" if rolling else "global"
-        print(f"| {frames} x 120 corners | {shutter} | {difference:.1e} | {1e3 * timed['closed']:.1f} | {1e3 * timed['forward']:.1f} |")
+        print(
+            f"| {frames} x 120 corners | {shutter} | {difference:.1e} | {1e3 * timed['closed']:.1f} | {1e3 * timed['forward']:.1f} |",
+            flush=True,
+        )
         rows.append(dict(shutter=shutter, relative_difference=difference, closed_s=timed["closed"], forward_s=timed["forward"]))
-    return rows
+    return dict(rows=rows, ok=all(r["relative_difference"] <= TOLERANCES["camera"] for r in rows))
 
 
-def main() -> None:
+PARTS = ("spline", "gradient", "camera", "fits", "compiled")
+
+
+def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--quick", action="store_true", help="small sizes (a dry run)")
     parser.add_argument("--out", default=".", help="folder for gpu_check.json")
+    parser.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated, of {', '.join(PARTS)} (default all)")
+    parser.add_argument("--budget-s", type=float, default=420.0, help="start no part after this many seconds (default 420)")
     args = parser.parse_args()
+    parts = [p for p in args.parts.split(",") if p]
+    unknown = sorted(set(parts) - set(PARTS))
+    if unknown:
+        parser.error(f"unknown parts {unknown}; expected some of {list(PARTS)}")
     device = torch.device(args.device)
     name = torch.cuda.get_device_name(device) if device.type == "cuda" else cpu_name()
-    print(f"device: {name}; torch {torch.__version__}")
-    report = dict(device=name, torch=torch.__version__)
-    report["spline_evaluation"] = spline_evaluation(device, 10_000 if args.quick else 1_000_000)
-    report["implicit_gradient"] = implicit_gradient(device)
-    report["camera_terms"] = camera_terms(device, 40 if args.quick else 400)
-    report["batched_fits"] = batched_fits(device, [1, 2] if args.quick else [1, 2, 8, 32], 2 if args.quick else 8)
-    Path(args.out).mkdir(parents=True, exist_ok=True)
-    (Path(args.out) / "gpu_check.json").write_text(json.dumps(report, indent=2))
+    print(f"device: {name}; torch {torch.__version__}", flush=True)
+    report: dict = dict(device=name, torch=torch.__version__, tolerances=TOLERANCES, parts={})
+    runs = {
+        "spline": lambda: spline_evaluation(device, 10_000 if args.quick else 1_000_000, compiled=False),
+        "gradient": lambda: implicit_gradient(device),
+        "camera": lambda: camera_terms(device, 40 if args.quick else 400),
+        "fits": lambda: batched_fits(device, [1, 2] if args.quick else [1, 2, 8, 32], 2 if args.quick else 8),
+        "compiled": lambda: spline_evaluation(device, 10_000 if args.quick else 1_000_000, compiled=True),
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    for part in parts:
+        elapsed = time.perf_counter() - start
+        if elapsed > args.budget_s:
+            report["parts"][part] = dict(ok=False, skipped=f"not started: {elapsed:.0f} s past, budget {args.budget_s:g} s")
+        else:
+            print(f"\n## {part} ({elapsed:.0f} s in)", flush=True)
+            began = time.perf_counter()
+            try:
+                report["parts"][part] = runs[part]()
+            except Exception:  # recorded, and the next part runs
+                report["parts"][part] = dict(ok=False, error=traceback.format_exc())
+                print(report["parts"][part]["error"], flush=True)
+            report["parts"][part]["seconds"] = time.perf_counter() - began
+        (out / "gpu_check.json").write_text(json.dumps(report, indent=2))  # after every part
+    failed = [part for part, found in report["parts"].items() if not found.get("ok")]
+    print(f"\nverdict: {'FAIL: ' + ', '.join(failed) if failed else 'all parts within tolerance'} ({time.perf_counter() - start:.0f} s)")
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
