@@ -52,3 +52,29 @@ def test_the_batched_fit_benchmark_checks_its_answers(batched_fit, capsys):
     assert batched_fit.check_same_answers([result], [result]) == 0.0
     with pytest.raises(SystemExit, match="the time shift by 1.0e-08 s"):
         batched_fit.check_same_answers([result], [moved])
+
+
+@pytest.mark.slow
+def test_the_gpu_check_dry_run_passes_and_records_each_part(monkeypatch, tmp_path):
+    # The device check runs once, when a GPU is lent: its CPU dry run must pass here. A part that fails
+    # is recorded with its traceback and the others still run.
+    import json
+
+    monkeypatch.syspath_prepend(str(BENCHMARKS))
+    import gpu_check
+
+    try:
+        monkeypatch.setattr(sys, "argv", ["gpu_check.py", "--device", "cpu", "--quick", "--parts", "spline,fits", "--out", str(tmp_path)])
+        assert gpu_check.main() == 0
+        report = json.loads((tmp_path / "gpu_check.json").read_text())
+        assert set(report["parts"]) == {"spline", "fits"} and all(part["ok"] for part in report["parts"].values())
+        monkeypatch.setattr(gpu_check, "implicit_gradient", lambda device: 1 / 0)
+        monkeypatch.setattr(
+            sys, "argv", ["gpu_check.py", "--device", "cpu", "--quick", "--parts", "gradient,spline", "--out", str(tmp_path)]
+        )
+        assert gpu_check.main() == 1
+        report = json.loads((tmp_path / "gpu_check.json").read_text())
+        assert "ZeroDivisionError" in report["parts"]["gradient"]["error"] and report["parts"]["spline"]["ok"]
+    finally:
+        for name in ("gpu_check", "common", "implicit_gradient", "linearisation"):
+            sys.modules.pop(name, None)
