@@ -167,6 +167,29 @@ def test_fuse_tracks_refines_a_wrong_calibration():
     assert any(w.startswith("T_cam_imu refined from 4.") and "weakly constrained" in w for w in fusion.warnings), fusion.warnings
 
 
+@pytest.mark.slow
+def test_frames_where_the_solves_had_no_data_are_left_out():
+    # Refined from 10 deg, 100 mm and 50 ms off, the solves leave 0.22 s at either end without data, and
+    # the trajectory there holds what the initialisation left: the first frames 2.4-12.4 m off, and
+    # the ATE over every frame 1110 mm; over the frames the solves had data in, 9.3 mm. (The review's
+    # scenario.)
+    from torchspline.lie import exp_se3
+    from torchspline.rig import CameraRig
+
+    scenario = tracks_scenario(duration_s=10.0, seed=0)
+    xi = torch.tensor([0.1 / math.sqrt(3)] * 3 + [math.radians(10) / math.sqrt(3)] * 3, dtype=F64)
+    true = scenario.rig
+    rig = CameraRig(
+        true.camera, exp_se3(xi) @ true.T_cam_imu().detach(), timeshift_cam_imu=0.057, line_delay=float(true.line_delay.detach())
+    )
+    fusion = fuse_tracks(scenario.imu_data, scenario.observations, rig, scenario.imu.noise, refine_calibration=True)
+    start, end = fusion.data_range_s
+    assert start == pytest.approx(fusion.trajectory.time_range[0] + 0.22) and end == pytest.approx(fusion.trajectory.time_range[1] - 0.22)
+    t_imu, _ = frame_poses(fusion, scenario.t_cam_s)
+    assert bool(((t_imu >= start) & (t_imu <= end)).all()) and len(t_imu) > 0.9 * len(scenario.t_cam_s)
+    assert ate_mm(scenario, fusion) < 15.0
+
+
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("tracks")

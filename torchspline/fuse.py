@@ -82,6 +82,9 @@ class TrackFusion:
         imu_samples_used: IMU samples inside the trajectory's time range.
         initial: the initialisation.
         solves: the joint solves' results, in order (before and after the gate).
+        data_range_s: ``(start, end)``, IMU time, s: the part of the trajectory the solves had data in
+            (the trajectory less a margin at either end, more with ``refine_calibration``), where
+            :func:`frame_poses` answers.
     """
 
     trajectory: SE3Spline
@@ -98,6 +101,7 @@ class TrackFusion:
     imu_samples_used: int
     initial: RecordingInitialisation
     solves: list[SolverResult] = field(default_factory=list)
+    data_range_s: tuple[float, float] | None = None
 
     @property
     def warnings(self) -> list[str]:
@@ -123,7 +127,10 @@ class TrackFusion:
 
 def frame_poses(fusion: TrackFusion, t_cam_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The IMU's poses at the camera frames: ``(t_imu_s, T_world_imu)`` for the frames whose IMU time
-    ``t_cam + timeshift`` lies in the trajectory's range, ``(F',)`` and ``(F', 4, 4)``.
+    ``t_cam + timeshift`` lies where the solves had data (:attr:`TrackFusion.data_range_s`; the whole
+    trajectory where that is None), ``(F',)`` and ``(F', 4, 4)``. The trajectory's ends beyond it hold
+    what the initialisation left there: with ``refine_calibration`` (0.22 s at either end) a simulated
+    10 s fusion's first frames lay 2.4-12.4 m off, and its ATE over every frame was 1110 mm against 8.4.
 
     Args:
         fusion: a result of :func:`fuse_tracks`.
@@ -131,7 +138,7 @@ def frame_poses(fusion: TrackFusion, t_cam_s: torch.Tensor) -> tuple[torch.Tenso
     """
     with torch.no_grad():
         t_imu = t_cam_s + fusion.rig.timeshift.detach()
-        start, end = fusion.trajectory.time_range
+        start, end = fusion.trajectory.time_range if fusion.data_range_s is None else fusion.data_range_s
         t_imu = t_imu[(t_imu >= start) & (t_imu <= end)]
         return t_imu, fusion.trajectory.evaluate(t_imu, derivatives=0).pose
 
@@ -332,4 +339,5 @@ def fuse_tracks(
         imu_samples_used=int(keep.sum()),
         initial=initial,
         solves=solves,
+        data_range_s=(start + margin, end - margin),
     )
