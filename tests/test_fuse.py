@@ -190,6 +190,37 @@ def test_frames_where_the_solves_had_no_data_are_left_out():
     assert ate_mm(scenario, fusion) < 15.0
 
 
+@pytest.mark.slow
+def test_a_rejected_observation_near_the_end_leaves_the_solves_running(tmp_path):
+    # One observation of a frame 0.2 s before the end moved to row -1200 (a tracking error): rejected,
+    # it was moved to row 0 for the solve (finite_where_masked), exposed past the trajectory's end, and
+    # the TimeRangeError skipped both joint solves ("the initial cost is not finite", 0 iterations; 84
+    # observations rejected where 5 are now). (The review's case.)
+    import yaml
+
+    folder = tmp_path / "rec"
+    assert main(["simulate", "--tracks", "--rolling-shutter", "--duration", "2.5", "--output", str(folder)]) == 0
+    lines = (folder / "tracks.csv").read_text().splitlines()
+    target = [i for i, line in enumerate(lines) if line.startswith("1600000002300000000,155,")]
+    assert len(target) == 1
+    t, track, u, _ = lines[target[0]].split(",")
+    lines[target[0]] = f"{t},{track},{u},-1200.0"
+    (folder / "tracks.csv").write_text("\n".join(lines) + "\n")
+    output = tmp_path / "trajectory.txt"
+    assert main(fuse_args(folder, output, "--rolling-shutter")) == 0
+    solves = yaml.safe_load((tmp_path / "trajectory-calibration.yaml").read_text())["solver"]
+    assert all(solve["iterations"] > 0 and solve["converged"] for solve in solves), solves
+
+
+def test_finite_where_masked_keeps_finite_masked_values():
+    pixels = torch.tensor([[1.0, 2.0], [float("nan"), 5.0], [3.0, 4.0]], dtype=F64)
+    mask = torch.tensor([True, False, False])
+    tracks = FeatureTracks(
+        torch.zeros(3, dtype=F64), pixels, torch.zeros(3, dtype=torch.int64), torch.zeros(1, dtype=F64), torch.zeros(1, 2, dtype=F64), mask
+    )
+    assert torch.equal(tracks.finite_where_masked().pixels, torch.tensor([[1.0, 2.0], [0.0, 5.0], [3.0, 4.0]], dtype=F64))
+
+
 @pytest.fixture(scope="module")
 def recording(tmp_path_factory) -> Path:
     folder = tmp_path_factory.mktemp("tracks")

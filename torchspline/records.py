@@ -119,15 +119,15 @@ class TargetObservations(_Record):
     mask: torch.Tensor | None = None
 
     def finite_where_masked(self) -> TargetObservations:
-        """A copy whose masked-out pixels and points are zeros (a missing corner stored as NaN would
-        otherwise reach the rows' exposure times and a robust kernel's derivative, where NaN times the
-        mask's zero stays NaN)."""
+        """A copy whose masked-out pixels and points that are not finite are zeros (a missing corner
+        stored as NaN would otherwise reach the rows' exposure times and a robust kernel's derivative,
+        where NaN times the mask's zero stays NaN). Finite ones are kept: their row sets their exposure
+        time, which was inside the trajectory when they were selected, and row 0's need not be."""
         if self.mask is None:
             return self
-        keep = self.mask.unsqueeze(-1)
-        pixels = torch.where(keep, self.pixels, torch.zeros_like(self.pixels))
-        points = torch.where(keep, self.points_target, torch.zeros_like(self.points_target))
-        return dataclasses.replace(self, pixels=pixels, points_target=points)
+        return dataclasses.replace(
+            self, pixels=_finite_where_masked(self.pixels, self.mask), points_target=_finite_where_masked(self.points_target, self.mask)
+        )
 
     def select(self, frames: torch.Tensor) -> TargetObservations:
         """The frames ``frames`` (a bool mask or indices over F) of unbatched observations."""
@@ -164,10 +164,13 @@ class FeatureTracks(_Record):
     mask: torch.Tensor | None = None
 
     def finite_where_masked(self) -> FeatureTracks:
-        """A copy whose masked-out pixels are zeros (see :meth:`TargetObservations.finite_where_masked`)."""
+        """A copy whose masked-out pixels that are not finite are zeros (see
+        :meth:`TargetObservations.finite_where_masked`: a rejected observation of a frame at the
+        trajectory's start, moved to row 0, was exposed before it, and the solve's TimeRangeError
+        skipped both joint solves of a fusion)."""
         if self.mask is None:
             return self
-        return dataclasses.replace(self, pixels=torch.where(self.mask.unsqueeze(-1), self.pixels, torch.zeros_like(self.pixels)))
+        return dataclasses.replace(self, pixels=_finite_where_masked(self.pixels, self.mask))
 
     def select(self, observations: torch.Tensor) -> FeatureTracks:
         """The observations ``observations`` (a bool mask or indices over O) of unbatched tracks; every
@@ -214,3 +217,9 @@ class MocapSequence(_Record):
         check_shape(self.T_world_body, "T_world_body", (count, 4, 4))
         if self.imu.t_s.ndim != 1:
             raise ShapeError(f"imu.t_s must have shape (M,), got {tuple(self.imu.t_s.shape)}")
+
+
+def _finite_where_masked(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``values`` ``(..., n)`` with zeros where ``mask`` ``(...)`` is False and a value is not finite."""
+    keep = mask.unsqueeze(-1) | torch.isfinite(values)
+    return torch.where(keep, values, torch.zeros_like(values))
