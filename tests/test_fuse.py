@@ -212,6 +212,29 @@ def test_a_rejected_observation_near_the_end_leaves_the_solves_running(tmp_path)
     assert all(solve["iterations"] > 0 and solve["converged"] for solve in solves), solves
 
 
+@pytest.mark.slow
+def test_a_fusion_that_does_not_fit_its_tracks_is_warned_of():
+    # 30 % wrong matches on 10 s (seed 1): every initial window failed, the inliers' RMS came to 46 px
+    # against a sigma of 0.67, and 9793 of 12599 inliers had their landmark behind the camera, with no
+    # word beyond the windows' (through the command line, the same recording ended 22.8 m off).
+    scenario = tracks_scenario(duration_s=10.0, seed=1, outlier_fraction=0.3)
+    fusion = fuse_tracks(scenario.imu_data, scenario.observations, scenario.rig, scenario.imu.noise, rolling_shutter=True)
+    assert fusion.reprojection_rms_px > 10 * fusion.sigma_px and fusion.inliers_without_projection > 0.1 * int(fusion.inlier.sum())
+    assert any("does not fit the tracks" in w for w in fusion.warnings), fusion.warnings
+    assert any("landmark behind the camera" in w for w in fusion.warnings), fusion.warnings
+
+
+def test_fuse_tracks_refuses_a_non_finite_pixel_marked_present():
+    import dataclasses
+
+    scenario = tracks_scenario(duration_s=1.0, landmarks=40, seed=2)
+    pixels = scenario.observations.pixels.clone()
+    pixels[7] = math.nan
+    broken = dataclasses.replace(scenario.observations, pixels=pixels)
+    with pytest.raises(TorchsplineError, match="observation 7"):
+        fuse_tracks(scenario.imu_data, broken, scenario.rig, scenario.imu.noise)
+
+
 def test_finite_where_masked_keeps_finite_masked_values():
     pixels = torch.tensor([[1.0, 2.0], [float("nan"), 5.0], [3.0, 4.0]], dtype=F64)
     mask = torch.tensor([True, False, False])

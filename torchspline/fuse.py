@@ -85,6 +85,8 @@ class TrackFusion:
         data_range_s: ``(start, end)``, IMU time, s: the part of the trajectory the solves had data in
             (the trajectory less a margin at either end, more with ``refine_calibration``), where
             :func:`frame_poses` answers.
+        inliers_without_projection: inliers whose landmark is not in front of the camera at them
+            (their error is not finite, and they are not in ``reprojection_rms_px``).
     """
 
     trajectory: SE3Spline
@@ -102,13 +104,28 @@ class TrackFusion:
     initial: RecordingInitialisation
     solves: list[SolverResult] = field(default_factory=list)
     data_range_s: tuple[float, float] | None = None
+    inliers_without_projection: int = 0
 
     @property
     def warnings(self) -> list[str]:
         """Signs that the fusion may have failed, one line each (empty when there are none): a joint
         solve that did not converge, initialisation windows that were not solved on their own, a
-        calibration refined from under 10 s."""
+        calibration refined from under 10 s, inliers far from their sigma (a simulated 10 s with 30 %
+        wrong matches ended 22.8 m off at 549,903 px RMS, its last solve converged), or over 1 % of the
+        inliers without a projection (their landmarks behind the camera: 1359-4839 on recordings that
+        start or end at rest, or refined from a poor start)."""
         found = [f"joint solve {i + 1} did not converge ({solve.reason})" for i, solve in enumerate(self.solves) if not solve.converged]
+        if self.reprojection_rms_px > _RMS_OVER_SIGMA * self.sigma_px:
+            found.append(
+                f"the inliers' reprojection RMS is {self.reprojection_rms_px:.3g} px, {self.reprojection_rms_px / self.sigma_px:.0f}x the "
+                f"pixel sigma {self.sigma_px:.3g} px: the trajectory does not fit the tracks"
+            )
+        inliers = int(self.inlier.sum())
+        if self.inliers_without_projection > _UNPROJECTED_FRACTION * max(inliers, 1):
+            found.append(
+                f"{self.inliers_without_projection} of {inliers} inliers have their landmark behind the camera (no projection, "
+                "left out of the RMS): the fusion has not converged there"
+            )
         start, end = self.trajectory.time_range
         if self.rig.cam_imu_tangent.requires_grad and end - start < _REFINE_MIN_S:
             # Simulated, started at the truth: T_cam_imu's translation moved 49-208 mm on 3 s (five
@@ -123,6 +140,13 @@ class TrackFusion:
         if fallbacks:
             found.append(f"{len(fallbacks)} of {len(initial.status)} initial windows not solved on their own: {', '.join(fallbacks)}")
         return found
+
+
+# TrackFusion.warnings: the inliers' RMS over the pixel sigma, and the fraction of inliers without a
+# projection, above which a fusion is said not to fit. Simulated clean 20 s: 1.4x and 0; EuRoC imu_april's
+# corners as tracks 0.661 px (sigma estimated from the same residuals, so about 1.4x).
+_RMS_OVER_SIGMA = 3.0
+_UNPROJECTED_FRACTION = 0.01
 
 
 def frame_poses(fusion: TrackFusion, t_cam_s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -240,8 +264,9 @@ def fuse_tracks(
         A :class:`TrackFusion`.
 
     Raises:
-        TorchsplineError: ``sigma_px`` or ``knot_spacing_s`` not a positive number, no observation or IMU
-            sample inside the initialised trajectory's range.
+        TorchsplineError: ``sigma_px``, ``knot_spacing_s`` or ``gravity_magnitude`` not a positive number,
+            an observation marked present whose pixel is not finite, no observation or IMU sample inside
+            the initialised trajectory's range.
         FusionInitialisationError: no window of the initialisation can be solved.
     """
     # A zero or NaN sigma made the first solve's cost non-finite, so that it was skipped with a warning;
@@ -249,6 +274,15 @@ def fuse_tracks(
     sigma_px = check_positive(sigma_px, "sigma_px", " of pixels", TorchsplineError)
     knot_spacing_s = check_positive(knot_spacing_s, "knot_spacing_s", " of seconds", TorchsplineError)
     gravity_magnitude = check_positive(gravity_magnitude, "gravity_magnitude", " of m/s^2", TorchsplineError)
+    # Two NaN pixels in 7000 had made the first solve's cost NaN (skipped), and the sigma came from the
+    # unsolved initialisation.
+    present = tracks.mask if tracks.mask is not None else torch.ones_like(tracks.landmark, dtype=torch.bool)
+    bad = (present & ~torch.isfinite(tracks.pixels).all(-1)).nonzero().squeeze(-1)
+    if bad.numel():
+        raise TorchsplineError(
+            f"expected finite pixels wherever tracks.mask marks an observation present, got {bad.numel()} that are not "
+            f"(the first: observation {int(bad[0])}): mark them absent in the mask"
+        )
     line_delay = float(rig.line_delay.detach()) if rolling_shutter else 0.0
     rig = CameraRig(
         rig.camera,
@@ -340,4 +374,5 @@ def fuse_tracks(
         initial=initial,
         solves=solves,
         data_range_s=(start + margin, end - margin),
+        inliers_without_projection=int((inlier & ~torch.isfinite(errors)).sum()),
     )

@@ -35,7 +35,7 @@ class RecordingInitialisation(NamedTuple):
             the world is the first window's (z-up, origin at its first IMU position).
         gravity_world: ``(0, 0, -|g|)``, m/s², ``(3,)``.
         gyroscope_bias: rad/s, ``(3,)``, the median of the estimates of the windows ``"solved"``
-            (of every window that could be solved, where none passed the checks).
+            (zero where none passed the checks: a failed window's were 100x off).
         accelerometer_bias: m/s², ``(3,)``, likewise.
         windows: each window's :class:`WindowInitialisation`, in its own world.
         status: how each window was solved: ``"solved"`` (biases estimated), ``"biases held"`` (solved
