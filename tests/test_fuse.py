@@ -235,6 +235,21 @@ def test_fuse_tracks_refuses_a_non_finite_pixel_marked_present():
         fuse_tracks(scenario.imu_data, broken, scenario.rig, scenario.imu.noise)
 
 
+@pytest.mark.slow
+def test_a_moving_rig_is_not_held_still_for_short_tracks():
+    # Tracks of at most 4 frames (2 of 3 windows solved): the first window's rays showed too little
+    # parallax to tell motion from rest, and it was held still while the rig moved (ATE 44.9 mm, 2002 of
+    # 6149 inliers behind the camera). Held still now needs the specific force, turned into the window's
+    # first frame, to stay put too (0.6 m/s^2; 1.8 here): 16.4 mm. With 2-frame tracks no window is
+    # held still either (all 3 were), though that fusion stays poor (and warned of).
+    scenario = tracks_scenario(duration_s=5.0, max_track_frames=4)
+    fusion = fuse_tracks(scenario.imu_data, scenario.observations, scenario.rig, scenario.imu.noise, rolling_shutter=True)
+    assert "held still" not in fusion.initial.status and ate_mm(scenario, fusion) < 25.0
+    pairs = tracks_scenario(duration_s=5.0, max_track_frames=2)
+    fusion = fuse_tracks(pairs.imu_data, pairs.observations, pairs.rig, pairs.imu.noise, rolling_shutter=True)
+    assert "held still" not in fusion.initial.status and fusion.warnings
+
+
 def test_finite_where_masked_keeps_finite_masked_values():
     pixels = torch.tensor([[1.0, 2.0], [float("nan"), 5.0], [3.0, 4.0]], dtype=F64)
     mask = torch.tensor([True, False, False])

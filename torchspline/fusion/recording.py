@@ -229,7 +229,8 @@ def _fallback(
     """A window whose own solve failed (:func:`initialise_recording`): held still where its rays agree
     with a rig at rest, else solved with ``biases`` ``(6,)`` held; ``(status, window)``, the window None
     where that solve fails too."""
-    if _still_rms_rad(imu, tracks, rig, t_start_s, t_end_s, biases) <= max_residual_rad:
+    still = _still_rms_rad(imu, tracks, rig, t_start_s, t_end_s, biases) <= max_residual_rad
+    if still and _specific_force_spread(imu, t_start_s, t_end_s, biases) <= _STILL_FORCE_SPREAD:
         return "held still", _held_still(imu, t_start_s, t_end_s, biases, gravity_magnitude)
     try:
         window = closed_form_initialisation(
@@ -371,6 +372,27 @@ def _without_landmarks(
         residual_rms_rad=math.nan,
         observations_used=0,
     )
+
+
+# The largest spread of a window's specific force, turned into its first IMU frame, for the window to be
+# held still (m/s^2, the largest standard deviation of the three axes; at rest it is gravity's, constant).
+# Measured over 1.5 s windows: EuRoC imu_april at rest (66-72 s) 0.35-0.40 without the biases; simulated
+# handheld motion 0.86-2.24, which two-frame tracks' rays (too little parallax in 50 ms) had passed as at
+# rest, all three windows of a 5 s recording, ATE 182 mm.
+_STILL_FORCE_SPREAD = 0.6
+
+
+def _specific_force_spread(imu: ImuMeasurements, t_start_s: float, t_end_s: float, biases: torch.Tensor) -> float:
+    """The largest standard deviation over the three axes of the window's specific force less
+    ``biases[3:]``, turned into its first IMU frame by the gyroscope less ``biases[:3]`` (m/s^2); ``inf``
+    with under 8 samples."""
+    window = imu.between(t_start_s, t_end_s)
+    if len(window.t_s) < 8:
+        return math.inf
+    f64 = torch.float64
+    rotation = _rotations(_samples(window.t_s), window.gyroscope.to(f64) - biases[:3])
+    force = (rotation @ (window.accelerometer.to(f64) - biases[3:]).unsqueeze(-1)).squeeze(-1)
+    return float(force.std(0).max())
 
 
 def _still_rms_rad(
