@@ -334,8 +334,13 @@ def test_global_covariance_of_a_global_no_residual_reads_is_infinite():
     others = [n for n in covariance.names if n != "unread"]
     assert torch.isfinite(covariance.block(others[0])).all() and torch.isinf(block.diagonal()).all()
     assert (covariance.block("unread").triu(1) == 0).all()
+    assert torch.equal(covariance.block(objective.unread), block) and torch.equal(
+        covariance.block(rig.timeshift), covariance.block("target.rig.timeshift")
+    )
     with pytest.raises(KeyError):
         covariance.block("nothing")
+    with pytest.raises(KeyError, match="a parameter that is none of them"):
+        covariance.block(nn.Parameter(torch.zeros(2, dtype=F64)))
 
 
 def test_pose_standard_deviations_propagate_the_tangent_covariance_to_the_pose():

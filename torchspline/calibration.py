@@ -303,26 +303,23 @@ def calibrate_camera_imu(
         imu_samples_used=int(keep.sum()),
         row_time_check=row_time_check,
         covariance=covariance,
-        standard_deviations=_standard_deviations(covariance, objective, rig, model),
+        standard_deviations=_standard_deviations(covariance, rig, model),
     )
 
 
-def _standard_deviations(
-    covariance: GlobalCovariance, objective: torch.nn.Module, rig: CameraRig, model: ImuModel
-) -> dict[str, torch.Tensor]:
+def _standard_deviations(covariance: GlobalCovariance, rig: CameraRig, model: ImuModel) -> dict[str, torch.Tensor]:
     """:attr:`CameraImuCalibration.standard_deviations` from the globals' covariance."""
-    name = {id(p): n for n, p in objective.named_parameters()}
-    extrinsic = covariance.block(name[id(rig.cam_imu_tangent)])
+    extrinsic = covariance.block(rig.cam_imu_tangent)
     rotation, translation = pose_standard_deviations(extrinsic, rig.cam_imu_tangent.detach(), rig.T_cam_imu().detach())
     found = {
         "T_cam_imu_rotation_rad": rotation,
         "T_cam_imu_translation_m": translation,
-        "timeshift_cam_imu_s": covariance.standard_deviation(name[id(rig.timeshift)]),
+        "timeshift_cam_imu_s": covariance.standard_deviation(rig.timeshift),
     }
     if rig.line_delay.requires_grad:
-        found["line_delay_s_per_row"] = covariance.standard_deviation(name[id(rig.line_delay)])
-    found["gyroscope_bias_rad_s"] = covariance.standard_deviation(name[id(model.gyroscope_bias.value)])
-    found["accelerometer_bias_m_s2"] = covariance.standard_deviation(name[id(model.accelerometer_bias.value)])
+        found["line_delay_s_per_row"] = covariance.standard_deviation(rig.line_delay)
+    found["gyroscope_bias_rad_s"] = covariance.standard_deviation(model.gyroscope_bias.value)
+    found["accelerometer_bias_m_s2"] = covariance.standard_deviation(model.accelerometer_bias.value)
     return found
 
 

@@ -354,7 +354,7 @@ def _solve(
         result = levenberg_marquardt(objective, trajectory, terms, max_iterations=iterations, callback=progress, **tolerance)
         results.append(result.sequences if result.sequences else [result])
     sequences = [_merge([round_[b] for round_ in results]) for b in range(len(prepared))]
-    sigma = _standard_deviations(global_covariance(objective, trajectory, terms), objective, model)
+    sigma = _standard_deviations(global_covariance(objective, trajectory, terms), model)
 
     # Physical RMS: per component for the IMU, of the 3-vector norm for the poses (hence sqrt(3)).
     sigmas = [position_sigma_m * math.sqrt(3), rotation_sigma_rad * math.sqrt(3), noise.gyroscope_sigma, noise.accelerometer_sigma]
@@ -387,17 +387,16 @@ def _solve(
     return out
 
 
-def _standard_deviations(covariance: GlobalCovariance, objective: nn.Module, model: ImuModel) -> dict[str, torch.Tensor]:
+def _standard_deviations(covariance: GlobalCovariance, model: ImuModel) -> dict[str, torch.Tensor]:
     """:attr:`MocapCalibration.standard_deviations` of every sequence, ``(B, ...)`` each."""
-    name = {id(p): n for n, p in objective.named_parameters()}
-    extrinsic = covariance.block(name[id(model.body_imu_tangent)])
+    extrinsic = covariance.block(model.body_imu_tangent)
     rotation, translation = pose_standard_deviations(extrinsic, model.body_imu_tangent.detach(), model.T_body_imu().detach())
     return {
         "T_body_imu_rotation_rad": rotation,
         "T_body_imu_translation_m": translation,
-        "timeshift_poses_imu_s": covariance.standard_deviation(name[id(model.timeshift)]),
-        "gyroscope_bias_rad_s": covariance.standard_deviation(name[id(model.gyroscope_bias.value)]),
-        "accelerometer_bias_m_s2": covariance.standard_deviation(name[id(model.accelerometer_bias.value)]),
+        "timeshift_poses_imu_s": covariance.standard_deviation(model.timeshift),
+        "gyroscope_bias_rad_s": covariance.standard_deviation(model.gyroscope_bias.value),
+        "accelerometer_bias_m_s2": covariance.standard_deviation(model.accelerometer_bias.value),
     }
 
 

@@ -443,12 +443,20 @@ def bordered_solve_ex(
     reduced = rhs_border - torch.einsum("...kbg,...kb->...g", border, inv_rhs)
     # By Cholesky, which fails where the Schur complement (so the whole matrix) is not positive definite;
     # an LU solve had called an indefinite corner ok.
-    factor, info = torch.linalg.cholesky_ex(schur)
-    safe = torch.where((info == 0)[..., None, None], factor, torch.eye(g, dtype=schur.dtype, device=schur.device))
-    x_border = torch.cholesky_solve(reduced.unsqueeze(-1), safe).squeeze(-1)
+    factor, factored = cholesky_or_identity(schur)
+    x_border = torch.cholesky_solve(reduced.unsqueeze(-1), factor).squeeze(-1)
     x_band = inv_rhs - torch.einsum("...kbg,...g->...kb", inv_border, x_border)
-    ok = ok & (info == 0) & torch.isfinite(x_band).flatten(-2).all(-1) & torch.isfinite(x_border).all(-1)
+    ok = ok & factored & torch.isfinite(x_band).flatten(-2).all(-1) & torch.isfinite(x_border).all(-1)
     return x_band, x_border, ok
+
+
+def cholesky_or_identity(matrix: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The lower Cholesky factors of symmetric matrices ``(..., n, n)``, the identity in place of each that
+    is not positive definite (so that a batch's solves and inverses go on), and which were, ``(...)``."""
+    factor, info = torch.linalg.cholesky_ex(matrix)
+    ok = info == 0
+    eye = torch.eye(matrix.shape[-1], dtype=matrix.dtype, device=matrix.device)
+    return torch.where(ok[..., None, None], factor, eye), ok
 
 
 def schur_complement_ex(band: BlockBandedMatrix, border: torch.Tensor, corner: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -20,7 +20,7 @@ from torch import nn
 from ..lie import hat_so3, right_jacobian_se3
 from ..spline import SE3Spline, SplitSpline
 from ._system import Term, _global_parameters, _linearise
-from .banded import BlockBandedMatrix, schur_complement_ex
+from .banded import BlockBandedMatrix, cholesky_or_identity, schur_complement_ex
 
 __all__ = ["GlobalCovariance", "global_covariance", "pose_standard_deviations"]
 
@@ -33,6 +33,7 @@ class GlobalCovariance:
         matrix: ``(*B, G, G)``, the globals flattened in :attr:`names` order; a global that no
             residual reads has infinite variance and no covariance with the others.
         names: the globals' parameter names in ``objective`` (``named_parameters`` order).
+        parameters: the globals themselves, in the same order (for :meth:`block` by parameter).
         shapes: each global's shape without the batch dims.
         ok: ``(*B,)``, False where the Gauss-Newton matrix was not positive definite, to the factorisation's
             precision (a global the data cannot tell from the trajectory or another global): the matrix is
@@ -41,26 +42,38 @@ class GlobalCovariance:
 
     matrix: torch.Tensor
     names: list[str]
+    parameters: list[nn.Parameter]
     shapes: list[torch.Size]
     ok: torch.Tensor
 
-    def block(self, name: str) -> torch.Tensor:
-        """The covariance of one global with itself, ``(*B, n, n)`` with ``n`` its number of entries.
+    def _index(self, key: str | nn.Parameter) -> int:
+        if isinstance(key, str):
+            if key in self.names:
+                return self.names.index(key)
+        else:
+            for i, parameter in enumerate(self.parameters):
+                if parameter is key:
+                    return i
+        got = repr(key) if isinstance(key, str) else "a parameter that is none of them"
+        raise KeyError(f"expected one of the globals {self.names} (a name or the parameter), got {got}")
+
+    def block(self, key: str | nn.Parameter) -> torch.Tensor:
+        """The covariance of one global, by name or the parameter itself, with itself: ``(*B, n, n)``
+        with ``n`` its number of entries.
 
         Raises:
-            KeyError: ``name`` is not a global of the solve.
+            KeyError: ``key`` is not a global of the solve.
         """
-        if name not in self.names:
-            raise KeyError(f"expected one of the globals {self.names}, got {name!r}")
-        i = self.names.index(name)
+        i = self._index(key)
         start = sum(shape.numel() for shape in self.shapes[:i])
         stop = start + self.shapes[i].numel()
         return self.matrix[..., start:stop, start:stop]
 
-    def standard_deviation(self, name: str) -> torch.Tensor:
-        """One global's marginal standard deviations, ``(*B, *shape)``, in its own units."""
-        block = self.block(name)
-        return block.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt().reshape((*block.shape[:-2], *self.shapes[self.names.index(name)]))
+    def standard_deviation(self, key: str | nn.Parameter) -> torch.Tensor:
+        """One global's marginal standard deviations (by name or the parameter), ``(*B, *shape)``, in its
+        own units."""
+        block = self.block(key)
+        return block.diagonal(dim1=-2, dim2=-1).clamp_min(0).sqrt().reshape((*block.shape[:-2], *self.shapes[self._index(key)]))
 
 
 def global_covariance(objective: nn.Module, spline: SE3Spline | SplitSpline, terms: Sequence[Term]) -> GlobalCovariance:
@@ -90,16 +103,20 @@ def global_covariance(objective: nn.Module, spline: SE3Spline | SplitSpline, ter
     # By its Cholesky factor, which fails where the Schur complement is not positive definite: a global
     # the data cannot determine (an offset a spline translation absorbs) had come back from a plain
     # inverse with negative variances, clamped to a standard deviation of 0.
-    factor, info = torch.linalg.cholesky_ex(schur)
-    matrix = torch.cholesky_inverse(
-        torch.where((info == 0)[..., None, None], factor, torch.eye(schur.shape[-1], dtype=schur.dtype, device=schur.device))
-    )
-    ok = ok & (info == 0) & torch.isfinite(matrix).flatten(-2).all(-1)
+    factor, factored = cholesky_or_identity(schur)
+    matrix = torch.cholesky_inverse(factor)
+    ok = ok & factored & torch.isfinite(matrix).flatten(-2).all(-1)
     matrix = torch.where(ok[..., None, None], matrix, torch.full_like(matrix, float("nan")))
     pair = unread.unsqueeze(-1) | unread.unsqueeze(-2)
     matrix = torch.where(pair, torch.zeros_like(matrix), matrix)
     matrix = matrix + torch.diag_embed(torch.where(unread, torch.inf, 0.0).to(matrix.dtype))
-    return GlobalCovariance(matrix=matrix, names=[name for name, _ in globals_], shapes=[p.shape[nb:] for _, p in globals_], ok=ok)
+    return GlobalCovariance(
+        matrix=matrix,
+        names=[name for name, _ in globals_],
+        parameters=[p for _, p in globals_],
+        shapes=[p.shape[nb:] for _, p in globals_],
+        ok=ok,
+    )
 
 
 def pose_standard_deviations(block: torch.Tensor, tangent: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
