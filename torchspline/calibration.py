@@ -25,7 +25,7 @@ from .errors import InitialisationError
 from .fit import fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
 from .initialisation import InitialCalibration, initialise_camera_imu
-from .records import ImuMeasurements, TargetObservations
+from .records import ImuMeasurements, TargetObservations, present_but_not_finite
 from .residuals import Huber, ImuResidual, ReprojectionResidual, SplineFusionObjective, imu_term, target_term
 from .rig import CameraRig
 from .solvers.covariance import GlobalCovariance, global_covariance, pose_standard_deviations
@@ -326,9 +326,7 @@ def _standard_deviations(covariance: GlobalCovariance, rig: CameraRig, model: Im
 def _check_finite_corners(observations: TargetObservations) -> None:
     """An InitialisationError for a corner that the mask marks present (or no mask: every corner) whose
     pixel or target point is not finite: the PnP poses skipped it, and the joint solve's cost was NaN."""
-    present = observations.mask if observations.mask is not None else torch.ones(observations.pixels.shape[:-1], dtype=torch.bool)
-    finite = torch.isfinite(observations.pixels).all(-1) & torch.isfinite(observations.points_target).all(-1)
-    bad = (present.to(finite.device) & ~finite).nonzero()
+    bad = present_but_not_finite(observations.mask, observations.pixels, observations.points_target)
     if bad.numel():
         frame, corner = bad[0].tolist()
         raise InitialisationError(

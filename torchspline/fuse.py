@@ -44,7 +44,7 @@ from .errors import TorchsplineError
 from .fusion import RecordingInitialisation, consistent_observations, initialise_recording, triangulate_tracks
 from .fusion.window import _earliest_rays
 from .imu import ConstantBias, Gravity, ImuModel, ImuNoise
-from .records import FeatureTracks, ImuMeasurements
+from .records import FeatureTracks, ImuMeasurements, present_but_not_finite
 from .residuals import Huber, ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective, imu_term
 from .rig import CameraRig
 from .solvers.landmarks import LandmarkTerm, landmark_levenberg_marquardt
@@ -276,12 +276,11 @@ def fuse_tracks(
     gravity_magnitude = check_positive(gravity_magnitude, "gravity_magnitude", " of m/s^2", TorchsplineError)
     # Two NaN pixels in 7000 had made the first solve's cost NaN (skipped), and the sigma came from the
     # unsolved initialisation.
-    present = tracks.mask if tracks.mask is not None else torch.ones_like(tracks.landmark, dtype=torch.bool)
-    bad = (present & ~torch.isfinite(tracks.pixels).all(-1)).nonzero().squeeze(-1)
+    bad = present_but_not_finite(tracks.mask, tracks.pixels)
     if bad.numel():
         raise TorchsplineError(
-            f"expected finite pixels wherever tracks.mask marks an observation present, got {bad.numel()} that are not "
-            f"(the first: observation {int(bad[0])}): mark them absent in the mask"
+            f"expected finite pixels wherever tracks.mask marks an observation present, got {bad.shape[0]} that are not "
+            f"(the first: observation {int(bad[0, 0])}): mark them absent in the mask"
         )
     line_delay = float(rig.line_delay.detach()) if rolling_shutter else 0.0
     rig = CameraRig(

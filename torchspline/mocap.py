@@ -44,7 +44,7 @@ from .fit import _knot_layout, fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
 from .initialisation import START_TOLERANCE, InitialImu, initialise_imus_on_trajectories
 from .lie import pose_from_parts
-from .records import ImuMeasurements, MocapSequence, stack_padded
+from .records import ImuMeasurements, MocapSequence, present_but_not_finite, stack_padded
 from .residuals import pose_residuals, pose_rows
 from .solvers.covariance import GlobalCovariance, global_covariance, pose_standard_deviations
 from .solvers.lm import SolverResult, levenberg_marquardt
@@ -181,16 +181,15 @@ def _check_finite(index: int, sequence: MocapSequence) -> None:
     """A :class:`~torchspline.errors.TorchsplineError` naming the first non-finite pose or present
     IMU sample of sequence ``index`` (a NaN would otherwise surface as a failed factorisation)."""
     imu = sequence.imu
-    present = torch.ones_like(imu.t_s, dtype=torch.bool) if imu.mask is None else imu.mask
     samples = torch.cat([imu.t_s.unsqueeze(-1), imu.gyroscope, imu.accelerometer], -1)
     checks = (
-        ("pose", sequence.T_world_body.flatten(-2), torch.ones_like(sequence.t_poses_s, dtype=torch.bool), "finite poses"),
-        ("IMU sample", samples, present, "finite samples, or the sample masked absent"),
+        ("pose", sequence.T_world_body.flatten(-2), None, "finite poses"),
+        ("IMU sample", samples, imu.mask, "finite samples, or the sample masked absent"),
     )
-    for name, values, rows, expected in checks:
-        bad = rows & ~torch.isfinite(values).all(-1)
-        if bool(bad.any()):
-            row = int(bad.nonzero()[0, 0])
+    for name, values, present, expected in checks:
+        bad = present_but_not_finite(present, values)
+        if bad.numel():
+            row = int(bad[0, 0])
             raise TorchsplineError(f"sequence {index}: {name} {row} is not finite ({values[row].tolist()}); expected {expected}")
 
 

@@ -223,3 +223,12 @@ def _finite_where_masked(values: torch.Tensor, mask: torch.Tensor) -> torch.Tens
     """``values`` ``(..., n)`` with zeros where ``mask`` ``(...)`` is False and a value is not finite."""
     keep = mask.unsqueeze(-1) | torch.isfinite(values)
     return torch.where(keep, values, torch.zeros_like(values))
+
+
+def present_but_not_finite(mask: torch.Tensor | None, *values: torch.Tensor) -> torch.Tensor:
+    """The indices ``(K, ndim)`` (``nonzero``'s) of the entries that ``mask`` ``(...)`` marks present (None:
+    every entry) where one of ``values`` ``(..., n)`` is not finite: a record's contradiction, refused by
+    the calibrations with its first index."""
+    finite = torch.stack([torch.isfinite(v).all(-1) for v in values]).all(0)
+    present = torch.ones_like(finite) if mask is None else mask.to(finite.device)
+    return (present & ~finite).nonzero()
