@@ -164,7 +164,6 @@ def batched_fits(device: torch.device, sizes: list[int], sequential_up_to: int) 
 
 
 def implicit_gradient(device: torch.device) -> dict:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     from implicit_gradient import loss, problem
 
     from torchspline.solvers import levenberg_marquardt
@@ -182,8 +181,7 @@ def implicit_gradient(device: torch.device) -> dict:
     return dict(relative_difference=relative, ok=relative <= TOLERANCES["gradient"])
 
 
-def camera_terms(device: torch.device, frames: int) -> list[dict]:
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
+def camera_terms(device: torch.device, frames: int) -> dict:
     from linearisation import reweighted_forward_term, target_problem
 
     from torchspline.residuals import target_term
