@@ -173,3 +173,26 @@ def test_short_tracks_across_a_border_knot_give_the_dense_step(always_planned):
     found = _band_border.step(plan, h.h_xx, h.g_x, h.h_ll, h.g_l, h.coupling, d * scale_x, d * scale_l)
     for got, want in zip(found, dense.step(d)):
         torch.testing.assert_close(got, want, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("planned", [True, False], ids=["band and border", "dense"])
+def test_the_globals_columns_are_those_of_the_inverse_of_the_whole_damped_system(planned, monkeypatch):
+    # The columns the formal covariance reads (solvers.landmark_global_covariance): the inverse of the
+    # whole matrix with the holds on its diagonal, control poses and landmarks too, at the globals' columns.
+    if planned:
+        monkeypatch.setattr(_band_border, "_BAND_FLOP_COST", 1.0)
+        monkeypatch.setattr(_band_border, "_ADVANTAGE", 1.0)
+        monkeypatch.setattr(_band_border, "_MIN_COLUMNS", 0)
+    structured, dense = _pair(60, 7, _long_and_short_tracks(60), seed=3)
+    generator = torch.Generator().manual_seed(5)
+    hold_x = torch.rand(dense.h_xx.shape[0], generator=generator, dtype=F64)
+    hold_l = torch.rand(dense.h_ll.shape[0], generator=generator, dtype=F64)
+    found_x, found_l = structured.globals_columns(hold_x, hold_l)
+    assert (structured._plan is not None) == planned
+    h_xx, h_lx, h_ll = dense.h_xx, dense.coupling.to_dense(), dense.h_ll
+    whole = torch.cat([torch.cat([h_xx, h_lx.T], -1), torch.cat([h_lx, torch.diag(h_ll)], -1)], -2)
+    whole = whole + torch.diag(torch.cat([hold_x, hold_l]))
+    n = h_xx.shape[0]
+    inverse = torch.linalg.inv(whole)[:, n - 7 : n]
+    torch.testing.assert_close(found_x, inverse[:n], rtol=1e-8, atol=1e-12 * float(inverse.abs().max()))
+    torch.testing.assert_close(found_l, inverse[n:], rtol=1e-8, atol=1e-12 * float(inverse.abs().max()))

@@ -302,6 +302,7 @@ def test_imu_april_target_free_fusion_refines_a_wrong_calibration(tmp_path):
     """Camera-IMU calibration without the target's geometry: 20 s of imu_april (20-40 s, moving) as
     feature tracks, started 2.1 deg, 21 mm and 4 ms from the published calibration, must land within
     the bounds the target-based calibration is held to (0.5 deg, 15 mm, 2 ms)."""
+    from torchspline.calibration import standard_deviations_summary
     from torchspline.fuse import fuse_tracks
     from torchspline.lie import exp_so3
     from torchspline.rig import CameraRig
@@ -323,7 +324,8 @@ def test_imu_april_target_free_fusion_refines_a_wrong_calibration(tmp_path):
     print(
         f"imu_april 20-40 s, target-free calibration from {start_deg:.2f} deg, {start_mm:.1f} mm, 4 ms off: "
         f"{rotation_deg:.3f} deg, {translation_mm:.1f} mm, timeshift {timeshift_ms:.3f} ms, reprojection RMS "
-        f"{fusion.reprojection_rms_px:.3f} px"
+        f"{fusion.reprojection_rms_px:.3f} px; formal standard deviations {standard_deviations_summary(fusion.standard_deviations)}; "
+        f"warnings {fusion.warnings}"
     )
     assert start_deg > 2.0 and start_mm > 20.0
     assert rotation_deg < 0.5 and translation_mm < 15.0

@@ -163,8 +163,51 @@ def test_fuse_tracks_refines_a_wrong_calibration():
     assert abs(float(fusion.rig.timeshift.detach()) - true_shift) < 1.5e-3
     assert abs(float(fusion.rig.line_delay.detach()) - 3e-5) < 1e-6
     assert ate_mm(scenario, fusion) < 30.0
-    # Refined from under 10 s: said so (a translation 2-21 cm off a true start on 3-5 s came without a word).
-    assert any(w.startswith("T_cam_imu refined from 4.") and "weakly constrained" in w for w in fusion.warnings), fusion.warnings
+    # The data hardly determine the translation, and the formal standard deviations say so (20.7 mm and
+    # 0.095 deg measured; a translation 2-21 cm off a true start on 3-5 s had come without a word).
+    sigma = fusion.standard_deviations
+    assert 0.01 < float(sigma["T_cam_imu_translation_m"].norm()) < 0.05
+    assert any(w.startswith("the refined T_cam_imu is poorly determined: formal standard deviations") for w in fusion.warnings), (
+        fusion.warnings
+    )
+
+
+@pytest.mark.slow
+def test_the_refined_calibrations_formal_standard_deviations_match_its_errors(monkeypatch):
+    # Four simulated 5 s recordings refined from 7.7 mm, 0.35 deg and 3 ms off: the errors of T_cam_imu
+    # (6 axes), the time shift and the line delay over their formal standard deviations. Measured: RMS
+    # 0.85 over the 32; 2.8 with the references' noise left out (the inverse depths' rays take each
+    # track's reference pixel as exact, and its noise is shared by the track's observations).
+    from torchspline import fuse as fuse_module
+    from torchspline.lie import exp_so3, log_so3
+    from torchspline.rig import CameraRig
+
+    def ratios() -> torch.Tensor:
+        found = []
+        for seed in range(4):
+            scenario = tracks_scenario(duration_s=5.0, seed=seed, landmarks=250)
+            true = scenario.rig
+            T_cam_imu = true.T_cam_imu().detach().clone()
+            T_cam_imu[:3, :3] = exp_so3(torch.tensor([0.005, -0.003, 0.002], dtype=F64)) @ T_cam_imu[:3, :3]
+            T_cam_imu[:3, 3] += torch.tensor([0.005, -0.005, 0.003], dtype=F64)
+            shift, line_delay = float(true.timeshift.detach()), float(true.line_delay.detach())
+            rig = CameraRig(true.camera, T_cam_imu, timeshift_cam_imu=shift + 0.003, line_delay=line_delay)
+            fusion = fuse_tracks(scenario.imu_data, scenario.observations, rig, scenario.imu.noise, refine_calibration=True)
+            got, want = fusion.rig.T_cam_imu().detach(), true.T_cam_imu().detach()
+            sigma = fusion.standard_deviations
+            found += [
+                log_so3(got[:3, :3] @ want[:3, :3].mT) / sigma["T_cam_imu_rotation_rad"],  # about the camera's axes
+                (got[:3, 3] - want[:3, 3]) / sigma["T_cam_imu_translation_m"],
+                ((fusion.rig.timeshift.detach() - shift) / sigma["timeshift_cam_imu_s"]).reshape(1),
+                ((fusion.rig.line_delay.detach() - line_delay) / sigma["line_delay_s_per_row"]).reshape(1),
+            ]
+        return torch.cat(found)
+
+    with_references = ratios()
+    assert 0.5 < float(with_references.square().mean().sqrt()) < 1.5, with_references
+    # The same with the references taken as exact (zero derivatives in them): H^-1 alone.
+    monkeypatch.setattr(fuse_module, "_reference_jacobians", lambda o, t, tracks, *rest: torch.zeros(len(tracks.landmark), 2, 2, dtype=F64))
+    assert float(ratios().square().mean().sqrt()) > 1.8
 
 
 @pytest.mark.slow
@@ -304,6 +347,23 @@ def test_fuse_command_end_to_end(recording, tmp_path, capsys):
     residuals = result["residuals"]
     assert 0.5 < residuals["pixel_sigma_px"] < 0.8 and residuals["reprojection_rms_px"] < 1.1
     assert residuals["observations_rejected"] > 0
+    assert "standard_deviations" not in result  # the calibration was held
+
+
+@pytest.mark.slow
+def test_fuse_command_writes_the_refined_calibrations_standard_deviations(recording, tmp_path, capsys):
+    output = tmp_path / "trajectory.txt"
+    assert main(fuse_args(recording, output, "--rolling-shutter", "--refine-calibration")) == 0
+    err = capsys.readouterr().err
+    sigma = yaml.safe_load((tmp_path / "trajectory-calibration.yaml").read_text())["standard_deviations"]
+    assert set(sigma) == {
+        "T_cam_imu_rotation_rad", "T_cam_imu_translation_m", "timeshift_cam_imu_s", "line_delay_s_per_row",
+        "gyroscope_bias_rad_s", "accelerometer_bias_m_s2",
+    }  # fmt: skip
+    assert all(0 < value < 1 for value in sigma["T_cam_imu_translation_m"])
+    assert "refined calibration's formal standard deviations: rotation " in err
+    # 3 s of handheld motion: the translation is poorly determined, and the warning says so.
+    assert "torchspline fuse: warning: the refined T_cam_imu is poorly determined" in err
 
 
 def test_fuse_command_refuses_incomplete_calibrations(recording, tmp_path, capsys):

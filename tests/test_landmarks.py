@@ -260,3 +260,56 @@ def test_contract(problem):
     batched = SE3Spline.from_poses(torch.eye(4, dtype=F64).expand(2, 6, 4, 4), 0.1)
     with pytest.raises(ShapeError, match="unbatched"):
         landmark_levenberg_marquardt(objective, batched, terms, landmark_terms, residual.inverse_depth)
+
+
+def test_the_formal_covariance_holds_the_gauge_and_adds_the_references_noise(problem):
+    # The globals (the biases, the time shift, the line delay) do not move along the gauge (a
+    # translation and a yaw about gravity of the trajectory with its landmarks), so with the gauge held on
+    # one control pose their block is the pseudo-inverse's, whose 4 null directions are the gauge.
+    from torchspline.fuse import _reference_jacobians
+    from torchspline.solvers import landmark_global_covariance
+
+    objective, spline, terms, landmark_terms, residual, tracks, imu = problem
+    objective = copy.deepcopy(objective)
+    spline, residual = objective.trajectory, objective.tracks
+    term = landmark_terms[0]
+    result = landmark_levenberg_marquardt(objective, spline, terms, [term], residual.inverse_depth, max_iterations=15)
+    assert result.converged, result.reason
+    covariance = landmark_global_covariance(objective, spline, terms, [term], residual.inverse_depth)
+    globals_ = [(n, p) for n, p in _global_parameters(objective, spline) if p is not residual.inverse_depth]
+    assert bool(covariance.ok) and len(globals_) == len(covariance.names) and covariance.matrix.shape[-1] >= 6
+    system = _linearise_landmarks(objective, spline, terms, [term], globals_, residual.inverse_depth)
+    h_lx = system.coupling.to_dense()
+    whole = torch.cat([torch.cat([system.h_xx.to_dense(), h_lx.T], -1), torch.cat([h_lx, torch.diag(system.h_ll)], -1)], -2)
+    seen = whole.diagonal() > 0  # knots past the data's ends are unobserved: held, and left out here
+    values, vectors = torch.linalg.eigh(whole[seen][:, seen])
+    assert bool((values[:4].abs() < 1e-12 * values[-1]).all()) and bool(values[4] > 1e-12 * values[-1])  # the 4-dimensional gauge
+    pseudo = whole.new_zeros(whole.shape)
+    pseudo[seen.unsqueeze(-1) & seen] = ((vectors[:, 4:] / values[4:]) @ vectors[:, 4:].T).flatten()
+    n, g = system.h_xx.shape[0], covariance.matrix.shape[-1]
+    expected = pseudo[n - g : n, n - g : n]
+    # Relative to the standard deviations: 9.4e-10 (a damping of 1e-9 of the diagonal in place of the
+    # held gauge had been 3.5e-3 off, where the data pin a direction down weakly).
+    scale = expected.diagonal().sqrt().outer(expected.diagonal().sqrt())
+    assert float(((covariance.matrix - expected).abs() / scale).max()) < 1e-7
+
+    # The references' noise, which every observation of a track shares, adds to it (a positive
+    # semi-definite matrix, not all zero), and the differences along the inverse's columns leave the
+    # parameters where they were.
+    def term_for(moved):
+        return LandmarkTerm(
+            lambda o, reference, t, rows, depth: o.tracks(t, moved.select(rows), reference_trajectory=reference, inverse_depth=depth),
+            moved.landmark,
+        )
+
+    references = _reference_jacobians(objective, spline, tracks, term_for, residual)
+    assert references.shape == (len(tracks.t_cam_s), 2, 2)
+    before = [p.detach().clone() for p in objective.parameters()]
+    shared = landmark_global_covariance(objective, spline, terms, [term], residual.inverse_depth, reference_jacobians=[references])
+    assert all(torch.equal(a, b.detach()) for a, b in zip(before, objective.parameters()))
+    extra = torch.linalg.eigvalsh(shared.matrix - covariance.matrix)
+    assert bool(extra.min() > -1e-9 * extra.max()) and bool(extra.max() > 0.1 * covariance.matrix.diagonal().min())
+    with pytest.raises(ShapeError, match="one reference Jacobian per landmark term"):
+        landmark_global_covariance(objective, spline, terms, [term], residual.inverse_depth, reference_jacobians=[])
+    with pytest.raises(ShapeError, match="reference Jacobian of shape"):
+        landmark_global_covariance(objective, spline, terms, [term], residual.inverse_depth, reference_jacobians=[references[:5]])

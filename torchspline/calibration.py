@@ -32,7 +32,14 @@ from .solvers.covariance import GlobalCovariance, global_covariance, pose_standa
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
 
-__all__ = ["CameraImuCalibration", "RowTimeCheck", "calibrate_camera_imu", "data_margin_s"]
+__all__ = [
+    "CameraImuCalibration",
+    "RowTimeCheck",
+    "calibrate_camera_imu",
+    "data_margin_s",
+    "rig_imu_standard_deviations",
+    "standard_deviations_summary",
+]
 
 # Target corners (of whole frames) and IMU samples per solver term.
 _CHUNK_CORNERS = 32768
@@ -132,19 +139,8 @@ class CameraImuCalibration:
     standard_deviations: dict[str, torch.Tensor] | None = None
 
     def standard_deviations_summary(self) -> str:
-        """The formal standard deviations in one line: ``T_cam_imu``'s rotation (deg) and translation
-        (mm) as the norms of their three axes', the time shift (ms), the line delay (us/row)."""
-        sigma = self.standard_deviations
-        if sigma is None:
-            return "not computed"
-        line = (
-            f"rotation {float(sigma['T_cam_imu_rotation_rad'].norm()) * 180 / math.pi:.3f} deg, "
-            f"translation {float(sigma['T_cam_imu_translation_m'].norm()) * 1e3:.2f} mm, "
-            f"timeshift {float(sigma['timeshift_cam_imu_s']) * 1e3:.3f} ms"
-        )
-        if "line_delay_s_per_row" in sigma:
-            line += f", line delay {float(sigma['line_delay_s_per_row']) * 1e6:.3f} us/row"
-        return line
+        """The formal standard deviations in one line (:func:`standard_deviations_summary`)."""
+        return standard_deviations_summary(self.standard_deviations)
 
     @property
     def warnings(self) -> list[str]:
@@ -303,12 +299,30 @@ def calibrate_camera_imu(
         imu_samples_used=int(keep.sum()),
         row_time_check=row_time_check,
         covariance=covariance,
-        standard_deviations=_standard_deviations(covariance, rig, model),
+        standard_deviations=rig_imu_standard_deviations(covariance, rig, model),
     )
 
 
-def _standard_deviations(covariance: GlobalCovariance, rig: CameraRig, model: ImuModel) -> dict[str, torch.Tensor]:
-    """:attr:`CameraImuCalibration.standard_deviations` from the globals' covariance."""
+def standard_deviations_summary(sigma: dict[str, torch.Tensor] | None) -> str:
+    """Standard deviations by the names of :attr:`CameraImuCalibration.standard_deviations` in one line:
+    ``T_cam_imu``'s rotation (deg) and translation (mm) as the norms of their three axes', the time
+    shift (ms), the line delay (us/row); "not computed" for None."""
+    if sigma is None:
+        return "not computed"
+    line = (
+        f"rotation {float(sigma['T_cam_imu_rotation_rad'].norm()) * 180 / math.pi:.3f} deg, "
+        f"translation {float(sigma['T_cam_imu_translation_m'].norm()) * 1e3:.2f} mm, "
+        f"timeshift {float(sigma['timeshift_cam_imu_s']) * 1e3:.3f} ms"
+    )
+    if "line_delay_s_per_row" in sigma:
+        line += f", line delay {float(sigma['line_delay_s_per_row']) * 1e6:.3f} us/row"
+    return line
+
+
+def rig_imu_standard_deviations(covariance: GlobalCovariance, rig: CameraRig, model: ImuModel) -> dict[str, torch.Tensor]:
+    """:attr:`CameraImuCalibration.standard_deviations` (the names and units there) from the globals'
+    covariance: ``T_cam_imu``'s and the time shift's (which ``rig`` must estimate), the line delay's where
+    it estimates it, and the biases'."""
     extrinsic = covariance.block(rig.cam_imu_tangent)
     rotation, translation = pose_standard_deviations(extrinsic, rig.cam_imu_tangent.detach(), rig.T_cam_imu().detach())
     found = {

@@ -121,7 +121,7 @@ def _calibration_yaml(result, camera_entry: dict, rolling_shutter: bool) -> dict
             "converged": result.solver.converged,
             "reason": result.solver.reason,
             # The formal standard deviations (CameraImuCalibration.standard_deviations), SI units.
-            "standard_deviations": {name: value.tolist() for name, value in result.standard_deviations.items()},
+            "standard_deviations": _plain_sigmas(result.standard_deviations),
         },
     }
 
@@ -219,7 +219,7 @@ def _mocap_yaml(result) -> dict:
             "converged": result.solver.converged,
             "reason": result.solver.reason,
             # The formal standard deviations (MocapCalibration.standard_deviations), SI units.
-            "standard_deviations": {name: value.tolist() for name, value in result.standard_deviations.items()},
+            "standard_deviations": _plain_sigmas(result.standard_deviations),
         },
     }
 
@@ -297,7 +297,13 @@ def _fusion_yaml(result, entry, rolling_shutter: bool) -> dict:
             "imu_samples": result.imu_samples_used,
         },
         "solver": [{"iterations": s.iterations, "converged": s.converged, "reason": s.reason} for s in result.solves],
+        # With --refine-calibration, the formal standard deviations (TrackFusion.standard_deviations), SI units.
+        **({} if result.standard_deviations is None else {"standard_deviations": _plain_sigmas(result.standard_deviations)}),
     }
+
+
+def _plain_sigmas(sigma: dict) -> dict:
+    return {name: value.tolist() for name, value in sigma.items()}
 
 
 def fuse(args: argparse.Namespace) -> int:
@@ -362,6 +368,11 @@ def fuse(args: argparse.Namespace) -> int:
         f"{int((~result.inlier).sum())} of {result.inlier.numel()} observations rejected; wrote {args.output} and {calibration}",
         file=sys.stderr,
     )
+    if result.standard_deviations is not None:
+        from .calibration import standard_deviations_summary
+
+        summary = standard_deviations_summary(result.standard_deviations)
+        print(f"refined calibration's formal standard deviations: {summary}", file=sys.stderr)
     for warning in result.warnings:
         print(f"torchspline fuse: warning: {warning}", file=sys.stderr)
     truth = None

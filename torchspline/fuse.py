@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ._validation import check_positive
+from .calibration import rig_imu_standard_deviations
 from .errors import TorchsplineError
 from .fusion import RecordingInitialisation, consistent_observations, initialise_recording, triangulate_tracks
 from .fusion.window import _earliest_rays
@@ -47,6 +48,7 @@ from .imu import ConstantBias, Gravity, ImuModel, ImuNoise
 from .records import FeatureTracks, ImuMeasurements, present_but_not_finite
 from .residuals import Huber, ImuResidual, InverseDepthReprojectionResidual, SplineFusionObjective, imu_term
 from .rig import CameraRig
+from .solvers.covariance import GlobalCovariance, landmark_global_covariance
 from .solvers.landmarks import LandmarkTerm, landmark_levenberg_marquardt
 from .solvers.lm import SolverResult
 from .spline import SE3Spline
@@ -57,8 +59,12 @@ __all__ = ["TrackFusion", "fuse_tracks", "frame_poses"]
 _CHI2_2_MEDIAN = 2.0 * math.log(2.0)
 
 
-# The shortest trajectory whose refined T_cam_imu comes without a warning, s.
-_REFINE_MIN_S = 10.0
+# The formal standard deviations (norms over the axes) of a refined T_cam_imu above which it is said to
+# be poorly determined. Simulated, refined from 7.7 mm and 0.35 deg off: 5 s recordings 21-52 mm and
+# 0.10-0.29 deg (their errors 17-33 mm), 20 s 4.1-6.5 mm and 0.03-0.04 deg (5.4-8.4 mm); EuRoC
+# imu_april's 20 s, see tests/test_euroc.py.
+_REFINED_TRANSLATION_SIGMA_M = 5e-3
+_REFINED_ROTATION_SIGMA_RAD = math.radians(0.2)
 
 
 @dataclass
@@ -87,6 +93,12 @@ class TrackFusion:
             :func:`frame_poses` answers.
         inliers_without_projection: inliers whose landmark is not in front of the camera at them
             (their error is not finite, and they are not in ``reprojection_rms_px``).
+        covariance: with ``refine_calibration``, the globals' formal covariance, the trajectory and
+            the landmarks marginalised (:func:`~torchspline.solvers.landmark_global_covariance`, at the
+            estimated ``sigma_px``); None without.
+        standard_deviations: with ``refine_calibration``, the formal standard deviations from it, by the
+            names of :attr:`~torchspline.calibration.CameraImuCalibration.standard_deviations`; None
+            without.
     """
 
     trajectory: SE3Spline
@@ -105,15 +117,18 @@ class TrackFusion:
     solves: list[SolverResult] = field(default_factory=list)
     data_range_s: tuple[float, float] | None = None
     inliers_without_projection: int = 0
+    covariance: GlobalCovariance | None = None
+    standard_deviations: dict[str, torch.Tensor] | None = None
 
     @property
     def warnings(self) -> list[str]:
         """Signs that the fusion may have failed, one line each (empty when there are none): a joint
         solve that did not converge, initialisation windows that were not solved on their own, a
-        calibration refined from under 10 s, inliers far from their sigma (a simulated 10 s with 30 %
-        wrong matches ended 22.8 m off at 549,903 px RMS, its last solve converged), or over 1 % of the
-        inliers without a projection (their landmarks behind the camera: 1359-4839 on recordings that
-        start or end at rest, or refined from a poor start)."""
+        refined calibration that the data determine poorly (by its formal standard deviations),
+        inliers far from their sigma (a simulated 10 s with 30 % wrong matches ended 22.8 m off at
+        549,903 px RMS, its last solve converged), or over 1 % of the inliers without a projection
+        (their landmarks behind the camera: 1359-4839 on recordings that start or end at rest, or
+        refined from a poor start)."""
         found = [f"joint solve {i + 1} did not converge ({solve.reason})" for i, solve in enumerate(self.solves) if not solve.converged]
         if self.reprojection_rms_px > _RMS_OVER_SIGMA * self.sigma_px:
             found.append(
@@ -126,15 +141,18 @@ class TrackFusion:
                 f"{self.inliers_without_projection} of {inliers} inliers have their landmark behind the camera (no projection, "
                 "left out of the RMS): the fusion has not converged there"
             )
-        start, end = self.trajectory.time_range
-        if self.rig.cam_imu_tangent.requires_grad and end - start < _REFINE_MIN_S:
-            # Simulated, started at the truth: T_cam_imu's translation moved 49-208 mm on 3 s (five
-            # recordings), 23.5 mm on 5 s; EuRoC imu_april's 20 s came to 8.2 mm of the published one.
-            found.append(
-                f"T_cam_imu refined from {end - start:.1f} s of trajectory, under {_REFINE_MIN_S:g} s: its translation is weakly "
-                "constrained (simulated 3-5 s recordings moved it 2-21 cm from a true start); keep the camchain's unless "
-                "the recording is longer"
-            )
+        if self.covariance is not None and not bool(self.covariance.ok):
+            found.append("the refined calibration's covariance could not be computed: the data may not determine it")
+        elif self.standard_deviations is not None:
+            translation = float(self.standard_deviations["T_cam_imu_translation_m"].norm())
+            rotation = float(self.standard_deviations["T_cam_imu_rotation_rad"].norm())
+            if translation > _REFINED_TRANSLATION_SIGMA_M or rotation > _REFINED_ROTATION_SIGMA_RAD:
+                found.append(
+                    f"the refined T_cam_imu is poorly determined: formal standard deviations {translation * 1e3:.1f} mm and "
+                    f"{math.degrees(rotation):.2f} deg, over {_REFINED_TRANSLATION_SIGMA_M * 1e3:g} mm or "
+                    f"{math.degrees(_REFINED_ROTATION_SIGMA_RAD):g} deg; keep the camchain's unless a longer recording that "
+                    "turns about every axis is fused"
+                )
         initial = self.initial
         fallbacks = [f"{state} at {float(w.t_s[0]):.2f} s" for w, state in zip(initial.windows, initial.status) if state != "solved"]
         if fallbacks:
@@ -219,6 +237,35 @@ def _reprojection_errors(residual: InverseDepthReprojectionResidual, trajectory:
         pixels, valid = residual.predict(trajectory, tracks)
         errors = (pixels - tracks.pixels).norm(dim=-1)
     return torch.where(valid, errors, torch.full_like(errors, math.inf))
+
+
+# The central differences in the reference pixels (px).
+_REFERENCE_STEP_PX = 1e-3
+
+
+def _reference_jacobians(
+    objective: SplineFusionObjective,
+    trajectory: SE3Spline,
+    tracks: FeatureTracks,
+    term_for: Callable[[FeatureTracks], LandmarkTerm],
+    residual: InverseDepthReprojectionResidual,
+) -> torch.Tensor:
+    """Each observation's whitened residual's derivative in its track's reference pixel, per pixel sigma
+    (the reference's noise, which the inverse depth's ray takes as exact), ``(O, 2, 2)``: central
+    differences, every reference moved at once (an observation reads its own track's only); the
+    reference's row time moves with it."""
+    rows = torch.arange(len(tracks.landmark), device=tracks.landmark.device)
+    columns = []
+    for axis in range(2):
+        values = []
+        for sign in (_REFERENCE_STEP_PX, -_REFERENCE_STEP_PX):
+            moved = tracks.reference_pixels.clone()
+            moved[:, axis] += sign
+            term = term_for(dataclasses.replace(tracks, reference_pixels=moved))
+            with torch.no_grad():
+                values.append(term.residual(objective, trajectory, trajectory, rows, residual.inverse_depth[term.landmark]))
+        columns.append((values[0] - values[1]) / (2 * _REFERENCE_STEP_PX))
+    return torch.stack(columns, -1) * residual.sigma_px
 
 
 def fuse_tracks(
@@ -330,8 +377,8 @@ def fuse_tracks(
     objective = SplineFusionObjective(trajectory, imu=ImuResidual(model), tracks=residual)
     imu_terms = [imu_term(imu_used)]
 
-    def solve(inlier: torch.Tensor) -> SolverResult:
-        gated = dataclasses.replace(used, mask=inlier)
+    def landmark_term(inlier: torch.Tensor, tracks: FeatureTracks = used) -> LandmarkTerm:
+        gated = dataclasses.replace(tracks, mask=inlier)
 
         def track_term(o, reference, t, rows, depth):
             return o.tracks(t, gated.select(rows), reference_trajectory=reference, inverse_depth=depth)
@@ -339,9 +386,11 @@ def fuse_tracks(
         def track_linearisation(o, reference, t, rows, depth):
             return o.tracks.linearised(reference, t, gated.select(rows), depth)
 
-        landmark_term = LandmarkTerm(track_term, gated.landmark, linearise=track_linearisation)
+        return LandmarkTerm(track_term, gated.landmark, linearise=track_linearisation)
+
+    def solve(inlier: torch.Tensor) -> SolverResult:
         return landmark_levenberg_marquardt(
-            objective, trajectory, imu_terms, [landmark_term], residual.inverse_depth,
+            objective, trajectory, imu_terms, [landmark_term(inlier)], residual.inverse_depth,
             max_iterations=max_iterations, tolerance=tolerance, callback=progress,
         )  # fmt: skip
 
@@ -353,6 +402,14 @@ def fuse_tracks(
     residual.sigma_px = estimated
     solves.append(solve(inlier))
     errors = _reprojection_errors(residual, trajectory, used)
+    covariance = sigmas = None
+    if refine_calibration:
+        terms = [landmark_term(inlier)]
+        references = _reference_jacobians(objective, trajectory, used, lambda moved: landmark_term(inlier, moved), residual)
+        covariance = landmark_global_covariance(
+            objective, trajectory, imu_terms, terms, residual.inverse_depth, reference_jacobians=[references]
+        )
+        sigmas = rig_imu_standard_deviations(covariance, rig, model)
 
     with torch.no_grad():
         r_gyro, r_accel = model.residuals(trajectory, imu_used.t_s, imu_used.gyroscope, imu_used.accelerometer)
@@ -374,4 +431,6 @@ def fuse_tracks(
         solves=solves,
         data_range_s=(start + margin, end - margin),
         inliers_without_projection=int((inlier & ~torch.isfinite(errors)).sum()),
+        covariance=covariance,
+        standard_deviations=sigmas,
     )

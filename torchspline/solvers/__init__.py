@@ -10,7 +10,7 @@ from .banded import (
     bordered_solve_ex,
     schur_complement_ex,
 )
-from .covariance import GlobalCovariance, global_covariance, pose_standard_deviations
+from .covariance import GlobalCovariance, global_covariance, landmark_global_covariance, pose_standard_deviations
 from .implicit import ImplicitGradientWarning, call_with_parameters, implicit_parameters, unrolled_gauss_newton
 from .landmarks import LandmarkTerm, landmark_levenberg_marquardt
 from .lbfgs import minimize_lbfgs
@@ -25,6 +25,7 @@ __all__ = [
     "schur_complement_ex",
     "GlobalCovariance",
     "global_covariance",
+    "landmark_global_covariance",
     "pose_standard_deviations",
     "block_banded_cholesky_ex",
     "LocalTrajectory",

@@ -34,7 +34,7 @@ from ._coupling import LandmarkCoupling
 from ._knot_blocks import KnotBlockMatrix
 from .banded import BlockBandedMatrix, block_banded_cholesky_ex, block_banded_solve_columns
 
-__all__ = ["BandBorderPlan", "plan", "step"]
+__all__ = ["BandBorderPlan", "globals_columns", "plan", "step"]
 
 # The C band solve's flops are this many times dearer than LAPACK's dense ones: on the 2-core CI VM
 # it ran at 0.3-1.2 GF/s (200 knots 8 to 32 wide, 715 knots 4 wide, 2000 knots 8 wide, 8 right-hand
@@ -115,6 +115,22 @@ def plan(
     return BandBorderPlan(k, width, band_knots, border_columns, long.nonzero().squeeze(-1), (~long).nonzero().squeeze(-1))
 
 
+class _Reduced(NamedTuple):
+    """The damped system with the band knots and the short landmarks eliminated (:func:`_reduce`):
+    ``factor``, the Cholesky factor of the border's Schur complement ``(n_b, n_b)`` (the border
+    columns, then the long landmarks); ``inverse_edge`` ``(6 K_b, n_b)`` and ``inverse_right``
+    ``(6 K_b,)``, the band's solves of the edge and of the right side; ``rhs_border`` ``(n_b,)``;
+    ``band_columns`` ``(6 K_b,)``; ``edge`` ``(6 K_b, n_b)``; ``h_ll_damped`` ``(L,)``."""
+
+    factor: torch.Tensor
+    inverse_edge: torch.Tensor
+    inverse_right: torch.Tensor
+    rhs_border: torch.Tensor
+    band_columns: torch.Tensor
+    edge: torch.Tensor
+    h_ll_damped: torch.Tensor
+
+
 def step(
     plan: BandBorderPlan,
     h_xx: KnotBlockMatrix,
@@ -129,6 +145,60 @@ def step(
     """The solution ``(δx (N,), δρ (L,))`` of the damped system ``[[H_xx + diag(damping_x), H_lxᵀ],
     [H_lx, diag(h_ll + damping_l)]] (δx, δρ) = -(g_x, g_l)`` by ``plan``; None where that matrix is
     not positive definite. The inputs are not modified."""
+    reduced = _reduce(plan, h_xx, g_x, h_ll, g_l, coupling, damping_x, damping_l, block)
+    if reduced is None:
+        return None
+    border = plan.border_columns
+    y = torch.cholesky_solve((reduced.rhs_border - reduced.edge.mT @ reduced.inverse_right).unsqueeze(-1), reduced.factor).squeeze(-1)
+    step_x = torch.empty_like(g_x)
+    step_x[reduced.band_columns] = reduced.inverse_right - reduced.inverse_edge @ y
+    step_x[border] = y[: border.numel()]
+    step_l = -(g_l + coupling.matvec(step_x)) / reduced.h_ll_damped
+    return step_x, step_l
+
+
+def globals_columns(
+    plan: BandBorderPlan,
+    h_xx: KnotBlockMatrix,
+    h_ll: torch.Tensor,
+    coupling: LandmarkCoupling,
+    damping_x: torch.Tensor,
+    damping_l: torch.Tensor,
+    block: int = 6,
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The globals' columns of the damped system's inverse (the matrix of :func:`step`; the globals
+    are its last ``G`` of the ``N`` x columns), by ``plan``: ``(x rows (N, G), landmark rows (L, G))``;
+    None where the matrix is not positive definite."""
+    n, g = h_xx.shape[0], h_xx.globals_size
+    zeros_x, zeros_l = h_xx.knot_global.new_zeros(n), h_ll.new_zeros(h_ll.shape)
+    reduced = _reduce(plan, h_xx, zeros_x, h_ll, zeros_l, coupling, damping_x, damping_l, block)
+    if reduced is None:
+        return None
+    border = plan.border_columns
+    first = border.numel() - g  # the border's columns end with the globals'
+    unit = reduced.factor.new_zeros(reduced.factor.shape[0], g)
+    unit[first : first + g] = torch.eye(g, dtype=unit.dtype, device=unit.device)
+    y = torch.cholesky_solve(unit, reduced.factor)  # (n_b, G)
+    columns_x = unit.new_zeros(n, g)
+    columns_x[reduced.band_columns] = -reduced.inverse_edge @ y
+    columns_x[border] = y[: border.numel()]
+    columns_l = -torch.stack([coupling.matvec(column) for column in columns_x.unbind(-1)], -1) / reduced.h_ll_damped.unsqueeze(-1)
+    return columns_x, columns_l
+
+
+def _reduce(
+    plan: BandBorderPlan,
+    h_xx: KnotBlockMatrix,
+    g_x: torch.Tensor,
+    h_ll: torch.Tensor,
+    g_l: torch.Tensor,
+    coupling: LandmarkCoupling,
+    damping_x: torch.Tensor,
+    damping_l: torch.Tensor,
+    block: int,
+) -> _Reduced | None:
+    """The damped system of :func:`step` reduced to its border (:class:`_Reduced`); None where the band
+    or the border's Schur complement is not positive definite."""
     b, k = block, plan.num_knots
     h_ll_damped = h_ll + damping_l
     short, long = plan.short, plan.long
@@ -183,12 +253,7 @@ def step(
     factor, info = torch.linalg.cholesky_ex(schur)
     if int(info) != 0:
         return None
-    y = torch.cholesky_solve((rhs_border - edge.mT @ inverse_right).unsqueeze(-1), factor).squeeze(-1)
-    step_x = torch.empty_like(g_x)
-    step_x[band_columns] = inverse_right - inverse_edge @ y
-    step_x[border] = y[: border.numel()]
-    step_l = -(g_l + coupling.matvec(step_x)) / h_ll_damped
-    return step_x, step_l
+    return _Reduced(factor, inverse_edge, inverse_right, rhs_border, band_columns, edge, h_ll_damped)
 
 
 def _subtract_short(

@@ -17,12 +17,14 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
+from ..errors import ShapeError
 from ..lie import hat_so3, right_jacobian_se3
 from ..spline import SE3Spline, SplitSpline
 from ._system import Term, _global_parameters, _linearise
 from .banded import BlockBandedMatrix, cholesky_or_identity, schur_complement_ex
+from .landmarks import LandmarkTerm, _linearise_landmarks
 
-__all__ = ["GlobalCovariance", "global_covariance", "pose_standard_deviations"]
+__all__ = ["TRANSLATION_AND_YAW", "GlobalCovariance", "global_covariance", "landmark_global_covariance", "pose_standard_deviations"]
 
 
 @dataclass
@@ -117,6 +119,149 @@ def global_covariance(objective: nn.Module, spline: SE3Spline | SplitSpline, ter
         shapes=[p.shape[nb:] for _, p in globals_],
         ok=ok,
     )
+
+
+# The tangent entries of a control pose (left perturbation [upsilon, omega]) along which visual-inertial
+# data with gravity along the world's z leave the trajectory and its landmarks free: a translation and a
+# turn about z.
+TRANSLATION_AND_YAW = (0, 1, 2, 5)
+# The central differences of the rows along each global's column of the inverse move that global by
+# this fraction of its standard deviation.
+_DIFFERENCE_STEP = 1e-3
+
+
+def landmark_global_covariance(
+    objective: nn.Module,
+    spline: SE3Spline | SplitSpline,
+    terms: Sequence[Term],
+    landmark_terms: Sequence[LandmarkTerm],
+    inverse_depth: nn.Parameter,
+    *,
+    gauge: Sequence[int] = TRANSLATION_AND_YAW,
+    reference_jacobians: Sequence[torch.Tensor] | None = None,
+) -> GlobalCovariance:
+    r"""The globals' marginal covariance at a solution of
+    :func:`~torchspline.solvers.landmarks.landmark_levenberg_marquardt` (the same arguments), the
+    control poses and the landmarks' inverse depths marginalised.
+
+    Visual-inertial data leave a gauge (the trajectory and its landmarks translated, or turned about
+    gravity, fit as well), which no global moves along: ``gauge``'s entries of the first observed control
+    pose are held, one coordinate per direction of the gauge, so the globals' block is the same as
+    with any other choice of the gauge (the Gauss-Newton matrix's pseudo-inverse's). Control poses and
+    landmarks nothing observes are held too. ``ok`` is False where the held matrix is not positive
+    definite (a global the data cannot determine, another gauge than ``gauge``).
+
+    An inverse depth hangs its landmark on a reference measurement (a track's reference ray) that the
+    solve takes as exact; its noise is shared by every observation of the landmark, and the estimate's
+    covariance is then the sandwich :math:`H^{-1} J^\top (I + A A^\top) J H^{-1}` rather than
+    :math:`H^{-1}`, with :math:`A` the rows' derivatives in the reference measurements. Given
+    ``reference_jacobians``, its globals' block is returned: :math:`(H^{-1})_{gg} + \sum_l B_l^\top B_l`
+    with :math:`B_l = \sum_{i \in l} A_i^\top J_i Z` (``Z`` the globals' columns of :math:`H^{-1}`; each
+    :math:`J_i Z` by central differences of the rows, moving one global by 1e-3 of its standard
+    deviation). Four simulated 5 s fusions refined from a perturbed start (tests/test_fuse.py): the
+    errors of ``T_cam_imu``, the time shift and the line delay were 0.85 of these standard deviations
+    (RMS over 32), and 2.8 of :math:`H^{-1}`'s; with the references made exact, 1.1 of
+    :math:`H^{-1}`'s (two of them).
+
+    Args:
+        objective, spline, terms, landmark_terms, inverse_depth: as for the solver (unbatched).
+        gauge: the tangent entries of a control pose that the data leave free (default: the
+            translation and the turn about z, for gravity along the world's z held fixed).
+        reference_jacobians: optional, one per landmark term, ``(R, d, m)``: each row's whitened
+            residual's derivative in its landmark's ``m`` reference measurements, per unit of their noise
+            sigma (independent, zero-mean).
+
+    Returns:
+        A :class:`GlobalCovariance` without batch dims.
+
+    Raises:
+        ShapeError: ``reference_jacobians`` not one ``(R, d, m)`` tensor per landmark term.
+    """
+    globals_ = [(name, p) for name, p in _global_parameters(objective, spline) if p is not inverse_depth]
+    if reference_jacobians is not None and len(reference_jacobians) != len(landmark_terms):
+        raise ShapeError(f"expected one reference Jacobian per landmark term ({len(landmark_terms)}), got {len(reference_jacobians)}")
+    system = _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inverse_depth)
+    g = system.h_xx.globals_size
+    unread = system.h_xx.corner.diagonal() <= 0
+    found = system.globals_columns(*_holds(system, gauge))
+    nan = torch.full((g, g), float("nan"), dtype=system.g_x.dtype, device=system.g_x.device)
+    matrix = nan if found is None else found[0][-g:]
+    if found is not None and reference_jacobians is not None and g > 0:
+        for term, jacobian in zip(landmark_terms, reference_jacobians):
+            if jacobian.ndim != 3 or jacobian.shape[0] != len(term.landmark):
+                raise ShapeError(f"expected a reference Jacobian of shape ({len(term.landmark)}, d, m), got {tuple(jacobian.shape)}")
+            rows = _row_differences(objective, spline, globals_, inverse_depth, term, *found, unread, jacobian.shape[1])  # (R, d, G)
+            if rows.shape[1] != jacobian.shape[1]:
+                expected = f"({rows.shape[0]}, {rows.shape[1]}, m)"
+                raise ShapeError(f"expected a reference Jacobian of shape {expected}, got {tuple(jacobian.shape)}")
+            per_row = jacobian.to(rows.dtype).mT @ rows  # (R, m, G)
+            shared = per_row.new_zeros(inverse_depth.shape[0], *per_row.shape[1:]).index_add_(0, term.landmark, per_row)
+            matrix = matrix + torch.einsum("lmi,lmj->ij", shared, shared)
+    ok = torch.tensor(found is not None, device=matrix.device) & torch.isfinite(matrix).all()
+    if not bool(ok):
+        matrix = nan
+    pair = unread.unsqueeze(-1) | unread.unsqueeze(-2)
+    matrix = torch.where(pair, torch.zeros_like(matrix), matrix) + torch.diag(torch.where(unread, torch.inf, 0.0).to(matrix.dtype))
+    return GlobalCovariance(
+        matrix=matrix,
+        names=[name for name, _ in globals_],
+        parameters=[p for _, p in globals_],
+        shapes=[p.shape for _, p in globals_],
+        ok=ok,
+    )
+
+
+def _holds(system, gauge: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
+    """What :func:`landmark_global_covariance` adds to the diagonals, ``(N,)`` and ``(L,)``: 1 where
+    nothing observes a direction, and ``gauge``'s entries of the first observed control pose held by
+    its block's largest diagonal entry (a scale the factorisation keeps well conditioned)."""
+    diagonal_x, diagonal_l = system.h_xx.diagonal(), system.h_ll
+    hold_x, hold_l = (diagonal_x <= 0).to(diagonal_x.dtype), (diagonal_l <= 0).to(diagonal_l.dtype)
+    knots = diagonal_x[: 6 * system.knots[0]].reshape(-1, 6)
+    observed = (knots > 0).all(-1).nonzero()
+    if observed.numel() and len(gauge):
+        first = int(observed[0, 0])
+        hold_x[6 * first + torch.tensor(list(gauge), device=hold_x.device)] += knots[first].max()
+    return hold_x, hold_l
+
+
+def _row_differences(objective, spline, globals_, inverse_depth, term, columns_x, columns_l, unread, d) -> torch.Tensor:
+    """``J_i Z`` ``(R, d, G)`` of a landmark term's rows: their central differences along each of the
+    globals' columns of the inverse (``columns_x`` ``(N, G)``, ``columns_l`` ``(L, G)``), scaled to
+    move that global by ``_DIFFERENCE_STEP`` of its standard deviation; zero for an unread global (``d``:
+    the rows' size, for when every global is). The parameters are restored."""
+    k, g = spline.num_knots, columns_x.shape[-1]
+    saved_b = spline.control_tangent.detach().clone()
+    saved_g = [p.detach().clone() for _, p in globals_]
+    saved_l = inverse_depth.detach().clone()
+    rows = torch.arange(len(term.landmark), device=term.landmark.device)
+    found = []
+    try:
+        for j in range(g):
+            variance = float(columns_x[6 * k + j, j])
+            if bool(unread[j]) or not variance > 0:
+                found.append(None)
+                continue
+            step = _DIFFERENCE_STEP / variance**0.5
+            values = []
+            for sign in (step, -step):
+                with torch.no_grad():
+                    spline.control_tangent.copy_(saved_b + sign * columns_x[: 6 * k, j].reshape(k, 6).to(saved_b.dtype))
+                    offset = 6 * k
+                    for (_, p), old in zip(globals_, saved_g):
+                        p.copy_(old + sign * columns_x[offset : offset + p.numel(), j].reshape(p.shape).to(p.dtype))
+                        offset += p.numel()
+                    inverse_depth.copy_(saved_l + sign * columns_l[:, j].to(saved_l.dtype))
+                    values.append(term.residual(objective, spline, spline, rows, inverse_depth[term.landmark]))
+            found.append((values[0] - values[1]) / (2 * step))
+    finally:
+        with torch.no_grad():
+            spline.control_tangent.copy_(saved_b)
+            for (_, p), old in zip(globals_, saved_g):
+                p.copy_(old)
+            inverse_depth.copy_(saved_l)
+    shape = next((f.shape for f in found if f is not None), (len(rows), d))
+    return torch.stack([f if f is not None else columns_x.new_zeros(shape) for f in found], -1).to(columns_x.dtype)
 
 
 def pose_standard_deviations(block: torch.Tensor, tangent: torch.Tensor, pose: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

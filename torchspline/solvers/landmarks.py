@@ -189,28 +189,59 @@ class _System:
 
     def step(self, damping: float) -> tuple[torch.Tensor, torch.Tensor] | None:
         """The damped step ``(δx, δρ)``; None when the reduced matrix is not positive definite."""
-        diag_x, diag_l = self.h_xx.diagonal(), self.h_ll
-        # Marquardt scaling; directions nothing observes (unreached knots, unseen landmarks) get 1.
-        scale_x, scale_l = observed_or_one(diag_x), observed_or_one(diag_l)
-        if self.knots is not None and not self._planned:  # the sparsity is the same at every damping
-            self._plan, self._planned = _band_border.plan(self.h_xx, self.coupling, *self.knots), True
+        damping_x, damping_l = self._damping(damping)
         if self._plan is not None:
-            damped = (damping * scale_x, damping * scale_l)
-            return _band_border.step(self._plan, self.h_xx, self.g_x, self.h_ll, self.g_l, self.coupling, *damped)
-        h_ll = diag_l + damping * scale_l
-        # The dense step (small systems, or a sparsity the band cannot use): one (N, N) matrix, whose
-        # lower triangle LAPACK reads (symmetrising it first, as this did, cost 0.3 of 0.8 s a step at
-        # N = 4,500, docs/benchmarks.md).
-        reduced = self.h_xx.to_dense() if isinstance(self.h_xx, KnotBlockMatrix) else self.h_xx.clone()
-        self.coupling.subtract_gram(reduced, 1.0 / h_ll, torch.arange(len(h_ll), device=h_ll.device))
-        reduced.diagonal().add_(damping * scale_x)
-        right = -self.g_x + self.coupling.rmatvec(self.g_l / h_ll)
-        factor, info = torch.linalg.cholesky_ex(reduced)
-        if int(info) != 0:
+            return _band_border.step(self._plan, self.h_xx, self.g_x, self.h_ll, self.g_l, self.coupling, damping_x, damping_l)
+        dense = self._dense_factor(damping_x, damping_l)
+        if dense is None:
             return None
+        factor, h_ll = dense
+        right = -self.g_x + self.coupling.rmatvec(self.g_l / h_ll)
         step_x = torch.cholesky_solve(right.unsqueeze(-1), factor).squeeze(-1)
         step_l = -(self.g_l + self.coupling.matvec(step_x)) / h_ll
         return step_x, step_l
+
+    def globals_columns(self, hold_x: torch.Tensor, hold_l: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The globals' columns of the inverse of the matrix with ``hold_x`` ``(N,)`` and ``hold_l``
+        ``(L,)`` added to its diagonals (the globals are the last ``G`` of the ``N`` x columns):
+        ``(x rows (N, G), landmark rows (L, G))``, whose last ``G`` x rows are the globals' block; None
+        when it is not positive definite. For the solver's systems (by knot blocks) only."""
+        self._plan_once()
+        if self._plan is not None:
+            return _band_border.globals_columns(self._plan, self.h_xx, self.h_ll, self.coupling, hold_x, hold_l)
+        dense = self._dense_factor(hold_x, hold_l)
+        if dense is None:
+            return None
+        factor, h_ll = dense
+        n, g = factor.shape[0], self.h_xx.globals_size
+        unit = factor.new_zeros(n, g)
+        unit[n - g :] = torch.eye(g, dtype=factor.dtype, device=factor.device)
+        columns_x = torch.cholesky_solve(unit, factor)
+        columns_l = -torch.stack([self.coupling.matvec(column) for column in columns_x.unbind(-1)], -1) / h_ll.unsqueeze(-1)
+        return columns_x, columns_l
+
+    def _damping(self, damping: float) -> tuple[torch.Tensor, torch.Tensor]:
+        """The damping of both diagonals (Marquardt's scaling: directions nothing observes, unreached
+        knots and unseen landmarks, get 1)."""
+        self._plan_once()
+        return damping * observed_or_one(self.h_xx.diagonal()), damping * observed_or_one(self.h_ll)
+
+    def _plan_once(self) -> None:
+        """The band and border's plan, at the first call: the sparsity is the same at every damping."""
+        if self.knots is not None and not self._planned:
+            self._plan, self._planned = _band_border.plan(self.h_xx, self.coupling, *self.knots), True
+
+    def _dense_factor(self, damping_x: torch.Tensor, damping_l: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """The Cholesky factor of the damped reduced matrix ``(N, N)`` and the damped ``h_ll`` ``(L,)``;
+        None when it is not positive definite. The dense path (small systems, or a sparsity the band
+        cannot use): one (N, N) matrix, whose lower triangle LAPACK reads (symmetrising it first, as
+        this did, cost 0.3 of 0.8 s a step at N = 4,500, docs/benchmarks.md)."""
+        h_ll = self.h_ll + damping_l
+        reduced = self.h_xx.to_dense() if isinstance(self.h_xx, KnotBlockMatrix) else self.h_xx.clone()
+        self.coupling.subtract_gram(reduced, 1.0 / h_ll, torch.arange(len(h_ll), device=h_ll.device))
+        reduced.diagonal().add_(damping_x)
+        factor, info = torch.linalg.cholesky_ex(reduced)
+        return None if int(info) != 0 else (factor, h_ll)
 
 
 def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inverse_depth) -> _System:
