@@ -454,6 +454,8 @@ def test_camchain_entry_without_extras(tmp_path):
         ),
         (CAMCHAIN.replace("pinhole", "omni"), 2, CameraFileError, ["camera_model must be 'pinhole'", "omni"]),
         (CAMCHAIN.replace("radtan", "fov"), 4, CameraFileError, ["distortion_model must be one of", "fov"]),
+        (CAMCHAIN.replace("radtan", "[radtan]"), 4, CameraFileError, ["distortion_model must be one of", r"\['radtan'\]"]),
+        (CAMCHAIN + "  intrinsics_std: [.nan, 0.1, 0.1, 0.1]\n", 7, CameraFileError, [r"intrinsics_std\[0\] is nan", "copy cam0's"]),
         (CAMCHAIN.replace("367.215, 248.375", "367.215"), 3, CameraFileError, ["intrinsics must be a list of 4 numbers"]),
         (CAMCHAIN.replace("458.654", "-458.654"), 3, CameraFileError, ["intrinsics", "fu, fv > 0"]),
         (CAMCHAIN.replace(", 1.76187114e-05", ""), 5, CameraFileError, ["distortion_coeffs for 'radtan'"]),
@@ -481,6 +483,8 @@ def test_camchain_entry_without_extras(tmp_path):
         "missing-key",
         "omni",
         "fov",
+        "model-list",
+        "extra-key-nan",
         "intrinsics-count",
         "negative-focal",
         "coefficient-count",
@@ -648,6 +652,14 @@ def test_tum_seconds_parsed_exactly(tmp_path):
     # Nanoseconds from the decimal text; sub-nanosecond digits round half to even.
     assert poses.t_ns.tolist() == [1403715274302140000, 1403715274307140000, 1403715274307140002, 1403715274312140001]
     assert int(float("1403715274.30214") * 1e9) != 1403715274302140000  # what float multiplication would give
+
+
+@pytest.mark.parametrize("seconds", ["1e999999", "-1e999999", "1e31", "9.3e9"])
+def test_tum_seconds_beyond_int64_nanoseconds_name_the_line(tmp_path, seconds):
+    # 1e999999 overflowed the decimal scaling itself (decimal.Overflow, not a ValueError: a traceback).
+    path = write(tmp_path, "groundtruth.txt", f"0 0 0 0 0 0 0 1\n{seconds} 0 0 0 0 0 0 1\n")
+    with raises_at(InputFileError, path, 2, "within int64 nanoseconds", seconds):
+        read_poses(path)
 
 
 def test_euroc_and_tum_give_same_poses(tmp_path):

@@ -218,7 +218,7 @@ class CameraModel(nn.Module):
     ) -> None:
         super().__init__()
         check_shape(intrinsics, "intrinsics", ("...", 4))
-        if distortion_model not in _COEFFICIENT_NAMES:
+        if not isinstance(distortion_model, str) or distortion_model not in _COEFFICIENT_NAMES:  # a list or a dict: unhashable
             raise CameraModelError(f"distortion_model must be one of {_models()}, got {distortion_model!r}")
         names = _COEFFICIENT_NAMES[distortion_model]
         if distortion_coeffs is None:
@@ -304,7 +304,7 @@ class CameraModel(nn.Module):
                 f"camera_model must be 'pinhole' (the only projection torchspline implements), got {cam['camera_model']!r}"
             )
         model = cam["distortion_model"]
-        if model not in _COEFFICIENT_NAMES:
+        if not isinstance(model, str) or model not in _COEFFICIENT_NAMES:  # a list or a dict: unhashable
             raise CameraModelError(f"distortion_model must be one of {_models()}, got {model!r}")
         intrinsics = _check_numbers(cam["intrinsics"], "intrinsics", 4, ("fu", "fv", "pu", "pv"))
         names = _COEFFICIENT_NAMES[model]

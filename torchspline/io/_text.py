@@ -293,6 +293,8 @@ def decimal_seconds_to_ns(text: str) -> int:
         raise ValueError(f"not a decimal number: {text!r}") from None
     if not seconds.is_finite():
         raise ValueError(f"not a finite number: {text!r}")
+    if seconds and seconds.adjusted() > 30:  # 1e31 s and beyond: the scaling itself would overflow (1e999999 did)
+        raise ValueError(f"{text!r} s is outside the int64 range of nanoseconds")
     ns = int(seconds.scaleb(9, _DECIMAL_CONTEXT).to_integral_value(ROUND_HALF_EVEN, _DECIMAL_CONTEXT))
     if not _INT64.min <= ns <= _INT64.max:
         raise ValueError(f"{text!r} s is outside the int64 range of nanoseconds")

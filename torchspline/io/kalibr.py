@@ -32,7 +32,8 @@ from .._validation import as_finite_float
 from ..camera import CameraModel, CameraModelError
 from ..imu import ImuConfigError, ImuNoise
 from ._text import PathLike, display_name, read_text
-from .errors import CameraFileError, ImuConfigFileError, InputFileError
+from .errors import CameraFileError, ImuConfigFileError, InputFileError, OutputFileError
+from .output import to_plain
 
 __all__ = ["CamchainEntry", "read_yaml", "read_camchain", "read_camchain_entry", "read_transform", "read_imu_yaml"]
 
@@ -321,6 +322,7 @@ def read_camchain_entry(path: PathLike, camera: str = "cam0", *, dtype: torch.dt
         line = document.line(camera, key) if key is not None else document.line(camera)
         raise CameraFileError(document.name, f"{camera}: {error}", line) from None
     T_cam_imu = _transform(document, (camera, "T_cam_imu"), CameraFileError) if "T_cam_imu" in entry else None
+    _check_writable(document, camera, entry)
     return CamchainEntry(
         camera=model,
         T_cam_imu=T_cam_imu,
@@ -328,6 +330,18 @@ def read_camchain_entry(path: PathLike, camera: str = "cam0", *, dtype: torch.dt
         line_delay=_seconds(document, camera, "line_delay", non_negative=True),
         raw=copy.deepcopy(entry),
     )
+
+
+def _check_writable(document: _Document, camera: str, entry: dict[str, Any]) -> None:
+    """A CameraFileError where a key of the entry that torchspline does not read holds what its outputs
+    cannot write back (a non-finite number, a key that is not a string): the outputs copy the entry's
+    keys, and such a value had failed the writing after a whole calibration."""
+    try:
+        to_plain(entry, document.name)
+    except OutputFileError as error:
+        key = _leading_key(error.reason, entry)
+        line = document.line(camera, key) if key is not None else document.line(camera)
+        raise CameraFileError(document.name, f"{camera}.{error.reason} (the outputs copy {camera}'s keys as they came)", line) from None
 
 
 def read_camchain(path: PathLike, camera: str = "cam0", *, dtype: torch.dtype = torch.float64) -> CameraModel:

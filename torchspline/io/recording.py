@@ -41,6 +41,25 @@ class CalibrationRecording:
     corners: int
 
 
+# IMU samples at least within the other sensor's time span: fewer left the fits failing on an internal
+# shape check, with no file named.
+_MIN_OVERLAPPING_SAMPLES = 3
+
+
+def _check_overlap(imu: str | Path, t_imu_ns: torch.Tensor, other: str | Path, what: str, first_ns: int, last_ns: int) -> None:
+    """An InputFileError where the IMU samples ``t_imu_ns`` (int64, increasing) and the other file's
+    ``what`` (from ``first_ns`` to ``last_ns``) do not overlap in time, or overlap by under 3 samples."""
+    if int(t_imu_ns[-1]) < first_ns or last_ns < int(t_imu_ns[0]):
+        raise InputFileError(str(other), f"its {what} do not overlap in time with the IMU samples of {Path(imu).name}")
+    inside = int(((t_imu_ns >= first_ns) & (t_imu_ns <= last_ns)).sum())
+    if inside < _MIN_OVERLAPPING_SAMPLES:
+        raise InputFileError(
+            str(imu),
+            f"expected at least {_MIN_OVERLAPPING_SAMPLES} IMU samples within the time span of the {what} of {Path(other).name}, "
+            f"got {inside}",
+        )
+
+
 def read_calibration_recording(imu: str | Path, corners: str | Path, camchain: str | Path, imu_config: str | Path) -> CalibrationRecording:
     """Read the IMU csv, the corner csv, the camchain and the imu.yaml of a calibration.
 
@@ -51,8 +70,7 @@ def read_calibration_recording(imu: str | Path, corners: str | Path, camchain: s
     frames = read_corners_csv(corners)
     entry = read_camchain_entry(camchain)
     noise = read_imu_yaml(imu_config)
-    if int(samples.t_ns[-1]) < int(frames.t_ns[0]) or int(frames.t_ns[-1]) < int(samples.t_ns[0]):
-        raise InputFileError(str(corners), f"its frames do not overlap in time with the IMU samples of {Path(imu).name}")
+    _check_overlap(imu, samples.t_ns, corners, "frames", int(frames.t_ns[0]), int(frames.t_ns[-1]))
     start_ns = min(int(samples.t_ns[0]), int(frames.t_ns[0]))
     return CalibrationRecording(
         samples.to_measurements(start_ns),
@@ -78,8 +96,7 @@ def read_mocap_recording(imu: str | Path, poses: str | Path) -> tuple[MocapSeque
     trajectory = read_poses(poses)
     if len(trajectory.t_ns) < 2:
         raise InputFileError(str(poses), f"expected at least 2 poses, got {len(trajectory.t_ns)}")
-    if int(samples.t_ns[-1]) < int(trajectory.t_ns[0]) or int(trajectory.t_ns[-1]) < int(samples.t_ns[0]):
-        raise InputFileError(str(poses), f"its poses do not overlap in time with the IMU samples of {Path(imu).name}")
+    _check_overlap(imu, samples.t_ns, poses, "poses", int(trajectory.t_ns[0]), int(trajectory.t_ns[-1]))
     start_ns = min(int(samples.t_ns[0]), int(trajectory.t_ns[0]))
     sequence = MocapSequence(samples.to_measurements(start_ns), relative_seconds(trajectory.t_ns, start_ns), trajectory.T_world_body)
     return sequence, start_ns
@@ -120,8 +137,7 @@ def read_fusion_recording(imu: str | Path, tracks: str | Path, camchain: str | P
     entry = read_camchain_entry(camchain)
     noise = read_imu_yaml(imu_config)
     first, last = int(rows.t_ns.min()), int(rows.t_ns.max())
-    if int(samples.t_ns[-1]) < first or last < int(samples.t_ns[0]):
-        raise InputFileError(str(tracks), f"its frames do not overlap in time with the IMU samples of {Path(imu).name}")
+    _check_overlap(imu, samples.t_ns, tracks, "frames", first, last)
     start_ns = min(int(samples.t_ns[0]), first)
     return FusionRecording(
         samples.to_measurements(start_ns),
