@@ -127,6 +127,15 @@ def test_no_time_overlap(recording, tmp_path):
     assert result.returncode == 2 and "overlap" in result.stderr and "Traceback" not in result.stderr
 
 
+def test_imu_samples_overlapping_the_frames_by_too_few_name_the_imu_file(recording, tmp_path):
+    # Two IMU samples inside the frames' span: a shape check deep inside the fit had said so, naming no file.
+    lines = (recording / "imu0.csv").read_text().splitlines()
+    imu = bad_file(tmp_path, "imu0.csv", "\n".join([lines[0], *lines[len(lines) // 2 : len(lines) // 2 + 2]]) + "\n")
+    result = run_cli(calibrate_args(recording, tmp_path / "out.yaml", imu=imu))
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert f"{imu}: expected at least 3 IMU samples within the time span of the frames of cam0_corners.csv, got 2" in result.stderr
+
+
 def test_too_little_data_for_the_knots(recording, tmp_path):
     # Knots too coarse for the recording, or corners in five frames: one line that says what was
     # expected (they were RuntimeErrors from torch.arange and the C loop, with a traceback).
@@ -289,3 +298,13 @@ def test_simulate_refuses_a_folder_with_another_kind_of_recording(tmp_path, caps
     assert main(["simulate", "--mocap", "--duration", "1", "--output", str(tmp_path)]) == 2
     assert "holds cam0_corners.csv, camchain.yaml of another kind" in capsys.readouterr().err
     assert not (tmp_path / "poses.txt").exists()
+
+
+@pytest.mark.parametrize("seed", ["99999999999999999999", "-1", "one"])
+def test_simulate_refuses_seeds_torch_cannot_take(tmp_path, capsys, seed):
+    # 1e20 had ended in "Overflow when unpacking long long" from inside torch's generator.
+    with pytest.raises(SystemExit) as caught:
+        main(["simulate", "--duration", "1", "--seed", seed, "--output", str(tmp_path)])
+    assert caught.value.code == 2
+    assert f"argument --seed: expected an integer seed in [0, 2^63), got '{seed}'" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())

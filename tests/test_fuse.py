@@ -366,6 +366,21 @@ def test_fuse_command_writes_the_refined_calibrations_standard_deviations(record
     assert "torchspline fuse: warning: the refined T_cam_imu is poorly determined" in err
 
 
+@pytest.mark.slow
+def test_fuse_command_writes_neither_output_unless_both_can_be(recording, tmp_path, capsys, monkeypatch):
+    # The trajectory had been written before the calibration yaml was checked: an unwritable value in it
+    # exited 2 with an existing trajectory replaced.
+    from torchspline import cli
+
+    output = tmp_path / "trajectory.txt"
+    output.write_text("the old trajectory\n")
+    fusion_yaml = cli._fusion_yaml
+    monkeypatch.setattr(cli, "_fusion_yaml", lambda *args: {**fusion_yaml(*args), "extra": math.nan})
+    assert main(fuse_args(recording, output)) == 2
+    assert "extra is nan; only finite numbers are written" in capsys.readouterr().err
+    assert output.read_text() == "the old trajectory\n" and not (tmp_path / "trajectory-calibration.yaml").exists()
+
+
 def test_fuse_command_refuses_incomplete_calibrations(recording, tmp_path, capsys):
     camchain = yaml.safe_load((recording / "camchain.yaml").read_text())
     for key, flags, expected in (("T_cam_imu", [], "needs a T_cam_imu"), ("line_delay", ["--rolling-shutter"], "needs cam0's line_delay")):

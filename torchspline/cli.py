@@ -51,6 +51,18 @@ def _positive_number(text: str) -> float:
     return value
 
 
+def _seed(text: str) -> int:
+    """An argparse type: a random seed in [0, 2^63) (torch's generators take no larger one: 1e20 had
+    ended in an overflow from deep inside)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if not 0 <= value < 2**63:
+        raise argparse.ArgumentTypeError(f"expected an integer seed in [0, 2^63), got {text!r}")
+    return value
+
+
 def _knot_spacing(text: str) -> float:
     """An argparse type: a knot spacing of at least 1 ms (finer knots than a 1 kHz IMU's samples only ask
     for memory: 1e-9 s tried to allocate terabytes)."""
@@ -361,8 +373,9 @@ def fuse(args: argparse.Namespace) -> int:
         mine, theirs = associate(stamps, poses_true.t_ns)
         if len(mine) < 3:
             raise ValueError(f"{args.truth}: expected at least 3 poses within 10 ms of the estimate's frames, got {len(mine)}")
+    document = io.to_plain(_fusion_yaml(result, entry, args.rolling_shutter), calibration)  # fails before either is written
     io.write_tum(args.output, t_imu, poses, start_ns=recording.start_ns)
-    io.write_yaml_atomic(calibration, _fusion_yaml(result, entry, args.rolling_shutter))
+    io.write_yaml_atomic(calibration, document)
     print(
         f"fused in {time.perf_counter() - start:.1f} s: {len(t_imu)} frames, reprojection RMS {result.reprojection_rms_px:.3f} px, "
         f"{int((~result.inlier).sum())} of {result.inlier.numel()} observations rejected; wrote {args.output} and {calibration}",
@@ -507,7 +520,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--output", required=True, help="output folder")
     sim.add_argument("--rolling-shutter", action="store_true", help="simulate a 30 us/row rolling shutter")
     sim.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
-    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--seed", type=_seed, default=0)
     sim.add_argument("--noise-free", action="store_true", help="no pixel, IMU or mocap pose noise (the biases stay)")
     sim.add_argument("--outlier-fraction", type=float, help="with --tracks: fraction of observations replaced by random pixels (default 0)")
     sim.add_argument("--landmarks", type=int, help="with --tracks: landmarks in the room (default 500)")
