@@ -170,6 +170,21 @@ def test_native_loop_builds_into_an_empty_cache(tmp_path, monkeypatch):
 
 
 @needs_compiler
+def test_a_relative_cache_directory_is_loaded_from(tmp_path, monkeypatch):
+    # TORCHSPLINE_CACHE=. gave dlopen a bare file name, which it looks up on the loader's search path:
+    # the loops were off (a warning) and built again in every process.
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("TORCHSPLINE_CACHE", ".")
+    monkeypatch.setattr(_native, "_library", False)
+    assert _native.available()
+    (library,) = tmp_path.glob("*.so")
+    built = library.stat().st_mtime_ns
+    monkeypatch.setattr(_native, "_library", False)  # as a new process finds the cache
+    assert _native.available()
+    assert library.stat().st_mtime_ns == built  # loaded, not built again
+
+
+@needs_compiler
 @pytest.mark.parametrize("damage", ["truncated", "empty", "no marker"])
 def test_a_damaged_cached_library_is_built_again(tmp_path, damage, monkeypatch):
     # Loading a truncated library kills the process (SIGBUS): a file whose marker does not match its

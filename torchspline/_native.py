@@ -83,9 +83,11 @@ _library: ctypes.CDLL | None | bool = False  # False: not tried yet; None: unava
 
 
 def _cache_dir() -> Path:
-    """``TORCHSPLINE_CACHE``, else ``~/.cache/torchspline`` (a RuntimeError without a home directory)."""
+    """``TORCHSPLINE_CACHE``, else ``~/.cache/torchspline`` (a RuntimeError without a home directory),
+    absolute: dlopen looks a name without a slash (``TORCHSPLINE_CACHE=.``) up on the loader's search
+    path, not in the current directory, so the library was never found and was built in every process."""
     configured = os.environ.get("TORCHSPLINE_CACHE")
-    return Path(configured) if configured else Path.home() / ".cache" / "torchspline"
+    return Path(configured).absolute() if configured else Path.home() / ".cache" / "torchspline"
 
 
 def _digest(path: Path) -> str:
