@@ -242,6 +242,19 @@ def test_the_c_loops_check_the_control_data_and_take_no_queries(monkeypatch):
 
 
 @needs_compiler
+def test_the_c_loops_take_int64_segments_only():
+    spline = _spline(4, (), "random")
+    with torch.no_grad():
+        rotation_k, position_k = spline._control_parts()
+        linearisation = spline.relative_linearisation()
+    basis = [[torch.full((5,), 0.5, dtype=F64)] * 3] * 4
+    segment = torch.arange(5)
+    assert _native.se3_local_jacobians(segment, basis, rotation_k, position_k, linearisation, 2) is not None
+    with pytest.raises(ValueError, match="expected int64 segments, got torch.int32"):  # it segfaulted
+        _native.se3_local_jacobians(segment.int(), basis, rotation_k, position_k, linearisation, 2)
+
+
+@needs_compiler
 def test_a_cc_with_arguments_builds(tmp_path, monkeypatch):
     # CC="ccache gcc" or "gcc -m64", as CI machines set it, was looked up as one program name: the C
     # loops were off without a word.

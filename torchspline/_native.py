@@ -273,6 +273,9 @@ def _queries(
     lists = 4 if len(control) == 5 else 3  # the local Jacobians read the third time derivative too
     if len(basis) != lists or any(len(values) != order - 1 for values in basis):
         raise ValueError(f"expected {lists} lists of {order - 1} basis values, got {[len(v) for v in basis]}")
+    # The C loops read int64: an int32 segment read so pairs its values into indices past the control data.
+    if segment.dtype != torch.int64:
+        raise ValueError(f"expected int64 segments, got {segment.dtype}")
     segment = segment.expand(queries).contiguous()
     if segment.numel() and not (int(segment.min()) >= 0 and int(segment.max()) <= knots - order):
         raise ValueError(f"segments must lie in [0, {knots - order}], got [{int(segment.min())}, {int(segment.max())}]")
