@@ -64,6 +64,13 @@ def test_native_banded_solve_flags_the_indefinite_element_only():
     assert (x[[0, 2]] - dense).abs().max() <= 1e-10 * dense.abs().max()
 
 
+def test_native_banded_solve_takes_square_blocks_only():
+    # Blocks of 6 x 5 were read as 6 x 6: 36 elements of a 30-element band.
+    band = torch.zeros(1, 1, 1, 6, 5, dtype=F64)
+    with pytest.raises(ValueError, match=r"expected a band of shape \(\.\.\., K, W, b, b\), got \(1, 1, 1, 6, 5\)"):
+        _native.banded_solve(band, torch.ones(1, 1, 6, 1, dtype=F64))
+
+
 def test_bordered_solve_agrees_with_and_without_the_native_solve(monkeypatch):
     gen = torch.Generator().manual_seed(2)
     matrix = _band((4,), 30, 4, 6)

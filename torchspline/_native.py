@@ -508,6 +508,9 @@ def banded_solve(band: torch.Tensor, rhs: torch.Tensor) -> tuple[torch.Tensor, t
     """
     if not _applies([band, rhs], 1):
         return None
+    # The C loop reads b x b blocks: a (..., b, c) band with c < b was read past its end, c > b misread.
+    if band.ndim < 4 or band.shape[-1] != band.shape[-2]:
+        raise ValueError(f"expected a band of shape (..., K, W, b, b), got {tuple(band.shape)}")
     *batch, knots, width, block, _ = band.shape
     if tuple(rhs.shape[:-1]) != (*batch, knots, block):
         raise ValueError(f"expected rhs of shape {(*batch, knots, block, 'C')}, got {tuple(rhs.shape)}")
