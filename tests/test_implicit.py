@@ -285,7 +285,8 @@ def test_call_with_parameters_refuses_unknown_names(problem):
 
 def test_a_sequence_with_a_non_finite_cost_leaves_the_others_gradients(problem):
     # Sequence 1's weights are NaN: the solver leaves it (initial cost not finite) and its Gauss-Newton
-    # matrix does not factorise; sequence 0's gradient is still its own, with a warning about 1.
+    # matrix does not factorise; sequence 0's gradient is still its own, with a warning about 1, which
+    # says where its NaN goes: into what it reads (its own weights here; a shared input would get it too).
     from torchspline.solvers import ImplicitGradientWarning
 
     phis = torch.stack([PHI, torch.full_like(PHI, torch.nan)]).requires_grad_(True)
@@ -298,8 +299,9 @@ def test_a_sequence_with_a_non_finite_cost_leaves_the_others_gradients(problem):
     def first(obj):
         return obj.trajectory.evaluate(torch.tensor([0.7, 1.3], dtype=F64), derivatives=0).pose[0, :, :3, 3].sum()
 
-    with pytest.warns(ImplicitGradientWarning, match=r"sequences \[1\] have no positive definite"):
+    with pytest.warns(ImplicitGradientWarning, match=r"sequences \[1\] have a non-finite cost gradient.*shares too"):
         (batched,) = torch.autograd.grad(call_with_parameters(objective, result.parameters, first), phis)
+    assert not bool(torch.isfinite(batched[1]).any())
     phi = PHI.clone().requires_grad_(True)
     single, single_result = solved_loss(problem, phi, differentiable=True)
 
@@ -380,3 +382,25 @@ def test_unrolled_steps_refuse_a_batch_with_a_non_finite_sequence_naming_it(prob
     with pytest.raises(TorchsplineError, match=r"at step 1, sequences \[1\] .* no positive definite"):
         unrolled_gauss_newton(objective, objective.trajectory, terms_for(problem, phis), iterations=2)
     assert torch.equal(objective.trajectory.reference_poses, before)
+
+
+def test_a_sequence_whose_times_leave_its_spline_is_cut_not_the_batch(problem):
+    # Sequence 1 asks for poses 5 s past its spline's end: the solver leaves it ("the initial cost is not
+    # finite"), and the implicit parameters had raised a TimeRangeError for the whole batch after the
+    # solve. Its times are clamped as the solver's are, its gradients zero, sequence 0's its own.
+    from torchspline.solvers import ImplicitGradientWarning
+
+    scenario, spline, d = problem
+    late = dict(d, t_poses=torch.stack([d["t_poses"], d["t_poses"] + 5.0]))
+    phis = torch.stack([PHI, PHI]).requires_grad_(True)
+    objective = make_objective(problem, batch=2)
+    terms = terms_for((scenario, spline, late), phis)
+    result = levenberg_marquardt(objective, objective.trajectory, terms, max_iterations=60, tolerance=1e-15, differentiable=True)
+    assert result.sequences[1].reason == "the initial cost is not finite" and result.sequences[0].converged
+
+    def first(obj):
+        return obj.trajectory.evaluate(torch.tensor([0.7, 1.3], dtype=F64), derivatives=0).pose[0, :, :3, 3].sum()
+
+    with pytest.warns(ImplicitGradientWarning, match=r"sequences \[1\] have no positive definite.*times outside their spline"):
+        (batched,) = torch.autograd.grad(call_with_parameters(objective, result.parameters, first), phis)
+    assert bool(batched[1].eq(0).all()) and bool(batched[0].abs().max() > 0)

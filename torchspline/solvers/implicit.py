@@ -264,7 +264,11 @@ def implicit_parameters(
 
     Warns:
         ImplicitGradientWarning: in a backward pass, where conjugate gradients did not reach
-            ``cg_tolerance`` (a fit short of its minimum, or ``max_cg_iterations`` too few).
+            ``cg_tolerance`` (a fit short of its minimum, or ``max_cg_iterations`` too few); where
+            sequences have no positive definite Gauss-Newton matrix (times outside their spline, which
+            are clamped as the solver clamps them, or weak directions): their gradients are zero; or
+            where their cost gradient is not finite (NaN measurements or weights): their solutions
+            are cut too, but their NaN reaches every input they read, inputs the batch shares too.
 
     Raises:
         ShapeError: an unknown ``hessian``, or an objective without the spline.
@@ -283,14 +287,21 @@ def implicit_parameters(
     # The exact Hessian differentiates the gradient again: a fixed camera's projection must keep its
     # curvature (camera.second_derivatives), which its fast first-order path drops.
     exact = contextlib.nullcontext() if hessian == "gauss-newton" else second_derivatives()
-    with torch.enable_grad(), exact:
+    # Times clamped, not refused, as in the solver: a sequence whose times leave its spline (its initial
+    # cost was not finite, and the solver left it alone) is cut below, not the batch's backward pass.
+    with torch.enable_grad(), exact, spline.out_of_range_sequences() as outside:
         bound = [_Bound(objective, term) for term in terms]
         swapped = {"objective." + n: leaf for n, leaf in zip(names, leaves)} | {"objective." + reference_name: reference}
         cost = 0.5 * sum(torch.func.functional_call(b, swapped, (spline,), strict=False).square().sum() for b in bound)
         # A global that no term reads has a zero gradient, without a graph (nothing flows to it).
         gradients = torch.autograd.grad(cost, leaves, create_graph=True, allow_unused=True, materialize_grads=True)
-    # Linearised now, at the solution, for the same reason.
-    gauss_newton = _GaussNewtonSolve(objective, spline, terms, globals_, ridge)
+        # Linearised now, at the solution, for the same reason.
+        gauss_newton = _GaussNewtonSolve(objective, spline, terms, globals_, ridge)
+    gauss_newton.usable = gauss_newton.usable & ~outside.to(gauss_newton.usable.device)
+    # A sequence whose gradient is not finite: its zeroed solution still meets its NaN in the backward
+    # pass (0 x NaN), which reaches every input it reads, those the batch shares too (a network's weights).
+    batch = tuple(spline.batch_shape)
+    finite = torch.stack([torch.isfinite(g.detach()).reshape(*batch, -1).all(-1) for g in gradients]).all(0)
     connected = [i for i, g in enumerate(gradients) if g.requires_grad]
 
     def hvp(vectors: list[torch.Tensor]) -> list[torch.Tensor]:
@@ -302,14 +313,22 @@ def implicit_parameters(
         return [h + d for h, d in zip(products, gauss_newton.ridge_matvec(vectors))]
 
     def solve(vectors: list[torch.Tensor]) -> list[torch.Tensor]:
+        if not bool(finite.all()):
+            failed = (~finite).flatten().nonzero().flatten().tolist()
+            message = (
+                f"implicit gradient: sequences {failed} have a non-finite cost gradient at the solution (non-finite "
+                "measurements or weights): their solutions are cut, but the backward pass carries their NaN into every input "
+                "they read, an input the batch shares too (a network's weights): leave them out of such a batch"
+            )
+            warnings.warn(message, ImplicitGradientWarning, stacklevel=2)
         # An unread global's rows are zero: its incoming gradient, which reaches nothing, is dropped
         # rather than left to the solve (where the ridge alone would scale it by 1 / ridge).
         vectors = gauss_newton.cut([v.detach() if i in connected else torch.zeros_like(v) for i, v in enumerate(vectors)])
-        if not bool(gauss_newton.usable.all()):
-            failed = (~gauss_newton.usable).flatten().nonzero().flatten().tolist()
+        if not bool((gauss_newton.usable | ~finite).all()):
+            failed = (~gauss_newton.usable & finite).flatten().nonzero().flatten().tolist()
             message = (
-                f"implicit gradient: sequences {failed} have no positive definite Gauss-Newton matrix (a non-finite cost, "
-                f"or directions too weakly constrained for ridge = {ridge:g}: a larger ridge): their gradients are zero"
+                f"implicit gradient: sequences {failed} have no positive definite Gauss-Newton matrix (times outside their "
+                f"spline, or directions too weakly constrained for ridge = {ridge:g}: a larger ridge): their gradients are zero"
             )
             warnings.warn(message, ImplicitGradientWarning, stacklevel=2)
         if hessian == "gauss-newton":
