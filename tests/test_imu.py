@@ -296,6 +296,29 @@ def test_batched_imu_model():
     assert torch.allclose(pred.specific_force_imu[1], single.specific_force_imu, atol=1e-12)
 
 
+@pytest.mark.parametrize("grad", [True, False], ids=["torch", "native"])
+def test_readings_weighted_zero_leave_the_linearisation_finite(grad):
+    # linearised_residuals takes masks as row weights: a row weighted zero whose reading was NaN (a
+    # dropped sample) stayed NaN (its residual times zero), in the torch code (grad mode) and in the C
+    # loop (no_grad). A weight of zero on one sensor's components is enough for that sensor's reading.
+    spline = screw_trajectory(torch.tensor([0.3, -0.1, 0.2, 0.5, 0.2, -0.4], dtype=F64), torch.eye(4, dtype=F64))
+    model = ImuModel(NOISE, estimate_extrinsic=True)
+    t = interior(spline)
+    pred = model.predict(spline, t)
+    gyroscope, accelerometer = pred.angular_velocity_imu.detach() + 0.01, pred.specific_force_imu.detach() - 0.02
+    weight = torch.ones(25, 6, dtype=F64)
+    weight[3], weight[7, 3:] = 0.0, 0.0
+    dropped_gyroscope, dropped_accelerometer = gyroscope.clone(), accelerometer.clone()
+    dropped_gyroscope[3], dropped_accelerometer[3], dropped_accelerometer[7, 1] = float("nan"), float("nan"), float("nan")
+    with torch.set_grad_enabled(grad):
+        found = model.linearised_residuals(spline, t, dropped_gyroscope, dropped_accelerometer, weight)
+        expected = model.linearised_residuals(spline, t, gyroscope, accelerometer, weight)
+    assert torch.isfinite(found.residual).all() and (found.residual[3] == 0).all() and (found.residual[7, 3:] == 0).all()
+    torch.testing.assert_close(found.residual, expected.residual, rtol=0, atol=0)
+    torch.testing.assert_close(found.d_outputs, expected.d_outputs, rtol=0, atol=0)
+    assert torch.equal(found.parameters[0][1], expected.parameters[0][1])
+
+
 def test_noise_configuration_errors():
     config = dict(EUROC_IMU_NOISE, rostopic="/imu0")
     assert ImuNoise.from_kalibr(config) == NOISE

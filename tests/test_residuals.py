@@ -24,7 +24,7 @@ from torchspline import (
 from torchspline.errors import TorchsplineError
 from torchspline.imu import ConstantBias, Gravity
 from torchspline.lie import exp_se3, inverse_se3
-from torchspline.records import FeatureTracks, TargetObservations
+from torchspline.records import FeatureTracks, ImuMeasurements, TargetObservations
 from torchspline.residuals import RobustKernel, _reference_rays, reduce_residuals
 from torchspline.sim import grid_target, simulate_imu, simulate_target_observations
 
@@ -400,6 +400,39 @@ def test_spline_bias_prior_enters_the_objective():
     assert parts.bias_prior.shape == (3 * 5, 3) and parts.bias_prior.abs().max() > 0
     objective = SplineFusionObjective(spline, imu=ImuResidual(imu))
     assert objective(imu=data).item() == pytest.approx(parts.bias_prior.square().sum().item(), rel=1e-9)
+
+
+@pytest.mark.parametrize("kernel", [None, Huber(2.0)], ids=["plain", "huber"])
+def test_masked_out_imu_samples_count_for_nothing(kernel):
+    # A masked-out sample stored as NaN (a dropped reading): with a robust kernel every gradient was NaN
+    # (the mask's zero times the kernel's NaN derivative). One masked out because it lies past the
+    # trajectory's end raised a TimeRangeError. Both now give what the same samples kept finite give.
+    spline = camera_facing_target(seed=3)
+    start, end = spline.time_range
+    imu = ImuModel(NOISE, timeshift_spline_imu=0.003, estimate_timeshift=True)
+    t = torch.linspace(start + 0.01, end - 0.01, 60, dtype=F64)
+    data = simulate_imu(spline, imu, t, noise=True, generator=torch.Generator().manual_seed(4))
+    mask = torch.ones(60, dtype=torch.bool)
+    mask[[10, 59]] = False
+    gyroscope, accelerometer, t_dropped = data.gyroscope.clone(), data.accelerometer.clone(), t.clone()
+    gyroscope[10], accelerometer[10], t_dropped[59] = float("nan"), float("nan"), end + 1.0
+    dropped = ImuMeasurements(t_dropped, gyroscope, accelerometer, mask)
+    kept = ImuMeasurements(t, data.gyroscope, data.accelerometer, mask)
+    results = []
+    for samples in (dropped, kept):
+        spline.control_tangent.grad, imu.timeshift.grad = None, None
+        parts = ImuResidual(imu, kernel=kernel, reduction="sum")(spline, samples)
+        (parts.gyroscope + parts.accelerometer).backward()
+        results.append((parts.gyroscope.item(), parts.accelerometer.item(), spline.control_tangent.grad.clone(), imu.timeshift.grad))
+    assert results[0][:2] == pytest.approx(results[1][:2], rel=1e-12) and results[0][0] > 0
+    assert torch.isfinite(results[0][2]).all() and torch.allclose(results[0][2], results[1][2], rtol=1e-9, atol=1e-12)
+    assert torch.allclose(results[0][3], results[1][3], rtol=1e-9)
+    if kernel is None:  # the closed form, by the torch code (grad mode) and by the C loop (no_grad)
+        for grad in (True, False):
+            with torch.set_grad_enabled(grad):
+                found, expected = (ImuResidual(imu).linearised(spline, samples) for samples in (dropped, kept))
+            assert torch.isfinite(found.residual).all() and (found.residual[~mask] == 0).all()
+            assert torch.equal(found.residual, expected.residual) and torch.equal(found.d_outputs, expected.d_outputs)
 
 
 def test_bias_prior_terms_make_the_solver_minimise_the_fusion_objective():

@@ -550,7 +550,8 @@ class ImuModel(nn.Module):
             gyroscope: as for :meth:`residuals`.
             accelerometer: as for :meth:`residuals`.
             weight: constant weights of the rows ``(..., M, 6)`` (masks, inflated sigmas), applied
-                as :meth:`~torchspline._term_linearisation.TermLinearisation.scaled` applies them.
+                as :meth:`~torchspline._term_linearisation.TermLinearisation.scaled` applies them; a
+                row weighted zero is zero whatever its reading holds (NaN for a dropped sample).
 
         Returns:
             A :class:`~torchspline._term_linearisation.TermLinearisation` over the parameters that
@@ -560,6 +561,11 @@ class ImuModel(nn.Module):
         if self.intrinsics is not None:
             return None
         _check_measurements(t_imu, gyroscope, accelerometer)
+        if weight is not None:
+            # Readings weighted zero read zero: NaN times the weight's zero would stay NaN (each residual
+            # component reads only its own reading, so a component's weight decides).
+            gyroscope = torch.where(weight[..., :3] == 0, 0.0, gyroscope)
+            accelerometer = torch.where(weight[..., 3:] == 0, 0.0, accelerometer)
         evaluation = self._evaluate(trajectory, t_imu)
         native = self._native_rows(evaluation, t_imu, gyroscope, accelerometer, weight, jacobians=True)
         if native is not None:

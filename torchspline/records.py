@@ -62,6 +62,19 @@ class ImuMeasurements(_Record):
     accelerometer: torch.Tensor
     mask: torch.Tensor | None = None
 
+    def finite_where_masked(self, t_masked_s: torch.Tensor | float | None = None) -> ImuMeasurements:
+        """A copy whose masked-out readings that are not finite are zeros (see
+        :meth:`TargetObservations.finite_where_masked`: a dropped sample stored as NaN would otherwise
+        reach a robust kernel's derivative, where NaN times the mask's zero stays NaN) and, with
+        ``t_masked_s`` (a float, or a float64 tensor that broadcasts against ``t_s`` ``(..., M)``), whose
+        masked-out times are that one: a sample marked absent because it lies outside the trajectory
+        would otherwise still be evaluated there, and raise a TimeRangeError."""
+        if self.mask is None:
+            return self
+        t_s = self.t_s if t_masked_s is None else torch.where(self.mask, self.t_s, t_masked_s)
+        gyroscope, accelerometer = _finite_where_masked(self.gyroscope, self.mask), _finite_where_masked(self.accelerometer, self.mask)
+        return ImuMeasurements(t_s, gyroscope, accelerometer, self.mask)
+
     def select(self, samples: torch.Tensor | slice) -> ImuMeasurements:
         """The samples ``samples`` (a bool mask, indices or a slice over M) of unbatched measurements."""
         mask = None if self.mask is None else self.mask[samples]

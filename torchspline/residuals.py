@@ -187,7 +187,9 @@ class ImuResidual(nn.Module):
         self.reduction = reduction
 
     def forward(self, trajectory: SE3Spline | SplitSpline, data: ImuMeasurements) -> ImuResiduals:
-        """Residuals of ``data`` against ``trajectory`` (``T_world_body`` in spline time)."""
+        """Residuals of ``data`` against ``trajectory`` (``T_world_body`` in spline time). Samples masked
+        out give zero vectors and zero gradients, whatever they hold and wherever their times lie."""
+        data = self._usable(trajectory, data)
         gyro, accel = self.imu.residuals(trajectory, data.t_s, data.gyroscope, data.accelerometer)
         gyro_prior, accel_prior = self.imu.bias_prior_residuals()
         prior = torch.cat([gyro_prior, accel_prior], dim=-2)
@@ -201,8 +203,17 @@ class ImuResidual(nn.Module):
         with a robust kernel or a reduction, or where the IMU model has no closed form."""
         if self.kernel is not None or self.reduction != "none":
             return None
+        data = self._usable(trajectory, data)
         found = self.imu.linearised_residuals(trajectory, data.t_s, data.gyroscope, data.accelerometer)
         return found if found is None or data.mask is None else found.masked(data.mask)
+
+    def _usable(self, trajectory: SE3Spline | SplitSpline, data: ImuMeasurements) -> ImuMeasurements:
+        """``data`` with its masked-out samples' non-finite readings zeroed and their times at the
+        trajectory's start in IMU time (inside every sequence's range), so that they are evaluated
+        without error and stay finite through a kernel; their rows are zeroed afterwards."""
+        if data.mask is None:
+            return data
+        return data.finite_where_masked(trajectory.time_range[0] + self.imu.timeshift.detach().unsqueeze(-1))
 
 
 def imu_term(data: ImuMeasurements) -> ClosedFormTerm:
