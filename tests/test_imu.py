@@ -319,6 +319,23 @@ def test_readings_weighted_zero_leave_the_linearisation_finite(grad):
     assert torch.equal(found.parameters[0][1], expected.parameters[0][1])
 
 
+def test_an_imu_refuses_an_extrinsic_that_is_not_rigid():
+    # A NaN or scaled T_body_imu was taken as it came (NaN residuals, or a lever and rotation that no
+    # rigid mounting has).
+    body_imu = exp_se3(torch.tensor([0.1, -0.2, 0.05, 0.3, -0.1, 0.2], dtype=F64))
+    sheared = body_imu.clone()
+    sheared[:3, 1] *= 0.99
+    for bad, message in (
+        (body_imu * float("nan"), "T_body_imu must have finite entries"),
+        (body_imu * 2.0, "T_body_imu must have the last row \\[0, 0, 0, 1\\]"),
+        (sheared, "T_body_imu must have a rotation block \\(orthonormal within 1e-06, determinant \\+1\\)"),
+        (torch.stack([body_imu, -body_imu]), "last row"),
+    ):
+        with pytest.raises(ImuConfigError, match=message):
+            ImuModel(NOISE, T_body_imu=bad)
+    assert torch.equal(ImuModel(NOISE, T_body_imu=body_imu).T_body_imu().detach(), body_imu)
+
+
 def test_noise_configuration_errors():
     config = dict(EUROC_IMU_NOISE, rostopic="/imu0")
     assert ImuNoise.from_kalibr(config) == NOISE

@@ -18,7 +18,16 @@ import torch
 import yaml
 from helpers import pose_error
 
-from torchspline import CameraModel, CameraModelError, ImuConfigError, ImuMeasurements, ImuNoise, TargetObservations, _pytorch_kinematics
+from torchspline import (
+    CameraModel,
+    CameraModelError,
+    CameraRig,
+    ImuConfigError,
+    ImuMeasurements,
+    ImuNoise,
+    TargetObservations,
+    _pytorch_kinematics,
+)
 from torchspline.errors import ShapeError
 from torchspline.io import (
     CamchainEntry,
@@ -38,6 +47,7 @@ from torchspline.io import (
     write_tum,
     write_yaml_atomic,
 )
+from torchspline.lie import exp_se3
 
 F64 = torch.float64
 EUROC = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "euroc"
@@ -424,6 +434,19 @@ def test_camchain_entry_extras_round_trip(tmp_path):
     assert (again.timeshift_cam_imu, again.line_delay, again.raw["rostopic"]) == (-0.0021, 3.0e-5, "/cam0/image_raw")
     assert again.camera.to_kalibr() == entry.camera.to_kalibr()
     assert list(again.raw)[:5] == ["camera_model", "intrinsics", "distortion_model", "distortion_coeffs", "resolution"]
+
+
+def test_a_hand_made_transform_is_read_as_the_nearest_rotation(tmp_path):
+    # Four digits per entry pass the reader's 1e-3, but not the 1e-6 that CameraRig requires of its
+    # T_cam_imu: the reader gives the nearest rotation, so that the rig takes what it read.
+    T = exp_se3(torch.tensor([0.05, -0.02, 0.01, 0.3, -0.2, 1.5], dtype=F64))
+    rounded = torch.round(T * 1e4) / 1e4
+    entry = read_camchain_entry(write(tmp_path, "camchain.yaml", camchain_with(T_cam_imu=rounded.tolist())))
+    rotation = entry.T_cam_imu[:3, :3]
+    assert (rotation.T @ rotation - torch.eye(3, dtype=F64)).abs().max() < 1e-12 and torch.linalg.det(rotation) > 0
+    assert (entry.T_cam_imu - rounded).abs().max() < 1e-4 and torch.equal(entry.T_cam_imu[:, 3], rounded[:, 3])
+    CameraRig(entry.camera, entry.T_cam_imu)
+    assert torch.equal(read_transform(write(tmp_path, "reference.yaml", yaml.safe_dump({"T_cam_imu": T.tolist()}))), T)
 
 
 def test_camchain_entry_without_extras(tmp_path):

@@ -82,6 +82,31 @@ def test_reprojection_vanishes_on_noise_free_simulation(row_time):
     assert residual.abs().max() < 1e-7
 
 
+def test_a_rig_refuses_an_extrinsic_that_is_not_rigid():
+    # A NaN T_cam_imu made every observation invalid, so the reprojection cost was exactly 0 (a
+    # perfect-looking fit); a scaled one was taken as it came.
+    camera = make_camera()
+    sheared = T_CAM_IMU.clone()
+    sheared[0, :3] *= 1.001
+    reflected = T_CAM_IMU @ torch.diag(torch.tensor([1.0, 1.0, -1.0, 1.0], dtype=F64))
+    batch = torch.stack([T_CAM_IMU, T_CAM_IMU * float("nan")])
+    cases = [
+        (T_CAM_IMU * float("nan"), "T_cam_imu must have finite entries, got \\[\\[nan"),
+        (T_CAM_IMU * 2.0, "T_cam_imu must have the last row \\[0, 0, 0, 1\\], got \\[0.0, 0.0, 0.0, 2.0\\]"),
+        (sheared, "orthonormal within 1e-06, determinant \\+1\\), got \\|R\\^T R - I\\| = 0.002"),
+        (reflected, "det\\(R\\) = -1"),
+        (batch, "finite entries"),
+    ]
+    for bad, message in cases:
+        with pytest.raises(TorchsplineError, match=message):
+            CameraRig(camera, bad)
+    # Rounding is not refused: float64 to 1e-6, float32 (whose exp reaches 1e-6 from orthonormal) to 7.6e-6.
+    nearly = T_CAM_IMU.clone()
+    nearly[0, :3] *= 1 + 4e-7
+    CameraRig(camera, nearly)
+    CameraRig(camera, exp_se3(torch.randn(200, 6, generator=torch.Generator().manual_seed(0)) * 2.0))
+
+
 def test_zero_line_delay_is_a_global_shutter():
     spline = camera_facing_target(seed=1)
     rig = rig_for(line_delay=0.0)

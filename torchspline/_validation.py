@@ -11,9 +11,23 @@ import torch
 
 from .errors import ShapeError, TorchsplineError
 
-__all__ = ["check_shape", "shape_str", "broadcast_shapes", "as_finite_float", "check_positive", "check_increasing_seconds"]
+__all__ = [
+    "check_shape",
+    "shape_str",
+    "broadcast_shapes",
+    "as_finite_float",
+    "check_positive",
+    "check_increasing_seconds",
+    "rigid_transform_problem",
+]
 
 Spec = Sequence[int | str]
+
+# How far from orthonormal a rigid transform's rotation block may be where a model takes one: float64
+# products of rotations stay within about 1e-15; float32 ones not (exp_se3 of 10,000 random float32 twists
+# reached 1.0e-6 from orthonormal), so there the bound is 64 of the dtype's epsilons (7.6e-6).
+RIGID_TOLERANCE = 1e-6
+_LAST_ROW = (0.0, 0.0, 0.0, 1.0)
 
 
 def shape_str(spec: Spec) -> str:
@@ -148,3 +162,36 @@ def check_increasing_seconds(t: torch.Tensor, name: str, minimum: int, error: ty
     if not bool(torch.isfinite(t).all()) or not bool((t[1:] > t[:-1]).all()):
         raise error(f"{name} must be finite and strictly increasing, got {t.tolist()[:8]}...")
     return count
+
+
+def rigid_transform_problem(matrix: torch.Tensor, tolerance: float | None = None) -> str | None:
+    """Why ``matrix`` ``(..., 4, 4)`` is not a batch of rigid transforms, as the rest of a message after
+    the matrix's name ("must ..., got ..."; the first offending matrix's values), or None where it is
+    one: entries finite, the last row ``[0, 0, 0, 1]`` (within 1e-9) and the rotation block orthonormal
+    within ``tolerance`` (the largest entry of ``|R^T R - I|``; None: :data:`RIGID_TOLERANCE`, or 64
+    epsilons of a coarser dtype) with determinant +1.
+
+    Example:
+        >>> rigid_transform_problem(2.0 * torch.eye(4, dtype=torch.float64))
+        'must have the last row [0, 0, 0, 1], got [0.0, 0.0, 0.0, 2.0]'
+    """
+    if tolerance is None:
+        tolerance = max(RIGID_TOLERANCE, 64 * torch.finfo(matrix.dtype).eps)
+    values = matrix.detach().to(torch.float64).reshape(-1, 4, 4)
+    finite = torch.isfinite(values).flatten(-2).all(-1)
+    if not bool(finite.all()):
+        return f"must have finite entries, got {values[~finite][0].tolist()}"
+    last = (values[:, 3] - values.new_tensor(_LAST_ROW)).abs().amax(-1) > 1e-9
+    if bool(last.any()):
+        return f"must have the last row [0, 0, 0, 1], got {values[last][0, 3].tolist()}"
+    rotation = values[:, :3, :3]
+    deviation = (rotation.mT @ rotation - torch.eye(3, dtype=torch.float64, device=values.device)).abs().amax((-2, -1))
+    determinant = torch.linalg.det(rotation)
+    bad = (deviation > tolerance) | (determinant <= 0)
+    if bool(bad.any()):
+        i = int(bad.nonzero()[0, 0])
+        return (
+            f"must have a rotation block (orthonormal within {tolerance:g}, determinant +1), got "
+            f"|R^T R - I| = {float(deviation[i]):.3g} and det(R) = {float(determinant[i]):.6g}"
+        )
+    return None

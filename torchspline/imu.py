@@ -28,7 +28,7 @@ from torch import nn
 
 from . import _native
 from ._term_linearisation import TermLinearisation
-from ._validation import as_finite_float, broadcast_shapes, check_shape
+from ._validation import as_finite_float, broadcast_shapes, check_shape, rigid_transform_problem
 from .errors import TorchsplineError
 from .lie import cross3, exp_so3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, right_jacobian_se3
 from .spline import RdSpline, SE3Spline, SplineEvaluation, SplitSpline
@@ -383,8 +383,9 @@ class ImuModel(nn.Module):
         gravity: gravity in the world frame (default ``(0, 0, -9.80665)``).
         gyroscope_bias: a :class:`ConstantBias` or :class:`SplineBias` (default: constant zero).
         accelerometer_bias: likewise.
-        T_body_imu: the IMU's pose in the trajectory's body frame, ``(..., 4, 4)`` (default: identity,
-            the trajectory is the IMU's). Held as a reference plus left increment ``body_imu_tangent``.
+        T_body_imu: the IMU's pose in the trajectory's body frame, ``(..., 4, 4)``, rigid (as
+            :class:`~torchspline.CameraRig`'s ``T_cam_imu``; default: identity, the trajectory is the
+            IMU's). Held as a reference plus left increment ``body_imu_tangent``.
         timeshift_spline_imu: seconds, ``t_imu = t_spline + timeshift`` (parameter ``timeshift``); a
             float, or a float64 tensor of the batch shape for a batch of IMUs.
         intrinsics: optional :class:`ImuIntrinsics`.
@@ -393,6 +394,10 @@ class ImuModel(nn.Module):
         dtype: of the defaults (zero biases, identity extrinsic, standard gravity).
         device: of the defaults; None: that of the given ``T_body_imu``, gravity or biases (in this
             order), else torch's default device.
+
+    Raises:
+        ShapeError: ``T_body_imu`` not ``(..., 4, 4)`` floating point.
+        ImuConfigError: ``T_body_imu`` not rigid, saying which requirement it misses.
     """
 
     def __init__(
@@ -422,6 +427,9 @@ class ImuModel(nn.Module):
         self.accelerometer_bias = accelerometer_bias if accelerometer_bias is not None else ConstantBias(zero)
         reference = torch.eye(4, dtype=dtype, device=device) if T_body_imu is None else T_body_imu.detach().clone()
         check_shape(reference, "T_body_imu", ("...", 4, 4))
+        problem = rigid_transform_problem(reference)
+        if problem is not None:
+            raise ImuConfigError(f"T_body_imu {problem}")
         self.register_buffer("body_imu_reference", reference)
         self.body_imu_tangent = nn.Parameter(
             torch.zeros(*reference.shape[:-2], 6, dtype=reference.dtype, device=reference.device), requires_grad=estimate_extrinsic

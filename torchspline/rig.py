@@ -22,8 +22,9 @@ from typing import Literal, NamedTuple
 import torch
 from torch import nn
 
-from ._validation import check_shape
+from ._validation import check_shape, rigid_transform_problem
 from .camera import CameraModel
+from .errors import TorchsplineError
 from .lie import cross3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, right_jacobian_se3
 from .spline import SE3Spline, SplitSpline
 
@@ -82,12 +83,18 @@ class CameraRig(nn.Module):
 
     Args:
         camera: the camera's intrinsics and distortion.
-        T_cam_imu: ``(..., 4, 4)``; held as a reference plus the left increment ``cam_imu_tangent``.
+        T_cam_imu: ``(..., 4, 4)``, rigid (finite, last row ``[0, 0, 0, 1]``, rotation block orthonormal
+            within 1e-6, 7.6e-6 in float32, with determinant +1); held as a reference plus the left
+            increment ``cam_imu_tangent``.
         timeshift_cam_imu: seconds, ``t_imu = t_cam + timeshift`` (parameter ``timeshift``).
         line_delay: seconds per image row (parameter ``line_delay``; 0 for a global shutter).
         estimate_extrinsic: whether ``cam_imu_tangent`` requires grad.
         estimate_timeshift: whether ``timeshift`` requires grad.
         estimate_line_delay: whether ``line_delay`` requires grad.
+
+    Raises:
+        ShapeError: ``T_cam_imu`` not ``(..., 4, 4)`` floating point.
+        TorchsplineError: ``T_cam_imu`` not rigid, saying which requirement it misses.
     """
 
     def __init__(
@@ -103,6 +110,10 @@ class CameraRig(nn.Module):
     ) -> None:
         super().__init__()
         check_shape(T_cam_imu, "T_cam_imu", ("...", 4, 4))
+        # A NaN extrinsic would make every observation invalid, a cost of exactly 0: a perfect-looking fit.
+        problem = rigid_transform_problem(T_cam_imu)
+        if problem is not None:
+            raise TorchsplineError(f"T_cam_imu {problem}")
         self.camera = camera
         self.register_buffer("cam_imu_reference", T_cam_imu.detach().clone())
         self.cam_imu_tangent = nn.Parameter(

@@ -28,7 +28,7 @@ from typing import Any
 import torch
 import yaml
 
-from .._validation import as_finite_float
+from .._validation import as_finite_float, rigid_transform_problem
 from ..camera import CameraModel, CameraModelError
 from ..imu import ImuConfigError, ImuNoise
 from ._text import PathLike, display_name, read_text
@@ -37,9 +37,8 @@ from .output import to_plain
 
 __all__ = ["CamchainEntry", "read_yaml", "read_camchain", "read_camchain_entry", "read_transform", "read_imu_yaml"]
 
-# Tolerances on a transform read from a file (Kalibr writes 10-16 digits; hand-made files fewer).
+# Tolerance on a transform read from a file (Kalibr writes 10-16 digits; hand-made files fewer).
 _ROTATION_TOLERANCE = 1e-3
-_LAST_ROW = (0.0, 0.0, 0.0, 1.0)
 _NOISE_KEYS = tuple(field.name for field in dataclasses.fields(ImuNoise))
 
 
@@ -158,17 +157,14 @@ def _transform(document: _Document, keys: tuple[str, ...], error: type[InputFile
     if not rows_ok or not all(_is_number(v) for row in value for v in row):
         raise error(document.name, f"{name} must be a 4x4 matrix of finite numbers (four rows of four), got {value!r}", line)
     matrix = torch.tensor(value, dtype=torch.float64)
-    if not torch.allclose(matrix[3], torch.tensor(_LAST_ROW, dtype=torch.float64), rtol=0.0, atol=1e-9):
-        raise error(document.name, f"{name} must have the last row [0, 0, 0, 1], got {value[3]!r}", line)
-    rotation = matrix[:3, :3]
-    deviation = (rotation.T @ rotation - torch.eye(3, dtype=torch.float64)).abs().max().item()
-    if deviation > _ROTATION_TOLERANCE or torch.linalg.det(rotation).item() <= 0:
-        raise error(
-            document.name,
-            f"{name} must have a rotation block (orthonormal within {_ROTATION_TOLERANCE:g}, determinant +1), got "
-            f"|R^T R - I| = {deviation:.3g} and det(R) = {torch.linalg.det(rotation).item():.6g}",
-            line,
-        )
+    problem = rigid_transform_problem(matrix, _ROTATION_TOLERANCE)
+    if problem is not None:
+        raise error(document.name, f"{name} {problem}", line)
+    if rigid_transform_problem(matrix) is not None:
+        # A hand-made file's few digits: the nearest rotation (Procrustes, by SVD), as orthonormal as
+        # CameraRig and ImuModel require theirs.
+        u, _, vh = torch.linalg.svd(matrix[:3, :3])
+        matrix[:3, :3] = u @ vh
     return matrix
 
 
@@ -181,7 +177,8 @@ def read_transform(path: PathLike, key: str = "T_cam_imu", *, camera: str | None
         camera: the camchain entry holding ``key`` (``"cam0"``), or None for the top level.
 
     Returns:
-        The transform as written, float64 ``(4, 4)``.
+        The transform as written, float64 ``(4, 4)``; a rotation block not orthonormal within 1e-6 (a
+        hand-made file's few digits) is replaced by the nearest rotation, as the models require.
 
     Raises:
         InputFileError: as :func:`read_yaml`; the key or camera missing; or a value that is not four rows
