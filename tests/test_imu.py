@@ -336,6 +336,23 @@ def test_an_imu_refuses_an_extrinsic_that_is_not_rigid():
     assert torch.equal(ImuModel(NOISE, T_body_imu=body_imu).T_body_imu().detach(), body_imu)
 
 
+def test_noise_takes_any_real_number_and_keeps_a_float():
+    # numpy scalars other than float64 (np.loadtxt's float32, an int64 rate) and 0-d tensors were refused
+    # as not "a finite number"; bools, strings and tensors of more dims still are.
+    import numpy as np
+
+    values = [np.float32(2.0e-3), np.float64(3.0e-3), torch.tensor(1.7e-4, dtype=F64), np.array(2.0e-5), np.int64(200)]
+    noise = ImuNoise(*values)
+    assert noise == ImuNoise(float(np.float32(2.0e-3)), 3.0e-3, 1.7e-4, 2.0e-5, 200.0)
+    assert all(type(getattr(noise, key)) is float for key in ("accelerometer_noise_density", "gyroscope_noise_density", "update_rate"))
+    assert hash(noise) == hash(ImuNoise(float(np.float32(2.0e-3)), 3.0e-3, 1.7e-4, 2.0e-5, 200.0))
+    for bad in (True, np.bool_(True), "200", torch.tensor([200.0]), np.array([200.0]), torch.tensor(200.0 + 1.0j), 10**400):
+        with pytest.raises(ImuConfigError, match="update_rate must be a finite number \\(an int, float, numpy scalar or 0-d tensor\\)"):
+            ImuNoise(2.0e-3, 3.0e-3, 1.7e-4, 2.0e-5, bad)
+    with pytest.raises(ImuConfigError, match="update_rate must be positive, got np.int64\\(0\\)"):
+        ImuNoise(2.0e-3, 3.0e-3, 1.7e-4, 2.0e-5, np.int64(0))
+
+
 def test_noise_configuration_errors():
     config = dict(EUROC_IMU_NOISE, rostopic="/imu0")
     assert ImuNoise.from_kalibr(config) == NOISE

@@ -16,6 +16,7 @@ __all__ = [
     "shape_str",
     "broadcast_shapes",
     "as_finite_float",
+    "as_real_number",
     "check_positive",
     "check_increasing_seconds",
     "rigid_transform_problem",
@@ -132,6 +133,25 @@ def as_finite_float(value: object) -> float:
     try:
         return float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError, RuntimeError, OverflowError):
+        return math.nan
+
+
+def as_real_number(value: object) -> float:
+    """``value`` as a Python float where it is a real number: a :class:`numbers.Real` (numpy's scalars
+    included) or a 0-d integer or floating-point tensor or array; NaN for anything else (a bool, a
+    string, a tensor of more dims, a complex number, an integer too large for a float), so that one
+    finiteness test refuses all."""
+    if isinstance(value, torch.Tensor):
+        real = value.ndim == 0 and value.dtype != torch.bool and not value.is_complex()
+    elif isinstance(value, numbers.Real):
+        real = not isinstance(value, bool)
+    else:  # a numpy array, without importing numpy: 0-d, of a signed, unsigned or floating dtype
+        real = getattr(value, "ndim", None) == 0 and getattr(getattr(value, "dtype", None), "kind", None) in ("i", "u", "f")
+    if not real:
+        return math.nan
+    try:
+        return float(value)  # type: ignore[arg-type]
+    except OverflowError:
         return math.nan
 
 

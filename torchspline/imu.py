@@ -28,7 +28,7 @@ from torch import nn
 
 from . import _native
 from ._term_linearisation import TermLinearisation
-from ._validation import as_finite_float, broadcast_shapes, check_shape, rigid_transform_problem
+from ._validation import as_real_number, broadcast_shapes, check_shape, rigid_transform_problem
 from .errors import TorchsplineError
 from .lie import cross3, exp_so3, hat_so3, left_perturb_parts, mat_t_vec, matvec, pose_from_parts, right_jacobian_se3
 from .spline import RdSpline, SE3Spline, SplineEvaluation, SplitSpline
@@ -77,6 +77,12 @@ class ImuNoise:
         gyroscope_random_walk: rad/s² /√Hz.
         update_rate: Hz.
 
+    Each is given as a real number (an int, a float, a numpy scalar or a 0-d tensor, not a bool) and
+    kept as a Python float.
+
+    Raises:
+        ImuConfigError: a value that is not a finite positive real number.
+
     Example:
         >>> noise = ImuNoise(2.0e-3, 3.0e-3, 1.7e-4, 2.0e-5, 200.0)
         >>> round(noise.gyroscope_sigma, 7)  # discrete: density * sqrt(rate)
@@ -92,10 +98,14 @@ class ImuNoise:
     def __post_init__(self) -> None:
         for key in _NOISE_KEYS:
             value = getattr(self, key)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(as_finite_float(value)):
-                raise ImuConfigError(f"{key} must be a finite number, got {value!r}")
-            if value <= 0:  # as Kalibr: the densities divide the residuals (a zero one is not a sensor)
+            number = as_real_number(value)
+            if not math.isfinite(number):
+                raise ImuConfigError(f"{key} must be a finite number (an int, float, numpy scalar or 0-d tensor), got {value!r}")
+            if number <= 0:  # as Kalibr: the densities divide the residuals (a zero one is not a sensor)
                 raise ImuConfigError(f"{key} must be positive, got {value!r}")
+            # A Python float whatever came (a numpy scalar, a 0-d tensor): the sigmas are plain floats,
+            # and equal noises compare and hash equal.
+            object.__setattr__(self, key, number)
 
     @classmethod
     def from_kalibr(cls, config: dict) -> ImuNoise:
