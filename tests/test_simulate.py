@@ -10,8 +10,9 @@ import torch
 import yaml
 
 from torchspline.cli import main
+from torchspline.errors import TorchsplineError
 from torchspline.io import read_corners_csv, read_imu_csv, read_poses, read_tracks
-from torchspline.sim import DENSE_TRUTH_RATE_HZ, mocap_scenario
+from torchspline.sim import DENSE_TRUTH_RATE_HZ, camera_imu_scenario, mocap_scenario, simulate_target_observations
 
 F64 = torch.float64
 
@@ -170,6 +171,35 @@ def test_tracks_recording_names_its_wrong_matches(tmp_path):
     assert len(tracks.t_cam_s) + len(tracks.reference_t_cam_s) > len(wrong)
     t_ns, _ = dense_truth(tmp_path)
     assert np.all(np.diff(t_ns) == round(1e9 / DENSE_TRUTH_RATE_HZ))
+
+
+@pytest.mark.parametrize(
+    "make, kwargs, pattern",
+    [
+        (mocap_scenario, {"pose_rate_hz": 0.0}, "pose_rate_hz must be a positive number of hertz, got 0.0"),
+        (mocap_scenario, {"pose_rate_hz": -100.0}, "pose_rate_hz must be a positive number of hertz"),
+        (mocap_scenario, {"pose_rate_hz": math.nan}, "pose_rate_hz must be a positive number of hertz"),
+        (mocap_scenario, {"position_noise_m": math.nan}, "position_noise_m must be a finite non-negative number of metres"),
+        (mocap_scenario, {"rotation_noise_rad": -1e-3}, "rotation_noise_rad must be a finite non-negative number of radians"),
+        (camera_imu_scenario, {"pixel_noise": math.nan}, "pixel_noise must be a finite non-negative number of pixels"),
+        (camera_imu_scenario, {"pixel_noise": -1.0}, "pixel_noise must be a finite non-negative number of pixels, got -1.0"),
+    ],
+    ids=["rate-zero", "rate-negative", "rate-nan", "position-nan", "rotation-negative", "pixel-nan", "pixel-negative"],
+)
+def test_scenarios_refuse_bad_rates_and_noises(make, kwargs, pattern):
+    # A zero pose rate was a ZeroDivisionError, a negative or NaN one a RuntimeError from torch.arange; a
+    # NaN sigma gave NaN poses or pixels, and a negative one was taken as it came.
+    with pytest.raises(TorchsplineError, match=pattern):
+        make(duration_s=1.0, **kwargs)
+
+
+def test_simulated_observations_refuse_bad_noise_and_iterations():
+    scenario = camera_imu_scenario(duration_s=1.0, imu_noise=False, pixel_noise=0.0)
+    frames = scenario.observations.t_cam_s[:2]
+    with pytest.raises(TorchsplineError, match="pixel_noise must be a finite non-negative number of pixels, got inf"):
+        simulate_target_observations(scenario.trajectory, scenario.rig, scenario.target, frames, pixel_noise=math.inf)
+    with pytest.raises(TorchsplineError, match="iterations must be an int >= 1, got 0"):
+        simulate_target_observations(scenario.trajectory, scenario.rig, scenario.target, frames, iterations=0)
 
 
 def test_a_noise_free_twin_is_the_same_recording_less_its_noise():

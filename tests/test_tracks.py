@@ -154,7 +154,10 @@ def test_room_landmarks_lie_on_the_walls_and_floor():
     [
         ({"duration_s": 0.0}, "duration_s must be a positive number of seconds"),
         ({"outlier_fraction": 1.0}, r"outlier_fraction must be in \[0, 1\)"),
-        ({"pixel_noise_px": -0.1}, "pixel_noise_px must be >= 0"),
+        ({"pixel_noise_px": -0.1}, "pixel_noise_px must be a finite non-negative number of pixels, got -0.1"),
+        ({"pixel_noise_px": math.inf}, "pixel_noise_px must be a finite non-negative number of pixels, got inf"),
+        ({"max_depth_m": math.nan}, "max_depth_m must be a positive number of metres, got nan"),
+        ({"max_depth_m": -1.0}, "max_depth_m must be a positive number of metres"),
         ({"max_track_frames": 1}, "max_track_frames >= 2"),
     ],
 )

@@ -18,6 +18,7 @@ __all__ = [
     "as_finite_float",
     "as_real_number",
     "check_positive",
+    "check_non_negative",
     "check_increasing_seconds",
     "rigid_transform_problem",
 ]
@@ -161,6 +162,15 @@ def check_positive(value: object, name: str, unit: str, error: type[TorchsplineE
     number = as_finite_float(value)
     if not math.isfinite(number) or number <= 0:
         raise error(f"{name} must be a positive number{unit}, got {value!r}")
+    return number
+
+
+def check_non_negative(value: object, name: str, unit: str, error: type[TorchsplineError]) -> float:
+    """``value`` as a finite Python float of at least 0 (a noise's sigma, where 0 is none), else
+    ``error`` naming ``name`` and ``unit`` (e.g. ``" of pixels"``); a bool is refused."""
+    number = as_finite_float(value)
+    if not math.isfinite(number) or number < 0:
+        raise error(f"{name} must be a finite non-negative number{unit}, got {value!r}")
     return number
 
 

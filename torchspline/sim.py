@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ._validation import check_positive
+from ._validation import check_count, check_non_negative, check_positive
 from .errors import TorchsplineError
 from .imu import ImuModel
 from .records import ImuMeasurements, TargetObservations
@@ -132,14 +132,19 @@ def simulate_target_observations(
         rig: camera, extrinsic, time shift and line delay.
         points_target: ``(N, 3)`` metres.
         t_cam: frame timestamps on the camera clock, float64 s, ``(F,)``.
-        pixel_noise: sigma (px) of Gaussian noise added to the pixels (after the row times are solved).
-        iterations: fixed-point iterations for the exposure rows.
+        pixel_noise: sigma (px) of Gaussian noise added to the pixels (after the row times are solved), >= 0.
+        iterations: fixed-point iterations for the exposure rows, >= 1.
         generator: for the noise; drawn from at any ``pixel_noise`` (as :func:`simulate_imu`).
 
     Returns:
         :class:`~torchspline.records.TargetObservations` with ``mask`` marking points in front of the
         camera, inside the image, and at times the trajectory covers.
+
+    Raises:
+        TorchsplineError: ``pixel_noise`` negative or not finite, or ``iterations`` not an int >= 1.
     """
+    pixel_noise = check_non_negative(pixel_noise, "pixel_noise", " of pixels", TorchsplineError)
+    iterations = check_count(iterations, "iterations", 1, TorchsplineError)
     frames, points = t_cam.shape[-1], points_target.shape[-2]
     flat_t = t_cam.unsqueeze(-1).expand(frames, points).flatten()
     world = points_target.expand(frames, points, 3).flatten(0, 1)
@@ -252,12 +257,14 @@ def camera_imu_scenario(
         A :class:`Scenario`.
 
     Raises:
-        ValueError: a duration under :data:`MIN_DURATION_S` or not finite.
+        TorchsplineError: a duration under :data:`MIN_DURATION_S` or not finite; ``pixel_noise``
+            negative or not finite.
     """
     from .imu import STANDARD_GRAVITY
     from .lie import exp_so3
 
     duration_s = check_duration(duration_s)
+    pixel_noise = check_non_negative(pixel_noise, "pixel_noise", " of pixels", TorchsplineError)
     gen = torch.Generator().manual_seed(seed)
     f64 = torch.float64
     dt = 0.1
@@ -321,12 +328,16 @@ def mocap_scenario(
         exists).
 
     Raises:
-        ValueError: a duration under :data:`MIN_DURATION_S` or not finite.
+        TorchsplineError: a duration under :data:`MIN_DURATION_S` or not finite; ``pose_rate_hz`` not a
+            positive number; ``position_noise_m`` or ``rotation_noise_rad`` negative or not finite.
     """
     from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuNoise
     from .lie import exp_se3, exp_so3
 
     duration_s = check_duration(duration_s)
+    pose_rate_hz = check_positive(pose_rate_hz, "pose_rate_hz", " of hertz", TorchsplineError)
+    position_noise_m = check_non_negative(position_noise_m, "position_noise_m", " of metres", TorchsplineError)
+    rotation_noise_rad = check_non_negative(rotation_noise_rad, "rotation_noise_rad", " of radians", TorchsplineError)
     gen = torch.Generator().manual_seed(seed)
     f64 = torch.float64
 

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ._validation import check_positive
+from ._validation import check_non_negative, check_positive
 from .errors import TorchsplineError
 from .imu import ImuModel
 from .records import FeatureTracks, ImuMeasurements
@@ -207,8 +207,8 @@ def tracks_scenario(
 
     Raises:
         ValueError: a duration under :data:`~torchspline.sim.MIN_DURATION_S` (or not finite), a
-            non-positive frame rate, a negative noise, an outlier fraction outside ``[0, 1)``, fewer than
-            one landmark or ``max_track_frames`` below 2.
+            frame rate or ``max_depth_m`` not a positive number, a noise negative or not finite, an
+            outlier fraction outside ``[0, 1)``, fewer than one landmark or ``max_track_frames`` below 2.
 
     Example:
         >>> scenario = tracks_scenario(duration_s=1.0, landmarks=100, seed=1)
@@ -221,8 +221,8 @@ def tracks_scenario(
 
     duration_s = check_duration(duration_s)
     frame_rate_hz = check_positive(frame_rate_hz, "frame_rate_hz", " of hertz", TorchsplineError)
-    if not pixel_noise_px >= 0:
-        raise TorchsplineError(f"pixel_noise_px must be >= 0, got {pixel_noise_px}")
+    pixel_noise_px = check_non_negative(pixel_noise_px, "pixel_noise_px", " of pixels", TorchsplineError)
+    max_depth_m = check_positive(max_depth_m, "max_depth_m", " of metres", TorchsplineError)
     if not 0 <= outlier_fraction < 1:
         raise TorchsplineError(f"outlier_fraction must be in [0, 1), got {outlier_fraction}")
     if landmarks < 1 or max_track_frames < 2:
