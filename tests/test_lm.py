@@ -106,6 +106,36 @@ def test_lbfgs_on_the_scalar_objective_and_restores_on_failure():
     assert torch.equal(rig.cam_imu_tangent.detach(), before) and bad.rejected == 1
 
 
+def test_lbfgs_differentiates_the_parameters_only_and_restores_on_any_error():
+    # The closure's backward() had run into everything the objective reads: a network's output (its
+    # graph backed through twice, a RuntimeError with x left at a line-search point) and a leaf's .grad
+    # (summed over every evaluation, into an outer training step). Any other error left x moved too.
+    from torchspline.solvers import minimize_lbfgs
+
+    net = nn.Linear(1, 2).double()
+    target = net(torch.ones(1, dtype=F64))
+    x = nn.Parameter(torch.zeros(2, dtype=F64))
+    result = minimize_lbfgs(lambda: (x - target).square().sum(), [x])
+    assert result.converged and torch.allclose(x.detach(), target.detach(), atol=1e-9)
+    assert net.weight.grad is None and x.grad is None
+    leaf = torch.tensor([1.0, 2.0], dtype=F64, requires_grad=True)
+    y = nn.Parameter(torch.zeros(2, dtype=F64))
+    assert minimize_lbfgs(lambda: (y - leaf).square().sum(), [y]).converged and leaf.grad is None
+
+    z = nn.Parameter(torch.tensor([3.0, -2.0], dtype=F64))
+    calls = []
+
+    def failing() -> torch.Tensor:
+        calls.append(1)
+        if len(calls) > 2:  # inside the line search
+            raise torch.linalg.LinAlgError("not positive definite")
+        return (z - 1.0).square().sum()
+
+    with pytest.raises(torch.linalg.LinAlgError):
+        minimize_lbfgs(failing, [z])
+    assert z.detach().tolist() == [3.0, -2.0]
+
+
 def test_lbfgs_that_runs_out_of_evaluations_has_not_converged():
     # torch's LBFGS stops after max_iterations * 5 // 4 evaluations as quietly as on a tolerance: 23 of 30
     # iterations on Rosenbrock from (-3, 3), reported as converged with a gradient of 2.4.

@@ -3,7 +3,8 @@
 ``torch.optim.LBFGS`` with a strong-Wolfe line search, wrapped so that it reports like
 :func:`~torchspline.solvers.levenberg_marquardt` and never leaves parameters at a worse or non-finite
 cost: if the run ends there (or the objective raises, e.g. a time shift that left the spline's time
-range), the starting values are restored.
+range), the starting values are restored. Only the parameters' gradients are computed (their ``.grad``
+is cleared at the end); nothing else the objective reads, a network's weights or inputs, gets one.
 """
 
 from __future__ import annotations
@@ -66,11 +67,16 @@ def minimize_lbfgs(
     )
 
     def closure() -> torch.Tensor:
-        optimizer.zero_grad()
+        # The parameters' gradients only, by autograd.grad rather than backward(): backward() had summed
+        # every evaluation's gradient into whatever else the objective reads (an outer training step's
+        # leaves), and backed through a network's graph a second time, which raises.
         loss = objective()
-        if torch.isfinite(loss):
-            loss.backward()
-        return loss
+        found = [None] * len(params)
+        if torch.isfinite(loss) and loss.requires_grad:
+            found = torch.autograd.grad(loss, params, allow_unused=True)
+        for p, g in zip(params, found):
+            p.grad = g
+        return loss.detach()
 
     try:
         optimizer.step(closure)
@@ -82,14 +88,18 @@ def minimize_lbfgs(
     except (TorchsplineError, IndexError) as error:
         # IndexError: torch's strong-Wolfe search fails that way when the cost turns non-finite.
         final, why = float("nan"), f"{type(error).__name__}: {error}"
+    except BaseException:
+        _restore(params, saved)  # any other error (a LinAlgError, an interrupt) too, then raised
+        raise
     else:
         why = "non-finite cost" if final != final or final == float("inf") else ""
+    finally:
+        for p in params:
+            p.grad = None
     state = optimizer.state[optimizer._params[0]]
     result.iterations = int(state.get("n_iter", 0))
     if why or final > start:
-        with torch.no_grad():
-            for p, old in zip(params, saved):
-                p.copy_(old)
+        _restore(params, saved)
         result.reason = f"restored the start: {why or 'the cost rose'}"
         result.rejected = 1
         return result
@@ -108,3 +118,9 @@ def minimize_lbfgs(
         result.converged = True
         result.reason = "converged (gradient or change below tolerance)"
     return result
+
+
+def _restore(params: list[torch.nn.Parameter], saved: list[torch.Tensor]) -> None:
+    with torch.no_grad():
+        for p, old in zip(params, saved):
+            p.copy_(old)
