@@ -10,7 +10,7 @@ from helpers import pose_error, random_walk_poses
 
 from torchspline import SE3Spline, SplitSpline
 from torchspline import fit as fit_module
-from torchspline.errors import ShapeError
+from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fit import fit_pose_spline, fit_rd_spline
 from torchspline.lie import exp_se3, exp_so3
 from torchspline.solvers import BlockBandedMatrix, block_banded_cholesky, block_banded_cholesky_ex, block_banded_solve, bordered_solve
@@ -179,6 +179,39 @@ def test_fit_rejects_bad_input():
         fit_pose_spline(t.tolist(), torch.eye(4, dtype=F64).repeat(10, 1, 1), dt=0.1)
     with pytest.raises(ValueError, match="float64 seconds or int64 nanoseconds"):
         fit_pose_spline(t.float(), torch.eye(4, dtype=F64).repeat(10, 1, 1), dt=0.1)
+
+
+def test_a_batch_element_whose_steps_are_rejected_fits_as_it_would_alone():
+    # A fast, noisy element needs damped retries: the batch had stopped retrying at the first element's
+    # success, holding it back an iteration each time (capped at 3 iterations: 10.35 in the batch, 10.23
+    # alone; uncapped, 22 iterations instead of 19).
+    t = torch.linspace(0, 1, 60, dtype=F64)
+    easy = exp_se3(torch.stack([t, t.sin(), 0 * t, 0 * t, 0 * t, 0.5 * t], -1))
+    noise = 0.3 * torch.randn(60, 6, generator=torch.Generator().manual_seed(0), dtype=F64)
+    hard = exp_se3(torch.stack([t, 0 * t, 0 * t, 9 * t, 4 * t.sin(), 7 * t], -1) + noise)
+    for iterations in (3, 30):
+        both, report = fit_pose_spline(t, torch.stack([easy, hard]), 0.1, max_iterations=iterations)
+        for b, poses in enumerate((easy, hard)):
+            alone, alone_report = fit_pose_spline(t, poses, 0.1, max_iterations=iterations)
+            assert torch.allclose(both.reference_poses[b], alone.reference_poses, rtol=0, atol=1e-10)
+            assert bool(report.converged[b]) == bool(alone_report.converged)
+            torch.testing.assert_close(report.cost[-1, b], alone_report.cost[-1], rtol=1e-9, atol=1e-18)
+
+
+def test_a_pose_that_is_not_finite_is_refused_naming_it():
+    # One NaN pose had ended the fit unconverged at a NaN RMS, or, the first sample (which seeds a
+    # knot), in a LinAlgError for the whole batch; one the mask leaves out is ignored.
+    t = torch.linspace(0, 1, 30, dtype=F64)
+    poses = exp_se3(torch.stack([t, t.sin(), 0 * t, 0 * t, 0 * t, 0.5 * t], -1)).expand(2, -1, -1, -1).clone()
+    poses[1, 17, 0, 3] = math.nan
+    with pytest.raises(TorchsplineError, match=r"finite poses .* got 1 that are not \(the first: batch element \(1,\), sample 17\)"):
+        fit_pose_spline(t, poses, 0.1)
+    with pytest.raises(TorchsplineError, match=r"the first: sample 0\)"):
+        fit_pose_spline(t, torch.where(t[:, None, None] == 0, math.nan, poses[0]), 0.1)
+    mask = torch.ones(2, 30, dtype=torch.bool)
+    mask[1, 17] = False
+    _, report = fit_pose_spline(t, poses, 0.1, mask=mask)
+    assert bool(report.converged.all()) and bool(torch.isfinite(report.rms_translation).all())
 
 
 @pytest.mark.parametrize("order", [2, 4, 6])

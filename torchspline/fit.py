@@ -23,7 +23,7 @@ from . import _kernels
 from ._rowwise import rowwise_jacobian
 from ._validation import check_shape
 from .basis import basis_polynomials, blending_rows
-from .errors import ShapeError, TimeRangeError
+from .errors import ShapeError, TimeRangeError, TorchsplineError
 from .lie import log_so3, pose_from_parts, right_jacobian_inverse_so3
 from .solvers.banded import (
     BlockBandedMatrix,
@@ -31,7 +31,7 @@ from .solvers.banded import (
     across_sequences,
     block_banded_cholesky,
     block_banded_solve,
-    solve_positive_definite,
+    solve_positive_definite_ex,
 )
 from .spline import RdSpline, RelativeLinearisation, SE3Spline, SplitSpline
 
@@ -196,6 +196,7 @@ def fit_pose_spline(
     Raises:
         ShapeError: bad shapes or dtypes, or a batch element without samples.
         TimeRangeError: samples outside the spline given by ``t0`` and ``num_knots``.
+        TorchsplineError: a pose that is not finite at a sample the mask keeps.
 
     Example:
         >>> from torchspline.lie import exp_se3
@@ -219,6 +220,13 @@ def fit_pose_spline(
         raise ShapeError(f"mask must be a bool tensor, got dtype {mask.dtype}")
     valid = torch.ones(sizes["M"], dtype=torch.bool, device=poses.device) if mask is None else mask
     t = _times_seconds(t, ("...", "M"), valid)
+    # A NaN pose had ended the fit unconverged at a NaN RMS, or, seeding a knot, in a LinAlgError for the
+    # whole batch.
+    bad = (valid & ~torch.isfinite(poses).flatten(-2).all(-1)).nonzero()
+    if bad.numel():
+        where = f"batch element {tuple(bad[0, :-1].tolist())}, sample {int(bad[0, -1])}" if batch else f"sample {int(bad[0, -1])}"
+        count = bad.shape[0]
+        raise TorchsplineError(f"expected finite poses wherever the mask keeps a sample, got {count} that are not (the first: {where})")
     t, valid = t.expand(*batch, sizes["M"]), valid.expand(*batch, sizes["M"])
     count = valid.sum(-1)
     if bool((count == 0).any()):
@@ -269,26 +277,36 @@ def fit_pose_spline(
         gradient = gradient.reshape(*batch, num_knots, 6)
         diag = normal.diagonal().clone()
         floor = 1e-9 * diag.amax(dim=(-1, -2), keepdim=True).clamp_min(1e-12)
-        while True:
+        # Each element retries with its own damping until its step lowers its cost (or the damping passes
+        # 1e8), as it would alone: the loop had ended at the first element's success, holding the others
+        # back an iteration each time (a capped fit 10.35 in a batch, 10.23 alone).
+        better = torch.zeros_like(active)
+        committed, accepted_cost = reference_full.clone(), costs[-1].clone()
+        accepted_step = torch.zeros_like(gradient)
+        pending = active.clone()
+        while bool(pending.any()):
             trial = BlockBandedMatrix(normal.band.clone())
             trial.add_diagonal(damping[..., None, None] * diag + floor)
-            step = -solve_positive_definite(trial, gradient)
+            step, solved = solve_positive_definite_ex(trial, gradient)
+            step = -step
             candidate = pose_from_parts(*spline_type.apply_increments(step, reference_full))
             new_cost = cost_of(candidate)
-            better = active & torch.isfinite(new_cost) & (new_cost <= costs[-1])
-            if better.any() or bool(((damping > 1e8) | ~active).all()):
-                break
-            damping = damping * 10
-        keep = better[..., None, None, None]
+            ok = pending & solved & torch.isfinite(new_cost) & (new_cost <= costs[-1])
+            committed = torch.where(ok[..., None, None, None], candidate, committed)
+            accepted_cost = torch.where(ok, new_cost, accepted_cost)
+            accepted_step = torch.where(ok[..., None, None], step, accepted_step)
+            better = better | ok
+            failed = pending & ~ok
+            damping = torch.where(failed, damping * 10, damping)
+            pending = failed & (damping <= 1e8)
         with torch.no_grad():
-            spline.reference_poses.copy_(torch.where(keep, candidate, reference_full))
-        accepted_cost = torch.where(better, new_cost, costs[-1])
+            spline.reference_poses.copy_(committed)
         decrease = (costs[-1] - accepted_cost) / costs[-1].clamp_min(torch.finfo(poses.dtype).tiny)
-        step_max = step.abs().flatten(len(batch)).amax(-1)
+        step_max = accepted_step.abs().flatten(len(batch)).amax(-1)
         scale = reference_full[..., :3, 3].abs().flatten(len(batch)).amax(-1).clamp_min(1.0)
         small_step = step_max <= step_tolerance * scale
         converged = converged | (better & ((decrease < tolerance) | small_step)) | (accepted_cost == 0)
-        damping = torch.where(better, damping * 0.3, torch.where(active, damping * 10, damping)).clamp(1e-12, 1e12)
+        damping = torch.where(better, damping * 0.3, damping).clamp(1e-12, 1e12)
         costs.append(accepted_cost)
         if bool(converged.all()):
             break

@@ -30,6 +30,7 @@ __all__ = [
     "bordered_solve",
     "bordered_solve_ex",
     "solve_positive_definite",
+    "solve_positive_definite_ex",
 ]
 
 
@@ -218,13 +219,22 @@ def solve_positive_definite(matrix: BlockBandedMatrix, rhs: torch.Tensor) -> tor
     Raises:
         torch.linalg.LinAlgError: when the matrix is not positive definite.
     """
+    solution, ok = solve_positive_definite_ex(matrix, rhs)
+    if not bool(ok.all()):
+        raise torch.linalg.LinAlgError("solve_positive_definite: the matrix is not positive definite")
+    return solution
+
+
+def solve_positive_definite_ex(matrix: BlockBandedMatrix, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`solve_positive_definite` that reports failure per batch element instead of raising:
+    ``(solution (..., K, b), ok (...))``, the solution of an element that is not positive definite
+    unspecified (batch elements never mix)."""
     if tuple(rhs.shape[:-2]) == tuple(matrix.band.shape[:-4]):
         found = _native.banded_solve(matrix.band, rhs.unsqueeze(-1))
         if found is not None:
-            if not bool(found[1].all()):
-                raise torch.linalg.LinAlgError("solve_positive_definite: the matrix is not positive definite")
-            return found[0].squeeze(-1)
-    return block_banded_solve(block_banded_cholesky(matrix), rhs)
+            return found[0].squeeze(-1), found[1]
+    factor, ok = block_banded_cholesky_ex(matrix)
+    return block_banded_solve(factor, rhs), ok
 
 
 @dataclass
