@@ -515,3 +515,39 @@ def test_a_truth_that_misses_the_estimate_writes_no_output(recording, tmp_path, 
     assert main(fuse_args(recording, output, "--truth", str(shifted))) == 2
     assert "expected at least 3 poses within 10 ms" in capsys.readouterr().err
     assert output.read_text() == "an earlier result\n" and not (tmp_path / "trajectory-calibration.yaml").exists()
+
+
+@pytest.mark.slow
+def test_landmarks_near_infinity_stay_in_the_fusion(monkeypatch):
+    # 60 % of the landmarks 0.5-1 km away (a window onto the outside): noise had stepped 144 of their
+    # inverse depths below 0, where their residuals are not valid and vanish, and 1889 of the 8309
+    # observations were lost as rejected (ATE 5.2 mm). The steps are projected onto rho >= 0 now:
+    # measured 12 rejected, ATE 3.6 mm. (The review's scenario.)
+    from torchspline import sim_tracks
+
+    room = sim_tracks.room_landmarks
+
+    def with_far_ones(count, *, generator=None, dtype=torch.float64):
+        points = room(count, generator=generator, dtype=dtype)
+        n = int(0.6 * count)
+        azimuth = torch.rand(n, generator=generator, dtype=dtype) * 2 * math.pi
+        elevation = (torch.rand(n, generator=generator, dtype=dtype) - 0.5) * 0.6
+        distance = 500.0 * (1 + torch.rand(n, generator=generator, dtype=dtype))
+        points[:n] = torch.stack(
+            [
+                distance * azimuth.cos() * elevation.cos(),
+                distance * azimuth.sin() * elevation.cos(),
+                1.5 + distance * elevation.sin(),
+            ],
+            -1,
+        )
+        return points
+
+    monkeypatch.setattr(sim_tracks, "room_landmarks", with_far_ones)
+    scenario = sim_tracks.tracks_scenario(duration_s=4.0, seed=1, max_depth_m=1e9)
+    far = scenario.landmarks_world[scenario.track_landmark].norm(dim=-1) > 50
+    assert int(far.sum()) > 300
+    fusion = fuse_tracks(scenario.imu_data, scenario.observations, scenario.rig, scenario.imu.noise)
+    assert bool((fusion.inverse_depth >= 0).all())
+    assert int((~fusion.inlier).sum()) < 0.01 * fusion.inlier.numel()
+    assert ate_mm(scenario, fusion) < 4.5

@@ -392,7 +392,9 @@ def landmark_levenberg_marquardt(
 
     The globals are the parameters of ``objective`` that require grad, other than the spline's and
     ``inverse_depth``; freeze one with ``requires_grad_(False)``. Steps that raise the cost, produce
-    non-finite values or leave the spline's time range are rejected and the damping raised.
+    non-finite values or leave the spline's time range are rejected and the damping raised. The inverse
+    depths' steps are projected onto ``rho >= 0`` (a landmark in front of its reference camera, or at
+    infinity), where a negative one's observations are not valid.
 
     Args:
         objective: a module holding the spline, the globals and ``inverse_depth``.
@@ -447,7 +449,12 @@ def landmark_levenberg_marquardt(
                     for (_, p), old in zip(globals_, saved_g):
                         p.copy_(old + step_x[offset : offset + p.numel()].reshape(p.shape).to(p.dtype))
                         offset += p.numel()
-                    inverse_depth.copy_(saved_l + step_l.to(saved_l.dtype))
+                    # Projected onto rho >= 0 (in front of the reference camera): a landmark near infinity
+                    # (far away, or seen while the rig only turned) had been stepped below 0 by noise,
+                    # where its residuals are not valid and vanish, lowering the cost: it never came
+                    # back (60 % of the landmarks 0.5-1 km away: 1889 of 8309 observations lost, ATE 5.2
+                    # mm; projected, 12 and 3.6 mm; a pure rotation from the start 10.9 -> 3.5 mm).
+                    inverse_depth.copy_((saved_l + step_l.to(saved_l.dtype)).clamp_min(0.0))
                 trial = _total_cost(objective, spline, terms, landmark_terms, inverse_depth)
             if math.isfinite(trial) and trial <= current:
                 accepted = True
