@@ -15,7 +15,7 @@ from torchspline import io
 from torchspline.cli import main
 from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fuse import frame_poses, fuse_tracks
-from torchspline.fusion import closed_form_initialisation, consistent_observations
+from torchspline.fusion import closed_form_initialisation, consistent_observations, split_tracks, track_jumps
 from torchspline.metrics import align_positions, associate
 from torchspline.records import FeatureTracks
 from torchspline.sim_tracks import tracks_scenario
@@ -38,6 +38,67 @@ def test_consistent_observations_catch_wrong_matches(outliers):
     # Measured here: 98.0 % caught, 0.06 % of the rest lost (20 s, seeds 0 and 1: 98.3 / 98.9 %, 0.23 / 0.30 %).
     assert float((~keep & wrong).sum() / wrong.sum()) > 0.95
     assert float((~keep & ~wrong).sum() / (~wrong).sum()) < 0.01
+
+
+def test_split_tracks_makes_each_start_the_reference_of_a_new_track():
+    # Track 0: reference at 0.0, observations at 0.1 .. 0.5, starts at 0.2 and 0.4; track 1 untouched.
+    t = torch.tensor([0.3, 0.1, 0.2, 0.5, 0.4, 0.15], dtype=F64)
+    landmark = torch.tensor([0, 0, 0, 0, 0, 1])
+    pixels = torch.arange(12, dtype=F64).reshape(6, 2)
+    references = torch.tensor([0.0, 0.05], dtype=F64)
+    tracks = FeatureTracks(t, pixels, landmark, references, torch.zeros(2, 2, dtype=F64), torch.ones(6, dtype=torch.bool))
+    starts = torch.tensor([False, False, True, False, True, False])
+    split, kept = split_tracks(tracks, starts)
+    assert kept.tolist() == [0, 1, 3, 5]
+    assert split.landmark.tolist() == [2, 0, 3, 1]  # 0.3 after the start at 0.2 (track 2), 0.5 after 0.4 (track 3)
+    assert split.reference_t_cam_s.tolist() == [0.0, 0.05, 0.2, 0.4]
+    assert torch.equal(split.reference_pixels[2:], pixels[[2, 4]]) and torch.equal(split.pixels, pixels[kept])
+    assert split.mask.tolist() == [True] * 4
+    same, all_kept = split_tracks(tracks, torch.zeros(6, dtype=torch.bool))
+    assert same is tracks and all_kept.tolist() == list(range(6))
+
+
+@pytest.mark.slow
+def test_tracks_whose_ids_are_reused_are_split_where_they_jump():
+    # A slot-based tracker hands an ended track's id to the next new one: 663 tracks on 174 ids had
+    # ended 336 mm off at 179 px, nothing rejected (4.6 mm with their own ids). Now each reuse is found
+    # and split off: measured 4.5 mm, 29 of 9241 rejected (the CLI on the same csv: 2.1 mm). (The
+    # review's scenario; the recording's own ids give no jump.)
+    scenario = tracks_scenario(duration_s=4.0, seed=1)
+    obs = scenario.observations
+    count = obs.reference_t_cam_s.shape[0]
+    # Every ray (references first), each track in the slot of the earliest track that ended before it began.
+    t_ray = torch.cat([obs.reference_t_cam_s, obs.t_cam_s])
+    track = torch.cat([torch.arange(count), obs.landmark])
+    first = torch.full((count,), math.inf, dtype=F64).scatter_reduce(0, track, t_ray, "amin")
+    last = torch.full((count,), -math.inf, dtype=F64).scatter_reduce(0, track, t_ray, "amax")
+    slot_of, slot_end = torch.empty(count, dtype=torch.int64), []
+    for i in torch.argsort(first).tolist():
+        free = [s for s, end in enumerate(slot_end) if end < float(first[i])]
+        slot_of[i] = free[0] if free else len(slot_end)
+        if not free:
+            slot_end.append(0.0)
+        slot_end[int(slot_of[i])] = float(last[i])
+    slots = len(slot_end)
+    slot = slot_of[track]
+    earliest = torch.full((slots,), math.inf, dtype=F64).scatter_reduce(0, slot, t_ray, "amin")
+    is_reference = t_ray == earliest[slot]
+    reference_ray = torch.full((slots,), -1, dtype=torch.int64)
+    reference_ray = reference_ray.scatter_reduce(0, slot[is_reference], is_reference.nonzero().squeeze(-1), "amax")
+    pixels = torch.cat([obs.reference_pixels, obs.pixels])
+    rest = torch.ones(len(t_ray), dtype=torch.bool)
+    rest[reference_ray] = False
+    recycled = FeatureTracks(t_ray[rest], pixels[rest], slot[rest], t_ray[reference_ray], pixels[reference_ray])
+    assert count > 3 * slots
+    jumps = track_jumps(scenario.imu_data, recycled, scenario.rig)
+    # Measured: 438 of the 489 reuses (the others' first pair falls within the gate, or a stretch is too short to tell).
+    assert 0.85 * (count - slots) <= int(jumps.sum()) <= count - slots
+    assert int(track_jumps(scenario.imu_data, obs, scenario.rig).sum()) == 0
+    fusion = fuse_tracks(scenario.imu_data, recycled, scenario.rig, scenario.imu.noise, rolling_shutter=True)
+    rejected = int((~fusion.inlier).sum())
+    print(f"split {fusion.tracks_split}, ATE {ate_mm(scenario, fusion):.2f} mm, {rejected} of {fusion.inlier.numel()} rejected")
+    assert fusion.tracks_split == int(jumps.sum()) and ate_mm(scenario, fusion) < 8.0
+    assert rejected < 0.02 * fusion.inlier.numel()
 
 
 def test_closed_form_initialisation_removes_the_wrong_matches_the_gate_missed():
@@ -256,15 +317,25 @@ def test_a_rejected_observation_near_the_end_leaves_the_solves_running(tmp_path)
 
 
 @pytest.mark.slow
-def test_a_fusion_that_does_not_fit_its_tracks_is_warned_of():
-    # 30 % wrong matches on 10 s (seed 1): every initial window failed, the inliers' RMS came to 46 px
-    # against a sigma of 0.67, and 9793 of 12599 inliers had their landmark behind the camera, with no
-    # word beyond the windows' (through the command line, the same recording ended 22.8 m off).
+def test_thirty_percent_wrong_matches_fuse_and_a_fusion_that_does_not_fit_is_warned_of():
+    # 30 % wrong matches on 10 s (seed 1): the inliers' RMS had come to 46 px against a sigma of 0.67,
+    # 9793 of 12599 inliers with their landmark behind the camera (through the command line 22.8 m
+    # off); with the inverse depths' steps kept >= 0 (solvers.landmarks), measured 4.8 mm, 0.90 px, 1 of
+    # the 5917 wrong matches kept.
     scenario = tracks_scenario(duration_s=10.0, seed=1, outlier_fraction=0.3)
     fusion = fuse_tracks(scenario.imu_data, scenario.observations, scenario.rig, scenario.imu.noise, rolling_shutter=True)
-    assert fusion.reprojection_rms_px > 10 * fusion.sigma_px and fusion.inliers_without_projection > 0.1 * int(fusion.inlier.sum())
-    assert any("does not fit the tracks" in w for w in fusion.warnings), fusion.warnings
-    assert any("landmark behind the camera" in w for w in fusion.warnings), fusion.warnings
+    wrong = scenario.outlier[fusion.observation_index]
+    assert ate_mm(scenario, fusion) < 10.0 and fusion.reprojection_rms_px < 1.2 and int((fusion.inlier & wrong).sum()) < 10
+    # What a fusion that does not fit says: the inliers' RMS far from their sigma, landmarks behind the camera.
+    failed = dataclasses.replace(fusion, reprojection_rms_px=46.0, inliers_without_projection=9793)
+    assert any("does not fit the tracks" in w for w in failed.warnings), failed.warnings
+    assert any("landmark behind the camera" in w for w in failed.warnings), failed.warnings
+    # Half of the matches wrong: the first gate's median is a wrong match's distance, so it rejects
+    # nothing, and the fusion fails (measured 729 mm): both joint solves say they did not converge.
+    half = tracks_scenario(duration_s=10.0, seed=1, outlier_fraction=0.5)
+    fusion = fuse_tracks(half.imu_data, half.observations, half.rig, half.imu.noise, rolling_shutter=True)
+    assert ate_mm(half, fusion) > 100.0
+    assert sum("did not converge" in w for w in fusion.warnings) == 2, fusion.warnings
 
 
 def test_fuse_tracks_refuses_a_non_finite_pixel_marked_present():
@@ -346,7 +417,7 @@ def test_fuse_command_end_to_end(recording, tmp_path, capsys):
     assert max(abs(a - b) for a, b in zip(result["imu0"]["accelerometer_bias"], expected["imu0"]["accelerometer_bias"])) < 0.03
     residuals = result["residuals"]
     assert 0.5 < residuals["pixel_sigma_px"] < 0.8 and residuals["reprojection_rms_px"] < 1.1
-    assert residuals["observations_rejected"] > 0
+    assert residuals["observations_rejected"] > 0 and residuals["tracks_split"] == 0 and "split" not in err
     assert "standard_deviations" not in result  # the calibration was held
 
 

@@ -306,6 +306,7 @@ def _fusion_yaml(result, entry, rolling_shutter: bool) -> dict:
             "observations": int(result.inlier.numel()),
             "observations_rejected": int((~result.inlier).sum()),
             "tracks": int(result.inverse_depth.numel()),
+            "tracks_split": result.tracks_split,  # where a track jumped to another feature (TrackFusion.tracks_split)
             "imu_samples": result.imu_samples_used,
         },
         "solver": [{"iterations": s.iterations, "converged": s.converged, "reason": s.reason} for s in result.solves],
@@ -381,6 +382,12 @@ def fuse(args: argparse.Namespace) -> int:
         f"{int((~result.inlier).sum())} of {result.inlier.numel()} observations rejected; wrote {args.output} and {calibration}",
         file=sys.stderr,
     )
+    if result.tracks_split:
+        print(
+            f"split {result.tracks_split} tracks where they jump to another feature (a track id given to a new one?): "
+            "each stretch after a jump is a track of its own",
+            file=sys.stderr,
+        )
     if result.standard_deviations is not None:
         from .calibration import standard_deviations_summary
 

@@ -8,7 +8,9 @@ track's reference at their own row's exposure time (rolling shutter) or at the f
 :func:`fuse_tracks` runs
 
 1. a gate against gross tracking errors (:func:`~torchspline.fusion.consistent_observations`:
-   neighbouring observations of a track must agree under the gyroscope's rotation), then the truth-free
+   neighbouring observations of a track must agree under the gyroscope's rotation; a track whose two
+   stretches agree within themselves and not with each other, :func:`~torchspline.fusion.track_jumps`,
+   is split into two first), then the truth-free
    initialisation (:func:`~torchspline.fusion.initialise_recording`: IMU-only attitude
    and gravity direction, scale from the accelerometer, windows of a closed-form solve chained) and the
    landmarks' inverse depths triangulated on that trajectory;
@@ -42,7 +44,14 @@ import torch
 from ._validation import check_positive
 from .calibration import rig_imu_standard_deviations
 from .errors import TorchsplineError
-from .fusion import RecordingInitialisation, consistent_observations, initialise_recording, triangulate_tracks
+from .fusion import (
+    RecordingInitialisation,
+    consistent_observations,
+    initialise_recording,
+    split_tracks,
+    track_jumps,
+    triangulate_tracks,
+)
 from .fusion.window import _earliest_rays
 from .imu import ConstantBias, Gravity, ImuModel, ImuNoise
 from .records import FeatureTracks, ImuMeasurements, present_but_not_finite
@@ -99,6 +108,8 @@ class TrackFusion:
         standard_deviations: with ``refine_calibration``, the formal standard deviations from it, by the
             names of :attr:`~torchspline.calibration.CameraImuCalibration.standard_deviations`; None
             without.
+        tracks_split: where the input's tracks were split, each stretch after a jump to another
+            feature made a track of its own (:func:`~torchspline.fusion.track_jumps`): their number.
     """
 
     trajectory: SE3Spline
@@ -119,6 +130,7 @@ class TrackFusion:
     inliers_without_projection: int = 0
     covariance: GlobalCovariance | None = None
     standard_deviations: dict[str, torch.Tensor] | None = None
+    tracks_split: int = 0
 
     @property
     def warnings(self) -> list[str]:
@@ -329,6 +341,13 @@ def fuse_tracks(
             f"expected finite pixels wherever tracks.mask marks an observation present, got {bad.shape[0]} that are not "
             f"(the first: observation {int(bad[0, 0])}): mark them absent in the mask"
         )
+    # A NaN reference had ended in a TimeRangeError at "t = nan s" from the triangulation.
+    bad = present_but_not_finite(None, tracks.reference_pixels, tracks.reference_t_cam_s.unsqueeze(-1))
+    if bad.numel():
+        raise TorchsplineError(
+            f"expected finite reference pixels and times, got {bad.shape[0]} tracks whose reference is not "
+            f"(the first: track {int(bad[0, 0])})"
+        )
     line_delay = float(rig.line_delay.detach()) if rolling_shutter else 0.0
     rig = CameraRig(
         rig.camera,
@@ -340,6 +359,13 @@ def fuse_tracks(
         estimate_line_delay=refine_calibration and rolling_shutter,
     )
     imu = imu.present()
+    # A track that jumps to another feature (a tracker that hands an ended track's id to a new one) is
+    # split there, the stretch after the jump a track of its own: tied to the first stretch's reference,
+    # 663 tracks recycled onto 174 ids had ended 336 mm off at 179 px (4.6 mm with their own ids).
+    starts = track_jumps(imu, tracks, rig)
+    if tracks.mask is not None:
+        starts &= tracks.mask
+    tracks, unsplit = split_tracks(tracks, starts)
     own, reference_ok = consistent_observations(imu, tracks, rig, references=True)
     if tracks.mask is not None:
         own &= tracks.mask
@@ -419,7 +445,8 @@ def fuse_tracks(
         rig=rig,
         imu=model,
         tracks=used,
-        observation_index=selected,
+        observation_index=unsplit[selected],
+        tracks_split=int(starts.sum()),
         inverse_depth=residual.inverse_depth.detach().clone(),
         inlier=inlier,
         sigma_px=residual.sigma_px,

@@ -22,7 +22,8 @@ gauge of visual-inertial estimation). These pieces fix it and give the joint ref
 3. :func:`consistent_observations`: a gate against gross tracking outliers before anything is
    estimated: consecutive observations of a track, the earlier one's ray turned by the gyroscope's
    rotation, land within a few pixels of each other (translation between frames moves a point little),
-   a wrong match anywhere in the image.
+   a wrong match anywhere in the image; :func:`track_jumps` and :func:`split_tracks` find where a track
+   jumps to another feature (a reused id) and make the stretch after it a track of its own.
 4. :func:`triangulate_tracks`: each track's landmark from its rays, given a trajectory guess and the
    rig, by the midpoint method (the point nearest all rays in the least-squares sense; Hartley and
    Sturm, "Triangulation", CVIU 1997), and its inverse depth along its reference ray as
@@ -37,7 +38,7 @@ The modules, each building on the ones before it: :mod:`~torchspline.fusion.grav
 from __future__ import annotations
 
 from .gravity import FusionInitialisationError, attitude_from_gravity, gravity_in_imu
-from .outliers import consistent_observations
+from .outliers import consistent_observations, split_tracks, track_jumps
 from .recording import RecordingInitialisation, initialise_recording
 from .triangulation import Triangulation, triangulate_tracks
 from .window import WindowInitialisation, closed_form_initialisation
@@ -53,4 +54,6 @@ __all__ = [
     "RecordingInitialisation",
     "initialise_recording",
     "consistent_observations",
+    "split_tracks",
+    "track_jumps",
 ]
