@@ -347,6 +347,12 @@ def test_fuse_tracks_refuses_a_non_finite_pixel_marked_present():
     broken = dataclasses.replace(scenario.observations, pixels=pixels)
     with pytest.raises(TorchsplineError, match="observation 7"):
         fuse_tracks(scenario.imu_data, broken, scenario.rig, scenario.imu.noise)
+    # A reference's had ended in a TimeRangeError at "t = nan s" from the triangulation.
+    references = scenario.observations.reference_pixels.clone()
+    references[3] = math.nan
+    broken = dataclasses.replace(scenario.observations, reference_pixels=references)
+    with pytest.raises(TorchsplineError, match=r"finite reference pixels and times, got 1 tracks .* track 3\)"):
+        fuse_tracks(scenario.imu_data, broken, scenario.rig, scenario.imu.noise)
 
 
 @pytest.mark.slow
