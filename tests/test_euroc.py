@@ -284,13 +284,13 @@ def test_imu_april_target_free_fusion_follows_the_target(tmp_path):
         landmarks = (world_cam[:, :3, :3] @ in_camera.unsqueeze(-1)).squeeze(-1) + world_cam[:, :3, 3]
     rows = [line.split(",") for line in paths["grid"].read_text().splitlines()[1:]]
     grid = {int(row[0]): [float(x) for x in row[1:]] for row in rows}
-    corners = torch.tensor([grid[int(i)] for i in recording.track_ids[solved]], dtype=torch.float64)
+    corners = torch.tensor([grid[int(i)] for i in recording.track_ids[fusion.track_origin[solved]]], dtype=torch.float64)
     structure = align_positions(landmarks, corners)
     print(
         f"imu_april 52-72 s, target-free: ATE {alignment.rms_m * 1e3:.1f} mm over {int(inside.sum())} frames, "
         f"landmarks {structure.rms_m * 1e3:.1f} mm RMS from the grid ({len(corners)} corners), "
         f"reprojection RMS {fusion.reprojection_rms_px:.3f} px, {int(fusion.inlier.sum())} of {fusion.inlier.numel()} "
-        f"observations kept, windows {fusion.initial.status}"
+        f"observations kept, windows {fusion.initial.status}, {fusion.tracks_split} tracks split"
     )
     assert alignment.rms_m < 0.02
     assert structure.rms_m < 0.01

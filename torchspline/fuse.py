@@ -110,6 +110,8 @@ class TrackFusion:
             without.
         tracks_split: where the input's tracks were split, each stretch after a jump to another
             feature made a track of its own (:func:`~torchspline.fusion.track_jumps`): their number.
+        track_origin: the input's track each of ``tracks``' landmarks comes from, int64 ``(L,)`` (the
+            input's ``L0`` first, then one per split).
     """
 
     trajectory: SE3Spline
@@ -131,6 +133,7 @@ class TrackFusion:
     covariance: GlobalCovariance | None = None
     standard_deviations: dict[str, torch.Tensor] | None = None
     tracks_split: int = 0
+    track_origin: torch.Tensor | None = None
 
     @property
     def warnings(self) -> list[str]:
@@ -365,7 +368,7 @@ def fuse_tracks(
     starts = track_jumps(imu, tracks, rig)
     if tracks.mask is not None:
         starts &= tracks.mask
-    tracks, unsplit = split_tracks(tracks, starts)
+    tracks, unsplit, track_origin = split_tracks(tracks, starts)
     own, reference_ok = consistent_observations(imu, tracks, rig, references=True)
     if tracks.mask is not None:
         own &= tracks.mask
@@ -447,6 +450,7 @@ def fuse_tracks(
         tracks=used,
         observation_index=unsplit[selected],
         tracks_split=int(starts.sum()),
+        track_origin=track_origin,
         inverse_depth=residual.inverse_depth.detach().clone(),
         inlier=inlier,
         sigma_px=residual.sigma_px,

@@ -80,8 +80,9 @@ def consistent_observations(
 class _Pairs(NamedTuple):
     """The gyroscope-rotation test of consecutive rays of each track (:func:`consistent_observations`),
     per ray ``(R,)``, the references first (``count`` of them), then the observations: its pair with its
-    predecessor (``bad_prev``) or successor (``bad_next``) inconsistent, whether it has them, and their
-    indices (-1: none)."""
+    predecessor (``bad_prev``) or successor (``bad_next``) inconsistent, whether it has them, their
+    indices (-1: none), and its pair with its predecessor's distance over the gate times the frame
+    intervals between them (``prev_over_gate``; 0 for a first ray or one outside the IMU's samples)."""
 
     bad_prev: torch.Tensor
     bad_next: torch.Tensor
@@ -90,6 +91,7 @@ class _Pairs(NamedTuple):
     predecessor: torch.Tensor
     successor: torch.Tensor
     count: int
+    prev_over_gate: torch.Tensor
 
     @staticmethod
     def of(imu: ImuMeasurements, tracks: FeatureTracks, rig: CameraRig, gate_factor: float, min_gate_px: float) -> _Pairs:
@@ -133,18 +135,34 @@ class _Pairs(NamedTuple):
         successor = torch.full((rays,), -1, dtype=torch.int64, device=t_ray.device)
         predecessor = torch.full((rays,), -1, dtype=torch.int64, device=t_ray.device)
         successor[a], predecessor[b] = b, a
-        return _Pairs(bad_prev, bad_next, has_prev, has_next, predecessor, successor, count)
+        # Each ray's pair with its predecessor in gates scaled by its frame intervals: the translation's
+        # parallax grows with the time between the two rays, over a track's gap too.
+        interval = (t_ray[b] - t_ray[a]).median().clamp_min(1e-9) if len(a) else t_ray.new_ones(())
+        over = torch.zeros(rays, dtype=distance.dtype, device=t_ray.device)
+        over[b] = torch.where(both_covered, distance / (gate * ((t_ray[b] - t_ray[a]) / interval).clamp_min(1.0)), 0.0)
+        return _Pairs(bad_prev, bad_next, has_prev, has_next, predecessor, successor, count, over)
+
+
+# A jump lies this many (scaled) gates away: EuRoC imu_april's corners moved up to 1.06 gates between
+# consecutive frames in its fastest motion (at 1 gate 14 of its tracks split at 52-72 s, 12 of them in
+# one frame; ATE 8.4 -> 8.6 mm, the landmarks 2.4 -> 2.7 mm from the grid); at 3 none is, and 415 of the
+# review's 489 reused ids are found (438 at 1). Simulated 10 s with 30 % wrong matches (seeds 0-2) sit
+# on a knife's edge either way: 2.4 m, 7.0 mm (its windows failed), 8.2 mm at 3; 2.0 m, 4.8, 6.8 mm at 1;
+# 2.4 m, 4.9, 8.2 mm unsplit.
+_JUMP_GATES = 3.0
 
 
 @torch.no_grad()
 def track_jumps(
     imu: ImuMeasurements, tracks: FeatureTracks, rig: CameraRig, *, gate_factor: float = 8.0, min_gate_px: float = 15.0
 ) -> torch.Tensor:
-    """The observations where a track jumps to another feature: its pair with the previous ray is
-    inconsistent (:func:`consistent_observations`' test), while that ray's pair before it and this
-    observation's pair after it are consistent, so two stretches of the track agree within themselves and
-    not with each other (a tracker that gives an ended track's id to a new feature, or a track that
-    slides onto another one), not one odd observation between two good ones.
+    """The observations where a track jumps to another feature: its pair with the previous ray lies
+    beyond three of :func:`consistent_observations`' gates (``_JUMP_GATES``), multiplied by the frame
+    intervals between the two, as a track that comes back after a gap has moved by more parallax, while that
+    ray's pair before it and this observation's pair after it are consistent, so two stretches of the
+    track agree within themselves and not with each other (a tracker that gives an ended track's id to
+    a new feature, or a track that slides onto another one), not one odd observation between two good
+    ones.
 
     Returns:
         bool ``(O,)``: True for the first observation of each stretch after a jump (:func:`split_tracks`
@@ -152,24 +170,26 @@ def track_jumps(
     """
     pairs = _Pairs.of(imu, tracks, rig, gate_factor, min_gate_px)
     before = pairs.predecessor.clamp(min=0)
-    jump = pairs.bad_prev & pairs.has_prev & pairs.has_prev[before] & ~pairs.bad_prev[before] & pairs.has_next & ~pairs.bad_next
+    jumped = pairs.prev_over_gate > _JUMP_GATES
+    jump = jumped & pairs.has_prev & pairs.has_prev[before] & ~pairs.bad_prev[before] & pairs.has_next & ~pairs.bad_next
     return jump[pairs.count :]
 
 
-def split_tracks(tracks: FeatureTracks, starts: torch.Tensor) -> tuple[FeatureTracks, torch.Tensor]:
+def split_tracks(tracks: FeatureTracks, starts: torch.Tensor) -> tuple[FeatureTracks, torch.Tensor, torch.Tensor]:
     """Unbatched ``tracks`` with each observation of ``starts`` (bool ``(O,)``) made the reference of a new
     track (landmark ``L``, ``L + 1``, ... in observation order), which takes the later observations of
     its track up to the next start.
 
     Returns:
-        ``(tracks, kept)``: the new tracks and which of the input's observations are its observations,
-        int64 ``(O - starts.sum(),)`` (the starts are references now).
+        ``(tracks, kept, origin)``: the new tracks; which of the input's observations are its
+        observations, int64 ``(O - starts.sum(),)`` (the starts are references now); and the input's
+        track each of its tracks comes from, int64 ``(L + starts.sum(),)``.
     """
     count = tracks.reference_t_cam_s.shape[-1]
     observations = len(tracks.t_cam_s)
     first = starts.nonzero().squeeze(-1)
     if first.numel() == 0:
-        return tracks, torch.arange(observations, device=tracks.landmark.device)
+        return tracks, torch.arange(observations, device=tracks.landmark.device), torch.arange(count, device=tracks.landmark.device)
     order = torch.argsort(tracks.t_cam_s, stable=True)
     order = order[torch.argsort(tracks.landmark[order], stable=True)]  # by track, then time
     new_id = torch.full((observations,), -1, dtype=torch.int64, device=tracks.landmark.device)
@@ -193,4 +213,5 @@ def split_tracks(tracks: FeatureTracks, starts: torch.Tensor) -> tuple[FeatureTr
         torch.cat([tracks.reference_pixels, tracks.pixels[first]]),
         None if tracks.mask is None else tracks.mask[kept],
     )
-    return split, kept
+    origin = torch.cat([torch.arange(count, device=first.device), tracks.landmark[first]])
+    return split, kept, origin
