@@ -313,3 +313,37 @@ def test_the_formal_covariance_holds_the_gauge_and_adds_the_references_noise(pro
         landmark_global_covariance(objective, spline, terms, [term], residual.inverse_depth, reference_jacobians=[])
     with pytest.raises(ShapeError, match="reference Jacobian of shape"):
         landmark_global_covariance(objective, spline, terms, [term], residual.inverse_depth, reference_jacobians=[references[:5]])
+
+
+def test_the_rows_differences_at_a_landmark_held_at_infinity_are_one_sided(problem):
+    # The solver holds a landmark near infinity at rho = 0, where its residuals are valid and those of
+    # rho < 0 are not: a central difference across 0 had read a vanished residual on one side. The
+    # one-sided difference there is the derivative of the valid side: the same as a central one taken
+    # just inside it, at rho = eps.
+    from torchspline.solvers.covariance import _holds, _row_differences
+
+    objective, spline, terms, landmark_terms, residual, tracks, imu = problem
+    objective = copy.deepcopy(objective)
+    spline, residual = objective.trajectory, objective.tracks
+    term = landmark_terms[0]
+    landmark_levenberg_marquardt(objective, spline, terms, [term], residual.inverse_depth, max_iterations=15)
+    globals_ = [(n, p) for n, p in _global_parameters(objective, spline) if p is not residual.inverse_depth]
+    held = int(tracks.landmark[0])
+    mine = tracks.landmark == held
+
+    def differences(depth: float) -> torch.Tensor:
+        with torch.no_grad():
+            residual.inverse_depth[held] = depth
+        system = _linearise_landmarks(objective, spline, terms, [term], globals_, residual.inverse_depth)
+        columns = system.globals_columns(*_holds(system, (0, 1, 2, 5)))
+        unread = system.h_xx.corner.diagonal() <= 0
+        return _row_differences(objective, spline, globals_, residual.inverse_depth, term, *columns, unread, 2), columns
+
+    at_zero, columns = differences(0.0)
+    g = columns[0].shape[-1]
+    reach = float((1e-3 * columns[1][held] / columns[0][-g:].diagonal().sqrt()).abs().max())  # the steps' largest rho move
+    inside, _ = differences(100 * reach)
+    assert float(residual.inverse_depth.detach()[held]) == 100 * reach  # restored
+    scale = float(inside[mine].abs().max())
+    # Measured: 2.0e-4 of the rows' scale apart (central differences across 0 had been 9.8e5 of it off).
+    assert float((at_zero[mine] - inside[mine]).abs().max()) < 0.01 * scale

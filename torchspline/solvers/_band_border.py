@@ -165,10 +165,10 @@ def globals_columns(
     damping_x: torch.Tensor,
     damping_l: torch.Tensor,
     block: int = 6,
-) -> tuple[torch.Tensor, torch.Tensor] | None:
+) -> torch.Tensor | None:
     """The globals' columns of the damped system's inverse (the matrix of :func:`step`; the globals
-    are its last ``G`` of the ``N`` x columns), by ``plan``: ``(x rows (N, G), landmark rows (L, G))``;
-    None where the matrix is not positive definite."""
+    are its last ``G`` of the ``N`` x columns), by ``plan``: their x rows ``(N, G)`` (the landmarks'
+    follow from them); None where the matrix is not positive definite."""
     n, g = h_xx.shape[0], h_xx.globals_size
     zeros_x, zeros_l = h_xx.knot_global.new_zeros(n), h_ll.new_zeros(h_ll.shape)
     reduced = _reduce(plan, h_xx, zeros_x, h_ll, zeros_l, coupling, damping_x, damping_l, block)
@@ -182,8 +182,7 @@ def globals_columns(
     columns_x = unit.new_zeros(n, g)
     columns_x[reduced.band_columns] = -reduced.inverse_edge @ y
     columns_x[border] = y[: border.numel()]
-    columns_l = -torch.stack([coupling.matvec(column) for column in columns_x.unbind(-1)], -1) / reduced.h_ll_damped.unsqueeze(-1)
-    return columns_x, columns_l
+    return columns_x
 
 
 def _reduce(

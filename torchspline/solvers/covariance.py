@@ -22,7 +22,7 @@ from ..lie import hat_so3, right_jacobian_se3
 from ..spline import SE3Spline, SplitSpline
 from ._system import Term, _global_parameters, _linearise
 from .banded import BlockBandedMatrix, cholesky_or_identity, schur_complement_ex
-from .landmarks import LandmarkTerm, _linearise_landmarks
+from .landmarks import LandmarkTerm, _linearise_landmarks, _Unknowns
 
 __all__ = ["TRANSLATION_AND_YAW", "GlobalCovariance", "global_covariance", "landmark_global_covariance", "pose_standard_deviations"]
 
@@ -106,8 +106,13 @@ def global_covariance(objective: nn.Module, spline: SE3Spline | SplitSpline, ter
     # the data cannot determine (an offset a spline translation absorbs) had come back from a plain
     # inverse with negative variances, clamped to a standard deviation of 0.
     factor, factored = cholesky_or_identity(schur)
-    matrix = torch.cholesky_inverse(factor)
-    ok = ok & factored & torch.isfinite(matrix).flatten(-2).all(-1)
+    return _covariance(torch.cholesky_inverse(factor), ok & factored, unread, globals_, nb)
+
+
+def _covariance(matrix: torch.Tensor, ok: torch.Tensor, unread: torch.Tensor, globals_, nb: int) -> GlobalCovariance:
+    """The :class:`GlobalCovariance` of ``matrix`` ``(*B, G, G)``: NaN where not ``ok`` ``(*B,)`` or not
+    finite, and for the ``unread`` ``(*B, G)`` globals an infinite variance without covariances."""
+    ok = ok & torch.isfinite(matrix).flatten(-2).all(-1)
     matrix = torch.where(ok[..., None, None], matrix, torch.full_like(matrix, float("nan")))
     pair = unread.unsqueeze(-1) | unread.unsqueeze(-2)
     matrix = torch.where(pair, torch.zeros_like(matrix), matrix)
@@ -184,8 +189,10 @@ def landmark_global_covariance(
     g = system.h_xx.globals_size
     unread = system.h_xx.corner.diagonal() <= 0
     found = system.globals_columns(*_holds(system, gauge))
-    nan = torch.full((g, g), float("nan"), dtype=system.g_x.dtype, device=system.g_x.device)
-    matrix = nan if found is None else found[0][-g:]
+    if found is None:
+        matrix = torch.full((g, g), float("nan"), dtype=system.g_x.dtype, device=system.g_x.device)
+    else:
+        matrix = found[0][found[0].shape[0] - g :]  # the globals' rows ([-g:] would take them all for g = 0)
     if found is not None and reference_jacobians is not None and g > 0:
         for term, jacobian in zip(landmark_terms, reference_jacobians):
             if jacobian.ndim != 3 or jacobian.shape[0] != len(term.landmark):
@@ -197,18 +204,7 @@ def landmark_global_covariance(
             per_row = jacobian.to(rows.dtype).mT @ rows  # (R, m, G)
             shared = per_row.new_zeros(inverse_depth.shape[0], *per_row.shape[1:]).index_add_(0, term.landmark, per_row)
             matrix = matrix + torch.einsum("lmi,lmj->ij", shared, shared)
-    ok = torch.tensor(found is not None, device=matrix.device) & torch.isfinite(matrix).all()
-    if not bool(ok):
-        matrix = nan
-    pair = unread.unsqueeze(-1) | unread.unsqueeze(-2)
-    matrix = torch.where(pair, torch.zeros_like(matrix), matrix) + torch.diag(torch.where(unread, torch.inf, 0.0).to(matrix.dtype))
-    return GlobalCovariance(
-        matrix=matrix,
-        names=[name for name, _ in globals_],
-        parameters=[p for _, p in globals_],
-        shapes=[p.shape for _, p in globals_],
-        ok=ok,
-    )
+    return _covariance(matrix, torch.tensor(found is not None, device=matrix.device), unread, globals_, 0)
 
 
 def _holds(system, gauge: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
@@ -226,40 +222,38 @@ def _holds(system, gauge: Sequence[int]) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _row_differences(objective, spline, globals_, inverse_depth, term, columns_x, columns_l, unread, d) -> torch.Tensor:
-    """``J_i Z`` ``(R, d, G)`` of a landmark term's rows: their central differences along each of the
-    globals' columns of the inverse (``columns_x`` ``(N, G)``, ``columns_l`` ``(L, G)``), scaled to
-    move that global by ``_DIFFERENCE_STEP`` of its standard deviation; zero for an unread global (``d``:
-    the rows' size, for when every global is). The parameters are restored."""
-    k, g = spline.num_knots, columns_x.shape[-1]
-    saved_b = spline.control_tangent.detach().clone()
-    saved_g = [p.detach().clone() for _, p in globals_]
-    saved_l = inverse_depth.detach().clone()
+    """``J_i Z`` ``(R, d, G)`` of a landmark term's rows: their differences along each of the globals'
+    columns of the inverse (``columns_x`` ``(N, G)``, ``columns_l`` ``(L, G)``), scaled to move that
+    global by ``_DIFFERENCE_STEP`` of its standard deviation; zero for an unread global (``d``: the rows'
+    size, for when every global is). Central, but one-sided for a row whose landmark one side would
+    move below an inverse depth of 0, where its residual is not valid (the solver holds landmarks near
+    infinity at 0). The parameters are restored."""
+    g = columns_x.shape[-1]
+    saved = _Unknowns.saved(spline, globals_, inverse_depth)
     rows = torch.arange(len(term.landmark), device=term.landmark.device)
+
+    def rows_at(step_x: torch.Tensor | None = None, step_l: torch.Tensor | None = None) -> torch.Tensor:
+        saved.restore(step_x, step_l)
+        with torch.no_grad():
+            return term.residual(objective, spline, spline, rows, inverse_depth[term.landmark])
+
     found = []
     try:
+        at_solution = rows_at()
         for j in range(g):
-            variance = float(columns_x[6 * k + j, j])
+            variance = float(columns_x[-g + j, j])
             if bool(unread[j]) or not variance > 0:
                 found.append(None)
                 continue
             step = _DIFFERENCE_STEP / variance**0.5
-            values = []
-            for sign in (step, -step):
-                with torch.no_grad():
-                    spline.control_tangent.copy_(saved_b + sign * columns_x[: 6 * k, j].reshape(k, 6).to(saved_b.dtype))
-                    offset = 6 * k
-                    for (_, p), old in zip(globals_, saved_g):
-                        p.copy_(old + sign * columns_x[offset : offset + p.numel(), j].reshape(p.shape).to(p.dtype))
-                        offset += p.numel()
-                    inverse_depth.copy_(saved_l + sign * columns_l[:, j].to(saved_l.dtype))
-                    values.append(term.residual(objective, spline, spline, rows, inverse_depth[term.landmark]))
-            found.append((values[0] - values[1]) / (2 * step))
+            move_x, move_l = step * columns_x[:, j], step * columns_l[:, j]
+            plus, minus = rows_at(move_x, move_l), rows_at(-move_x, -move_l)
+            below_minus = (saved.depth - move_l < 0)[term.landmark].unsqueeze(-1)
+            below_plus = (saved.depth + move_l < 0)[term.landmark].unsqueeze(-1)
+            one_sided = torch.where(below_minus, plus - at_solution, at_solution - minus) / step
+            found.append(torch.where(below_minus | below_plus, one_sided, (plus - minus) / (2 * step)))
     finally:
-        with torch.no_grad():
-            spline.control_tangent.copy_(saved_b)
-            for (_, p), old in zip(globals_, saved_g):
-                p.copy_(old)
-            inverse_depth.copy_(saved_l)
+        saved.restore()
     shape = next((f.shape for f in found if f is not None), (len(rows), d))
     return torch.stack([f if f is not None else columns_x.new_zeros(shape) for f in found], -1).to(columns_x.dtype)
 

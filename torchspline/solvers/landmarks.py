@@ -208,17 +208,20 @@ class _System:
         when it is not positive definite. For the solver's systems (by knot blocks) only."""
         self._plan_once()
         if self._plan is not None:
-            return _band_border.globals_columns(self._plan, self.h_xx, self.h_ll, self.coupling, hold_x, hold_l)
-        dense = self._dense_factor(hold_x, hold_l)
-        if dense is None:
+            columns_x = _band_border.globals_columns(self._plan, self.h_xx, self.h_ll, self.coupling, hold_x, hold_l)
+        else:
+            dense = self._dense_factor(hold_x, hold_l)
+            columns_x = None
+            if dense is not None:
+                n, g = dense[0].shape[0], self.h_xx.globals_size
+                unit = dense[0].new_zeros(n, g)
+                unit[n - g :] = torch.eye(g, dtype=unit.dtype, device=unit.device)
+                columns_x = torch.cholesky_solve(unit, dense[0])
+        if columns_x is None:
             return None
-        factor, h_ll = dense
-        n, g = factor.shape[0], self.h_xx.globals_size
-        unit = factor.new_zeros(n, g)
-        unit[n - g :] = torch.eye(g, dtype=factor.dtype, device=factor.device)
-        columns_x = torch.cholesky_solve(unit, factor)
-        columns_l = -torch.stack([self.coupling.matvec(column) for column in columns_x.unbind(-1)], -1) / h_ll.unsqueeze(-1)
-        return columns_x, columns_l
+        # The landmarks' rows from the x rows, as a step's (h_ll δρ + H_lx δx = 0 for these right sides).
+        products = torch.stack([self.coupling.matvec(column) for column in columns_x.unbind(-1)], -1)
+        return columns_x, -products / (self.h_ll + hold_l).unsqueeze(-1)
 
     def _damping(self, damping: float) -> tuple[torch.Tensor, torch.Tensor]:
         """The damping of both diagonals (Marquardt's scaling: directions nothing observes, unreached
@@ -242,6 +245,37 @@ class _System:
         reduced.diagonal().add_(damping_x)
         factor, info = torch.linalg.cholesky_ex(reduced)
         return None if int(info) != 0 else (factor, h_ll)
+
+
+@dataclass
+class _Unknowns:
+    """The control poses' tangent ``(K, 6)``, the globals and the inverse depths ``(L,)`` as saved
+    (:meth:`saved`), which :meth:`restore` sets them back to, plus increments where given."""
+
+    spline: SE3Spline | SplitSpline
+    globals_: list[tuple[str, nn.Parameter]]
+    inverse_depth: nn.Parameter
+    tangent: torch.Tensor
+    values: list[torch.Tensor]
+    depth: torch.Tensor
+
+    @classmethod
+    def saved(cls, spline, globals_, inverse_depth) -> _Unknowns:
+        values = [p.detach().clone() for _, p in globals_]
+        return cls(spline, globals_, inverse_depth, spline.control_tangent.detach().clone(), values, inverse_depth.detach().clone())
+
+    @torch.no_grad()
+    def restore(self, step_x: torch.Tensor | None = None, step_l: torch.Tensor | None = None) -> None:
+        """Set the unknowns to the saved values, plus ``step_x`` ``(N,)`` (the control poses' ``6 K``
+        entries, then the globals') and ``step_l`` ``(L,)`` where given."""
+        tangent = self.spline.control_tangent
+        k = tangent.shape[-2]
+        tangent.copy_(self.tangent if step_x is None else self.tangent + step_x[: 6 * k].reshape(k, 6).to(tangent.dtype))
+        offset = 6 * k
+        for (_, p), old in zip(self.globals_, self.values):
+            p.copy_(old if step_x is None else old + step_x[offset : offset + p.numel()].reshape(p.shape).to(p.dtype))
+            offset += p.numel()
+        self.inverse_depth.copy_(self.depth if step_l is None else self.depth + step_l.to(self.depth.dtype))
 
 
 def _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inverse_depth) -> _System:
@@ -420,7 +454,6 @@ def landmark_levenberg_marquardt(
     if inverse_depth.ndim != 1:
         raise ShapeError(f"inverse_depth must have shape (L,), got {tuple(inverse_depth.shape)}")
     globals_ = [(name, p) for name, p in _global_parameters(objective, spline) if p is not inverse_depth]
-    k = spline.num_knots
     result = SolverResult()
     current = _total_cost(objective, spline, terms, landmark_terms, inverse_depth)
     result.cost.append(current)
@@ -434,37 +467,26 @@ def landmark_levenberg_marquardt(
         # was dense: 0.94 GB each for 3 minutes at 0.1 s knots).
         system = None
         system = _linearise_landmarks(objective, spline, terms, landmark_terms, globals_, inverse_depth)
-        saved_b = spline.control_tangent.detach().clone()
-        saved_g = [p.detach().clone() for _, p in globals_]
-        saved_l = inverse_depth.detach().clone()
+        saved = _Unknowns.saved(spline, globals_, inverse_depth)
         accepted = False
         while not accepted:
             step = system.step(damping)
             trial = math.inf
             if step is not None:
-                step_x, step_l = step
+                saved.restore(*step)
                 with torch.no_grad():
-                    spline.control_tangent.copy_(saved_b + step_x[: 6 * k].reshape(k, 6).to(saved_b.dtype))
-                    offset = 6 * k
-                    for (_, p), old in zip(globals_, saved_g):
-                        p.copy_(old + step_x[offset : offset + p.numel()].reshape(p.shape).to(p.dtype))
-                        offset += p.numel()
                     # Projected onto rho >= 0 (in front of the reference camera): a landmark near infinity
                     # (far away, or seen while the rig only turned) had been stepped below 0 by noise,
                     # where its residuals are not valid and vanish, lowering the cost: it never came
                     # back (60 % of the landmarks 0.5-1 km away: 1889 of 8309 observations lost, ATE 5.2
                     # mm; projected, 12 and 3.6 mm; a pure rotation from the start 10.9 -> 3.5 mm).
-                    inverse_depth.copy_((saved_l + step_l.to(saved_l.dtype)).clamp_min(0.0))
+                    inverse_depth.clamp_(min=0.0)
                 trial = _total_cost(objective, spline, terms, landmark_terms, inverse_depth)
             if math.isfinite(trial) and trial <= current:
                 accepted = True
                 break
             result.rejected += 1
-            with torch.no_grad():
-                spline.control_tangent.copy_(saved_b)
-                for (_, p), old in zip(globals_, saved_g):
-                    p.copy_(old)
-                inverse_depth.copy_(saved_l)
+            saved.restore()
             damping *= 10
             if damping > 1e10:
                 result.reason = "no step decreases the cost (damping exhausted)"
