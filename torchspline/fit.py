@@ -25,6 +25,7 @@ from ._validation import check_shape
 from .basis import basis_polynomials, blending_rows
 from .errors import ShapeError, TimeRangeError, TorchsplineError
 from .lie import log_so3, pose_from_parts, right_jacobian_inverse_so3
+from .records import present_but_not_finite
 from .solvers.banded import (
     BlockBandedMatrix,
     SegmentBins,
@@ -222,11 +223,12 @@ def fit_pose_spline(
     t = _times_seconds(t, ("...", "M"), valid)
     # A NaN pose had ended the fit unconverged at a NaN RMS, or, seeding a knot, in a LinAlgError for the
     # whole batch.
-    bad = (valid & ~torch.isfinite(poses).flatten(-2).all(-1)).nonzero()
+    bad = present_but_not_finite(valid, poses.flatten(-2))
     if bad.numel():
         where = f"batch element {tuple(bad[0, :-1].tolist())}, sample {int(bad[0, -1])}" if batch else f"sample {int(bad[0, -1])}"
-        count = bad.shape[0]
-        raise TorchsplineError(f"expected finite poses wherever the mask keeps a sample, got {count} that are not (the first: {where})")
+        raise TorchsplineError(
+            f"expected finite poses wherever the mask keeps a sample, got {bad.shape[0]} that are not (the first: {where})"
+        )
     t, valid = t.expand(*batch, sizes["M"]), valid.expand(*batch, sizes["M"])
     count = valid.sum(-1)
     if bool((count == 0).any()):
