@@ -31,6 +31,7 @@ import yaml
 from .._validation import as_finite_float, rigid_transform_problem
 from ..camera import CameraModel, CameraModelError
 from ..imu import ImuConfigError, ImuNoise
+from ..lie import nearest_rotation
 from ._text import PathLike, display_name, read_text
 from .errors import CameraFileError, ImuConfigFileError, InputFileError, OutputFileError
 from .output import to_plain
@@ -161,10 +162,9 @@ def _transform(document: _Document, keys: tuple[str, ...], error: type[InputFile
     if problem is not None:
         raise error(document.name, f"{name} {problem}", line)
     if rigid_transform_problem(matrix) is not None:
-        # A hand-made file's few digits: the nearest rotation (Procrustes, by SVD), as orthonormal as
-        # CameraRig and ImuModel require theirs.
-        u, _, vh = torch.linalg.svd(matrix[:3, :3])
-        matrix[:3, :3] = u @ vh
+        # A hand-made file's few digits: the nearest rotation, as orthonormal as CameraRig and ImuModel
+        # require theirs.
+        matrix[:3, :3] = nearest_rotation(matrix[:3, :3])
     return matrix
 
 
