@@ -5,6 +5,7 @@ time handling and the parametrisation."""
 from __future__ import annotations
 
 import math
+from fractions import Fraction
 
 import pytest
 import torch
@@ -334,6 +335,21 @@ def test_time_range_at_epoch_start_times(cls, t0, dt):
         assert spline.evaluate(torch.tensor([t_ns]))[0].isfinite().all()
     with pytest.raises(TimeRangeError, match="ns is outside"):
         spline.evaluate(torch.tensor([stamp - round(1e-3 * dt * 1e9)]))
+
+
+@pytest.mark.parametrize("cls", CLASSES + [RdSpline])
+@pytest.mark.parametrize("dt", [1 / 30, 1 / 7, 0.0123456789])
+def test_the_nanosecond_nearest_either_end_is_in_range(cls, dt):
+    # An end t0 + n dt between two whole nanoseconds: its nearest stamp, half a nanosecond past it,
+    # was refused (66666667 ns for the end 2/30 s of 1/30 s knots from t0 = 0); two nanoseconds out are still refused.
+    for t0 in (0.0, 1 / 60):
+        spline = _make(cls, 5, dt, t0, 4)
+        start, end = (Fraction(t) * 1_000_000_000 for t in spline.time_range)
+        for stamp in (round(start), math.ceil(start), math.floor(end), round(end)):
+            assert spline.evaluate(torch.tensor([stamp]))[0].isfinite().all()
+        for stamp in (round(start) - 2, round(end) + 2):
+            with pytest.raises(TimeRangeError, match="ns is outside"):
+                spline.evaluate(torch.tensor([stamp]))
 
 
 def test_a_pose_spline_fitted_to_epoch_nanoseconds_evaluates_at_them():

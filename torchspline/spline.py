@@ -15,7 +15,8 @@ segment ``s = floor((t - t0) / dt)`` at ``u = (t - t0) / dt - s``, and segment `
 ``s … s + order - 1``. A spline of ``K`` control poses is valid on ``[t0, t0 + (K - order + 1) dt]``,
 the end included (evaluated in the last segment at ``u = 1``); times within 1e-9 knot intervals of
 either end count as the end, to absorb the rounding of ``t0 + n dt``. Times are float64 seconds, or
-int64 nanoseconds (then ``t0`` is rounded to whole nanoseconds and the difference is taken in integers).
+int64 nanoseconds (then ``t0`` is rounded to whole nanoseconds, the difference is taken in integers,
+and the whole nanosecond nearest either end counts as the end).
 
 Parametrisation. Each spline keeps a buffer of reference control poses and a parameter
 ``control_tangent`` of shape ``(..., K, 6)`` (``[upsilon, omega]``) holding left increments:
@@ -284,26 +285,34 @@ class _UniformSpline(nn.Module):
         if t.ndim == 0:
             raise ShapeError("t must have shape (M,) or (..., M), got a scalar; use t.reshape(1)")
         start, end = self.time_range
-        if t.dtype == torch.int64:
-            # t0's own value in whole nanoseconds, exactly: round(t0 * 1e9) rounded it once more to a
-            # multiple of 256 ns at an epoch's 1.4e9 s.
-            x = (t - round(Fraction(self.t0) * 1_000_000_000)).to(torch.float64) / (self.dt * 1e9)
-            unit = "ns"
-        elif t.dtype == torch.float64:
-            x = (t - self.t0) / self.dt
-            unit = "s"
-        else:
-            raise ShapeError(f"t must be float64 seconds or int64 nanoseconds, got dtype {t.dtype}")
         # Slack for rounding: a billionth of a knot interval, and a few ulps of the times themselves, in
         # knots (t0 + n dt minus t0 is off by an ulp of t0, not of n dt: at an epoch's 1.4e9 s, 0.1 s
         # knots, the documented end came out 4.8e-7 knots past it and was refused; a float t0 misses an
         # int64 stamp by up to 120 ns).
         slack = 1e-9 + 4.0 * _EPSILON * max(abs(start), abs(end)) / self.dt
+        below = above = slack
+        if t.dtype == torch.int64:
+            # t0's own value in whole nanoseconds, exactly: round(t0 * 1e9) rounded it once more to a
+            # multiple of 256 ns at an epoch's 1.4e9 s.
+            exact = Fraction(self.t0) * 1_000_000_000
+            origin = round(exact)
+            x = (t - origin).to(torch.float64) / (self.dt * 1e9)
+            unit = "ns"
+            # The whole nanosecond nearest either end is in range: the stamp within half a nanosecond of
+            # it, measured from the exact t0, not from the rounded origin. An end t0 + n dt between two
+            # nanoseconds had been refused its nearest stamp (66666667 ns for 2/30 s, 1/30 s knots).
+            offset = float(exact - origin)
+            below, above = slack + (0.5 - offset) / (self.dt * 1e9), slack + (0.5 + offset) / (self.dt * 1e9)
+        elif t.dtype == torch.float64:
+            x = (t - self.t0) / self.dt
+            unit = "s"
+        else:
+            raise ShapeError(f"t must be float64 seconds or int64 nanoseconds, got dtype {t.dtype}")
         if self._sequence_segments is None:
             upper: torch.Tensor | int = self.num_segments
         else:  # (*B, 1) against t (*Bt, M), the batch dims aligned from the right as in evaluation
             upper = self._sequence_segments.to(x.device).unsqueeze(-1)
-        outside = ~((x >= -slack) & (x <= upper + slack))  # NaN counts as outside
+        outside = ~((x >= -below) & (x <= upper + above))  # NaN counts as outside
         if self._out_of_range is not None:
             self._flag_sequences(outside)
             return x.nan_to_num(0.0).clamp(0.0, float(self.num_segments))
