@@ -179,6 +179,14 @@ def test_fit_rejects_bad_input():
         fit_pose_spline(t.tolist(), torch.eye(4, dtype=F64).repeat(10, 1, 1), dt=0.1)
     with pytest.raises(ValueError, match="float64 seconds or int64 nanoseconds"):
         fit_pose_spline(t.float(), torch.eye(4, dtype=F64).repeat(10, 1, 1), dt=0.1)
+    # dt = 0 had raised ZeroDivisionError, a NaN dt math.ceil's ValueError, and no samples torch's RuntimeError.
+    for dt in (0, -0.1, math.nan):
+        with pytest.raises(ShapeError, match="dt must be a positive number of seconds"):
+            fit_pose_spline(t, torch.eye(4, dtype=F64).repeat(10, 1, 1), dt=dt)
+        with pytest.raises(ShapeError, match="dt must be a positive number of seconds"):
+            fit_rd_spline(t, torch.zeros(10, 2, dtype=F64), dt=dt)
+    with pytest.raises(ShapeError, match=r"t must have shape \(M,\) and M >= 1, got \(0,\)"):
+        fit_rd_spline(t[:0], torch.zeros(0, 2, dtype=F64), dt=0.1)
 
 
 def test_a_batch_element_whose_steps_are_rejected_fits_as_it_would_alone():

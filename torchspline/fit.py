@@ -21,7 +21,7 @@ import torch
 
 from . import _kernels
 from ._rowwise import rowwise_jacobian
-from ._validation import check_shape
+from ._validation import check_positive, check_shape
 from .basis import basis_polynomials, blending_rows
 from .errors import ShapeError, TimeRangeError, TorchsplineError
 from .lie import log_so3, pose_from_parts, right_jacobian_inverse_so3
@@ -78,6 +78,8 @@ def _times_seconds(t: torch.Tensor, dims: tuple[str, ...], valid: torch.Tensor |
 
 
 def _knot_layout(t: torch.Tensor, dt: float, t0: float | None, num_knots: int | None, order: int) -> tuple[float, int]:
+    # Checked before dividing by it: dt = 0 had raised ZeroDivisionError, a NaN ValueError from math.ceil.
+    dt = check_positive(dt, "dt", " of seconds", ShapeError)
     start = float(t.min()) if t0 is None else float(t0)
     if num_knots is None:
         span = (float(t.max()) - start) / dt
@@ -195,7 +197,7 @@ def fit_pose_spline(
         The fitted spline (its ``control_tangent`` zero) and a :class:`PoseFitReport`.
 
     Raises:
-        ShapeError: bad shapes or dtypes, or a batch element without samples.
+        ShapeError: bad shapes or dtypes, a ``dt`` that is not a positive number, or a batch element without samples.
         TimeRangeError: samples outside the spline given by ``t0`` and ``num_knots``.
         TorchsplineError: a pose that is not finite at a sample the mask keeps.
 
@@ -349,6 +351,9 @@ def fit_rd_spline(
     Returns:
         The fitted :class:`~torchspline.RdSpline`.
 
+    Raises:
+        ShapeError: bad shapes or dtypes, no samples, or a ``dt`` that is not a positive number.
+
     Example:
         >>> t = torch.linspace(0, 2, 40, dtype=torch.float64)
         >>> spline = fit_rd_spline(t, torch.stack([t**3, 1 - t], -1), dt=0.5)
@@ -356,6 +361,7 @@ def fit_rd_spline(
         True
     """
     t = _times_seconds(t, ("M",))
+    check_shape(t, "t", ("M",), minimum={"M": 1}, floating=False)  # no samples had raised torch's RuntimeError from t.min()
     sizes = check_shape(values, "values", ("...", "M", "D"))
     if sizes["M"] != t.shape[0]:
         raise ShapeError(f"values must have shape (..., M, D) with M = {t.shape[0]} (the length of t), got {tuple(values.shape)}")
