@@ -233,6 +233,19 @@ def test_rd_fit_reproduces_polynomials_of_its_degree(order):
     assert torch.allclose(got[..., : exact.shape[-1]], exact, atol=1e-7)
 
 
+def test_a_float32_rd_fit_with_undetermined_control_points_factorises():
+    # Samples only at the knots of a cubic spline leave two directions undetermined: with the ridge of
+    # 1e-12, below float32's rounding, 6 of these 18 float32 fits failed their factorisation (LinAlgError).
+    for stop, count, dt in [(1, 11, 0.1), (2, 21, 0.1), (1, 21, 0.05), (3, 31, 0.1), (1, 6, 0.2), (1, 101, 0.01)]:
+        t = torch.linspace(0, stop, count, dtype=F64)
+        noise = torch.randn(count, 3, generator=torch.Generator().manual_seed(count), dtype=F64)
+        for values in (torch.stack([t**3, t.sin()], -1), torch.stack([t.cos(), t], -1), noise):
+            for dtype in (F64, torch.float32):
+                spline = fit_rd_spline(t, values.to(dtype), dt=dt)
+                assert spline.num_knots == count + 2 and spline.control_points.dtype == dtype
+                assert (spline.evaluate(t).value.double() - values).abs().max() < (1e-10 if dtype == F64 else 1e-5)
+
+
 # (blocks, band width, blocks per dense step): one group, several with a partial last one, a group
 # smaller than the band (raised to W - 1), a band narrower than the group.
 @pytest.mark.parametrize(("k", "w", "group"), [(11, 4, 8), (5, 4, 8), (37, 4, 8), (21, 6, 2), (10, 2, 3)])

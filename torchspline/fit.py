@@ -345,8 +345,9 @@ def fit_rd_spline(
         num_knots: number of control points (default: just enough to cover the last sample).
         order: spline order.
         ridge: damping relative to the largest diagonal entry that keeps the factorisation finite
-            where samples barely reach a control point; iterative refinement removes its bias wherever
-            the data determine the control points, and unreached control points stay at zero.
+            where samples barely reach a control point (at least 64 of the dtype's epsilons, 7.6e-6 in
+            float32); iterative refinement removes its bias wherever the data determine the control
+            points, and unreached control points stay at zero.
 
     Returns:
         The fitted :class:`~torchspline.RdSpline`.
@@ -380,6 +381,9 @@ def fit_rd_spline(
     contributions = weights.unsqueeze(-1) * values.unsqueeze(-2)  # (..., M, N, D)
     rhs.index_add_(-2, index.flatten(), contributions.flatten(-3, -2))
     damped = BlockBandedMatrix(normal.band.clone())
+    # At least 64 of the dtype's epsilons: float32's rounding outweighs 1e-12, and a float32 fit whose
+    # samples leave some control points undetermined (11 samples, 13 knots) failed its factorisation.
+    ridge = max(ridge, 64 * torch.finfo(values.dtype).eps)
     damped.add_diagonal(ridge * normal.diagonal().amax().clamp_min(1e-12))
     factor = block_banded_cholesky(damped)
     solution = block_banded_solve(factor, rhs)
