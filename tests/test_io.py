@@ -436,6 +436,14 @@ def test_camchain_entry_extras_round_trip(tmp_path):
     assert list(again.raw)[:5] == ["camera_model", "intrinsics", "distortion_model", "distortion_coeffs", "resolution"]
 
 
+def test_a_negative_line_delay_is_read_back(tmp_path):
+    # calibrate --rolling-shutter writes the line delay it fits, of either sign (EuRoC imu_april's global
+    # shutter: -2.57e-7 s/row); the reader had refused it, so that fuse --camera could not take the output.
+    entry = read_camchain_entry(write(tmp_path, "camchain.yaml", camchain_with(line_delay=-2.571407096138409e-07)))
+    assert entry.line_delay == -2.571407096138409e-07
+    CameraRig(entry.camera, torch.eye(4, dtype=F64), line_delay=entry.line_delay)
+
+
 def test_a_hand_made_transform_is_read_as_the_nearest_rotation(tmp_path):
     # Four digits per entry pass the reader's 1e-3, but not the 1e-6 that CameraRig requires of its
     # T_cam_imu: the reader gives the nearest rotation, so that the rig takes what it read.
@@ -488,7 +496,7 @@ def test_camchain_entry_without_extras(tmp_path):
         (CAMCHAIN + "  T_cam_imu: [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n", 7, CameraFileError, ["rotation block"]),
         (CAMCHAIN + "  T_cam_imu: [[-1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n", 7, CameraFileError, ["determinant"]),
         (CAMCHAIN + "  T_cam_imu: [[1, 0, 0, .nan], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n", 7, CameraFileError, ["finite"]),
-        (CAMCHAIN + "  line_delay: -1.0e-5\n", 7, CameraFileError, ["line_delay must be a finite non-negative number"]),
+        (CAMCHAIN + "  line_delay: fast\n", 7, CameraFileError, ["line_delay must be a finite number"]),
         (CAMCHAIN + "  timeshift_cam_imu: soon\n", 7, CameraFileError, ["timeshift_cam_imu must be a finite number"]),
         (CAMCHAIN.replace("458.654", "1" + "0" * 400), 3, CameraFileError, ["intrinsics must be a list of 4 numbers", "finite"]),
         (CAMCHAIN + "  timeshift_cam_imu: 1" + "0" * 400 + "\n", 7, CameraFileError, ["timeshift_cam_imu must be a finite number"]),

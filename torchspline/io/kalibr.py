@@ -269,14 +269,14 @@ class CamchainEntry:
         return entry
 
 
-def _seconds(document: _Document, camera: str, key: str, *, non_negative: bool) -> float | None:
+def _seconds(document: _Document, camera: str, key: str) -> float | None:
     entry = document.data[camera]
     if key not in entry:
         return None
     value = entry[key]
-    if not _is_number(value) or (non_negative and value < 0):
-        kind = "a finite non-negative" if non_negative else "a finite"
-        raise CameraFileError(document.name, f"{camera}: {key} must be {kind} number of seconds, got {value!r}", document.line(camera, key))
+    if not _is_number(value):
+        line = document.line(camera, key)
+        raise CameraFileError(document.name, f"{camera}: {key} must be a finite number of seconds, got {value!r}", line)
     return float(value)
 
 
@@ -296,7 +296,7 @@ def read_camchain_entry(path: PathLike, camera: str = "cam0", *, dtype: torch.dt
         CameraFileError: (an :class:`InputFileError` and a :class:`~torchspline.CameraModelError`) an entry
             :meth:`~torchspline.CameraModel.from_kalibr` rejects (missing keys, a camera model other than
             pinhole, an unknown distortion model, wrong counts or values), or a bad ``T_cam_imu`` (as in
-            :func:`read_transform`), ``timeshift_cam_imu`` or ``line_delay`` (negative); with the line of the
+            :func:`read_transform`), ``timeshift_cam_imu`` or ``line_delay`` (not a finite number); with the line of the
             offending key, or of the entry.
 
     Example:
@@ -323,8 +323,10 @@ def read_camchain_entry(path: PathLike, camera: str = "cam0", *, dtype: torch.dt
     return CamchainEntry(
         camera=model,
         T_cam_imu=T_cam_imu,
-        timeshift_cam_imu=_seconds(document, camera, "timeshift_cam_imu", non_negative=False),
-        line_delay=_seconds(document, camera, "line_delay", non_negative=True),
+        timeshift_cam_imu=_seconds(document, camera, "timeshift_cam_imu"),
+        # Of either sign: calibrate --rolling-shutter writes what it fits (EuRoC's global shutter, -2.6e-7
+        # s/row), and a sensor read out from the bottom row up has a negative one.
+        line_delay=_seconds(document, camera, "line_delay"),
         raw=copy.deepcopy(entry),
     )
 
