@@ -758,3 +758,20 @@ def test_an_offset_of_a_third_of_the_recording_is_refused_naming_it(offset_s):
     assert estimate_time_offset(t, signal(t), t, signal(t - offset_s), max_offset_s=5.0, resolution_s=1e-3) == pytest.approx(
         offset_s, abs=1e-3
     )
+
+
+def test_imu_samples_where_the_target_is_out_of_view_are_left_out_of_the_start():
+    # No frames from 4 to 16 s of a 20 s recording: the camera spline there is held by no pose, and the
+    # gyroscope and accelerometer had been compared with it (the start refused: the search's edge). Now
+    # only the samples near frames count: a rough start (75 ms, 4.6 deg) that the joint solve refines
+    # (6.8 ms, 0.06 deg against the true 7 ms). Shorter stretches of frames still fail.
+    from torchspline.sim import camera_imu_scenario
+
+    s = camera_imu_scenario(duration_s=20.0, seed=0, rolling_shutter=False)
+    seen = (s.observations.t_cam_s < 4.0) | (s.observations.t_cam_s > 16.0)
+    imu = s.imu_data
+    init = initialise_camera_imu(s.observations.select(seen), s.rig.camera, imu.t_s, imu.gyroscope, imu.accelerometer, knot_spacing_s=0.4)
+    assert init.timeshift_cam_imu == pytest.approx(0.007, abs=0.1)
+    rotation_error = log_so3(init.T_cam_imu[:3, :3].mT @ s.rig.T_cam_imu().detach()[:3, :3]).norm()
+    assert float(rotation_error) < math.radians(6.0)
+    assert float(init.gravity_world.norm()) == pytest.approx(9.80665, rel=0.05)

@@ -510,8 +510,18 @@ def initialise_camera_imu(
         )
     t_cam = observations.t_cam_s[ok]
     camera_spline, camera_fit = fit_pose_spline(t_cam, inverse_se3(cam_target[ok]), knot_spacing_s, tolerance=START_TOLERANCE)
+    max_offset_s = check_positive(max_offset_s, "max_offset_s", " of seconds", InitialisationError)
+    # Where the target was out of view no pose holds the spline: IMU samples there compared the gyroscope
+    # with a made-up rotation (a simulated 20 s recording without frames from 4 to 16 s failed its start,
+    # the offset 80 ms off; EuRoC imu_april without 30 s of frames: gravity 6.06 m/s^2). At any offset
+    # searched, then within a knot interval of a frame at the offset found.
+    near = _near_frames(t_imu_s, t_cam, max_offset_s + knot_spacing_s)
     imu_start = initialise_imu_on_trajectory(
-        camera_spline, t_imu_s, gyroscope, accelerometer, knot_spacing_s=knot_spacing_s, max_offset_s=max_offset_s
+        camera_spline, t_imu_s[near], gyroscope[near], accelerometer[near], knot_spacing_s=knot_spacing_s, max_offset_s=max_offset_s
+    )
+    near = _near_frames(t_imu_s - imu_start.timeshift_body_imu, t_cam, knot_spacing_s)
+    imu_start = _imu_at_offset(
+        camera_spline, t_imu_s[near], gyroscope[near], accelerometer[near], imu_start.timeshift_body_imu, knot_spacing_s
     )
     timeshift, R_cam_imu = imu_start.timeshift_body_imu, imu_start.R_body_imu
     T_cam_imu = pose_from_parts(R_cam_imu, torch.zeros(3, dtype=R_cam_imu.dtype, device=R_cam_imu.device))
@@ -528,3 +538,10 @@ def initialise_camera_imu(
         pnp_ok=ok,
         pnp_rms_px=rms_px,
     )
+
+
+def _near_frames(t_s: torch.Tensor, t_frames_s: torch.Tensor, within_s: float) -> torch.Tensor:
+    """Which times ``t_s`` ``(M,)`` lie within ``within_s`` of one of the increasing ``t_frames_s`` ``(F,)``."""
+    right = torch.searchsorted(t_frames_s, t_s).clamp(1, t_frames_s.shape[0] - 1)
+    distance = torch.minimum((t_s - t_frames_s[right - 1]).abs(), (t_frames_s[right] - t_s).abs())
+    return distance <= within_s

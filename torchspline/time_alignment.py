@@ -371,12 +371,20 @@ def _search_offsets(
 # Clock offset
 
 
+# A gap between samples over this many times their median spacing is left out of the correlation rather
+# than bridged by a line: the IMU samples of initialise_camera_imu have one wherever the target was out of
+# view, and a 12 s one bridged had moved a simulated 20 s recording's offset by 80 ms (a failed start).
+_GAP_SPACINGS = 10.0
+
+
 def _resample(t: torch.Tensor, values: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Linear interpolation of ``values`` ``(M, C)`` sampled at increasing ``t`` ``(M,)`` on ``grid``
-    ``(...)``; zero outside ``[t[0], t[-1]]``. Returns the values ``(..., C)`` and the inside mask ``(...)``."""
-    inside = (grid >= t[0]) & (grid <= t[-1])
+    ``(...)``; zero outside ``[t[0], t[-1]]`` and inside gaps of the samples over :data:`_GAP_SPACINGS`
+    times their median spacing. Returns the values ``(..., C)`` and the inside mask ``(...)``."""
     right = torch.searchsorted(t, grid).clamp(1, t.shape[0] - 1)
     left = right - 1
+    spacing = t.diff()
+    inside = (grid >= t[0]) & (grid <= t[-1]) & (spacing[left] <= _GAP_SPACINGS * spacing.median())
     weight = ((grid - t[left]) / (t[right] - t[left])).clamp(0.0, 1.0).unsqueeze(-1)
     resampled = values[left] + weight * (values[right] - values[left])
     return torch.where(inside.unsqueeze(-1), resampled, torch.zeros_like(resampled)), inside
