@@ -87,7 +87,7 @@ def terms_for(problem, phi: torch.Tensor):
         return torch.cat([position * phi[..., None, 0:1].exp(), rotation * phi[..., None, 1:2].exp()], -1)
 
     def imu_term(obj, trajectory):
-        gyroscope = d["gyroscope"] + phi[..., None, 4:5] * GYRO_DIRECTION
+        gyroscope = d["gyroscope"] + phi[..., None, 4:5] * GYRO_DIRECTION.to(phi.dtype)
         r_gyroscope, r_accelerometer = obj.imu.residuals(trajectory, d["t_imu"], gyroscope, d["accelerometer"])
         return torch.cat([r_gyroscope * phi[..., None, 2:3].exp(), r_accelerometer * phi[..., None, 3:4].exp()], -1)
 
@@ -404,3 +404,31 @@ def test_a_sequence_whose_times_leave_its_spline_is_cut_not_the_batch(problem):
     with pytest.warns(ImplicitGradientWarning, match=r"sequences \[1\] have no positive definite.*times outside their spline"):
         (batched,) = torch.autograd.grad(call_with_parameters(objective, result.parameters, first), phis)
     assert bool(batched[1].eq(0).all()) and bool(batched[0].abs().max() > 0)
+
+
+@pytest.mark.parametrize("hessian", ["exact", "gauss-newton"])
+def test_float32_problem_whose_time_shift_is_float64_has_the_float64_gradient(problem, hessian):
+    # ImuModel keeps its time shift in float64 (time never in float32), the rest of a float32 problem is
+    # float32: the implicit solve had concatenated the globals' incoming gradients into a float64 vector
+    # and failed in cholesky_solve ("Expected b and A to have the same dtype"). Measured after the fix:
+    # the float32 gradient within 0.7 % of the float64 one in every entry.
+    scenario, spline, d = problem
+
+    def gradient(dtype):
+        objective = make_objective(problem)
+        objective.trajectory = type(spline)(spline.reference_poses.to(dtype), spline.dt, spline.t0, spline.order)
+        objective.imu.to(dtype)  # every float tensor, then the time shift back to float64
+        objective.imu.timeshift.data = objective.imu.timeshift.data.to(F64)
+        assert objective.imu.body_imu_tangent.dtype == dtype and objective.imu.timeshift.dtype == F64
+        data = {key: value.to(dtype) if key in ("poses", "gyroscope", "accelerometer") else value for key, value in d.items()}
+        phi = PHI.to(dtype).requires_grad_(True)
+        terms = terms_for((scenario, spline, data), phi)
+        result = levenberg_marquardt(
+            objective, objective.trajectory, terms, max_iterations=60, tolerance=1e-15, differentiable=True, hessian=hessian
+        )
+        (found,) = torch.autograd.grad(loss(objective, result.parameters), phi)
+        assert found.dtype == dtype
+        return found.to(F64)
+
+    single, double = gradient(torch.float32), gradient(F64)
+    assert torch.allclose(single, double, rtol=2e-2, atol=2e-4), (single, double)

@@ -115,7 +115,9 @@ def _batch_dot(a: Sequence[torch.Tensor], b: Sequence[torch.Tensor], nb: int) ->
 
 
 def _scaled(vectors: Sequence[torch.Tensor], scale: torch.Tensor, nb: int) -> list[torch.Tensor]:
-    return [v * scale.reshape(tuple(scale.shape) + (1,) * (v.ndim - nb)) for v in vectors]
+    # Each vector keeps its unknown's dtype (a float32 problem's float64 time shift; a promoted vector
+    # would not match its gradient in the Hessian-vector products).
+    return [v * scale.to(v.dtype).reshape(tuple(scale.shape) + (1,) * (v.ndim - nb)) for v in vectors]
 
 
 class _GaussNewtonSolve:
@@ -125,6 +127,7 @@ class _GaussNewtonSolve:
         band, border, corner, _, _, sizes = _linearise(objective, spline, terms, globals_)
         self.nb = len(spline.batch_shape)
         self.shapes = [p.shape for _, p in globals_]
+        self.dtypes = [p.dtype for _, p in globals_]
         self.sizes = sizes
         self.diag_b, self.diag_g = marquardt_diagonal(band, corner)
         self.band, self.corner = damped_system(band, corner, self.diag_b, self.diag_g, ridge)
@@ -137,15 +140,16 @@ class _GaussNewtonSolve:
         self.usable = bordered_solve_ex(self.band, border, self.corner, zero_b, zero_b.new_zeros(*batch, sum(sizes)))[2]
 
     def flat_globals(self, vectors: Sequence[torch.Tensor]) -> torch.Tensor:
-        batch = vectors[0].shape[: self.nb]
+        batch, dtype = vectors[0].shape[: self.nb], self.band.band.dtype
         if len(vectors) == 1:
-            return vectors[0].new_zeros(*batch, 0)
-        return torch.cat([v.reshape(*batch, -1) for v in vectors[1:]], -1)
+            return vectors[0].new_zeros(*batch, 0, dtype=dtype)
+        # In the system's dtype (the spline's): a float32 problem's time shift is float64.
+        return torch.cat([v.reshape(*batch, -1).to(dtype) for v in vectors[1:]], -1)
 
     def split_globals(self, flat: torch.Tensor) -> list[torch.Tensor]:
         out, offset = [], 0
-        for shape, n in zip(self.shapes, self.sizes):
-            out.append(flat[..., offset : offset + n].reshape(shape))
+        for shape, dtype, n in zip(self.shapes, self.dtypes, self.sizes):
+            out.append(flat[..., offset : offset + n].reshape(shape).to(dtype))
             offset += n
         return out
 
