@@ -419,12 +419,15 @@ def test_cli_mocap_bad_input(files, tmp_path, capsys):
     assert main(["mocap", "--imu", str(imu_a), "--poses", str(broken), "--imu-config", str(config), "--output", str(out)]) == 2
     err = capsys.readouterr().err
     assert "broken.txt" in err and "line 2" in err
-    # A device this machine does not have (this CPU build has no CUDA), and one torch does not know.
-    for device in ([] if torch.cuda.is_available() else ["cuda"]) + ["banana"]:
+    # A device this machine does not have (this CPU build has no CUDA), and one torch does not know; meta
+    # (no data: Tensor.item() had ended in a traceback), and mps off a Mac (a page of dispatcher text).
+    absent = ([] if torch.cuda.is_available() else ["cuda"]) + ([] if torch.backends.mps.is_available() else ["mps"])
+    for device in absent + ["banana", "meta"]:
         command = ["mocap", "--imu", str(imu_a), "--poses", str(poses_a), "--imu-config", str(config), "--output", str(out)]
         assert main([*command, "--device", device]) == 2
         err = capsys.readouterr().err
         assert f"--device {device}: expected a device this machine has" in err and "Traceback" not in err
+        assert len(err.strip().splitlines()) == 1, err
     assert out.read_text() == "keep me\n"
 
 

@@ -241,8 +241,13 @@ def _device(name: str) -> torch.device:
     try:
         device = torch.device(name)
         torch.empty(0, device=device)
-    except (RuntimeError, AssertionError) as error:  # torch raises AssertionError for CUDA in a CPU build
-        raise ValueError(f"--device {name}: expected a device this machine has (cpu, or cuda where a GPU is), got: {error}") from None
+        if device.type == "meta":  # no data: the fit reads its values (Tensor.item() raised a traceback)
+            raise RuntimeError("meta tensors hold no data")
+    # torch raises AssertionError for CUDA in a CPU build, ModuleNotFoundError for hpu, a page of
+    # dispatcher text for mps: the message's first line only.
+    except (RuntimeError, AssertionError, ImportError, AttributeError) as error:
+        reason = (str(error).strip().splitlines() or [type(error).__name__])[0]
+        raise ValueError(f"--device {name}: expected a device this machine has (cpu, or cuda where a GPU is), got: {reason}") from None
     return device
 
 
