@@ -388,3 +388,16 @@ def test_block_banded_matvec_ignores_blocks_past_the_last_row(k, w):
     matrix = BlockBandedMatrix(torch.randn(k, w, 2, 2, generator=gen, dtype=F64))
     x = torch.randn(k, 2, generator=gen, dtype=F64)
     assert torch.allclose(matrix.matvec(x).flatten(), matrix.to_dense() @ x.flatten(), atol=1e-12)
+
+
+def test_knots_in_a_gap_of_the_samples_start_on_the_geodesic_between_its_ends():
+    # A body turning at 1 rad/s about z, sampled at 100 Hz but for a 1 s dropout: the knots no sample
+    # pins down had started at the nearest sample's pose, a step mid-gap that the fit kept as a spike
+    # of angular velocity (measured 15.1 rad/s), now 1.00 rad/s; the samples' fit is unchanged.
+    t = torch.arange(0.0, 3.0, 0.01, dtype=torch.float64)
+    t = t[(t < 1.0) | (t > 2.0)]
+    poses = exp_se3(torch.stack([t, 0 * t, 0 * t, 0 * t, 0 * t, t], -1))
+    spline, report = fit_pose_spline(t, poses, dt=0.05)
+    gap = torch.linspace(1.0, 2.0, 101, dtype=torch.float64)
+    speed = spline.evaluate(gap, derivatives=1).angular_velocity_body.norm(dim=-1)
+    assert float(speed.max()) < 1.1 and float(report.rms_rotation) < 1e-6, float(speed.max())

@@ -487,3 +487,14 @@ def test_native_pose_rows_equal_the_torch_code(error, monkeypatch):
     assert bool(((rotation.norm(dim=-1) - angle).abs()[weight[..., 3:].amin(-1) > 0] < 1e-9).all())
     with pytest.raises(ValueError, match="expected a tensor of shape"):
         _native.pose_residuals(pose[:, :-1], measured, weight, sigmas, True)
+
+
+def test_a_three_second_dropout_of_the_poses_is_calibrated_through():
+    # Markers occluded for 3 s of 10: the pose spline's knots in the gap had started at the nearest pose
+    # (a step mid-gap, a 9 rad/s spike of angular velocity), and the IMU initialisation refused the
+    # sequence ("the magnitudes correlate poorly"); now 0.006 deg, 1.4 mm and 0.14 ms from the truth.
+    scenario = mocap_scenario(duration_s=10.0, seed=2)
+    keep = (scenario.t_poses_s < 3.0) | (scenario.t_poses_s > 6.0)
+    sequence = MocapSequence(scenario.imu_data, scenario.t_poses_s[keep], scenario.T_world_body[keep])
+    (result,) = calibrate_imu_to_mocap([sequence], scenario.imu.noise)
+    check_against_truth(result, scenario)

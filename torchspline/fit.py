@@ -24,7 +24,7 @@ from ._rowwise import rowwise_jacobian
 from ._validation import check_positive, check_shape
 from .basis import basis_polynomials, blending_rows
 from .errors import ShapeError, TimeRangeError, TorchsplineError
-from .lie import log_so3, pose_from_parts, right_jacobian_inverse_so3
+from .lie import exp_so3, log_so3, pose_from_parts, right_jacobian_inverse_so3
 from .records import present_but_not_finite
 from .solvers.banded import (
     BlockBandedMatrix,
@@ -103,7 +103,19 @@ def _initial_references(
     gap_right = sorted_t.gather(-1, right.clamp_max(t.shape[-1] - 1)) - centres
     nearest = torch.where((gap_left.abs() <= gap_right.abs()) | (count == 1), left, right)
     index = order_idx.gather(-1, nearest)
-    return poses.gather(-3, index[..., None, None].expand(*index.shape, 4, 4))
+    start = poses.gather(-3, index[..., None, None].expand(*index.shape, 4, 4))
+    # Between two samples more than a knot interval apart (a mocap dropout), the knots that no sample
+    # pins down keep their start: interpolated along the geodesic between the two, not a step from one
+    # to the other mid-gap, which had left a spike of angular velocity there (9 rad/s in a 3 s gap of
+    # a body turning at 1.6 rad/s at most) that the IMU initialisation then correlated against.
+    within = (gap_left > 0) & (gap_right > 0) & (gap_left + gap_right > dt) & (count > 1)
+    fraction = (gap_left / (gap_left + gap_right).clamp_min(1e-300)).clamp(0.0, 1.0).to(poses.dtype)
+    pose_left = poses.gather(-3, order_idx.gather(-1, left)[..., None, None].expand(*left.shape, 4, 4))
+    pose_right = poses.gather(-3, order_idx.gather(-1, right)[..., None, None].expand(*right.shape, 4, 4))
+    turn = log_so3(pose_left[..., :3, :3].mT @ pose_right[..., :3, :3]) * fraction.unsqueeze(-1)
+    rotation = pose_left[..., :3, :3] @ exp_so3(turn)
+    position = pose_left[..., :3, 3] + fraction.unsqueeze(-1) * (pose_right[..., :3, 3] - pose_left[..., :3, 3])
+    return torch.where(within[..., None, None], pose_from_parts(rotation, position), start)
 
 
 def _pose_residuals(
