@@ -272,6 +272,11 @@ def test_mocap_rejects_bad_arguments(scenarios):
         calibrate_imu_to_mocap([], scenarios[0].imu.noise)
     with pytest.raises(ValueError, match="knot_spacing_s must be a positive"):
         calibrate_imu_to_mocap([sequence], scenarios[0].imu.noise, knot_spacing_s=0.0)
+    # Refused before the initialisation: these had raised AttributeError (the noise after it).
+    with pytest.raises(ValueError, match="noise must be an ImuNoise .*got dict"):
+        calibrate_imu_to_mocap([sequence], {"update_rate": 200.0})
+    with pytest.raises(ValueError, match="must be MocapSequence records, got tuple at position 1"):
+        calibrate_imu_to_mocap([sequence, (sequence.imu, sequence.t_poses_s, sequence.T_world_body)], scenarios[0].imu.noise)
     # A negative gravity magnitude was fitted and called converged (a time shift of -19.7 ms for 7.9,
     # T_body_imu 2.3 deg off); noise_rounds = -1 raised an IndexError after the initialisation.
     bad = [

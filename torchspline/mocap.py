@@ -450,13 +450,20 @@ def calibrate_imu_to_mocap(
         A list of :class:`MocapCalibration`.
 
     Raises:
-        ValueError: no sequences, a non-positive knot spacing or sigma, ``sequence_numbers`` of another
-            length, or a non-finite pose or present IMU sample (naming the sequence and the row).
+        ValueError: no sequences, an entry that is not a :class:`~torchspline.MocapSequence`, ``noise`` not
+            an :class:`~torchspline.ImuNoise`, a non-positive knot spacing or sigma, ``sequence_numbers`` of
+            another length, or a non-finite pose or present IMU sample (naming the sequence and the row).
         InitialisationError: a sequence too short, without IMU samples inside its poses' time span, or
             with motion that does not excite the rotation axes (naming the sequence).
     """
     if not sequences:
         raise ValueError("expected at least one mocap sequence, got none")
+    # Before any work: a dict read from imu.yaml had failed with an AttributeError after the initialisation.
+    if not isinstance(noise, ImuNoise):
+        raise TorchsplineError(f"noise must be an ImuNoise (ImuNoise.from_kalibr for an imu.yaml mapping), got {type(noise).__name__}")
+    for index, sequence in enumerate(sequences):
+        if not isinstance(sequence, MocapSequence):
+            raise TorchsplineError(f"sequences must be MocapSequence records, got {type(sequence).__name__} at position {index}")
     numbers = list(range(len(sequences))) if sequence_numbers is None else [int(n) for n in sequence_numbers]
     if len(numbers) != len(sequences):
         raise TorchsplineError(f"expected one sequence number per sequence ({len(sequences)}), got {len(numbers)}")
