@@ -503,3 +503,21 @@ def test_a_three_second_dropout_of_the_poses_is_calibrated_through():
     sequence = MocapSequence(scenario.imu_data, scenario.t_poses_s[keep], scenario.T_world_body[keep])
     (result,) = calibrate_imu_to_mocap([sequence], scenario.imu.noise)
     check_against_truth(result, scenario)
+
+
+def test_a_world_frame_far_from_the_poses_gives_the_same_calibration():
+    # Poses in UTM-like coordinates (an RTK-GNSS ground truth): the answers do not depend on the world's
+    # origin, but a control pose's left increment turns it about that origin. 100 km away the fit had
+    # ended unconverged with a gyroscope RMS of 0.026 rad/s (the noise: 0.0024) and T_body_imu 0.033 deg
+    # and 8.1 mm off; now it is the fit at the origin's, to 1e-9.
+    scenario = mocap_scenario(duration_s=6.0, seed=1)
+    far = torch.eye(4, dtype=torch.float64)
+    far[:3, 3] = torch.tensor([1e5, -2e5, 300.0], dtype=torch.float64)
+    sequences = [
+        MocapSequence(scenario.imu_data, scenario.t_poses_s, world @ scenario.T_world_body)
+        for world in (torch.eye(4, dtype=torch.float64), far)
+    ]
+    near, distant = calibrate_imu_to_mocap(sequences, scenario.imu.noise, batched=False)
+    assert distant.solver.converged and distant.gyroscope_rms < 1.2 * scenario.imu.noise.gyroscope_sigma
+    assert torch.allclose(distant.T_body_imu, near.T_body_imu, atol=1e-9, rtol=0)
+    assert abs(distant.timeshift_poses_imu - near.timeshift_poses_imu) < 1e-10

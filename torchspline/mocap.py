@@ -193,6 +193,17 @@ def _check_finite(index: int, sequence: MocapSequence) -> None:
             raise TorchsplineError(f"sequence {index}: {name} {row} is not finite ({values[row].tolist()}); expected {expected}")
 
 
+def _centred(T_world_body: torch.Tensor) -> torch.Tensor:
+    """The poses ``(P, 4, 4)`` in the world frame moved to their mean position, which nothing the
+    calibration returns depends on. A control pose's left increment turns it about the world's origin,
+    so far from it (UTM coordinates of an RTK-GNSS ground truth) rotation and translation are coupled
+    by the lever arm: with the world 30 km away a simulated 6 s fit ended unconverged at 0.029 deg and
+    6.5 mm from the truth instead of 0.011 deg and 4.2 mm, at 100 km its gyroscope RMS 12x the noise."""
+    centred = T_world_body.clone()
+    centred[..., :3, 3] -= T_world_body[..., :3, 3].mean(-2, keepdim=True)
+    return centred
+
+
 def _prepare(
     sequences: Sequence[MocapSequence], knot_spacing_s: float, numbers: Sequence[int], batched: bool, max_offset_s: float = 0.5
 ) -> list[_Prepared]:
@@ -206,7 +217,7 @@ def _prepare(
         _check_finite(index, sequence)
     # Every sequence's spline starts at its first pose, so the batch shares t0 = 0 (and the knot times).
     t_rel = [sequence.t_poses_s - sequence.t_poses_s[0] for sequence in sequences]
-    poses = [sequence.T_world_body.to(torch.float64) for sequence in sequences]
+    poses = [_centred(sequence.T_world_body.to(torch.float64)) for sequence in sequences]
     batched_spline = None
     if batched and len(sequences) > 1:
         t_padded, mask = stack_padded(t_rel)
