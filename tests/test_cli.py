@@ -308,3 +308,28 @@ def test_simulate_refuses_seeds_torch_cannot_take(tmp_path, capsys, seed):
     assert caught.value.code == 2
     assert f"argument --seed: expected an integer seed in [0, 2^63), got '{seed}'" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_standard_deviations_that_could_not_be_computed_are_written_as_null(recording, tmp_path, capsys):
+    # Knots finer than the IMU's samples (5 ms at 200 Hz): the Gauss-Newton matrix at the solution does
+    # not factorise and the formal standard deviations are NaN. The command had ended in an error after
+    # the whole solve ("... is nan; only finite numbers are written") and written nothing.
+    output = tmp_path / "out.yaml"
+    assert main(calibrate_args(recording, output) + ["--knot-spacing", "0.005"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: the formal standard deviations of T_cam_imu_rotation_rad" in err and "written as null" in err, err
+    document = yaml.safe_load(output.read_text())
+    sigmas = document["solver"]["standard_deviations"]
+    assert sigmas["timeshift_cam_imu_s"] is None and sigmas["T_cam_imu_rotation_rad"] == [None, None, None]
+    assert abs(document["cam0"]["timeshift_cam_imu"]) > 0  # the calibration itself is written
+
+
+def test_non_finite_warnings_name_the_standard_deviations_that_are_not_finite():
+    import torch
+
+    from torchspline.calibration import non_finite_warnings
+
+    finite = {"a": torch.tensor([1.0, 2.0]), "b": torch.tensor(3.0)}
+    assert non_finite_warnings(finite) == [] and non_finite_warnings(None) == []
+    (line,) = non_finite_warnings({**finite, "c": torch.tensor([1.0, float("nan")]), "d": torch.tensor(float("inf"))})
+    assert "of c, d are not finite" in line

@@ -37,6 +37,7 @@ __all__ = [
     "RowTimeCheck",
     "calibrate_camera_imu",
     "data_margin_s",
+    "non_finite_warnings",
     "rig_imu_standard_deviations",
     "standard_deviations_summary",
 ]
@@ -147,7 +148,8 @@ class CameraImuCalibration:
         """Signs that the calibration may be poor, one line each (empty when there are none): a solve
         that did not converge, a recording too short to pin the time shift down (a simulated 1.9 s
         of frames gave it 34 ms off; Kalibr's advice is a minute of motion), or a global-shutter
-        calibration whose residuals follow the image row (:class:`RowTimeCheck`)."""
+        calibration whose residuals follow the image row (:class:`RowTimeCheck`), or formal standard
+        deviations that could not be computed (:func:`non_finite_warnings`)."""
         found = [] if self.solver.converged else [f"the solve did not converge ({self.solver.reason})"]
         start, end = self.trajectory.time_range
         if end - start < _SHORT_RECORDING_S:
@@ -155,6 +157,7 @@ class CameraImuCalibration:
                 f"the trajectory spans {end - start:.1f} s, under {_SHORT_RECORDING_S:g} s: the time shift and the extrinsic "
                 "may be poorly determined"
             )
+        found += non_finite_warnings(self.standard_deviations)
         check = self.row_time_check
         if check is not None and check.suggests_rolling_shutter():
             found.append(
@@ -301,6 +304,21 @@ def calibrate_camera_imu(
         covariance=covariance,
         standard_deviations=rig_imu_standard_deviations(covariance, rig, model),
     )
+
+
+def non_finite_warnings(sigma: dict[str, torch.Tensor] | None) -> list[str]:
+    """A warning (a list of one line, or empty) naming the standard deviations of ``sigma`` (by name,
+    tensors of any shape) that are not finite: NaN where the Gauss-Newton matrix at the solution could
+    not be factorised, infinite for a parameter no residual reads. The command lines write them as null
+    (a calibration with knots finer than the IMU's samples, ``--knot-spacing 0.005`` at 200 Hz, had
+    ended in an error after the whole solve and written nothing)."""
+    names = [] if sigma is None else [name for name, value in sigma.items() if not bool(torch.isfinite(value).all())]
+    if not names:
+        return []
+    return [
+        f"the formal standard deviations of {', '.join(names)} are not finite (written as null): the data do not determine "
+        "them at this solution, or the knots are finer than the data hold"
+    ]
 
 
 def standard_deviations_summary(sigma: dict[str, torch.Tensor] | None) -> str:

@@ -292,6 +292,8 @@ def mocap(args: argparse.Namespace) -> int:
             f"{float(result.standard_deviations['timeshift_poses_imu_s']) * 1e3:.3f} ms)",
             file=sys.stderr,
         )
+        for warning in result.warnings:
+            print(f"torchspline mocap: warning: sequence {index}: {warning}", file=sys.stderr)
     print(f"fitted in {time.perf_counter() - start:.1f} s; wrote {args.output}", file=sys.stderr)
     return 0
 
@@ -321,7 +323,14 @@ def _fusion_yaml(result, entry, rolling_shutter: bool) -> dict:
 
 
 def _plain_sigmas(sigma: dict) -> dict:
-    return {name: value.tolist() for name, value in sigma.items()}
+    """The standard deviations as lists of numbers, null where not finite (the results' warnings say so)."""
+
+    def plain(value):
+        if isinstance(value, list):
+            return [plain(item) for item in value]
+        return value if math.isfinite(value) else None
+
+    return {name: plain(value.tolist()) for name, value in sigma.items()}
 
 
 def fuse(args: argparse.Namespace) -> int:

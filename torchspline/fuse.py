@@ -157,7 +157,10 @@ class TrackFusion:
                 "left out of the RMS): the fusion has not converged there"
             )
         if self.covariance is not None and not bool(self.covariance.ok):
-            found.append("the refined calibration's covariance could not be computed: the data may not determine it")
+            found.append(
+                "the refined calibration's covariance could not be computed (its standard deviations are written as null): "
+                "the data may not determine it"
+            )
         elif self.standard_deviations is not None:
             translation = float(self.standard_deviations["T_cam_imu_translation_m"].norm())
             rotation = float(self.standard_deviations["T_cam_imu_rotation_rad"].norm())

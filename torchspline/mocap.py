@@ -38,7 +38,7 @@ from torch import nn
 
 from ._term_linearisation import ClosedFormTerm, TermLinearisation
 from ._validation import check_count, check_positive
-from .calibration import data_margin_s
+from .calibration import data_margin_s, non_finite_warnings
 from .errors import InitialisationError, TorchsplineError
 from .fit import _knot_layout, fit_pose_spline
 from .imu import STANDARD_GRAVITY, ConstantBias, Gravity, ImuModel, ImuNoise
@@ -126,6 +126,12 @@ class MocapCalibration:
     initial: InitialImu
     noise_inflation: dict[str, float]
     standard_deviations: dict[str, torch.Tensor] | None = None
+
+    @property
+    def warnings(self) -> list[str]:
+        """Formal standard deviations that could not be computed
+        (:func:`~torchspline.calibration.non_finite_warnings`), one line; empty when there are none."""
+        return non_finite_warnings(self.standard_deviations)
 
 
 def _merge(rounds: list[SolverResult]) -> SolverResult:
