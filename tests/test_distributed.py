@@ -10,6 +10,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -140,6 +141,7 @@ def test_shard_examples_and_defaults():
     assert shard(3, rank=1, world_size=2) == [2]
     assert shard(1, rank=1, world_size=2) == []
     assert shard(range(5)) == [0, 1, 2, 3, 4]  # no process group: rank 0 of 1
+    assert shard(np.int64(3), rank=np.int32(1), world_size=np.int64(2)) == [2]  # numpy's integers as Python's
 
 
 @pytest.mark.parametrize(
@@ -167,6 +169,8 @@ def test_all_reduce_mean_without_a_process_group_leaves_tensors_alone():
     assert all(torch.equal(g, e) for g, e in zip(gradients, expected))
     with pytest.raises(TorchsplineError, match="tensors must be torch.Tensors, got NoneType at position 1"):
         all_reduce_mean_([torch.zeros(1), None])
+    with pytest.raises(TorchsplineError, match="tensors must be floating point to hold a mean, got torch.int64 at position 0"):
+        all_reduce_mean_([torch.arange(3)])
 
 
 def test_distributed_calibration_rejects_no_sequences(scenarios):

@@ -17,9 +17,11 @@ process group everything here runs as one process and gives the same answers.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Sequence, Sized
 from typing import Any
 
+import numpy as np
 import torch
 import torch.distributed as dist
 
@@ -36,7 +38,8 @@ def _initialised() -> bool:
 
 
 def _is_int(value: object) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool)
+    # numbers.Integral: numpy's integers too (len(numpy.arange(8)) is an int, numpy.int64(8) had been refused).
+    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
 
 
 def shard(items: Sized | int, rank: int | None = None, world_size: int | None = None) -> list[int]:
@@ -173,7 +176,7 @@ def all_reduce_mean_(tensors: Sequence[torch.Tensor]) -> None:
         tensors: the tensors, any shapes, each the same on every rank.
 
     Raises:
-        TorchsplineError: an entry is not a tensor.
+        TorchsplineError: an entry is not a floating-point (or complex) tensor.
 
     Example:
         >>> gradients = [torch.ones(2), torch.zeros(3)]
@@ -184,6 +187,9 @@ def all_reduce_mean_(tensors: Sequence[torch.Tensor]) -> None:
     for position, tensor in enumerate(tensors):
         if not isinstance(tensor, torch.Tensor):
             raise TorchsplineError(f"tensors must be torch.Tensors, got {type(tensor).__name__} at position {position}")
+        if not (tensor.is_floating_point() or tensor.is_complex()):
+            # A mean does not fit an integer tensor in place (gloo's division had failed mid-way).
+            raise TorchsplineError(f"tensors must be floating point to hold a mean, got {tensor.dtype} at position {position}")
     if not _initialised():
         return
     world_size = dist.get_world_size()
