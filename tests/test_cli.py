@@ -310,6 +310,15 @@ def test_simulate_refuses_seeds_torch_cannot_take(tmp_path, capsys, seed):
     assert not any(tmp_path.iterdir())
 
 
+@pytest.mark.parametrize(("duration", "expected"), [("1e9", "a duration of at most 3600 s (an hour)"), ("0", "a positive finite number")])
+def test_simulate_refuses_durations_it_cannot_hold(tmp_path, capsys, duration, expected):
+    # 1e9 s had ended in an out-of-memory traceback.
+    with pytest.raises(SystemExit) as caught:
+        main(["simulate", "--duration", duration, "--output", str(tmp_path)])
+    assert caught.value.code == 2 and f"argument --duration: expected {expected}" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())
+
+
 def test_standard_deviations_that_could_not_be_computed_are_written_as_null(recording, tmp_path, capsys):
     # Knots finer than the IMU's samples (5 ms at 200 Hz): the Gauss-Newton matrix at the solution does
     # not factorise and the formal standard deviations are NaN. The command had ended in an error after

@@ -72,6 +72,20 @@ def _knot_spacing(text: str) -> float:
     return value
 
 
+# The longest simulated recording: it is made in memory (the truth at 1 kHz, every sample and corner),
+# and --duration 1e9 had ended in an out-of-memory traceback. A simulated 600 s mocap recording holds
+# about 0.6 GB while it is fitted.
+_MAX_SIMULATED_S = 3600.0
+
+
+def _duration(text: str) -> float:
+    """An argparse type: a simulated duration, positive and at most :data:`_MAX_SIMULATED_S`."""
+    value = _positive_number(text)
+    if value > _MAX_SIMULATED_S:
+        raise argparse.ArgumentTypeError(f"expected a duration of at most {_MAX_SIMULATED_S:g} s (an hour), got {text!r}")
+    return value
+
+
 def _check_outputs(
     inputs: Sequence[str | Path | None], outputs: Sequence[str | Path | None], figures: Sequence[str | Path | None] = ()
 ) -> None:
@@ -540,7 +554,7 @@ def _parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("simulate", help="write a simulated camera-IMU recording and its truth")
     sim.add_argument("--output", required=True, help="output folder")
     sim.add_argument("--rolling-shutter", action="store_true", help="simulate a 30 us/row rolling shutter")
-    sim.add_argument("--duration", type=float, default=20.0, help="seconds (default 20)")
+    sim.add_argument("--duration", type=_duration, default=20.0, help="seconds, at most 3600 (default 20)")
     sim.add_argument("--seed", type=_seed, default=0)
     sim.add_argument("--noise-free", action="store_true", help="no pixel, IMU or mocap pose noise (the biases stay)")
     sim.add_argument("--outlier-fraction", type=float, help="with --tracks: fraction of observations replaced by random pixels (default 0)")
