@@ -38,7 +38,7 @@ from .lie import inverse_se3, mat_t_vec, matvec, pose_from_parts
 from .records import TargetObservations, stack_padded
 from .spline import SE3Spline, SplitSpline
 from .target_poses import target_poses_pnp
-from .time_alignment import _camera_at_imu_times, _inside_span, _search_offsets, align_rotation, estimate_time_offset
+from .time_alignment import _camera_at_imu_times, _between_poses, _inside_span, _search_offsets, align_rotation, estimate_time_offset
 
 __all__ = [
     "InitialCalibration",
@@ -206,6 +206,7 @@ def initialise_imu_on_trajectory(
     *,
     knot_spacing_s: float,
     max_offset_s: float = 0.5,
+    t_poses_s: torch.Tensor | None = None,
 ) -> InitialImu:
     r"""Clock offset, IMU orientation, gravity and biases of an IMU rigidly attached to a known trajectory.
 
@@ -225,6 +226,10 @@ def initialise_imu_on_trajectory(
         accelerometer: specific force readings, m/s², ``(M, 3)``.
         knot_spacing_s: the trajectory's knot spacing (s), the margin left at its ends.
         max_offset_s: largest clock offset searched (s).
+        t_poses_s: the increasing times of the poses the trajectory was fitted to (body time), ``(F,)``:
+            where given, only trajectory times within ``knot_spacing_s`` of one enter any step (the
+            correlation's body signal, and the IMU samples at the offset), so that a gap of the poses,
+            where no pose holds the spline, is left out. Default: the whole trajectory.
 
     Returns:
         An :class:`InitialImu`.
@@ -236,7 +241,13 @@ def initialise_imu_on_trajectory(
         IllConditionedError: motion that does not excite enough rotation axes.
     """
     return initialise_imus_on_trajectories(
-        [trajectory], [t_imu_s], [gyroscope], [accelerometer], knot_spacing_s=knot_spacing_s, max_offset_s=max_offset_s
+        [trajectory],
+        [t_imu_s],
+        [gyroscope],
+        [accelerometer],
+        knot_spacing_s=knot_spacing_s,
+        max_offset_s=max_offset_s,
+        t_poses_s=None if t_poses_s is None else [t_poses_s],
     )[0]
 
 
@@ -250,6 +261,7 @@ def initialise_imus_on_trajectories(
     max_offset_s: float = 0.5,
     batched_trajectory: SE3Spline | SplitSpline | None = None,
     labels: list[str] | None = None,
+    t_poses_s: list[torch.Tensor] | None = None,
 ) -> list[InitialImu]:
     """:func:`initialise_imu_on_trajectory` for ``B`` sequences, with the offset search of all of them
     in lockstep (one angular-velocity lookup per search step instead of one per step and sequence).
@@ -264,6 +276,7 @@ def initialise_imus_on_trajectories(
             ``trajectories[b]`` wherever sequence ``b`` reads it). Default: the sequences' offsets are
             searched one after another.
         labels: a prefix per sequence for error messages (e.g. ``"sequence 3: "``).
+        t_poses_s: each sequence's pose times, as for :func:`initialise_imu_on_trajectory`.
 
     Returns:
         One :class:`InitialImu` per sequence.
@@ -280,11 +293,16 @@ def initialise_imus_on_trajectories(
             "(1e-5 s took 3.4 GB for 10 s of data), and the refinement after it finds the offset to 1e-5 s within 50 ms of it"
         )
     labels = labels if labels is not None else [""] * len(trajectories)
-    if not len(trajectories) == len(t_imu_s) == len(gyroscope) == len(accelerometer) == len(labels):
+    t_poses_s = t_poses_s if t_poses_s is not None else [None] * len(trajectories)
+    if not len(trajectories) == len(t_imu_s) == len(gyroscope) == len(accelerometer) == len(labels) == len(t_poses_s):
         raise ShapeError(
-            f"expected as many IMU time, gyroscope and accelerometer tensors and labels as trajectories ({len(trajectories)}), "
-            f"got {len(t_imu_s)}, {len(gyroscope)}, {len(accelerometer)} and {len(labels)}"
+            f"expected as many IMU time, gyroscope and accelerometer tensors, labels and pose times as trajectories "
+            f"({len(trajectories)}), got {len(t_imu_s)}, {len(gyroscope)}, {len(accelerometer)}, {len(labels)} and {len(t_poses_s)}"
         )
+    # Where the poses have a gap, no pose holds the spline, and comparing the IMU with it there is
+    # comparing it with a made-up motion: every step below reads the spline only within a knot interval
+    # of a pose (at the offset tried).
+    support = [None if t is None else (t.to(torch.float64), knot_spacing_s) for t in t_poses_s]
 
     def labelled(b: int, error: InitialisationError) -> InitialisationError:
         return type(error)(f"{labels[b]}{error}")
@@ -292,8 +310,10 @@ def initialise_imus_on_trajectories(
     starts, used = [], []
     for b, trajectory in enumerate(trajectories):
         try:
-            starts.append(_first_offset(trajectory, t_imu_s[b], gyroscope[b], accelerometer[b], knot_spacing_s, max_offset_s))
-            used.append(_inside_span(trajectory, t_imu_s[b], starts[-1], knot_spacing_s + _SEARCH_S))
+            starts.append(
+                _first_offset(trajectory, t_imu_s[b], gyroscope[b], accelerometer[b], knot_spacing_s, max_offset_s, support[b])
+            )
+            used.append(_inside_span(trajectory, t_imu_s[b], starts[-1], knot_spacing_s + _SEARCH_S, support[b]))
         except InitialisationError as error:
             raise labelled(b, error) from None
     if batched_trajectory is None:
@@ -314,7 +334,7 @@ def initialise_imus_on_trajectories(
     out = []
     for b, trajectory in enumerate(trajectories):
         try:
-            out.append(_imu_at_offset(trajectory, t_imu_s[b], gyroscope[b], accelerometer[b], offsets[b], knot_spacing_s))
+            out.append(_imu_at_offset(trajectory, t_imu_s[b], gyroscope[b], accelerometer[b], offsets[b], knot_spacing_s, support[b]))
         except InitialisationError as error:
             raise labelled(b, error) from None
     return out
@@ -338,6 +358,7 @@ def _first_offset(
     accelerometer: torch.Tensor,
     knot_spacing_s: float,
     max_offset_s: float,
+    support: tuple[torch.Tensor, float] | None = None,
 ) -> float:
     """The arguments' checks and :func:`~torchspline.time_alignment.estimate_time_offset` of the angular-velocity magnitudes."""
     count = check_increasing_seconds(t_imu_s, "t_imu_s", 3, InitialisationError)
@@ -350,6 +371,9 @@ def _first_offset(
     # offset 1.8 ms off instead of 0.2 ms. They stay out of every fit below.
     inner = (start + knot_spacing_s, end - knot_spacing_s)
     t_grid = torch.arange(*inner, step, dtype=torch.float64, device=t_imu_s.device) if inner[1] > inner[0] else t_imu_s[:0]
+    if support is not None:
+        # Only where poses hold the spline; estimate_time_offset's resampling leaves the gaps out.
+        t_grid = t_grid[_between_poses(t_grid, *support)]
     if t_grid.shape[0] < 3:
         raise InitialisationError(
             f"expected a trajectory over more than two knot intervals ({2 * knot_spacing_s} s), got one over {end - start} s"
@@ -377,9 +401,10 @@ def _imu_at_offset(
     accelerometer: torch.Tensor,
     timeshift: float,
     knot_spacing_s: float,
+    support: tuple[torch.Tensor, float] | None = None,
 ) -> InitialImu:
     """The rotation (:func:`~torchspline.time_alignment.align_rotation`), gravity and biases at the searched offset."""
-    inside, evaluation = _camera_at_imu_times(trajectory, t_imu_s, timeshift, knot_spacing_s)
+    inside, evaluation = _camera_at_imu_times(trajectory, t_imu_s, timeshift, knot_spacing_s, support)
     gyroscope = gyroscope.to(evaluation.pose.dtype)[inside]
     R_body_imu = align_rotation(evaluation.angular_velocity_body, gyroscope)
     rotation_world_imu = evaluation.pose[..., :3, :3] @ R_body_imu
@@ -517,11 +542,13 @@ def initialise_camera_imu(
     # searched, then within a knot interval of a frame at the offset found.
     near = _near_frames(t_imu_s, t_cam, max_offset_s + knot_spacing_s)
     imu_start = initialise_imu_on_trajectory(
-        camera_spline, t_imu_s[near], gyroscope[near], accelerometer[near], knot_spacing_s=knot_spacing_s, max_offset_s=max_offset_s
-    )
-    near = _near_frames(t_imu_s - imu_start.timeshift_body_imu, t_cam, knot_spacing_s)
-    imu_start = _imu_at_offset(
-        camera_spline, t_imu_s[near], gyroscope[near], accelerometer[near], imu_start.timeshift_body_imu, knot_spacing_s
+        camera_spline,
+        t_imu_s[near],
+        gyroscope[near],
+        accelerometer[near],
+        knot_spacing_s=knot_spacing_s,
+        max_offset_s=max_offset_s,
+        t_poses_s=t_cam,
     )
     timeshift, R_cam_imu = imu_start.timeshift_body_imu, imu_start.R_body_imu
     T_cam_imu = pose_from_parts(R_cam_imu, torch.zeros(3, dtype=R_cam_imu.dtype, device=R_cam_imu.device))
@@ -538,6 +565,7 @@ def initialise_camera_imu(
         pnp_ok=ok,
         pnp_rms_px=rms_px,
     )
+
 
 
 def _near_frames(t_s: torch.Tensor, t_frames_s: torch.Tensor, within_s: float) -> torch.Tensor:

@@ -95,25 +95,52 @@ def align_rotation(
     return nearest_rotation(covariance)
 
 
-def _inside_span(spline: SE3Spline | SplitSpline, t_imu_s: torch.Tensor, timeshift: float, margin_s: float) -> torch.Tensor:
+def _between_poses(t_s: torch.Tensor, t_poses_s: torch.Tensor, within_s: float) -> torch.Tensor:
+    """Which times ``t_s`` ``(...)`` lie between two consecutive of the increasing ``t_poses_s`` ``(F,)``
+    at most ``within_s`` apart (or on one of them): where poses on both sides hold a spline fitted to
+    them, not beyond the last pose before a gap of them."""
+    count = t_poses_s.shape[0]
+    after = torch.searchsorted(t_poses_s, t_s.contiguous())  # the first pose at or after t
+    before = torch.searchsorted(t_poses_s, t_s.contiguous(), right=True) - 1  # the last at or before
+    ok = (before >= 0) & (after < count)
+    span = t_poses_s[after.clamp_max(count - 1)] - t_poses_s[before.clamp_min(0)]
+    return ok & (span <= within_s)
+
+
+def _inside_span(
+    spline: SE3Spline | SplitSpline,
+    t_imu_s: torch.Tensor,
+    timeshift: float,
+    margin_s: float,
+    support: tuple[torch.Tensor, float] | None = None,
+) -> torch.Tensor:
     """Which IMU samples ``(M,)`` fall inside the spline at its time ``t_imu - timeshift``, ``margin_s``
-    from either end; at least 3 or an InitialisationError."""
+    from either end, and, with ``support = (t_poses_s (F,), within_s)``, between two consecutive pose
+    times the spline was fitted to (spline time) at most ``within_s`` apart (:func:`_between_poses`);
+    at least 3 or an InitialisationError."""
     start, end = spline.time_range
     t_spline = t_imu_s - timeshift
     inside = (t_spline >= start + margin_s) & (t_spline <= end - margin_s)
+    if support is not None:
+        inside = inside & _between_poses(t_spline, *support)
     if int(inside.sum()) < 3:
+        near = "" if support is None else f" and between two of its {support[0].shape[0]} poses at most {support[1]} s apart"
         raise InitialisationError(
-            f"expected IMU samples within the camera trajectory [{start + margin_s}, {end - margin_s}] s (camera "
+            f"expected IMU samples within the camera trajectory [{start + margin_s}, {end - margin_s}] s{near} (camera "
             f"time, t_cam = t_imu - {timeshift}), got {int(inside.sum())} of {t_imu_s.shape[0]}"
         )
     return inside
 
 
 def _camera_at_imu_times(
-    camera_spline: SE3Spline | SplitSpline, t_imu_s: torch.Tensor, timeshift_cam_imu: float, margin_s: float
+    camera_spline: SE3Spline | SplitSpline,
+    t_imu_s: torch.Tensor,
+    timeshift_cam_imu: float,
+    margin_s: float,
+    support: tuple[torch.Tensor, float] | None = None,
 ) -> tuple[torch.Tensor, SplineEvaluation]:
     """:func:`_inside_span`'s mask ``(M,)`` and the spline's evaluation there (``derivatives=2``)."""
-    inside = _inside_span(camera_spline, t_imu_s, timeshift_cam_imu, margin_s)
+    inside = _inside_span(camera_spline, t_imu_s, timeshift_cam_imu, margin_s, support)
     with torch.no_grad():
         evaluation = camera_spline.evaluate((t_imu_s - timeshift_cam_imu)[inside], derivatives=2)
     return inside, evaluation
