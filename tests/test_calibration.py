@@ -164,3 +164,20 @@ def test_the_reports_per_frame_rms_leaves_frames_without_corners_out():
     rms = per_frame_rms(residual, mask)
     assert torch.allclose(rms[:2], torch.tensor([12.5**0.5, 2**0.5], dtype=torch.float64))
     assert torch.isnan(rms[2])  # no corners: not a 0 px frame
+
+
+def test_a_gap_of_the_frames_is_calibrated_through_on_the_imu_alone():
+    # No frames from 6 to 12 s of a 20 s recording. The trajectory had started as the camera spline moved
+    # to IMU time over its whole span, the gap included, where that spline extrapolates (5 rad/s off);
+    # the solve ended 60 deg, 2.5 m and 249 ms off (reprojection 83 px). Now the knots there start on
+    # the geodesic between the gap's ends and the IMU alone shapes them: 0.036 deg, 0.45 mm, 6.90 ms.
+    from torchspline.lie import log_so3
+
+    s = camera_imu_scenario(duration_s=20.0, seed=0, rolling_shutter=False)
+    seen = (s.observations.t_cam_s < 6.0) | (s.observations.t_cam_s > 12.0)
+    got = calibration.calibrate_camera_imu(s.imu_data, s.observations.select(seen), s.rig.camera, s.imu.noise)
+    truth = s.rig.T_cam_imu().detach()
+    assert float(log_so3(got.T_cam_imu[:3, :3].mT @ truth[:3, :3]).norm()) < 1e-3  # rad
+    assert float((got.T_cam_imu[:3, 3] - truth[:3, 3]).norm()) < 5e-3  # m
+    assert abs(got.timeshift_cam_imu - 0.007) < 1e-3
+    assert got.reprojection_rms_px < 0.5

@@ -31,6 +31,7 @@ from .rig import CameraRig
 from .solvers.covariance import GlobalCovariance, global_covariance, pose_standard_deviations
 from .solvers.lm import SolverResult, levenberg_marquardt
 from .spline import SE3Spline
+from .time_alignment import _between_poses
 
 __all__ = [
     "CameraImuCalibration",
@@ -234,6 +235,14 @@ def calibrate_camera_imu(
         )
     # The IMU trajectory covers the camera spline's span moved to IMU time.
     t_samples = torch.arange(cam_start + shift, cam_end + shift, knot_spacing_s / 5, dtype=torch.float64, device=imu.t_s.device)
+    # Not across a gap of the frames (as in the start): the camera spline there is an extrapolation (5
+    # rad/s off in a simulated 6 s gap), and a solve from it had ended 60 deg and 2.5 m off. The knots
+    # there start on the geodesic between the gap's ends instead (fit_pose_spline), for the IMU alone to
+    # shape. The span's ends are as before: the solve's margins leave them out.
+    t_frames = observations.t_cam_s[initial.pnp_ok].to(torch.float64)
+    t_cam_samples = t_samples - shift
+    outside = (t_cam_samples < t_frames[0]) | (t_cam_samples > t_frames[-1])
+    t_samples = t_samples[outside | _between_poses(t_cam_samples, t_frames, initial_knot_spacing_s)]
     with torch.no_grad():
         world_imu = initial.camera_spline.evaluate((t_samples - shift).clamp(cam_start, cam_end), derivatives=0).pose
         world_imu = world_imu @ initial.T_cam_imu.to(world_imu.dtype)
