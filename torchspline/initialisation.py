@@ -38,7 +38,7 @@ from .lie import inverse_se3, mat_t_vec, matvec, pose_from_parts
 from .records import TargetObservations, stack_padded
 from .spline import SE3Spline, SplitSpline
 from .target_poses import target_poses_pnp
-from .time_alignment import _camera_at_imu_times, _between_poses, _inside_span, _search_offsets, align_rotation, estimate_time_offset
+from .time_alignment import _between_poses, _camera_at_imu_times, _inside_span, _search_offsets, align_rotation, estimate_time_offset
 
 __all__ = [
     "InitialCalibration",
@@ -310,9 +310,7 @@ def initialise_imus_on_trajectories(
     starts, used = [], []
     for b, trajectory in enumerate(trajectories):
         try:
-            starts.append(
-                _first_offset(trajectory, t_imu_s[b], gyroscope[b], accelerometer[b], knot_spacing_s, max_offset_s, support[b])
-            )
+            starts.append(_first_offset(trajectory, t_imu_s[b], gyroscope[b], accelerometer[b], knot_spacing_s, max_offset_s, support[b]))
             used.append(_inside_span(trajectory, t_imu_s[b], starts[-1], knot_spacing_s + _SEARCH_S, support[b]))
         except InitialisationError as error:
             raise labelled(b, error) from None
@@ -565,7 +563,6 @@ def initialise_camera_imu(
         pnp_ok=ok,
         pnp_rms_px=rms_px,
     )
-
 
 
 def _near_frames(t_s: torch.Tensor, t_frames_s: torch.Tensor, within_s: float) -> torch.Tensor:
