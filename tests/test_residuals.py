@@ -189,6 +189,18 @@ def test_robust_kernels():
         Huber(0.0)
 
 
+def test_huber_threshold_is_delta_sigmas_not_delta_squared():
+    # Huber(delta) is quadratic up to |r| = delta sigmas (s = |r|^2 = delta^2) and linear beyond,
+    # rho = 2 delta |r| - delta^2; with delta = 2 (not 1, where delta and delta^2 agree) by hand:
+    # |r| = 1.5 and 2 are left alone, |r| = 3 costs 2 * 2 * 3 - 4 = 8, |r| = 5 costs 16.
+    huber = Huber(2.0)
+    s = torch.tensor([2.25, 4.0, 9.0, 25.0], dtype=F64)
+    assert torch.allclose(huber.rho(s), torch.tensor([2.25, 4.0, 8.0, 16.0], dtype=F64), rtol=0, atol=1e-12)
+    r = torch.tensor([[1.5, 0.0], [0.0, 3.0]], dtype=F64)
+    assert torch.equal(huber.scale(r)[0], r[0])
+    assert torch.allclose(huber.scale(r)[1].square().sum(), torch.tensor(8.0, dtype=F64), rtol=0, atol=1e-12)
+
+
 class _Stiffening(RobustKernel):
     """A kernel with rho'' > 0 (no robust kernel, but the corrector's other branch)."""
 
