@@ -240,6 +240,23 @@ def test_masks_and_reductions():
         reduce_residuals(r, mask, "max")
 
 
+@pytest.mark.parametrize("line_delay", [0.0, 3.0e-5], ids=["global", "rolling"])
+def test_reprojection_residuals_are_pixels_over_sigma(line_delay):
+    # Whitening divides by the standard deviation: measured pixels 0.3 px right of the noise-free
+    # image, sigma_px = 0.5, give the residual (predicted - measured) / sigma = (-0.6, 0) everywhere
+    # (a shift in u alone moves no rolling-shutter row time), by both the module and its linearisation.
+    spline = camera_facing_target(seed=3)
+    rig = CameraRig(make_camera(), T_CAM_IMU, timeshift_cam_imu=0.004, line_delay=line_delay)
+    data = simulate_target_observations(spline, rig, TARGET, frame_times(spline, 3, margin=0.1))
+    shifted = TargetObservations(data.t_cam_s, data.pixels + torch.tensor([0.3, 0.0], dtype=F64), data.points_target, data.mask)
+    residual = ReprojectionResidual(rig, sigma_px=0.5)
+    expected = torch.tensor([-0.6, 0.0], dtype=F64).expand(data.pixels.shape)
+    torch.testing.assert_close(residual(spline, shifted), expected, rtol=0, atol=1e-8)
+    with torch.no_grad():
+        found = residual.linearised(spline, shifted)
+    torch.testing.assert_close(found.residual, expected, rtol=0, atol=1e-8)
+
+
 def test_masked_and_behind_camera_observations_are_zero():
     spline = camera_facing_target(seed=5)
     rig = rig_for()
