@@ -262,6 +262,29 @@ def test_contract(problem):
         landmark_levenberg_marquardt(objective, batched, terms, landmark_terms, residual.inverse_depth)
 
 
+def _references_noise_by_forward_mode(objective, term, globals_, columns, jacobian):
+    """The references' noise's share of the globals' covariance, (Z^T J^T A)(Z^T J^T A)^T summed per
+    landmark: Z the globals' columns ``(N + L, G)`` of H's (pseudo-)inverse, J Z by exact forward mode
+    through the track rows along each column, A the rows' derivatives in the references ``(R, d, m)``."""
+    spline, residual = objective.trajectory, objective.tracks
+    names = {id(p): name for name, p in objective.named_parameters()}
+    unknowns = [spline.control_tangent] + [p for _, p in globals_] + [residual.inverse_depth]
+    rows = torch.arange(len(term.landmark))
+
+    def rows_at(*values):
+        with torch.nn.utils.stateless._reparametrize_module(objective, {names[id(p)]: v for p, v in zip(unknowns, values)}):
+            return term.residual(objective, spline, spline, rows, values[-1][term.landmark])
+
+    derivatives = []
+    for column in columns.unbind(-1):
+        tangents = [part.reshape(p.shape) for part, p in zip(column.split([p.numel() for p in unknowns]), unknowns)]
+        derivatives.append(torch.func.jvp(rows_at, tuple(p.detach() for p in unknowns), tuple(tangents))[1])
+    rows_z = torch.stack(derivatives, -1)  # J Z, (R, d, G)
+    per_landmark = rows_z.new_zeros(residual.inverse_depth.shape[0], jacobian.shape[-1], columns.shape[-1])
+    per_landmark.index_add_(0, term.landmark, jacobian.mT @ rows_z)
+    return torch.einsum("lmi,lmj->ij", per_landmark, per_landmark)
+
+
 def test_the_formal_covariance_holds_the_gauge_and_adds_the_references_noise(problem):
     # The globals (the biases, the time shift, the line delay) do not move along the gauge (a
     # translation and a yaw about gravity of the trajectory with its landmarks), so with the gauge held on
@@ -309,6 +332,11 @@ def test_the_formal_covariance_holds_the_gauge_and_adds_the_references_noise(pro
     assert all(torch.equal(a, b.detach()) for a, b in zip(before, objective.parameters()))
     extra = torch.linalg.eigvalsh(shared.matrix - covariance.matrix)
     assert bool(extra.min() > -1e-9 * extra.max()) and bool(extra.max() > 0.1 * covariance.matrix.diagonal().min())
+    # And it is the sandwich's share, here with the dense pseudo-inverse's columns and forward mode's
+    # exact J Z in place of the held gauge and central differences (2.5e-9 of the standard deviations).
+    sandwich = _references_noise_by_forward_mode(objective, term, globals_, pseudo[:, n - g : n], references)
+    error = (shared.matrix - covariance.matrix - sandwich).abs() / sandwich.diagonal().sqrt().outer(sandwich.diagonal().sqrt())
+    assert float(error.max()) < 1e-6
     with pytest.raises(ShapeError, match="one reference Jacobian per landmark term"):
         landmark_global_covariance(objective, spline, terms, [term], residual.inverse_depth, reference_jacobians=[])
     with pytest.raises(ShapeError, match="reference Jacobian of shape"):
