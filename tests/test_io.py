@@ -350,6 +350,16 @@ def test_relative_seconds_rejects_non_integer_start(start):
         relative_seconds(torch.tensor([1, 2]), start)
 
 
+def test_relative_seconds_keep_nanoseconds_over_an_hour():
+    # An hour and 7 ns after the start is 3600.000000007 s, which float64 holds to 5e-13 s: the int64
+    # difference must reach it whole (float32 of 3.6e12 ns would be off by up to 131 us).
+    start_ns = 1403715273262142000
+    t_ns = torch.tensor([start_ns + 7, start_ns + 3_600_000_000_007], dtype=torch.int64)
+    seconds = relative_seconds(t_ns, start_ns)
+    assert seconds.dtype == F64
+    assert abs(seconds[0].item() - 7e-9) < 1e-21 and abs(seconds[1].item() - 3600.000000007) < 1e-12
+
+
 def test_relative_seconds_rejects_float_times():
     with pytest.raises(ShapeError, match="int64"):
         relative_seconds(torch.tensor([1.0, 2.0], dtype=F64), 0)
