@@ -684,6 +684,17 @@ def test_write_tum_quaternion_order(tmp_path):
     assert [float(v) for v in path.read_text().splitlines()[1].split()[4:]] == [0.0, 0.0, 1.0, 0.0]
 
 
+def test_write_tum_keeps_nanoseconds_and_reads_back_exactly(tmp_path):
+    # TUM's first column is decimal seconds; write_tum gives start_ns + round(t_s * 1e9) with 9 decimals,
+    # so 123 ns after 0.5 s is written as such and read_poses gives the very nanoseconds back.
+    start_ns = 1403715274302140000
+    T = torch.eye(4, dtype=F64).repeat(2, 1, 1)
+    path = tmp_path / "trajectory.txt"
+    write_tum(path, torch.tensor([0.5, 0.500000123], dtype=F64), T, start_ns=start_ns)
+    assert [line.split()[0] for line in path.read_text().splitlines()[1:]] == ["1403715274.802140000", "1403715274.802140123"]
+    assert read_poses(path).t_ns.tolist() == [start_ns + 500_000_000, start_ns + 500_000_123]
+
+
 def test_tum_seconds_parsed_exactly(tmp_path):
     text = (
         "1403715274.30214 0 0 0 0 0 0 1\n1403715274.3071400005 0 0 0 0 0 0 1\n"
