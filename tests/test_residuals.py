@@ -107,6 +107,25 @@ def test_a_rig_refuses_an_extrinsic_that_is_not_rigid():
     CameraRig(camera, exp_se3(torch.randn(200, 6, generator=torch.Generator().manual_seed(0)) * 2.0))
 
 
+def test_kalibr_fields_follow_kalibrs_conventions():
+    # Kalibr's camchain: T_cam_imu maps IMU-frame points into the camera frame, and t_imu = t_cam +
+    # timeshift_cam_imu (+ line_delay per row). With the IMU resting at the world's origin, the rig's
+    # pixels are the camera's of T_cam_imu p, and its exposure times those the fields give.
+    rig = CameraRig(make_camera(), T_CAM_IMU, timeshift_cam_imu=0.004, line_delay=2.0e-5)
+    fields = rig.kalibr_fields()
+    T_cam_imu = torch.tensor(fields["T_cam_imu"], dtype=F64)
+    spline = SE3Spline.from_poses(torch.eye(4, dtype=F64).repeat(6, 1, 1), dt=0.1)
+    points_imu = torch.tensor([[0.1, -0.05, 1.5], [-0.2, 0.1, 2.0]], dtype=F64)
+    assert bool(((T_cam_imu[:3, :3] @ points_imu.T).T[:, 2] + T_cam_imu[2, 3] > 0.5).all())
+    t_cam, rows = torch.tensor([0.2, 0.25], dtype=F64), torch.tensor([10.0, 300.0], dtype=F64)
+    pixels, valid, t_imu = rig.project(spline, t_cam, points_imu, rows)
+    expected, _ = make_camera().project((T_cam_imu[:3, :3] @ points_imu.T).T + T_cam_imu[:3, 3])
+    assert bool(valid.all())
+    torch.testing.assert_close(pixels, expected, rtol=0, atol=1e-9)
+    torch.testing.assert_close(t_imu, t_cam + fields["timeshift_cam_imu"] + fields["line_delay"] * rows, rtol=0, atol=1e-15)
+    assert (fields["timeshift_cam_imu"], fields["line_delay"]) == (0.004, 2.0e-5)
+
+
 def test_zero_line_delay_is_a_global_shutter():
     spline = camera_facing_target(seed=1)
     rig = rig_for(line_delay=0.0)
