@@ -8,6 +8,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 import yaml
@@ -342,3 +343,32 @@ def test_non_finite_warnings_name_the_standard_deviations_that_are_not_finite():
     assert non_finite_warnings(finite) == [] and non_finite_warnings(None) == []
     (line,) = non_finite_warnings({**finite, "c": torch.tensor([1.0, float("nan")]), "d": torch.tensor(float("inf"))})
     assert "of c, d are not finite" in line
+
+
+def test_the_calibration_yaml_is_a_kalibr_camchain_entry_of_the_result(tmp_path):
+    # The calibration's T_cam_imu maps IMU-frame points into the camera frame, as Kalibr's camchain
+    # T_cam_imu does (not T_imu_cam), and t_imu = t_cam + timeshift_cam_imu: written and read back by
+    # the camchain reader, the entry holds the result's values, not their inverses.
+    import torch
+
+    from torchspline.cli import _calibration_yaml
+    from torchspline.io import read_camchain_entry, write_yaml_atomic
+    from torchspline.lie import exp_se3
+
+    T_cam_imu = exp_se3(torch.tensor([0.05, -0.02, 0.1, 0.3, -1.2, 1.5], dtype=torch.float64))
+    zero = torch.zeros(3, dtype=torch.float64)
+    result = SimpleNamespace(
+        T_cam_imu=T_cam_imu, timeshift_cam_imu=0.0042, line_delay=2.5e-5, gyroscope_bias=zero, accelerometer_bias=zero,
+        gravity_world=torch.tensor([0.0, 0.0, -9.81], dtype=torch.float64), reprojection_rms_px=0.3, gyroscope_rms=0.01,
+        accelerometer_rms=0.1, corners_used=100, imu_samples_used=1000, standard_deviations={},
+        solver=SimpleNamespace(iterations=3, converged=True, reason="converged"),
+    )  # fmt: skip
+    camera = {
+        "camera_model": "pinhole", "intrinsics": [458.654, 457.296, 367.215, 248.375], "distortion_model": "radtan",
+        "distortion_coeffs": [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05], "resolution": [752, 480],
+    }  # fmt: skip
+    path = tmp_path / "camchain.yaml"
+    write_yaml_atomic(path, _calibration_yaml(result, camera, rolling_shutter=True))
+    entry = read_camchain_entry(path)
+    assert torch.allclose(entry.T_cam_imu, T_cam_imu, rtol=0, atol=1e-12)
+    assert entry.timeshift_cam_imu == 0.0042 and entry.line_delay == 2.5e-5
