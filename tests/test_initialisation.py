@@ -760,34 +760,20 @@ def test_an_offset_of_a_third_of_the_recording_is_refused_naming_it(offset_s):
     )
 
 
-def test_imu_samples_where_the_target_is_out_of_view_are_left_out_of_the_start():
-    # No frames from 4 to 16 s of a 20 s recording: the camera spline there is held by no pose, and the
-    # gyroscope and accelerometer had been compared with it (the start refused: the search's edge). With
-    # only the IMU samples near frames, a rough start (65 ms, 4.1 deg); with the spline also read only
-    # between frames (not beyond the last before the gap), 6.9 ms and 0.20 deg against the true 7 ms.
+@pytest.mark.parametrize(("gap_start_s", "gap_end_s"), [(4.0, 16.0), (6.0, 12.0)])
+def test_the_start_reads_the_camera_spline_only_between_frames_not_across_a_gap_of_them(gap_start_s, gap_end_s):
+    # No frames from 4 to 16 s, or 6 to 12 s, of a 20 s recording: the camera spline there is held by no
+    # pose, and the gyroscope and accelerometer had been compared with it (both starts refused: the
+    # search's edge). Beyond the last frame before a gap the spline's angular velocity is an
+    # extrapolation: 0.6 rad/s off (RMS) 0.05-0.2 s past it and 2.4 rad/s at 0.2-0.4 s, against 0.02
+    # between frames (0.4 s knots). With only the IMU samples near frames, the 4-16 s start was rough
+    # (65 ms, 4.1 deg) and the 6-12 s one still refused; now only times between frames at most a knot
+    # interval apart count, in the correlation's camera signal and every fit: 6.9 ms and 0.20 deg, and
+    # 7.2 ms and 0.12 deg, against the true 7 ms.
     from torchspline.sim import camera_imu_scenario
 
     s = camera_imu_scenario(duration_s=20.0, seed=0, rolling_shutter=False)
-    seen = (s.observations.t_cam_s < 4.0) | (s.observations.t_cam_s > 16.0)
-    imu = s.imu_data
-    init = initialise_camera_imu(s.observations.select(seen), s.rig.camera, imu.t_s, imu.gyroscope, imu.accelerometer, knot_spacing_s=0.4)
-    assert init.timeshift_cam_imu == pytest.approx(0.007, abs=0.005)
-    rotation_error = log_so3(init.T_cam_imu[:3, :3].mT @ s.rig.T_cam_imu().detach()[:3, :3]).norm()
-    assert float(rotation_error) < math.radians(1.0)
-    assert float(init.gravity_world.norm()) == pytest.approx(9.80665, rel=0.02)
-
-
-def test_the_start_reads_the_camera_spline_only_between_frames_not_across_a_gap_of_them():
-    # No frames from 6 to 12 s of a 20 s recording. Beyond the last frame before a gap the spline's
-    # angular velocity is an extrapolation: 0.6 rad/s off (RMS) 0.05-0.2 s past it and 2.4 rad/s at
-    # 0.2-0.4 s, against 0.02 between frames (simulation, 0.4 s knots). The correlation's camera signal
-    # and the IMU samples within a knot interval of a frame had still read it there, and the start was
-    # refused (the search's edge). Now only times between frames at most a knot interval apart count:
-    # 7.2 ms, 0.12 deg, |g| 9.81 against the true 7 ms.
-    from torchspline.sim import camera_imu_scenario
-
-    s = camera_imu_scenario(duration_s=20.0, seed=0, rolling_shutter=False)
-    seen = (s.observations.t_cam_s < 6.0) | (s.observations.t_cam_s > 12.0)
+    seen = (s.observations.t_cam_s < gap_start_s) | (s.observations.t_cam_s > gap_end_s)
     imu = s.imu_data
     init = initialise_camera_imu(s.observations.select(seen), s.rig.camera, imu.t_s, imu.gyroscope, imu.accelerometer, knot_spacing_s=0.4)
     assert init.timeshift_cam_imu == pytest.approx(0.007, abs=0.005)
