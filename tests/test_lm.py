@@ -446,3 +446,34 @@ def test_global_covariance_without_globals_is_empty():
     objective, terms = _spline_against_poses(offset=False)
     covariance = global_covariance(objective, objective.trajectory, terms)
     assert bool(covariance.ok) and covariance.matrix.shape == (0, 0) and covariance.names == []
+
+
+def test_each_sequence_of_a_batch_stops_on_its_own():
+    # Sequence 0 starts at its optimum (it stops after one iteration); sequence 1 needs several. Each must
+    # end where its own unbatched solve ends, converged: a batch that stopped every sequence once any
+    # had converged left sequence 1 at its start.
+    from torchspline.lie import exp_se3
+
+    t = torch.linspace(0.0, 0.6, 40, dtype=F64)
+    moving = exp_se3(torch.stack([t, 0.3 * t**2, 0 * t, 0.2 * t, 0 * t, 0.5 * t], -1))
+    measured = torch.stack([torch.eye(4, dtype=F64).expand(40, 4, 4), moving])  # (2, 40, 4, 4)
+
+    def solve(poses: torch.Tensor):
+        objective = nn.Module()
+        objective.trajectory = SE3Spline.from_poses(torch.eye(4, dtype=F64).expand(*poses.shape[:-3], 10, 4, 4).clone(), dt=0.1)
+
+        def term(obj, trajectory):
+            pose = trajectory.evaluate(t, derivatives=0).pose
+            return torch.cat([pose[..., :3, 3] - poses[..., :3, 3], (pose[..., :3, :3] - poses[..., :3, :3]).flatten(-2)], -1) / 0.01
+
+        return objective, levenberg_marquardt(objective, objective.trajectory, [term])
+
+    batched, result = solve(measured)
+    alone, single = solve(measured[1])
+    assert [s.converged for s in result.sequences] == [True, True], [s.reason for s in result.sequences]
+    assert result.sequences[0].iterations == 1 and result.sequences[1].iterations > 2
+    assert result.sequences[1].cost[-1] == pytest.approx(single.cost[-1], rel=1e-6, abs=1e-12)
+    assert single.cost[-1] < 1e-6 * single.cost[0]
+    pose_batched = batched.trajectory.evaluate(t, derivatives=0).pose[1]
+    assert torch.allclose(pose_batched, alone.trajectory.evaluate(t, derivatives=0).pose, atol=1e-8)
+
