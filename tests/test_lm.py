@@ -477,3 +477,22 @@ def test_each_sequence_of_a_batch_stops_on_its_own():
     pose_batched = batched.trajectory.evaluate(t, derivatives=0).pose[1]
     assert torch.allclose(pose_batched, alone.trajectory.evaluate(t, derivatives=0).pose, atol=1e-8)
 
+
+def test_a_solve_whose_every_step_is_rejected_leaves_the_parameters_alone():
+    # Any move of the spline makes the residuals NaN: every step is rejected until the damping is
+    # exhausted, and the solver must end where it began ("never to non-finite values or to a higher
+    # cost"). Committing the last rejected step's control poses had left the spline at a NaN cost.
+    t = torch.linspace(0.0, 0.6, 40, dtype=F64)
+    objective = nn.Module()
+    objective.trajectory = SE3Spline.from_poses(torch.eye(4, dtype=F64).repeat(10, 1, 1), dt=0.1)
+    target = torch.stack([t, 0.5 * t, -t], -1)
+
+    def term(obj, trajectory):
+        position = trajectory.evaluate(t, derivatives=0).pose[..., :3, 3]
+        moved = bool((obj.trajectory.control_tangent.detach() != 0).any())  # zero where linearised, not in a trial
+        return position - target + (float("nan") if moved else 0.0)
+
+    result = levenberg_marquardt(objective, objective.trajectory, [term], max_iterations=3)
+    assert "damping exhausted" in result.reason and not result.converged
+    assert bool((objective.trajectory.control_tangent == 0).all())
+    assert torch.equal(objective.trajectory.reference_poses, torch.eye(4, dtype=F64).repeat(10, 1, 1))
