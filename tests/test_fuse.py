@@ -136,6 +136,12 @@ def test_align_positions_refuses_non_finite_positions():
         align_positions(estimate, truth)  # a LinAlgError from the SVD before
 
 
+def test_associate_takes_the_nearer_stamp_not_the_earlier():
+    # 10 ns lies 10 after 0 and 2 before 12: the pair is (10, 12); the farther stamp, also within the limit, is not.
+    index_a, index_b = associate(torch.tensor([10, 40], dtype=torch.int64), torch.tensor([0, 12, 41], dtype=torch.int64), 10)
+    assert index_a.tolist() == [0, 1] and index_b.tolist() == [1, 2]
+
+
 def ate_mm(scenario, fusion) -> float:
     t, poses = frame_poses(fusion, scenario.t_cam_s)
     with torch.no_grad():
