@@ -142,6 +142,24 @@ def test_associate_takes_the_nearer_stamp_not_the_earlier():
     assert index_a.tolist() == [0, 1] and index_b.tolist() == [1, 2]
 
 
+def test_align_positions_undoes_a_rigid_motion_and_reports_the_rms():
+    from torchspline.lie import exp_so3
+
+    gen = torch.Generator().manual_seed(5)
+    truth = torch.randn(30, 3, generator=gen, dtype=F64) * torch.tensor([3.0, 2.0, 1.0], dtype=F64)
+    turn = exp_so3(torch.tensor([0.3, -1.2, 2.0], dtype=F64))
+    shift = torch.tensor([4.0, -2.0, 0.5], dtype=F64)
+    exact = align_positions(truth @ turn.T + shift, truth)  # estimate = Q truth + c, so R = Q^T, t = -Q^T c
+    assert torch.allclose(exact.rotation, turn.T, atol=1e-12) and torch.allclose(exact.translation, -turn.T @ shift, atol=1e-12)
+    assert exact.rms_m < 1e-12
+    noisy = truth @ turn.T + shift + 0.1 * torch.randn(30, 3, generator=gen, dtype=F64)
+    found = align_positions(noisy, truth)
+    errors = (noisy @ found.rotation.T + found.translation - truth).norm(dim=-1)  # evo's APE translation part
+    assert torch.allclose(found.errors_m, errors, atol=1e-12)
+    assert found.rms_m == pytest.approx(float(errors.square().mean().sqrt()), rel=1e-12)  # the RMS, not the mean
+    assert found.rms_m > 1.01 * float(errors.mean())
+
+
 def ate_mm(scenario, fusion) -> float:
     t, poses = frame_poses(fusion, scenario.t_cam_s)
     with torch.no_grad():
