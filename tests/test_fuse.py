@@ -160,6 +160,24 @@ def test_align_positions_undoes_a_rigid_motion_and_reports_the_rms():
     assert found.rms_m > 1.01 * float(errors.mean())
 
 
+def test_align_positions_returns_the_best_rotation_for_mirrored_positions():
+    # A mirror image is best fitted by a reflection; the alignment must be a rotation (det +1), the best one:
+    # no small turn of it lowers the error (Umeyama's determinant correction).
+    from torchspline.lie import exp_so3
+
+    gen = torch.Generator().manual_seed(6)
+    truth = torch.randn(40, 3, generator=gen, dtype=F64) * torch.tensor([3.0, 2.0, 1.0], dtype=F64)
+    mirrored = truth * torch.tensor([1.0, 1.0, -1.0], dtype=F64)
+    found = align_positions(mirrored, truth)
+    assert float(torch.det(found.rotation)) == pytest.approx(1.0, abs=1e-12)
+    for axis in torch.eye(3, dtype=F64):
+        for sign in (1.0, -1.0):
+            turned = found.rotation @ exp_so3(sign * 1e-3 * axis)
+            t = truth.mean(0) - turned @ mirrored.mean(0)
+            rms = float((mirrored @ turned.T + t - truth).norm(dim=-1).square().mean().sqrt())
+            assert rms >= found.rms_m - 1e-12
+
+
 def ate_mm(scenario, fusion) -> float:
     t, poses = frame_poses(fusion, scenario.t_cam_s)
     with torch.no_grad():
