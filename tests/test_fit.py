@@ -12,7 +12,7 @@ from torchspline import SE3Spline, SplitSpline
 from torchspline import fit as fit_module
 from torchspline.errors import ShapeError, TorchsplineError
 from torchspline.fit import fit_pose_spline, fit_rd_spline
-from torchspline.lie import exp_se3, exp_so3
+from torchspline.lie import exp_se3, exp_so3, log_so3
 from torchspline.solvers import BlockBandedMatrix, block_banded_cholesky, block_banded_cholesky_ex, block_banded_solve, bordered_solve
 from torchspline.solvers.banded import SegmentBins
 
@@ -401,3 +401,20 @@ def test_knots_in_a_gap_of_the_samples_start_on_the_geodesic_between_its_ends():
     gap = torch.linspace(1.0, 2.0, 101, dtype=torch.float64)
     speed = spline.evaluate(gap, derivatives=1).angular_velocity_body.norm(dim=-1)
     assert float(speed.max()) < 1.1 and float(report.rms_rotation) < 1e-6, float(speed.max())
+
+
+def test_fit_cost_weighs_positions_by_translation_weight_and_rotations_by_rotation_weight():
+    # The reported cost is sum(w_t^2 |p_m - p|^2 + w_r^2 |log(R^T R_m)|^2) at the fitted spline, by hand.
+    truth = SE3Spline.from_poses(random_walk_poses(12, step=0.2, seed=3), dt=0.2)
+    t = sample_times(truth, 30)
+    gen = torch.Generator().manual_seed(9)
+    with torch.no_grad():
+        noisy = exp_se3(0.02 * torch.randn(len(t), 6, generator=gen, dtype=F64)) @ truth.evaluate(t, derivatives=0).pose
+    w_t, w_r = 100.0, 7.0
+    spline, report = fit_pose_spline(t, noisy, dt=0.2, rotation_weight=w_r, translation_weight=w_t)
+    with torch.no_grad():
+        fitted = spline.evaluate(t, derivatives=0).pose
+    position = (noisy[:, :3, 3] - fitted[:, :3, 3]).square().sum()
+    rotation = log_so3(fitted[:, :3, :3].mT @ noisy[:, :3, :3]).square().sum()
+    assert float(report.cost[-1]) == pytest.approx(float(w_t**2 * position + w_r**2 * rotation), rel=1e-9)
+    assert float(report.rms_translation) == pytest.approx(math.sqrt(float(position) / len(t)), rel=1e-9)
