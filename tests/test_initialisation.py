@@ -422,6 +422,20 @@ def test_align_rotation_rejects_bad_shapes():
 # Clock offset
 
 
+@pytest.mark.parametrize("offset", [0.0537, -0.0262])
+def test_time_offset_between_grid_lags_comes_from_the_parabola_through_the_peak(offset):
+    # On a 10 ms grid the best lag is 50 or -30 ms; the vertex of the parabola through it and its two
+    # neighbours lies towards the true offset (a smooth peak is nearly parabolic there): within 1.5 ms,
+    # where the vertex mirrored about the best lag is 4-8 ms off.
+    def pulses(s: torch.Tensor) -> torch.Tensor:
+        return torch.exp(-(((s - 0.8) / 0.08) ** 2)) + 0.6 * torch.exp(-(((s - 1.5) / 0.12) ** 2))
+
+    t_a = torch.arange(0.0, 2.5, 0.005, dtype=F64)
+    t_b = torch.arange(0.002, 2.4, 0.005, dtype=F64)
+    estimate = estimate_time_offset(t_a, pulses(t_a), t_b, pulses(t_b - offset), resolution_s=0.01)
+    assert estimate == pytest.approx(offset, abs=1.5e-3)
+
+
 @pytest.mark.parametrize("offset", [0.0123, -0.0071])
 def test_time_offset_sign_convention(offset):
     # signal_b is signal_a delayed by `offset`: s_b(t + offset) = s_a(t).
