@@ -551,6 +551,29 @@ def test_tracks_referenced_before_the_trajectory_are_anchored_inside_it():
     assert tracks.reference_t_cam_s.tolist() == [0.0, 0.6, 0.2, 0.05, 0.5]  # the input is left as it was
 
 
+def test_reprojection_gate_uses_the_median_sigma_and_rejects_beyond_four_of_them():
+    # 10 % wrong matches (the first gate's) and 7 px offsets on every 20th good observation, which pass the
+    # first gate (15 px) but lie beyond 4 sigma (~5 px). Started at sigma_px = 3, the fusion must estimate
+    # the sigma from the median of the inliers' squared errors (chi-square, 2 dof: 2 ln 2 sigma^2), so that
+    # the inliers' RMS, a mean, is sqrt(2) sigma (measured 1.38: the gate's tails and the fit's dof); and
+    # gate at 4 of them, rejecting most offsets (measured: 18 of 123 kept, where noise pulls them back).
+    s = tracks_scenario(duration_s=3.0, seed=1, landmarks=150, pixel_noise_px=1.0, outlier_fraction=0.1)
+    pixels = s.observations.pixels.clone()
+    near = torch.zeros(len(pixels), dtype=torch.bool)
+    near[(~s.outlier).nonzero().flatten()[::20]] = True
+    angle = torch.arange(int(near.sum()), dtype=F64)
+    pixels[near] += 7.0 * torch.stack([angle.cos(), angle.sin()], -1)
+    tracks = dataclasses.replace(s.observations, pixels=pixels)
+    fusion = fuse_tracks(s.imu_data, tracks, s.rig, s.imu.noise, sigma_px=3.0)
+    assert all(solve.converged for solve in fusion.solves)
+    # Mutants measured: no 2 ln 2 1.23, the mean for the median 0.25, the median over rejected ones too 1.31,
+    # gated at 4 x the starting sigma 1.83 (every offset kept).
+    assert 1.34 < fusion.reprojection_rms_px / fusion.sigma_px < 1.46
+    offset = near[fusion.observation_index]
+    assert int(fusion.inlier[offset].sum()) < 0.25 * int(offset.sum())
+    assert not bool(fusion.inlier[s.outlier[fusion.observation_index]].any())
+
+
 def test_gate_keeps_frames_whose_observations_mostly_miss():
     from torchspline.fuse import _gated
 
