@@ -124,6 +124,32 @@ def test_triangulation_of_exact_tracks_is_exact(scenario):
     assert bool((found.parallax_rad[~found.valid] < math.radians(1.0)).all()) and bool((found.inverse_depth[~found.valid] == 0).all())
 
 
+def test_triangulation_needs_the_minimum_depth_in_every_camera_not_only_the_reference(scenario):
+    # Depths by hand: each observation's landmark in its camera, T_cam_imu T_world_imu(t_exposure)^-1 x.
+    obs = scenario.observations
+    exact = FeatureTracks(obs.t_cam_s, scenario.true_pixels, obs.landmark, obs.reference_t_cam_s, scenario.true_reference_pixels)
+    found = triangulate_tracks(scenario.trajectory, scenario.rig, exact)
+    rig, points = scenario.rig, found.points_world
+
+    def depths(t_cam: torch.Tensor, pixels: torch.Tensor, which: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            world_imu = scenario.trajectory.evaluate(rig.exposure_time(t_cam, pixels[:, 1]), derivatives=0).pose
+            cam_world = rig.T_cam_imu().to(F64) @ torch.linalg.inv(world_imu)
+        return (cam_world[:, 2, :3] * points[which]).sum(-1) + cam_world[:, 2, 3]
+
+    count = len(points)
+    reference = depths(exact.reference_t_cam_s, exact.reference_pixels, torch.arange(count))
+    nearest = reference.clone().scatter_reduce(0, obs.landmark, depths(obs.t_cam_s, exact.pixels, obs.landmark), "amin")
+    # A depth between a track's reference depth and its nearest camera's, for a track seen much nearer elsewhere.
+    gap = torch.where(found.valid, reference - nearest, torch.zeros_like(reference))
+    track = int(gap.argmax())
+    assert float(gap[track]) > 0.05
+    limit = float(nearest[track] + reference[track]) / 2
+    limited = triangulate_tracks(scenario.trajectory, rig, exact, min_depth_m=limit)
+    assert not bool(limited.valid[track])
+    assert torch.equal(limited.valid, found.valid & (nearest >= limit))
+
+
 def test_triangulation_of_noisy_tracks_fits_them(scenario):
     obs = scenario.observations
     found = triangulate_tracks(scenario.trajectory, scenario.rig, obs)
