@@ -173,6 +173,36 @@ def test_all_reduce_mean_without_a_process_group_leaves_tensors_alone():
         all_reduce_mean_([torch.arange(3)])
 
 
+MEAN_WORKER = """
+import sys
+
+import torch
+import torch.distributed as dist
+
+from torchspline.distributed import all_reduce_mean_
+
+dist.init_process_group("gloo")
+rank = dist.get_rank()
+gradients = [torch.full((2, 3), float(rank)), (rank + 1.0) * torch.arange(6.0).reshape(3, 2).mT]  # the 2nd not contiguous
+all_reduce_mean_(gradients)
+torch.save(gradients, f"{sys.argv[1]}/mean{rank}.pt")
+dist.barrier()
+dist.destroy_process_group()
+"""
+
+
+def test_all_reduce_mean_of_two_gloo_processes_is_the_mean_of_their_values(tmp_path):
+    # The slow test's collective alone, for the fast suite: the mean of rank 0's and rank 1's values
+    # (0 and 1; 1x and 2x), kept in place, on both ranks; their sum had passed every fast test.
+    worker = tmp_path / "mean.py"
+    worker.write_text(MEAN_WORKER)
+    run([str(worker), str(tmp_path)], launch=True)
+    for rank in range(2):
+        gradients = torch.load(tmp_path / f"mean{rank}.pt")
+        assert torch.equal(gradients[0], torch.full((2, 3), 0.5))
+        assert torch.equal(gradients[1], 1.5 * torch.arange(6.0).reshape(3, 2).mT)
+
+
 def test_distributed_calibration_rejects_no_sequences(scenarios):
     with pytest.raises(ValueError, match="expected at least one mocap sequence, got none"):
         calibrate_imu_to_mocap_distributed([], scenarios[0].imu.noise)
