@@ -58,6 +58,24 @@ def test_split_tracks_makes_each_start_the_reference_of_a_new_track():
     assert same is tracks and all_kept.tolist() == list(range(6)) and origin.tolist() == [0, 1]
 
 
+@pytest.mark.parametrize("gates, jumps", [(2.0, False), (5.0, True)])
+def test_a_track_jumps_beyond_three_gates_not_one(gates, jumps):
+    # Exact tracks, the gate held at min_gate_px = 15 px: one long track's later observations shifted by
+    # `gates` gates from its third on. Two gates apart is no jump (three are needed), five is one, at that
+    # observation alone.
+    scenario = tracks_scenario(duration_s=2.0, seed=2, landmarks=100, pixel_noise_px=0.0)
+    obs = scenario.observations
+    track = int(torch.bincount(obs.landmark).argmax())
+    mine = (obs.landmark == track).nonzero().flatten()
+    mine = mine[torch.argsort(obs.t_cam_s[mine])]
+    assert len(mine) >= 6
+    pixels = obs.pixels.clone()
+    pixels[mine[2:]] += torch.tensor([gates * 15.0, 0.0], dtype=F64) * (1 if float(pixels[mine[2], 0]) < 376 else -1)
+    shifted = dataclasses.replace(obs, pixels=pixels)
+    found = track_jumps(scenario.imu_data, shifted, scenario.rig, gate_factor=1e-9, min_gate_px=15.0)
+    assert found.nonzero().flatten().tolist() == ([int(mine[2])] if jumps else [])
+
+
 @pytest.mark.slow
 def test_tracks_whose_ids_are_reused_are_split_where_they_jump():
     # A slot-based tracker hands an ended track's id to the next new one: 663 tracks on 174 ids had
