@@ -418,3 +418,25 @@ def test_fit_cost_weighs_positions_by_translation_weight_and_rotations_by_rotati
     rotation = log_so3(fitted[:, :3, :3].mT @ noisy[:, :3, :3]).square().sum()
     assert float(report.cost[-1]) == pytest.approx(float(w_t**2 * position + w_r**2 * rotation), rel=1e-9)
     assert float(report.rms_translation) == pytest.approx(math.sqrt(float(position) / len(t)), rel=1e-9)
+
+
+def test_knots_in_a_gap_start_on_the_geodesic_between_its_two_samples():
+    # A 1 s dropout between two poses: the knots no sample pins down start on the rotation geodesic from one
+    # to the other (angle(R_l, R_k) + angle(R_k, R_r) = angle(R_l, R_r)) and on the line between the positions.
+    left = exp_se3(torch.tensor([0.1, 0.2, -0.3, 0.9, -0.4, 0.3], dtype=F64))
+    right = exp_se3(torch.tensor([1.0, -0.5, 0.2, -0.2, 0.8, 0.5], dtype=F64))
+    t = torch.tensor([0.0, 1.0], dtype=F64)
+    knots = fit_module._initial_references(t, torch.ones(2, dtype=torch.bool), torch.stack([left, right]), 0.0, 0.1, 12, 4)
+
+    def angle(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return log_so3(a.mT @ b).norm(dim=-1)
+
+    inside = [k for k in range(12) if 0.15 < (k + 1 - 2) * 0.1 < 0.85]
+    assert len(inside) >= 5
+    rotations = knots[inside, :3, :3]
+    total = angle(left[:3, :3], right[:3, :3])
+    assert torch.allclose(angle(left[:3, :3], rotations) + angle(rotations, right[:3, :3]), total.expand(len(inside)), atol=1e-10)
+    fraction = (torch.tensor(inside, dtype=F64) - 1) * 0.1
+    assert torch.allclose(angle(left[:3, :3], rotations), fraction * total, atol=1e-10)
+    expected = left[:3, 3] + fraction.unsqueeze(-1) * (right[:3, 3] - left[:3, 3])
+    assert torch.allclose(knots[inside, :3, 3], expected, atol=1e-12)
