@@ -311,12 +311,11 @@ def test_simulate_refuses_seeds_torch_cannot_take(tmp_path, capsys, seed):
     assert not any(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize(("duration", "expected"), [("1e9", "a duration of at most 3600 s (an hour)"), ("0", "a positive finite number")])
-def test_simulate_refuses_durations_it_cannot_hold(tmp_path, capsys, duration, expected):
-    # 1e9 s had ended in an out-of-memory traceback.
-    with pytest.raises(SystemExit) as caught:
-        main(["simulate", "--duration", duration, "--output", str(tmp_path)])
-    assert caught.value.code == 2 and f"argument --duration: expected {expected}" in capsys.readouterr().err
+def test_simulate_refuses_durations_it_cannot_hold(tmp_path, capsys):
+    # 1e9 s had ended in an out-of-memory traceback (0, inf and NaN: tests/test_simulate.py).
+    assert main(["simulate", "--duration", "1e9", "--output", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "--duration: expected a duration of at most 3600 s (an hour), got 1e+09" in err and "Traceback" not in err
     assert not any(tmp_path.iterdir())
 
 

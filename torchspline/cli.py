@@ -74,16 +74,8 @@ def _knot_spacing(text: str) -> float:
 
 # The longest simulated recording: it is made in memory (the truth at 1 kHz, every sample and corner),
 # and --duration 1e9 had ended in an out-of-memory traceback. A simulated 600 s mocap recording holds
-# about 0.6 GB while it is fitted.
+# about 0.6 GB while it is fitted. (Durations that give no recording, 0, inf or NaN, the simulators refuse.)
 _MAX_SIMULATED_S = 3600.0
-
-
-def _duration(text: str) -> float:
-    """An argparse type: a simulated duration, positive and at most :data:`_MAX_SIMULATED_S`."""
-    value = _positive_number(text)
-    if value > _MAX_SIMULATED_S:
-        raise argparse.ArgumentTypeError(f"expected a duration of at most {_MAX_SIMULATED_S:g} s (an hour), got {text!r}")
-    return value
 
 
 def _check_outputs(
@@ -462,6 +454,8 @@ def simulate(args: argparse.Namespace) -> int:
         raise ValueError("--rolling-shutter simulates a camera: a --mocap recording has none")
     if not args.tracks and (args.landmarks is not None or args.outlier_fraction is not None):
         raise ValueError("--landmarks and --outlier-fraction shape feature tracks: they need --tracks")
+    if math.isfinite(args.duration) and args.duration > _MAX_SIMULATED_S:
+        raise ValueError(f"--duration: expected a duration of at most {_MAX_SIMULATED_S:g} s (an hour), got {args.duration:g}")
     _check_simulation_folder(Path(args.output), "mocap" if args.mocap else "tracks" if args.tracks else "camera")
     noisy = not args.noise_free
     if args.mocap:
@@ -554,7 +548,7 @@ def _parser() -> argparse.ArgumentParser:
     sim = sub.add_parser("simulate", help="write a simulated camera-IMU recording and its truth")
     sim.add_argument("--output", required=True, help="output folder")
     sim.add_argument("--rolling-shutter", action="store_true", help="simulate a 30 us/row rolling shutter")
-    sim.add_argument("--duration", type=_duration, default=20.0, help="seconds, at most 3600 (default 20)")
+    sim.add_argument("--duration", type=float, default=20.0, help="seconds, at most 3600 (default 20)")
     sim.add_argument("--seed", type=_seed, default=0)
     sim.add_argument("--noise-free", action="store_true", help="no pixel, IMU or mocap pose noise (the biases stay)")
     sim.add_argument("--outlier-fraction", type=float, help="with --tracks: fraction of observations replaced by random pixels (default 0)")
