@@ -440,3 +440,12 @@ def test_knots_in_a_gap_start_on_the_geodesic_between_its_two_samples():
     assert torch.allclose(angle(left[:3, :3], rotations), fraction * total, atol=1e-10)
     expected = left[:3, 3] + fraction.unsqueeze(-1) * (right[:3, 3] - left[:3, 3])
     assert torch.allclose(knots[inside, :3, 3], expected, atol=1e-12)
+
+
+def test_a_single_sample_fits_at_its_pose():
+    # One sample: its right neighbour is itself. The start's gap interpolation (6cfe21e) had gathered a
+    # second sample that does not exist (RuntimeError: index 1 is out of bounds).
+    t = torch.tensor([0.3], dtype=torch.float64)
+    poses = exp_se3(torch.tensor([[0.1, -0.2, 0.05, 0.3, -0.1, 0.2]], dtype=torch.float64))
+    spline, _ = fit_pose_spline(t, poses, 0.1)
+    assert torch.allclose(spline.evaluate(t).pose.detach(), poses, atol=1e-9)

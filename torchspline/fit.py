@@ -97,21 +97,20 @@ def _initial_references(
     count = valid.sum(-1, keepdim=True)
     centres = t0 + (torch.arange(num_knots, dtype=torch.float64, device=t.device) + 1 - order / 2) * dt
     centres = centres.expand(*t.shape[:-1], num_knots).contiguous()
-    right = torch.minimum(torch.searchsorted(sorted_t, centres).clamp_min(1), (count - 1).clamp_min(1))
-    left = right - 1
+    # right is 1 for a single sample: clamped to M - 1, the left sample's pose again, never taken.
+    right = torch.minimum(torch.searchsorted(sorted_t, centres).clamp_min(1), (count - 1).clamp_min(1)).clamp_max(t.shape[-1] - 1)
+    left = (right - 1).clamp_min(0)
     gap_left = centres - sorted_t.gather(-1, left)
-    gap_right = sorted_t.gather(-1, right.clamp_max(t.shape[-1] - 1)) - centres
-    nearest = torch.where((gap_left.abs() <= gap_right.abs()) | (count == 1), left, right)
-    index = order_idx.gather(-1, nearest)
-    start = poses.gather(-3, index[..., None, None].expand(*index.shape, 4, 4))
+    gap_right = sorted_t.gather(-1, right) - centres
+    pose_left = poses.gather(-3, order_idx.gather(-1, left)[..., None, None].expand(*left.shape, 4, 4))
+    pose_right = poses.gather(-3, order_idx.gather(-1, right)[..., None, None].expand(*right.shape, 4, 4))
+    start = torch.where(((gap_left.abs() <= gap_right.abs()) | (count == 1))[..., None, None], pose_left, pose_right)
     # Between two samples more than a knot interval apart (a mocap dropout), the knots that no sample
     # pins down keep their start: interpolated along the geodesic between the two, not a step from one
     # to the other mid-gap, which had left a spike of angular velocity there (9 rad/s in a 3 s gap of
     # a body turning at 1.6 rad/s at most) that the IMU initialisation then correlated against.
     within = (gap_left > 0) & (gap_right > 0) & (gap_left + gap_right > dt) & (count > 1)
     fraction = (gap_left / (gap_left + gap_right).clamp_min(1e-300)).clamp(0.0, 1.0).to(poses.dtype)
-    pose_left = poses.gather(-3, order_idx.gather(-1, left)[..., None, None].expand(*left.shape, 4, 4))
-    pose_right = poses.gather(-3, order_idx.gather(-1, right)[..., None, None].expand(*right.shape, 4, 4))
     turn = log_so3(pose_left[..., :3, :3].mT @ pose_right[..., :3, :3]) * fraction.unsqueeze(-1)
     rotation = pose_left[..., :3, :3] @ exp_so3(turn)
     position = pose_left[..., :3, 3] + fraction.unsqueeze(-1) * (pose_right[..., :3, 3] - pose_left[..., :3, 3])
