@@ -21,10 +21,10 @@ import numbers
 from collections.abc import Sequence, Sized
 from typing import Any
 
-import numpy as np
 import torch
 import torch.distributed as dist
 
+from ._validation import check_count
 from .errors import TorchsplineError
 from .imu import ImuNoise
 from .mocap import MocapCalibration, calibrate_imu_to_mocap
@@ -38,8 +38,8 @@ def _initialised() -> bool:
 
 
 def _is_int(value: object) -> bool:
-    # numbers.Integral: numpy's integers too (len(numpy.arange(8)) is an int, numpy.int64(8) had been refused).
-    return isinstance(value, numbers.Integral) and not isinstance(value, (bool, np.bool_))
+    # numbers.Integral: numpy's integers too (numpy.int64(8) had been refused), as _validation.check_count.
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def shard(items: Sized | int, rank: int | None = None, world_size: int | None = None) -> list[int]:
@@ -75,8 +75,7 @@ def shard(items: Sized | int, rank: int | None = None, world_size: int | None = 
         world_size = dist.get_world_size() if _initialised() else 1
     if rank is None:
         rank = dist.get_rank() if _initialised() else 0
-    if not _is_int(world_size) or world_size < 1:
-        raise TorchsplineError(f"world_size must be an int >= 1, got {world_size!r}")
+    world_size = check_count(world_size, "world_size", 1, TorchsplineError)
     if not _is_int(rank) or not 0 <= rank < world_size:
         raise TorchsplineError(f"rank must be an int in [0, {world_size}), got {rank!r}")
     base, extra = divmod(count, world_size)
