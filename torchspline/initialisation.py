@@ -536,8 +536,9 @@ def initialise_camera_imu(
     max_offset_s = check_positive(max_offset_s, "max_offset_s", " of seconds", InitialisationError)
     # Where the target was out of view no pose holds the spline: IMU samples there compared the gyroscope
     # with a made-up rotation (a simulated 20 s recording without frames from 4 to 16 s failed its start,
-    # the offset 80 ms off; EuRoC imu_april without 30 s of frames: gravity 6.06 m/s^2). At any offset
-    # searched, then within a knot interval of a frame at the offset found.
+    # the offset 80 ms off; EuRoC imu_april without 30 s of frames: gravity 6.06 m/s^2). Here the IMU
+    # samples near a frame at any offset searched; inside, with t_poses_s, every step reads the spline only
+    # between frames at most a knot interval apart (at the offset tried, then at the offset found).
     near = _near_frames(t_imu_s, t_cam, max_offset_s + knot_spacing_s)
     imu_start = initialise_imu_on_trajectory(
         camera_spline,
